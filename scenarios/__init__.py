@@ -1,0 +1,50 @@
+"""Driving scenarios for the SUMO world: network, traffic demand, ego route and scripted events.
+
+A scenario is a small YAML file in this folder (see ``urban_grid.yaml`` for every key). Networks
+are either a ready ``.net.xml`` (``network.file``), plain XML sources built with netconvert
+(``network.plain``) or netgenerate options (``network.netgenerate``); built networks are cached
+under the user cache dir keyed by a hash of their sources (see :mod:`scenarios.build`).
+
+Public API::
+
+    list_scenarios() -> list[str]
+    load_scenario(name_or_path) -> Scenario
+    scenario_from_net(path, ...) -> Scenario
+    load_suite(name_or_path="default") -> list[Scenario]
+"""
+
+from __future__ import annotations
+
+from scenarios.spec import (
+    SCENARIO_DIR,
+    SUITE_DIR,
+    DemandSpec,
+    EgoSpec,
+    EventSpec,
+    FlowSpec,
+    NetworkSpec,
+    Scenario,
+    ScenarioError,
+    list_scenarios,
+    list_suites,
+    load_scenario,
+    load_suite,
+    scenario_from_net,
+)
+
+__all__ = [
+    "SCENARIO_DIR",
+    "SUITE_DIR",
+    "DemandSpec",
+    "EgoSpec",
+    "EventSpec",
+    "FlowSpec",
+    "NetworkSpec",
+    "Scenario",
+    "ScenarioError",
+    "list_scenarios",
+    "list_suites",
+    "load_scenario",
+    "load_suite",
+    "scenario_from_net",
+]
