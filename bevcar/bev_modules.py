@@ -6,8 +6,8 @@ Tokens are (B, Z*X, C) with token n = z * X + x (row-major over the BEV grid).
 
 from __future__ import annotations
 
-import timm
 import torch
+from timm.models.resnet import BasicBlock
 from torch import nn
 
 from bevcar.deform_attn import MSDeformAttn, MSDeformAttn3D, bev_reference_points
@@ -119,6 +119,25 @@ class UpsamplingAdd(nn.Module):
         return self.upsample_layer(x) + x_skip
 
 
+def resnet_stage(cin: int, cout: int, stride: int, blocks: int = 2) -> nn.Sequential:
+    """A ResNet-18 stage of timm BasicBlocks (same keys as resnet18.layerN at the official widths).
+
+    Built block by block so the BEV encoder-decoder can run at reduced widths (the tiny config);
+    the last BatchNorm of each block starts at zero (zero_init_residual, as officially).
+    """
+    layers = []
+    for i in range(blocks):
+        s = stride if i == 0 else 1
+        c_in = cin if i == 0 else cout
+        down = None
+        if s != 1 or c_in != cout:
+            down = nn.Sequential(nn.Conv2d(c_in, cout, 1, stride=s, bias=False), nn.BatchNorm2d(cout))
+        block = BasicBlock(c_in, cout, stride=s, downsample=down)
+        block.zero_init_last()
+        layers.append(block)
+    return nn.Sequential(*layers)
+
+
 class FeatureEncoderDecoder(nn.Module):
     """ResNet-18 BEV encoder-decoder: 5x5 stem, layer1 (stride 1), layer2, layer3 (50 x 50), two
     upsampling skips and a 1x1 skip from the input. No final activation."""
@@ -126,11 +145,12 @@ class FeatureEncoderDecoder(nn.Module):
     def __init__(self, cin: int, channels: tuple[int, int, int]) -> None:
         super().__init__()
         c1, c2, c3 = channels
-        net = timm.create_model("resnet18", pretrained=False, stem_width=c1, channels=(c1, c2, c3, 2 * c3))
         self.first_conv = nn.Conv2d(cin, c1, 5, padding=2, bias=False)
-        self.bn1 = net.bn1
+        self.bn1 = nn.BatchNorm2d(c1)
         self.relu = nn.ReLU(inplace=True)
-        self.layer1, self.layer2, self.layer3 = net.layer1, net.layer2, net.layer3
+        self.layer1 = resnet_stage(c1, c1, stride=1)
+        self.layer2 = resnet_stage(c1, c2, stride=2)
+        self.layer3 = resnet_stage(c2, c3, stride=2)
         self.up3_skip = UpsamplingAdd(c3, c2)
         self.up2_skip = UpsamplingAdd(c2, c1)
         self.skip_conv1 = nn.Sequential(nn.Conv2d(c1, cin, 1, bias=False), nn.InstanceNorm2d(cin))

@@ -106,36 +106,32 @@ def lifting_references(
     return xy, (xy[..., 0] > 0) & (xy[..., 0] < 1) & (xy[..., 1] > 0) & (xy[..., 1] < 1)
 
 
-def unproject_image_to_mem(
-    feat: torch.Tensor,
+def lifting_samples(
     pixB_T_camA: torch.Tensor,
     camB_T_camA: torch.Tensor,
     xyz_camA: torch.Tensor,
-    grid: BEVGrid,
-) -> torch.Tensor:
-    """Sample an image feature map at every voxel centre (official ray lifting).
+    feat_hw: tuple[int, int],
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where each voxel centre samples one camera's feature map (the official ray lifting).
 
     Args:
-        feat: (N, C, Hf, Wf) feature maps (one per camera).
-        pixB_T_camA: (N, 4, 4) reference frame -> feature pixels.
-        camB_T_camA: (N, 4, 4) reference frame -> camera.
-        xyz_camA: (Z*Y*X, 3) voxel centres in the reference frame.
+        pixB_T_camA: (4, 4) reference frame -> feature pixels of camera B.
+        camB_T_camA: (4, 4) reference frame -> camera B.
+        xyz_camA: (N, 3) voxel centres in the reference frame.
+        feat_hw: (Hf, Wf) of the feature map.
 
     Returns:
-        (N, C, Z, Y, X); voxels outside the image or behind the camera are zero.
+        valid voxel indices (Nv,) and their grid_sample coordinates (Nv, 2) in [-1, 1] terms.
+        The official code normalises by (W - 1) although it samples with align_corners=False; the
+        resulting offset is part of the trained weights, so it is kept.
     """
-    N, C, Hf, Wf = feat.shape
-    Z, Y, X = grid.Z, grid.Y, grid.X
-    pts = xyz_camA[None].expand(N, -1, -1)
-    z = apply_4x4(camB_T_camA, pts)[..., 2]
-    xyz_pix = apply_4x4(pixB_T_camA, pts)
-    xy = xyz_pix[..., :2] / torch.clamp(xyz_pix[..., 2:3], min=1e-6)
-    x, y = xy[..., 0], xy[..., 1]
+    Hf, Wf = feat_hw
+    z = apply_4x4(camB_T_camA[None], xyz_camA[None])[0, :, 2]
+    xyz_pix = apply_4x4(pixB_T_camA[None], xyz_camA[None])[0]
+    xy = xyz_pix[:, :2] / torch.clamp(xyz_pix[:, 2:3], min=1e-6)
+    x, y = xy[:, 0], xy[:, 1]
     valid = (x > -0.5) & (x < float(Wf - 0.5)) & (y > -0.5) & (y < float(Hf - 0.5)) & (z > 0.0)
-    # Official normalisation divides by (W - 1) although sampling uses align_corners=False; the
-    # resulting half-pixel-ish offset is part of the trained weights.
-    gx = torch.clamp(2.0 * (x / float(Wf - 1)) - 1.0, min=-2.0, max=2.0)
-    gy = torch.clamp(2.0 * (y / float(Hf - 1)) - 1.0, min=-2.0, max=2.0)
-    g = torch.stack([gx, gy, torch.zeros_like(gx)], dim=-1).view(N, Z, Y, X, 3)
-    values = F.grid_sample(feat[:, :, None], g, align_corners=False).view(N, C, Z, Y, X)
-    return values * valid.view(N, 1, Z, Y, X).to(values.dtype)
+    idx = valid.nonzero().squeeze(-1)
+    gx = 2.0 * (x[idx] / float(Wf - 1)) - 1.0
+    gy = 2.0 * (y[idx] / float(Hf - 1)) - 1.0
+    return idx, torch.stack([gx, gy], dim=-1)

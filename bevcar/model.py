@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from bevcar.bev_modules import (
@@ -35,9 +36,9 @@ from bevcar.config import BEVCarConfig
 from bevcar.contract import BEVGrid, OUTPUT_CHANNELS
 from bevcar.geometry import (
     lifting_references,
+    lifting_samples,
     safe_inverse,
     scale_intrinsics,
-    unproject_image_to_mem,
     voxel_centres_ref,
 )
 from bevcar.image_encoders import DinoV2Adapter, ResNetEncoder
@@ -185,40 +186,53 @@ class BEVCar(nn.Module):
         """Radar voxel buffers -> radar BEV (B, C, Z, X)."""
         return self.radar_encoder(voxel_features, voxel_coords)
 
+    def _cached(self, kind: str, key_tensors: tuple[torch.Tensor, ...], extra: tuple, build):
+        """Geometry depends only on the calibration: cache it per unique rig (small LRU)."""
+        key = (kind, extra, str(key_tensors[0].device), *(t.detach().cpu().numpy().tobytes() for t in key_tensors))
+        cache = self.__dict__.setdefault("_geometry_cache", {})
+        if key not in cache:
+            if len(cache) >= 16:
+                cache.pop(next(iter(cache)))
+            with torch.no_grad():
+                cache[key] = build()
+        return cache[key]
+
     def lift_image_bev(
         self, init_map: torch.Tensor, pix_T_cams: torch.Tensor, cam0_T_camXs: torch.Tensor
     ) -> torch.Tensor:
         """Ray-lift the 1/8 map into every voxel, masked mean over cameras, height into channels.
 
         Returns (B, C * Y, Z, X) with channel index Y * c + y (the official 8 c + y order).
-        The masked mean is accumulated camera by camera and in chunks of rows so the full
-        (B, S, C, Z, Y, X) tensor of the official code (about 4 GB) is never materialised.
+        Only the voxels a camera sees are sampled, and the per-element masked mean of the official
+        code is accumulated camera by camera in model order: numerator = sum of samples (masked
+        entries are zero anyway), denominator = number of non-zero samples, so a sample that is
+        exactly 0.0 counts as "not seen", as officially.
         """
         B, S = pix_T_cams.shape[:2]
         Z, Y, X = self.grid.Z, self.grid.Y, self.grid.X
-        BS, C, Hf, Wf = init_map.shape
+        _, C, Hf, Wf = init_map.shape
         H, W = self.config.image_hw
-        featpix_T_cams = scale_intrinsics(pix_T_cams.flatten(0, 1), Wf / float(W), Hf / float(H))
-        camXs_T_cam0 = safe_inverse(cam0_T_camXs.flatten(0, 1))
-        featpix_T_cam0 = torch.matmul(featpix_T_cams, camXs_T_cam0)
-        xyz = voxel_centres_ref(self.grid, init_map.device)
+
+        def build() -> list[tuple[torch.Tensor, torch.Tensor]]:
+            featpix_T_cams = scale_intrinsics(pix_T_cams.flatten(0, 1), Wf / float(W), Hf / float(H))
+            camXs_T_cam0 = safe_inverse(cam0_T_camXs.flatten(0, 1))
+            featpix_T_cam0 = torch.matmul(featpix_T_cams, camXs_T_cam0)
+            xyz = voxel_centres_ref(self.grid, init_map.device)
+            return [lifting_samples(featpix_T_cam0[i], camXs_T_cam0[i], xyz, (Hf, Wf)) for i in range(B * S)]
+
+        samples = self._cached("lift", (pix_T_cams, cam0_T_camXs), (Hf, Wf, H, W), build)
         feats = init_map.view(B, S, C, Hf, Wf)
-        out = init_map.new_zeros(B, C, Z, Y, X)
-        rows = max(1, Z // 8)
-        per_row = Y * X
-        for z0 in range(0, Z, rows):
-            z1 = min(Z, z0 + rows)
-            chunk = BEVGrid(Z=z1 - z0, Y=Y, X=X)
-            pts = xyz[z0 * per_row : z1 * per_row]
-            numer = None
-            denom = None
+        numer = init_map.new_zeros(B, C, Z * Y * X)
+        denom = init_map.new_zeros(B, C, Z * Y * X)
+        for b in range(B):
             for s in range(S):
-                idx = torch.arange(B, device=init_map.device) * S + s
-                v = unproject_image_to_mem(feats[:, s], featpix_T_cam0[idx], camXs_T_cam0[idx], pts, chunk)
-                m = (v.abs() > 0).to(v.dtype)  # per-element "camera sees it" (official quirk)
-                numer = v * m if numer is None else numer + v * m
-                denom = m if denom is None else denom + m
-            out[:, :, z0:z1] = numer / (1e-6 + denom)
+                idx, g = samples[b * S + s]
+                if idx.numel() == 0:
+                    continue
+                v = F.grid_sample(feats[b, s][None], g.view(1, 1, -1, 2), align_corners=False)[0, :, 0]
+                numer[b].index_add_(1, idx, v)
+                denom[b].index_add_(1, idx, (v != 0).to(v.dtype))
+        out = (numer / (1e-6 + denom)).view(B, C, Z, Y, X)
         return out.permute(0, 1, 3, 2, 4).reshape(B, C * Y, Z, X)
 
     def init_queries(
@@ -245,13 +259,19 @@ class BEVCar(nn.Module):
     ) -> torch.Tensor:
         """Lifting transformer: (B, Z*X, C) queries attend into the camera feature levels."""
         B, S = pix_T_cams.shape[:2]
-        camXs_T_cam0 = safe_inverse(cam0_T_camXs.flatten(0, 1))
-        xyz = voxel_centres_ref(self.grid, queries.device)
-        ref, mask = lifting_references(xyz, camXs_T_cam0, pix_T_cams.flatten(0, 1), self.grid, self.config.image_hw)
-        Nq, Ya = ref.shape[1], ref.shape[2]
-        ref = ref.view(B, S, Nq, Ya, 2).transpose(0, 1)  # (S, B, Nq, Y, 2)
-        mask = mask.view(B, S, Nq, Ya).transpose(0, 1)
-        cam_index = [mask[s, 0].any(-1).nonzero().squeeze(-1) for s in range(S)]
+
+        def build() -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+            camXs_T_cam0 = safe_inverse(cam0_T_camXs.flatten(0, 1))
+            xyz = voxel_centres_ref(self.grid, queries.device)
+            ref, mask = lifting_references(xyz, camXs_T_cam0, pix_T_cams.flatten(0, 1), self.grid, self.config.image_hw)
+            Nq, Ya = ref.shape[1], ref.shape[2]
+            ref = ref.view(B, S, Nq, Ya, 2).transpose(0, 1).contiguous()  # (S, B, Nq, Y, 2)
+            mask = mask.view(B, S, Nq, Ya).transpose(0, 1).contiguous()
+            # Camera assignment uses batch element 0 for the whole batch, as the official code.
+            cam_index = [mask[s, 0].any(-1).nonzero().squeeze(-1) for s in range(S)]
+            return ref, mask, cam_index
+
+        ref, mask, cam_index = self._cached("cross", (pix_T_cams, cam0_T_camXs), self.config.image_hw, build)
         shapes = [tuple(f.shape[-2:]) for f in feats.levels]
         C = queries.shape[-1]
         # (B*S, C, h, w) per level -> (S, sum hw, B, C)

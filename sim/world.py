@@ -76,6 +76,33 @@ class StaticMap:
     bounds_xy_m: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
 
+#: Distance (m) from the ego's rear axle (the ego-frame origin) forward to its box centre. BEVCar's
+#: public code uses +1.0 m for the Renault Zoe; every producer converts with this one constant.
+EGO_REAR_AXLE_TO_CENTRE_M: float = 1.0
+
+
+@dataclass(frozen=True)
+class Collision:
+    """A contact of the ego with another vehicle during one step (closed-loop metrics).
+
+    Attributes:
+        other_id: backend id of the other vehicle.
+        ego_at_fault: True when the ego drove into the other vehicle (SUMO's "collider", or for a
+            geometric overlap, the other vehicle lies within 60 degrees of the ego's heading).
+        source: "sumo" (SUMO's own check) or "geometry" (the backend's footprint overlap test,
+            needed because SUMO does not check an ego that was moved off its lane).
+        ego_speed_mps, other_speed_mps: speeds at the moment of contact.
+        other_category: nuScenes-style category of the other vehicle.
+    """
+
+    other_id: str
+    ego_at_fault: bool
+    source: str
+    ego_speed_mps: float = 0.0
+    other_speed_mps: float = 0.0
+    other_category: str = "vehicle.car"
+
+
 @dataclass(frozen=True)
 class EgoState:
     """The ego vehicle: pose of its rear-axle origin (nuScenes ego frame) in the world.
@@ -86,6 +113,8 @@ class EgoState:
         accel_mps2: longitudinal acceleration.
         length_m, width_m: footprint of the ego (Renault Zoe: 4.084 x 1.73 m).
         route_edges: the ego's route as backend edge ids.
+        lane_id: backend lane the ego is on ("" when off-road or unknown).
+        height_m: box height of the ego.
     """
 
     world_T_ego: NDArray[np.float64]
@@ -94,6 +123,25 @@ class EgoState:
     length_m: float = 4.084
     width_m: float = 1.73
     route_edges: tuple[str, ...] = ()
+    lane_id: str = ""
+    height_m: float = 1.56
+
+    def centre_xy_m(self) -> NDArray[np.float64]:
+        """(2,) world position of the box centre, EGO_REAR_AXLE_TO_CENTRE_M ahead of the rear axle."""
+        return self.world_T_ego[:2, 3] + self.world_T_ego[:2, 0] * EGO_REAR_AXLE_TO_CENTRE_M
+
+    def box(self) -> VehicleBox:
+        """The ego as a VehicleBox (centre, heading, extents) in world coordinates."""
+        fwd = self.world_T_ego[:2, 0]
+        heading = float(np.arctan2(fwd[1], fwd[0]))
+        c = self.centre_xy_m()
+        v = fwd * self.speed_mps
+        centre = (float(c[0]), float(c[1]))
+        velocity = (float(v[0]), float(v[1]))
+        z = float(self.world_T_ego[2, 3])
+        return VehicleBox(
+            "ego", centre, z, heading, self.length_m, self.width_m, self.height_m, velocity
+        )
 
 
 @dataclass(frozen=True)
@@ -106,6 +154,9 @@ class WorldState:
         vehicles: every other vehicle (the ego excluded).
         static_map: the (cached) map geometry.
         pedestrians: optional (P, 2) world positions, for renderers that draw them.
+        collisions: ego collisions registered in this step (empty when none).
+        ego_active: False once the ego has left the simulation (route finished); the ego pose
+            then stays at its last value.
     """
 
     time_s: float
@@ -113,3 +164,5 @@ class WorldState:
     vehicles: tuple[VehicleBox, ...]
     static_map: StaticMap
     pedestrians: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 2)))
+    collisions: tuple[Collision, ...] = ()
+    ego_active: bool = True

@@ -1,0 +1,78 @@
+"""Cost per frame of every registered corruption (default: severity 3, 6 x 448 x 896, demo frame).
+
+    python benchmarks/corruptions.py [--repeats 7] [--severity 3] [--height 448 --width 896]
+                                     [--threads 1] [--only rain,fog]
+
+Prints median and minimum wall time in ms over the repeats (after one warm-up call) and the target
+of the issue: <= 2 ms for radar, <= 300 ms for the algorithms corruptions.md 2.3 / 3 calls heavier
+(Poisson noise, weather textures, blur kernels, lens layers, composites of them), <= 100 ms for the
+rest. OpenCV runs single-threaded by default, like one data-loader worker (corruptions.md 2.3).
+On a shared machine the minimum is the better estimate of the uncontended cost.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import cv2
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from corruptions import all_corruptions  # noqa: E402
+from corruptions.demo_frame import demo_sequence  # noqa: E402
+
+#: Corruptions the note lists as inherently heavier (target 300 ms instead of 100 ms).
+HEAVY = {
+    "low_light", "rain", "snow", "fog_plasma", "motion_blur", "ego_motion_blur", "lens_dirt", "lens_water",
+    "night_rain", "night_fog", "snow_multimodal", "rain_multimodal",
+}
+
+
+def target_ms(name: str, group: str) -> float:
+    """The issue's per-frame budget for a corruption."""
+    if group == "radar":
+        return 2.0
+    return 300.0 if name in HEAVY else 100.0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--severity", type=int, default=3)
+    ap.add_argument("--height", type=int, default=448)
+    ap.add_argument("--width", type=int, default=896)
+    ap.add_argument("--threads", type=int, default=1, help="cv2.setNumThreads (default 1)")
+    ap.add_argument("--only", default="", help="comma-separated names")
+    args = ap.parse_args(argv)
+    cv2.setNumThreads(args.threads)
+    seq = demo_sequence(4, args.height, args.width)
+    frame, history = seq[-1], tuple(reversed(seq[:-1]))
+    only = {n for n in args.only.split(",") if n}
+    print(f"frame: 6 x {args.height} x {args.width}, {len(frame.radar)} radar points, severity {args.severity}, "
+          f"cv2 threads {args.threads}, {args.repeats} repeats")
+    print(f"{'corruption':24s} {'group':15s} {'median ms':>10s} {'min ms':>8s} {'target':>7s}  ok")
+    n_over = 0
+    for c in all_corruptions():
+        if only and c.name not in only:
+            continue
+        c(frame, args.severity, seed=0, history=history)  # warm-up (caches, first-call costs)
+        times = []
+        for r in range(args.repeats):
+            t0 = time.perf_counter()
+            c(frame, args.severity, seed=r, history=history)
+            times.append((time.perf_counter() - t0) * 1e3)
+        med, best = statistics.median(times), min(times)
+        tgt = target_ms(c.name, c.group)
+        ok = med <= tgt
+        n_over += not ok
+        print(f"{c.name:24s} {c.group:15s} {med:10.2f} {best:8.2f} {tgt:7.0f}  {'yes' if ok else 'NO'}")
+    print(f"{n_over} over target (by median)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,103 @@
+"""Benchmark the SUMO world: step time with ~300 vehicles and GT rasterisation time per frame.
+
+Run: ``python benchmarks/sim_world.py [--vehicles 300] [--steps 300]``. Prints medians (and p90):
+* ``sumo step``: ``SumoWorld.step()`` end to end (libsumo step + reading every vehicle into
+  VehicleBoxes + ego collision checks), target <= 5 ms at 300 vehicles;
+* ``libsumo.simulationStep`` alone, for reference;
+* ``gt``: ``rasterize_target`` per frame (7 map layers + vehicles + visibility), in total and split.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--vehicles", type=int, default=300, help="target number of vehicles in the network"
+    )
+    parser.add_argument("--steps", type=int, default=300, help="measured steps")
+    parser.add_argument("--gt-frames", type=int, default=100, help="measured GT frames")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+
+    import libsumo
+
+    from bevcar.contract import REF_CAMERA_INDEX, rig_cameras
+    from scenarios import DemandSpec, load_scenario
+    from sim.gt import rasterize_map, rasterize_target, vehicle_visibility
+    from sim.sumo_backend import SumoWorld
+
+    base = load_scenario("urban_grid")
+    scn = base.with_(
+        name="bench_urban_grid",
+        duration_s=3600.0,
+        demand=DemandSpec(
+            period_s=0.35,
+            initial_vehicles=args.vehicles,
+            fringe_factor=2.0,
+            vehicle_mix=base.demand.vehicle_mix,
+        ),
+        ego=base.ego.__class__(random_route_m=3000.0),
+    )
+    ego_T_ref = rig_cameras()[1][REF_CAMERA_INDEX]
+    with SumoWorld(scn) as world:
+        state = world.reset(args.seed)
+        while len(state.vehicles) < args.vehicles and state.time_s < 120.0:
+            state = world.step()
+        print(f"warm-up: {state.time_s:.1f} s simulated, {len(state.vehicles)} vehicles")
+        step_ms, raw_ms, counts, states = [], [], [], []
+        for i in range(args.steps):
+            t0 = time.perf_counter()
+            state = world.step()
+            step_ms.append((time.perf_counter() - t0) * 1e3)
+            counts.append(len(state.vehicles))
+            if i % max(1, args.steps // args.gt_frames) == 0:
+                states.append(state)
+        # Raw libsumo step for reference (same simulation, no state reading).
+        for _ in range(50):
+            t0 = time.perf_counter()
+            libsumo.simulationStep()
+            raw_ms.append((time.perf_counter() - t0) * 1e3)
+        if not world.done:
+            world.step()
+
+    def fmt(x: list[float]) -> str:
+        return f"median {np.median(x):6.2f} ms  p90 {np.percentile(x, 90):6.2f} ms"
+
+    print(
+        f"vehicles during measurement: median {int(np.median(counts))} (min {min(counts)}, max {max(counts)})"
+    )
+    print(f"sumo step (SumoWorld.step, {len(step_ms)} steps): {fmt(step_ms)}")
+    print(f"libsumo.simulationStep alone:            {fmt(raw_ms)}")
+    gt_ms, map_ms, vis_ms, in_grid = [], [], [], []
+    for s in states:
+        world_T_ref = s.ego.world_T_ego @ ego_T_ref
+        t0 = time.perf_counter()
+        rasterize_target(s, ego_T_ref)
+        gt_ms.append((time.perf_counter() - t0) * 1e3)
+        t0 = time.perf_counter()
+        rasterize_map(s.static_map, world_T_ref)
+        map_ms.append((time.perf_counter() - t0) * 1e3)
+        near = [
+            v
+            for v in s.vehicles
+            if np.hypot(*(np.asarray(v.centre_xy_m) - world_T_ref[:2, 3])) < 75.0
+        ]
+        t0 = time.perf_counter()
+        vehicle_visibility(s, near)
+        vis_ms.append((time.perf_counter() - t0) * 1e3)
+        in_grid.append(len(near))
+    print(
+        f"gt rasterize_target ({len(gt_ms)} frames, median {int(np.median(in_grid))} vehicles near): {fmt(gt_ms)}"
+    )
+    print(f"  of which map layers:                 {fmt(map_ms)}")
+    print(f"  of which visibility:                 {fmt(vis_ms)}")
+
+
+if __name__ == "__main__":
+    main()

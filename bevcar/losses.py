@@ -1,0 +1,56 @@
+"""BEVCar's training losses, as the official training script computes them.
+
+* Vehicle (channel 7): BCE-with-logits, pos_weight 2.13, mean over cells where valid = 1,
+  scaled by 10 * exp(-ce_weight).
+* Map (channels 0-6): alpha-balanced sigmoid focal loss (alpha 0.25, gamma 3), mean over
+  (B, Z, X) per class then summed over the 7 classes, scaled by 20 * exp(-fc_map_weight).
+
+The two task weights are learned and, as in the official code, **no regulariser** is added, so
+their gradient always pushes them upwards; they only scale the loss.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from bevcar.contract import VEHICLE_CHANNEL
+
+POS_WEIGHT = 2.13
+FOCAL_ALPHA = 0.25
+FOCAL_GAMMA = 3.0
+
+
+def sigmoid_focal_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float, gamma: float) -> torch.Tensor:
+    """Per-class focal loss, (B, K, Z, X) -> (K,): mean over batch and cells of each class."""
+    p = torch.sigmoid(logits)
+    ce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
+    p_t = p * target + (1 - p) * (1 - target)
+    loss = ce * (1 - p_t) ** gamma
+    alpha_t = alpha * target + (1 - alpha) * (1 - target)
+    return (alpha_t * loss).mean(dim=(0, 2, 3))
+
+
+def bevcar_loss(
+    logits: torch.Tensor,
+    targets: dict[str, torch.Tensor],
+    ce_weight: torch.Tensor,
+    fc_map_weight: torch.Tensor,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """Total loss and its parts.
+
+    Args:
+        logits: (B, 8, Z, X) network output.
+        targets: ``map`` (B, 7, Z, X), ``vehicle`` (B, 1, Z, X), ``valid`` (B, 1, Z, X), float.
+        ce_weight, fc_map_weight: the model's learned 0-dim task weights.
+    """
+    veh_logit = logits[:, VEHICLE_CHANNEL : VEHICLE_CHANNEL + 1]
+    pos_weight = torch.tensor(POS_WEIGHT, device=logits.device, dtype=logits.dtype)
+    bce = F.binary_cross_entropy_with_logits(veh_logit, targets["vehicle"], pos_weight=pos_weight, reduction="none")
+    valid = targets["valid"]
+    veh = (bce * valid).sum() / (1e-6 + valid.sum())
+    focal = sigmoid_focal_loss(logits[:, :VEHICLE_CHANNEL], targets["map"], FOCAL_ALPHA, FOCAL_GAMMA).sum()
+    veh_term = 10.0 * torch.exp(-ce_weight) * veh
+    map_term = 20.0 * torch.exp(-fc_map_weight) * focal
+    total = map_term + veh_term
+    return total, {"loss": float(total), "vehicle_bce": float(veh), "map_focal": float(focal)}

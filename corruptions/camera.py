@@ -1,0 +1,600 @@
+"""Camera photometric corruptions (corruptions.md 3.1), written on numpy + OpenCV.
+
+All functions take and return uint8 RGB images (6, H, W, 3) in CAMERA_NAMES order, compute in
+float32 in [0, 1] and round-then-clip back to uint8. Frame-level parameters (rain slant, snow fall
+angle, motion-blur angle, exposure) are drawn once per frame from the ``"frame"`` stream and shared
+by all six cameras; textures (streaks, flakes, noise) come from per-camera streams
+(see corruptions.base for the seeding policy). Pixel sizes in the tables are native 1600x900 pixels
+and are multiplied by :func:`corruptions.base.pixel_scale` for other resolutions.
+
+Parameter tables follow ImageNet-C (Hendrycks & Dietterich, ICLR 2019; the ``imagecorruptions``
+package, Apache-2.0) and RoboBEV (Xie et al., arXiv 2304.06719) where those exist, as transcribed in
+corruptions.md; the code is our own.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from scipy import special, stats
+
+from bevcar.contract import CAMERA_NAMES, SensorFrame
+
+from .base import (
+    Context,
+    level,
+    make_rng,
+    pixel_scale,
+    expand3,
+    record,
+    to_float,
+    to_uint8,
+)
+from .geometry import frame_depths_m
+
+Images = NDArray[np.uint8]
+
+# --- shared kernels -----------------------------------------------------------------------------
+
+
+def line_kernel(length_px: float, sigma_px: float, angle_deg: float) -> tuple[NDArray[np.float32], tuple[int, int]]:
+    """One-sided motion-blur kernel: Gaussian weights exp(-t^2 / 2 sigma^2), t = 0..length.
+
+    Same kernel shape as ImageNet-C's ``motion_blur`` (weights along one side of a line of
+    2 r + 1 taps). Returns (kernel, anchor) for cv2.filter2D; the anchor is the t = 0 tap.
+    """
+    n = max(int(round(length_px)), 1)
+    t = np.arange(n, dtype=np.float64)
+    w = np.exp(-(t**2) / (2.0 * max(sigma_px, 1e-3) ** 2))
+    a = math.radians(angle_deg)
+    dx = np.rint(t * math.cos(a)).astype(int)
+    dy = np.rint(-t * math.sin(a)).astype(int)
+    x0, y0 = dx.min(), dy.min()
+    k = np.zeros((dy.max() - y0 + 1, dx.max() - x0 + 1), np.float64)
+    np.add.at(k, (dy - y0, dx - x0), w)
+    k /= k.sum()
+    return k.astype(np.float32), (int(-x0), int(-y0))
+
+
+def _blur_gauss(x: NDArray[np.float32], sigma_px: float) -> NDArray[np.float32]:
+    """Gaussian blur; for large sigma it is done at reduced resolution (same look, far cheaper)."""
+    if sigma_px < 0.3:
+        return x
+    if sigma_px <= 6.0:
+        return cv2.GaussianBlur(x, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
+    f = int(sigma_px // 3)
+    h, w = x.shape[:2]
+    small = cv2.resize(x, (max(w // f, 1), max(h // f, 1)), interpolation=cv2.INTER_AREA)
+    small = cv2.GaussianBlur(small, (0, 0), sigma_px / f, borderType=cv2.BORDER_REFLECT)
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def _cam_rng(ctx: Context, name: str, frame: SensorFrame, cam: int) -> np.random.Generator:
+    return make_rng(ctx.seed, name, frame.frame_id, CAMERA_NAMES[cam])
+
+
+def _frame_rng(ctx: Context, name: str, frame: SensorFrame) -> np.random.Generator:
+    return make_rng(ctx.seed, name, frame.frame_id, "frame")
+
+
+# --- P1 low light -------------------------------------------------------------------------------
+
+LOW_LIGHT_PEAK = (0.60, 0.50, 0.40, 0.30, 0.20)  # c, RoboBEV LowLight, indexed s-1
+LOW_LIGHT_LAMBDA = (600.0, 250.0, 120.0, 50.0, 30.0)  # photons at full scale, 10 x [60 .. 3]
+LOW_LIGHT_READ_SIGMA = (0.008, 0.012, 0.018, 0.026, 0.038)  # 0.1 x ImageNet-C gaussian sigmas
+_U_BITS = 12  # Poisson quantile table resolution: 4096 uniform bins per input level
+
+
+@lru_cache(maxsize=1)
+def _normal_table() -> NDArray[np.float32]:
+    """65536 standard-normal quantiles at (i + 0.5) / 65536: a uint16 index draws N(0, 1)."""
+    return special.ndtri((np.arange(65536) + 0.5) / 65536.0).astype(np.float32)
+
+
+def _poisson_table(means: NDArray[np.float64]) -> NDArray[np.uint16]:
+    """(256, 4096) Poisson quantiles: row L, column j = ppf((j + 0.5) / 4096; means[L]).
+
+    Sampling Poisson(mean[L]) by table look-up with a 12-bit uniform is exact up to the 1/4096
+    quantisation of the uniform (tails below 1.2e-4 are folded into the last bin) and ~10x faster
+    than ``Generator.poisson`` on 7 M pixels, which is what makes low light fit the budget.
+    """
+    m_max = float(means.max())
+    k_max = int(m_max + 12.0 * math.sqrt(m_max) + 30.0)
+    k = np.arange(k_max + 1, dtype=np.float64)
+    cdf = stats.poisson.cdf(k[None, :], np.maximum(means[:, None], 1e-12))
+    u = (np.arange(1 << _U_BITS) + 0.5) / (1 << _U_BITS)
+    table = np.empty((len(means), len(u)), np.uint16)
+    for i in range(len(means)):
+        table[i] = np.minimum(np.searchsorted(cdf[i], u, side="left"), k_max)
+    return table
+
+
+def low_light_images(
+    images: Images, severity: int, rngs: list[np.random.Generator], per_image_range: bool = False
+) -> Images:
+    """Gamma-2 tone curve then Poisson shot noise and Gaussian read noise (RoboBEV LowLight).
+
+    y = ((x - a) / (b - a))^2 * c; y <- Poisson(lambda y) / lambda; y <- y + N(0, sigma^2).
+    a, b are the min / max over the six images of the frame (frame-consistent exposure); the
+    ``per_image_range`` option reproduces RoboBEV's per-image normalisation. Parameters are indexed
+    with severity - 1 (RoboBEV indexes ``[severity]``; their easy/mid/hard = our 3/4/5).
+    """
+    c = level(LOW_LIGHT_PEAK, severity)
+    lam = level(LOW_LIGHT_LAMBDA, severity)
+    sigma = np.float32(level(LOW_LIGHT_READ_SIGMA, severity))
+    normal = _normal_table()
+    out = np.empty_like(images)
+    values = np.arange(256, dtype=np.float64) / 255.0
+
+    def tables(sel: Images) -> NDArray[np.uint16]:
+        a, b = float(sel.min()) / 255.0, float(sel.max()) / 255.0
+        b = max(b, a + 1.0 / 255.0)
+        y = np.clip((values - a) / (b - a), 0.0, 1.0) ** 2 * c
+        return _poisson_table(lam * y)
+
+    frame_table = None if per_image_range else tables(images)
+    inv_lam = np.float32(1.0 / lam)
+    for i in range(images.shape[0]):
+        table = tables(images[i]) if per_image_range else frame_table
+        n = images[i].size
+        rng = rngs[i]
+        u = np.frombuffer(rng.bytes(2 * n), np.uint16) >> np.uint16(16 - _U_BITS)
+        idx = images[i].reshape(-1).astype(np.int32) << _U_BITS
+        idx += u
+        shot = table.reshape(-1)[idx].astype(np.float32) * inv_lam
+        g = normal[np.frombuffer(rng.bytes(2 * n), np.uint16)]
+        shot += sigma * g
+        out[i] = to_uint8(shot).reshape(images[i].shape)
+    return out
+
+
+def low_light(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
+    """Night / low light with sensor noise (P1)."""
+    name = "low_light"
+    rngs = [_cam_rng(ctx, name, frame, i) for i in range(frame.images.shape[0])]
+    imgs = low_light_images(frame.images, severity, rngs)
+    return frame.replace(images=imgs, meta=record(frame, name, severity, ctx.seed))
+
+
+# --- P2 rain ------------------------------------------------------------------------------------
+
+RAIN_DENSITY = (1.0, 2.0, 4.0, 7.0, 10.0)  # streaks per 10^4 px
+RAIN_LENGTH_PX = (20, 30, 40, 50, 60)  # native px
+RAIN_WIDTH_PX = (1, 1, 2, 2, 3)  # native px
+RAIN_OPACITY = (0.15, 0.20, 0.25, 0.30, 0.35)
+RAIN_VEIL_BETA = (0.002, 0.004, 0.007, 0.010, 0.015)  # 1/m
+RAIN_DARKEN = (0.95, 0.90, 0.85, 0.80, 0.70)
+RAIN_WET_BLUR_PX = (0.0, 0.5, 1.0, 1.5, 2.0)  # native px
+AIRLIGHT = 0.8
+
+
+def _streak_layer(
+    hw: tuple[int, int], severity: int, slant_deg: float, rng: np.random.Generator
+) -> NDArray[np.float32]:
+    """(H, W) float32 streak alpha in [0, 1]: anti-aliased lines, then a 0.7 px Gaussian.
+
+    Streak attributes are drawn for the level-5 count and the first n(s) are drawn, so the streaks
+    of level s are a subset of those of level s + 1 (common random numbers).
+    """
+    h, w = hw
+    ps = pixel_scale(hw)
+    n_max = int(round(RAIN_DENSITY[-1] * h * w / 1e4))
+    n = int(round(level(RAIN_DENSITY, severity) * h * w / 1e4))
+    xy = rng.random((n_max, 2)) * np.array([w, h])
+    ang = np.radians(slant_deg + rng.normal(0.0, 3.0, n_max))
+    inten = rng.uniform(0.6, 1.0, n_max)
+    length = level(RAIN_LENGTH_PX, severity) * ps
+    thick = max(1, int(round(level(RAIN_WIDTH_PX, severity) * ps)))
+    layer = np.zeros((h, w), np.uint8)
+    dx, dy = length * np.sin(ang), length * np.cos(ang)
+    shift = 4  # sub-pixel precision bits for cv2.line
+    p0 = np.rint(xy * (1 << shift)).astype(np.int64)
+    p1 = np.rint((xy + np.stack([dx, dy], axis=1)) * (1 << shift)).astype(np.int64)
+    col = np.rint(inten * 255).astype(int)
+    for j in range(n):
+        cv2.line(
+            layer,
+            (int(p0[j, 0]), int(p0[j, 1])),
+            (int(p1[j, 0]), int(p1[j, 1])),
+            int(col[j]),
+            thick,
+            cv2.LINE_AA,
+            shift,
+        )
+    s = to_float(layer)
+    return cv2.GaussianBlur(s, (0, 0), max(0.7 * ps, 0.4))
+
+
+def rain_images(
+    images: Images,
+    depths_m: NDArray[np.float32],
+    severity: int,
+    frame_rng: np.random.Generator,
+    rngs: list[np.random.Generator],
+) -> Images:
+    """Rain (P2, ours): streaks, veil (Koschmieder on ground pseudo-depth), darkening, wet blur.
+
+    Frame-level slant U(-15, 15) deg shared by all cameras; per camera streak layer S.
+    y = (x t + A (1 - t)) k, blurred by sigma_b, then y (1 - a S) + 0.9 a S.
+    """
+    hw = images.shape[1:3]
+    ps = pixel_scale(hw)
+    slant = float(frame_rng.uniform(-15.0, 15.0))
+    beta = level(RAIN_VEIL_BETA, severity)
+    k = np.float32(level(RAIN_DARKEN, severity))
+    a = np.float32(level(RAIN_OPACITY, severity))
+    sb = level(RAIN_WET_BLUR_PX, severity) * ps
+    out = np.empty_like(images)
+    for i in range(images.shape[0]):
+        t = np.exp(np.float32(-beta) * depths_m[i])
+        y = to_float(images[i])
+        y *= expand3(t * k)
+        y += expand3((1.0 - t) * np.float32(AIRLIGHT) * k)
+        y = _blur_gauss(y, sb)
+        s = a * _streak_layer(hw, severity, slant, rngs[i])
+        y *= expand3(1.0 - s)
+        y += expand3(np.float32(0.9) * s)
+        out[i] = to_uint8(y)
+    return out
+
+
+def rain(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
+    """Rain streaks, veil and wet-lens blur (P2)."""
+    name = "rain"
+    depths = frame_depths_m(frame.pix_T_cam, frame.ego_T_cam, frame.image_hw)
+    rngs = [_cam_rng(ctx, name, frame, i) for i in range(frame.images.shape[0])]
+    imgs = rain_images(frame.images, depths, severity, _frame_rng(ctx, name, frame), rngs)
+    return frame.replace(images=imgs, meta=record(frame, name, severity, ctx.seed))
+
+
+# --- P3 fog -------------------------------------------------------------------------------------
+
+FOG_MOR_M = (600.0, 300.0, 150.0, 75.0, 40.0)  # meteorological optical range
+FOG_BETA = tuple(2.996 / m for m in FOG_MOR_M)  # ~ (0.005, 0.010, 0.020, 0.040, 0.075) 1/m
+
+
+def fog_depth_images(images: Images, depths_m: NDArray[np.float32], severity: int) -> Images:
+    """Koschmieder fog I = J t + A (1 - t), t = exp(-beta d), beta = 2.996 / MOR (P3b).
+
+    d is the ground-plane pseudo-depth from each camera's calibration; levels 1-3 match the
+    Foggy Cityscapes attenuation coefficients (Sakaridis et al., IJCV 2018), 4-5 dense fog.
+    """
+    beta = level(FOG_BETA, severity)
+    out = np.empty_like(images)
+    for i in range(images.shape[0]):
+        t = np.exp(np.float32(-beta) * depths_m[i])
+        y = to_float(images[i])
+        y *= expand3(t)
+        y += expand3((1.0 - t) * np.float32(AIRLIGHT))
+        out[i] = to_uint8(y)
+    return out
+
+
+def fog_depth(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
+    """Depth-dependent fog (P3b), deterministic."""
+    depths = frame_depths_m(frame.pix_T_cam, frame.ego_T_cam, frame.image_hw)
+    imgs = fog_depth_images(frame.images, depths, severity)
+    return frame.replace(images=imgs, meta=record(frame, "fog", severity, ctx.seed))
+
+
+FOG_PLASMA = ((1.5, 2.0), (2.0, 2.0), (2.5, 1.7), (2.5, 1.5), (3.0, 1.4))  # ImageNet-C (c0, c1)
+
+
+def plasma_fractal(mapsize: int, wibble_decay: float, rng: np.random.Generator) -> NDArray[np.float32]:
+    """(mapsize, mapsize) diamond-square fractal in [0, 1]; mapsize a power of two.
+
+    Our vectorised implementation of the classic algorithm used by ImageNet-C's fog: each pass
+    averages the square corners (plus noise of amplitude ``wibble``), then the diamond
+    neighbours, halving the step and dividing the wibble by ``wibble_decay``.
+    """
+    m = np.zeros((mapsize, mapsize), np.float64)
+    step = mapsize
+    wibble = 100.0
+    while step >= 2:
+        half = step // 2
+        # squares: centres get the mean of the 4 corners (toroidal wrap)
+        corners = m[0:mapsize:step, 0:mapsize:step]
+        mean = (corners + np.roll(corners, -1, 0) + np.roll(corners, -1, 1) + np.roll(np.roll(corners, -1, 0), -1, 1)) / 4
+        m[half:mapsize:step, half:mapsize:step] = mean + rng.uniform(-wibble, wibble, mean.shape)
+        # diamonds: edge midpoints get the mean of their 4 neighbours
+        c = m[0:mapsize:step, 0:mapsize:step]
+        s = m[half:mapsize:step, half:mapsize:step]
+        # points (row = k*step, col = k*step + half): neighbours left/right corners, up/down centres
+        d1 = (c + np.roll(c, -1, 1) + s + np.roll(s, 1, 0)) / 4
+        m[0:mapsize:step, half:mapsize:step] = d1 + rng.uniform(-wibble, wibble, d1.shape)
+        # points (row = k*step + half, col = k*step): neighbours up/down corners, left/right centres
+        d2 = (c + np.roll(c, -1, 0) + s + np.roll(s, 1, 1)) / 4
+        m[half:mapsize:step, 0:mapsize:step] = d2 + rng.uniform(-wibble, wibble, d2.shape)
+        step = half
+        wibble /= wibble_decay
+    m -= m.min()
+    m /= max(m.max(), 1e-12)
+    return m.astype(np.float32)
+
+
+def fog_plasma_images(images: Images, severity: int, rngs: list[np.random.Generator]) -> Images:
+    """ImageNet-C fog (P3a): x += c0 * plasma; out = x * max(x0) / (max(x0) + c0).
+
+    ImageNet-C draws the fractal at the next power of two >= the image side; we draw it at half that
+    (at most 512) and upsample x2, which keeps the structure relative to the image and drops only the
+    finest, most decayed octave.
+    """
+    c0, c1 = level(FOG_PLASMA, severity)
+    h, w = images.shape[1:3]
+    side = 1 << int(math.ceil(math.log2(max(h, w))))
+    mapsize = min(max(side // 2, 32), 512)
+    sub = mapsize / side
+    ch, cw = max(int(round(h * sub)), 1), max(int(round(w * sub)), 1)
+    out = np.empty_like(images)
+    for i in range(images.shape[0]):
+        x = to_float(images[i])
+        mx = float(x.max())
+        p = plasma_fractal(mapsize, c1, rngs[i])[:ch, :cw]
+        p = cv2.resize(p, (w, h), interpolation=cv2.INTER_LINEAR)
+        x += expand3(np.float32(c0) * p)
+        x *= np.float32(mx / (mx + c0))
+        out[i] = to_uint8(x)
+    return out
+
+
+def fog_plasma(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
+    """ImageNet-C / RoboBEV fog (P3a) for comparability."""
+    name = "fog_plasma"
+    rngs = [_cam_rng(ctx, name, frame, i) for i in range(frame.images.shape[0])]
+    imgs = fog_plasma_images(frame.images, severity, rngs)
+    return frame.replace(images=imgs, meta=record(frame, name, severity, ctx.seed))
+
+
+# --- P4 snow ------------------------------------------------------------------------------------
+
+#: ImageNet-C snow (mean, std, zoom, threshold, blur radius px, blur sigma px, base blend)
+SNOW = (
+    (0.1, 0.3, 3.0, 0.5, 10, 4, 0.8),
+    (0.2, 0.3, 2.0, 0.5, 12, 4, 0.7),
+    (0.55, 0.3, 4.0, 0.9, 12, 8, 0.7),
+    (0.55, 0.3, 4.5, 0.85, 12, 8, 0.65),
+    (0.55, 0.3, 2.5, 0.85, 12, 12, 0.55),
+)
+
+
+def snow_images(
+    images: Images, severity: int, frame_rng: np.random.Generator, rngs: list[np.random.Generator]
+) -> Images:
+    """ImageNet-C snow (P4): zoomed Gaussian flake field, thresholded, motion-blurred, added twice.
+
+    The flake field is drawn directly at (H / zoom, W / zoom) and bilinearly up-sampled, which is
+    what ImageNet-C's centre-crop-and-zoom of an H x W field amounts to. The fall angle
+    U(-135, -45) deg is drawn once per frame. The blur radius / sigma are RoboBEV's native-pixel
+    values scaled to the image size.
+    """
+    mu, sd, zoom, thr, radius, sig, blend = level(SNOW, severity)
+    h, w = images.shape[1:3]
+    ps = pixel_scale((h, w))
+    angle = float(frame_rng.uniform(-135.0, -45.0))
+    kernel, anchor = line_kernel((2 * radius + 1) * ps, sig * ps, angle)
+    out = np.empty_like(images)
+    sh, sw = max(int(math.ceil(h / zoom)), 2), max(int(math.ceil(w / zoom)), 2)
+    for i in range(images.shape[0]):
+        x = to_float(images[i])
+        field = rngs[i].normal(mu, sd, (sh, sw)).astype(np.float32)
+        layer = cv2.resize(field, (w, h), interpolation=cv2.INTER_LINEAR)
+        layer[layer < thr] = 0.0
+        np.clip(layer, 0.0, 1.0, out=layer)
+        layer = cv2.filter2D(layer, -1, kernel, anchor=anchor, borderType=cv2.BORDER_REFLECT)
+        gray = expand3(cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) * np.float32(1.5) + np.float32(0.5))
+        np.maximum(x, gray, out=gray)
+        gray *= np.float32(1 - blend)
+        x *= np.float32(blend)
+        x += gray
+        x += expand3(layer + layer[::-1, ::-1])
+        out[i] = to_uint8(x)
+    return out
+
+
+def snow(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
+    """Falling snow (P4)."""
+    name = "snow"
+    rngs = [_cam_rng(ctx, name, frame, i) for i in range(frame.images.shape[0])]
+    imgs = snow_images(frame.images, severity, _frame_rng(ctx, name, frame), rngs)
+    return frame.replace(images=imgs, meta=record(frame, name, severity, ctx.seed))
+
+
+# --- P5 brightness / over-exposure --------------------------------------------------------------
+
+BRIGHTNESS_V = (0.1, 0.2, 0.3, 0.4, 0.5)  # ImageNet-C brightness, HSV value offset
+
+
+@lru_cache(maxsize=8)
+def _brightness_gain(c: float) -> NDArray[np.float32]:
+    """(256,) gain min(V + c, 1) / V per HSV value V (index V * 255); V = 0 maps to 0."""
+    v = np.arange(256, dtype=np.float64) / 255.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        g = np.where(v > 0, np.minimum(v + c, 1.0) / v, 0.0)
+    return g.astype(np.float32)
+
+
+def brightness_images(images: Images, severity: int) -> Images:
+    """ImageNet-C brightness (P5a): HSV V <- clip(V + c), H and S kept.
+
+    With H and S fixed, HSV->RGB is linear in V, so each channel becomes x * min(V + c, 1) / V with
+    V = max(r, g, b), and black pixels become gray c: exact, and cheaper than an HSV round trip
+    (the gain is a 256-entry table over V).
+    """
+    c = float(level(BRIGHTNESS_V, severity))
+    gain_lut = _brightness_gain(c)
+    out = np.empty_like(images)
+    for i in range(images.shape[0]):
+        r, g, b = cv2.split(images[i])
+        v = cv2.max(cv2.max(r, g), b)
+        y = to_float(images[i])
+        y *= expand3(cv2.LUT(v, gain_lut))
+        black = v == 0
+        if black.any():
+            y[black] = min(c, 1.0)
+        out[i] = to_uint8(y)
+    return out
+
+
+def brightness(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
+    """Brighter scene (P5a), same for all cameras, deterministic."""
+    imgs = brightness_images(frame.images, severity)
+    return frame.replace(images=imgs, meta=record(frame, "brightness", severity, ctx.seed))
+
+
+OVEREXPOSURE_GAIN = (1.5, 2.0, 2.5, 3.0, 4.0)
+OVEREXPOSURE_BLOOM_PX = 20.0  # native px
+_GAMMA = 2.2
+
+
+@lru_cache(maxsize=1)
+def _linear_lut() -> NDArray[np.float32]:
+    return ((np.arange(256) / 255.0) ** _GAMMA).astype(np.float32)
+
+
+def overexposure_images(images: Images, severity: int) -> Images:
+    """Over-exposure with bloom (P5b, ours): linearise (gamma 2.2), gain g, add blurred excess.
+
+    lin' = g lin + blur(max(g lin - 1, 0), 20 native px); clip; re-encode with gamma 1 / 2.2.
+    The bloom blur runs at reduced resolution.
+    """
+    g = np.float32(level(OVEREXPOSURE_GAIN, severity))
+    lin_lut = _linear_lut() * g
+    sigma = OVEREXPOSURE_BLOOM_PX * pixel_scale(images.shape[1:3])
+    out = np.empty_like(images)
+    for i in range(images.shape[0]):
+        lin = cv2.LUT(images[i], lin_lut)
+        excess = np.maximum(lin - np.float32(1.0), np.float32(0.0))
+        lin += _blur_gauss(excess, sigma)
+        np.clip(lin, 0.0, 1.0, out=lin)
+        out[i] = to_uint8(np.power(lin, np.float32(1.0 / _GAMMA)))
+    return out
+
+
+def overexposure(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
+    """Over-exposure / glare bloom (P5b), all cameras, deterministic."""
+    imgs = overexposure_images(frame.images, severity)
+    return frame.replace(images=imgs, meta=record(frame, "overexposure", severity, ctx.seed))
+
+
+# --- P6 motion blur -----------------------------------------------------------------------------
+
+MOTION_BLUR = ((10, 3), (15, 5), (15, 8), (15, 12), (20, 15))  # ImageNet-C (radius, sigma) px
+
+
+def motion_blur_images(images: Images, severity: int, angle_deg: float) -> Images:
+    """ImageNet-C motion blur (P6a): one-sided Gaussian line kernel of 2 r + 1 taps at an angle.
+
+    The anchors draw the angle per camera; we use one angle per frame (camera shake of the rig).
+    A single cv2.filter2D replaces ImageNet-C's loop of shifted copies.
+    """
+    r, s = level(MOTION_BLUR, severity)
+    ps = pixel_scale(images.shape[1:3])
+    kernel, anchor = line_kernel((2 * r + 1) * ps, s * ps, angle_deg)
+    out = np.empty_like(images)
+    for i in range(images.shape[0]):
+        out[i] = cv2.filter2D(images[i], -1, kernel, anchor=anchor, borderType=cv2.BORDER_REFLECT)
+    return out
+
+
+def motion_blur(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
+    """Camera-shake motion blur (P6a)."""
+    name = "motion_blur"
+    angle = float(_frame_rng(ctx, name, frame).uniform(-45.0, 45.0))
+    imgs = motion_blur_images(frame.images, severity, angle)
+    return frame.replace(images=imgs, meta=record(frame, name, severity, ctx.seed, angle_deg=angle))
+
+
+EGO_BLUR_ZOOM = (0.02, 0.04, 0.06, 0.08, 0.10)  # Dong et al. ImageMotionBlurFrontBack / LeftRight
+_RADIAL_CAMERAS = ("CAM_FRONT", "CAM_BACK")
+
+
+def zoom_blur_image(image: Images, zoom: float, centre_xy: tuple[float, float]) -> Images:
+    """Radial blur: mean of the image magnified about ``centre_xy`` by factors 1 .. 1 + zoom.
+
+    Uses recursive doubling: I <- (I + magnify(I, f^(2^j))) / 2 for j < K averages 2^K
+    geometrically spaced zooms with only K warps; K is chosen so consecutive samples are at most
+    ~1.5 px apart at the image corners.
+    """
+    h, w = image.shape[:2]
+    cx, cy = centre_xy
+    r_max = max(math.hypot(px - cx, py - cy) for px in (0, w) for py in (0, h))
+    k = int(min(max(math.ceil(math.log2(zoom * r_max / 1.5 + 1.0)), 1), 7))
+    n = 1 << k
+    f = (1.0 + zoom) ** (1.0 / (n - 1))
+    acc = image.astype(np.float32)
+    for j in range(k):
+        s = f ** (1 << j)
+        m = np.array([[1 / s, 0, cx * (1 - 1 / s)], [0, 1 / s, cy * (1 - 1 / s)]], np.float64)
+        warped = cv2.warpAffine(
+            acc, m, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE
+        )
+        acc += warped
+        acc *= np.float32(0.5)
+    return np.clip(np.rint(acc), 0, 255).astype(np.uint8)
+
+
+def ego_motion_blur_images(images: Images, pix_T_cam: NDArray[np.floating], severity: int) -> Images:
+    """Forward ego-motion blur (P6b): radial for CAM_FRONT / CAM_BACK, horizontal for the sides.
+
+    Radial: zoom blur about the principal point up to 1 + z; sides: horizontal box of z W / 2 px.
+    z from Dong et al. (CVPR 2023) with their front/back vs side assignment corrected
+    (corruptions.md 1.2); both are resolution-independent (relative to W).
+    """
+    z = level(EGO_BLUR_ZOOM, severity)
+    w = images.shape[2]
+    out = np.empty_like(images)
+    for i, name in enumerate(CAMERA_NAMES[: images.shape[0]]):
+        if name in _RADIAL_CAMERAS:
+            out[i] = zoom_blur_image(images[i], z, (float(pix_T_cam[i][0, 2]), float(pix_T_cam[i][1, 2])))
+        else:
+            length = max(int(round(z * w / 2)), 1)
+            out[i] = cv2.blur(images[i], (length, 1), borderType=cv2.BORDER_REFLECT)
+    return out
+
+
+def ego_motion_blur(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
+    """Blur from forward driving during the exposure (P6b), deterministic."""
+    imgs = ego_motion_blur_images(frame.images, frame.pix_T_cam, severity)
+    return frame.replace(images=imgs, meta=record(frame, "ego_motion_blur", severity, ctx.seed))
+
+
+# --- P7 colour quantisation, P8 JPEG ------------------------------------------------------------
+
+COLOR_QUANT_BITS = (6, 5, 4, 3, 2)  # RoboBEV ColorQuant 5 - s for easy/mid/hard = our 3/4/5
+
+
+def color_quant_images(images: Images, severity: int) -> Images:
+    """Keep the top b bits of every channel (PIL ImageOps.posterize)."""
+    b = level(COLOR_QUANT_BITS, severity)
+    return images & np.uint8((0xFF << (8 - b)) & 0xFF)
+
+
+def color_quant(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
+    """Low bit depth / banding (P7), deterministic."""
+    imgs = color_quant_images(frame.images, severity)
+    return frame.replace(images=imgs, meta=record(frame, "color_quant", severity, ctx.seed))
+
+
+JPEG_QUALITY = (25, 18, 15, 10, 7)  # ImageNet-C jpeg_compression
+
+
+def jpeg_images(images: Images, severity: int) -> Images:
+    """Encode/decode with OpenCV's libjpeg at quality q (one fixed encoder for bit-identity)."""
+    q = level(JPEG_QUALITY, severity)
+    out = np.empty_like(images)
+    for i in range(images.shape[0]):
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(images[i], cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, q])
+        if not ok:
+            raise RuntimeError("cv2.imencode failed to encode JPEG")
+        out[i] = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    return out
+
+
+def jpeg(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
+    """Lossy compression artefacts (P8), deterministic."""
+    imgs = jpeg_images(frame.images, severity)
+    return frame.replace(images=imgs, meta=record(frame, "jpeg", severity, ctx.seed))

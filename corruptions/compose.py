@@ -1,0 +1,119 @@
+"""Composition of corruptions and the stateful wrapper for temporal ones.
+
+* :func:`compose` turns an ordered list of corruptions into one corruption (severities tied: every
+  part runs at the composite's level). Each part keeps its own seed family, so a composite reuses
+  exactly the draws of its parts (``night_rain`` at level s has the same rain streaks as ``rain``).
+* Temporal corruptions (frozen frame, camera / radar latency) need previous frames. They receive
+  them as ``history`` (previous *clean* frames, most recent first). Inside a composite, a part that
+  reads history sees the history frames already passed through the parts before it (lazily, only
+  the frames it actually reads), so "night + frozen_frame" freezes a night image.
+* :class:`SequenceCorruptor` keeps that history over a stream of frames and resets it at scene
+  changes; it is the intended way to run temporal corruptions over a drive.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Iterator, Sequence
+
+from bevcar.contract import SensorFrame
+
+from .base import Context, Corruption, CorruptionError, check_seed, check_severity, scene_key
+
+
+class _PrefixedHistory(Sequence[SensorFrame]):
+    """History frames passed (lazily, cached) through the composite parts before a given part."""
+
+    def __init__(self, history: Sequence[SensorFrame], parts: Sequence[Corruption], severity: int, seed: int):
+        self._history = history
+        self._parts = tuple(parts)
+        self._severity = severity
+        self._seed = seed
+        self._cache: dict[int, SensorFrame] = {}
+
+    def __len__(self) -> int:
+        return len(self._history)
+
+    def __getitem__(self, i):  # type: ignore[override]  # noqa: ANN001, ANN204
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
+        if i < 0:
+            i += len(self)
+        if i not in self._cache:
+            f = self._history[i]
+            older = self._history[i + 1 :]
+            for p in self._parts:
+                f = p.fn(f, self._severity, Context(seed=self._seed, history=older))
+            self._cache[i] = f
+        return self._cache[i]
+
+    def __iter__(self) -> Iterator[SensorFrame]:
+        return (self[i] for i in range(len(self)))
+
+
+def compose(parts: Sequence[Corruption], name: str | None = None, description: str | None = None) -> Corruption:
+    """One corruption applying ``parts`` in the given order at the same severity.
+
+    Valid severities are those common to all parts; the composite is graded if any part is.
+    """
+    parts = tuple(parts)
+    if not parts:
+        raise CorruptionError("a composite needs at least one corruption")
+    sev = tuple(s for s in parts[0].severities if all(s in p.severities for p in parts))
+    if not sev:
+        raise CorruptionError(f"no common severity among {[p.name for p in parts]}")
+    label = name or "+".join(p.name for p in parts)
+
+    def fn(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
+        for i, p in enumerate(parts):
+            hist = ctx.history
+            if p.needs_history and i > 0 and len(hist):
+                hist = _PrefixedHistory(hist, parts[:i], severity, ctx.seed)
+            frame = p.fn(frame, severity, Context(seed=ctx.seed, history=hist))
+        return frame
+
+    groups = {p.group for p in parts}
+    return Corruption(
+        name=label,
+        group="combined" if len(groups) > 1 or len(parts) > 1 else parts[0].group,
+        description=description or " then ".join(p.name for p in parts),
+        simulates=" + ".join(p.simulates for p in parts),
+        fn=fn,
+        severities=sev,
+        stage=min(p.stage for p in parts),
+        graded=any(p.graded for p in parts),
+        needs_history=any(p.needs_history for p in parts),
+        anchor="composite of " + ", ".join(p.name for p in parts),
+    )
+
+
+class SequenceCorruptor:
+    """Apply a corruption to a stream of frames, feeding it the previous clean frames.
+
+    Call it with frames in time order; it keeps up to ``max_history`` clean frames of the current
+    scene (``meta['scene']``) and clears them when the scene changes or time goes backwards. For a
+    non-temporal corruption it is equivalent to calling the corruption frame by frame.
+    """
+
+    def __init__(self, corruption: Corruption, severity: int, seed: int = 0, max_history: int = 32):
+        check_severity(corruption, severity)
+        check_seed(seed)
+        self.corruption = corruption
+        self.severity = int(severity)
+        self.seed = int(seed)
+        self._history: deque[SensorFrame] = deque(maxlen=max_history)
+
+    def reset(self) -> None:
+        """Forget the history (e.g. at a scene start)."""
+        self._history.clear()
+
+    def __call__(self, frame: SensorFrame) -> SensorFrame:
+        if self._history:
+            last = self._history[0]
+            if scene_key(last) != scene_key(frame) and not scene_key(frame).startswith("frame:"):
+                self.reset()
+            elif last.timestamp_us >= frame.timestamp_us:
+                self.reset()
+        out = self.corruption(frame, self.severity, seed=self.seed, history=tuple(self._history))
+        self._history.appendleft(frame)
+        return out

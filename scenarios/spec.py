@@ -1,0 +1,554 @@
+"""Scenario files: schema, parsing and validation (the boundary where user YAML becomes typed data).
+
+Every key is checked against an allow-list so that a typo fails loudly with the allowed keys in
+the message instead of being ignored. See ``scenarios/urban_grid.yaml`` for a commented example.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+SCENARIO_DIR: Path = Path(__file__).resolve().parent
+SUITE_DIR: Path = SCENARIO_DIR / "suites"
+
+#: Vehicle classes a scenario may put into ``demand.vehicle_mix`` (our vType ids, see build.py).
+VEHICLE_TYPES: tuple[str, ...] = ("car", "van", "truck", "bus", "motorcycle", "bicycle")
+#: Scripted event kinds and the parameters each accepts (besides ``kind`` and ``at_s``).
+EVENT_PARAMS: dict[str, tuple[str, ...]] = {
+    "spawn_lead": ("gap_m", "speed_mps", "type"),
+    "lead_brake": ("decel_mps2", "to_speed_mps", "hold_s", "search_m"),
+    "cut_in": ("gap_m", "side", "speed_delta_mps", "duration_s", "type"),
+    "stopped_vehicle": ("ahead_of_ego_m", "edge", "lane", "pos_m", "type"),
+}
+
+_TOP_KEYS = (
+    "name",
+    "description",
+    "network",
+    "demand",
+    "ego",
+    "duration_s",
+    "step_length_s",
+    "seed",
+    "events",
+)
+_NETWORK_KEYS = ("file", "plain", "netgenerate", "options", "additional")
+_PLAIN_KEYS = ("nodes", "edges", "connections", "types")
+_DEMAND_KEYS = (
+    "period_s",
+    "initial_vehicles",
+    "fringe_factor",
+    "vehicle_mix",
+    "flows",
+    "sigma",
+    "pedestrian_period_s",
+)
+_FLOW_KEYS = (
+    "from",
+    "to",
+    "vehs_per_hour",
+    "type",
+    "begin_s",
+    "end_s",
+    "depart_lane",
+    "depart_speed",
+)
+_EGO_KEYS = ("route", "random_route_m", "depart_pos_m", "depart_speed_mps", "depart_lane")
+_SUITE_KEYS = ("name", "description", "scenarios", "seeds")
+
+
+class ScenarioError(ValueError):
+    """A scenario or suite file is invalid; the message names the file, the key and what is allowed."""
+
+
+# --- the typed scenario -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class NetworkSpec:
+    """Where the road network comes from.
+
+    Attributes:
+        kind: "file" (a ready .net.xml / .net.xml.gz), "plain" (nod/edg/con XML built with
+            netconvert) or "netgenerate" (options passed to netgenerate).
+        files: the source files ("file": the net; "plain": nodes, edges[, connections[, types]]).
+        file_roles: netconvert option per file for "plain" (e.g. "--node-files").
+        options: extra netconvert / netgenerate options as (name without dashes, value) pairs.
+        additional: SUMO additional files (e.g. parking polygons / parkingAreas) loaded with the net.
+    """
+
+    kind: str
+    files: tuple[Path, ...] = ()
+    file_roles: tuple[str, ...] = ()
+    options: tuple[tuple[str, str], ...] = ()
+    additional: tuple[Path, ...] = ()
+
+
+@dataclass(frozen=True)
+class FlowSpec:
+    """A SUMO flow between two edges (routed by SUMO at insertion)."""
+
+    from_edge: str
+    to_edge: str
+    vehs_per_hour: float
+    vtype: str = "car"
+    begin_s: float = 0.0
+    end_s: float | None = None
+    depart_lane: str = "best"
+    depart_speed: str = "max"
+
+
+@dataclass(frozen=True)
+class DemandSpec:
+    """Background traffic.
+
+    Attributes:
+        period_s: mean time between random trips (exponential gaps); None = no random trips.
+        initial_vehicles: random trips inserted at t = 0 anywhere on the network, so the scene is
+            populated from the first frame instead of filling up from the fringe.
+        fringe_factor: weight multiplier of fringe edges (no incoming / outgoing) as trip ends.
+        vehicle_mix: (type, probability) pairs over VEHICLE_TYPES.
+        flows: explicit flows.
+        sigma: driver imperfection of the background vTypes (Krauss sigma, 0..1).
+        pedestrian_period_s: mean time between random pedestrian walks; None = no pedestrians.
+    """
+
+    period_s: float | None = 2.0
+    initial_vehicles: int = 0
+    fringe_factor: float = 5.0
+    vehicle_mix: tuple[tuple[str, float], ...] = (("car", 1.0),)
+    flows: tuple[FlowSpec, ...] = ()
+    sigma: float = 0.5
+    pedestrian_period_s: float | None = None
+
+
+@dataclass(frozen=True)
+class EgoSpec:
+    """The ego's route and departure: ``route`` (edge ids) or ``random_route_m`` metres of random route."""
+
+    route: tuple[str, ...] = ()
+    random_route_m: float | None = None
+    depart_pos_m: float = 5.0
+    depart_speed_mps: float = 0.0
+    depart_lane: str = "best"
+
+
+@dataclass(frozen=True)
+class EventSpec:
+    """A scripted event fired once when simulation time reaches ``at_s`` (see EVENT_PARAMS)."""
+
+    kind: str
+    at_s: float
+    params: tuple[tuple[str, Any], ...] = ()
+
+    def get(self, key: str, default: Any = None) -> Any:
+        """Parameter ``key`` or ``default``."""
+        return dict(self.params).get(key, default)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One runnable scenario (immutable; use :meth:`with_` to derive variants)."""
+
+    name: str
+    network: NetworkSpec
+    demand: DemandSpec = field(default_factory=DemandSpec)
+    ego: EgoSpec = field(default_factory=lambda: EgoSpec(random_route_m=500.0))
+    duration_s: float = 60.0
+    step_length_s: float = 0.1
+    seed: int = 0
+    events: tuple[EventSpec, ...] = ()
+    description: str = ""
+    source: Path | None = None
+
+    def with_(self, **changes: Any) -> Scenario:
+        """A copy with fields replaced (e.g. ``scn.with_(seed=3, duration_s=10)``)."""
+        return replace(self, **changes)
+
+    def net_file(self) -> Path:
+        """Path of the built (cached) .net.xml of this scenario's network."""
+        from scenarios.build import build_network
+
+        return build_network(self.network)
+
+
+# --- parsing helpers ----------------------------------------------------------------------------------
+
+
+def _where(src: str, key: str) -> str:
+    return f"{src}: key '{key}'"
+
+
+def _check_keys(data: Any, allowed: tuple[str, ...], src: str, section: str) -> dict[str, Any]:
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ScenarioError(
+            f"{src}: '{section}' must be a mapping with keys {list(allowed)}, got {type(data).__name__}"
+        )
+    for key in data:
+        if key not in allowed:
+            raise ScenarioError(
+                f"{src}: unknown key '{section + '.' if section else ''}{key}'; allowed keys are {list(allowed)}"
+            )
+    return data
+
+
+def _num(
+    value: Any, src: str, key: str, *, lo: float | None = None, allow_none: bool = False
+) -> float | None:
+    if value is None and allow_none:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ScenarioError(f"{_where(src, key)} must be a number, got {value!r}")
+    if lo is not None and value < lo:
+        raise ScenarioError(f"{_where(src, key)} must be >= {lo}, got {value!r}")
+    return float(value)
+
+
+def _resolve_path(value: Any, base: Path, src: str, key: str) -> Path:
+    """Resolve a file reference: relative to the scenario file, or ``sumo:REL`` inside the SUMO package."""
+    if not isinstance(value, str) or not value:
+        raise ScenarioError(f"{_where(src, key)} must be a file path string, got {value!r}")
+    if value.startswith("sumo:"):
+        import sumo
+
+        path = Path(sumo.SUMO_HOME) / value[len("sumo:") :]
+    else:
+        path = Path(value).expanduser()
+        if not path.is_absolute():
+            path = base / path
+    if not path.is_file():
+        raise ScenarioError(f"{_where(src, key)}: network/source file not found: {path}")
+    return path.resolve()
+
+
+def _parse_options(data: Any, src: str, key: str) -> tuple[tuple[str, str], ...]:
+    data = data or {}
+    if not isinstance(data, dict):
+        raise ScenarioError(f"{_where(src, key)} must be a mapping of option name -> value")
+    out = []
+    for name, value in data.items():
+        if not isinstance(name, str) or name.startswith("-"):
+            raise ScenarioError(
+                f"{_where(src, key)}: option names are written without dashes, got {name!r}"
+            )
+        if isinstance(value, bool):
+            value = "true" if value else "false"
+        out.append((name, str(value)))
+    return tuple(out)
+
+
+def _parse_network(data: Any, base: Path, src: str) -> NetworkSpec:
+    data = _check_keys(data, _NETWORK_KEYS, src, "network")
+    kinds = [k for k in ("file", "plain", "netgenerate") if k in data]
+    if len(kinds) != 1:
+        raise ScenarioError(
+            f"{src}: 'network' needs exactly one of 'file', 'plain' or 'netgenerate', got {kinds or 'none'}"
+        )
+    kind = kinds[0]
+    options = _parse_options(data.get("options"), src, "network.options")
+    additional = tuple(
+        _resolve_path(p, base, src, "network.additional") for p in (data.get("additional") or [])
+    )
+    if kind == "file":
+        return NetworkSpec(
+            "file",
+            (_resolve_path(data["file"], base, src, "network.file"),),
+            (),
+            options,
+            additional,
+        )
+    if kind == "plain":
+        plain = _check_keys(data["plain"], _PLAIN_KEYS, src, "network.plain")
+        roles = {
+            "nodes": "--node-files",
+            "edges": "--edge-files",
+            "connections": "--connection-files",
+            "types": "--type-files",
+        }
+        for required in ("nodes", "edges"):
+            if required not in plain:
+                raise ScenarioError(
+                    f"{src}: 'network.plain' needs '{required}' (allowed: {list(_PLAIN_KEYS)})"
+                )
+        files, file_roles = [], []
+        for key in _PLAIN_KEYS:
+            if key in plain:
+                files.append(_resolve_path(plain[key], base, src, f"network.plain.{key}"))
+                file_roles.append(roles[key])
+        return NetworkSpec("plain", tuple(files), tuple(file_roles), options, additional)
+    gen = _parse_options(data["netgenerate"], src, "network.netgenerate")
+    return NetworkSpec("netgenerate", (), (), gen + options, additional)
+
+
+def _parse_demand(data: Any, src: str) -> DemandSpec:
+    data = _check_keys(data, _DEMAND_KEYS, src, "demand")
+    mix_raw = data.get("vehicle_mix", {"car": 1.0})
+    if not isinstance(mix_raw, dict) or not mix_raw:
+        raise ScenarioError(
+            f"{_where(src, 'demand.vehicle_mix')} must map vehicle types {list(VEHICLE_TYPES)} to weights"
+        )
+    mix = []
+    for vtype, weight in mix_raw.items():
+        if vtype not in VEHICLE_TYPES:
+            raise ScenarioError(
+                f"{src}: unknown vehicle type 'demand.vehicle_mix.{vtype}'; allowed: {list(VEHICLE_TYPES)}"
+            )
+        mix.append((vtype, _num(weight, src, f"demand.vehicle_mix.{vtype}", lo=0.0)))
+    if sum(w for _, w in mix) <= 0:
+        raise ScenarioError(f"{_where(src, 'demand.vehicle_mix')}: weights must not all be zero")
+    flows = []
+    for i, flow in enumerate(data.get("flows") or []):
+        f = _check_keys(flow, _FLOW_KEYS, src, f"demand.flows[{i}]")
+        for required in ("from", "to", "vehs_per_hour"):
+            if required not in f:
+                raise ScenarioError(
+                    f"{src}: 'demand.flows[{i}]' needs '{required}' (allowed: {list(_FLOW_KEYS)})"
+                )
+        vtype = f.get("type", "car")
+        if vtype not in VEHICLE_TYPES:
+            raise ScenarioError(
+                f"{src}: 'demand.flows[{i}].type' is {vtype!r}; allowed: {list(VEHICLE_TYPES)}"
+            )
+        flows.append(
+            FlowSpec(
+                str(f["from"]),
+                str(f["to"]),
+                _num(f["vehs_per_hour"], src, f"demand.flows[{i}].vehs_per_hour", lo=0.0),
+                vtype,
+                _num(f.get("begin_s", 0.0), src, f"demand.flows[{i}].begin_s", lo=0.0),
+                _num(f.get("end_s"), src, f"demand.flows[{i}].end_s", lo=0.0, allow_none=True),
+                str(f.get("depart_lane", "best")),
+                str(f.get("depart_speed", "max")),
+            )
+        )
+    initial = data.get("initial_vehicles", 0)
+    if isinstance(initial, bool) or not isinstance(initial, int) or initial < 0:
+        raise ScenarioError(
+            f"{_where(src, 'demand.initial_vehicles')} must be an integer >= 0, got {initial!r}"
+        )
+    sigma = _num(data.get("sigma", 0.5), src, "demand.sigma", lo=0.0)
+    if sigma > 1.0:
+        raise ScenarioError(f"{_where(src, 'demand.sigma')} must be in [0, 1], got {sigma}")
+    period = _num(data.get("period_s", 2.0), src, "demand.period_s", lo=1e-3, allow_none=True)
+    return DemandSpec(
+        period_s=period,
+        initial_vehicles=initial,
+        fringe_factor=_num(data.get("fringe_factor", 5.0), src, "demand.fringe_factor", lo=1.0),
+        vehicle_mix=tuple(mix),
+        flows=tuple(flows),
+        sigma=sigma,
+        pedestrian_period_s=_num(
+            data.get("pedestrian_period_s"),
+            src,
+            "demand.pedestrian_period_s",
+            lo=1e-3,
+            allow_none=True,
+        ),
+    )
+
+
+def _parse_ego(data: Any, src: str) -> EgoSpec:
+    data = _check_keys(data, _EGO_KEYS, src, "ego")
+    route = data.get("route")
+    length = data.get("random_route_m")
+    if (route is None) == (length is None):
+        raise ScenarioError(
+            f"{src}: 'ego' needs exactly one of 'route' (list of edge ids) or 'random_route_m'"
+        )
+    if route is not None and (
+        not isinstance(route, list) or not route or not all(isinstance(e, str) for e in route)
+    ):
+        raise ScenarioError(
+            f"{_where(src, 'ego.route')} must be a non-empty list of edge ids, got {route!r}"
+        )
+    return EgoSpec(
+        route=tuple(route or ()),
+        random_route_m=_num(length, src, "ego.random_route_m", lo=1.0, allow_none=True),
+        depart_pos_m=_num(data.get("depart_pos_m", 5.0), src, "ego.depart_pos_m", lo=0.0),
+        depart_speed_mps=_num(
+            data.get("depart_speed_mps", 0.0), src, "ego.depart_speed_mps", lo=0.0
+        ),
+        depart_lane=str(data.get("depart_lane", "best")),
+    )
+
+
+def _parse_events(data: Any, src: str) -> tuple[EventSpec, ...]:
+    if data is None:
+        return ()
+    if not isinstance(data, list):
+        raise ScenarioError(f"{_where(src, 'events')} must be a list of mappings")
+    out = []
+    for i, ev in enumerate(data):
+        if not isinstance(ev, dict) or "kind" not in ev or "at_s" not in ev:
+            raise ScenarioError(
+                f"{src}: 'events[{i}]' needs 'kind' (one of {list(EVENT_PARAMS)}) and 'at_s'"
+            )
+        kind = ev["kind"]
+        if kind not in EVENT_PARAMS:
+            raise ScenarioError(
+                f"{src}: 'events[{i}].kind' is {kind!r}; allowed kinds: {list(EVENT_PARAMS)}"
+            )
+        _check_keys(ev, ("kind", "at_s", *EVENT_PARAMS[kind]), src, f"events[{i}]")
+        at_s = _num(ev["at_s"], src, f"events[{i}].at_s", lo=0.0)
+        params = tuple((k, v) for k, v in ev.items() if k not in ("kind", "at_s"))
+        out.append(EventSpec(kind, at_s, params))
+    return tuple(sorted(out, key=lambda e: e.at_s))
+
+
+def parse_scenario(data: Any, source: Path | None = None, base: Path | None = None) -> Scenario:
+    """Turn a parsed YAML mapping into a :class:`Scenario` (raises ScenarioError naming the key)."""
+    src = str(source) if source is not None else "<scenario>"
+    base = base or (source.parent if source is not None else Path.cwd())
+    data = _check_keys(data, _TOP_KEYS, src, "")
+    if "network" not in data:
+        raise ScenarioError(f"{src}: missing key 'network' (one of 'file', 'plain', 'netgenerate')")
+    name = data.get("name") or (source.name.removesuffix(".yaml") if source else "scenario")
+    seed = data.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise ScenarioError(f"{_where(src, 'seed')} must be an integer, got {seed!r}")
+    return Scenario(
+        name=str(name),
+        network=_parse_network(data["network"], base, src),
+        demand=_parse_demand(data.get("demand"), src),
+        ego=_parse_ego(data.get("ego", {"random_route_m": 500.0}), src),
+        duration_s=_num(data.get("duration_s", 60.0), src, "duration_s", lo=0.0),
+        step_length_s=_num(data.get("step_length_s", 0.1), src, "step_length_s", lo=1e-3),
+        seed=seed,
+        events=_parse_events(data.get("events"), src),
+        description=str(data.get("description", "")),
+        source=source,
+    )
+
+
+def _read_yaml(path: Path) -> Any:
+    import yaml
+
+    try:
+        return yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ScenarioError(f"{path}: not valid YAML: {exc}") from exc
+
+
+# --- public API -----------------------------------------------------------------------------------
+
+
+def list_scenarios() -> list[str]:
+    """Names of the scenarios shipped in scenarios/ (usable with :func:`load_scenario`)."""
+    return sorted(p.name.removesuffix(".yaml") for p in SCENARIO_DIR.glob("*.yaml"))
+
+
+def list_suites() -> list[str]:
+    """Names of the suites in scenarios/suites/."""
+    return sorted(p.name.removesuffix(".yaml") for p in SUITE_DIR.glob("*.yaml"))
+
+
+def load_scenario(name_or_path: str | Path, *, validate: bool = True) -> Scenario:
+    """Load a shipped scenario by name, a scenario YAML by path, or wrap a bare ``.net.xml``.
+
+    With ``validate`` the network is built (cached) and the ego route checked for existence and
+    connectivity, so bad files fail here rather than inside a running simulation.
+    """
+    text = str(name_or_path)
+    path = Path(text).expanduser()
+    if text.endswith((".net.xml", ".net.xml.gz")):
+        return scenario_from_net(path)
+    if not path.is_file():
+        if text in list_scenarios():
+            path = SCENARIO_DIR / f"{text}.yaml"
+        else:
+            raise ScenarioError(
+                f"scenario {text!r} not found: not a file and not one of the shipped scenarios {list_scenarios()}"
+            )
+    scn = parse_scenario(_read_yaml(path), source=path.resolve())
+    if validate:
+        validate_scenario(scn)
+    return scn
+
+
+def validate_scenario(scn: Scenario) -> None:
+    """Build the network and check that ego route and flows refer to connected, existing edges."""
+    from scenarios.build import check_route, read_net
+
+    net = read_net(scn.net_file())
+    src = str(scn.source or scn.name)
+    if scn.ego.route:
+        check_route(net, scn.ego.route, f"{src}: ego.route")
+    for i, flow in enumerate(scn.demand.flows):
+        for key, edge in (("from", flow.from_edge), ("to", flow.to_edge)):
+            if not net.hasEdge(edge):
+                raise ScenarioError(f"{src}: demand.flows[{i}].{key} names unknown edge {edge!r}")
+    for i, ev in enumerate(scn.events):
+        edge = ev.get("edge")
+        if edge is not None and not net.hasEdge(edge):
+            raise ScenarioError(f"{src}: events[{i}].edge names unknown edge {edge!r}")
+
+
+def scenario_from_net(
+    path: str | Path,
+    *,
+    period_s: float = 2.0,
+    initial_vehicles: int = 20,
+    random_route_m: float = 500.0,
+    duration_s: float = 60.0,
+    step_length_s: float = 0.1,
+    seed: int = 0,
+    name: str | None = None,
+) -> Scenario:
+    """A scenario for any SUMO network: random background trips and a random ego route."""
+    p = Path(path).expanduser()
+    if not p.is_file():
+        raise ScenarioError(
+            f"network file not found: {p} (expected a SUMO .net.xml or .net.xml.gz)"
+        )
+    if not str(p).endswith((".net.xml", ".net.xml.gz", ".xml", ".xml.gz")):
+        raise ScenarioError(f"{p}: expected a SUMO network file ending in .net.xml or .net.xml.gz")
+    return Scenario(
+        name=name or p.name.split(".")[0],
+        network=NetworkSpec("file", (p.resolve(),)),
+        demand=DemandSpec(
+            period_s=period_s,
+            initial_vehicles=initial_vehicles,
+            vehicle_mix=(
+                ("car", 0.85),
+                ("van", 0.05),
+                ("truck", 0.05),
+                ("bus", 0.02),
+                ("motorcycle", 0.03),
+            ),
+        ),
+        ego=EgoSpec(random_route_m=random_route_m),
+        duration_s=duration_s,
+        step_length_s=step_length_s,
+        seed=seed,
+        description=f"random traffic and a random {random_route_m:.0f} m ego route on {p.name}",
+        source=None,
+    )
+
+
+def load_suite(name_or_path: str | Path = "default") -> list[Scenario]:
+    """Load a suite (a YAML list of scenario names/paths) from scenarios/suites/ or a path."""
+    text = str(name_or_path)
+    path = Path(text).expanduser()
+    if not path.is_file():
+        path = SUITE_DIR / f"{text}.yaml"
+        if not path.is_file():
+            raise ScenarioError(
+                f"suite {text!r} not found: not a file and not one of {list_suites()}"
+            )
+    data = _check_keys(_read_yaml(path), _SUITE_KEYS, str(path), "")
+    names = data.get("scenarios")
+    if not isinstance(names, list) or not names:
+        raise ScenarioError(
+            f"{path}: key 'scenarios' must be a non-empty list of scenario names or paths"
+        )
+    out = []
+    for entry in names:
+        ref = Path(str(entry))
+        if not ref.is_absolute() and (path.parent / ref).is_file():
+            ref = path.parent / ref
+        out.append(load_scenario(ref if ref.is_file() else str(entry), validate=False))
+    return out

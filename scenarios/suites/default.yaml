@@ -1,0 +1,11 @@
+name: default
+description: Every shipped scenario, three seeds each (used by sim.suite).
+scenarios:
+  - urban_grid
+  - highway
+  - onramp_merge
+  - unprotected_turn
+  - stopped_vehicle
+  - stop_and_go
+  - braunschweig_fokr
+seeds: [0, 1, 2]

@@ -1,0 +1,88 @@
+"""Checkpoint loading: released-format state dicts from the manifests, strict errors, round trips."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from bevcar.checkpoint import CheckpointError, diff_state_dict, load_checkpoint, save_checkpoint
+from bevcar.config import RELEASED, get_config
+from bevcar.model import BEVCar
+from bevcar.inference import predict
+from conftest import synthetic_frame
+
+REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference"
+
+
+def manifest_state_dict(name: str) -> dict[str, torch.Tensor]:
+    man = json.loads((REFERENCE / f"bevcar-checkpoint-manifest-{name}.json").read_text())["state_dict"]
+    out = {}
+    for k, v in man.items():
+        dtype = torch.int64 if v["dtype"] == "int64" else torch.float32
+        out[k] = torch.zeros(v["shape"], dtype=dtype)
+    return out
+
+
+@pytest.mark.parametrize("name", RELEASED)
+def test_manifest_state_dict_fits_exactly(name: str) -> None:
+    missing, unexpected, bad = diff_state_dict(manifest_state_dict(name), get_config(name))
+    assert (missing, unexpected, bad) == ([], [], [])
+
+
+@pytest.mark.parametrize("name", ["bevcar-resnet101"])
+def test_released_file_loads_strictly_and_detects_config(tmp_path: Path, name: str) -> None:
+    path = tmp_path / "model-000050000.pth"
+    torch.save({"model_state_dict": manifest_state_dict(name), "optimizer_state_dict": {}}, path)
+    model, meta = load_checkpoint(path)  # config inferred from the keys
+    assert model.config.name == name and "released" in meta["source"]
+
+
+def test_wrong_config_names_the_fitting_one(tmp_path: Path) -> None:
+    path = tmp_path / "model.pth"
+    torch.save({"model_state_dict": manifest_state_dict("bevcar-resnet101")}, path)
+    with pytest.raises(CheckpointError, match="fits config 'bevcar-resnet101'"):
+        load_checkpoint(path, "tiny")
+
+
+def test_missing_and_misshaped_keys_are_listed(tmp_path: Path) -> None:
+    sd = manifest_state_dict("bevcar-resnet101")
+    del sd["ce_weight"]
+    sd["bev_queries"] = torch.zeros(64, 200, 200)
+    path = tmp_path / "bad.pth"
+    torch.save({"model_state_dict": sd}, path)
+    with pytest.raises(CheckpointError, match=r"1 missing \['ce_weight'\].*bev_queries: file \(64, 200, 200\)"):
+        load_checkpoint(path, "bevcar-resnet101")
+
+
+def test_aliased_keys_must_agree(tmp_path: Path) -> None:
+    sd = manifest_state_dict("bevcar-resnet101")
+    sd["shared_decoder.skip_conv1_1.0.weight"] = torch.ones_like(sd["shared_decoder.skip_conv1_1.0.weight"])
+    path = tmp_path / "alias.pth"
+    torch.save({"model_state_dict": sd}, path)
+    with pytest.raises(CheckpointError, match="aliased keys"):
+        load_checkpoint(path, "bevcar-resnet101")
+
+
+def test_not_a_checkpoint(tmp_path: Path) -> None:
+    path = tmp_path / "junk.pth"
+    path.write_bytes(b"not a torch file")
+    with pytest.raises(CheckpointError, match="cannot read"):
+        load_checkpoint(path)
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_checkpoint(tmp_path / "nope.pth")
+
+
+def test_own_checkpoint_round_trip_gives_identical_outputs(tmp_path: Path) -> None:
+    torch.manual_seed(3)
+    model = BEVCar(get_config("tiny")).eval()
+    path = tmp_path / "tiny.pt"
+    save_checkpoint(path, model, meta={"note": "test"}, step=7)
+    loaded, meta = load_checkpoint(path)  # no config needed
+    assert meta["note"] == "test" and meta["step"] == 7
+    frame = synthetic_frame()
+    assert (predict(model, [frame]) == predict(loaded, [frame])).all()
+    with pytest.raises(CheckpointError, match="saved for config 'tiny'"):
+        load_checkpoint(path, "bevcar-resnet101")

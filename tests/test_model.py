@@ -1,0 +1,124 @@
+"""Network behaviour that must hold for every config: shapes, conventions, bad input, training."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from bevcar.config import PRESETS, BEVCarConfig, get_config
+from bevcar.contract import DEFAULT_GRID, BEVTarget
+from bevcar.deform_attn import MSDeformAttn, bev_reference_points, ms_deform_attn_core
+from bevcar.inference import batch_to_tensors, predict
+from bevcar.losses import bevcar_loss
+from bevcar.model import BEVCar, ModelInputError
+from bevcar.pipeline import collate, collate_targets
+from conftest import synthetic_frame
+
+
+@pytest.fixture(scope="module")
+def tiny() -> BEVCar:
+    torch.manual_seed(0)
+    return BEVCar(get_config("tiny")).eval()
+
+
+def test_tiny_forward_shape_and_range(tiny: BEVCar) -> None:
+    probs = predict(tiny, [synthetic_frame()])
+    assert probs.shape == (1, 8, 200, 200)
+    assert np.isfinite(probs).all() and probs.min() >= 0 and probs.max() <= 1
+
+
+def test_reuse_image_features_equals_full_forward(tiny: BEVCar) -> None:
+    batch = collate([synthetic_frame()], tiny.config.image_hw)
+    rgb, pix, cam0, radar = batch_to_tensors(batch)
+    with torch.no_grad():
+        full = tiny(rgb, pix, cam0, radar)
+        feats = tiny.encode_images(rgb)
+        again = tiny.forward_from_features(feats, pix, cam0, radar)
+    torch.testing.assert_close(full, again, rtol=0, atol=0)
+
+
+def test_radar_changes_output_of_fusion_model(tiny: BEVCar) -> None:
+    a = predict(tiny, [synthetic_frame(n_radar=200)])
+    b = predict(tiny, [synthetic_frame(n_radar=0)])
+    assert np.abs(a - b).max() > 1e-4
+
+
+@pytest.mark.parametrize(
+    ("mutate", "message"),
+    [
+        (lambda r, p, c, rad: (r[:, :5], p, c, rad), "expects images"),
+        (lambda r, p, c, rad: (r[..., :100], p, c, rad), "expects images"),
+        (lambda r, p, c, rad: (r, p, c, None), "fuses radar"),
+        (lambda r, p, c, rad: (r.clone().index_put_((torch.tensor([0]),), torch.tensor(float("nan"))), p, c, rad), "NaN"),
+        (lambda r, p, c, rad: (r, p[:, :3], c, rad), "pix_T_cams"),
+    ],
+)
+def test_bad_inputs_raise_clear_errors(tiny: BEVCar, mutate, message: str) -> None:
+    batch = collate([synthetic_frame()], tiny.config.image_hw)
+    args = mutate(*batch_to_tensors(batch))
+    with pytest.raises(ModelInputError, match=message):
+        tiny(*args)
+
+
+def test_transposed_reference_points() -> None:
+    """With zero offsets, uniform weights and identity projections, query (10, 150) reads (150, 10)."""
+    Z = X = 200
+    attn = MSDeformAttn(8, 1, 1, 1)
+    with torch.no_grad():
+        attn.sampling_offsets.weight.zero_()
+        attn.sampling_offsets.bias.zero_()
+        for lin in (attn.value_proj, attn.output_proj):
+            lin.weight.copy_(torch.eye(8))
+            lin.bias.zero_()
+    value = torch.randn(1, Z * X, 8)
+    ref = bev_reference_points(Z, X, value.device, value.dtype)
+    out = attn(value, ref, value, [(Z, X)])
+    torch.testing.assert_close(out[0, 10 * X + 150], value[0, 150 * X + 10])
+
+
+def test_core_samples_pixel_centres_bilinearly() -> None:
+    """Location (x, y) normalised maps to pixel (x W - 0.5, y H - 0.5); outside reads zeros."""
+    H, W = 4, 5
+    v = torch.arange(H * W, dtype=torch.float32).view(1, H * W, 1, 1)
+    locs = torch.tensor([[(2.5 / W, 1.5 / H), (2.0 / W, 1.5 / H), (-1.0, -1.0)]]).view(1, 3, 1, 1, 1, 2)
+    w = torch.ones(1, 3, 1, 1, 1)
+    out = ms_deform_attn_core(v, [(H, W)], locs, w)[0, :, 0]
+    assert out.tolist() == pytest.approx([1 * W + 2, 1 * W + 1.5, 0.0])
+
+
+def test_training_step_lowers_loss_on_fixed_batch() -> None:
+    torch.manual_seed(0)
+    model = BEVCar(get_config("tiny")).train()
+    batch = collate([synthetic_frame()], model.config.image_hw)
+    rgb, pix, cam0, radar = batch_to_tensors(batch)
+    veh = np.zeros((200, 200), np.uint8)
+    veh[110:118, 95:100] = 1
+    m = np.zeros((7, 200, 200), np.uint8)
+    m[0, :, 80:120] = 1
+    tgt = {k: torch.from_numpy(v) for k, v in collate_targets([BEVTarget(veh, m, np.ones_like(veh))]).items()}
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(6):
+        loss, _ = bevcar_loss(model(rgb, pix, cam0, radar), tgt, model.ce_weight, model.fc_map_weight)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+    assert losses[-1] < 0.8 * losses[0], losses
+
+
+def test_config_round_trip_and_unknown_keys() -> None:
+    for cfg in PRESETS.values():
+        assert BEVCarConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ValueError, match="valid keys"):
+        BEVCarConfig.from_dict({**PRESETS["tiny"].to_dict(), "num_layer": 2})
+    with pytest.raises(ValueError, match="choose one of"):
+        get_config("bevcar-vit")
+
+
+def test_grid_centres_match_official_convention() -> None:
+    x, z = DEFAULT_GRID.cell_centres_ref()
+    assert x[0] == pytest.approx(-49.75) and z[199] == pytest.approx(49.75)
+    assert DEFAULT_GRID.height_centres_ref()[[0, 7]] == pytest.approx([-3.375, 5.375])
+    np.testing.assert_allclose(DEFAULT_GRID.mem_T_ref()[:3, 3], [99.5, 2.7, 99.5])

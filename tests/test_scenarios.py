@@ -1,0 +1,144 @@
+"""Scenario files: every shipped scenario loads, bad files fail with ScenarioError naming the problem."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+
+import scenarios
+from scenarios import ScenarioError, list_scenarios, load_scenario, load_suite, scenario_from_net
+from scenarios.build import build_network, network_key
+
+REQUIRED = {
+    "urban_grid",
+    "highway",
+    "onramp_merge",
+    "unprotected_turn",
+    "stopped_vehicle",
+    "stop_and_go",
+    "braunschweig_fokr",
+}
+NETS = Path(scenarios.SCENARIO_DIR) / "nets"
+
+
+def _write(tmp_path: Path, text: str, name: str = "bad.yaml") -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_shipped_scenarios_listed() -> None:
+    assert REQUIRED <= set(list_scenarios())
+
+
+@pytest.mark.parametrize("name", sorted(REQUIRED))
+def test_every_shipped_scenario_loads_and_validates(name: str) -> None:
+    scn = load_scenario(name)
+    assert scn.name == name
+    assert scn.net_file().is_file()
+    assert scn.duration_s > 0 and scn.step_length_s > 0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        scn.seed = 3  # type: ignore[misc]
+    assert scn.with_(seed=3).seed == 3
+
+
+def test_real_network_comes_from_the_sumo_package() -> None:
+    import sumo
+
+    scn = load_scenario("braunschweig_fokr")
+    assert scn.network.kind == "file"
+    assert Path(sumo.SUMO_HOME).resolve() in scn.net_file().resolve().parents
+
+
+def test_default_suite_lists_every_scenario() -> None:
+    suite = load_suite("default")
+    assert {s.name for s in suite} == REQUIRED
+
+
+def test_unknown_top_level_key_names_key_and_allowed(tmp_path: Path) -> None:
+    p = _write(tmp_path, f"network: {{file: {NETS / 'cross.nod.xml'}}}\ndurration_s: 10\n")
+    with pytest.raises(ScenarioError, match=r"durration_s.*allowed.*duration_s"):
+        load_scenario(p, validate=False)
+
+
+def test_unknown_nested_key(tmp_path: Path) -> None:
+    p = _write(tmp_path, "network: {netgenerate: {grid: true}}\ndemand: {perod_s: 1}\n")
+    with pytest.raises(ScenarioError, match=r"demand\.perod_s.*period_s"):
+        load_scenario(p, validate=False)
+
+
+def test_missing_network_file_names_the_file(tmp_path: Path) -> None:
+    p = _write(tmp_path, "network: {file: does_not_exist.net.xml}\n")
+    with pytest.raises(ScenarioError, match=r"does_not_exist\.net\.xml"):
+        load_scenario(p)
+
+
+def test_missing_network_key(tmp_path: Path) -> None:
+    p = _write(tmp_path, "duration_s: 5\n")
+    with pytest.raises(ScenarioError, match=r"missing key 'network'"):
+        load_scenario(p)
+
+
+def test_disconnected_route_is_rejected(tmp_path: Path) -> None:
+    text = (
+        f"network:\n  plain: {{nodes: {NETS / 'cross.nod.xml'}, edges: {NETS / 'cross.edg.xml'}}}\n"
+        "ego: {route: [WC, CE, WC]}\n"
+    )
+    with pytest.raises(ScenarioError, match=r"disconnected route.*'CE' to 'WC'"):
+        load_scenario(_write(tmp_path, text))
+
+
+def test_unknown_route_edge_and_event_kind(tmp_path: Path) -> None:
+    base = (
+        f"network:\n  plain: {{nodes: {NETS / 'cross.nod.xml'}, edges: {NETS / 'cross.edg.xml'}}}\n"
+    )
+    with pytest.raises(ScenarioError, match=r"unknown edge 'XX'"):
+        load_scenario(_write(tmp_path, base + "ego: {route: [WC, XX]}\n"))
+    with pytest.raises(ScenarioError, match=r"'explode'.*allowed kinds"):
+        load_scenario(_write(tmp_path, base + "events: [{kind: explode, at_s: 1}]\n", "b2.yaml"))
+    with pytest.raises(ScenarioError, match=r"events\[0\]\.gap_metres.*allowed"):
+        load_scenario(
+            _write(tmp_path, base + "events: [{kind: cut_in, at_s: 1, gap_metres: 3}]\n", "b3.yaml")
+        )
+
+
+def test_unknown_scenario_name_lists_shipped() -> None:
+    with pytest.raises(ScenarioError, match=r"urban_grid"):
+        load_scenario("no_such_scenario")
+    assert issubclass(ScenarioError, ValueError)
+
+
+def test_scenario_from_any_net() -> None:
+    import sumo
+
+    net = Path(sumo.SUMO_HOME) / "tools" / "game" / "cross" / "cross.net.xml"
+    scn = scenario_from_net(net, seed=4)
+    assert scn.ego.random_route_m and scn.network.files == (net.resolve(),)
+    assert load_scenario(str(net)).network.files == (net.resolve(),)
+    with pytest.raises(ScenarioError, match=r"not found"):
+        scenario_from_net("/nonexistent/x.net.xml")
+
+
+def test_network_build_is_cached_by_content(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("BEVCAR_CACHE_DIR", str(tmp_path / "cache"))
+    nod = tmp_path / "t.nod.xml"
+    edg = tmp_path / "t.edg.xml"
+    nod.write_text('<nodes><node id="A" x="0" y="0"/><node id="B" x="100" y="0"/></nodes>')
+    edg.write_text('<edges><edge id="AB" from="A" to="B" numLanes="2"/></edges>')
+    scn = load_scenario(
+        _write(
+            tmp_path, f"network: {{plain: {{nodes: {nod}, edges: {edg}}}}}\nego: {{route: [AB]}}\n"
+        )
+    )
+    first = scn.net_file()
+    assert (tmp_path / "cache") in first.parents and first.is_file()
+    mtime = first.stat().st_mtime_ns
+    assert scn.net_file() == first and first.stat().st_mtime_ns == mtime  # not rebuilt
+    key = network_key(scn.network)
+    edg.write_text('<edges><edge id="AB" from="A" to="B" numLanes="3"/></edges>')
+    assert network_key(scn.network) != key
+    assert build_network(scn.network) != first

@@ -1,0 +1,187 @@
+"""SumoWorld with real SUMO: every scenario runs, geometry conventions, determinism, control, events."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from scenarios import DemandSpec, EventSpec, list_scenarios, load_scenario, scenario_from_net
+from sim.sumo_backend import SumoAlreadyRunningError, SumoWorld
+from sim.world import EGO_REAR_AXLE_TO_CENTRE_M, WorldState
+
+
+@pytest.fixture
+def world_factory() -> Iterator[list[SumoWorld]]:
+    """Worlds created in a test are closed afterwards (libsumo allows one per process)."""
+    made: list[SumoWorld] = []
+    yield made
+    for w in made:
+        w.close()
+
+
+def _world(made: list[SumoWorld], scn: object) -> SumoWorld:
+    w = SumoWorld(scn)  # type: ignore[arg-type]
+    made.append(w)
+    return w
+
+
+def _digest(states: list[WorldState]) -> str:
+    h = hashlib.sha256()
+    for s in states:
+        h.update(np.round(s.ego.world_T_ego, 9).tobytes())
+        for v in s.vehicles:
+            h.update(
+                repr(
+                    (
+                        v.vid,
+                        round(v.centre_xy_m[0], 6),
+                        round(v.centre_xy_m[1], 6),
+                        round(v.heading_rad, 6),
+                    )
+                ).encode()
+            )
+    return h.hexdigest()
+
+
+@pytest.mark.parametrize("name", list_scenarios())
+def test_every_scenario_runs_a_few_steps(world_factory: list[SumoWorld], name: str) -> None:
+    w = _world(world_factory, name)
+    state = w.reset(0)
+    for _ in range(5):
+        state = w.step()
+    assert state.time_s == pytest.approx(6 * w.scenario.step_length_s)
+    assert state.ego_active and np.all(np.isfinite(state.ego.world_T_ego))
+    np.testing.assert_allclose(
+        state.ego.world_T_ego[:3, :3] @ state.ego.world_T_ego[:3, :3].T, np.eye(3), atol=1e-9
+    )
+    assert len(state.static_map.drivable_area) > 0
+    for v in state.vehicles:
+        assert v.vid != "ego" and v.category.startswith("vehicle.")
+        assert v.length_m > 0 and v.width_m > 0 and v.height_m > 0
+        assert np.all(np.isfinite(v.centre_xy_m)) and len(v.colour_rgb) == 3
+
+
+def test_poses_convert_front_bumper_to_centre_and_rear_axle(world_factory: list[SumoWorld]) -> None:
+    import libsumo
+
+    w = _world(world_factory, "highway")
+    state = w.reset(0)
+    for _ in range(20):
+        state = w.step()
+    fx, fy = libsumo.vehicle.getPosition("ego")
+    fwd = state.ego.world_T_ego[:2, 0]
+    front = state.ego.world_T_ego[:2, 3] + fwd * (
+        EGO_REAR_AXLE_TO_CENTRE_M + state.ego.length_m / 2
+    )
+    np.testing.assert_allclose(front, (fx, fy), atol=1e-6)
+    # Driving east on AB: math heading ~0 (SUMO's navigational 90 deg).
+    assert abs(math.atan2(fwd[1], fwd[0])) < 0.05
+    v = state.vehicles[0]
+    vx, vy = libsumo.vehicle.getPosition(v.vid)
+    c = np.asarray(v.centre_xy_m) + v.length_m / 2 * np.array(
+        [math.cos(v.heading_rad), math.sin(v.heading_rad)]
+    )
+    np.testing.assert_allclose(c, (vx, vy), atol=1e-6)
+    assert v.length_m == pytest.approx(libsumo.vehicle.getLength(v.vid))
+
+
+def test_same_seed_gives_identical_states(world_factory: list[SumoWorld]) -> None:
+    w = _world(world_factory, "urban_grid")
+    runs = []
+    for seed in (3, 3, 4):
+        states = [w.reset(seed)] + [w.step() for _ in range(40)]
+        runs.append(_digest(states))
+    assert runs[0] == runs[1]
+    assert runs[0] != runs[2]
+
+
+def test_second_simultaneous_start_is_refused(world_factory: list[SumoWorld]) -> None:
+    a = _world(world_factory, "unprotected_turn")
+    b = _world(world_factory, "highway")
+    a.reset(0)
+    with pytest.raises(
+        SumoAlreadyRunningError, match=r"one simulation per process.*unprotected_turn.*close\(\)"
+    ):
+        b.reset(0)
+    a.close()
+    a.close()  # idempotent
+    assert b.reset(0).time_s > 0
+    with pytest.raises(RuntimeError, match=r"reset"):
+        a.step()
+
+
+def test_longitudinal_and_lateral_control(world_factory: list[SumoWorld]) -> None:
+    w = _world(world_factory, "highway")
+    s = w.reset(0)
+    v0 = s.ego.speed_mps
+    for _ in range(10):
+        s = w.step(accel_mps2=-2.0)
+    assert s.ego.speed_mps == pytest.approx(v0 - 2.0, abs=0.05)
+    yaw0 = math.atan2(s.ego.world_T_ego[1, 0], s.ego.world_T_ego[0, 0])
+    v = s.ego.speed_mps
+    for _ in range(10):
+        s = w.step(accel_mps2=0.0, curvature_1pm=0.01)
+    yaw1 = math.atan2(s.ego.world_T_ego[1, 0], s.ego.world_T_ego[0, 0])
+    assert yaw1 - yaw0 == pytest.approx(0.01 * v * 1.0, rel=1e-6)
+    import libsumo
+
+    fx, fy = libsumo.vehicle.getPosition("ego")
+    front = s.ego.world_T_ego[:2, 3] + s.ego.world_T_ego[:2, 0] * (
+        EGO_REAR_AXLE_TO_CENTRE_M + s.ego.length_m / 2
+    )
+    np.testing.assert_allclose(front, (fx, fy), atol=1e-3)
+
+
+def test_ego_rear_ends_stopped_vehicle_at_fault(world_factory: list[SumoWorld]) -> None:
+    # The stopped car stands 150 m ahead in the ego's lane (far enough for SUMO's insertion checks).
+    scn = load_scenario("stopped_vehicle").with_(demand=DemandSpec(period_s=None))
+    w = _world(world_factory, scn)
+    s = w.reset(0)
+    hits = []
+    for _ in range(100):
+        s = w.step(accel_mps2=0.0)  # keep speed, no lane change: must hit it
+        if s.collisions:
+            hits = list(s.collisions)
+            break
+    assert hits, "expected a collision with the stopped vehicle"
+    assert hits[0].other_id.startswith("stopped") and hits[0].ego_at_fault
+    assert any("stopped_vehicle" in e for e in w.event_log)
+
+
+def test_lead_brake_event_slows_the_leader(world_factory: list[SumoWorld]) -> None:
+    import libsumo
+
+    scn = load_scenario("highway")
+    scn = scn.with_(
+        events=tuple(
+            e if e.kind != "lead_brake" else EventSpec("lead_brake", 3.0, e.params)
+            for e in scn.events
+        )
+    )
+    w = _world(world_factory, scn)
+    w.reset(0)
+    for _ in range(30):
+        w.step()
+    log = " ".join(w.event_log)
+    assert "spawn_lead" in log and "lead_brake" in log
+    lead = next(e for e in w.event_log if "lead_brake" in e).split()[2]
+    v_before = libsumo.vehicle.getSpeed(lead)
+    for _ in range(10):
+        w.step()
+    assert libsumo.vehicle.getSpeed(lead) < v_before - 5.0
+
+
+def test_any_sumo_network_runs_without_a_scenario_file(world_factory: list[SumoWorld]) -> None:
+    import sumo
+
+    net = Path(sumo.SUMO_HOME) / "tools" / "game" / "cross" / "cross.net.xml"
+    w = _world(world_factory, scenario_from_net(net, seed=1))
+    s = w.reset()
+    for _ in range(10):
+        s = w.step()
+    assert s.ego_active and len(s.ego.route_edges) >= 1
