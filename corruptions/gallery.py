@@ -43,13 +43,14 @@ def sim_demo_frame_hook() -> Callable[..., Any] | None:
 
 
 def default_frame_and_history(
-    height: int = 448, width: int = 896, source: str = "auto"
+    height: int = 224, width: int = 448, source: str = "auto"
 ) -> tuple[SensorFrame, tuple[SensorFrame, ...], str]:
     """(frame, history most recent first, source label) for the gallery.
 
+    Default size 224 x 448 (tiles are 320 px wide; keeps the demo render quick).
     ``source``: "sim" (the hook, error if missing), "demo" (corruptions.demo_frame) or "auto" (sim
     when the hook exists). The simulator frame has no history unless ``sim.frames`` also offers
-    ``demo_sequence(n)``; the demo source provides 12 previous frames.
+    ``demo_sequence(n)``; the demo source provides 10 previous frames (1 s).
     """
     if source not in ("auto", "sim", "demo"):
         raise ValueError(f"source must be auto, sim or demo, got {source!r}")
@@ -67,7 +68,7 @@ def default_frame_and_history(
         except TypeError:  # a hook without size arguments
             frame = hook()
         return frame, (), "sim.frames.demo_frame"
-    seq = demo_sequence(13, height, width)
+    seq = demo_sequence(11, height, width)
     return seq[-1], tuple(reversed(seq[:-1])), "corruptions.demo_frame"
 
 
@@ -170,9 +171,6 @@ def write_gallery(
     cs = [c for c in all_corruptions() if names is None or c.name in names]
     written: list[Path] = []
 
-    def cam_render(overlay: bool) -> Callable[[SensorFrame], NDArray[np.uint8]]:
-        return lambda f: _camera_tile(f, cam, overlay)
-
     sub = f"{camera}, frame {frame.frame_id} ({label}), seed {seed}"
     groups = (
         ("camera_photometric", [c for c in cs if c.group == "camera"]),
@@ -182,7 +180,15 @@ def write_gallery(
     for fname, members in groups:
         if not members:
             continue
-        rows = [(c.name, _row(c, frame, history, cam_render(c.name == "camera_extrinsic"), seed)) for c in members]
+        rows = []
+        for c in members:
+            view = cam
+            if c.name == "frozen_frame":  # show the stuck camera, whichever it is
+                log = c(frame, 1, seed=seed, history=history).meta["corruptions"][-1]
+                view = CAMERA_NAMES.index(log["cameras"][0])
+            label = c.name if view == cam else f"{c.name} ({CAMERA_NAMES[view].replace('CAM_', '')})"
+            render = (lambda v, o: (lambda f: _camera_tile(f, v, o)))(view, c.name == "camera_extrinsic")
+            rows.append((label, _row(c, frame, history, render, seed)))
         path = out_dir / f"{fname}.png"
         cv2.imwrite(str(path), cv2.cvtColor(_grid(rows, header, f"{fname}: {sub}"), cv2.COLOR_RGB2BGR))
         written.append(path)

@@ -245,8 +245,8 @@ def radar_ghosts(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame
     """Ghost / clutter returns: n = rho * n_real extra points per radar and sweep (R5).
 
     Generated in the sensor frame, stored in the ego frame. Injected points closer than 2.2 m are
-    removed, and the merged cloud is capped at RADAR_MAX_POINTS (3500) by dropping injected
-    points (the last radars' first) so that real returns are never lost (pitfall 5b).
+    removed, and the merged cloud is capped at RADAR_MAX_POINTS (3500) by keeping a uniform random
+    subset of the injected points, so that real returns are never lost (pitfall 5b).
     """
     name = "radar_ghosts"
     radar = frame.radar
@@ -264,11 +264,15 @@ def radar_ghosts(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame
     if not new_pts:
         return frame.replace(meta=record(frame, name, severity, ctx.seed, added=0))
     room = max(RADAR_MAX_POINTS - len(radar), 0)
-    gp = np.concatenate(new_pts)[:room]
+    gp, gs, gk = np.concatenate(new_pts), np.concatenate(new_sensor), np.concatenate(new_sweep)
+    if len(gp) > room:  # cap: a uniform random subset of the injected points, order kept
+        prio = make_rng(ctx.seed, name, frame.frame_id, "cap").random(len(gp))
+        sel = np.sort(np.argsort(prio, kind="stable")[:room])
+        gp, gs, gk = gp[sel], gs[sel], gk[sel]
     out = RadarPoints(
         np.concatenate([radar.points, gp.astype(np.float32)]),
-        np.concatenate([radar.sensor, np.concatenate(new_sensor)[:room]]),
-        np.concatenate([radar.sweep, np.concatenate(new_sweep)[:room]]),
+        np.concatenate([radar.sensor, gs]),
+        np.concatenate([radar.sweep, gk]),
     )
     return frame.replace(radar=out, meta=record(frame, name, severity, ctx.seed, added=len(gp)))
 

@@ -252,7 +252,7 @@ def write_demand(scn: Scenario, net_file: Path, seed: int, ego_route: tuple[str,
     rng = np.random.default_rng([seed, 0x5EED])
     d = scn.demand
     lines = ['<?xml version="1.0" encoding="UTF-8"?>\n<routes>\n']
-    lines.append(_vtype_xml("egoType", EGO_VTYPE, 0.0).replace(" sigma=", ' color="1,0,0" sigma='))
+    lines.append(_vtype_xml("egoType", EGO_VTYPE, 0.0).replace(" sigma=", ' color="1,0,0" speedFactor="1" sigma='))
     for vid, params in VTYPES.items():
         lines.append(_vtype_xml(vid, params, d.sigma))
     lines.append(f'    <route id="egoRoute" edges="{" ".join(ego_route)}"/>\n')

@@ -1,5 +1,7 @@
 name: stop_and_go
-description: Dense motorway traffic into a merge and lane drop; a cut-in and jam waves give stop-and-go driving.
+description: >
+  Dense motorway traffic before a merge and lane drop; the vehicle ahead of the ego repeatedly
+  slows to a crawl or a stop (scripted jam waves) and a neighbour cuts in.
 network:
   plain: {nodes: nets/onramp.nod.xml, edges: nets/onramp.edg.xml, connections: nets/onramp.con.xml}
   options: {default.lanewidth: 3.75}
@@ -19,4 +21,9 @@ ego:
 duration_s: 60
 seed: 0
 events:
-  - {kind: cut_in, at_s: 8.0, gap_m: 10, side: left, speed_delta_mps: -2.0, duration_s: 2.0}
+  - {kind: spawn_lead, at_s: 0.5, gap_m: 20}
+  - {kind: lead_brake, at_s: 5.0, decel_mps2: 4.0, to_speed_mps: 0.0, hold_s: 3.0}
+  - {kind: cut_in, at_s: 12.0, gap_m: 10, side: left, speed_delta_mps: -2.0, duration_s: 2.0}
+  - {kind: lead_brake, at_s: 18.0, decel_mps2: 4.0, to_speed_mps: 2.0, hold_s: 4.0}
+  - {kind: lead_brake, at_s: 30.0, decel_mps2: 5.0, to_speed_mps: 0.0, hold_s: 4.0}
+  - {kind: lead_brake, at_s: 44.0, decel_mps2: 4.0, to_speed_mps: 1.0, hold_s: 3.0}

@@ -107,6 +107,8 @@ _SUMO_OPTIONS: tuple[str, ...] = (
     "--xml-validation",
     "never",
 )
+#: Scripted vehicles that SUMO cannot insert within this time (blocked spot) are cancelled.
+_INSERT_TIMEOUT_S = 3.0
 #: Radius (m) around the ego within which footprints are tested for overlap.
 _COLLISION_RADIUS_M = 12.0
 
@@ -679,7 +681,18 @@ class SumoWorld:
             departPos=f"{pos:.2f}",
             departSpeed=f"{max(0.0, speed):.2f}",
         )
+        self._after(_INSERT_TIMEOUT_S, lambda: self._cancel_if_pending(vid))
         return vid
+
+    def _cancel_if_pending(self, vid: str) -> None:
+        """Drop a scripted vehicle SUMO could not insert in time (a late event would mislead)."""
+        import libsumo
+
+        if vid in self._on_insert:
+            del self._on_insert[vid]
+            with contextlib.suppress(libsumo.TraCIException):
+                libsumo.vehicle.remove(vid)
+            self._log(f"{vid}: not inserted within {_INSERT_TIMEOUT_S:.0f} s (blocked), cancelled")
 
     def _event_spawn_lead(self, ev: EventSpec) -> None:
         import libsumo
@@ -736,7 +749,7 @@ class SumoWorld:
     def _event_cut_in(self, ev: EventSpec) -> None:
         """A vehicle in the neighbouring lane ahead of the ego changes into the ego's lane.
 
-        The nearest existing neighbour within ``3 * gap_m`` ahead is used (dense traffic always has
+        The nearest existing neighbour within ``max(3 * gap_m, 60 m)`` ahead is used (dense traffic always has
         one); otherwise a vehicle is spawned ``gap_m`` ahead in that lane (subject to SUMO's
         insertion checks).
         """
@@ -760,7 +773,7 @@ class SumoWorld:
             return
         veh = libsumo.vehicle
         leaders = veh.getLeftLeaders(EGO_ID) if shift > 0 else veh.getRightLeaders(EGO_ID)
-        near = sorted((d, v) for v, d in leaders if 0.0 <= d <= 3.0 * gap)
+        near = sorted((d, v) for v, d in leaders if 0.0 <= d <= max(3.0 * gap, 60.0))
 
         def release(vid: str) -> None:
             if vid in veh.getIDList():
