@@ -19,7 +19,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from sim.frames import DEMO_ROAD_HEADING_RAD, demo_road_to_world, advance_world, demo_world
+from sim.frames import DEMO_ROAD_HEADING_RAD, advance_world, demo_road_to_world, demo_world
 from sim.sensors import IMAGE_SIZES, SensorRig, SensorRigConfig
 from sim.world import VehicleBox, WorldState
 
@@ -74,7 +74,9 @@ def bench(size: str, repeats: int, n_vehicles: int) -> dict[str, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeats", type=int, default=30)
-    ap.add_argument("--sizes", default="network,tiny", help=f"comma-separated of {sorted(IMAGE_SIZES)}")
+    ap.add_argument(
+        "--sizes", default="network,tiny", help=f"comma-separated of {sorted(IMAGE_SIZES)}"
+    )
     ap.add_argument("--vehicles", type=int, default=30, help="extra cars on top of the demo's 8")
     args = ap.parse_args()
     targets = {"network": 10.0, "tiny": 40.0, "native": 0.0}
@@ -82,7 +84,9 @@ def main() -> None:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:
         cores = os.cpu_count() or 1
-    print(f"sim sensors benchmark: {args.repeats} frames per size, {8 + args.vehicles} vehicles, {cores} usable core(s)")
+    print(
+        f"sim sensors benchmark: {args.repeats} frames per size, {8 + args.vehicles} vehicles, {cores} usable core(s)"
+    )
     for size in args.sizes.split(","):
         if size not in IMAGE_SIZES:
             raise SystemExit(f"unknown size {size!r}; use {sorted(IMAGE_SIZES)}")

@@ -11,8 +11,14 @@ from __future__ import annotations
 
 import argparse
 import time
+from typing import Any
 
 import numpy as np
+
+
+def fmt(x: list[float]) -> str:
+    """Median and 90th percentile of timings in ms."""
+    return f"median {np.median(x):6.2f} ms  p90 {np.percentile(x, 90):6.2f} ms"
 
 
 def main() -> None:
@@ -29,7 +35,6 @@ def main() -> None:
 
     from bevcar.contract import REF_CAMERA_INDEX, rig_cameras
     from scenarios import DemandSpec, load_scenario
-    from sim.gt import rasterize_map, rasterize_target, vehicle_visibility
     from sim.sumo_backend import SumoWorld
 
     base = load_scenario("urban_grid")
@@ -66,14 +71,27 @@ def main() -> None:
         if not world.done:
             world.step()
 
-    def fmt(x: list[float]) -> str:
-        return f"median {np.median(x):6.2f} ms  p90 {np.percentile(x, 90):6.2f} ms"
-
     print(
         f"vehicles during measurement: median {int(np.median(counts))} (min {min(counts)}, max {max(counts)})"
     )
     print(f"sumo step (SumoWorld.step, {len(step_ms)} steps): {fmt(step_ms)}")
     print(f"libsumo.simulationStep alone:            {fmt(raw_ms)}")
+    _bench_gt("urban_grid, 300 vehicles", states, ego_T_ref)
+    # A dense motorway jam puts many more vehicles (and occluders) inside the 100 m x 100 m grid.
+    with SumoWorld(load_scenario("stop_and_go")) as world:
+        state = world.reset(args.seed)
+        dense = []
+        for i in range(400):
+            state = world.step()
+            if i % 4 == 0:
+                dense.append(state)
+    _bench_gt("stop_and_go jam", dense, ego_T_ref)
+
+
+def _bench_gt(label: str, states: list[Any], ego_T_ref: np.ndarray) -> None:
+    """Time rasterize_target (and its map / visibility parts) over ``states``."""
+    from sim.gt import rasterize_map, rasterize_target, vehicle_visibility
+
     gt_ms, map_ms, vis_ms, in_grid = [], [], [], []
     for s in states:
         world_T_ref = s.ego.world_T_ego @ ego_T_ref
@@ -83,20 +101,17 @@ def main() -> None:
         t0 = time.perf_counter()
         rasterize_map(s.static_map, world_T_ref)
         map_ms.append((time.perf_counter() - t0) * 1e3)
-        near = [
-            v
-            for v in s.vehicles
-            if np.hypot(*(np.asarray(v.centre_xy_m) - world_T_ref[:2, 3])) < 75.0
-        ]
+        centre = world_T_ref[:2, 3]
+        near = [v for v in s.vehicles if np.hypot(*(np.asarray(v.centre_xy_m) - centre)) < 75.0]
         t0 = time.perf_counter()
         vehicle_visibility(s, near)
         vis_ms.append((time.perf_counter() - t0) * 1e3)
         in_grid.append(len(near))
-    print(
-        f"gt rasterize_target ({len(gt_ms)} frames, median {int(np.median(in_grid))} vehicles near): {fmt(gt_ms)}"
-    )
-    print(f"  of which map layers:                 {fmt(map_ms)}")
-    print(f"  of which visibility:                 {fmt(vis_ms)}")
+    n_near = int(np.median(in_grid))
+    print(f"gt rasterize_target, {label} ({len(gt_ms)} frames, median {n_near} vehicles near):")
+    print(f"  total:       {fmt(gt_ms)}")
+    print(f"  map layers:  {fmt(map_ms)}")
+    print(f"  visibility:  {fmt(vis_ms)}")
 
 
 if __name__ == "__main__":

@@ -366,8 +366,9 @@ def snow_images(
 ) -> Images:
     """ImageNet-C snow (P4): zoomed Gaussian flake field, thresholded, motion-blurred, added twice.
 
-    The flake field is drawn directly at (H / zoom, W / zoom) and bilinearly up-sampled, which is
-    what ImageNet-C's centre-crop-and-zoom of an H x W field amounts to. The fall angle
+    The flake field is drawn directly at (H / cell, W / cell) and bilinearly up-sampled, which is
+    what ImageNet-C's centre-crop-and-zoom of an H x W field amounts to; cell = zoom x pixel_scale
+    (RoboBEV applies the zoom at native 1600 x 900), at least one pixel. The fall angle
     U(-135, -45) deg is drawn once per frame. The blur radius / sigma are RoboBEV's native-pixel
     values scaled to the image size.
     """
@@ -377,7 +378,8 @@ def snow_images(
     angle = float(frame_rng.uniform(-135.0, -45.0))
     kernel, anchor = line_kernel((2 * radius + 1) * ps, sig * ps, angle)
     out = np.empty_like(images)
-    sh, sw = max(int(math.ceil(h / zoom)), 2), max(int(math.ceil(w / zoom)), 2)
+    cell_px = max(zoom * ps, 1.0)  # ImageNet-C's zoom in native px, never below one pixel
+    sh, sw = max(int(math.ceil(h / cell_px)), 2), max(int(math.ceil(w / cell_px)), 2)
     for i in range(images.shape[0]):
         x = to_float(images[i])
         field = rngs[i].normal(mu, sd, (sh, sw)).astype(np.float32)

@@ -11,6 +11,7 @@ Public API::
     load_scenario(name_or_path) -> Scenario
     scenario_from_net(path, ...) -> Scenario
     load_suite(name_or_path="default") -> list[Scenario]
+    suite_seeds(name_or_path="default") -> list[int]
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from scenarios.spec import (
     load_scenario,
     load_suite,
     scenario_from_net,
+    suite_seeds,
 )
 
 __all__ = [
@@ -47,4 +49,5 @@ __all__ = [
     "load_scenario",
     "load_suite",
     "scenario_from_net",
+    "suite_seeds",
 ]

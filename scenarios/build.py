@@ -23,7 +23,8 @@ import numpy as np
 
 from scenarios.spec import NetworkSpec, Scenario, ScenarioError
 
-#: Background vehicle types: (vClass, length_m, width_m, height_m, max_speed_mps, accel, decel, gui colour).
+#: Background vehicle types: (vClass, length_m, width_m, height_m, max_speed_mps, accel_mps2,
+#: decel_mps2). Extents follow typical European vehicles (nuScenes car ~4.6 x 1.9 m).
 VTYPES: dict[str, tuple[str, float, float, float, float, float, float]] = {
     "car": ("passenger", 4.6, 1.85, 1.5, 50.0, 2.6, 4.5),
     "van": ("delivery", 5.6, 2.05, 2.3, 38.0, 2.0, 4.0),
@@ -252,7 +253,11 @@ def write_demand(scn: Scenario, net_file: Path, seed: int, ego_route: tuple[str,
     rng = np.random.default_rng([seed, 0x5EED])
     d = scn.demand
     lines = ['<?xml version="1.0" encoding="UTF-8"?>\n<routes>\n']
-    lines.append(_vtype_xml("egoType", EGO_VTYPE, 0.0).replace(" sigma=", ' color="1,0,0" speedFactor="1" sigma='))
+    lines.append(
+        _vtype_xml("egoType", EGO_VTYPE, 0.0).replace(
+            " sigma=", ' color="1,0,0" speedFactor="1" sigma='
+        )
+    )
     for vid, params in VTYPES.items():
         lines.append(_vtype_xml(vid, params, d.sigma))
     lines.append(f'    <route id="egoRoute" edges="{" ".join(ego_route)}"/>\n')

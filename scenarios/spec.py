@@ -529,8 +529,7 @@ def scenario_from_net(
     )
 
 
-def load_suite(name_or_path: str | Path = "default") -> list[Scenario]:
-    """Load a suite (a YAML list of scenario names/paths) from scenarios/suites/ or a path."""
+def _suite_path(name_or_path: str | Path) -> Path:
     text = str(name_or_path)
     path = Path(text).expanduser()
     if not path.is_file():
@@ -539,6 +538,24 @@ def load_suite(name_or_path: str | Path = "default") -> list[Scenario]:
             raise ScenarioError(
                 f"suite {text!r} not found: not a file and not one of {list_suites()}"
             )
+    return path
+
+
+def suite_seeds(name_or_path: str | Path = "default") -> list[int]:
+    """The episode seeds a suite asks for (key ``seeds``; default [0])."""
+    path = _suite_path(name_or_path)
+    data = _check_keys(_read_yaml(path), _SUITE_KEYS, str(path), "")
+    seeds = data.get("seeds", [0])
+    if not isinstance(seeds, list) or not all(
+        isinstance(x, int) and not isinstance(x, bool) for x in seeds
+    ):
+        raise ScenarioError(f"{path}: key 'seeds' must be a list of integers, got {seeds!r}")
+    return list(seeds)
+
+
+def load_suite(name_or_path: str | Path = "default") -> list[Scenario]:
+    """Load a suite (a YAML list of scenario names/paths) from scenarios/suites/ or a path."""
+    path = _suite_path(name_or_path)
     data = _check_keys(_read_yaml(path), _SUITE_KEYS, str(path), "")
     names = data.get("scenarios")
     if not isinstance(names, list) or not names:

@@ -19,9 +19,9 @@ and geometrically exact, because the network learns metric geometry from the pix
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, replace
 from functools import lru_cache
-from typing import Iterable
 
 import cv2
 import numpy as np
@@ -73,7 +73,11 @@ class Lighting:
         """(3,) unit vector pointing to the sun in the world frame."""
         ce = np.cos(self.sun_elevation_rad)
         return np.array(
-            [ce * np.cos(self.sun_azimuth_rad), ce * np.sin(self.sun_azimuth_rad), np.sin(self.sun_elevation_rad)]
+            [
+                ce * np.cos(self.sun_azimuth_rad),
+                ce * np.sin(self.sun_azimuth_rad),
+                np.sin(self.sun_elevation_rad),
+            ]
         )
 
 
@@ -115,7 +119,9 @@ def rig_camera_models(width: int = 1600, height: int = 900) -> tuple[CameraModel
     if width < 8 or height < 8:
         raise ValueError(f"camera image size must be at least 8x8 pixels, got {width}x{height}")
     K, E = rig_cameras(width, height)
-    return tuple(CameraModel(n, K[i], E[i], int(width), int(height)) for i, n in enumerate(CAMERA_NAMES))
+    return tuple(
+        CameraModel(n, K[i], E[i], int(width), int(height)) for i, n in enumerate(CAMERA_NAMES)
+    )
 
 
 def _small_rotation(rotvec_rad: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -160,7 +166,10 @@ def project_points(
 
     Points with depth <= 0 get NaN pixels (they are behind the camera).
     """
-    p = np.asarray(xyz_ego, dtype=np.float64).reshape(-1, 3) @ cam_T_ego[:3, :3].T + cam_T_ego[:3, 3]
+    p = (
+        np.asarray(xyz_ego, dtype=np.float64).reshape(-1, 3) @ cam_T_ego[:3, :3].T
+        + cam_T_ego[:3, 3]
+    )
     z = p[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         u = pix_T_cam[0, 0] * p[:, 0] / z + pix_T_cam[0, 2]
@@ -194,15 +203,21 @@ class GroundTexture:
     def centre_xy_m(self) -> tuple[float, float]:
         """World position of the texture centre."""
         h, w = self.image.shape[:2]
-        return self.origin_xy_m[0] + 0.5 * w * self.res_m, self.origin_xy_m[1] + 0.5 * h * self.res_m
+        return self.origin_xy_m[0] + 0.5 * w * self.res_m, self.origin_xy_m[
+            1
+        ] + 0.5 * h * self.res_m
 
     def px_T_world(self) -> NDArray[np.float64]:
         """(3, 3) 2-D homogeneous map from world (x, y) metres to texel (col, row)."""
         r = self.res_m
-        return np.array([[1 / r, 0, -self.origin_xy_m[0] / r], [0, 1 / r, -self.origin_xy_m[1] / r], [0, 0, 1]])
+        return np.array(
+            [[1 / r, 0, -self.origin_xy_m[0] / r], [0, 1 / r, -self.origin_xy_m[1] / r], [0, 0, 1]]
+        )
 
 
-def _to_px(poly_xy: NDArray[np.floating], origin: tuple[float, float], res: float, shift: int) -> NDArray[np.int32]:
+def _to_px(
+    poly_xy: NDArray[np.floating], origin: tuple[float, float], res: float, shift: int
+) -> NDArray[np.int32]:
     """World (K, 2) metres -> fixed-point texel coordinates (K, 1, 2) for cv2 drawing with ``shift``."""
     p = (np.asarray(poly_xy, dtype=np.float64) - np.asarray(origin)) / res
     return np.round(p * (1 << shift)).astype(np.int32).reshape(-1, 1, 2)
@@ -258,7 +273,9 @@ def build_ground_texture(
 
     img = np.empty((ny, nx, 3), np.uint8)
     img[:] = _GRASS
-    kind = np.zeros((ny, nx), np.uint8)  # 0 grass, 1 walkway, 2 paved road/carpark, for the grain strength
+    kind = np.zeros(
+        (ny, nx), np.uint8
+    )  # 0 grass, 1 walkway, 2 paved road/carpark, for the grain strength
 
     def fill(polys: Iterable[NDArray[np.float64]], colour: tuple[int, int, int], k: int) -> None:
         pts = [_to_px(p, origin, res_m, shift) for p in polys if len(p) >= 3]
@@ -266,7 +283,9 @@ def build_ground_texture(
             cv2.fillPoly(img, pts, colour, lineType=cv2.LINE_8, shift=shift)
             cv2.fillPoly(kind, pts, k, lineType=cv2.LINE_8, shift=shift)
 
-    def lines(polys: Iterable[NDArray[np.float64]], colour: tuple[int, int, int], width_m: float) -> None:
+    def lines(
+        polys: Iterable[NDArray[np.float64]], colour: tuple[int, int, int], width_m: float
+    ) -> None:
         pts = [_to_px(p, origin, res_m, shift) for p in polys if len(p) >= 2]
         if pts:
             th = max(1, int(round(width_m / res_m)))
@@ -280,7 +299,9 @@ def build_ground_texture(
     amp = np.array([22.0, 10.0, 7.0], np.float32)
     for r in range(0, ny, 512):
         grain = (noise[r : r + 512] * amp[kind[r : r + 512]]).astype(np.int16)[..., None]
-        img[r : r + 512] = np.clip(img[r : r + 512].astype(np.int16) + grain, 0, 255).astype(np.uint8)
+        img[r : r + 512] = np.clip(img[r : r + 512].astype(np.int16) + grain, 0, 255).astype(
+            np.uint8
+        )
 
     for poly in static_map.ped_crossing:
         _draw_zebra(img, poly, origin, res_m)
@@ -291,7 +312,9 @@ def build_ground_texture(
     return GroundTexture(img, origin, res_m)
 
 
-def _draw_zebra(img: NDArray[np.uint8], poly: NDArray[np.float64], origin: tuple[float, float], res: float) -> None:
+def _draw_zebra(
+    img: NDArray[np.uint8], poly: NDArray[np.float64], origin: tuple[float, float], res: float
+) -> None:
     """Paint zebra stripes (0.5 m on, 0.5 m off along the crossing's long axis) inside ``poly``."""
     p = (np.asarray(poly, dtype=np.float64) - np.asarray(origin)) / res
     if len(p) < 3:
@@ -306,7 +329,9 @@ def _draw_zebra(img: NDArray[np.uint8], poly: NDArray[np.float64], origin: tuple
     if c1 <= c0 or r1 <= r0:
         return
     mask = np.zeros((r1 - r0, c1 - c0), np.uint8)
-    cv2.fillPoly(mask, [np.round((p - [c0, r0]) * 8).astype(np.int32).reshape(-1, 1, 2)], 1, shift=3)
+    cv2.fillPoly(
+        mask, [np.round((p - [c0, r0]) * 8).astype(np.int32).reshape(-1, 1, 2)], 1, shift=3
+    )
     cc, rr = np.meshgrid(np.arange(c0, c1), np.arange(r0, r1))
     s_m = (cc * axis[0] + rr * axis[1]) * res
     stripe = (np.floor(s_m / 0.5).astype(np.int64) % 2 == 0) & (mask > 0)
@@ -316,7 +341,9 @@ def _draw_zebra(img: NDArray[np.uint8], poly: NDArray[np.float64], origin: tuple
 class TextureCache:
     """Keeps the texture of the current map and re-rasterises it when the ego leaves its centre."""
 
-    def __init__(self, half_size_m: float = TEXTURE_HALF_SIZE_M, res_m: float = TEXTURE_RES_M) -> None:
+    def __init__(
+        self, half_size_m: float = TEXTURE_HALF_SIZE_M, res_m: float = TEXTURE_RES_M
+    ) -> None:
         self.half_size_m = half_size_m
         self.res_m = res_m
         self._map: StaticMap | None = None
@@ -371,17 +398,36 @@ def _face_rect(face: int, a0: float, a1: float, z0: float, z1: float) -> NDArray
 def _decals(category: str) -> tuple[tuple[int, NDArray[np.float64], str], ...]:
     """Windows and wheels per category: (face index, (4, 3) unit-box polygon, 'glass' | 'tyre')."""
     out: list[tuple[int, NDArray[np.float64], str]] = []
-    if category.startswith("vehicle.car") or category.startswith("vehicle.emergency") or category == "vehicle.construction":
-        out += [(0, _face_rect(0, -0.42, 0.42, 0.56, 0.9), "glass"), (1, _face_rect(1, -0.42, 0.42, 0.58, 0.9), "glass")]
+    if (
+        category.startswith("vehicle.car")
+        or category.startswith("vehicle.emergency")
+        or category == "vehicle.construction"
+    ):
+        out += [
+            (0, _face_rect(0, -0.42, 0.42, 0.56, 0.9), "glass"),
+            (1, _face_rect(1, -0.42, 0.42, 0.58, 0.9), "glass"),
+        ]
         out += [(f, _face_rect(f, -0.33, 0.3, 0.58, 0.9), "glass") for f in (2, 3)]
-        out += [(f, _face_rect(f, a0, a1, 0.0, 0.3), "tyre") for f in (2, 3) for a0, a1 in ((0.22, 0.38), (-0.38, -0.22))]
+        out += [
+            (f, _face_rect(f, a0, a1, 0.0, 0.3), "tyre")
+            for f in (2, 3)
+            for a0, a1 in ((0.22, 0.38), (-0.38, -0.22))
+        ]
     elif category.startswith("vehicle.bus"):
         out += [(0, _face_rect(0, -0.44, 0.44, 0.35, 0.88), "glass")]
         out += [(f, _face_rect(f, -0.45, 0.42, 0.45, 0.85), "glass") for f in (2, 3)]
-        out += [(f, _face_rect(f, a0, a1, 0.0, 0.2), "tyre") for f in (2, 3) for a0, a1 in ((0.28, 0.38), (-0.4, -0.3))]
+        out += [
+            (f, _face_rect(f, a0, a1, 0.0, 0.2), "tyre")
+            for f in (2, 3)
+            for a0, a1 in ((0.28, 0.38), (-0.4, -0.3))
+        ]
     elif category.startswith("vehicle.truck") or category.startswith("vehicle.trailer"):
         out += [(0, _face_rect(0, -0.42, 0.42, 0.5, 0.8), "glass")]
-        out += [(f, _face_rect(f, a0, a1, 0.0, 0.22), "tyre") for f in (2, 3) for a0, a1 in ((0.3, 0.42), (-0.42, -0.3), (-0.28, -0.16))]
+        out += [
+            (f, _face_rect(f, a0, a1, 0.0, 0.22), "tyre")
+            for f in (2, 3)
+            for a0, a1 in ((0.3, 0.42), (-0.42, -0.3), (-0.28, -0.16))
+        ]
     return tuple(out)
 
 
@@ -402,7 +448,10 @@ class _Template:
 @lru_cache(maxsize=64)
 def _template(category: str) -> _Template:
     unit = [_UNIT_CORNERS, _UNIT_CORNERS[:4]]
-    offset = [np.zeros((8, 3)), np.concatenate([np.sign(_UNIT_CORNERS[:4, :2]) * 0.15, np.full((4, 1), 0.01)], 1)]
+    offset = [
+        np.zeros((8, 3)),
+        np.concatenate([np.sign(_UNIT_CORNERS[:4, :2]) * 0.15, np.full((4, 1), 0.01)], 1),
+    ]
     polys: list[tuple[int, int, int]] = []
     row = 12
     for f, (idx, _) in enumerate(_FACES):
@@ -454,12 +503,29 @@ def _boxes_of(world: WorldState) -> list[_Box]:
     out = []
     for v in world.vehicles:
         c, s = np.cos(v.heading_rad), np.sin(v.heading_rad)
-        T = make_rigid(np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]), [v.centre_xy_m[0], v.centre_xy_m[1], v.z_m])
-        out.append(_Box(T, np.array([v.length_m, v.width_m, v.height_m]), np.asarray(v.colour_rgb, float), v.category))
+        T = make_rigid(
+            np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]),
+            [v.centre_xy_m[0], v.centre_xy_m[1], v.z_m],
+        )
+        out.append(
+            _Box(
+                T,
+                np.array([v.length_m, v.width_m, v.height_m]),
+                np.asarray(v.colour_rgb, float),
+                v.category,
+            )
+        )
     for i, p in enumerate(np.asarray(world.pedestrians).reshape(-1, 2)):
         hue = (i * 47) % 180
         col = cv2.cvtColor(np.uint8([[[hue, 120, 150]]]), cv2.COLOR_HSV2RGB)[0, 0].astype(float)
-        out.append(_Box(make_rigid(np.eye(3), [p[0], p[1], 0.0]), np.array([0.45, 0.55, 1.72]), col, "human.pedestrian"))
+        out.append(
+            _Box(
+                make_rigid(np.eye(3), [p[0], p[1], 0.0]),
+                np.array([0.45, 0.55, 1.72]),
+                col,
+                "human.pedestrian",
+            )
+        )
     return out
 
 
@@ -486,8 +552,12 @@ _ZENITH = np.array([92.0, 138.0, 204.0])
 class CameraRenderer:
     """Renders the six views of a rig (fixed models) for any WorldState."""
 
-    def __init__(self, models: Iterable[CameraModel], lighting: Lighting = Lighting(),
-                 textures: TextureCache | None = None) -> None:
+    def __init__(
+        self,
+        models: Iterable[CameraModel],
+        lighting: Lighting = Lighting(),
+        textures: TextureCache | None = None,
+    ) -> None:
         self.models = tuple(models)
         if len(self.models) == 0:
             raise ValueError("CameraRenderer needs at least one CameraModel")
@@ -501,8 +571,12 @@ class CameraRenderer:
     def _precompute(m: CameraModel, haze_m: float) -> _CameraCache:
         """Intersect every pixel ray with the ego ground plane z = 0 (done once per camera)."""
         K = m.pix_T_cam
-        u, v = np.meshgrid(np.arange(m.width, dtype=np.float64), np.arange(m.height, dtype=np.float64))
-        d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
+        u, v = np.meshgrid(
+            np.arange(m.width, dtype=np.float64), np.arange(m.height, dtype=np.float64)
+        )
+        d_cam = np.stack(
+            [(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1
+        )
         R, o = m.ego_T_cam[:3, :3], m.ego_T_cam[:3, 3]
         d = d_cam @ R.T  # (H, W, 3) ego-frame directions
         dz = d[..., 2]
@@ -534,7 +608,9 @@ class CameraRenderer:
 
     # -- ground ------------------------------------------------------------------------------------
 
-    def _ground(self, i: int, tex: GroundTexture, world_T_ego: NDArray[np.float64]) -> NDArray[np.uint8]:
+    def _ground(
+        self, i: int, tex: GroundTexture, world_T_ego: NDArray[np.float64]
+    ) -> NDArray[np.uint8]:
         """Ground + sky image of camera ``i`` (H, W, 3)."""
         c = self._caches[i]
         R = world_T_ego[:3, :3]
@@ -542,18 +618,40 @@ class CameraRenderer:
         P = tex.px_T_world()
         if not planar:
             maps, w_g, w_b, bg = self._ground_general(i, P, world_T_ego)
-            g = cv2.remap(tex.image, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_GRASS)
+            g = cv2.remap(
+                tex.image,
+                maps,
+                None,
+                cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=_GRASS,
+            )
             return cv2.blendLinear(g, bg, w_g, w_b)
         # texel = px_T_world @ world_T_ego (2-D part) @ ground_xy_ego; only rows that show ground
-        A = P @ np.array([[R[0, 0], R[0, 1], world_T_ego[0, 3]], [R[1, 0], R[1, 1], world_T_ego[1, 3]], [0, 0, 1]])
+        A = P @ np.array(
+            [
+                [R[0, 0], R[0, 1], world_T_ego[0, 3]],
+                [R[1, 0], R[1, 1], world_T_ego[1, 3]],
+                [0, 0, 1],
+            ]
+        )
         r0, r1 = c.row_ground, c.row_clear
         out = np.empty_like(c.background)
         out[:r0] = c.background[:r0]
         if r0 < out.shape[0]:
             maps = cv2.transform(c.ground_xy_ego[r0:], A[:2].astype(np.float32))
-            g = cv2.remap(tex.image, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_GRASS)
+            g = cv2.remap(
+                tex.image,
+                maps,
+                None,
+                cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=_GRASS,
+            )
             if r1 > r0:
-                out[r0:r1] = cv2.blendLinear(g[: r1 - r0], c.background[r0:r1], c.w_ground[r0:r1], c.w_background[r0:r1])
+                out[r0:r1] = cv2.blendLinear(
+                    g[: r1 - r0], c.background[r0:r1], c.w_ground[r0:r1], c.w_background[r0:r1]
+                )
             out[r1:] = g[r1 - r0 :]
         return out
 
@@ -571,14 +669,25 @@ class CameraRenderer:
         dist = np.hypot(gx - o[0], gy - o[1])
         ground = np.isfinite(s) & (dist < MAX_GROUND_M)
         gx, gy = np.where(ground, gx, o[0]), np.where(ground, gy, o[1])
-        haze = np.where(ground, 1.0 - np.exp(-np.where(ground, dist, 0.0) / self.lighting.haze_m), 1.0)
-        maps = np.stack([P[0, 0] * gx + P[0, 2], P[1, 1] * gy + P[1, 2]], axis=-1).astype(np.float32)
+        haze = np.where(
+            ground, 1.0 - np.exp(-np.where(ground, dist, 0.0) / self.lighting.haze_m), 1.0
+        )
+        maps = np.stack([P[0, 0] * gx + P[0, 2], P[1, 1] * gy + P[1, 2]], axis=-1).astype(
+            np.float32
+        )
         return maps, (1 - haze).astype(np.float32), haze.astype(np.float32), c.background
 
     # -- boxes -------------------------------------------------------------------------------------
 
-    def _draw_boxes(self, img: NDArray[np.uint8], i: int, boxes: list[_Box], corners_w: NDArray[np.float64],
-                    world_T_ego: NDArray[np.float64], lighting: Lighting) -> None:
+    def _draw_boxes(
+        self,
+        img: NDArray[np.uint8],
+        i: int,
+        boxes: list[_Box],
+        corners_w: NDArray[np.float64],
+        world_T_ego: NDArray[np.float64],
+        lighting: Lighting,
+    ) -> None:
         """Paint contact shadows, then boxes far to near, into camera ``i``'s image.
 
         ``corners_w`` (B, 8, 3): world corners of ``boxes``, shared by all cameras of a frame.
@@ -650,13 +759,22 @@ class CameraRenderer:
                 else:  # tyre
                     col = (22.0, 22.0, 24.0)
                 if proj is not None:
-                    cv2.fillPoly(img, [proj[start : start + 4].reshape(-1, 1, 2)], col, cv2.LINE_8, shift=4)
+                    cv2.fillPoly(
+                        img, [proj[start : start + 4].reshape(-1, 1, 2)], col, cv2.LINE_8, shift=4
+                    )
                 else:
                     self._fill(img, fx, fy, cx, cy, verts[start : start + 4], col)
 
     @staticmethod
-    def _fill(img: NDArray[np.uint8], fx: float, fy: float, cx: float, cy: float, poly_cam: NDArray[np.float64],
-              colour: tuple[float, ...]) -> None:
+    def _fill(
+        img: NDArray[np.uint8],
+        fx: float,
+        fy: float,
+        cx: float,
+        cy: float,
+        poly_cam: NDArray[np.float64],
+        colour: tuple[float, ...],
+    ) -> None:
         """Clip a camera-frame polygon to the near plane, project it and fill it (1/16 px precision)."""
         p = _clip_near(poly_cam)
         if len(p) < 3:
@@ -673,11 +791,19 @@ class CameraRenderer:
         """Render all cameras: (n_cams, H, W, 3) uint8 RGB, in the order of ``self.models``."""
         light = lighting or self.lighting
         world_T_ego = np.asarray(world.ego.world_T_ego, dtype=np.float64)
-        tex = self.textures.get(world.static_map, (float(world_T_ego[0, 3]), float(world_T_ego[1, 3])))
+        tex = self.textures.get(
+            world.static_map, (float(world_T_ego[0, 3]), float(world_T_ego[1, 3]))
+        )
         boxes = _boxes_of(world)
         corners_w = (
-            np.stack([(_UNIT_CORNERS * b.dims) @ b.world_T_box[:3, :3].T + b.world_T_box[:3, 3] for b in boxes])
-            if boxes else np.zeros((0, 8, 3))
+            np.stack(
+                [
+                    (_UNIT_CORNERS * b.dims) @ b.world_T_box[:3, :3].T + b.world_T_box[:3, 3]
+                    for b in boxes
+                ]
+            )
+            if boxes
+            else np.zeros((0, 8, 3))
         )  # (B, 8, 3) world corners of every box of this frame
         H, W = self.models[0].height, self.models[0].width
         out = np.empty((len(self.models), H, W, 3), np.uint8)
@@ -693,12 +819,17 @@ class CameraRenderer:
         return out
 
 
-def vehicle_pixels(model: CameraModel, world_T_ego: NDArray[np.float64], box: VehicleBox) -> NDArray[np.float64]:
+def vehicle_pixels(
+    model: CameraModel, world_T_ego: NDArray[np.float64], box: VehicleBox
+) -> NDArray[np.float64]:
     """(8, 2) predicted pixels of the box corners in ``model`` (NaN behind the camera); for checks."""
     c, s = np.cos(box.heading_rad), np.sin(box.heading_rad)
-    world_T_box = make_rigid(np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]), [*box.centre_xy_m, box.z_m])
-    corners_world = transform_points(world_T_box, _UNIT_CORNERS * [box.length_m, box.width_m, box.height_m])
+    world_T_box = make_rigid(
+        np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]), [*box.centre_xy_m, box.z_m]
+    )
+    corners_world = transform_points(
+        world_T_box, _UNIT_CORNERS * [box.length_m, box.width_m, box.height_m]
+    )
     cam_T_world = invert_rigid(world_T_ego @ model.ego_T_cam)
     uv, _ = project_points(model.pix_T_cam, cam_T_world, corners_world)
     return uv
-

@@ -35,8 +35,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import cv2
 import numpy as np
@@ -90,7 +91,9 @@ def frame_arrays(
         timestamp_us=np.asarray(frame.timestamp_us, np.int64),
         frame_id=np.asarray(frame.frame_id, dtype=np.str_),
         condition=np.asarray(frame.condition, dtype=np.str_),
-        meta_json=np.asarray(json.dumps(frame.meta, sort_keys=True, default=_json_default), dtype=np.str_),
+        meta_json=np.asarray(
+            json.dumps(frame.meta, sort_keys=True, default=_json_default), dtype=np.str_
+        ),
         target_vehicle=np.asarray(target.vehicle, np.uint8),
         target_map=np.asarray(target.map, np.uint8),
         target_valid=np.asarray(target.valid, np.uint8),
@@ -108,8 +111,13 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"frame.meta value of type {type(o).__name__} is not JSON-serialisable")
 
 
-def write_frame(path: Path, frame: SensorFrame, target: BEVTarget, image_codec: str = "png",
-                jpeg_quality: int = 95) -> None:
+def write_frame(
+    path: Path,
+    frame: SensorFrame,
+    target: BEVTarget,
+    image_codec: str = "png",
+    jpeg_quality: int = 95,
+) -> None:
     """Write one frame archive (``.npz``)."""
     np.savez_compressed(path, **frame_arrays(frame, target, image_codec, jpeg_quality))
 
@@ -119,14 +127,20 @@ def read_frame(path: Path | str) -> tuple[SensorFrame, BEVTarget]:
     try:
         z = np.load(path, allow_pickle=False)
     except (OSError, ValueError) as e:
-        raise DatasetFormatError(f"{path} is not a readable frame archive ({e}); re-create it with sim.dataset") from e
+        raise DatasetFormatError(
+            f"{path} is not a readable frame archive ({e}); re-create it with sim.dataset"
+        ) from e
     with z:
         if "images" in z.files:
             images = np.asarray(z["images"], np.uint8)
         else:
-            keys = sorted((k for k in z.files if k.startswith("image_")), key=lambda k: int(k.split("_")[1]))
+            keys = sorted(
+                (k for k in z.files if k.startswith("image_")), key=lambda k: int(k.split("_")[1])
+            )
             if len(keys) != len(CAMERA_NAMES):
-                raise DatasetFormatError(f"{path}: expected {len(CAMERA_NAMES)} images, found {len(keys)}")
+                raise DatasetFormatError(
+                    f"{path}: expected {len(CAMERA_NAMES)} images, found {len(keys)}"
+                )
             decoded = []
             for k in keys:
                 bgr = cv2.imdecode(z[k], cv2.IMREAD_COLOR)
@@ -161,13 +175,21 @@ def read_frame(path: Path | str) -> tuple[SensorFrame, BEVTarget]:
 class DatasetWriter:
     """Appends frames to ``out/frames`` and writes ``out/index.json`` on :meth:`close`."""
 
-    def __init__(self, out: Path | str, image_codec: str = "png", jpeg_quality: int = 95,
-                 overwrite: bool = False, args: dict[str, Any] | None = None) -> None:
+    def __init__(
+        self,
+        out: Path | str,
+        image_codec: str = "png",
+        jpeg_quality: int = 95,
+        overwrite: bool = False,
+        args: dict[str, Any] | None = None,
+    ) -> None:
         if image_codec not in IMAGE_CODECS:
             raise ValueError(f"image_codec must be one of {IMAGE_CODECS}, got {image_codec!r}")
         self.out = Path(out)
         if (self.out / "index.json").exists() and not overwrite:
-            raise FileExistsError(f"{self.out} already holds a dataset (index.json); pick a new --out or pass --overwrite")
+            raise FileExistsError(
+                f"{self.out} already holds a dataset (index.json); pick a new --out or pass --overwrite"
+            )
         (self.out / "frames").mkdir(parents=True, exist_ok=True)
         self.image_codec = image_codec
         self.jpeg_quality = jpeg_quality
@@ -182,11 +204,17 @@ class DatasetWriter:
         if self.image_hw is None:
             self.image_hw = frame.image_hw
         elif frame.image_hw != self.image_hw:
-            raise ValueError(f"all frames of a dataset need one image size; got {frame.image_hw} after {self.image_hw}")
+            raise ValueError(
+                f"all frames of a dataset need one image size; got {frame.image_hw} after {self.image_hw}"
+            )
         rel = f"frames/{len(self.entries):06d}.npz"
         write_frame(self.out / rel, frame, target, self.image_codec, self.jpeg_quality)
-        entry = {"file": rel, "frame_id": frame.frame_id, "condition": frame.condition,
-                 "sim_time_s": frame.meta.get("sim_time_s")}
+        entry = {
+            "file": rel,
+            "frame_id": frame.frame_id,
+            "condition": frame.condition,
+            "sim_time_s": frame.meta.get("sim_time_s"),
+        }
         entry.update(info)
         self.entries.append(entry)
         return self.out / rel
@@ -223,10 +251,14 @@ class FrameDataset:
         self.root = Path(path)
         index_path = self.root / "index.json"
         if not index_path.is_file():
-            raise DatasetFormatError(f"{self.root} has no index.json; create a dataset with `python -m sim.dataset`")
+            raise DatasetFormatError(
+                f"{self.root} has no index.json; create a dataset with `python -m sim.dataset`"
+            )
         index = json.loads(index_path.read_text())
         if index.get("format") != FORMAT_NAME:
-            raise DatasetFormatError(f"{index_path}: format {index.get('format')!r} is not {FORMAT_NAME!r}")
+            raise DatasetFormatError(
+                f"{index_path}: format {index.get('format')!r} is not {FORMAT_NAME!r}"
+            )
         if index.get("version") != FORMAT_VERSION:
             raise DatasetFormatError(
                 f"{index_path}: format version {index.get('version')} is not supported (this reader reads "
@@ -259,10 +291,14 @@ class FrameDataset:
 def _parse_scenarios(text: str, known: list[str]) -> list[str]:
     names = [s.strip() for s in text.split(",") if s.strip()]
     if not names:
-        raise SystemExit("error: --scenarios is empty; give comma-separated names, e.g. --scenarios urban_grid,highway")
+        raise SystemExit(
+            "error: --scenarios is empty; give comma-separated names, e.g. --scenarios urban_grid,highway"
+        )
     unknown = [n for n in names if n not in known and not Path(n).exists()]
     if unknown:
-        raise SystemExit(f"error: unknown scenario(s) {', '.join(unknown)}; available: {', '.join(known)}")
+        raise SystemExit(
+            f"error: unknown scenario(s) {', '.join(unknown)}; available: {', '.join(known)}"
+        )
     return names
 
 
@@ -272,18 +308,33 @@ def main(argv: list[str] | None = None) -> int:
     from sim.render import SimUnavailable, _require_backend, gt_target
     from sim.sensors import IMAGE_SIZES, SensorRig, SensorRigConfig
 
-    ap = argparse.ArgumentParser(prog="python -m sim.dataset", description="Render synthetic frames + BEV targets to disk.",
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m sim.dataset",
+        description="Render synthetic frames + BEV targets to disk.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     ap.add_argument("--scenarios", default="", help="comma-separated scenario names or YAML paths")
-    ap.add_argument("--demo", action="store_true", help="use the hand-built demo world (no SUMO; needs sim.gt)")
+    ap.add_argument(
+        "--demo", action="store_true", help="use the hand-built demo world (no SUMO; needs sim.gt)"
+    )
     ap.add_argument("--frames", type=int, required=True, help="frames to write per scenario")
-    ap.add_argument("--seed", type=int, default=0, help="base seed: SUMO reset, rig jitter, radar noise")
+    ap.add_argument(
+        "--seed", type=int, default=0, help="base seed: SUMO reset, rig jitter, radar noise"
+    )
     ap.add_argument("--out", type=Path, required=True, help="output folder (index.json + frames/)")
     ap.add_argument("--stride", type=int, default=5, help="simulation steps between written frames")
-    ap.add_argument("--warmup", type=int, default=10, help="simulation steps before the first frame")
-    ap.add_argument("--size", default="network", choices=sorted(IMAGE_SIZES), help="rendered image size")
-    ap.add_argument("--image-codec", default="png", choices=IMAGE_CODECS, help="how images are stored")
-    ap.add_argument("--jpeg-quality", type=int, default=95, help="JPEG quality when --image-codec jpg")
+    ap.add_argument(
+        "--warmup", type=int, default=10, help="simulation steps before the first frame"
+    )
+    ap.add_argument(
+        "--size", default="network", choices=sorted(IMAGE_SIZES), help="rendered image size"
+    )
+    ap.add_argument(
+        "--image-codec", default="png", choices=IMAGE_CODECS, help="how images are stored"
+    )
+    ap.add_argument(
+        "--jpeg-quality", type=int, default=95, help="JPEG quality when --image-codec jpg"
+    )
     ap.add_argument("--jitter", action="store_true", help="per-episode calibration jitter (seeded)")
     ap.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
     args = ap.parse_args(argv)
@@ -296,46 +347,62 @@ def main(argv: list[str] | None = None) -> int:
     try:
         from sim.gt import rasterize_target  # noqa: F401  (the dataset needs targets)
     except ImportError as e:
-        print(f"error: sim.gt.rasterize_target is not available ({e}); datasets need BEV targets", file=sys.stderr)
+        print(
+            f"error: sim.gt.rasterize_target is not available ({e}); datasets need BEV targets",
+            file=sys.stderr,
+        )
         return 2
 
+    # resolve the scenarios before anything is written
+    if args.demo:
+        from sim.frames import advance_world, demo_world
+
+        jobs: list[str] = ["demo"]
+    else:
+        try:
+            SumoWorld, load_scenario, list_scenarios = _require_backend()
+        except SimUnavailable as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        jobs = _parse_scenarios(args.scenarios, list_scenarios())
     cfg = SensorRigConfig.named(args.size, jitter=RigJitter() if args.jitter else None)
     try:
-        writer = DatasetWriter(args.out, args.image_codec, args.jpeg_quality, args.overwrite,
-                               args={k: str(v) for k, v in vars(args).items()})
+        writer = DatasetWriter(
+            args.out,
+            args.image_codec,
+            args.jpeg_quality,
+            args.overwrite,
+            args={k: str(v) for k, v in vars(args).items()},
+        )
     except FileExistsError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     rig = SensorRig(cfg, episode_seed=args.seed)
     with writer:
-        if args.demo:
-            from sim.frames import advance_world, demo_world
-
-            jobs: list[str] = ["demo"]
-        else:
-            try:
-                SumoWorld, load_scenario, list_scenarios = _require_backend()
-            except SimUnavailable as e:
-                print(f"error: {e}", file=sys.stderr)
-                return 2
-            jobs = _parse_scenarios(args.scenarios, list_scenarios())
         for j, name in enumerate(jobs):
             episode_seed = args.seed + j
             rig.new_episode(episode_seed)
             if name == "demo" and args.demo:
-                worlds: Iterator[Any] = (advance_world(demo_world(), 0.5 * k) for k in range(args.frames))
+                worlds: Iterator[Any] = (
+                    advance_world(demo_world(), 0.5 * k) for k in range(args.frames)
+                )
                 sim = None
             else:
                 sim = SumoWorld(load_scenario(name))
                 worlds = _sumo_worlds(sim, episode_seed, args.frames, args.stride, args.warmup)
             try:
                 for k, world in enumerate(worlds):
-                    frame = rig.render(world, f"{Path(name).stem}-s{episode_seed}-{k:05d}",
-                                       np.random.default_rng([args.seed, j, k]), meta={"scenario": name})
+                    frame = rig.render(
+                        world,
+                        f"{Path(name).stem}-s{episode_seed}-{k:05d}",
+                        np.random.default_rng([args.seed, j, k]),
+                        meta={"scenario": name},
+                    )
                     target = gt_target(world, frame.ego_T_ref())
                     if target is None:  # sim.gt vanished after the check above
                         raise RuntimeError("sim.gt.rasterize_target is not importable")
-                    writer.add(frame, target, scenario=name, seed=episode_seed, step=args.warmup + k * args.stride)
+                    step = k if args.demo else args.warmup + k * args.stride
+                    writer.add(frame, target, scenario=name, seed=episode_seed, step=step)
                     print(f"{name}: frame {k + 1}/{args.frames}", flush=True)
             finally:
                 if sim is not None:

@@ -18,7 +18,9 @@ DEMO_ROAD_HEADING_RAD: float = 0.3
 DEMO_ROAD_ORIGIN_XY_M: tuple[float, float] = (120.0, 80.0)
 
 
-def demo_road_to_world(s_m: NDArray[np.float64] | float, t_m: NDArray[np.float64] | float) -> NDArray[np.float64]:
+def demo_road_to_world(
+    s_m: NDArray[np.float64] | float, t_m: NDArray[np.float64] | float
+) -> NDArray[np.float64]:
     """Road coordinates (s along the road, t to its left) -> world (x, y), shape (..., 2)."""
     c, sn = np.cos(DEMO_ROAD_HEADING_RAD), np.sin(DEMO_ROAD_HEADING_RAD)
     s, t = np.asarray(s_m, dtype=np.float64), np.asarray(t_m, dtype=np.float64)
@@ -60,14 +62,32 @@ def demo_map() -> StaticMap:
     )
 
 
-def _vehicle(vid: str, s: float, t: float, forward: bool, speed_mps: float, dims: tuple[float, float, float],
-             category: str, colour: tuple[int, int, int]) -> VehicleBox:
+def _vehicle(
+    vid: str,
+    s: float,
+    t: float,
+    forward: bool,
+    speed_mps: float,
+    dims: tuple[float, float, float],
+    category: str,
+    colour: tuple[int, int, int],
+) -> VehicleBox:
     """A vehicle on the demo road, driving along (+s) or against (-s) the road direction."""
     heading = DEMO_ROAD_HEADING_RAD + (0.0 if forward else np.pi)
     xy = demo_road_to_world(s, t)
     v = speed_mps * np.array([np.cos(heading), np.sin(heading)])
-    return VehicleBox(vid, (float(xy[0]), float(xy[1])), 0.0, float(heading), dims[0], dims[1], dims[2],
-                      (float(v[0]), float(v[1])), category, colour)
+    return VehicleBox(
+        vid,
+        (float(xy[0]), float(xy[1])),
+        0.0,
+        float(heading),
+        dims[0],
+        dims[1],
+        dims[2],
+        (float(v[0]), float(v[1])),
+        category,
+        colour,
+    )
 
 
 def demo_world(time_s: float = 10.0) -> WorldState:
@@ -75,17 +95,29 @@ def demo_world(time_s: float = 10.0) -> WorldState:
     car = (4.5, 1.85, 1.5)
     vehicles = (
         _vehicle("lead", 15.0, -1.75, True, 7.5, car, "vehicle.car", (170, 30, 30)),
-        _vehicle("truck", 26.0, -5.25, True, 8.5, (9.0, 2.5, 3.4), "vehicle.truck", (210, 210, 205)),
+        _vehicle(
+            "truck", 26.0, -5.25, True, 8.5, (9.0, 2.5, 3.4), "vehicle.truck", (210, 210, 205)
+        ),
         _vehicle("oncoming", 40.0, 1.75, False, 10.0, car, "vehicle.car", (30, 60, 150)),
-        _vehicle("follower", -12.0, -1.75, True, 8.0, (4.2, 1.8, 1.55), "vehicle.car", (40, 40, 44)),
-        _vehicle("moto", 7.0, -5.25, True, 9.0, (2.1, 0.8, 1.5), "vehicle.motorcycle", (200, 160, 20)),
-        _vehicle("bus", -30.0, 5.25, False, 9.0, (11.5, 2.6, 3.2), "vehicle.bus.rigid", (220, 120, 30)),
+        _vehicle(
+            "follower", -12.0, -1.75, True, 8.0, (4.2, 1.8, 1.55), "vehicle.car", (40, 40, 44)
+        ),
+        _vehicle(
+            "moto", 7.0, -5.25, True, 9.0, (2.1, 0.8, 1.5), "vehicle.motorcycle", (200, 160, 20)
+        ),
+        _vehicle(
+            "bus", -30.0, 5.25, False, 9.0, (11.5, 2.6, 3.2), "vehicle.bus.rigid", (220, 120, 30)
+        ),
         _vehicle("parked1", -20.0, 14.0, True, 0.0, car, "vehicle.car", (120, 160, 130)),
-        _vehicle("parked2", -28.0, 14.0, False, 0.0, (4.8, 1.9, 1.8), "vehicle.car", (235, 235, 235)),
+        _vehicle(
+            "parked2", -28.0, 14.0, False, 0.0, (4.8, 1.9, 1.8), "vehicle.car", (235, 235, 235)
+        ),
     )
     ego_xy = demo_road_to_world(0.0, -1.75)
     c, s = np.cos(DEMO_ROAD_HEADING_RAD), np.sin(DEMO_ROAD_HEADING_RAD)
-    world_T_ego = make_rigid(np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]), [ego_xy[0], ego_xy[1], 0.0])
+    world_T_ego = make_rigid(
+        np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]), [ego_xy[0], ego_xy[1], 0.0]
+    )
     pedestrians = np.stack([demo_road_to_world(20.0, 8.5), demo_road_to_world(30.5, 3.0)])
     return WorldState(
         time_s=time_s,
@@ -114,8 +146,15 @@ def advance_world(world: WorldState, dt_s: float) -> WorldState:
     T = np.asarray(world.ego.world_T_ego, dtype=np.float64).copy()
     T[:2, 3] += dt_s * world.ego.speed_mps * T[:2, 0]
     vehicles = tuple(
-        replace(v, centre_xy_m=(v.centre_xy_m[0] + dt_s * v.velocity_xy_mps[0],
-                                v.centre_xy_m[1] + dt_s * v.velocity_xy_mps[1]))
+        replace(
+            v,
+            centre_xy_m=(
+                v.centre_xy_m[0] + dt_s * v.velocity_xy_mps[0],
+                v.centre_xy_m[1] + dt_s * v.velocity_xy_mps[1],
+            ),
+        )
         for v in world.vehicles
     )
-    return replace(world, time_s=world.time_s + dt_s, ego=replace(world.ego, world_T_ego=T), vehicles=vehicles)
+    return replace(
+        world, time_s=world.time_s + dt_s, ego=replace(world.ego, world_T_ego=T), vehicles=vehicles
+    )

@@ -127,9 +127,8 @@ def rasterize_map(
         pieces = np.split(pix, np.cumsum(layer.lengths[sel])[:-1])
         canvas = out[ch]
         if name in _LINE_CLASSES:
-            lines = [
-                p.astype(np.int32) for p in pieces
-            ]  # truncation, as the devkit's mask_for_lines
+            # Truncated vertices, as the devkit's mask_for_lines.
+            lines = [p.astype(np.int32) for p in pieces]
             cv2.polylines(canvas, lines, False, 1, thickness=2)
         else:
             for p in pieces:
@@ -164,7 +163,7 @@ def _footprints_rowcol(
     if official:
         order = np.argsort(corners_ref[..., 1], axis=1, kind="stable")[:, :4]  # smallest camera y
         order = order[:, [0, 1, 3, 2]]
-        top = np.take_along_axis(mem, order[..., None], axis=1)
+        top = mem[np.arange(len(mem))[:, None], order]
     else:
         top = mem[:, :4]
     return np.stack([top[..., 0], top[..., 2]], axis=-1).astype(np.int32)

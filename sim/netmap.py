@@ -43,7 +43,7 @@ STOP_LINE_JUNCTIONS: tuple[str, ...] = (
     "allway_stop",
 )
 STOP_LINE_DEPTH_M = 0.6
-_CACHE_VERSION = 3
+_CACHE_VERSION = 4  # bump whenever the mapping below changes (invalidates disk caches)
 
 
 def _is_road_lane(lane: Any) -> bool:
@@ -248,9 +248,17 @@ def build_static_map(net_file: Path, additional: tuple[Path, ...] = ()) -> Stati
                     walkway += _polygons(_buffer_lane(lane.getShape(), lane.getWidth()))
             if not road:
                 continue
+            # On-road bike lanes are road surface (nuScenes draws them as drivable area).
+            bike = [
+                lane
+                for lane in lanes
+                if not _is_road_lane(lane)
+                and lane.allows("bicycle")
+                and not lane.allows("pedestrian")
+            ]
             pieces = [
                 p
-                for p in (_buffer_lane(lane.getShape(), lane.getWidth()) for lane in road)
+                for p in (_buffer_lane(lane.getShape(), lane.getWidth()) for lane in road + bike)
                 if p is not None
             ]
             if pieces:

@@ -86,7 +86,9 @@ def _category_scale(category: str) -> tuple[float, float, float]:
         return 0.45, 0.3, -12.0
     if category.startswith("vehicle.motorcycle"):
         return 0.65, 0.4, -7.0
-    if category.startswith(("vehicle.truck", "vehicle.bus", "vehicle.trailer", "vehicle.construction")):
+    if category.startswith(
+        ("vehicle.truck", "vehicle.bus", "vehicle.trailer", "vehicle.construction")
+    ):
         return 1.0, 1.8, 8.0
     return 1.0, 1.0, 0.0
 
@@ -120,7 +122,9 @@ def kerb_scatterers(static_map: StaticMap, spacing_m: float) -> NDArray[np.float
     return out
 
 
-def in_field_of_view(r_m: NDArray[np.float64], az_rad: NDArray[np.float64], cfg: RadarConfig) -> NDArray[np.bool_]:
+def in_field_of_view(
+    r_m: NDArray[np.float64], az_rad: NDArray[np.float64], cfg: RadarConfig
+) -> NDArray[np.bool_]:
     """Whether returns at range ``r_m`` and azimuth ``az_rad`` (radar frame) are inside either beam."""
     a = np.abs(np.rad2deg(az_rad))
     near = ((r_m <= cfg.near_range_m) & (a <= cfg.near_fov_deg)) | (
@@ -130,7 +134,9 @@ def in_field_of_view(r_m: NDArray[np.float64], az_rad: NDArray[np.float64], cfg:
     return (near | far) & (r_m >= cfg.min_range_m)
 
 
-def _detection_prob(r_m: NDArray[np.float64], az_rad: NDArray[np.float64], cfg: RadarConfig) -> NDArray[np.float64]:
+def _detection_prob(
+    r_m: NDArray[np.float64], az_rad: NDArray[np.float64], cfg: RadarConfig
+) -> NDArray[np.float64]:
     """Detection probability of a car-sized target: high up close, fading towards each beam's end."""
     a = np.abs(np.rad2deg(az_rad))
     near = np.where(r_m < 25.0, 0.97, 0.97 - 0.5 * (r_m - 25.0) / (cfg.near_range_m - 25.0))
@@ -159,17 +165,26 @@ class _Returns:
 
     @staticmethod
     def cat(parts: list[_Returns]) -> _Returns:
-        return _Returns(*(np.concatenate([getattr(p, f) for p in parts]) for f in _Returns.__dataclass_fields__))
+        return _Returns(
+            *(np.concatenate([getattr(p, f) for p in parts]) for f in _Returns.__dataclass_fields__)
+        )
 
 
-def _rotate(v: NDArray[np.float64], c: NDArray[np.float64], s: NDArray[np.float64]) -> NDArray[np.float64]:
+def _rotate(
+    v: NDArray[np.float64], c: NDArray[np.float64], s: NDArray[np.float64]
+) -> NDArray[np.float64]:
     """Rotate (..., 2) vectors by the angle with cosine ``c`` and sine ``s`` (broadcast over ...)."""
     return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], axis=-1)
 
 
 def _segment_hits_boxes(
-    end_xy: NDArray[np.float64], s_idx: NDArray[np.int64], corners: NDArray[np.float64],
-    centres: NDArray[np.float64], yaws: NDArray[np.float64], half_lw: NDArray[np.float64], own: NDArray[np.int64],
+    end_xy: NDArray[np.float64],
+    s_idx: NDArray[np.int64],
+    corners: NDArray[np.float64],
+    centres: NDArray[np.float64],
+    yaws: NDArray[np.float64],
+    half_lw: NDArray[np.float64],
+    own: NDArray[np.int64],
 ) -> NDArray[np.bool_]:
     """(M,) whether the segment radar origin -> end_xy[m] crosses any box other than own[m].
 
@@ -186,7 +201,11 @@ def _segment_hits_boxes(
     r_lo = np.linalg.norm(corners, axis=-1).min(-1)
     p_az = np.arctan2(end_xy[:, 1], end_xy[:, 0])
     p_r = np.linalg.norm(end_xy, axis=1)
-    cand = (p_az[:, None] >= az_lo[s_idx]) & (p_az[:, None] <= az_hi[s_idx]) & (p_r[:, None] > r_lo[s_idx])
+    cand = (
+        (p_az[:, None] >= az_lo[s_idx])
+        & (p_az[:, None] <= az_hi[s_idx])
+        & (p_r[:, None] > r_lo[s_idx])
+    )
     cand[np.arange(M), own] = False
     mi, vi = np.nonzero(cand)
     hit = np.zeros(M, bool)
@@ -216,16 +235,24 @@ class RadarSimulator:
     over sweeps, vehicles and returns), which keeps a frame at a few milliseconds.
     """
 
-    def __init__(self, ego_T_radar: NDArray[np.float64], config: RadarConfig = RadarConfig()) -> None:
+    def __init__(
+        self, ego_T_radar: NDArray[np.float64], config: RadarConfig = RadarConfig()
+    ) -> None:
         self.ego_T_radar = np.asarray(ego_T_radar, dtype=np.float64)
         if self.ego_T_radar.shape != (len(RADAR_NAMES), 4, 4):
-            raise ValueError(f"ego_T_radar must be ({len(RADAR_NAMES)}, 4, 4), got {self.ego_T_radar.shape}")
+            raise ValueError(
+                f"ego_T_radar must be ({len(RADAR_NAMES)}, 4, 4), got {self.ego_T_radar.shape}"
+            )
         self.config = config
 
     def sweep_lags_s(self, rng: np.random.Generator) -> NDArray[np.float64]:
         """(5 radars, n_sweeps) time lag of every sweep behind the keyframe, seconds (>= 0)."""
         cfg = self.config
-        phase = rng.uniform(0.0, cfg.sweep_period_s, len(RADAR_NAMES)) if cfg.random_phase else np.zeros(5)
+        phase = (
+            rng.uniform(0.0, cfg.sweep_period_s, len(RADAR_NAMES))
+            if cfg.random_phase
+            else np.zeros(5)
+        )
         phase[0] = 0.0  # RADAR_FRONT defines the keyframe time
         return phase[:, None] + cfg.sweep_period_s * np.arange(cfg.n_sweeps)[None, :]
 
@@ -248,11 +275,19 @@ class RadarSimulator:
         r_pos_w = world_T_ego[:2, 3] + _rotate(r_pos_ego, ce, se)  # (S, 2)
         r_yaw_w = ego_yaw_w + r_yaw
         cw, sw = np.cos(r_yaw_w), np.sin(r_yaw_w)  # world <- radar rotation per sensor sweep
-        v_radar = np.stack([np.cos(r_yaw) * ego_speed, -np.sin(r_yaw) * ego_speed], 1)  # radar's own velocity, radar frame
+        v_radar = np.stack(
+            [np.cos(r_yaw) * ego_speed, -np.sin(r_yaw) * ego_speed], 1
+        )  # radar's own velocity, radar frame
 
-        parts = [self._vehicle_returns(world, rng, tau, r_pos_w, r_yaw_w, cw, sw, v_radar),
-                 self._clutter_returns(world, rng, r_pos_w, cw, sw, v_radar)]
-        ret = _Returns.cat([p for p in parts if p is not None]) if any(p is not None for p in parts) else None
+        parts = [
+            self._vehicle_returns(world, rng, tau, r_pos_w, r_yaw_w, cw, sw, v_radar),
+            self._clutter_returns(world, rng, r_pos_w, cw, sw, v_radar),
+        ]
+        ret = (
+            _Returns.cat([p for p in parts if p is not None])
+            if any(p is not None for p in parts)
+            else None
+        )
         if ret is None or len(ret.s) == 0:
             return RadarPoints.empty()
         # cap per sensor sweep (random subset) and assign cluster ids 0..n-1 within each sweep
@@ -273,13 +308,22 @@ class RadarSimulator:
         xyz = np.einsum("nij,nj->ni", Es[:, :3, :3], pts[:, :3]) + Es[:, :3, 3]
         xyz[:, 0] += ego_shift_x[ret.s]
         pts[:, :3] = xyz
-        return RadarPoints(pts.astype(np.float32), sensor[ret.s].astype(np.int8), sweep[ret.s].astype(np.int8))
+        return RadarPoints(
+            pts.astype(np.float32), sensor[ret.s].astype(np.int8), sweep[ret.s].astype(np.int8)
+        )
 
     # -- returns of vehicles -----------------------------------------------------------------------
 
     def _vehicle_returns(
-        self, world: WorldState, rng: np.random.Generator, tau: NDArray[np.float64], r_pos_w: NDArray[np.float64],
-        r_yaw_w: NDArray[np.float64], cw: NDArray[np.float64], sw: NDArray[np.float64], v_radar: NDArray[np.float64],
+        self,
+        world: WorldState,
+        rng: np.random.Generator,
+        tau: NDArray[np.float64],
+        r_pos_w: NDArray[np.float64],
+        r_yaw_w: NDArray[np.float64],
+        cw: NDArray[np.float64],
+        sw: NDArray[np.float64],
+        v_radar: NDArray[np.float64],
     ) -> _Returns | None:
         """Surface returns (and their multipath ghosts) of every vehicle in every sensor sweep."""
         cfg = self.config
@@ -295,20 +339,28 @@ class RadarSimulator:
         area = 4 * half_lw[:, 0] * half_lw[:, 1]
         # back-extrapolated vehicles in each sensor sweep's radar frame: (S, V, ...)
         c_, s_ = cw[:, None], sw[:, None]
-        ctr = _rotate(centres_w[None] - vel_w[None] * tau[:, None, None] - r_pos_w[:, None], c_, -s_)
+        ctr = _rotate(
+            centres_w[None] - vel_w[None] * tau[:, None, None] - r_pos_w[:, None], c_, -s_
+        )
         yaw = yaw_w[None] - r_yaw_w[:, None]
         vel = _rotate(np.broadcast_to(vel_w, (S, V, 2)), c_, -s_)
         c, s = np.cos(yaw), np.sin(yaw)
         fwd = np.stack([c, s], -1) * half_lw[None, :, :1]
         left = np.stack([-s, c], -1) * half_lw[None, :, 1:]
-        corners = np.stack([ctr + fwd + left, ctr + fwd - left, ctr - fwd - left, ctr - fwd + left], 2)  # (S,V,4,2)
+        corners = np.stack(
+            [ctr + fwd + left, ctr + fwd - left, ctr - fwd - left, ctr - fwd + left], 2
+        )  # (S,V,4,2)
         a, b = corners, np.roll(corners, -1, axis=2)  # edges a -> b: front, right, rear, left
         mid = 0.5 * (a + b)
         u_f, u_l = np.stack([c, s], -1), np.stack([-s, c], -1)
         normal = np.stack([u_f, -u_l, -u_f, u_l], 2)  # outward edge normals (S, V, 4, 2)
-        facing = -(normal * mid).sum(-1) / (np.linalg.norm(mid, axis=-1) + 1e-9)  # cos incidence, > 0 faces the radar
+        facing = -(normal * mid).sum(-1) / (
+            np.linalg.norm(mid, axis=-1) + 1e-9
+        )  # cos incidence, > 0 faces the radar
         weight = np.where(facing > 0, np.linalg.norm(b - a, axis=-1) * facing, 0.0)  # (S, V, 4)
-        pts_r = np.concatenate([corners, ctr[:, :, None]], 2)  # corners + centre for FOV / detection
+        pts_r = np.concatenate(
+            [corners, ctr[:, :, None]], 2
+        )  # corners + centre for FOV / detection
         pr = np.linalg.norm(pts_r, axis=-1)
         paz = np.arctan2(pts_r[..., 1], pts_r[..., 0])
         in_fov = in_field_of_view(pr, paz, cfg).any(-1)
@@ -319,7 +371,12 @@ class RadarSimulator:
         if len(si) == 0:
             return None
         size = np.clip(area[vi0] / 8.3, 0.3, 4.0)
-        lam = cfg.returns_per_car * scales[vi0, 1] * np.sqrt(size) * np.clip(1.3 - rng_c[si, vi0] / 60.0, 0.25, 1.3)
+        lam = (
+            cfg.returns_per_car
+            * scales[vi0, 1]
+            * np.sqrt(size)
+            * np.clip(1.3 - rng_c[si, vi0] / 60.0, 0.25, 1.3)
+        )
         n = 1 + rng.poisson(lam)
         sm, vm = np.repeat(si, n), np.repeat(vi0, n)
         n_m = np.repeat(n, n)
@@ -340,7 +397,12 @@ class RadarSimulator:
         v_r = ((v_t - v_radar[sm]) * u).sum(1)
         speed = np.linalg.norm(v_t, axis=1)
         cross = np.abs(v_g) < 0.5 * speed
-        rcs = 10.0 * np.log10(np.clip(area[vm], 0.5, None)) + scales[vm, 2] + 1.0 - 10.0 * np.log10(n_m)  # energy shared
+        rcs = (
+            10.0 * np.log10(np.clip(area[vm], 0.5, None))
+            + scales[vm, 2]
+            + 1.0
+            - 10.0 * np.log10(n_m)
+        )  # energy shared
         out = [_Returns(sm, xy, v_r, v_g, rcs, np.zeros(len(sm), np.int8), speed, cross)]
         # multipath ghosts: behind the target, roughly along the same line of sight
         g = rng.random(len(sm)) < cfg.ghost_prob
@@ -349,15 +411,30 @@ class RadarSimulator:
             gr = np.linalg.norm(xy[g], axis=1) * f
             gaz = np.arctan2(xy[g, 1], xy[g, 0]) + rng.normal(0, np.deg2rad(2.0), len(gr))
             gxy = np.stack([gr * np.cos(gaz), gr * np.sin(gaz)], 1)
-            out.append(_Returns(sm[g], gxy, v_r[g] * f, v_g[g] * f, rcs[g] - 8.0, np.full(len(gr), 2, np.int8),
-                                speed[g], cross[g]))
+            out.append(
+                _Returns(
+                    sm[g],
+                    gxy,
+                    v_r[g] * f,
+                    v_g[g] * f,
+                    rcs[g] - 8.0,
+                    np.full(len(gr), 2, np.int8),
+                    speed[g],
+                    cross[g],
+                )
+            )
         return _Returns.cat(out)
 
     # -- static clutter ----------------------------------------------------------------------------
 
     def _clutter_returns(
-        self, world: WorldState, rng: np.random.Generator, r_pos_w: NDArray[np.float64],
-        cw: NDArray[np.float64], sw: NDArray[np.float64], v_radar: NDArray[np.float64],
+        self,
+        world: WorldState,
+        rng: np.random.Generator,
+        r_pos_w: NDArray[np.float64],
+        cw: NDArray[np.float64],
+        sw: NDArray[np.float64],
+        v_radar: NDArray[np.float64],
     ) -> _Returns | None:
         """Static returns: persistent kerb scatterers of the map plus random ground clutter."""
         cfg = self.config
@@ -366,7 +443,9 @@ class RadarSimulator:
         if cfg.kerb_detect_prob > 0:
             kerbs_w = kerb_scatterers(world.static_map, cfg.kerb_spacing_m)
             if len(kerbs_w):
-                kr = _rotate(kerbs_w[None] - r_pos_w[:, None], cw[:, None], -sw[:, None])  # (S, K, 2)
+                kr = _rotate(
+                    kerbs_w[None] - r_pos_w[:, None], cw[:, None], -sw[:, None]
+                )  # (S, K, 2)
                 rr = np.linalg.norm(kr, axis=-1)
                 sel = in_field_of_view(rr, np.arctan2(kr[..., 1], kr[..., 0]), cfg) & (rr < 60.0)
                 sel &= rng.random(sel.shape) < cfg.kerb_detect_prob
@@ -378,9 +457,16 @@ class RadarSimulator:
             si = np.repeat(np.arange(S), n_cl)
             m = len(si)
             far_share = rng.random(m) < 0.15
-            r = np.where(far_share, rng.uniform(5, 150, m), cfg.near_range_m * np.sqrt(rng.uniform(0.0016, 1.0, m)))
-            lim = np.where(far_share, cfg.far_fov_deg,
-                           np.where(r < cfg.near_ext_range_m, cfg.near_ext_fov_deg, cfg.near_fov_deg))
+            r = np.where(
+                far_share,
+                rng.uniform(5, 150, m),
+                cfg.near_range_m * np.sqrt(rng.uniform(0.0016, 1.0, m)),
+            )
+            lim = np.where(
+                far_share,
+                cfg.far_fov_deg,
+                np.where(r < cfg.near_ext_range_m, cfg.near_ext_fov_deg, cfg.near_fov_deg),
+            )
             az = np.deg2rad(rng.uniform(-1, 1, m) * lim)
             s_parts.append(si)
             xy_parts.append(np.stack([r * np.cos(az), r * np.sin(az)], 1))
@@ -391,10 +477,20 @@ class RadarSimulator:
         m = len(si)
         u = xy / np.maximum(np.linalg.norm(xy, axis=1, keepdims=True), 1e-9)
         v_r = -(u * v_radar[si]).sum(1)
-        return _Returns(si, xy, v_r, np.zeros(m), rng.normal(-2.0, 5.0, m), np.ones(m, np.int8), np.zeros(m),
-                        np.zeros(m, bool))
+        return _Returns(
+            si,
+            xy,
+            v_r,
+            np.zeros(m),
+            rng.normal(-2.0, 5.0, m),
+            np.ones(m, np.int8),
+            np.zeros(m),
+            np.zeros(m, bool),
+        )
 
-    def _encode(self, ret: _Returns, rng: np.random.Generator, tau_s: NDArray[np.float64]) -> NDArray[np.float64]:
+    def _encode(
+        self, ret: _Returns, rng: np.random.Generator, tau_s: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
         """Noise + every nuScenes radar field; (M, 19) in RADAR_FIELDS order, xyz in the radar frame."""
         cfg = self.config
         M = len(ret.xy)
@@ -424,7 +520,9 @@ class RadarSimulator:
         dyn = np.where(static, rng.choice([1, 3, 5], M, p=[0.7, 0.2, 0.1]), dyn)
         dyn = np.where(rng.random(M) < 0.03, 4, dyn)  # unknown
         out[:, _F["dyn_prop"]] = dyn
-        out[:, _F["rcs"]] = np.round((ret.rcs + rng.normal(0, cfg.rcs_noise_db, M)) * 2.0) / 2.0  # 0.5 dB steps
+        out[:, _F["rcs"]] = (
+            np.round((ret.rcs + rng.normal(0, cfg.rcs_noise_db, M)) * 2.0) / 2.0
+        )  # 0.5 dB steps
         out[:, _F["vx"]] = v_rel * ux
         out[:, _F["vy"]] = v_rel * uy
         out[:, _F["vx_comp"]] = v_gnd * ux
@@ -446,7 +544,9 @@ class RadarSimulator:
         p_rem = np.where(ghost, 0.3, np.where(static, 0.12, 0.04))
         p_inv = np.where(ghost, 0.3, np.where(static, 0.08, 0.01))
         inv = np.where(u < p_rem, remarks[rng.integers(0, len(remarks), M)], inv)
-        inv = np.where((u >= p_rem) & (u < p_rem + p_inv), invalid[rng.integers(0, len(invalid), M)], inv)
+        inv = np.where(
+            (u >= p_rem) & (u < p_rem + p_inv), invalid[rng.integers(0, len(invalid), M)], inv
+        )
         out[:, _F["invalid_state"]] = inv
         pdh = np.where(ret.kind == 0, 1, rng.integers(1, 6, M))
         out[:, _F["pdh0"]] = np.where(ghost, rng.integers(3, 8, M), pdh)
@@ -455,8 +555,10 @@ class RadarSimulator:
 
 
 def simulate_radar(
-    world: WorldState, ego_T_radar: NDArray[np.float64], rng: np.random.Generator, config: RadarConfig = RadarConfig()
+    world: WorldState,
+    ego_T_radar: NDArray[np.float64],
+    rng: np.random.Generator,
+    config: RadarConfig = RadarConfig(),
 ) -> RadarPoints:
     """Functional shortcut for :meth:`RadarSimulator.simulate`."""
     return RadarSimulator(ego_T_radar, config).simulate(world, rng)
-

@@ -15,8 +15,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import cv2
 import numpy as np
@@ -68,7 +69,9 @@ def _require_backend() -> tuple[Any, Any, Any]:
     return SumoWorld, load_scenario, list_scenarios
 
 
-def gt_target(world: WorldState, ego_T_ref: NDArray[np.float64], grid: BEVGrid = DEFAULT_GRID) -> BEVTarget | None:
+def gt_target(
+    world: WorldState, ego_T_ref: NDArray[np.float64], grid: BEVGrid = DEFAULT_GRID
+) -> BEVTarget | None:
     """The BEV target from ``sim.gt.rasterize_target``, or None when that module is missing."""
     try:
         from sim.gt import rasterize_target
@@ -80,7 +83,9 @@ def gt_target(world: WorldState, ego_T_ref: NDArray[np.float64], grid: BEVGrid =
 # --- panels ---------------------------------------------------------------------------------------
 
 
-def _label(img: NDArray[np.uint8], text: str, org: tuple[int, int] = (6, 18), scale: float = 0.5) -> None:
+def _label(
+    img: NDArray[np.uint8], text: str, org: tuple[int, int] = (6, 18), scale: float = 0.5
+) -> None:
     cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
     cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
 
@@ -95,7 +100,9 @@ def camera_grid(frame: SensorFrame) -> NDArray[np.uint8]:
     return np.concatenate([np.concatenate(tiles[:3], 1), np.concatenate(tiles[3:], 1)], 0)
 
 
-def _world_footprints_rowcol(world: WorldState, ego_T_ref: NDArray[np.float64], grid: BEVGrid) -> list[NDArray[np.float64]]:
+def _world_footprints_rowcol(
+    world: WorldState, ego_T_ref: NDArray[np.float64], grid: BEVGrid
+) -> list[NDArray[np.float64]]:
     """(4, 2) (row, col) footprint of every vehicle of the world in the grid."""
     ego_T_world = invert_rigid(np.asarray(world.ego.world_T_ego, dtype=np.float64))
     out = []
@@ -114,7 +121,9 @@ def _to_display(rowcol: NDArray[np.float64], grid: BEVGrid) -> NDArray[np.float6
     return np.stack([x, y], 1)
 
 
-def _ego_outline(frame: SensorFrame, grid: BEVGrid, world: WorldState | None) -> NDArray[np.float64]:
+def _ego_outline(
+    frame: SensorFrame, grid: BEVGrid, world: WorldState | None
+) -> NDArray[np.float64]:
     """Ego footprint (4, 2) in display pixels (box centre EGO_REAR_AXLE_TO_CENTRE_M ahead of the axle)."""
     length, width = (world.ego.length_m, world.ego.width_m) if world is not None else (4.084, 1.73)
     cx = EGO_REAR_AXLE_TO_CENTRE_M
@@ -130,17 +139,23 @@ def bev_target_panel(target: BEVTarget | None, grid: BEVGrid = DEFAULT_GRID) -> 
         for name, col in _MAP_COLOURS.items():
             img[target.map[MAP_CLASSES.index(name)] > 0] = col
         img[target.vehicle > 0] = _VEHICLE_COLOUR
-        hatch = ((np.add.outer(np.arange(grid.Z), np.arange(grid.X)) // 2) % 2 == 0) & (target.valid == 0)
+        hatch = ((np.add.outer(np.arange(grid.Z), np.arange(grid.X)) // 2) % 2 == 0) & (
+            target.valid == 0
+        )
         img[hatch] = (255, 0, 255)
     img = cv2.resize(img[::-1], (_BEV_PX, _BEV_PX), interpolation=cv2.INTER_NEAREST)
     _label(img, "BEV target" if target is not None else "BEV target unavailable (sim.gt missing)")
     return img
 
 
-def radar_panel(frame: SensorFrame, world: WorldState | None, target: BEVTarget | None,
-                grid: BEVGrid = DEFAULT_GRID) -> NDArray[np.uint8]:
+def radar_panel(
+    frame: SensorFrame,
+    world: WorldState | None,
+    target: BEVTarget | None,
+    grid: BEVGrid = DEFAULT_GRID,
+) -> NDArray[np.uint8]:
     """(540, 540, 3) radar returns over a faint BEV; colour = sweep (red keyframe ... blue oldest),
-    ticks = compensated radial velocity (0.5 s), white outlines = the world's vehicle boxes."""
+    ticks = compensated radial velocity (0.25 s), white outlines = the world's vehicle boxes."""
     base = np.full((grid.Z, grid.X, 3), 18, np.uint8)
     if target is not None:
         base[target.map[0] > 0] = (48, 48, 52)
@@ -149,23 +164,33 @@ def radar_panel(frame: SensorFrame, world: WorldState | None, target: BEVTarget 
     # 10 m range rings around the reference camera
     ctr = _to_display(np.array([[grid.Z / 2 - 0.5, grid.X / 2 - 0.5]]), grid)[0]
     for r_m in (10, 20, 30, 40, 50):
-        cv2.circle(img, (int(ctr[0]), int(ctr[1])), int(r_m / float(grid.voxel_size_m[0]) * _BEV_PX / grid.X),
-                   (45, 45, 45), 1, cv2.LINE_AA)
-    if world is not None:
-        for fp in _world_footprints_rowcol(world, frame.ego_T_ref(), grid):
-            pts = np.round(_to_display(fp, grid) * 16).astype(np.int32).reshape(-1, 1, 2)
-            cv2.polylines(img, [pts], True, (235, 235, 235), 1, cv2.LINE_AA, shift=4)
+        cv2.circle(
+            img,
+            (int(ctr[0]), int(ctr[1])),
+            int(r_m / float(grid.voxel_size_m[0]) * _BEV_PX / grid.X),
+            (45, 45, 45),
+            1,
+            cv2.LINE_AA,
+        )
     ego = np.round(_ego_outline(frame, grid, world) * 16).astype(np.int32).reshape(-1, 1, 2)
     cv2.fillPoly(img, [ego], (0, 200, 120), cv2.LINE_AA, shift=4)
     pts = frame.radar.points
     if len(pts):
-        disp = _to_display(grid.ego_to_rowcol(pts[:, :3].astype(np.float64), frame.ego_T_ref()), grid)
-        # velocity ticks: radar-frame compensated velocity rotated into the ego frame, 0.5 s long
-        vel_r = np.stack([pts[:, RADAR_FIELD_INDEX["vx_comp"]], pts[:, RADAR_FIELD_INDEX["vy_comp"]],
-                          np.zeros(len(pts))], 1).astype(np.float64)
+        disp = _to_display(
+            grid.ego_to_rowcol(pts[:, :3].astype(np.float64), frame.ego_T_ref()), grid
+        )
+        # velocity ticks: radar-frame compensated velocity rotated into the ego frame, 0.25 s long
+        vel_r = np.stack(
+            [
+                pts[:, RADAR_FIELD_INDEX["vx_comp"]],
+                pts[:, RADAR_FIELD_INDEX["vy_comp"]],
+                np.zeros(len(pts)),
+            ],
+            1,
+        ).astype(np.float64)
         R = frame.ego_T_radar[frame.radar.sensor.astype(int), :3, :3]
         vel_ego = np.einsum("nij,nj->ni", R, vel_r)
-        tip = _to_display(grid.ego_to_rowcol(pts[:, :3] + 0.5 * vel_ego, frame.ego_T_ref()), grid)
+        tip = _to_display(grid.ego_to_rowcol(pts[:, :3] + 0.25 * vel_ego, frame.ego_T_ref()), grid)
         order = np.argsort(-frame.radar.sweep)  # oldest first, keyframe on top
         for i in order:
             col = _SWEEP_COLOURS[int(frame.radar.sweep[i]) % len(_SWEEP_COLOURS)]
@@ -174,11 +199,17 @@ def radar_panel(frame: SensorFrame, world: WorldState | None, target: BEVTarget 
             if p != q:
                 cv2.line(img, p, q, col, 1, cv2.LINE_AA)
             cv2.circle(img, p, 2, col, -1, cv2.LINE_AA)
+    if world is not None:  # outlines on top, so the points can be checked against the boxes
+        for fp in _world_footprints_rowcol(world, frame.ego_T_ref(), grid):
+            poly = np.round(_to_display(fp, grid) * 16).astype(np.int32).reshape(-1, 1, 2)
+            cv2.polylines(img, [poly], True, (235, 235, 235), 1, cv2.LINE_AA, shift=4)
     _label(img, f"radar: {len(pts)} returns, 5 sweeps (red = keyframe)")
     return img
 
 
-def compose(frame: SensorFrame, target: BEVTarget | None, world: WorldState | None, title: str = "") -> NDArray[np.uint8]:
+def compose(
+    frame: SensorFrame, target: BEVTarget | None, world: WorldState | None, title: str = ""
+) -> NDArray[np.uint8]:
     """The full check image (RGB): cameras | BEV target | radar over BEV, with a title bar."""
     cams = camera_grid(frame)
     right = np.concatenate([bev_target_panel(target), radar_panel(frame, world, target)], 1)
@@ -209,7 +240,9 @@ def _worlds(args: argparse.Namespace) -> Iterator[WorldState]:
     SumoWorld, load_scenario, list_scenarios = _require_backend()
     names = list_scenarios()
     if args.scenario not in names and not Path(args.scenario).exists():
-        raise SystemExit(f"error: unknown scenario {args.scenario!r}; choose one of {', '.join(names)} or a YAML path")
+        raise SystemExit(
+            f"error: unknown scenario {args.scenario!r}; choose one of {', '.join(names)} or a YAML path"
+        )
     sim = SumoWorld(load_scenario(args.scenario))
     try:
         world = sim.reset(args.seed)
@@ -228,15 +261,26 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of ``python -m sim.render``."""
     from sim.sensors import IMAGE_SIZES, SensorRig, SensorRigConfig
 
-    ap = argparse.ArgumentParser(prog="python -m sim.render", description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ap.add_argument("--scenario", help="scenario name (see scenarios.list_scenarios()) or YAML path")
-    ap.add_argument("--demo", action="store_true", help="render the hand-built demo world instead (no SUMO)")
+    ap = argparse.ArgumentParser(
+        prog="python -m sim.render",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    ap.add_argument(
+        "--scenario", help="scenario name (see scenarios.list_scenarios()) or YAML path"
+    )
+    ap.add_argument(
+        "--demo", action="store_true", help="render the hand-built demo world instead (no SUMO)"
+    )
     ap.add_argument("--steps", type=int, default=10, help="number of simulation steps to render")
     ap.add_argument("--every", type=int, default=1, help="write a PNG every K-th step")
     ap.add_argument("--out", required=True, type=Path, help="output folder for step_XXXX.png")
-    ap.add_argument("--seed", type=int, default=0, help="episode seed (SUMO reset, radar noise, jitter)")
-    ap.add_argument("--size", default="network", choices=sorted(IMAGE_SIZES), help="rendered image size")
+    ap.add_argument(
+        "--seed", type=int, default=0, help="episode seed (SUMO reset, radar noise, jitter)"
+    )
+    ap.add_argument(
+        "--size", default="network", choices=sorted(IMAGE_SIZES), help="rendered image size"
+    )
     ap.add_argument("--jitter", action="store_true", help="apply per-episode calibration jitter")
     args = ap.parse_args(argv)
     if not args.demo and not args.scenario:
@@ -257,10 +301,17 @@ def main(argv: list[str] | None = None) -> int:
         for k, world in enumerate(_worlds(args)):
             if k % args.every:
                 continue
-            frame = rig.render(world, f"{name}-{args.seed}-{k:05d}", np.random.default_rng([args.seed, k]))
+            frame = rig.render(
+                world, f"{name}-{args.seed}-{k:05d}", np.random.default_rng([args.seed, k])
+            )
             target = gt_target(world, frame.ego_T_ref())
-            img = compose(frame, target, world, f"{name}  seed {args.seed}  step {k}  t={world.time_s:.1f}s  "
-                          f"{len(world.vehicles)} vehicles  ego {world.ego.speed_mps:.1f} m/s")
+            img = compose(
+                frame,
+                target,
+                world,
+                f"{name}  seed {args.seed}  step {k}  t={world.time_s:.1f}s  "
+                f"{len(world.vehicles)} vehicles  ego {world.ego.speed_mps:.1f} m/s",
+            )
             save_png(args.out / f"step_{k:04d}.png", img)
             print(f"wrote {args.out / f'step_{k:04d}.png'}", flush=True)
     except SimUnavailable as e:

@@ -8,18 +8,29 @@ dependent part.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
 
 from bevcar.contract import CONDITIONS, Condition, RadarPoints, SensorFrame, rig_radars
-from sim.camera import CameraModel, CameraRenderer, Lighting, RigJitter, jitter_camera_models, rig_camera_models
+from sim.camera import (
+    CameraModel,
+    CameraRenderer,
+    Lighting,
+    RigJitter,
+    jitter_camera_models,
+    rig_camera_models,
+)
 from sim.radar import RadarConfig, RadarSimulator
 from sim.world import WorldState
 
 #: Image sizes (height, width) by name: native nuScenes, the network's input, and a tiny test size.
-IMAGE_SIZES: dict[str, tuple[int, int]] = {"native": (900, 1600), "network": (448, 896), "tiny": (112, 224)}
+IMAGE_SIZES: dict[str, tuple[int, int]] = {
+    "native": (900, 1600),
+    "network": (448, 896),
+    "tiny": (112, 224),
+}
 
 
 @dataclass(frozen=True)
@@ -72,7 +83,9 @@ class SensorRig:
         """The rig's cameras at the configured size, jittered from ``seed`` when configured."""
         models = rig_camera_models(self.config.width, self.config.height)
         if self.config.jitter is not None:
-            models = jitter_camera_models(models, np.random.default_rng([seed, 0x5EED]), self.config.jitter)
+            models = jitter_camera_models(
+                models, np.random.default_rng([seed, 0x5EED]), self.config.jitter
+            )
         return models
 
     def new_episode(self, episode_seed: int) -> None:
@@ -80,7 +93,9 @@ class SensorRig:
         self.episode_seed = episode_seed
         if self.config.jitter is not None:
             textures = self.cameras.textures  # the map texture does not depend on the calibration
-            self.cameras = CameraRenderer(self._camera_models(episode_seed), self.config.lighting, textures)
+            self.cameras = CameraRenderer(
+                self._camera_models(episode_seed), self.config.lighting, textures
+            )
 
     @property
     def pix_T_cam(self) -> np.ndarray:
@@ -99,12 +114,21 @@ class SensorRig:
         rng: np.random.Generator,
         lighting: Lighting | None = None,
         meta: dict[str, Any] | None = None,
+        condition: Condition | None = None,
     ) -> SensorFrame:
         """Render one keyframe. ``rng`` drives every random draw of this frame (radar noise, clutter,
-        radar phases), so the same world and seed give an identical frame."""
+        radar phases), so the same world and seed give an identical frame. ``lighting`` and
+        ``condition`` override the config for this frame (domain randomisation); ``meta`` is merged
+        into the frame's metadata."""
+        cond = condition or self.config.condition
+        if cond not in CONDITIONS:
+            raise ValueError(f"condition must be one of {CONDITIONS}, got {cond!r}")
         if not isinstance(rng, np.random.Generator):
-            raise TypeError(f"rng must be a numpy Generator (np.random.default_rng(seed)), got {type(rng).__name__}")
-        images = self.cameras.render(world, lighting)
+            raise TypeError(
+                f"rng must be a numpy Generator (np.random.default_rng(seed)), got {type(rng).__name__}"
+            )
+        light = lighting or self.config.lighting
+        images = self.cameras.render(world, light)
         radar = self.radar.simulate(world, rng) if self.config.render_radar else None
         frame_meta = {
             "source": "sim",
@@ -113,6 +137,7 @@ class SensorRig:
             "jittered": self.config.jitter is not None,
             "n_vehicles": len(world.vehicles),
             "ego_speed_mps": float(world.ego.speed_mps),
+            "lighting": asdict(light),
         }
         frame_meta.update(meta or {})
         return SensorFrame(
@@ -124,6 +149,6 @@ class SensorRig:
             world_T_ego=np.asarray(world.ego.world_T_ego, dtype=np.float64).copy(),
             timestamp_us=int(round(world.time_s * 1e6)),
             frame_id=frame_id,
-            condition=self.config.condition,
+            condition=cond,
             meta=frame_meta,
         )

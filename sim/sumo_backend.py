@@ -187,7 +187,6 @@ class SumoWorld:
         self._on_insert: dict[str, Callable[[], None]] = {}
         self._type_info: dict[str, tuple[float, float, float, str]] = {}
         self._colour: dict[str, tuple[int, int, int]] = {}
-        self._subscribed: set[str] = set()
         self._lon_control = False
         self._lat_control = False
         self._ego_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)  # rear axle x, y, yaw
@@ -306,6 +305,7 @@ class SumoWorld:
                 np.random.default_rng([seed, 0xE60]),
             )
         routes = write_demand(self.scenario, self.net_file, seed, route)
+        route_m = sum(net.getEdge(e).getLength() for e in route)
         args = self._sumo_args(seed, routes)
         _OWNER = self
         try:
@@ -319,6 +319,9 @@ class SumoWorld:
             self._running = False
             raise
         self._events = list(self.scenario.events)
+        self._log(
+            f"ego route: {len(route)} edges, {route_m:.0f} m, from {route[0]!r} to {route[-1]!r}"
+        )
         dt = self.scenario.step_length_s
         for _ in range(max(1, round(5.0 / dt))):
             libsumo.simulationStep()
@@ -799,7 +802,9 @@ class SumoWorld:
             return
         vid = self._spawn(route, lane, pos, speed, vtype, "cutin")
         self._on_insert[vid] = lambda: cut(vid)
-        self._log(f"cut_in: spawned {vid} in lane {lane} at {pos:.1f} m to cut into lane {ego_lane}")
+        self._log(
+            f"cut_in: spawned {vid} in lane {lane} at {pos:.1f} m to cut into lane {ego_lane}"
+        )
 
     def _event_stopped_vehicle(self, ev: EventSpec) -> None:
         import libsumo

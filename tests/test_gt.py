@@ -215,3 +215,13 @@ def test_parking_area_stalls_become_carpark(tmp_path: object) -> None:
     # AB runs east along y = 0 with three 3.75 m lanes right of the centre line: stalls lie south of lane 0.
     assert 99.0 <= ring[:, 0].min() and ring[:, 0].max() <= 161.0
     assert ring[:, 1].max() <= -11.25 + 0.01 and ring[:, 1].min() >= -11.25 - 3.0 - 0.01
+
+
+def test_official_corner_order_is_a_subset_of_the_true_footprint() -> None:
+    world_T_ego = _pose(5.0, 5.0, 0.2)
+    ego_T_ref = rig_cameras()[1][REF_CAMERA_INDEX]
+    boxes = tuple(_box(f"v{i}", world_T_ego, 10.0 + 6 * i, -4.0 + 2 * i, 0.3 * i) for i in range(5))
+    world = _world(world_T_ego, boxes)
+    true = rasterize_target(world, ego_T_ref).vehicle
+    official = rasterize_target(world, ego_T_ref, official_corner_order=True).vehicle
+    assert official.sum() > 0 and np.all(official <= true)

@@ -8,7 +8,14 @@ from pathlib import Path
 import pytest
 
 import scenarios
-from scenarios import ScenarioError, list_scenarios, load_scenario, load_suite, scenario_from_net
+from scenarios import (
+    ScenarioError,
+    list_scenarios,
+    load_scenario,
+    load_suite,
+    scenario_from_net,
+    suite_seeds,
+)
 from scenarios.build import build_network, network_key
 
 REQUIRED = {
@@ -55,6 +62,7 @@ def test_real_network_comes_from_the_sumo_package() -> None:
 def test_default_suite_lists_every_scenario() -> None:
     suite = load_suite("default")
     assert {s.name for s in suite} == REQUIRED
+    assert suite_seeds("default") == [0, 1, 2]
 
 
 def test_unknown_top_level_key_names_key_and_allowed(tmp_path: Path) -> None:

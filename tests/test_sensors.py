@@ -30,7 +30,14 @@ from bevcar.contract import (
     rig_radars,
     transform_points,
 )
-from sim.camera import CameraRenderer, Lighting, RigJitter, jitter_camera_models, rig_camera_models, vehicle_pixels
+from sim.camera import (
+    CameraRenderer,
+    Lighting,
+    RigJitter,
+    jitter_camera_models,
+    rig_camera_models,
+    vehicle_pixels,
+)
 from sim.radar import RadarConfig, RadarSimulator, in_field_of_view
 from sim.sensors import SensorRig, SensorRigConfig
 from sim.world import EgoState, StaticMap, VehicleBox, WorldState
@@ -47,19 +54,44 @@ def _world_T_ego(speed_mps: float = 0.0) -> np.ndarray:
     return make_rigid(np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]), [EGO_XY[0], EGO_XY[1], 0.0])
 
 
-def _box(vid: str, x_ego: float, y_ego: float, yaw_ego: float = 0.0, dims=(4.5, 1.9, 1.6), colour=MAGENTA,
-         speed_mps: float = 0.0, category: str = "vehicle.other") -> VehicleBox:
+def _box(
+    vid: str,
+    x_ego: float,
+    y_ego: float,
+    yaw_ego: float = 0.0,
+    dims=(4.5, 1.9, 1.6),
+    colour=MAGENTA,
+    speed_mps: float = 0.0,
+    category: str = "vehicle.other",
+) -> VehicleBox:
     """A box placed in ego coordinates (converted to the world frame)."""
     T = _world_T_ego()
     xy = T[:2, :2] @ np.array([x_ego, y_ego]) + T[:2, 3]
     h = EGO_YAW + yaw_ego
     v = speed_mps * np.array([np.cos(h), np.sin(h)])
-    return VehicleBox(vid, (float(xy[0]), float(xy[1])), 0.0, h, dims[0], dims[1], dims[2],
-                      (float(v[0]), float(v[1])), category, colour)
+    return VehicleBox(
+        vid,
+        (float(xy[0]), float(xy[1])),
+        0.0,
+        h,
+        dims[0],
+        dims[1],
+        dims[2],
+        (float(v[0]), float(v[1])),
+        category,
+        colour,
+    )
 
 
-def _world(vehicles: tuple[VehicleBox, ...], ego_speed: float = 0.0, static_map: StaticMap | None = None) -> WorldState:
-    return WorldState(0.0, EgoState(_world_T_ego(), ego_speed), vehicles, static_map or StaticMap(bounds_xy_m=(0, -80, 100, 40)))
+def _world(
+    vehicles: tuple[VehicleBox, ...], ego_speed: float = 0.0, static_map: StaticMap | None = None
+) -> WorldState:
+    return WorldState(
+        0.0,
+        EgoState(_world_T_ego(), ego_speed),
+        vehicles,
+        static_map or StaticMap(bounds_xy_m=(0, -80, 100, 40)),
+    )
 
 
 _RENDERERS: dict[tuple[int, int], CameraRenderer] = {}
@@ -88,7 +120,9 @@ def _raycast(world: WorldState, w: int = W, h: int = H) -> np.ndarray:
     out = np.zeros((6, h, w), int)
     u, v = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
     for c in range(6):
-        d_cam = np.stack([(u - K[c, 0, 2]) / K[c, 0, 0], (v - K[c, 1, 2]) / K[c, 1, 1], np.ones_like(u)], -1)
+        d_cam = np.stack(
+            [(u - K[c, 0, 2]) / K[c, 0, 0], (v - K[c, 1, 2]) / K[c, 1, 1], np.ones_like(u)], -1
+        )
         world_T_cam = world_T_ego @ E[c]
         d = d_cam.reshape(-1, 3) @ world_T_cam[:3, :3].T
         o = world_T_cam[:3, 3]
@@ -96,7 +130,11 @@ def _raycast(world: WorldState, w: int = W, h: int = H) -> np.ndarray:
         label = np.zeros(d.shape[0], int)
         for i, b in enumerate(world.vehicles):
             cb, sb = np.cos(b.heading_rad), np.sin(b.heading_rad)
-            box_T_world = invert_rigid(make_rigid(np.array([[cb, -sb, 0], [sb, cb, 0], [0, 0, 1]]), [*b.centre_xy_m, b.z_m]))
+            box_T_world = invert_rigid(
+                make_rigid(
+                    np.array([[cb, -sb, 0], [sb, cb, 0], [0, 0, 1]]), [*b.centre_xy_m, b.z_m]
+                )
+            )
             ob = box_T_world[:3, :3] @ o + box_T_world[:3, 3]
             db = d @ box_T_world[:3, :3].T
             lo = np.array([-b.length_m / 2, -b.width_m / 2, 0.0])
@@ -131,7 +169,9 @@ def _boundary(mask: np.ndarray) -> np.ndarray:
         (-2.4, -9.9, -0.3, "CAM_BACK_RIGHT"),
     ],
 )
-def test_box_lands_in_predicted_pixels_of_the_right_camera(x: float, y: float, yaw: float, camera: str) -> None:
+def test_box_lands_in_predicted_pixels_of_the_right_camera(
+    x: float, y: float, yaw: float, camera: str
+) -> None:
     world = _world((_box("a", x, y, yaw),))
     labels = _labels(_render(world))
     ref = _raycast(world)
@@ -160,13 +200,17 @@ def test_pinhole_convention_by_hand() -> None:
     at 20 m is centred on (cx, ...) horizontally and its top edge is above cy (the camera is lower)."""
     K, E = rig_cameras(W, H)
     ci = CAMERA_NAMES.index("CAM_FRONT")
-    axis_ego = transform_points(E[ci], np.array([[0.0, 0.0, 20.0]]))[0]  # 20 m along the optical axis
+    axis_ego = transform_points(E[ci], np.array([[0.0, 0.0, 20.0]]))[
+        0
+    ]  # 20 m along the optical axis
     box = _box("a", axis_ego[0], axis_ego[1], 0.0, dims=(1.0, 1.0, 2.5))
     labels = _labels(_render(_world((box,))))[ci]
     vs, us = np.nonzero(labels == 1)
     assert abs(0.5 * (us.min() + us.max()) - K[ci, 0, 2]) <= 1.0
     # top at 2.5 m, camera at ~1.51 m: ~1 m above the axis -> v = cy - fy * 1 / 20
-    p_top = transform_points(invert_rigid(E[ci]), np.array([[axis_ego[0] - 0.5, axis_ego[1], 2.5]]))[0]
+    p_top = transform_points(
+        invert_rigid(E[ci]), np.array([[axis_ego[0] - 0.5, axis_ego[1], 2.5]])
+    )[0]
     v_top = K[ci, 1, 1] * p_top[1] / p_top[2] + K[ci, 1, 2]
     assert v_top < K[ci, 1, 2]
     assert abs(vs.min() - v_top) <= 1.0
@@ -211,7 +255,12 @@ def test_ground_texture_is_where_the_camera_model_puts_it() -> None:
     K, E = rig_cameras(448, 224)
     ci = CAMERA_NAMES.index("CAM_FRONT")
     u, v = np.meshgrid(np.arange(448.0), np.arange(224.0))
-    d = np.stack([(u - K[ci, 0, 2]) / K[ci, 0, 0], (v - K[ci, 1, 2]) / K[ci, 1, 1], np.ones_like(u)], -1) @ E[ci, :3, :3].T
+    d = (
+        np.stack(
+            [(u - K[ci, 0, 2]) / K[ci, 0, 0], (v - K[ci, 1, 2]) / K[ci, 1, 1], np.ones_like(u)], -1
+        )
+        @ E[ci, :3, :3].T
+    )
     o = E[ci, :3, 3]
     with np.errstate(divide="ignore", invalid="ignore"):
         s = np.where(d[..., 2] < 0, -o[2] / d[..., 2], np.nan)
@@ -226,6 +275,19 @@ def test_ground_texture_is_where_the_camera_model_puts_it() -> None:
     band = (in_rect(0.2) & ~in_rect(-0.2)) | _boundary(inside) | ~ground
     assert ground.sum() > 10000 and (~band & inside).sum() > 1000 and (~band & ~inside).sum() > 1000
     assert (grass == inside)[~band].sum() == 0  # grass exactly where the ray misses the road
+
+
+def test_general_pose_path_matches_planar_fast_path() -> None:
+    """The slow ray-plane path (used for non-planar ego poses) agrees with the precomputed one."""
+    from sim.frames import demo_world
+
+    world = demo_world()
+    r = CameraRenderer(rig_camera_models(W, H))
+    fast = r.render(world).astype(int)
+    T = world.ego.world_T_ego.copy()
+    T[2, 3] = 1e-7  # not exactly planar: forces the general path
+    slow = r.render(replace(world, ego=replace(world.ego, world_T_ego=T))).astype(int)
+    assert np.abs(fast - slow).mean() < 0.5
 
 
 def test_lighting_and_jitter() -> None:
@@ -244,7 +306,9 @@ def test_lighting_and_jitter() -> None:
         dR = m0.ego_T_cam[:3, :3].T @ ma.ego_T_cam[:3, :3]
         assert np.rad2deg(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))) <= 2.0 + 1e-6
         assert abs(ma.pix_T_cam[0, 2] - m0.pix_T_cam[0, 2]) <= 40 * W / 1600 + 1e-9
-    rig = SensorRig(SensorRigConfig(width=W, height=H, jitter=RigJitter(), render_radar=False), episode_seed=1)
+    rig = SensorRig(
+        SensorRigConfig(width=W, height=H, jitter=RigJitter(), render_radar=False), episode_seed=1
+    )
     K1 = rig.pix_T_cam
     rig.new_episode(2)
     assert not np.allclose(K1, rig.pix_T_cam)
@@ -255,7 +319,9 @@ def test_lighting_and_jitter() -> None:
 # --- radar -----------------------------------------------------------------------------------------
 
 
-def _box_boundary_distance(xy_ego: np.ndarray, boxes_ego: list[tuple[np.ndarray, float, float, float]]) -> np.ndarray:
+def _box_boundary_distance(
+    xy_ego: np.ndarray, boxes_ego: list[tuple[np.ndarray, float, float, float]]
+) -> np.ndarray:
     """(N,) distance of ego-frame points to the nearest box outline; boxes as (centre, yaw, L, W)."""
     best = np.full(len(xy_ego), np.inf)
     for c, yaw, length, width in boxes_ego:
@@ -269,7 +335,11 @@ def _box_boundary_distance(xy_ego: np.ndarray, boxes_ego: list[tuple[np.ndarray,
 
 def _tolerance(xy_ego: np.ndarray, cfg: RadarConfig) -> np.ndarray:
     r = np.linalg.norm(xy_ego, axis=1)
-    return 4.0 * (cfg.range_noise_m + cfg.range_noise_per_m * r + r * np.deg2rad(cfg.azimuth_noise_deg)) + 0.05
+    return (
+        4.0
+        * (cfg.range_noise_m + cfg.range_noise_per_m * r + r * np.deg2rad(cfg.azimuth_noise_deg))
+        + 0.05
+    )
 
 
 @pytest.mark.parametrize("moving", [False, True])
@@ -316,7 +386,44 @@ def test_radar_returns_only_from_radars_that_see_the_box() -> None:
     # the FOV model itself: near beam +-45 deg to 70 m, +-60 deg to 20 m, far beam +-9 deg to 250 m
     r = np.array([10.0, 30.0, 30.0, 100.0, 100.0, 260.0])
     az = np.deg2rad([55.0, 55.0, 40.0, 8.0, 12.0, 0.0])
-    np.testing.assert_array_equal(in_field_of_view(r, az, cfg), [True, False, True, True, False, False])
+    np.testing.assert_array_equal(
+        in_field_of_view(r, az, cfg), [True, False, True, True, False, False]
+    )
+
+
+def test_radar_doppler_is_relative_and_compensated() -> None:
+    """Ego at 10 m/s: a lead car at the same speed has ~0 raw Doppler and ~+10 m/s compensated; an
+    oncoming car at 10 m/s closes at ~20 m/s raw, ~10 m/s compensated, flagged oncoming."""
+    cfg = RadarConfig().without_clutter()
+    sim = RadarSimulator(rig_radars(), cfg)
+    world = _world(
+        (_box("lead", 25.0, 0.0, speed_mps=10.0), _box("onc", 40.0, 3.5, np.pi, speed_mps=10.0)),
+        ego_speed=10.0,
+    )
+    pts = sim.simulate(world, np.random.default_rng(0))
+    front = (pts.sensor == 0) & (pts.sweep == 0)
+    f = {n: pts.points[front, i] for n, i in RADAR_FIELD_INDEX.items()}
+    lead, onc = np.abs(f["y"]) < 1.5, f["y"] > 2.0
+    assert lead.sum() > 0 and onc.sum() > 0
+    assert np.abs(f["vx"][lead]).max() < 0.5 and (f["vx_comp"][lead] > 9.0).all()
+    assert (f["vx"][onc] < -18.5).all() and (np.abs(f["vx_comp"][onc] + 10.0) < 1.0).all()
+    assert (f["dyn_prop"][onc] == 2).mean() > 0.8
+
+
+def test_radar_nearer_vehicle_shadows_farther_one() -> None:
+    """Returns behind a vehicle (same line of sight from RADAR_FRONT) are mostly occluded."""
+    cfg = RadarConfig().without_clutter()
+    sim = RadarSimulator(rig_radars(), cfg)
+    far_alone = _box("far", 30.0, 0.0, dims=(4.5, 1.9, 1.6))
+    blocker = _box("near", 12.0, 0.0, dims=(4.5, 2.4, 1.6))
+    n_alone, n_blocked = 0, 0
+    for seed in range(4):
+        pa = sim.simulate(_world((far_alone,)), np.random.default_rng(seed))
+        pb = sim.simulate(_world((far_alone, blocker)), np.random.default_rng(seed))
+        n_alone += int((pa.points[:, 0] > 26).sum())
+        n_blocked += int((pb.points[:, 0] > 26).sum())
+    assert n_alone > 40
+    assert n_blocked < 0.25 * n_alone
 
 
 def test_radar_fields_sweeps_and_time_lags() -> None:
@@ -333,7 +440,10 @@ def test_radar_fields_sweeps_and_time_lags() -> None:
     assert counts.max() <= cfg.max_returns_per_sweep
     assert (counts > 0).all()  # every radar contributes 5 sweeps
     for s in range(5):
-        lags = [float(np.unique(f["time"][(pts.sensor == s) & (pts.sweep == k)])[0]) for k in range(RADAR_SWEEPS)]
+        lags = [
+            float(np.unique(f["time"][(pts.sensor == s) & (pts.sweep == k)])[0])
+            for k in range(RADAR_SWEEPS)
+        ]
         np.testing.assert_allclose(np.diff(lags), cfg.sweep_period_s, atol=1e-6)
         assert 0 <= lags[0] < cfg.sweep_period_s + 1e-6
         if s == 0:
@@ -352,8 +462,12 @@ def test_radar_fields_sweeps_and_time_lags() -> None:
     np.testing.assert_allclose(f["z"], rig_radars()[pts.sensor.astype(int), 2, 3], atol=1e-5)
     # velocities are radial: (vx, vy) parallel to the sensor-frame line of sight
     E = rig_radars()
-    xyz_ego = P[:, :3].astype(float) + np.stack([demo_world().ego.speed_mps * f["time"], 0 * f["time"], 0 * f["time"]], 1)
-    p_r = np.einsum("nji,nj->ni", E[pts.sensor.astype(int), :3, :3], xyz_ego - E[pts.sensor.astype(int), :3, 3])
+    xyz_ego = P[:, :3].astype(float) + np.stack(
+        [demo_world().ego.speed_mps * f["time"], 0 * f["time"], 0 * f["time"]], 1
+    )
+    p_r = np.einsum(
+        "nji,nj->ni", E[pts.sensor.astype(int), :3, :3], xyz_ego - E[pts.sensor.astype(int), :3, 3]
+    )
     cross = p_r[:, 0] * f["vy"] - p_r[:, 1] * f["vx"]
     assert np.abs(cross).max() < 1e-2 * (1 + np.abs(p_r[:, :2]).sum(1).max())
     # remove_close(2.2) in the sensor frame
@@ -369,7 +483,9 @@ def test_same_seed_same_frame_and_seed_changes_radar() -> None:
 
     rig = SensorRig(SensorRigConfig(width=W, height=H))
     a = rig.render(demo_world(), "f", np.random.default_rng(7))
-    b = SensorRig(SensorRigConfig(width=W, height=H)).render(demo_world(), "f", np.random.default_rng(7))
+    b = SensorRig(SensorRigConfig(width=W, height=H)).render(
+        demo_world(), "f", np.random.default_rng(7)
+    )
     c = rig.render(demo_world(), "f", np.random.default_rng(8))
     np.testing.assert_array_equal(a.images, b.images)
     np.testing.assert_array_equal(a.radar.points, b.radar.points)
@@ -389,7 +505,12 @@ def test_sensor_frame_contract_and_demo_frame() -> None:
     np.testing.assert_allclose(f.pix_T_cam, K)
     np.testing.assert_allclose(f.ego_T_cam, E)
     np.testing.assert_allclose(f.ego_T_radar, rig_radars())
-    assert f.meta["source"] == "sim" and f.condition == "day"
+    assert (
+        f.meta["source"] == "sim"
+        and f.condition == "day"
+        and f.meta["lighting"]["brightness"] == 1.0
+    )
+    json.dumps(f.meta)  # metadata stays JSON-serialisable (the dataset stores it as JSON)
     g = demo_frame()
     np.testing.assert_array_equal(f.images, g.images)
     np.testing.assert_array_equal(f.radar.points, g.radar.points)
@@ -422,7 +543,10 @@ def test_dataset_write_read_round_trip(tmp_path, codec: str) -> None:
     from sim.frames import advance_world, demo_world
 
     rig = SensorRig(SensorRigConfig(width=W, height=H))
-    frames = [rig.render(advance_world(demo_world(), 0.5 * k), f"demo-{k}", np.random.default_rng(k)) for k in range(2)]
+    frames = [
+        rig.render(advance_world(demo_world(), 0.5 * k), f"demo-{k}", np.random.default_rng(k))
+        for k in range(2)
+    ]
     targets = [_target(k) for k in range(2)]
     with DatasetWriter(tmp_path / "ds", image_codec=codec) as w:
         for k, (fr, tg) in enumerate(zip(frames, targets)):
@@ -443,7 +567,11 @@ def test_dataset_write_read_round_trip(tmp_path, codec: str) -> None:
         for name in ("pix_T_cam", "ego_T_cam", "ego_T_radar", "world_T_ego"):
             np.testing.assert_array_equal(getattr(fr, name), getattr(frames[k], name))
         assert (fr.frame_id, fr.timestamp_us, fr.condition, fr.meta) == (
-            frames[k].frame_id, frames[k].timestamp_us, frames[k].condition, frames[k].meta)
+            frames[k].frame_id,
+            frames[k].timestamp_us,
+            frames[k].condition,
+            frames[k].meta,
+        )
         np.testing.assert_array_equal(tg.stack(), targets[k].stack())
         assert (tg.visibility is None) == (targets[k].visibility is None)
     with pytest.raises(IndexError):
@@ -463,10 +591,33 @@ def test_dataset_write_read_round_trip(tmp_path, codec: str) -> None:
 def test_render_cli_demo_writes_png(tmp_path) -> None:
     from sim.render import main
 
-    assert main(["--demo", "--steps", "2", "--every", "2", "--size", "tiny", "--out", str(tmp_path)]) == 0
+    assert (
+        main(["--demo", "--steps", "2", "--every", "2", "--size", "tiny", "--out", str(tmp_path)])
+        == 0
+    )
     img = cv2.imread(str(tmp_path / "step_0000.png"))
     assert img is not None and img.shape[0] > 500 and img.shape[1] > 2000
     assert not (tmp_path / "step_0001.png").exists()
+
+
+def test_dataset_cli_demo(tmp_path) -> None:
+    pytest.importorskip("sim.gt")
+    from sim.dataset import FrameDataset, main
+
+    out = tmp_path / "ds"
+    assert (
+        main(
+            ["--demo", "--frames", "2", "--size", "tiny", "--image-codec", "jpg", "--out", str(out)]
+        )
+        == 0
+    )
+    ds = FrameDataset(out)
+    assert len(ds) == 2 and ds.index["image_codec"] == "jpg" and ds.index["image_hw"] == [112, 224]
+    frame, target = ds[1]
+    frame.validate()
+    target.validate()
+    assert target.vehicle.sum() > 0 and target.map[0].sum() > 0  # the demo road and its cars
+    assert main(["--demo", "--frames", "1", "--out", str(out)]) == 2  # refuses to overwrite
 
 
 def test_cli_argument_errors_name_the_fix(tmp_path, capsys) -> None:
@@ -482,9 +633,11 @@ def test_cli_argument_errors_name_the_fix(tmp_path, capsys) -> None:
 
 
 def test_sim_sensors_import_no_torch() -> None:
-    code = ("import sys, sim.camera, sim.radar, sim.sensors, sim.frames, sim.dataset, sim.render; "
-            "bad = [m for m in ('torch', 'corruptions', 'reports', 'bevcar.model') if m in sys.modules]; "
-            "print(bad); sys.exit(1 if bad else 0)")
+    code = (
+        "import sys, sim.camera, sim.radar, sim.sensors, sim.frames, sim.dataset, sim.render; "
+        "bad = [m for m in ('torch', 'corruptions', 'reports', 'bevcar.model') if m in sys.modules]; "
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stdout + res.stderr
 
@@ -498,5 +651,7 @@ def test_world_state_replace_keeps_working() -> None:
     d = w1.ego.world_T_ego[:2, 3] - w0.ego.world_T_ego[:2, 3]
     np.testing.assert_allclose(np.linalg.norm(d), 2.0 * w0.ego.speed_mps)
     v0, v1 = w0.vehicles[0], w1.vehicles[0]
-    np.testing.assert_allclose(np.subtract(v1.centre_xy_m, v0.centre_xy_m), 2.0 * np.array(v0.velocity_xy_mps))
+    np.testing.assert_allclose(
+        np.subtract(v1.centre_xy_m, v0.centre_xy_m), 2.0 * np.array(v0.velocity_xy_mps)
+    )
     assert replace(w1, time_s=0.0).time_s == 0.0

@@ -169,7 +169,9 @@ def test_lead_brake_event_slows_the_leader(world_factory: list[SumoWorld]) -> No
         w.step()
     log = " ".join(w.event_log)
     assert "spawn_lead" in log and "lead_brake" in log
-    lead = next(e for e in w.event_log if "lead_brake" in e).split()[2]
+    entry = next(e for e in w.event_log if "lead_brake" in e)
+    assert entry.startswith("t=3.00s")  # fired at its scheduled time
+    lead = entry.split()[2]
     v_before = libsumo.vehicle.getSpeed(lead)
     for _ in range(10):
         w.step()

@@ -1,0 +1,256 @@
+"""Corruption package: registry, errors, seeding/determinism, properties, composition, I/O, CLI."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from test_corruptions_helpers import copy_frame, frames_equal, random_frame
+
+import corruptions
+from bevcar.contract import CAMERA_NAMES, RADAR_MAX_POINTS, RADAR_NAMES
+from corruptions import CorruptionError, SequenceCorruptor, apply, get_corruption, list_corruptions
+from corruptions.base import make_rng, stable_hash
+from corruptions.demo_frame import demo_frame, demo_sequence
+from corruptions.io import load_frame, save_frame
+
+ALL = list_corruptions()
+REPO = Path(__file__).resolve().parents[1]
+
+
+# --- registry and errors ------------------------------------------------------------------------
+
+
+def test_registry_covers_the_catalog() -> None:
+    required = {
+        "low_light", "rain", "fog", "snow", "brightness", "overexposure", "motion_blur", "color_quant", "jpeg",
+        "camera_crash", "frame_lost", "frozen_frame", "lens_dirt", "camera_extrinsic",
+        "radar_position_noise", "radar_velocity_noise", "radar_rcs_noise", "radar_dropout", "radar_ghosts",
+        "radar_outage", "radar_blackout", "radar_range_loss", "radar_latency", "night_rain",
+    }  # fmt: skip
+    assert required <= set(ALL)
+    for c in corruptions.all_corruptions():
+        assert c.description and c.simulates and c.group in ("camera", "camera_failure", "radar", "combined")
+        assert c.severities == (1, 2, 3, 4, 5)
+        for table in c.params.values():
+            assert len(table) == 5, (c.name, table)
+
+
+@pytest.mark.parametrize("bad", ["nope", "rain+nope", "", "camera_crash:CAM_TOP", "radar_outage:X"])
+def test_unknown_name_is_an_error_listing_valid_names(bad: str) -> None:
+    with pytest.raises(CorruptionError) as e:
+        get_corruption(bad)
+    assert isinstance(e.value, ValueError)
+    assert "rain" in str(e.value) or "CAM_FRONT" in str(e.value) or "RADAR_FRONT" in str(e.value)
+
+
+@pytest.mark.parametrize("bad", [0, 6, -1, 2.5, True, "3", None])
+def test_bad_severity_is_an_error_listing_valid_levels(bad: object) -> None:
+    f = random_frame(0)
+    with pytest.raises(CorruptionError, match=r"\[1, 2, 3, 4, 5\]"):
+        get_corruption("fog")(f, bad)  # type: ignore[arg-type]
+    with pytest.raises(CorruptionError):
+        SequenceCorruptor(get_corruption("fog"), bad)  # type: ignore[arg-type]
+
+
+def test_bad_seed_is_an_error() -> None:
+    with pytest.raises(CorruptionError):
+        apply(random_frame(0), "rain", 1, seed=-1)
+
+
+def test_parametrised_variants() -> None:
+    f = random_frame(1)
+    out = get_corruption("camera_crash:CAM_BACK")(f, 4)
+    i = CAMERA_NAMES.index("CAM_BACK")
+    assert not out.images[i].any()
+    assert np.array_equal(np.delete(out.images, i, 0), np.delete(f.images, i, 0))
+    out = get_corruption("radar_outage:RADAR_FRONT_LEFT")(f, 1)
+    assert not (out.radar.sensor == RADAR_NAMES.index("RADAR_FRONT_LEFT")).any()
+    assert len(out.radar) == int((f.radar.sensor != RADAR_NAMES.index("RADAR_FRONT_LEFT")).sum())
+
+
+# --- seeding ------------------------------------------------------------------------------------
+
+
+def test_stable_hash_is_fixed() -> None:
+    # BLAKE2b-64 of the UTF-8 bytes: must never change, or every published seed changes with it
+    assert stable_hash("rain") == int.from_bytes(hashlib.blake2b(b"rain", digest_size=8).digest(), "little")
+    a = make_rng(3, "rain", "frame-1", "CAM_FRONT").random(4)
+    b = make_rng(3, "rain", "frame-1", "CAM_FRONT").random(4)
+    c = make_rng(3, "rain", "frame-1", "CAM_BACK").random(4)
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+
+
+def _digest(name: str) -> str:
+    f = demo_frame(32, 64, index=2)
+    out = apply(f, name, 3, seed=5)
+    h = hashlib.sha256(out.images.tobytes())
+    h.update(out.radar.points.tobytes())
+    return h.hexdigest()
+
+
+def test_bit_identical_across_processes_and_hash_seeds() -> None:
+    names = ["low_light", "rain", "radar_ghosts"]
+    here = [_digest(n) for n in names]
+    code = (
+        "import sys; sys.path.insert(0, 'tests'); from test_corruptions import _digest; "
+        f"print(' '.join(_digest(n) for n in {names!r}))"
+    )
+    env = {**os.environ, "PYTHONHASHSEED": "12345"}
+    res = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, check=True)
+    assert res.stdout.split() == here
+
+
+def test_order_and_history_of_calls_do_not_matter() -> None:
+    a, b = random_frame(10), random_frame(11)
+    for name in ("rain", "frame_lost", "radar_dropout", "camera_crash"):
+        c = get_corruption(name)
+        first = c(b, 3, seed=2)
+        c(a, 5, seed=9)
+        c(a, 1, seed=2)
+        assert frames_equal(c(b, 3, seed=2), first), name
+
+
+def test_seed_changes_random_corruptions() -> None:
+    f = random_frame(3, 48, 96)  # rain needs > 1e4 / 4 px per camera for a streak at level 3
+    for name in ("rain", "low_light", "snow", "radar_position_noise", "radar_ghosts"):
+        assert not frames_equal(apply(f, name, 3, seed=0), apply(f, name, 3, seed=1)), name
+
+
+# --- properties over random inputs --------------------------------------------------------------
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    name=st.sampled_from(ALL),
+    severity=st.integers(1, 5),
+    seed=st.integers(0, 2**32 - 1),
+    data_seed=st.integers(0, 10_000),
+    h=st.integers(9, 40),
+    w=st.integers(9, 64),
+    n_points=st.integers(0, 80),
+)
+def test_shape_dtype_range_determinism_no_mutation(
+    name: str, severity: int, seed: int, data_seed: int, h: int, w: int, n_points: int
+) -> None:
+    f = random_frame(data_seed, h, w, n_points)
+    history = (random_frame(data_seed + 1, h, w, n_points, frame_id="prev").replace(
+        timestamp_us=f.timestamp_us - 100_000, meta=dict(f.meta)),)
+    before = copy_frame(f)
+    c = get_corruption(name)
+    out = c(f, severity, seed=seed, history=history)
+    assert frames_equal(f, before), "input frame was modified"
+    out.validate()
+    assert out.images.shape == f.images.shape and out.images.dtype == np.uint8
+    assert out.radar.points.dtype == np.float32 and out.radar.points.shape[1] == f.radar.points.shape[1]
+    assert out.radar.sensor.dtype == np.int8 and out.radar.sweep.dtype == np.int8
+    assert set(np.unique(out.radar.sensor)) <= set(range(len(RADAR_NAMES)))
+    assert len(out.radar) <= max(RADAR_MAX_POINTS, len(f.radar))
+    assert out.frame_id == f.frame_id and out.timestamp_us == f.timestamp_us
+    assert out.meta["corruptions"][-1]["severity"] == severity
+    again = c(f, severity, seed=seed, history=history)
+    assert frames_equal(out, again)
+
+
+def test_full_native_resolution_and_odd_sizes() -> None:
+    for hw in ((900, 1600), (31, 47)):
+        f = random_frame(4, *hw, n_points=10)
+        for name in ("night_rain", "snow", "ego_motion_blur", "lens_dirt") if hw[0] < 100 else ("rain", "fog"):
+            out = apply(f, name, 5)
+            assert out.images.shape == f.images.shape
+
+
+# --- composition --------------------------------------------------------------------------------
+
+
+def test_night_rain_is_rain_then_low_light() -> None:
+    f = demo_frame(40, 80)
+    ref = get_corruption("low_light")(get_corruption("rain")(f, 3, seed=4), 3, seed=4)
+    assert np.array_equal(apply(f, "night_rain", 3, seed=4).images, ref.images)
+    assert np.array_equal(apply(f, "night+rain", 3, seed=4).images, ref.images)  # stage order
+    assert np.array_equal(apply(f, "rain+night", 3, seed=4).images, ref.images)
+    given_order = get_corruption("night+rain", order="given")(f, 3, seed=4)
+    other = get_corruption("rain")(get_corruption("low_light")(f, 3, seed=4), 3, seed=4)
+    assert np.array_equal(given_order.images, other.images)
+    assert not np.array_equal(given_order.images, ref.images)
+    names = [r["name"] for r in apply(f, "night_rain", 3, seed=4).meta["corruptions"]]
+    assert names == ["rain", "low_light"]
+
+
+def test_composite_of_composites_and_lists() -> None:
+    f = random_frame(5)
+    c = corruptions.compose([get_corruption("night_rain"), get_corruption("radar_dropout")])
+    out = c(f, 2, seed=1)
+    assert np.array_equal(out.images, apply(f, "night_rain", 2, seed=1).images)
+    assert np.array_equal(out.radar.points, apply(f, "radar_dropout", 2, seed=1).radar.points)
+    same = corruptions.compose_names(["rain", "low_light", "radar_dropout"])(f, 2, seed=1)
+    assert frames_equal(out, same)
+
+
+# --- temporal corruptions -----------------------------------------------------------------------
+
+
+def test_sequence_corruptor_frozen_frame_and_scene_reset() -> None:
+    seq = demo_sequence(6, 24, 48)
+    run = SequenceCorruptor(get_corruption("frozen_frame"), 2, seed=0)
+    outs = [run(f) for f in seq]
+    assert outs[0].meta["corruptions"][-1]["fallback"] == "no history"
+    log = outs[5].meta["corruptions"][-1]
+    cam = CAMERA_NAMES.index(log["cameras"][0])
+    assert log["source_frame"] == seq[3].frame_id and abs(log["lag_s"] - 0.2) < 1e-9  # 2/12 s -> 0.2 s
+    assert np.array_equal(outs[5].images[cam], seq[3].images[cam])
+    others = [i for i in range(6) if i != cam]
+    assert np.array_equal(outs[5].images[others], seq[5].images[others])
+    other_scene = demo_frame(24, 48, index=9, seed=1)
+    assert run(other_scene).meta["corruptions"][-1]["fallback"] == "no history"
+
+
+def test_temporal_part_of_composite_sees_corrupted_history() -> None:
+    seq = demo_sequence(3, 24, 48)
+    hist = (seq[1], seq[0])
+    out = apply(seq[2], "low_light+camera_latency", 1, seed=0, history=hist)
+    assert np.array_equal(out.images, apply(seq[1], "low_light", 1, seed=0).images)
+
+
+def test_history_from_another_scene_is_ignored() -> None:
+    f = random_frame(6)
+    foreign = random_frame(7).replace(timestamp_us=f.timestamp_us - 50_000, meta={"scene": "elsewhere"})
+    out = apply(f, "camera_latency", 3, history=(foreign,))
+    assert np.array_equal(out.images, f.images) and out.meta["corruptions"][-1]["fallback"] == "no history"
+
+
+# --- I/O and CLI --------------------------------------------------------------------------------
+
+
+def test_save_load_round_trip(tmp_path: Path) -> None:
+    f = apply(random_frame(8), "camera_extrinsic", 3)
+    p = save_frame(tmp_path / "f.npz", f)
+    g = load_frame(p)
+    assert frames_equal(f, g) and g.condition == f.condition
+    assert np.allclose(g.meta["ego_T_cam_true"], f.meta["ego_T_cam_true"])
+
+
+def test_cli_list_and_gallery(tmp_path: Path) -> None:
+    res = subprocess.run([sys.executable, "-m", "corruptions", "list", "-v"], cwd=REPO, capture_output=True,
+                         text=True, check=True)
+    for name in ALL:
+        assert name in res.stdout
+    frame_path = save_frame(tmp_path / "frame.npz", demo_frame(32, 64))
+    out_dir = tmp_path / "gallery"
+    res = subprocess.run(
+        [sys.executable, "-m", "corruptions", "gallery", "--out", str(out_dir), "--frame", str(frame_path),
+         "--only", "rain,camera_crash,camera_extrinsic,radar_dropout,night_rain"],
+        cwd=REPO, capture_output=True, text=True, check=True,
+    )
+    pngs = sorted(p.name for p in out_dir.glob("*.png"))
+    assert pngs == ["camera_failures.png", "camera_photometric.png", "combined.png", "radar_bev.png",
+                    "six_cameras_s3.png"]
+    bad = subprocess.run([sys.executable, "-m", "corruptions", "gallery"], cwd=REPO, capture_output=True, text=True)
+    assert bad.returncode != 0
