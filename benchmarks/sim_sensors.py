@@ -38,8 +38,20 @@ def busy_world(n_extra: int, seed: int = 0) -> WorldState:
         xy = demo_road_to_world(s, t)
         sp = rng.uniform(5, 14)
         col = tuple(int(c) for c in rng.integers(20, 235, 3))
-        extra.append(VehicleBox(f"x{i}", (float(xy[0]), float(xy[1])), 0.0, float(h), 4.5, 1.85, 1.5,
-                                (sp * np.cos(h), sp * np.sin(h)), "vehicle.car", col))  # fmt: skip
+        extra.append(
+            VehicleBox(
+                f"x{i}",
+                (float(xy[0]), float(xy[1])),
+                0.0,
+                float(h),
+                4.5,
+                1.85,
+                1.5,
+                (sp * np.cos(h), sp * np.sin(h)),
+                "vehicle.car",
+                col,
+            )
+        )
     return replace(w, vehicles=w.vehicles + tuple(extra))
 
 
@@ -94,9 +106,11 @@ def main() -> None:
         h, w = IMAGE_SIZES[size]
         fps = 1.0 / r["frame_s"]
         ok = "ok" if fps >= targets[size] else "BELOW TARGET"
-        print(f"{size:8s} {h}x{w}: cameras {1e3 * r['camera_s']:6.1f} ms  radar {1e3 * r['radar_s']:5.1f} ms  "
-              f"frame {1e3 * r['frame_s']:6.1f} ms  -> {fps:6.1f} frames/s (target {targets[size]:.0f}, {ok}); "
-              f"{r['radar_points']:.0f} radar points")  # fmt: skip
+        print(
+            f"{size:8s} {h}x{w}: cameras {1e3 * r['camera_s']:6.1f} ms  radar {1e3 * r['radar_s']:5.1f} ms  "
+            f"frame {1e3 * r['frame_s']:6.1f} ms  -> {fps:6.1f} frames/s (target {targets[size]:.0f}, {ok}); "
+            f"{r['radar_points']:.0f} radar points"
+        )
 
 
 if __name__ == "__main__":

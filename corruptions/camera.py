@@ -361,6 +361,20 @@ SNOW = (
 )
 
 
+@lru_cache(maxsize=64)
+def _bilinear_spread(zoom: float) -> float:
+    """Std factor of iid noise after cv2 bilinear up-sampling by ``zoom`` (averaged over pixels).
+
+    Per axis the variance factor at fractional offset u is u^2 + (1 - u)^2; 1 for zoom 1, ~0.63
+    for zoom >= 2.
+    """
+    x = np.arange(int(math.ceil(zoom * 64)))
+    src = (x + 0.5) / zoom - 0.5
+    u = src - np.floor(src)
+    g = float(np.mean(u**2 + (1 - u) ** 2))
+    return g  # 2-D std factor: sqrt(g_x * g_y) = g
+
+
 def snow_images(
     images: Images, severity: int, frame_rng: np.random.Generator, rngs: list[np.random.Generator]
 ) -> Images:
@@ -368,7 +382,10 @@ def snow_images(
 
     The flake field is drawn directly at (H / cell, W / cell) and bilinearly up-sampled, which is
     what ImageNet-C's centre-crop-and-zoom of an H x W field amounts to; cell = zoom x pixel_scale
-    (RoboBEV applies the zoom at native 1600 x 900), at least one pixel. The fall angle
+    (RoboBEV applies the zoom at native 1600 x 900), at least 1 px, with the field's spread corrected
+    for the clamp (see :func:`_bilinear_spread`) so the flake cover does not depend on resolution.
+    Note: ImageNet-C's levels 2 and 3 have about the same flake cover at native resolution (level 3
+    has fewer, brighter, more blurred flakes); the table is kept for comparability. The fall angle
     U(-135, -45) deg is drawn once per frame. The blur radius / sigma are RoboBEV's native-pixel
     values scaled to the image size.
     """
@@ -376,13 +393,16 @@ def snow_images(
     h, w = images.shape[1:3]
     ps = pixel_scale((h, w))
     angle = float(frame_rng.uniform(-135.0, -45.0))
+    cell_px = max(zoom * ps, 1.0)  # ImageNet-C's zoom in native px (RoboBEV applies it at 1600 x 900)
+    # the bilinear zoom averages neighbouring samples, which lowers the field's spread and thereby
+    # the flake cover; where the cell is clamped to 1 px, scale the spread to what it is at native
+    sd_eff = sd * _bilinear_spread(zoom) / _bilinear_spread(cell_px)
     kernel, anchor = line_kernel((2 * radius + 1) * ps, sig * ps, angle)
     out = np.empty_like(images)
-    cell_px = max(zoom * ps, 1.0)  # ImageNet-C's zoom in native px, never below one pixel
     sh, sw = max(int(math.ceil(h / cell_px)), 2), max(int(math.ceil(w / cell_px)), 2)
     for i in range(images.shape[0]):
         x = to_float(images[i])
-        field = rngs[i].normal(mu, sd, (sh, sw)).astype(np.float32)
+        field = rngs[i].normal(mu, sd_eff, (sh, sw)).astype(np.float32)
         layer = cv2.resize(field, (w, h), interpolation=cv2.INTER_LINEAR)
         layer[layer < thr] = 0.0
         np.clip(layer, 0.0, 1.0, out=layer)

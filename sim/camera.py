@@ -3,18 +3,19 @@
 Why this design: the renderer must be fast on one CPU core (six 448x896 views at >= 10 frames/s)
 and geometrically exact, because the network learns metric geometry from the pixels.
 
-* **Ground**: the static map is rasterised once into a world-aligned texture (0.15 m/px, a window
-  around the ego that is re-centred when the ego drives far). For every camera the ray of every
-  pixel is intersected with the ground plane *once*, in the ego frame (the ego frame is planar:
-  z up, origin on the ground), so per frame only a 2-D affine map from ego ground coordinates to
-  texture pixels changes; ``cv2.transform`` + ``cv2.remap`` do the lookup. Sky is a gradient by ray
+* **Ground**: the static map is rasterised into world-aligned textures, two levels (0.1 m/texel
+  within FINE_TEXTURE_RANGE_M of the camera, 0.3 m/texel beyond, which also tames aliasing), each a
+  window around the ego re-rasterised when the ego drives far from its centre. For every camera
+  the ray of every pixel is intersected with the ground plane *once*, in the ego frame (the ego
+  frame is planar: z up, origin on the ground), so per frame only a 2-D affine map from ego ground
+  coordinates to texture pixels changes; ``cv2.transform`` + ``cv2.remap`` do the lookup. Sky is a gradient by ray
   elevation and distant ground fades into haze (both precomputed per camera).
 * **Vehicles and pedestrians**: shaded 3-D boxes drawn with a painter's algorithm (boxes sorted far
   to near by the distance from the camera to the box's closest point; only front-facing faces of a
   convex box are drawn, so faces of one box never overlap). Polygons are clipped against the near
-  plane z_cam >= NEAR_M before the pinhole projection ``u = fx * x / z + cx``, ``v = fy * y / z + cy``
-  (camera axes x right, y down, z forward; integer pixel coordinates are pixel centres, as in
-  OpenCV).
+  plane z_cam >= NEAR_M before the pinhole projection ``u = fx * x / z + cx``,
+  ``v = fy * y / z + cy`` (camera axes x right, y down, z forward; integer pixel coordinates are
+  pixel centres, as in OpenCV).
 """
 
 from __future__ import annotations
@@ -34,11 +35,27 @@ from sim.world import StaticMap, VehicleBox, WorldState
 NEAR_M: float = 0.1
 #: Ground beyond this horizontal distance from the camera is treated as sky/haze (metres).
 MAX_GROUND_M: float = 1000.0
-#: Texture resolution (metres per texel) and the half size of the texture window around the ego.
-TEXTURE_RES_M: float = 0.15
-TEXTURE_HALF_SIZE_M: float = 250.0
-#: Re-centre the texture window when the ego is this far from its centre (metres).
-TEXTURE_RECENTRE_M: float = 100.0
+#: World period of the asphalt/grass grain (metres); texture windows snap to it.
+GRAIN_PERIOD_M: float = 76.8
+
+
+@dataclass(frozen=True)
+class TextureLevel:
+    """One level of the ground texture: a window of ``2 * half_size_m`` at ``res_m`` per texel,
+    re-rasterised when the ego is more than ``recentre_m`` from its centre."""
+
+    res_m: float
+    half_size_m: float
+    recentre_m: float
+
+
+#: Fine level for the near field, coarse level (a poor man's mipmap: less aliasing) beyond.
+TEXTURE_LEVELS: tuple[TextureLevel, TextureLevel] = (
+    TextureLevel(res_m=0.1, half_size_m=120.0, recentre_m=40.0),
+    TextureLevel(res_m=0.3, half_size_m=600.0, recentre_m=300.0),
+)
+#: Ground closer than this to the camera (horizontal metres) is looked up in the fine level.
+FINE_TEXTURE_RANGE_M: float = 75.0
 
 # Ground palette (RGB).
 _GRASS = (78, 104, 58)
@@ -182,13 +199,21 @@ def project_points(
 # --- ground texture -------------------------------------------------------------------------------
 
 
-def _noise_tile(size: int = 256, seed: int = 12345) -> NDArray[np.float32]:
-    """A periodic, smooth-ish noise tile (fixed seed: the texture is part of the world, not a draw)."""
+@lru_cache(maxsize=4)
+def _noise_tile(res_m: float, seed: int = 12345) -> NDArray[np.float32]:
+    """A periodic grain tile covering GRAIN_PERIOD_M at ``res_m`` per texel.
+
+    Fixed seed: the texture is part of the world, not a random draw. Coarser levels are the
+    area-averaged fine tile, so the grain looks the same at every level.
+    """
+    base_n = round(GRAIN_PERIOD_M / 0.1)
     rng = np.random.default_rng(seed)
-    fine = rng.normal(0, 1, (size, size)).astype(np.float32)
-    coarse = cv2.resize(rng.normal(0, 1, (size // 16, size // 16)).astype(np.float32), (size, size))
-    tile = 0.6 * fine + 1.4 * coarse
-    return tile / (np.abs(tile).max() + 1e-6)
+    fine = rng.normal(0, 1, (base_n, base_n)).astype(np.float32)
+    blobs = rng.normal(0, 1, (base_n // 24, base_n // 24)).astype(np.float32)
+    tile = 0.6 * fine + 1.4 * cv2.resize(blobs, (base_n, base_n), interpolation=cv2.INTER_CUBIC)
+    tile /= np.abs(tile).max() + 1e-6
+    n = round(GRAIN_PERIOD_M / res_m)
+    return tile if n == base_n else cv2.resize(tile, (n, n), interpolation=cv2.INTER_AREA)
 
 
 @dataclass
@@ -199,6 +224,7 @@ class GroundTexture:
     image: NDArray[np.uint8]  # (H, W, 3) RGB
     origin_xy_m: tuple[float, float]  # world (x0, y0) of texel (0, 0)'s centre
     res_m: float
+    anchor_xy_m: tuple[float, float] = (0.0, 0.0)  # the world point the window was built around
 
     def centre_xy_m(self) -> tuple[float, float]:
         """World position of the texture centre."""
@@ -246,15 +272,15 @@ def _dashes(line_xy: NDArray[np.floating], on_m: float, off_m: float) -> list[ND
 def build_ground_texture(
     static_map: StaticMap,
     centre_xy_m: tuple[float, float],
-    half_size_m: float = TEXTURE_HALF_SIZE_M,
-    res_m: float = TEXTURE_RES_M,
+    half_size_m: float = TEXTURE_LEVELS[0].half_size_m,
+    res_m: float = TEXTURE_LEVELS[0].res_m,
 ) -> GroundTexture:
     """Rasterise the map into a texture window of ``2 * half_size_m`` around ``centre_xy_m``.
 
     The window origin is snapped to the noise-tile period so the asphalt grain stays fixed in the
     world when the window moves.
     """
-    tile = _noise_tile()
+    tile = _noise_tile(res_m)
     period_m = tile.shape[0] * res_m
     lo = np.array(centre_xy_m, dtype=np.float64) - half_size_m
     hi = np.array(centre_xy_m, dtype=np.float64) + half_size_m
@@ -269,7 +295,7 @@ def build_ground_texture(
     ny = int(np.ceil((hi[1] - y0) / period_m)) * tile.shape[0]
     origin = (float(x0), float(y0))
     shift = 3
-    noise = np.tile(tile, (ny // tile.shape[0], nx // tile.shape[0]))  # (ny, nx) float32
+    tn = tile.shape[0]
 
     img = np.empty((ny, nx, 3), np.uint8)
     img[:] = _GRASS
@@ -280,7 +306,7 @@ def build_ground_texture(
     def fill(polys: Iterable[NDArray[np.float64]], colour: tuple[int, int, int], k: int) -> None:
         pts = [_to_px(p, origin, res_m, shift) for p in polys if len(p) >= 3]
         if pts:
-            cv2.fillPoly(img, pts, colour, lineType=cv2.LINE_8, shift=shift)
+            cv2.fillPoly(img, pts, colour, lineType=cv2.LINE_AA, shift=shift)
             cv2.fillPoly(kind, pts, k, lineType=cv2.LINE_8, shift=shift)
 
     def lines(
@@ -288,7 +314,7 @@ def build_ground_texture(
     ) -> None:
         pts = [_to_px(p, origin, res_m, shift) for p in polys if len(p) >= 2]
         if pts:
-            th = max(1, int(round(width_m / res_m)))
+            th = max(1, round(width_m / res_m))
             cv2.polylines(img, pts, False, colour, thickness=th, lineType=cv2.LINE_AA, shift=shift)
 
     fill(static_map.walkway, _WALKWAY, 1)
@@ -297,11 +323,10 @@ def build_ground_texture(
     fill(static_map.drivable_area, _ASPHALT, 2)
     # grain: grass strong, walkway medium, asphalt subtle (row blocks keep the memory small)
     amp = np.array([22.0, 10.0, 7.0], np.float32)
-    for r in range(0, ny, 512):
-        grain = (noise[r : r + 512] * amp[kind[r : r + 512]]).astype(np.int16)[..., None]
-        img[r : r + 512] = np.clip(img[r : r + 512].astype(np.int16) + grain, 0, 255).astype(
-            np.uint8
-        )
+    noise_rows = np.tile(tile, (1, nx // tn))  # (tn, nx): one row of tiles at a time
+    for r in range(0, ny, tn):
+        grain = (noise_rows * amp[kind[r : r + tn]]).astype(np.int16)[..., None]
+        img[r : r + tn] = np.clip(img[r : r + tn].astype(np.int16) + grain, 0, 255).astype(np.uint8)
 
     for poly in static_map.ped_crossing:
         _draw_zebra(img, poly, origin, res_m)
@@ -309,7 +334,7 @@ def build_ground_texture(
     lines(static_map.road_divider, _YELLOW, 0.2)
     dashes = [d for line in static_map.lane_divider for d in _dashes(line, 3.0, 6.0)]
     lines(dashes, _WHITE, 0.15)
-    return GroundTexture(img, origin, res_m)
+    return GroundTexture(img, origin, res_m, (float(centre_xy_m[0]), float(centre_xy_m[1])))
 
 
 def _draw_zebra(
@@ -339,26 +364,29 @@ def _draw_zebra(
 
 
 class TextureCache:
-    """Keeps the texture of the current map and re-rasterises it when the ego leaves its centre."""
+    """Keeps the texture levels of the current map; re-rasterises a level when the ego leaves its
+    centre region."""
 
-    def __init__(
-        self, half_size_m: float = TEXTURE_HALF_SIZE_M, res_m: float = TEXTURE_RES_M
-    ) -> None:
-        self.half_size_m = half_size_m
-        self.res_m = res_m
+    def __init__(self, levels: tuple[TextureLevel, ...] = TEXTURE_LEVELS) -> None:
+        self.levels = levels
         self._map: StaticMap | None = None
-        self._tex: GroundTexture | None = None
+        self._tex: list[GroundTexture | None] = [None] * len(levels)
 
-    def get(self, static_map: StaticMap, ego_xy_m: tuple[float, float]) -> GroundTexture:
-        """The texture for ``static_map`` whose window covers ``ego_xy_m`` comfortably."""
-        tex = self._tex
-        if tex is not None and self._map is static_map:
-            cx, cy = tex.centre_xy_m()
-            if max(abs(ego_xy_m[0] - cx), abs(ego_xy_m[1] - cy)) <= TEXTURE_RECENTRE_M:
-                return tex
-        self._map = static_map
-        self._tex = build_ground_texture(static_map, ego_xy_m, self.half_size_m, self.res_m)
-        return self._tex
+    def get(
+        self, static_map: StaticMap, ego_xy_m: tuple[float, float]
+    ) -> tuple[GroundTexture, ...]:
+        """One texture per level for ``static_map``, each covering ``ego_xy_m`` comfortably."""
+        if self._map is not static_map:
+            self._map = static_map
+            self._tex = [None] * len(self.levels)
+        for k, lv in enumerate(self.levels):
+            tex = self._tex[k]
+            if tex is not None:
+                cx, cy = tex.anchor_xy_m
+                if max(abs(ego_xy_m[0] - cx), abs(ego_xy_m[1] - cy)) <= lv.recentre_m:
+                    continue
+            self._tex[k] = build_ground_texture(static_map, ego_xy_m, lv.half_size_m, lv.res_m)
+        return tuple(t for t in self._tex if t is not None)
 
 
 #: Texture cache shared by renderers that are not given their own (one map texture per process).
@@ -399,8 +427,7 @@ def _decals(category: str) -> tuple[tuple[int, NDArray[np.float64], str], ...]:
     """Windows and wheels per category: (face index, (4, 3) unit-box polygon, 'glass' | 'tyre')."""
     out: list[tuple[int, NDArray[np.float64], str]] = []
     if (
-        category.startswith("vehicle.car")
-        or category.startswith("vehicle.emergency")
+        category.startswith(("vehicle.car", "vehicle.emergency"))
         or category == "vehicle.construction"
     ):
         out += [
@@ -421,7 +448,7 @@ def _decals(category: str) -> tuple[tuple[int, NDArray[np.float64], str], ...]:
             for f in (2, 3)
             for a0, a1 in ((0.28, 0.38), (-0.4, -0.3))
         ]
-    elif category.startswith("vehicle.truck") or category.startswith("vehicle.trailer"):
+    elif category.startswith(("vehicle.truck", "vehicle.trailer")):
         out += [(0, _face_rect(0, -0.42, 0.42, 0.5, 0.8), "glass")]
         out += [
             (f, _face_rect(f, a0, a1, 0.0, 0.22), "tyre")
@@ -541,12 +568,20 @@ class _CameraCache:
     w_background: NDArray[np.float32]  # (H, W) 1 - w_ground
     background: NDArray[np.uint8]  # (H, W, 3) sky gradient / haze colour
     rays_ego: NDArray[np.float32]  # (H, W, 3) ray directions in the ego frame (general path)
+    fine: NDArray[np.uint8]  # (H, W) 1 where the ground is looked up in the fine texture level
     row_ground: int  # rows above this one are sky only (no texture lookup needed)
+    row_fine: int  # rows from this one on have fine-level pixels
+    row_coarse_end: int  # rows from this one on are fine level only
     row_clear: int  # rows from this one on have < 2 % haze (texture only, no blending)
 
 
 _HORIZON = np.array([196.0, 206.0, 218.0])
 _ZENITH = np.array([92.0, 138.0, 204.0])
+
+
+def _rows(mask: NDArray[np.bool_]) -> NDArray[np.int64]:
+    """Indices of the rows of a (H, W) mask that have any True."""
+    return np.nonzero(mask.any(axis=1))[0]
 
 
 class CameraRenderer:
@@ -592,72 +627,87 @@ class CameraRenderer:
         elev = np.arctan2(dz, np.hypot(d[..., 0], d[..., 1]))
         t = np.clip(elev / 0.6, 0.0, 1.0)[..., None]
         sky = _HORIZON * (1 - t) + _ZENITH * t
-        any_ground = np.nonzero(ground.any(axis=1))[0]
-        row_ground = int(any_ground[0]) if len(any_ground) else m.height
-        hazy = np.nonzero((haze >= 0.02).any(axis=1))[0]
-        row_clear = max(row_ground, int(hazy[-1]) + 1 if len(hazy) else 0)
+        fine = ground & (dist < FINE_TEXTURE_RANGE_M)
+        coarse = ground & ~fine
+        H = m.height
+        rg, rf, rc, rh = _rows(ground), _rows(fine), _rows(coarse), _rows(haze >= 0.02)
+        row_ground = int(rg[0]) if len(rg) else H
+        row_fine = max(row_ground, int(rf[0]) if len(rf) else H)
+        row_coarse_end = max(row_fine, int(rc[-1]) + 1 if len(rc) else row_ground)
+        row_clear = max(row_ground, int(rh[-1]) + 1 if len(rh) else 0)
         return _CameraCache(
-            row_ground=row_ground,
-            row_clear=row_clear,
             ground_xy_ego=np.stack([gx, gy], axis=-1).astype(np.float32),
             w_ground=(1.0 - haze).astype(np.float32),
             w_background=haze.astype(np.float32),
             background=np.clip(sky, 0, 255).astype(np.uint8),
             rays_ego=(d / np.linalg.norm(d, axis=-1, keepdims=True)).astype(np.float32),
+            fine=fine.astype(np.uint8),
+            row_ground=row_ground,
+            row_fine=row_fine,
+            row_coarse_end=row_coarse_end,
+            row_clear=row_clear,
         )
 
     # -- ground ------------------------------------------------------------------------------------
 
-    def _ground(
-        self, i: int, tex: GroundTexture, world_T_ego: NDArray[np.float64]
+    @staticmethod
+    def _lookup(
+        tex: GroundTexture, A: NDArray[np.float64], ground_xy: NDArray[np.float32]
     ) -> NDArray[np.uint8]:
-        """Ground + sky image of camera ``i`` (H, W, 3)."""
+        """Texture colours at ego ground points (h, W, 2) given the ego->world 2-D pose ``A`` (3, 3)."""
+        M = (tex.px_T_world() @ A)[:2].astype(np.float32)  # ego ground metres -> texel (col, row)
+        maps = cv2.transform(ground_xy, M)
+        return cv2.remap(
+            tex.image,
+            maps,
+            None,
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=_GRASS,
+        )
+
+    def _ground(
+        self, i: int, textures: tuple[GroundTexture, ...], world_T_ego: NDArray[np.float64]
+    ) -> NDArray[np.uint8]:
+        """Ground + sky image of camera ``i`` (H, W, 3): fine texture near, coarse far, haze, sky."""
         c = self._caches[i]
         R = world_T_ego[:3, :3]
         planar = abs(R[2, 2] - 1.0) < 1e-9 and abs(world_T_ego[2, 3]) < 1e-9
-        P = tex.px_T_world()
         if not planar:
-            maps, w_g, w_b, bg = self._ground_general(i, P, world_T_ego)
-            g = cv2.remap(
-                tex.image,
-                maps,
-                None,
-                cv2.INTER_LINEAR,
-                borderMode=cv2.BORDER_CONSTANT,
-                borderValue=_GRASS,
-            )
-            return cv2.blendLinear(g, bg, w_g, w_b)
-        # texel = px_T_world @ world_T_ego (2-D part) @ ground_xy_ego; only rows that show ground
-        A = P @ np.array(
+            return self._ground_general(i, textures, world_T_ego)
+        fine_tex, coarse_tex = textures[0], textures[-1]
+        A = np.array(
             [
                 [R[0, 0], R[0, 1], world_T_ego[0, 3]],
                 [R[1, 0], R[1, 1], world_T_ego[1, 3]],
                 [0, 0, 1],
             ]
         )
-        r0, r1 = c.row_ground, c.row_clear
+        H = c.background.shape[0]
+        r0, rf, rc, r1 = c.row_ground, c.row_fine, c.row_coarse_end, c.row_clear
         out = np.empty_like(c.background)
         out[:r0] = c.background[:r0]
-        if r0 < out.shape[0]:
-            maps = cv2.transform(c.ground_xy_ego[r0:], A[:2].astype(np.float32))
-            g = cv2.remap(
-                tex.image,
-                maps,
-                None,
-                cv2.INTER_LINEAR,
-                borderMode=cv2.BORDER_CONSTANT,
-                borderValue=_GRASS,
+        if r0 >= H:
+            return out
+        g = np.empty_like(out[r0:])  # ground colours of rows r0..H
+        if rc > r0:  # coarse rows r0..rc
+            g[: rc - r0] = self._lookup(coarse_tex, A, c.ground_xy_ego[r0:rc])
+        if rf < H:  # fine rows rf..H; rows rf..rc hold both levels: take fine where it applies
+            gf = self._lookup(fine_tex, A, c.ground_xy_ego[rf:])
+            if rc > rf:
+                dst = g[rf - r0 : rc - r0]
+                cv2.copyTo(gf[: rc - rf], c.fine[rf:rc], dst)
+            g[max(rc, rf) - r0 :] = gf[max(rc, rf) - rf :]
+        if r1 > r0:
+            out[r0:r1] = cv2.blendLinear(
+                g[: r1 - r0], c.background[r0:r1], c.w_ground[r0:r1], c.w_background[r0:r1]
             )
-            if r1 > r0:
-                out[r0:r1] = cv2.blendLinear(
-                    g[: r1 - r0], c.background[r0:r1], c.w_ground[r0:r1], c.w_background[r0:r1]
-                )
-            out[r1:] = g[r1 - r0 :]
+        out[r1:] = g[r1 - r0 :]
         return out
 
     def _ground_general(
-        self, i: int, P: NDArray[np.float64], world_T_ego: NDArray[np.float64]
-    ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32], NDArray[np.uint8]]:
+        self, i: int, textures: tuple[GroundTexture, ...], world_T_ego: NDArray[np.float64]
+    ) -> NDArray[np.uint8]:
         """Slow path for a non-planar ego pose (pitched / raised): full ray-plane intersection."""
         m, c = self.models[i], self._caches[i]
         world_T_cam = world_T_ego @ m.ego_T_cam
@@ -672,10 +722,17 @@ class CameraRenderer:
         haze = np.where(
             ground, 1.0 - np.exp(-np.where(ground, dist, 0.0) / self.lighting.haze_m), 1.0
         )
-        maps = np.stack([P[0, 0] * gx + P[0, 2], P[1, 1] * gy + P[1, 2]], axis=-1).astype(
-            np.float32
+        world_xy = np.stack([gx, gy], axis=-1).astype(np.float32)
+        identity = np.eye(3)
+        g = self._lookup(textures[-1], identity, world_xy)
+        cv2.copyTo(
+            self._lookup(textures[0], identity, world_xy),
+            (ground & (dist < FINE_TEXTURE_RANGE_M)).astype(np.uint8),
+            g,
         )
-        return maps, (1 - haze).astype(np.float32), haze.astype(np.float32), c.background
+        return cv2.blendLinear(
+            g, c.background, (1 - haze).astype(np.float32), haze.astype(np.float32)
+        )
 
     # -- boxes -------------------------------------------------------------------------------------
 
@@ -791,7 +848,7 @@ class CameraRenderer:
         """Render all cameras: (n_cams, H, W, 3) uint8 RGB, in the order of ``self.models``."""
         light = lighting or self.lighting
         world_T_ego = np.asarray(world.ego.world_T_ego, dtype=np.float64)
-        tex = self.textures.get(
+        textures = self.textures.get(
             world.static_map, (float(world_T_ego[0, 3]), float(world_T_ego[1, 3]))
         )
         boxes = _boxes_of(world)
@@ -811,7 +868,7 @@ class CameraRenderer:
         if abs(light.brightness - 1.0) > 1e-6:
             lut = np.clip(np.arange(256) * light.brightness, 0, 255).astype(np.uint8)
         for i in range(len(self.models)):
-            img = self._ground(i, tex, world_T_ego)
+            img = self._ground(i, textures, world_T_ego)
             self._draw_boxes(img, i, boxes, corners_w, world_T_ego, light)
             if lut is not None:
                 img = cv2.LUT(img, lut)

@@ -37,7 +37,7 @@ import json
 import sys
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import cv2
 import numpy as np
@@ -237,7 +237,7 @@ class DatasetWriter:
         tmp.replace(self.out / "index.json")
         return self.out / "index.json"
 
-    def __enter__(self) -> DatasetWriter:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -43,7 +43,7 @@ STOP_LINE_JUNCTIONS: tuple[str, ...] = (
     "allway_stop",
 )
 STOP_LINE_DEPTH_M = 0.6
-_CACHE_VERSION = 4  # bump whenever the mapping below changes (invalidates disk caches)
+_CACHE_VERSION = 5  # bump whenever the mapping below changes (invalidates disk caches)
 
 
 def _is_road_lane(lane: Any) -> bool:
@@ -291,6 +291,11 @@ def build_static_map(net_file: Path, additional: tuple[Path, ...] = ()) -> Stati
     for node in sorted(net.getNodes(), key=lambda n: n.getID()):
         if node.getType() in ("dead_end", "internal"):
             continue
+        if not any(
+            e.getFunction() == "" and any(_is_road_lane(x) for x in e.getLanes())
+            for e in node.getIncoming()
+        ):
+            continue  # rail-only or footpath-only junctions are no road surface
         parts = list(internal_by_node.get(node.getID(), []))
         shape = node.getShape()
         if shape is not None and len(shape) >= 3:

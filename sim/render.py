@@ -194,8 +194,8 @@ def radar_panel(
         order = np.argsort(-frame.radar.sweep)  # oldest first, keyframe on top
         for i in order:
             col = _SWEEP_COLOURS[int(frame.radar.sweep[i]) % len(_SWEEP_COLOURS)]
-            p = (int(round(disp[i, 0])), int(round(disp[i, 1])))
-            q = (int(round(tip[i, 0])), int(round(tip[i, 1])))
+            p = (int(np.rint(disp[i, 0])), int(np.rint(disp[i, 1])))
+            q = (int(np.rint(tip[i, 0])), int(np.rint(tip[i, 1])))
             if p != q:
                 cv2.line(img, p, q, col, 1, cv2.LINE_AA)
             cv2.circle(img, p, 2, col, -1, cv2.LINE_AA)

@@ -147,7 +147,7 @@ class SensorRig:
             radar=radar if radar is not None else RadarPoints.empty(),
             ego_T_radar=self.ego_T_radar.copy(),
             world_T_ego=np.asarray(world.ego.world_T_ego, dtype=np.float64).copy(),
-            timestamp_us=int(round(world.time_s * 1e6)),
+            timestamp_us=round(world.time_s * 1e6),
             frame_id=frame_id,
             condition=cond,
             meta=frame_meta,

@@ -17,7 +17,13 @@ Ego control (``step(accel_mps2, curvature_1pm)``):
 
 Collisions: SUMO's own checks (``--collision.action warn``, physical overlap only, junctions on)
 plus an oriented-footprint overlap test of the ego against nearby vehicles (SUMO skips egos
-moved off their lane). Both appear in ``WorldState.collisions`` with an at-fault flag.
+moved off their lane). Both land in ``WorldState.collisions`` with the contact kind (front /
+rear / lateral) and nuPlan's at-fault rule (see :class:`sim.world.Collision`). With ``warn`` the
+vehicles keep overlapping, so a contact is reported on every step until they separate; closed-loop
+metrics should end the episode on the first ego collision.
+
+Scripted events (``scenario.events``) fire at their ``at_s``; what happened is appended to
+``SumoWorld.event_log``.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ import contextlib
 import math
 import zlib
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Self
 
@@ -134,6 +141,34 @@ def vehicle_colour(vid: str, category: str) -> tuple[int, int, int]:
 def nav_deg_to_yaw_rad(angle_deg: float) -> float:
     """SUMO navigational angle (0 = north, clockwise, degrees) -> math yaw (CCW from +x, radians)."""
     return math.radians(90.0 - angle_deg)
+
+
+def _clip_convex(subject: NDArray[np.float64], clip: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Intersection polygon (K, 2) of two convex polygons (Sutherland-Hodgman); K = 0 if disjoint."""
+
+    def side(p: NDArray[np.float64], a: NDArray[np.float64], b: NDArray[np.float64]) -> float:
+        return float((b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0]))
+
+    # Orient the clip polygon counter-clockwise so that "inside" is the left side of each edge.
+    area2 = float(
+        np.sum(clip[:, 0] * np.roll(clip[:, 1], -1) - np.roll(clip[:, 0], -1) * clip[:, 1])
+    )
+    clip = clip if area2 > 0 else clip[::-1]
+    out = [np.asarray(p, dtype=np.float64) for p in subject]
+    for a, b in zip(clip, np.roll(clip, -1, axis=0), strict=True):
+        pts, out = out, []
+        for j, p in enumerate(pts):
+            q = pts[j - 1]
+            sp, sq = side(p, a, b), side(q, a, b)
+            if sp >= 0:
+                if sq < 0:
+                    out.append(q + (p - q) * (sq / (sq - sp)))
+                out.append(p)
+            elif sq >= 0:
+                out.append(q + (p - q) * (sq / (sq - sp)))
+        if not out:
+            return np.zeros((0, 2))
+    return np.array(out)
 
 
 def _obb_overlap(a: NDArray[np.float64], b: NDArray[np.float64]) -> bool:
@@ -541,12 +576,14 @@ class SumoWorld:
     def _state(self, sumo_collisions: list[Collision]) -> WorldState:
         ego = self._ego_state()
         vehicles = self._vehicles()
-        collisions = list(sumo_collisions)
+        collisions: list[Collision] = []
         if self._ego_active:
-            seen = {c.other_id for c in collisions}
-            collisions += [
-                c for c in self._geometric_collisions(ego, vehicles) if c.other_id not in seen
-            ]
+            geometric = {c.other_id: c for c in self._geometric_collisions(ego, vehicles)}
+            for c in sumo_collisions:
+                g = geometric.pop(c.other_id, None)
+                # Prefer the geometric classification (contact point); keep SUMO's otherwise.
+                collisions.append(replace(g, source="sumo+geometry") if g is not None else c)
+            collisions += geometric.values()
         return WorldState(
             self._time_s,
             ego,
@@ -558,6 +595,7 @@ class SumoWorld:
         )
 
     def _sumo_collisions(self, ls: Any, ego: str) -> list[Collision]:
+        """SUMO's ego collisions; SUMO's "collider" (the follower) is taken as at fault."""
         out = []
         for col in ls.simulation.getCollisions():
             if ego not in (col.collider, col.victim):
@@ -573,39 +611,66 @@ class SumoWorld:
                     float(col.colliderSpeed if at_fault else col.victimSpeed),
                     float(col.victimSpeed if at_fault else col.colliderSpeed),
                     self._type(other_type)[3],
+                    "front" if at_fault else "rear",
                 )
             )
         return out
 
+    def _ego_in_one_lane(self) -> bool:
+        """Whether the ego's footprint lies fully inside its current lane (for lateral fault)."""
+        import libsumo
+
+        from scenarios.build import EGO_ID
+
+        lane = self._ego_lane
+        if not lane:
+            return False
+        lat = libsumo.vehicle.getLateralLanePosition(EGO_ID)
+        half = libsumo.lane.getWidth(lane) / 2.0
+        return abs(lat) + self._ego_dims[1] / 2.0 <= half + 1e-3
+
     def _geometric_collisions(
         self, ego: EgoState, vehicles: tuple[VehicleBox, ...]
     ) -> list[Collision]:
+        """Footprint overlaps of the ego, classified with nuPlan's at-fault rule.
+
+        Not at fault when the ego stands still (< 0.05 m/s); at fault when the other vehicle
+        stands still; otherwise by the contact point (centroid of the overlap) in the ego box:
+        front -> at fault, rear -> not at fault, lateral -> at fault iff the ego is not fully
+        inside one lane.
+        """
         if not vehicles:
             return []
         box = ego.box()
         ego_c = np.asarray(box.centre_xy_m)
         ego_corners = box.corners_xy()
         fwd = ego.world_T_ego[:2, 0]
+        left = np.array([-fwd[1], fwd[0]])
         centres = np.array([v.centre_xy_m for v in vehicles])
         near = np.nonzero(np.sum((centres - ego_c) ** 2, axis=1) < _COLLISION_RADIUS_M**2)[0]
         out = []
         for i in near:
             v = vehicles[i]
-            d = centres[i] - ego_c
-            if _obb_overlap(ego_corners, v.corners_xy()):
-                ahead = float(d @ fwd)
-                lateral = float(abs(fwd[0] * d[1] - fwd[1] * d[0]))
-                at_fault = ahead > 0 and math.atan2(lateral, ahead) < math.radians(60.0)
-                out.append(
-                    Collision(
-                        v.vid,
-                        at_fault,
-                        "geometry",
-                        ego.speed_mps,
-                        float(np.hypot(*v.velocity_xy_mps)),
-                        v.category,
-                    )
-                )
+            other = v.corners_xy()
+            if not _obb_overlap(ego_corners, other):
+                continue
+            overlap = _clip_convex(ego_corners, other)
+            contact = overlap.mean(axis=0) if len(overlap) else 0.5 * (ego_c + centres[i])
+            u = float((contact - ego_c) @ fwd) / (box.length_m / 2.0)
+            w = float((contact - ego_c) @ left) / (box.width_m / 2.0)
+            kind = "front" if u >= abs(w) else "rear" if -u >= abs(w) else "lateral"
+            other_speed = float(np.hypot(*v.velocity_xy_mps))
+            if ego.speed_mps < 0.05:
+                at_fault = False
+            elif other_speed < 0.05:
+                at_fault = True
+            elif kind == "lateral":
+                at_fault = not self._ego_in_one_lane()
+            else:
+                at_fault = kind == "front"
+            out.append(
+                Collision(v.vid, at_fault, "geometry", ego.speed_mps, other_speed, v.category, kind)
+            )
         return out
 
     # --- scripted events -----------------------------------------------------------------------------

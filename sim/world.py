@@ -87,12 +87,15 @@ class Collision:
 
     Attributes:
         other_id: backend id of the other vehicle.
-        ego_at_fault: True when the ego drove into the other vehicle (SUMO's "collider", or for a
-            geometric overlap, the other vehicle lies within 60 degrees of the ego's heading).
-        source: "sumo" (SUMO's own check) or "geometry" (the backend's footprint overlap test,
-            needed because SUMO does not check an ego that was moved off its lane).
+        ego_at_fault: nuPlan's rule on the footprint overlap: not at fault while the ego stands
+            still; at fault against a stopped vehicle, for a front contact, or for a lateral one
+            when the ego is not fully inside one lane; not at fault for a rear contact. (Only
+            SUMO's own report available: at fault when the ego is SUMO's "collider".)
+        source: "sumo" (SUMO's own check only), "geometry" (the backend's footprint overlap
+            test only; SUMO does not check an ego moved off its lane) or "sumo+geometry".
         ego_speed_mps, other_speed_mps: speeds at the moment of contact.
         other_category: nuScenes-style category of the other vehicle.
+        kind: where the ego was hit: "front", "rear" or "lateral" (contact point in the ego box).
     """
 
     other_id: str
@@ -101,6 +104,7 @@ class Collision:
     ego_speed_mps: float = 0.0
     other_speed_mps: float = 0.0
     other_category: str = "vehicle.car"
+    kind: str = ""
 
 
 @dataclass(frozen=True)

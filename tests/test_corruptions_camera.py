@@ -162,8 +162,9 @@ def test_lens_dirt_coverage_and_nesting() -> None:
     f = random_frame(6, 96, 192, 0).replace(images=np.full((6, 96, 192, 3), 255, np.uint8))
     prev = None
     for s, cov in zip(range(1, 6), (0.05, 0.10, 0.20, 0.35, 0.50)):
-        changed = (apply(f, "lens_dirt", s, seed=1).images < 250).any(-1)
-        assert abs(changed.mean() - cov) < 0.12, (s, changed.mean())
+        # fully dirty pixels are <= ~135 (alpha >= 0.85 towards a dark colour); < 200 ~ mask > 0.5
+        changed = apply(f, "lens_dirt", s, seed=1).images[..., 0] < 200
+        assert abs(changed.mean() - cov) < 0.06, (s, changed.mean())
         if prev is not None:
             assert np.all(changed[prev])
         prev = changed

@@ -638,7 +638,9 @@ def test_sim_sensors_import_no_torch() -> None:
         "bad = [m for m in ('torch', 'corruptions', 'reports', 'bevcar.model') if m in sys.modules]; "
         "print(bad); sys.exit(1 if bad else 0)"
     )
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    res = subprocess.run(
+        [sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=60
+    )
     assert res.returncode == 0, res.stdout + res.stderr
 
 

@@ -187,3 +187,50 @@ def test_any_sumo_network_runs_without_a_scenario_file(world_factory: list[SumoW
     for _ in range(10):
         s = w.step()
     assert s.ego_active and len(s.ego.route_edges) >= 1
+
+
+class _LaneStub:
+    """Stands in for a SumoWorld in the at-fault classification (no libsumo needed)."""
+
+    def __init__(self, in_lane: bool) -> None:
+        self.in_lane = in_lane
+
+    def _ego_in_one_lane(self) -> bool:
+        return self.in_lane
+
+
+def test_at_fault_rule_follows_nuplan_classes() -> None:
+    from sim.sumo_backend import _clip_convex
+    from sim.world import EgoState, VehicleBox
+
+    square = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]])
+    np.testing.assert_allclose(_clip_convex(square, square + 1.0).mean(axis=0), (1.5, 1.5))
+    assert len(_clip_convex(square, square + 5.0)) == 0
+
+    ego = EgoState(np.eye(4), speed_mps=5.0)  # rear axle at the origin, heading +x; centre at x = 1
+    front_x = 1.0 + ego.length_m / 2
+
+    def classify(x: float, y: float, speed_mps: float, in_lane: bool = True, ego_v: float = 5.0):
+        other = VehicleBox("o", (x, y), 0.0, 0.0, 4.0, 1.8, 1.5, (speed_mps, 0.0))
+        e = EgoState(ego.world_T_ego, speed_mps=ego_v)
+        (c,) = SumoWorld._geometric_collisions(_LaneStub(in_lane), e, (other,))  # type: ignore[arg-type]
+        return c.kind, c.ego_at_fault
+
+    assert classify(front_x + 1.5, 0.0, 3.0) == ("front", True)  # ego drives into a slower car
+    assert classify(1.0 - ego.length_m / 2 - 1.5, 0.0, 8.0) == ("rear", False)  # rear-ended
+    assert classify(1.0 - ego.length_m / 2 - 1.5, 0.0, 0.0) == ("rear", True)  # other stopped
+    assert classify(1.0, 1.6, 5.0, in_lane=True) == ("lateral", False)
+    assert classify(1.0, 1.6, 5.0, in_lane=False) == ("lateral", True)
+    assert classify(front_x + 1.5, 0.0, 3.0, ego_v=0.0) == ("front", False)  # ego stopped
+
+
+def test_cut_in_and_repeated_braking_in_stop_and_go(world_factory: list[SumoWorld]) -> None:
+    w = _world(world_factory, "stop_and_go")
+    s = w.reset(0)
+    speeds = []
+    while s.time_s < 12.5:
+        s = w.step()
+        speeds.append(s.ego.speed_mps)
+    cut = [e for e in w.event_log if "cut_in:" in e]
+    assert cut and cut[0].startswith("t=12.00s") and "skipped" not in cut[0]
+    assert min(speeds) < 1.0 < max(speeds) - 5.0  # the ego came (almost) to a stop and moved again

@@ -1,0 +1,83 @@
+"""Deterministic streams of simulated (SensorFrame, BEVTarget) pairs for evaluation and training.
+
+A stream runs the named scenarios one after another, each with its own episode seed, and keeps
+one keyframe every ``stride`` simulation steps. The same arguments give the same frames in any
+process, which is what lets a killed evaluation resume by regenerating its inputs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from bevcar.contract import REF_CAMERA_INDEX, BEVTarget, SensorFrame
+
+#: Episode seeds of evaluation streams start here; training streams must stay below it.
+EVAL_SEED_OFFSET = 100_000
+
+
+@dataclass(frozen=True)
+class SimStreamSpec:
+    """What to simulate.
+
+    Attributes:
+        scenarios: scenario names (or YAML paths), visited round-robin, one episode each.
+        frames: total keyframes to yield.
+        seed: base seed; episode e uses seed + e.
+        image_hw: rendered camera size (H, W).
+        stride: simulation steps between kept keyframes.
+        warmup_steps: steps simulated before the first keyframe of an episode (traffic fills in).
+        frames_per_episode: keyframes taken from one episode before moving on.
+    """
+
+    scenarios: tuple[str, ...]
+    frames: int
+    seed: int
+    image_hw: tuple[int, int] = (112, 224)
+    stride: int = 5
+    warmup_steps: int = 20
+    frames_per_episode: int = 8
+
+
+def sim_frames(spec: SimStreamSpec) -> Iterator[tuple[SensorFrame, BEVTarget]]:
+    """Yield ``spec.frames`` (frame, target) pairs; frame ids are stable across runs."""
+    from scenarios import load_scenario
+    from sim.gt import rasterize_target
+    from sim.sensors import SensorRig, SensorRigConfig
+    from sim.sumo_backend import SumoWorld
+
+    if spec.frames <= 0:
+        return
+    h, w = spec.image_hw
+    rig = SensorRig(SensorRigConfig(width=w, height=h))
+    produced = 0
+    episode = 0
+    while produced < spec.frames:
+        name = spec.scenarios[episode % len(spec.scenarios)]
+        ep_seed = spec.seed + episode
+        rig.new_episode(ep_seed)
+        world = SumoWorld(load_scenario(name))
+        try:
+            state = world.reset(seed=ep_seed)
+            for _ in range(spec.warmup_steps):
+                if world.done:
+                    break
+                state = world.step()
+            taken = 0
+            while taken < spec.frames_per_episode and produced < spec.frames and not world.done:
+                frame_id = f"sim:{world.scenario.name}:seed{ep_seed}:t{state.time_s:.2f}"
+                rng = np.random.default_rng([ep_seed, taken])
+                frame = rig.render(state, frame_id, rng, meta={"scene": f"{world.scenario.name}-{ep_seed}"})
+                target = rasterize_target(state, frame.ego_T_cam[REF_CAMERA_INDEX])
+                yield frame, target
+                produced += 1
+                taken += 1
+                for _ in range(spec.stride):
+                    if world.done:
+                        break
+                    state = world.step()
+        finally:
+            world.close()
+        episode += 1
