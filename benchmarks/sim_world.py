@@ -1,6 +1,7 @@
 """Benchmark the SUMO world: step time with ~300 vehicles and GT rasterisation time per frame.
 
-Run: ``python benchmarks/sim_world.py [--vehicles 300] [--steps 300]``. Prints medians (and p90):
+Run: ``python benchmarks/sim_world.py [--vehicles 300] [--steps 300]``. Prints medians (and p90)
+of wall time (and, for the step, process CPU time, which a busy shared machine inflates less):
 * ``sumo step``: ``SumoWorld.step()`` end to end (libsumo step + reading every vehicle into
   VehicleBoxes + ego collision checks), target <= 5 ms at 300 vehicles;
 * ``libsumo.simulationStep`` alone, for reference;
@@ -55,11 +56,12 @@ def main() -> None:
         while len(state.vehicles) < args.vehicles and state.time_s < 120.0:
             state = world.step()
         print(f"warm-up: {state.time_s:.1f} s simulated, {len(state.vehicles)} vehicles")
-        step_ms, raw_ms, counts, states = [], [], [], []
+        step_ms, step_cpu_ms, raw_ms, counts, states = [], [], [], [], []
         for i in range(args.steps):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             state = world.step()
             step_ms.append((time.perf_counter() - t0) * 1e3)
+            step_cpu_ms.append((time.process_time() - c0) * 1e3)
             counts.append(len(state.vehicles))
             if i % max(1, args.steps // args.gt_frames) == 0:
                 states.append(state)
@@ -75,6 +77,7 @@ def main() -> None:
         f"vehicles during measurement: median {int(np.median(counts))} (min {min(counts)}, max {max(counts)})"
     )
     print(f"sumo step (SumoWorld.step, {len(step_ms)} steps): {fmt(step_ms)}")
+    print(f"  same, process CPU time (robust to a busy machine): {fmt(step_cpu_ms)}")
     print(f"libsumo.simulationStep alone:            {fmt(raw_ms)}")
     _bench_gt("urban_grid, 300 vehicles", states, ego_T_ref)
     # A dense motorway jam puts many more vehicles (and occluders) inside the 100 m x 100 m grid.

@@ -5,8 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from bevcar.contract import CAMERA_NAMES, RADAR_NAMES
+from bevcar.contract import CAMERA_NAMES, RADAR_NAMES, ContractError
 
+from .base import CorruptionError
 from .registry import ALIASES, all_corruptions
 
 
@@ -27,7 +28,10 @@ def cmd_list(args: argparse.Namespace) -> int:
                 print(f"    {k}: {_format_param(v)}")
             print(f"    source: {c.anchor}")
     print()
-    print(f"per-sensor variants: camera_crash:<{'|'.join(CAMERA_NAMES)}>, radar_outage:<{'|'.join(RADAR_NAMES)}>")
+    print(
+        f"per-sensor variants: camera_crash:<{'|'.join(CAMERA_NAMES)}>, "
+        f"radar_outage:<{'|'.join(RADAR_NAMES)}>"
+    )
     print(f"composites: 'a+b' (stage order), aliases {ALIASES}")
     return 0
 
@@ -39,28 +43,44 @@ def cmd_gallery(args: argparse.Namespace) -> int:
 
     frame = load_frame(args.frame) if args.frame else None
     names = [n for n in args.only.split(",") if n] or None
-    for p in write_gallery(args.out, frame=frame, camera=args.camera, seed=args.seed, names=names, source=args.source):
+    for p in write_gallery(
+        args.out, frame=frame, camera=args.camera, seed=args.seed, names=names, source=args.source
+    ):
         print(p)
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m corruptions", description="Corruption registry tools.")
+    ap = argparse.ArgumentParser(
+        prog="python -m corruptions", description="Corruption registry tools."
+    )
     sub = ap.add_subparsers(dest="cmd", required=True)
     p_list = sub.add_parser("list", help="print the corruption registry")
-    p_list.add_argument("-v", "--verbose", action="store_true", help="also print parameter tables and sources")
+    p_list.add_argument(
+        "-v", "--verbose", action="store_true", help="also print parameter tables and sources"
+    )
     p_list.set_defaults(func=cmd_list)
     p_gal = sub.add_parser("gallery", help="write PNG grids (corruption x severity)")
     p_gal.add_argument("--out", required=True, help="output directory")
-    p_gal.add_argument("--frame", default=None, help="a frame .npz written by corruptions.io.save_frame")
-    p_gal.add_argument("--source", default="auto", choices=("auto", "sim", "demo"),
-                       help="default frame when --frame is not given: sim hook, own demo frame, or auto")
+    p_gal.add_argument(
+        "--frame", default=None, help="a frame .npz written by corruptions.io.save_frame"
+    )
+    p_gal.add_argument(
+        "--source",
+        default="auto",
+        choices=("auto", "sim", "demo"),
+        help="default frame when --frame is not given: sim hook, own demo frame, or auto",
+    )
     p_gal.add_argument("--camera", default="CAM_FRONT", choices=CAMERA_NAMES)
     p_gal.add_argument("--seed", type=int, default=0)
     p_gal.add_argument("--only", default="", help="comma-separated corruption names")
     p_gal.set_defaults(func=cmd_gallery)
     args = ap.parse_args(argv)
-    return int(args.func(args))
+    try:
+        return int(args.func(args))
+    except (CorruptionError, ContractError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

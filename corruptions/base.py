@@ -167,7 +167,9 @@ def scene_key(frame: SensorFrame) -> str:
     return f"frame:{frame.frame_id}"
 
 
-def record(frame: SensorFrame, name: str, severity: int, seed: int, **realised: Any) -> dict[str, Any]:
+def record(
+    frame: SensorFrame, name: str, severity: int, seed: int, **realised: Any
+) -> dict[str, Any]:
     """New ``meta`` dict with one entry appended to ``meta['corruptions']`` (the run manifest)."""
     meta = dict(frame.meta)
     log = list(meta.get("corruptions", []))

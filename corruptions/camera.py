@@ -26,10 +26,10 @@ from bevcar.contract import CAMERA_NAMES, SensorFrame
 
 from .base import (
     Context,
+    expand3,
     level,
     make_rng,
     pixel_scale,
-    expand3,
     record,
     to_float,
     to_uint8,
@@ -41,13 +41,15 @@ Images = NDArray[np.uint8]
 # --- shared kernels -----------------------------------------------------------------------------
 
 
-def line_kernel(length_px: float, sigma_px: float, angle_deg: float) -> tuple[NDArray[np.float32], tuple[int, int]]:
+def line_kernel(
+    length_px: float, sigma_px: float, angle_deg: float
+) -> tuple[NDArray[np.float32], tuple[int, int]]:
     """One-sided motion-blur kernel: Gaussian weights exp(-t^2 / 2 sigma^2), t = 0..length.
 
     Same kernel shape as ImageNet-C's ``motion_blur`` (weights along one side of a line of
     2 r + 1 taps). Returns (kernel, anchor) for cv2.filter2D; the anchor is the t = 0 tap.
     """
-    n = max(int(round(length_px)), 1)
+    n = max(round(length_px), 1)
     t = np.arange(n, dtype=np.float64)
     w = np.exp(-(t**2) / (2.0 * max(sigma_px, 1e-3) ** 2))
     a = math.radians(angle_deg)
@@ -86,7 +88,7 @@ def _frame_rng(ctx: Context, name: str, frame: SensorFrame) -> np.random.Generat
 LOW_LIGHT_PEAK = (0.60, 0.50, 0.40, 0.30, 0.20)  # c, RoboBEV LowLight, indexed s-1
 LOW_LIGHT_LAMBDA = (600.0, 250.0, 120.0, 50.0, 30.0)  # photons at full scale, 10 x [60 .. 3]
 LOW_LIGHT_READ_SIGMA = (0.008, 0.012, 0.018, 0.026, 0.038)  # 0.1 x ImageNet-C gaussian sigmas
-_U_BITS = 12  # Poisson quantile table resolution: 4096 uniform bins per input level
+_U_BITS = 12  # low-light quantile table resolution: 4096 uniform bins per input level
 
 
 @lru_cache(maxsize=1)
@@ -95,22 +97,34 @@ def _normal_table() -> NDArray[np.float32]:
     return special.ndtri((np.arange(65536) + 0.5) / 65536.0).astype(np.float32)
 
 
-def _poisson_table(means: NDArray[np.float64]) -> NDArray[np.uint16]:
-    """(256, 4096) Poisson quantiles: row L, column j = ppf((j + 0.5) / 4096; means[L]).
+@lru_cache(maxsize=16)
+def _low_light_table(severity: int, lo: int, hi: int) -> NDArray[np.uint8]:
+    """(256 * 4096,) uint8 quantile table of the low-light output for each input level.
 
-    Sampling Poisson(mean[L]) by table look-up with a 12-bit uniform is exact up to the 1/4096
-    quantisation of the uniform (tails below 1.2e-4 are folded into the last bin) and ~10x faster
-    than ``Generator.poisson`` on 7 M pixels, which is what makes low light fit the budget.
+    For input level L the output is round(255 clip(K / lambda + sigma N)) with
+    K ~ Poisson(lambda y_L), y_L = ((L - lo) / (hi - lo))^2 c. Its exact distribution over the 256
+    output values (Poisson pmf x Gaussian bin probabilities) is inverted at 4096 uniform quantiles,
+    so one 12-bit uniform per pixel and one look-up give the shot + read noise sample (exact up to
+    the 1/4096 quantisation of the uniform). Cached per (level, frame range): ~0.1-0.3 s to build.
     """
-    m_max = float(means.max())
-    k_max = int(m_max + 12.0 * math.sqrt(m_max) + 30.0)
-    k = np.arange(k_max + 1, dtype=np.float64)
-    cdf = stats.poisson.cdf(k[None, :], np.maximum(means[:, None], 1e-12))
+    c = level(LOW_LIGHT_PEAK, severity)
+    lam = level(LOW_LIGHT_LAMBDA, severity)
+    sigma = level(LOW_LIGHT_READ_SIGMA, severity)
+    a, b = lo / 255.0, max(hi, lo + 1) / 255.0
+    y = np.clip((np.arange(256) / 255.0 - a) / (b - a), 0.0, 1.0) ** 2 * c
+    upper = (np.arange(255) + 0.5) / 255.0  # upper bin edges of outputs 0..254
     u = (np.arange(1 << _U_BITS) + 0.5) / (1 << _U_BITS)
-    table = np.empty((len(means), len(u)), np.uint16)
-    for i in range(len(means)):
-        table[i] = np.minimum(np.searchsorted(cdf[i], u, side="left"), k_max)
-    return table
+    table = np.empty((256, 1 << _U_BITS), np.uint8)
+    for i in range(256):
+        m = lam * y[i]
+        sd = math.sqrt(m)
+        k = np.arange(max(0, int(m - 8 * sd - 5)), int(m + 8 * sd + 6))
+        pmf = stats.poisson.pmf(k, m) if m > 0 else (k == 0).astype(np.float64)
+        cdf = pmf @ special.ndtr((upper[None, :] - k[:, None] / lam) / sigma)
+        cdf = np.append(cdf / pmf.sum(), 1.0)
+        table[i] = np.minimum(np.searchsorted(cdf, u, side="left"), 255)
+    table.setflags(write=False)
+    return table.reshape(-1)
 
 
 def low_light_images(
@@ -118,37 +132,30 @@ def low_light_images(
 ) -> Images:
     """Gamma-2 tone curve then Poisson shot noise and Gaussian read noise (RoboBEV LowLight).
 
-    y = ((x - a) / (b - a))^2 * c; y <- Poisson(lambda y) / lambda; y <- y + N(0, sigma^2).
-    a, b are the min / max over the six images of the frame (frame-consistent exposure); the
-    ``per_image_range`` option reproduces RoboBEV's per-image normalisation. Parameters are indexed
-    with severity - 1 (RoboBEV indexes ``[severity]``; their easy/mid/hard = our 3/4/5).
+    y = ((x - a) / (b - a))^2 * c; y <- Poisson(lambda y) / lambda; y <- y + N(0, sigma^2);
+    out = round(255 clip(y)). a, b are the min / max over the six images of the frame
+    (frame-consistent exposure); ``per_image_range`` reproduces RoboBEV's per-image normalisation.
+    Parameters are indexed with severity - 1 (RoboBEV indexes ``[severity]``; their easy/mid/hard
+    = our 3/4/5). Sampling uses the exact output distribution per input level
+    (:func:`_low_light_table`), ~20x faster than ``Generator.poisson`` plus a normal draw.
     """
-    c = level(LOW_LIGHT_PEAK, severity)
-    lam = level(LOW_LIGHT_LAMBDA, severity)
-    sigma = np.float32(level(LOW_LIGHT_READ_SIGMA, severity))
-    normal = _normal_table()
     out = np.empty_like(images)
-    values = np.arange(256, dtype=np.float64) / 255.0
-
-    def tables(sel: Images) -> NDArray[np.uint16]:
-        a, b = float(sel.min()) / 255.0, float(sel.max()) / 255.0
-        b = max(b, a + 1.0 / 255.0)
-        y = np.clip((values - a) / (b - a), 0.0, 1.0) ** 2 * c
-        return _poisson_table(lam * y)
-
-    frame_table = None if per_image_range else tables(images)
-    inv_lam = np.float32(1.0 / lam)
+    frame_table = (
+        None
+        if per_image_range
+        else _low_light_table(severity, int(images.min()), int(images.max()))
+    )
     for i in range(images.shape[0]):
-        table = tables(images[i]) if per_image_range else frame_table
+        table = (
+            _low_light_table(severity, int(images[i].min()), int(images[i].max()))
+            if per_image_range
+            else frame_table
+        )
         n = images[i].size
-        rng = rngs[i]
-        u = np.frombuffer(rng.bytes(2 * n), np.uint16) >> np.uint16(16 - _U_BITS)
+        u = np.frombuffer(rngs[i].bytes(2 * n), np.uint16) >> np.uint16(16 - _U_BITS)
         idx = images[i].reshape(-1).astype(np.int32) << _U_BITS
-        idx += u
-        shot = table.reshape(-1)[idx].astype(np.float32) * inv_lam
-        g = normal[np.frombuffer(rng.bytes(2 * n), np.uint16)]
-        shot += sigma * g
-        out[i] = to_uint8(shot).reshape(images[i].shape)
+        idx |= u
+        out[i] = table[idx].reshape(images[i].shape)
     return out
 
 
@@ -182,13 +189,13 @@ def _streak_layer(
     """
     h, w = hw
     ps = pixel_scale(hw)
-    n_max = int(round(RAIN_DENSITY[-1] * h * w / 1e4))
-    n = int(round(level(RAIN_DENSITY, severity) * h * w / 1e4))
+    n_max = round(RAIN_DENSITY[-1] * h * w / 1e4)
+    n = round(level(RAIN_DENSITY, severity) * h * w / 1e4)
     xy = rng.random((n_max, 2)) * np.array([w, h])
     ang = np.radians(slant_deg + rng.normal(0.0, 3.0, n_max))
     inten = rng.uniform(0.6, 1.0, n_max)
     length = level(RAIN_LENGTH_PX, severity) * ps
-    thick = max(1, int(round(level(RAIN_WIDTH_PX, severity) * ps)))
+    thick = max(1, round(level(RAIN_WIDTH_PX, severity) * ps))
     layer = np.zeros((h, w), np.uint8)
     dx, dy = length * np.sin(ang), length * np.cos(ang)
     shift = 4  # sub-pixel precision bits for cv2.line
@@ -284,7 +291,9 @@ def fog_depth(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
 FOG_PLASMA = ((1.5, 2.0), (2.0, 2.0), (2.5, 1.7), (2.5, 1.5), (3.0, 1.4))  # ImageNet-C (c0, c1)
 
 
-def plasma_fractal(mapsize: int, wibble_decay: float, rng: np.random.Generator) -> NDArray[np.float32]:
+def plasma_fractal(
+    mapsize: int, wibble_decay: float, rng: np.random.Generator
+) -> NDArray[np.float32]:
     """(mapsize, mapsize) diamond-square fractal in [0, 1]; mapsize a power of two.
 
     Our vectorised implementation of the classic algorithm used by ImageNet-C's fog: each pass
@@ -298,7 +307,12 @@ def plasma_fractal(mapsize: int, wibble_decay: float, rng: np.random.Generator) 
         half = step // 2
         # squares: centres get the mean of the 4 corners (toroidal wrap)
         corners = m[0:mapsize:step, 0:mapsize:step]
-        mean = (corners + np.roll(corners, -1, 0) + np.roll(corners, -1, 1) + np.roll(np.roll(corners, -1, 0), -1, 1)) / 4
+        mean = (
+            corners
+            + np.roll(corners, -1, 0)
+            + np.roll(corners, -1, 1)
+            + np.roll(np.roll(corners, -1, 0), -1, 1)
+        ) / 4
         m[half:mapsize:step, half:mapsize:step] = mean + rng.uniform(-wibble, wibble, mean.shape)
         # diamonds: edge midpoints get the mean of their 4 neighbours
         c = m[0:mapsize:step, 0:mapsize:step]
@@ -320,15 +334,15 @@ def fog_plasma_images(images: Images, severity: int, rngs: list[np.random.Genera
     """ImageNet-C fog (P3a): x += c0 * plasma; out = x * max(x0) / (max(x0) + c0).
 
     ImageNet-C draws the fractal at the next power of two >= the image side; we draw it at half that
-    (at most 512) and upsample x2, which keeps the structure relative to the image and drops only the
+    (at most 512) and upsample x2, which keeps the structure relative to the image and drops only
     finest, most decayed octave.
     """
     c0, c1 = level(FOG_PLASMA, severity)
     h, w = images.shape[1:3]
-    side = 1 << int(math.ceil(math.log2(max(h, w))))
+    side = 1 << math.ceil(math.log2(max(h, w)))
     mapsize = min(max(side // 2, 32), 512)
     sub = mapsize / side
-    ch, cw = max(int(round(h * sub)), 1), max(int(round(w * sub)), 1)
+    ch, cw = max(round(h * sub), 1), max(round(w * sub), 1)
     out = np.empty_like(images)
     for i in range(images.shape[0]):
         x = to_float(images[i])
@@ -368,7 +382,7 @@ def _bilinear_spread(zoom: float) -> float:
     Per axis the variance factor at fractional offset u is u^2 + (1 - u)^2; 1 for zoom 1, ~0.63
     for zoom >= 2.
     """
-    x = np.arange(int(math.ceil(zoom * 64)))
+    x = np.arange(math.ceil(zoom * 64))
     src = (x + 0.5) / zoom - 0.5
     u = src - np.floor(src)
     g = float(np.mean(u**2 + (1 - u) ** 2))
@@ -382,7 +396,8 @@ def snow_images(
 
     The flake field is drawn directly at (H / cell, W / cell) and bilinearly up-sampled, which is
     what ImageNet-C's centre-crop-and-zoom of an H x W field amounts to; cell = zoom x pixel_scale
-    (RoboBEV applies the zoom at native 1600 x 900), at least 1 px, with the field's spread corrected
+    (RoboBEV applies the zoom at native 1600 x 900), at least 1 px, with the field's spread
+    corrected
     for the clamp (see :func:`_bilinear_spread`) so the flake cover does not depend on resolution.
     Note: ImageNet-C's levels 2 and 3 have about the same flake cover at native resolution (level 3
     has fewer, brighter, more blurred flakes); the table is kept for comparability. The fall angle
@@ -393,13 +408,15 @@ def snow_images(
     h, w = images.shape[1:3]
     ps = pixel_scale((h, w))
     angle = float(frame_rng.uniform(-135.0, -45.0))
-    cell_px = max(zoom * ps, 1.0)  # ImageNet-C's zoom in native px (RoboBEV applies it at 1600 x 900)
+    cell_px = max(
+        zoom * ps, 1.0
+    )  # ImageNet-C's zoom in native px (RoboBEV applies it at 1600 x 900)
     # the bilinear zoom averages neighbouring samples, which lowers the field's spread and thereby
     # the flake cover; where the cell is clamped to 1 px, scale the spread to what it is at native
     sd_eff = sd * _bilinear_spread(zoom) / _bilinear_spread(cell_px)
     kernel, anchor = line_kernel((2 * radius + 1) * ps, sig * ps, angle)
     out = np.empty_like(images)
-    sh, sw = max(int(math.ceil(h / cell_px)), 2), max(int(math.ceil(w / cell_px)), 2)
+    sh, sw = max(math.ceil(h / cell_px), 2), max(math.ceil(w / cell_px), 2)
     for i in range(images.shape[0]):
         x = to_float(images[i])
         field = rngs[i].normal(mu, sd_eff, (sh, sw)).astype(np.float32)
@@ -552,14 +569,20 @@ def zoom_blur_image(image: Images, zoom: float, centre_xy: tuple[float, float]) 
         s = f ** (1 << j)
         m = np.array([[1 / s, 0, cx * (1 - 1 / s)], [0, 1 / s, cy * (1 - 1 / s)]], np.float64)
         warped = cv2.warpAffine(
-            acc, m, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE
+            acc,
+            m,
+            (w, h),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REPLICATE,
         )
         acc += warped
         acc *= np.float32(0.5)
     return np.clip(np.rint(acc), 0, 255).astype(np.uint8)
 
 
-def ego_motion_blur_images(images: Images, pix_T_cam: NDArray[np.floating], severity: int) -> Images:
+def ego_motion_blur_images(
+    images: Images, pix_T_cam: NDArray[np.floating], severity: int
+) -> Images:
     """Forward ego-motion blur (P6b): radial for CAM_FRONT / CAM_BACK, horizontal for the sides.
 
     Radial: zoom blur about the principal point up to 1 + z; sides: horizontal box of z W / 2 px.
@@ -571,9 +594,11 @@ def ego_motion_blur_images(images: Images, pix_T_cam: NDArray[np.floating], seve
     out = np.empty_like(images)
     for i, name in enumerate(CAMERA_NAMES[: images.shape[0]]):
         if name in _RADIAL_CAMERAS:
-            out[i] = zoom_blur_image(images[i], z, (float(pix_T_cam[i][0, 2]), float(pix_T_cam[i][1, 2])))
+            out[i] = zoom_blur_image(
+                images[i], z, (float(pix_T_cam[i][0, 2]), float(pix_T_cam[i][1, 2]))
+            )
         else:
-            length = max(int(round(z * w / 2)), 1)
+            length = max(round(z * w / 2), 1)
             out[i] = cv2.blur(images[i], (length, 1), borderType=cv2.BORDER_REFLECT)
     return out
 
@@ -609,7 +634,9 @@ def jpeg_images(images: Images, severity: int) -> Images:
     q = level(JPEG_QUALITY, severity)
     out = np.empty_like(images)
     for i in range(images.shape[0]):
-        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(images[i], cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, q])
+        ok, buf = cv2.imencode(
+            ".jpg", cv2.cvtColor(images[i], cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, q]
+        )
         if not ok:
             raise RuntimeError("cv2.imencode failed to encode JPEG")
         out[i] = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
@@ -620,3 +647,110 @@ def jpeg(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
     """Lossy compression artefacts (P8), deterministic."""
     imgs = jpeg_images(frame.images, severity)
     return frame.replace(images=imgs, meta=record(frame, "jpeg", severity, ctx.seed))
+
+
+# --- extras from the ImageNet-C tables (corruptions.md 3.1 "optional extras") -------------------
+
+GAUSSIAN_NOISE_SIGMA = (0.08, 0.12, 0.18, 0.26, 0.38)  # ImageNet-C gaussian_noise
+DEFOCUS_RADIUS_PX = (3, 4, 6, 8, 10)  # ImageNet-C defocus_blur radius, taken as native px
+DEFOCUS_ALIAS_PX = (0.1, 0.5, 0.5, 0.5, 0.5)
+CONTRAST_FACTOR = (0.4, 0.3, 0.2, 0.1, 0.05)  # ImageNet-C contrast
+
+
+def gaussian_noise_images(images: Images, severity: int, rngs: list[np.random.Generator]) -> Images:
+    """ImageNet-C Gaussian noise: x + N(0, sigma^2) (table look-up normals)."""
+    sigma = np.float32(level(GAUSSIAN_NOISE_SIGMA, severity))
+    normal = _normal_table()
+    out = np.empty_like(images)
+    for i in range(images.shape[0]):
+        g = normal[np.frombuffer(rngs[i].bytes(2 * images[i].size), np.uint16)].reshape(
+            images[i].shape
+        )
+        g *= sigma
+        g += to_float(images[i])
+        out[i] = to_uint8(g)
+    return out
+
+
+def gaussian_noise(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
+    """Sensor noise without the low-light tone curve."""
+    name = "gaussian_noise"
+    rngs = [_cam_rng(ctx, name, frame, i) for i in range(frame.images.shape[0])]
+    imgs = gaussian_noise_images(frame.images, severity, rngs)
+    return frame.replace(images=imgs, meta=record(frame, name, severity, ctx.seed))
+
+
+def disk_kernel(radius_px: float, alias_sigma_px: float) -> NDArray[np.float32]:
+    """Normalised disk (ImageNet-C defocus kernel shape) with area-coverage weights.
+
+    Each tap is the fraction of an 8 x 8 sub-sample grid of its pixel inside the disk, so radii
+    below one pixel (small images) still blur a little instead of collapsing to the identity.
+    """
+    r = max(radius_px, 0.25)
+    n = math.ceil(r + 0.5)
+    sub = (np.arange(8) + 0.5) / 8 - 0.5
+    yy, xx = np.mgrid[-n : n + 1, -n : n + 1].astype(np.float64)
+    sy = yy[..., None, None] + sub[None, None, :, None]
+    sx = xx[..., None, None] + sub[None, None, None, :]
+    k = (sx**2 + sy**2 <= r**2).mean(axis=(2, 3)).astype(np.float32)
+    if alias_sigma_px > 0.05:
+        k = cv2.GaussianBlur(k, (0, 0), alias_sigma_px)
+    return k / k.sum()
+
+
+def defocus_blur(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
+    """ImageNet-C defocus blur: disk kernel, radius in native px scaled to the image size."""
+    ps = pixel_scale(frame.image_hw)
+    k = disk_kernel(level(DEFOCUS_RADIUS_PX, severity) * ps, level(DEFOCUS_ALIAS_PX, severity) * ps)
+    imgs = np.stack([cv2.filter2D(im, -1, k, borderType=cv2.BORDER_REFLECT) for im in frame.images])
+    return frame.replace(images=imgs, meta=record(frame, "defocus_blur", severity, ctx.seed))
+
+
+def contrast(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
+    """ImageNet-C contrast: (x - mean) c + mean, mean over each image."""
+    c = np.float32(level(CONTRAST_FACTOR, severity))
+    out = np.empty_like(frame.images)
+    for i in range(frame.images.shape[0]):
+        x = to_float(frame.images[i])
+        m = np.float32(x.mean())
+        x -= m
+        x *= c
+        x += m
+        out[i] = to_uint8(x)
+    return frame.replace(images=out, meta=record(frame, "contrast", severity, ctx.seed))
+
+
+GLARE_SUN_RADIUS_PX = (30, 40, 50, 60, 70)  # Dong et al. ImagePointAddSun, native px
+
+
+def glare(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
+    """Sun in CAM_FRONT (P5b glare variant): a sun disk plus over-exposure with bloom, one camera.
+
+    The disk (radius from Dong et al.'s ImagePointAddSun, native px scaled) is placed at a seeded
+    position in the upper half of CAM_FRONT (same position at every level) and added in linear
+    light before the over-exposure gain of the same level, so the bloom spreads around it.
+    """
+    name = "glare"
+    cam = CAMERA_NAMES.index("CAM_FRONT")
+    h, w = frame.image_hw
+    ps = pixel_scale((h, w))
+    rng = _frame_rng(ctx, name, frame)
+    cx, cy = rng.uniform(0.15, 0.85) * w, rng.uniform(0.05, 0.45) * h
+    radius = level(GLARE_SUN_RADIUS_PX, severity) * ps
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    d = np.hypot(xx - cx, yy - cy)
+    sun = np.clip((radius - d) / max(1.5 * ps, 0.5) + 0.5, 0.0, 1.0) * 4.0  # linear-light excess
+    g = np.float32(level(OVEREXPOSURE_GAIN, severity))
+    lin = cv2.LUT(frame.images[cam], _linear_lut() * g)
+    lin += expand3(sun.astype(np.float32))
+    excess = np.maximum(lin - np.float32(1.0), np.float32(0.0))
+    lin += _blur_gauss(excess, OVEREXPOSURE_BLOOM_PX * ps)
+    np.clip(lin, 0.0, 1.0, out=lin)
+    imgs = frame.images.copy()
+    imgs[cam] = to_uint8(np.power(lin, np.float32(1.0 / _GAMMA)))
+    return frame.replace(
+        images=imgs,
+        meta=record(
+            frame, name, severity, ctx.seed, camera="CAM_FRONT", sun_xy_px=[float(cx), float(cy)]
+        ),
+    )

@@ -24,10 +24,11 @@ from bevcar.contract import CAMERA_NAMES, RADAR_NAMES, SensorFrame
 
 from .base import (
     Context,
+    CorruptionFn,
+    expand3,
     level,
     make_rng,
     pixel_scale,
-    expand3,
     record,
     scene_key,
     to_float,
@@ -59,11 +60,12 @@ def camera_crash(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame
     cams = _scene_permutation(ctx, name, frame, len(CAMERA_NAMES))[:severity]
     dropped = [CAMERA_NAMES[i] for i in sorted(cams)]
     return frame.replace(
-        images=_black(frame.images, cams), meta=record(frame, name, severity, ctx.seed, cameras=dropped)
+        images=_black(frame.images, cams),
+        meta=record(frame, name, severity, ctx.seed, cameras=dropped),
     )
 
 
-def make_camera_crash_single(channel: str):  # noqa: ANN201 - returns a CorruptionFn
+def make_camera_crash_single(channel: str) -> CorruptionFn:
     """The deterministic variant ``camera_crash:<CHANNEL>``: that camera black, every level."""
     idx = CAMERA_NAMES.index(channel)
 
@@ -114,7 +116,9 @@ def usable_history(frame: SensorFrame, history: Sequence[SensorFrame]) -> list[S
     return out
 
 
-def pick_stale(frame: SensorFrame, history: Sequence[SensorFrame], lag_s: float) -> tuple[SensorFrame | None, float]:
+def pick_stale(
+    frame: SensorFrame, history: Sequence[SensorFrame], lag_s: float
+) -> tuple[SensorFrame | None, float]:
     """History frame whose time is closest to ``now - lag_s`` (at least one frame back).
 
     Returns (frame or None when there is no usable history, realised lag in seconds). When the
@@ -129,19 +133,53 @@ def pick_stale(frame: SensorFrame, history: Sequence[SensorFrame], lag_s: float)
     return best, (frame.timestamp_us - best.timestamp_us) / 1e6
 
 
-def _stale_cameras(frame: SensorFrame, severity: int, ctx: Context, name: str, cams: list[int]) -> SensorFrame:
+def _stale_cameras(
+    frame: SensorFrame, severity: int, ctx: Context, name: str, cams: list[int]
+) -> SensorFrame:
     stale, lag = pick_stale(frame, ctx.history, level(FROZEN_LAG_S, severity))
     names = [CAMERA_NAMES[i] for i in sorted(cams)]
     if stale is None or stale.images.shape != frame.images.shape:
         reason = "no history" if stale is None else "history image size differs"
-        return frame.replace(meta=record(frame, name, severity, ctx.seed, cameras=names, fallback=reason))
+        return frame.replace(
+            meta=record(frame, name, severity, ctx.seed, cameras=names, fallback=reason)
+        )
     imgs = frame.images.copy()
     for i in cams:
         imgs[i] = stale.images[i]
     return frame.replace(
         images=imgs,
-        meta=record(frame, name, severity, ctx.seed, cameras=names, lag_s=lag, source_frame=stale.frame_id),
+        meta=record(
+            frame, name, severity, ctx.seed, cameras=names, lag_s=lag, source_frame=stale.frame_id
+        ),
     )
+
+
+def frame_lost_hold(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
+    """frame_lost where the pipeline repeats the last received image instead of black (F2 variant).
+
+    Uses frame_lost's draws (same cameras lost at the same level); the lost cameras show the
+    previous frame's image (``history[0]``), or black when there is no history (logged).
+    """
+    p = severity / 6.0
+    lost = [
+        i
+        for i in range(len(CAMERA_NAMES))
+        if make_rng(ctx.seed, "frame_lost", frame.frame_id, CAMERA_NAMES[i]).random() < p
+    ]
+    names = [CAMERA_NAMES[i] for i in lost]
+    hist = usable_history(frame, ctx.history)
+    if not hist or hist[0].images.shape != frame.images.shape:
+        meta = record(
+            frame, "frame_lost_hold", severity, ctx.seed, cameras=names, fallback="no history"
+        )
+        return frame.replace(images=_black(frame.images, lost), meta=meta)
+    imgs = frame.images.copy()
+    for i in lost:
+        imgs[i] = hist[0].images[i]
+    meta = record(
+        frame, "frame_lost_hold", severity, ctx.seed, cameras=names, source_frame=hist[0].frame_id
+    )
+    return frame.replace(images=imgs, meta=meta)
 
 
 def frozen_frame(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
@@ -159,7 +197,6 @@ def camera_latency(frame: SensorFrame, severity: int, ctx: Context) -> SensorFra
 # --- F4 lens occlusion --------------------------------------------------------------------------
 
 LENS_DIRT_COVERAGE = (0.05, 0.10, 0.20, 0.35, 0.50)
-LENS_DIRT_EDGE_PX = 5.0  # native px
 LENS_WATER_DROPS = (10, 25, 50, 100, 200)
 LENS_WATER_RADIUS_PX = (10.0, 40.0)  # native px
 LENS_WATER_BLUR_PX = 8.0  # native px
@@ -174,28 +211,34 @@ def _lowres_blur(x: NDArray[np.float32], sigma_px: float) -> NDArray[np.float32]
     return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
-def dirt_mask(hw: tuple[int, int], coverage: float, rng: np.random.Generator) -> NDArray[np.float32]:
+def dirt_mask(
+    hw: tuple[int, int], coverage: float, rng: np.random.Generator
+) -> NDArray[np.float32]:
     """(H, W) soft dirt mask covering ~``coverage`` of the image.
 
     Two octaves of coarse Gaussian noise (cells ~1/16 and ~1/32 of the width, independent of
-    resolution) are up-sampled to 1/8 resolution, thresholded at the (1 - coverage) quantile there
-    (nested masks over severity), edge-blurred (5 native px) and up-sampled.
+    resolution) form a smooth field; its (1 - coverage) quantile, taken on a 1/8-resolution copy
+    (cheap; nested masks over severity because the field does not depend on the level), is the
+    blob boundary. The full-resolution field (bicubic) is passed through a smoothstep of
+    +-0.15 field std around it, giving soft, defocused blob edges without blockiness.
     """
     h, w = hw
     lh, lw = max(h // _LOWRES, 4), max(w // _LOWRES, 4)
-    field = np.zeros((lh, lw), np.float32)
+    coarse = []
     for cells, amp in ((16, 1.0), (32, 0.5)):
-        gw, gh = cells, max(int(round(cells * h / w)), 2)
-        g = rng.standard_normal((gh, gw)).astype(np.float32)
-        field += amp * cv2.resize(g, (lw, lh), interpolation=cv2.INTER_CUBIC)
-    thr = np.quantile(field, 1.0 - coverage)
-    m = (field > thr).astype(np.float32)
-    edge = LENS_DIRT_EDGE_PX * pixel_scale(hw) * lw / w
-    m = cv2.GaussianBlur(m, (0, 0), max(edge, 0.5))
-    return cv2.resize(m, (w, h), interpolation=cv2.INTER_LINEAR)
+        gw, gh = cells, max(round(cells * h / w), 2)
+        coarse.append((amp, rng.standard_normal((gh, gw)).astype(np.float32)))
+    low = sum(a * cv2.resize(g, (lw, lh), interpolation=cv2.INTER_CUBIC) for a, g in coarse)
+    thr = float(np.quantile(low, 1.0 - coverage))
+    delta = 0.15 * float(low.std()) + 1e-6
+    full = sum(a * cv2.resize(g, (w, h), interpolation=cv2.INTER_CUBIC) for a, g in coarse)
+    t = np.clip((full - (thr - delta)) / (2.0 * delta), 0.0, 1.0)
+    return (t * t * (3.0 - 2.0 * t)).astype(np.float32)
 
 
-def lens_dirt_images(images: NDArray[np.uint8], severity: int, rngs: list[np.random.Generator]) -> NDArray[np.uint8]:
+def lens_dirt_images(
+    images: NDArray[np.uint8], severity: int, rngs: list[np.random.Generator]
+) -> NDArray[np.uint8]:
     """Mud / dust on the lens (F4): out = x (1 - a m) + a m (0.8 dirt + 0.2 blur(x)).
 
     The dirt is far out of focus, hence the soft mask and the heavily blurred scene behind it;
@@ -207,7 +250,7 @@ def lens_dirt_images(images: NDArray[np.uint8], severity: int, rngs: list[np.ran
     for i in range(images.shape[0]):
         rng = rngs[i]
         alpha = np.float32(rng.uniform(0.85, 1.0))
-        colour = (np.array([0.30, 0.24, 0.18]) * rng.uniform(0.6, 1.2) + rng.uniform(-0.03, 0.03, 3))
+        colour = np.array([0.30, 0.24, 0.18]) * rng.uniform(0.6, 1.2) + rng.uniform(-0.03, 0.03, 3)
         m = expand3(alpha * dirt_mask(hw, cov, rng))
         x = to_float(images[i])
         dirt = _lowres_blur(x, 40.0 * pixel_scale(hw))
@@ -223,12 +266,16 @@ def lens_dirt_images(images: NDArray[np.uint8], severity: int, rngs: list[np.ran
 def lens_dirt(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
     """Dirt / mud on every lens with independent masks (F4)."""
     name = "lens_dirt"
-    rngs = [make_rng(ctx.seed, name, frame.frame_id, c) for c in CAMERA_NAMES[: frame.images.shape[0]]]
+    rngs = [
+        make_rng(ctx.seed, name, frame.frame_id, c) for c in CAMERA_NAMES[: frame.images.shape[0]]
+    ]
     imgs = lens_dirt_images(frame.images, severity, rngs)
     return frame.replace(images=imgs, meta=record(frame, name, severity, ctx.seed))
 
 
-def lens_water_images(images: NDArray[np.uint8], severity: int, rngs: list[np.random.Generator]) -> NDArray[np.uint8]:
+def lens_water_images(
+    images: NDArray[np.uint8], severity: int, rngs: list[np.random.Generator]
+) -> NDArray[np.uint8]:
     """Water drops on the lens (F4): inside each drop a blurred (8 native px), 5 % brighter image.
 
     Drops (radius U(10, 40) native px) are drawn for the level-5 count and the first n(s) used.
@@ -244,7 +291,14 @@ def lens_water_images(images: NDArray[np.uint8], severity: int, rngs: list[np.ra
         radii = rng.uniform(*LENS_WATER_RADIUS_PX, n_max) * ps
         mask = np.zeros((h, w), np.uint8)
         for j in range(n):
-            cv2.circle(mask, (int(centres[j, 0]), int(centres[j, 1])), max(int(round(radii[j])), 1), 255, -1, cv2.LINE_AA)
+            cv2.circle(
+                mask,
+                (int(centres[j, 0]), int(centres[j, 1])),
+                max(round(radii[j]), 1),
+                255,
+                -1,
+                cv2.LINE_AA,
+            )
         m = expand3(cv2.GaussianBlur(to_float(mask), (0, 0), max(2.0 * ps, 0.5)))
         x = to_float(images[i])
         drop = _lowres_blur(x, LENS_WATER_BLUR_PX * ps)
@@ -260,7 +314,9 @@ def lens_water_images(images: NDArray[np.uint8], severity: int, rngs: list[np.ra
 def lens_water(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
     """Water drops on every lens (F4)."""
     name = "lens_water"
-    rngs = [make_rng(ctx.seed, name, frame.frame_id, c) for c in CAMERA_NAMES[: frame.images.shape[0]]]
+    rngs = [
+        make_rng(ctx.seed, name, frame.frame_id, c) for c in CAMERA_NAMES[: frame.images.shape[0]]
+    ]
     imgs = lens_water_images(frame.images, severity, rngs)
     return frame.replace(images=imgs, meta=record(frame, name, severity, ctx.seed))
 
@@ -285,7 +341,8 @@ def camera_extrinsic(frame: SensorFrame, severity: int, ctx: Context) -> SensorF
     ego_T_cam' = ego_T_cam [R_delta | t_delta] with a random unit axis / direction per camera and
     magnitudes theta, tau from the table (rotation on SO(3), translation in metres: pitfall 12).
     Images, radar and ground truth are untouched. The true calibration is kept in
-    ``meta['ego_T_cam_true']`` (nested lists, JSON-able) because GT and radar must stay in the true reference-camera frame
+    ``meta['ego_T_cam_true']`` (nested lists, JSON-able) because GT and radar must stay in the true
+    reference-camera frame
     (pitfall 5h): a consumer building ``cam0_T_camXs`` should use
     inv(ego_T_cam_true[ref]) @ ego_T_cam'[X].
     """
@@ -324,5 +381,7 @@ def side_failure(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame
     return frame.replace(
         images=imgs,
         radar=frame.radar.select(~dead),
-        meta=record(frame, name, severity, ctx.seed, side=side, cameras=list(cams), radars=list(radars)),
+        meta=record(
+            frame, name, severity, ctx.seed, side=side, cameras=list(cams), radars=list(radars)
+        ),
     )

@@ -24,7 +24,9 @@ from .base import Context, Corruption, CorruptionError, check_seed, check_severi
 class _PrefixedHistory(Sequence[SensorFrame]):
     """History frames passed (lazily, cached) through the composite parts before a given part."""
 
-    def __init__(self, history: Sequence[SensorFrame], parts: Sequence[Corruption], severity: int, seed: int):
+    def __init__(
+        self, history: Sequence[SensorFrame], parts: Sequence[Corruption], severity: int, seed: int
+    ):
         self._history = history
         self._parts = tuple(parts)
         self._severity = severity
@@ -34,7 +36,7 @@ class _PrefixedHistory(Sequence[SensorFrame]):
     def __len__(self) -> int:
         return len(self._history)
 
-    def __getitem__(self, i):  # type: ignore[override]  # noqa: ANN001, ANN204
+    def __getitem__(self, i):  # type: ignore[override]
         if isinstance(i, slice):
             return [self[j] for j in range(*i.indices(len(self)))]
         if i < 0:
@@ -51,7 +53,9 @@ class _PrefixedHistory(Sequence[SensorFrame]):
         return (self[i] for i in range(len(self)))
 
 
-def compose(parts: Sequence[Corruption], name: str | None = None, description: str | None = None) -> Corruption:
+def compose(
+    parts: Sequence[Corruption], name: str | None = None, description: str | None = None
+) -> Corruption:
     """One corruption applying ``parts`` in the given order at the same severity.
 
     Valid severities are those common to all parts; the composite is graded if any part is.
@@ -110,9 +114,11 @@ class SequenceCorruptor:
     def __call__(self, frame: SensorFrame) -> SensorFrame:
         if self._history:
             last = self._history[0]
-            if scene_key(last) != scene_key(frame) and not scene_key(frame).startswith("frame:"):
-                self.reset()
-            elif last.timestamp_us >= frame.timestamp_us:
+            if (
+                scene_key(last) != scene_key(frame)
+                and not scene_key(frame).startswith("frame:")
+                or last.timestamp_us >= frame.timestamp_us
+            ):
                 self.reset()
         out = self.corruption(frame, self.severity, seed=self.seed, history=tuple(self._history))
         self._history.appendleft(frame)

@@ -1,15 +1,15 @@
 """A small deterministic synthetic SensorFrame: a ray-cast road scene in six cameras, plus radar.
 
-Used as the gallery's default frame and in tests until the simulator (``sim``) provides
-``sim.frames.demo_frame()``. The scene is a straight four-lane road along world x with lane
-markings, sidewalks, grass, building facades at |y| = 20 m, a sky gradient and a few box cars; the
-cameras use the nuScenes rig intrinsics/extrinsics from ``bevcar.contract.rig_cameras`` scaled to the
-requested size, so geometry-aware corruptions (fog on pseudo-depth, ego-motion blur about the
-principal point) behave as on real frames. The ego drives at ``speed_mps`` along x; frame ``index``
-is ``index * dt_s`` seconds into the drive, so consecutive indices form a sequence for the temporal
-corruptions. Radar: five radars, five sweeps (0.077 s apart) of returns from the cars, the facades
-and some clutter, ego-motion compensated to the keyframe like BEVCar's loader, velocities in the
-sensor frame.
+Used in tests and benchmarks, and by the gallery when the simulator hook
+(``sim.frames.demo_frame``) is not importable or ``--source demo`` is given. The scene is a
+straight four-lane road along world x with lane markings, sidewalks, grass, building facades at
+|y| = 20 m, a sky gradient and a few box cars. The cameras use the nuScenes rig intrinsics and
+extrinsics from ``bevcar.contract.rig_cameras`` scaled to the requested size, so geometry-aware
+corruptions (fog on pseudo-depth, ego-motion blur about the principal point) behave as on real
+frames. The ego drives at ``speed_mps`` along x; frame ``index`` is ``index * dt_s`` seconds into
+the drive, so consecutive indices form a sequence for the temporal corruptions. Radar: five
+radars, five sweeps (0.077 s apart) of returns from the cars, the facades and some clutter,
+ego-motion compensated to the keyframe like BEVCar's loader, velocities in the sensor frame.
 """
 
 from __future__ import annotations
@@ -49,7 +49,9 @@ CARS: tuple[tuple[float, float, float, tuple[float, float, float]], ...] = (
 CAR_SIZE_M = (4.5, 1.8, 1.5)
 
 
-def _car_boxes(t_s: float, ego_x_m: float) -> list[tuple[NDArray[np.float64], NDArray[np.float64], tuple[float, float, float]]]:
+def _car_boxes(
+    t_s: float, ego_x_m: float
+) -> list[tuple[NDArray[np.float64], NDArray[np.float64], tuple[float, float, float]]]:
     """(min, max, colour) of every car in the ego frame at time t."""
     boxes = []
     for x0, y, v, col in CARS:
@@ -61,7 +63,11 @@ def _car_boxes(t_s: float, ego_x_m: float) -> list[tuple[NDArray[np.float64], ND
 
 
 def _render_camera(
-    k: NDArray[np.float64], e: NDArray[np.float64], hw: tuple[int, int], t_s: float, ego_x_m: float,
+    k: NDArray[np.float64],
+    e: NDArray[np.float64],
+    hw: tuple[int, int],
+    t_s: float,
+    ego_x_m: float,
     rng: np.random.Generator,
 ) -> NDArray[np.uint8]:
     h, w = hw
@@ -111,9 +117,22 @@ def _render_camera(
     # facades
     wl = np.isfinite(t_wall) & (t_wall <= t_best) & ~g
     block = np.floor(xw / 15.0).astype(int)
-    hue = np.stack([0.55 + 0.2 * np.sin(block * 1.3), 0.45 + 0.15 * np.sin(block * 2.1), 0.4 + 0.1 * np.cos(block)], -1)
+    hue = np.stack(
+        [
+            0.55 + 0.2 * np.sin(block * 1.3),
+            0.45 + 0.15 * np.sin(block * 2.1),
+            0.4 + 0.1 * np.cos(block),
+        ],
+        -1,
+    )
     img[wl] = hue[wl]
-    win = wl & (np.mod(xw, 3.0) > 0.8) & (np.mod(xw, 3.0) < 2.2) & (np.mod(p[..., 2], 3.0) > 1.0) & (np.mod(p[..., 2], 3.0) < 2.2)
+    win = (
+        wl
+        & (np.mod(xw, 3.0) > 0.8)
+        & (np.mod(xw, 3.0) < 2.2)
+        & (np.mod(p[..., 2], 3.0) > 1.0)
+        & (np.mod(p[..., 2], 3.0) < 2.2)
+    )
     img[win] = (0.15, 0.2, 0.3)
     # cars
     cr = (car_id >= 0) & (t_car <= t_best)
@@ -126,8 +145,13 @@ def _render_camera(
     return np.clip(np.rint(img * 255), 0, 255).astype(np.uint8)
 
 
-def _radar_points(ego_T_radar: NDArray[np.float64], t_s: float, ego_x_m: float, speed_mps: float,
-                  rng: np.random.Generator) -> RadarPoints:
+def _radar_points(
+    ego_T_radar: NDArray[np.float64],
+    t_s: float,
+    ego_x_m: float,
+    speed_mps: float,
+    rng: np.random.Generator,
+) -> RadarPoints:
     fi = RADAR_FIELD_INDEX
     rows, sensors, sweeps = [], [], []
     for s in range(len(RADAR_NAMES)):
@@ -185,7 +209,10 @@ def _radar_points(ego_T_radar: NDArray[np.float64], t_s: float, ego_x_m: float, 
             row[:, fi["id"]] = np.arange(n)
             row[:, fi["rcs"]] = np.asarray(rcs)[ok]
             row[:, fi["vx"]], row[:, fi["vy"]] = vr_raw * rhat[:, 0], vr_raw * rhat[:, 1]
-            row[:, fi["vx_comp"]], row[:, fi["vy_comp"]] = vr_comp * rhat[:, 0], vr_comp * rhat[:, 1]
+            row[:, fi["vx_comp"]], row[:, fi["vy_comp"]] = (
+                vr_comp * rhat[:, 0],
+                vr_comp * rhat[:, 1],
+            )
             row[:, fi["is_quality_valid"]] = 1
             row[:, fi["ambig_state"]] = 3
             row[:, [fi["x_rms"], fi["y_rms"], fi["vx_rms"], fi["vy_rms"]]] = (5, 5, 17, 17)
@@ -200,16 +227,29 @@ def _radar_points(ego_T_radar: NDArray[np.float64], t_s: float, ego_x_m: float, 
 
 
 @lru_cache(maxsize=8)
-def _build(height: int, width: int, index: int, seed: int, speed_mps: float, dt_s: float) -> SensorFrame:
+def _build(
+    height: int, width: int, index: int, seed: int, speed_mps: float, dt_s: float
+) -> SensorFrame:
     k, e = rig_cameras(width, height)
     ego_T_radar = rig_radars()
     t_s = index * dt_s
     ego_x = speed_mps * t_s
     imgs = np.stack(
-        [_render_camera(k[i], e[i], (height, width), t_s, ego_x, make_rng(seed, "demo_frame", f"{index}", f"cam{i}"))
-         for i in range(6)]
+        [
+            _render_camera(
+                k[i],
+                e[i],
+                (height, width),
+                t_s,
+                ego_x,
+                make_rng(seed, "demo_frame", f"{index}", f"cam{i}"),
+            )
+            for i in range(6)
+        ]
     )
-    radar = _radar_points(ego_T_radar, t_s, ego_x, speed_mps, make_rng(seed, "demo_frame", f"{index}", "radar"))
+    radar = _radar_points(
+        ego_T_radar, t_s, ego_x, speed_mps, make_rng(seed, "demo_frame", f"{index}", "radar")
+    )
     return SensorFrame(
         images=imgs,
         pix_T_cam=k,
@@ -217,7 +257,7 @@ def _build(height: int, width: int, index: int, seed: int, speed_mps: float, dt_
         radar=radar,
         ego_T_radar=ego_T_radar,
         world_T_ego=make_rigid(np.eye(3), np.array([ego_x, 0.0, 0.0])),
-        timestamp_us=1_000_000 + int(round(t_s * 1e6)),
+        timestamp_us=1_000_000 + round(t_s * 1e6),
         frame_id=f"demo-{seed}-{index:04d}",
         condition="day",
         meta={"scene": f"demo-{seed}", "source": "corruptions.demo_frame"},
@@ -225,7 +265,12 @@ def _build(height: int, width: int, index: int, seed: int, speed_mps: float, dt_
 
 
 def demo_frame(
-    height: int = 448, width: int = 896, index: int = 0, seed: int = 0, speed_mps: float = 10.0, dt_s: float = 0.1
+    height: int = 448,
+    width: int = 896,
+    index: int = 0,
+    seed: int = 0,
+    speed_mps: float = 10.0,
+    dt_s: float = 0.1,
 ) -> SensorFrame:
     """The synthetic frame number ``index`` of a drive (deterministic in all arguments).
 
@@ -234,9 +279,13 @@ def demo_frame(
     f = _build(int(height), int(width), int(index), int(seed), float(speed_mps), float(dt_s))
     r = f.radar
     return f.replace(
-        images=f.images.copy(), pix_T_cam=f.pix_T_cam.copy(), ego_T_cam=f.ego_T_cam.copy(),
+        images=f.images.copy(),
+        pix_T_cam=f.pix_T_cam.copy(),
+        ego_T_cam=f.ego_T_cam.copy(),
         radar=RadarPoints(r.points.copy(), r.sensor.copy(), r.sweep.copy()),
-        ego_T_radar=f.ego_T_radar.copy(), world_T_ego=f.world_T_ego.copy(), meta=dict(f.meta),
+        ego_T_radar=f.ego_T_radar.copy(),
+        world_T_ego=f.world_T_ego.copy(),
+        meta=dict(f.meta),
     )
 
 

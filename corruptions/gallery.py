@@ -21,7 +21,7 @@ from bevcar.contract import CAMERA_NAMES, RADAR_NAMES, SensorFrame, invert_rigid
 
 from .base import Corruption
 from .demo_frame import demo_sequence
-from .registry import all_corruptions
+from .registry import all_corruptions, get_corruption
 
 TILE_W = 320
 LABEL_W = 190
@@ -61,7 +61,10 @@ def default_frame_and_history(
         mod = importlib.import_module("sim.frames")
         seq_fn = getattr(mod, "demo_sequence", None)
         if callable(seq_fn):
-            seq = list(seq_fn(13))
+            try:
+                seq = list(seq_fn(11, width=width, height=height))
+            except TypeError:  # a hook without size arguments
+                seq = list(seq_fn(11))
             return seq[-1], tuple(reversed(seq[:-1])), "sim.frames.demo_sequence"
         try:
             frame = hook(width=width, height=height)
@@ -80,7 +83,7 @@ def _label(img: NDArray[np.uint8], text: str, org: tuple[int, int], scale: float
 def _camera_tile(frame: SensorFrame, cam: int, overlay_radar: bool) -> NDArray[np.uint8]:
     img = frame.images[cam]
     h, w = img.shape[:2]
-    th = int(round(TILE_W * h / w))
+    th = round(TILE_W * h / w)
     tile = cv2.resize(img, (TILE_W, th), interpolation=cv2.INTER_AREA)
     if overlay_radar and len(frame.radar):
         # project the (true) radar points with the frame's (possibly perturbed) calibration
@@ -95,14 +98,22 @@ def _camera_tile(frame: SensorFrame, cam: int, overlay_radar: bool) -> NDArray[n
     return np.ascontiguousarray(tile)
 
 
-def bev_image(frame: SensorFrame, size_px: int = BEV_PX, range_m: float = BEV_RANGE_M) -> NDArray[np.uint8]:
+def bev_image(
+    frame: SensorFrame, size_px: int = BEV_PX, range_m: float = BEV_RANGE_M
+) -> NDArray[np.uint8]:
     """(size, size, 3) top view of the radar points (ego x up, y left), coloured by radar."""
     img = np.full((size_px, size_px, 3), 24, np.uint8)
     s = size_px / (2 * range_m)
     c = size_px / 2
     for r in (25.0, 50.0):
         cv2.circle(img, (int(c), int(c)), int(r * s), (70, 70, 70), 1, cv2.LINE_AA)
-    cv2.rectangle(img, (int(c - 1 * s), int(c - 2.5 * s)), (int(c + 1 * s), int(c + 2.5 * s)), (200, 200, 200), -1)
+    cv2.rectangle(
+        img,
+        (int(c - 1 * s), int(c - 2.5 * s)),
+        (int(c + 1 * s), int(c + 2.5 * s)),
+        (200, 200, 200),
+        -1,
+    )
     pts = frame.radar.points
     if len(pts):
         col = (c - pts[:, 1] * s).astype(int)
@@ -114,7 +125,9 @@ def bev_image(frame: SensorFrame, size_px: int = BEV_PX, range_m: float = BEV_RA
     return img
 
 
-def _grid(rows: list[tuple[str, list[NDArray[np.uint8]]]], header: Sequence[str], title: str) -> NDArray[np.uint8]:
+def _grid(
+    rows: list[tuple[str, list[NDArray[np.uint8]]]], header: Sequence[str], title: str
+) -> NDArray[np.uint8]:
     th, tw = rows[0][1][0].shape[:2]
     out = np.full((HEADER_H * 2 + th * len(rows), LABEL_W + tw * len(header), 3), 40, np.uint8)
     _label(out, title, (6, 17), 0.5)
@@ -128,7 +141,19 @@ def _grid(rows: list[tuple[str, list[NDArray[np.uint8]]]], header: Sequence[str]
     return out
 
 
-def _row(c: Corruption, frame: SensorFrame, history: tuple[SensorFrame, ...], render: Callable[[SensorFrame], NDArray[np.uint8]], seed: int) -> list[NDArray[np.uint8]]:
+def _camera_renderer(cam: int, name: str) -> Callable[[SensorFrame], NDArray[np.uint8]]:
+    """Tile renderer for one camera; the extrinsic row overlays the projected radar points."""
+    overlay = name == "camera_extrinsic"
+    return lambda f: _camera_tile(f, cam, overlay)
+
+
+def _row(
+    c: Corruption,
+    frame: SensorFrame,
+    history: tuple[SensorFrame, ...],
+    render: Callable[[SensorFrame], NDArray[np.uint8]],
+    seed: int,
+) -> list[NDArray[np.uint8]]:
     tiles = [render(frame)]
     for s in (1, 2, 3, 4, 5):
         if s in c.severities:
@@ -168,6 +193,9 @@ def write_gallery(
     history = tuple(history)
     cam = CAMERA_NAMES.index(camera)
     header = ["clean", "s1", "s2", "s3", "s4", "s5"]
+    if names is not None:
+        for n in names:
+            get_corruption(n)  # raises CorruptionError listing the valid names
     cs = [c for c in all_corruptions() if names is None or c.name in names]
     written: list[Path] = []
 
@@ -186,18 +214,29 @@ def write_gallery(
             if c.name == "frozen_frame":  # show the stuck camera, whichever it is
                 log = c(frame, 1, seed=seed, history=history).meta["corruptions"][-1]
                 view = CAMERA_NAMES.index(log["cameras"][0])
-            label = c.name if view == cam else f"{c.name} ({CAMERA_NAMES[view].replace('CAM_', '')})"
-            render = (lambda v, o: (lambda f: _camera_tile(f, v, o)))(view, c.name == "camera_extrinsic")
-            rows.append((label, _row(c, frame, history, render, seed)))
+            label = (
+                c.name if view == cam else f"{c.name} ({CAMERA_NAMES[view].replace('CAM_', '')})"
+            )
+            rows.append((label, _row(c, frame, history, _camera_renderer(view, c.name), seed)))
         path = out_dir / f"{fname}.png"
-        cv2.imwrite(str(path), cv2.cvtColor(_grid(rows, header, f"{fname}: {sub}"), cv2.COLOR_RGB2BGR))
+        cv2.imwrite(
+            str(path), cv2.cvtColor(_grid(rows, header, f"{fname}: {sub}"), cv2.COLOR_RGB2BGR)
+        )
         written.append(path)
-    radar_cs = [c for c in cs if c.group == "radar" or c.name in ("side_failure", "snow_multimodal", "rain_multimodal")]
+    radar_cs = [
+        c
+        for c in cs
+        if c.group == "radar" or c.name in ("side_failure", "snow_multimodal", "rain_multimodal")
+    ]
     if radar_cs:
         rows = [(c.name, _row(c, frame, history, bev_image, seed)) for c in radar_cs]
         legend = ", ".join(f"{n}" for n in RADAR_NAMES)
         path = out_dir / "radar_bev.png"
-        grid = _grid(rows, header, f"radar BEV (+-{BEV_RANGE_M:.0f} m, x up): {frame.frame_id}; colours {legend}")
+        grid = _grid(
+            rows,
+            header,
+            f"radar BEV (+-{BEV_RANGE_M:.0f} m, x up): {frame.frame_id}; colours {legend}",
+        )
         cv2.imwrite(str(path), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR))
         written.append(path)
     weather = [c for c in cs if c.group in ("camera", "combined") and c.name != "side_failure"]
@@ -207,7 +246,11 @@ def write_gallery(
             out = c(frame, 3, seed=seed, history=history)
             rows.append((c.name, [_camera_tile(out, i, False) for i in range(len(CAMERA_NAMES))]))
         path = out_dir / "six_cameras_s3.png"
-        grid = _grid(rows, [n.replace("CAM_", "") for n in CAMERA_NAMES], f"all cameras at severity 3: {frame.frame_id}")
+        grid = _grid(
+            rows,
+            [n.replace("CAM_", "") for n in CAMERA_NAMES],
+            f"all cameras at severity 3: {frame.frame_id}",
+        )
         cv2.imwrite(str(path), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR))
         written.append(path)
     return written

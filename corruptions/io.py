@@ -59,7 +59,9 @@ def load_frame(path: str | Path) -> SensorFrame:
     with np.load(Path(path), allow_pickle=False) as z:
         version = int(z["format_version"])
         if version != FORMAT_VERSION:
-            raise ValueError(f"{path}: frame format version {version}, this code reads {FORMAT_VERSION}")
+            raise ValueError(
+                f"{path}: frame format version {version}, this code reads {FORMAT_VERSION}"
+            )
         frame = SensorFrame(
             images=z["images"],
             pix_T_cam=z["pix_T_cam"],

@@ -31,7 +31,7 @@ from bevcar.contract import (
     invert_rigid,
 )
 
-from .base import Context, level, make_rng, record, scene_key
+from .base import Context, CorruptionFn, level, make_rng, record, scene_key
 from .camera_failures import pick_stale
 
 X, Y, Z = RADAR_FIELD_INDEX["x"], RADAR_FIELD_INDEX["y"], RADAR_FIELD_INDEX["z"]
@@ -57,7 +57,9 @@ def to_sensor_xyz(radar: RadarPoints, ego_T_radar: NDArray[np.floating]) -> NDAr
     return np.einsum("nij,nj->ni", inv[:, :3, :3], p) + inv[:, :3, 3]
 
 
-def to_ego_xyz(xyz_sensor: NDArray[np.floating], sensor: NDArray[np.integer], ego_T_radar: NDArray[np.floating]) -> NDArray[np.float64]:
+def to_ego_xyz(
+    xyz_sensor: NDArray[np.floating], sensor: NDArray[np.integer], ego_T_radar: NDArray[np.floating]
+) -> NDArray[np.float64]:
     """Inverse of :func:`to_sensor_xyz` for (N, 3) sensor-frame points."""
     t = np.asarray(ego_T_radar, np.float64)[np.asarray(sensor, np.int64)]
     return np.einsum("nij,nj->ni", t[:, :3, :3], np.asarray(xyz_sensor, np.float64)) + t[:, :3, 3]
@@ -117,7 +119,9 @@ def radar_velocity_noise(frame: SensorFrame, severity: int, ctx: Context) -> Sen
     pts = frame.radar.points.copy()
     for s, idx in _per_sensor(frame.radar):
         if len(idx):
-            n = (sigma * _rng(ctx, name, frame, s).standard_normal((len(idx), 2))).astype(np.float32)
+            n = (sigma * _rng(ctx, name, frame, s).standard_normal((len(idx), 2))).astype(
+                np.float32
+            )
             pts[idx, VX] += n[:, 0]
             pts[idx, VY] += n[:, 1]
             pts[idx, VXC] += n[:, 0]
@@ -133,7 +137,9 @@ def radar_rcs_noise(frame: SensorFrame, severity: int, ctx: Context) -> SensorFr
     pts = frame.radar.points.copy()
     for s, idx in _per_sensor(frame.radar):
         if len(idx):
-            pts[idx, RCS] += (sigma * _rng(ctx, name, frame, s).standard_normal(len(idx))).astype(np.float32)
+            pts[idx, RCS] += (sigma * _rng(ctx, name, frame, s).standard_normal(len(idx))).astype(
+                np.float32
+            )
     out = RadarPoints(pts, frame.radar.sensor.copy(), frame.radar.sweep.copy())
     return frame.replace(radar=out, meta=record(frame, name, severity, ctx.seed))
 
@@ -166,115 +172,113 @@ def radar_dropout(frame: SensorFrame, severity: int, ctx: Context) -> SensorFram
 GHOST_RATIO = (0.10, 0.25, 0.50, 1.00, 2.00)
 
 
-def _ghosts_for_sensor(
-    pts: NDArray[np.float32],
-    xyz: NDArray[np.float64],
-    sweep: NDArray[np.int8],
-    ego_T: NDArray[np.float64],
-    rho: float,
-    rng: np.random.Generator,
-) -> tuple[NDArray[np.float32], NDArray[np.int8]]:
-    """Ghost points (ego-frame xyz, all fields) and their sweeps for one radar.
+def _ghost_candidates(
+    sweep: NDArray[np.int8], rho: float, rng: np.random.Generator
+) -> tuple[NDArray[np.int64], NDArray[np.int8], NDArray[np.float64], NDArray[np.float64]]:
+    """Used ghost candidates of one radar: (parent index into its points, sweep, uniforms, normals).
 
-    Per sweep with n real points, 2 n candidates are drawn (the level-5 count) and the first
-    round(rho n) kept, so lower levels are subsets. Half multipath: a double bounce (same azimuth,
-    range and velocity x2, RCS - 6 dB) or a mirror image across a vertical reflector parallel to
-    the driving direction at 3-10 m lateral offset (RCS - 3..10 dB, velocity mirrored); half
-    clutter: uniform in the +-60 deg FOV, range U(2.2, 100) m, RCS N(-5, 5^2) dBsm, static-world
-    velocity (compensated N(0, 0.5^2), raw = compensated + a real point's ego term).
+    Per sweep with n real points, 2 n candidates are drawn (the level-5 count; common random
+    numbers) and the first round(rho n) used, so lower levels are subsets of higher ones.
     """
-    ks = np.unique(sweep)
-    groups = [np.flatnonzero(sweep == k) for k in ks]
-    n_real = np.array([len(g) for g in groups])
-    n_max = np.rint(GHOST_RATIO[-1] * n_real).astype(int)
-    n_use = np.rint(rho * n_real).astype(int)
+    ks, inv, n_real = np.unique(sweep, return_inverse=True, return_counts=True)
+    n_max = np.rint(GHOST_RATIO[-1] * n_real).astype(np.int64)
+    n_use = np.rint(rho * n_real).astype(np.int64)
     m = int(n_max.sum())
-    slot = np.repeat(np.arange(len(ks)), n_max)  # which sweep group each candidate belongs to
+    slot = np.repeat(np.arange(len(ks)), n_max)
     local = np.arange(m) - np.repeat(np.cumsum(n_max) - n_max, n_max)
-    u_kind = rng.random(m)
-    u_parent = rng.random(m)
-    u_mp = rng.random(m)
-    wall = rng.choice([-1.0, 1.0], m) * rng.uniform(3.0, 10.0, m)
-    rcs_drop = rng.uniform(3.0, 10.0, m)
-    az = np.radians(rng.uniform(-FOV_HALF_DEG, FOV_HALF_DEG, m))
-    rng_m = rng.uniform(MIN_RANGE_M, 100.0, m)
-    clutter_rcs = rng.normal(-5.0, 5.0, m)
-    clutter_v = rng.normal(0.0, 0.5, (m, 2))
-    keep = local < n_use[slot]
-    starts = np.concatenate([[0], np.cumsum(n_real)[:-1]])
-    order = np.concatenate(groups)
-    parent = order[starts[slot] + np.minimum((u_parent * n_real[slot]).astype(int), n_real[slot] - 1)]
-
-    g = pts[parent].copy()
-    gx = xyz[parent].copy()
-    vel = [VX, VY, VXC, VYC]
-    dbl = (u_kind < 0.5) & (u_mp < 0.5)
-    gx[dbl, :2] *= 2.0
-    g[np.ix_(dbl, vel)] *= 2.0
-    g[dbl, RCS] -= 6.0
-    mir = (u_kind < 0.5) & (u_mp >= 0.5)
-    rot, trans = ego_T[:3, :3], ego_T[:3, 3]
-    if mir.any():
-        p_ego = gx[mir] @ rot.T + trans
-        p_ego[:, 1] = 2.0 * wall[mir] - p_ego[:, 1]
-        gx[mir] = (p_ego - trans) @ rot
-        flip = rot.T @ np.diag([1.0, -1.0, 1.0]) @ rot  # the mirror acting on sensor-frame vectors
-        for a, b in ((VX, VY), (VXC, VYC)):
-            v = np.stack([g[mir, a], g[mir, b], np.zeros(int(mir.sum()))], axis=1) @ flip.T
-            g[mir, a], g[mir, b] = v[:, 0], v[:, 1]
-        g[mir, RCS] -= rcs_drop[mir]
-    clu = u_kind >= 0.5
-    if clu.any():
-        # other fields (time, rms, states) from a random real point of the same sweep; its
-        # raw - compensated velocity is the ego-induced term near that azimuth
-        ego_vx = pts[parent[clu], VX] - pts[parent[clu], VXC]
-        ego_vy = pts[parent[clu], VY] - pts[parent[clu], VYC]
-        gx[clu] = np.stack([rng_m[clu] * np.cos(az[clu]), rng_m[clu] * np.sin(az[clu]), np.zeros(int(clu.sum()))], 1)
-        g[clu, RCS] = clutter_rcs[clu]
-        g[clu, VXC], g[clu, VYC] = clutter_v[clu, 0], clutter_v[clu, 1]
-        g[clu, VX] = clutter_v[clu, 0] + ego_vx
-        g[clu, VY] = clutter_v[clu, 1] + ego_vy
-        g[clu, DYN] = 1.0  # stationary
-    keep &= np.hypot(gx[:, 0], gx[:, 1]) >= MIN_RANGE_M
-    g, gx = g[keep], gx[keep]
-    g[:, [X, Y, Z]] = (gx @ rot.T + trans).astype(np.float32)
-    return g, ks[slot[keep]].astype(np.int8)
+    u = rng.random((m, 8))
+    nrm = rng.standard_normal((m, 3))
+    use = local < n_use[slot]
+    slot, u, nrm = slot[use], u[use], nrm[use]
+    order = np.argsort(inv, kind="stable")  # point indices grouped by sweep
+    starts = np.cumsum(n_real) - n_real
+    pick = np.minimum((u[:, 1] * n_real[slot]).astype(np.int64), n_real[slot] - 1)
+    return order[starts[slot] + pick], ks[slot].astype(np.int8), u, nrm
 
 
 def radar_ghosts(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
     """Ghost / clutter returns: n = rho * n_real extra points per radar and sweep (R5).
 
-    Generated in the sensor frame, stored in the ego frame. Injected points closer than 2.2 m are
+    Generated in each radar's sensor frame, stored in the ego frame. Half multipath: a double
+    bounce (same azimuth, range and velocity x2, RCS - 6 dB) or a mirror image across a vertical
+    reflector parallel to the driving direction at 3-10 m lateral offset (RCS - 3..10 dB, velocity
+    mirrored); half clutter: uniform in the +-60 deg FOV, range U(2.2, 100) m, RCS N(-5, 5^2) dBsm,
+    static-world velocity (compensated N(0, 0.5^2), raw = compensated + the ego term of a real point
+    of the same sweep, whose other fields it also copies). Injected points closer than 2.2 m are
     removed, and the merged cloud is capped at RADAR_MAX_POINTS (3500) by keeping a uniform random
     subset of the injected points, so that real returns are never lost (pitfall 5b).
     """
     name = "radar_ghosts"
     radar = frame.radar
     rho = level(GHOST_RATIO, severity)
-    xyz_all = to_sensor_xyz(radar, frame.ego_T_radar) if len(radar) else np.zeros((0, 3))
-    new_pts, new_sensor, new_sweep = [], [], []
+    parents, sweeps, us, ns, sensors = [], [], [], [], []
     for s, idx in _per_sensor(radar):
         if len(idx) == 0:
             continue
-        ego_T = np.asarray(frame.ego_T_radar[s], np.float64)
-        g, k = _ghosts_for_sensor(radar.points[idx], xyz_all[idx], radar.sweep[idx], ego_T, rho, _rng(ctx, name, frame, s))
-        new_pts.append(g)
-        new_sensor.append(np.full(len(g), s, np.int8))
-        new_sweep.append(k)
-    if not new_pts:
+        p, k, u, nrm = _ghost_candidates(radar.sweep[idx], rho, _rng(ctx, name, frame, s))
+        parents.append(idx[p])
+        sweeps.append(k)
+        us.append(u)
+        ns.append(nrm)
+        sensors.append(np.full(len(p), s, np.int8))
+    if not parents or sum(len(p) for p in parents) == 0:
         return frame.replace(meta=record(frame, name, severity, ctx.seed, added=0))
+    parent, gk, u, nrm, gs = (np.concatenate(a) for a in (parents, sweeps, us, ns, sensors))
+    ego_T = np.asarray(frame.ego_T_radar, np.float64)[gs.astype(np.int64)]
+    rot, trans = ego_T[:, :3, :3], ego_T[:, :3, 3]
+    g = radar.points[parent].copy()
+    gx = np.einsum("nji,nj->ni", rot, g[:, [X, Y, Z]].astype(np.float64) - trans)  # sensor frame
+    kind_mp, dbl_u = u[:, 0] < 0.5, u[:, 2] < 0.5
+    vel = [VX, VY, VXC, VYC]
+    # (a) double bounce
+    dbl = kind_mp & dbl_u
+    gx[dbl, :2] *= 2.0
+    g[np.ix_(dbl, vel)] *= 2.0
+    g[dbl, RCS] -= 6.0
+    # (b) mirror across y_ego = wall: positions and velocity vectors mirrored in the ego frame
+    mir = kind_mp & ~dbl_u
+    if mir.any():
+        wall = np.where(u[mir, 3] < 0.5, -1.0, 1.0) * (3.0 + 7.0 * u[mir, 4])
+        r_m, t_m = rot[mir], trans[mir]
+        p_ego = np.einsum("nij,nj->ni", r_m, gx[mir]) + t_m
+        p_ego[:, 1] = 2.0 * wall - p_ego[:, 1]
+        gx[mir] = np.einsum("nji,nj->ni", r_m, p_ego - t_m)
+        for a, b in ((VX, VY), (VXC, VYC)):
+            v = np.stack([g[mir, a], g[mir, b], np.zeros(int(mir.sum()))], axis=1).astype(
+                np.float64
+            )
+            v_ego = np.einsum("nij,nj->ni", r_m, v)
+            v_ego[:, 1] *= -1.0
+            v = np.einsum("nji,nj->ni", r_m, v_ego)
+            g[mir, a], g[mir, b] = v[:, 0], v[:, 1]
+        g[mir, RCS] -= 3.0 + 7.0 * u[mir, 5]
+    # clutter (other fields stay those of the parent: time, rms, states)
+    clu = ~kind_mp
+    if clu.any():
+        az = np.radians(FOV_HALF_DEG * (2.0 * u[clu, 6] - 1.0))
+        r = MIN_RANGE_M + (100.0 - MIN_RANGE_M) * u[clu, 7]
+        ego_vx = g[clu, VX] - g[clu, VXC]
+        ego_vy = g[clu, VY] - g[clu, VYC]
+        gx[clu] = np.stack([r * np.cos(az), r * np.sin(az), np.zeros(len(r))], 1)
+        cv = 0.5 * nrm[clu, 1:3]
+        g[clu, RCS] = -5.0 + 5.0 * nrm[clu, 0]
+        g[clu, VXC], g[clu, VYC] = cv[:, 0], cv[:, 1]
+        g[clu, VX], g[clu, VY] = cv[:, 0] + ego_vx, cv[:, 1] + ego_vy
+        g[clu, DYN] = 1.0  # stationary
+    keep = np.hypot(gx[:, 0], gx[:, 1]) >= MIN_RANGE_M
+    g[:, [X, Y, Z]] = (np.einsum("nij,nj->ni", rot, gx) + trans).astype(np.float32)
+    g, gs, gk = g[keep], gs[keep], gk[keep]
     room = max(RADAR_MAX_POINTS - len(radar), 0)
-    gp, gs, gk = np.concatenate(new_pts), np.concatenate(new_sensor), np.concatenate(new_sweep)
-    if len(gp) > room:  # cap: a uniform random subset of the injected points, order kept
-        prio = make_rng(ctx.seed, name, frame.frame_id, "cap").random(len(gp))
+    if len(g) > room:  # cap: a uniform random subset of the injected points, order kept
+        prio = make_rng(ctx.seed, name, frame.frame_id, "cap").random(len(g))
         sel = np.sort(np.argsort(prio, kind="stable")[:room])
-        gp, gs, gk = gp[sel], gs[sel], gk[sel]
+        g, gs, gk = g[sel], gs[sel], gk[sel]
     out = RadarPoints(
-        np.concatenate([radar.points, gp.astype(np.float32)]),
+        np.concatenate([radar.points, g.astype(np.float32)]),
         np.concatenate([radar.sensor, gs]),
         np.concatenate([radar.sweep, gk]),
     )
-    return frame.replace(radar=out, meta=record(frame, name, severity, ctx.seed, added=len(gp)))
+    return frame.replace(radar=out, meta=record(frame, name, severity, ctx.seed, added=len(g)))
 
 
 # --- R6 outage, sweep loss; R7 blackout ---------------------------------------------------------
@@ -295,7 +299,7 @@ def radar_outage(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame
     )
 
 
-def make_radar_outage_single(channel: str):  # noqa: ANN201 - returns a CorruptionFn
+def make_radar_outage_single(channel: str) -> CorruptionFn:
     """The deterministic variant ``radar_outage:<CHANNEL>``."""
     idx = RADAR_NAMES.index(channel)
 
@@ -311,7 +315,8 @@ def make_radar_outage_single(channel: str):  # noqa: ANN201 - returns a Corrupti
 def radar_blackout(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
     """All five radars empty (R7, binary: report separately)."""
     return frame.replace(
-        radar=RadarPoints.empty(), meta=record(frame, "radar_blackout", severity, ctx.seed, radars=list(RADAR_NAMES))
+        radar=RadarPoints.empty(),
+        meta=record(frame, "radar_blackout", severity, ctx.seed, radars=list(RADAR_NAMES)),
     )
 
 
@@ -328,7 +333,9 @@ def radar_sweep_loss(frame: SensorFrame, severity: int, ctx: Context) -> SensorF
         lost[s] = _rng(ctx, name, frame, s).random(n_sweeps) < p
     drop = lost[frame.radar.sensor.astype(np.int64), frame.radar.sweep.astype(np.int64)]
     msgs = [[RADAR_NAMES[s], int(k)] for s, k in zip(*np.nonzero(lost))]
-    return frame.replace(radar=frame.radar.select(~drop), meta=record(frame, name, severity, ctx.seed, lost=msgs))
+    return frame.replace(
+        radar=frame.radar.select(~drop), meta=record(frame, name, severity, ctx.seed, lost=msgs)
+    )
 
 
 # --- R8 range loss ------------------------------------------------------------------------------
@@ -343,7 +350,9 @@ def radar_range_loss(frame: SensorFrame, severity: int, ctx: Context) -> SensorF
         return frame.replace(meta=record(frame, name, severity, ctx.seed))
     xyz = to_sensor_xyz(frame.radar, frame.ego_T_radar)
     keep = np.hypot(xyz[:, 0], xyz[:, 1]) <= level(RANGE_MAX_M, severity)
-    return frame.replace(radar=frame.radar.select(keep), meta=record(frame, name, severity, ctx.seed))
+    return frame.replace(
+        radar=frame.radar.select(keep), meta=record(frame, name, severity, ctx.seed)
+    )
 
 
 # --- R9 latency ---------------------------------------------------------------------------------
@@ -368,7 +377,81 @@ def radar_latency(frame: SensorFrame, severity: int, ctx: Context) -> SensorFram
     r = stale.radar
     out = RadarPoints(r.points.copy(), r.sensor.copy(), r.sweep.copy())
     return frame.replace(
-        radar=out, meta=record(frame, name, severity, ctx.seed, lag_s=lag, source_frame=stale.frame_id)
+        radar=out,
+        meta=record(frame, name, severity, ctx.seed, lag_s=lag, source_frame=stale.frame_id),
+    )
+
+
+def estimate_ego_velocity(frame: SensorFrame) -> tuple[NDArray[np.float64], str]:
+    """Ego velocity (vx, vy) in m/s in the ego frame, and where it came from.
+
+    ``meta['ego_velocity_mps']`` or ``meta['ego_speed_mps']`` (along x) when the producer gives
+    it; else a robust least-squares fit to the radar: for every return the ego-induced Doppler
+    term e = v_raw - v_comp satisfies e . r_hat = -v_ego . r_hat (radial projection; holds for
+    nuScenes' radial raw velocities and for full-vector ones alike). Yaw rate is ignored.
+    """
+    v = frame.meta.get("ego_velocity_mps")
+    if v is not None:
+        return np.asarray(v, np.float64)[:2].copy(), "meta ego_velocity_mps"
+    sp = frame.meta.get("ego_speed_mps")
+    if sp is not None:
+        return np.array([float(sp), 0.0]), "meta ego_speed_mps"
+    radar = frame.radar
+    if len(radar) < 3:
+        return np.zeros(2), "none (fewer than 3 radar returns)"
+    xyz = to_sensor_xyz(radar, frame.ego_T_radar)
+    rot = np.asarray(frame.ego_T_radar, np.float64)[radar.sensor.astype(np.int64), :3, :3]
+    rng_m = np.maximum(np.hypot(xyz[:, 0], xyz[:, 1]), 1e-6)
+    r_hat = np.stack([xyz[:, 0] / rng_m, xyz[:, 1] / rng_m, np.zeros(len(xyz))], 1)
+    p = radar.points.astype(np.float64)
+    e = np.stack([p[:, VX] - p[:, VXC], p[:, VY] - p[:, VYC], np.zeros(len(p))], 1)
+    a = np.einsum("nij,nj->ni", rot, r_hat)[:, :2]
+    b = -np.einsum("ni,ni->n", e, r_hat)  # radial component, frame independent
+    keep = np.ones(len(b), bool)
+    sol = np.zeros(2)
+    for _ in range(2):  # fit, drop outliers (moving targets, ghosts), refit
+        sol = np.linalg.lstsq(a[keep], b[keep], rcond=None)[0]
+        res = np.abs(a @ sol - b)
+        keep = res <= 3.0 * max(float(np.median(res[keep])) * 1.4826, 0.05)
+        if keep.sum() < 3:
+            break
+    return sol, "radar Doppler fit"
+
+
+def radar_time_shift(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
+    """Radar clock late by dt: every return shown where it was dt earlier (R9, single frame).
+
+    Kinematic version of radar_latency that needs no history: in the ego frame a return moves by
+    + v_ego dt (the ego has moved on since the stale measurement) - v_target dt (the target's own
+    motion, from its compensated radial velocity rotated to the ego frame). dt from the latency
+    table; v_ego from :func:`estimate_ego_velocity`. Velocities and other fields are unchanged.
+    """
+    name = "radar_time_shift"
+    dt = level(RADAR_LAG_S, severity)
+    v_ego, src = estimate_ego_velocity(frame)
+    radar = frame.radar
+    if len(radar) == 0:
+        return frame.replace(
+            meta=record(frame, name, severity, ctx.seed, dt_s=dt, ego_velocity_source=src)
+        )
+    rot = np.asarray(frame.ego_T_radar, np.float64)[radar.sensor.astype(np.int64), :3, :3]
+    p = radar.points
+    v_t = np.stack([p[:, VXC], p[:, VYC], np.zeros(len(p))], 1).astype(np.float64)
+    v_t = np.einsum("nij,nj->ni", rot, v_t)[:, :2]
+    pts = p.copy()
+    pts[:, [X, Y]] += ((v_ego[None, :] - v_t) * dt).astype(np.float32)
+    out = RadarPoints(pts, radar.sensor.copy(), radar.sweep.copy())
+    return frame.replace(
+        radar=out,
+        meta=record(
+            frame,
+            name,
+            severity,
+            ctx.seed,
+            dt_s=dt,
+            ego_velocity_mps=v_ego.tolist(),
+            ego_velocity_source=src,
+        ),
     )
 
 
@@ -385,7 +468,10 @@ def radar_yaw_misalignment(frame: SensorFrame, severity: int, ctx: Context) -> S
     name = "radar_yaw_misalignment"
     radar = frame.radar
     mag = math.radians(level(YAW_MISALIGN_DEG, severity))
-    signs = [1.0 if make_rng(ctx.seed, name, scene_key(frame), r).random() < 0.5 else -1.0 for r in RADAR_NAMES]
+    signs = [
+        1.0 if make_rng(ctx.seed, name, scene_key(frame), r).random() < 0.5 else -1.0
+        for r in RADAR_NAMES
+    ]
     if len(radar) == 0:
         return frame.replace(meta=record(frame, name, severity, ctx.seed, signs=signs))
     ang = np.asarray(signs)[radar.sensor.astype(np.int64)] * mag
@@ -416,12 +502,21 @@ def radar_sector_loss(frame: SensorFrame, severity: int, ctx: Context) -> Sensor
     half = math.radians(level(SECTOR_WIDTH_DEG, severity)) / 2
     radar = frame.radar
     if len(radar) == 0:
-        return frame.replace(meta=record(frame, name, severity, ctx.seed, radar=RADAR_NAMES[sensor]))
+        return frame.replace(
+            meta=record(frame, name, severity, ctx.seed, radar=RADAR_NAMES[sensor])
+        )
     xyz = to_sensor_xyz(radar, frame.ego_T_radar)
     az = np.arctan2(xyz[:, 1], xyz[:, 0])
     diff = np.angle(np.exp(1j * (az - centre)))
     drop = (radar.sensor == sensor) & (np.abs(diff) <= half)
     return frame.replace(
         radar=radar.select(~drop),
-        meta=record(frame, name, severity, ctx.seed, radar=RADAR_NAMES[sensor], centre_deg=math.degrees(centre)),
+        meta=record(
+            frame,
+            name,
+            severity,
+            ctx.seed,
+            radar=RADAR_NAMES[sensor],
+            centre_deg=math.degrees(centre),
+        ),
     )

@@ -177,12 +177,21 @@ def check_route(net: Any, route: tuple[str, ...], where: str) -> None:
 
 
 def random_route(
-    net: Any, length_m: float, rng: np.random.Generator, max_tries: int = 50
+    net: Any,
+    length_m: float,
+    rng: np.random.Generator,
+    max_tries: int = 50,
+    min_start_edge_m: float = 20.0,
 ) -> tuple[str, ...]:
-    """A random connected route of at least ``length_m`` (avoiding U-turns), or the longest found."""
-    starts = sorted(
+    """A random connected route of at least ``length_m`` (avoiding U-turns), or the longest found.
+
+    The first edge is at least ``min_start_edge_m`` long (where the net has such edges) so that the
+    ego can be inserted at its departure position.
+    """
+    drivable = sorted(
         (e for e in net.getEdges(withInternal=False) if _drivable(e)), key=lambda e: e.getID()
     )
+    starts = [e for e in drivable if e.getLength() >= min_start_edge_m] or drivable
     if not starts:
         raise ScenarioError("the network has no edge that passenger cars may use")
     best: list[Any] = []

@@ -8,8 +8,8 @@ and geometrically exact, because the network learns metric geometry from the pix
   window around the ego re-rasterised when the ego drives far from its centre. For every camera
   the ray of every pixel is intersected with the ground plane *once*, in the ego frame (the ego
   frame is planar: z up, origin on the ground), so per frame only a 2-D affine map from ego ground
-  coordinates to texture pixels changes; ``cv2.transform`` + ``cv2.remap`` do the lookup. Sky is a gradient by ray
-  elevation and distant ground fades into haze (both precomputed per camera).
+  coordinates to texture pixels changes; ``cv2.transform`` + ``cv2.remap`` do the lookup. Sky is
+  a gradient by ray elevation and distant ground fades into haze (both precomputed per camera).
 * **Vehicles and pedestrians**: shaded 3-D boxes drawn with a painter's algorithm (boxes sorted far
   to near by the distance from the camera to the box's closest point; only front-facing faces of a
   convex box are drawn, so faces of one box never overlap). Polygons are clipped against the near
@@ -245,7 +245,8 @@ def _to_px(
     poly_xy: NDArray[np.floating], origin: tuple[float, float], res: float, shift: int
 ) -> NDArray[np.int32]:
     """World (K, 2) metres -> fixed-point texel coordinates (K, 1, 2) for cv2 drawing with ``shift``."""
-    p = (np.asarray(poly_xy, dtype=np.float64) - np.asarray(origin)) / res
+    # origin is a whole number of texels: subtracting the integer index keeps windows consistent
+    p = np.asarray(poly_xy, dtype=np.float64) / res - np.round(np.asarray(origin) / res)
     return np.round(p * (1 << shift)).astype(np.int32).reshape(-1, 1, 2)
 
 
@@ -277,11 +278,11 @@ def build_ground_texture(
 ) -> GroundTexture:
     """Rasterise the map into a texture window of ``2 * half_size_m`` around ``centre_xy_m``.
 
-    The window origin is snapped to the noise-tile period so the asphalt grain stays fixed in the
-    world when the window moves.
+    The window origin lies on the world texel grid and the grain tile is rolled by it, so the
+    asphalt grain stays fixed in the world when the window moves.
     """
     tile = _noise_tile(res_m)
-    period_m = tile.shape[0] * res_m
+    tn = tile.shape[0]
     lo = np.array(centre_xy_m, dtype=np.float64) - half_size_m
     hi = np.array(centre_xy_m, dtype=np.float64) + half_size_m
     b = static_map.bounds_xy_m
@@ -289,19 +290,18 @@ def build_ground_texture(
         margin = 100.0
         lo = np.maximum(lo, np.array(b[:2]) - margin)
         hi = np.minimum(hi, np.array(b[2:]) + margin)
-        hi = np.maximum(hi, lo + period_m)
-    x0, y0 = np.floor(lo / period_m) * period_m
-    nx = int(np.ceil((hi[0] - x0) / period_m)) * tile.shape[0]
-    ny = int(np.ceil((hi[1] - y0) / period_m)) * tile.shape[0]
+        hi = np.maximum(hi, lo + 10.0)
+    # origin on the world texel grid; the grain tile is rolled so it stays fixed in the world
+    ix0, iy0 = np.floor(lo / res_m).astype(np.int64)
+    nx, ny = (np.ceil(hi / res_m).astype(np.int64) - [ix0, iy0] + 1).tolist()
+    x0, y0 = ix0 * res_m, iy0 * res_m
+    tile = np.roll(tile, (-int(iy0 % tn), -int(ix0 % tn)), axis=(0, 1))
     origin = (float(x0), float(y0))
     shift = 3
-    tn = tile.shape[0]
 
     img = np.empty((ny, nx, 3), np.uint8)
     img[:] = _GRASS
-    kind = np.zeros(
-        (ny, nx), np.uint8
-    )  # 0 grass, 1 walkway, 2 paved road/carpark, for the grain strength
+    kind = np.zeros((ny, nx), np.uint8)  # 0 grass, 1 walkway, 2 road/carpark: grain strength
 
     def fill(polys: Iterable[NDArray[np.float64]], colour: tuple[int, int, int], k: int) -> None:
         pts = [_to_px(p, origin, res_m, shift) for p in polys if len(p) >= 3]
@@ -323,9 +323,10 @@ def build_ground_texture(
     fill(static_map.drivable_area, _ASPHALT, 2)
     # grain: grass strong, walkway medium, asphalt subtle (row blocks keep the memory small)
     amp = np.array([22.0, 10.0, 7.0], np.float32)
-    noise_rows = np.tile(tile, (1, nx // tn))  # (tn, nx): one row of tiles at a time
+    noise_rows = np.tile(tile, (1, -(-nx // tn)))[:, :nx]  # (tn, nx): one row of tiles at a time
     for r in range(0, ny, tn):
-        grain = (noise_rows * amp[kind[r : r + tn]]).astype(np.int16)[..., None]
+        k = kind[r : r + tn]
+        grain = (noise_rows[: len(k)] * amp[k]).astype(np.int16)[..., None]
         img[r : r + tn] = np.clip(img[r : r + tn].astype(np.int16) + grain, 0, 255).astype(np.uint8)
 
     for poly in static_map.ped_crossing:
@@ -341,7 +342,8 @@ def _draw_zebra(
     img: NDArray[np.uint8], poly: NDArray[np.float64], origin: tuple[float, float], res: float
 ) -> None:
     """Paint zebra stripes (0.5 m on, 0.5 m off along the crossing's long axis) inside ``poly``."""
-    p = (np.asarray(poly, dtype=np.float64) - np.asarray(origin)) / res
+    o_px = np.round(np.asarray(origin) / res)  # integer texel index of the window origin
+    p = np.asarray(poly, dtype=np.float64) / res - o_px
     if len(p) < 3:
         return
     (_, _), (w, h), ang = cv2.minAreaRect(p.astype(np.float32))
@@ -358,7 +360,7 @@ def _draw_zebra(
         mask, [np.round((p - [c0, r0]) * 8).astype(np.int32).reshape(-1, 1, 2)], 1, shift=3
     )
     cc, rr = np.meshgrid(np.arange(c0, c1), np.arange(r0, r1))
-    s_m = (cc * axis[0] + rr * axis[1]) * res
+    s_m = ((cc + o_px[0]) * axis[0] + (rr + o_px[1]) * axis[1]) * res  # world-aligned stripe phase
     stripe = (np.floor(s_m / 0.5).astype(np.int64) % 2 == 0) & (mask > 0)
     img[r0:r1, c0:c1][stripe] = _WHITE
 

@@ -158,3 +158,23 @@ def advance_world(world: WorldState, dt_s: float) -> WorldState:
     return replace(
         world, time_s=world.time_s + dt_s, ego=replace(world.ego, world_T_ego=T), vehicles=vehicles
     )
+
+
+def demo_sequence(
+    n: int, width: int = 224, height: int = 112, seed: int = 0, dt_s: float = 0.1
+) -> list[SensorFrame]:
+    """``n`` consecutive frames of the demo world, ``dt_s`` apart, oldest first (the last one is
+    ``demo_frame``'s scene ``(n - 1) * dt_s`` later). For consumers that need a frame history
+    (e.g. temporal corruptions)."""
+    from sim.sensors import SensorRig, SensorRigConfig
+
+    if n < 1:
+        raise ValueError(f"demo_sequence needs n >= 1 frames, got {n}")
+    rig = SensorRig(SensorRigConfig(width=width, height=height))
+    w0 = demo_world()
+    return [
+        rig.render(
+            advance_world(w0, k * dt_s), f"demo-{seed}-{k:03d}", np.random.default_rng([seed, k])
+        )
+        for k in range(n)
+    ]

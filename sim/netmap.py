@@ -69,13 +69,15 @@ def _buffer_lane(shape: Any, width_m: float) -> Any:
     return line.buffer(width_m / 2.0, cap_style="flat", join_style="mitre", mitre_limit=3.0)
 
 
-def _split_holes(poly: Any) -> list[Any]:
+def _split_holes(poly: Any, depth: int = 0) -> list[Any]:
     """Cut a polygon with holes into hole-free pieces (vertical cuts through each hole)."""
     from shapely.geometry import LineString, Polygon
     from shapely.ops import split
 
     if not poly.interiors:
         return [poly]
+    if depth > 64:  # pathological geometry: keep the outline rather than recurse forever
+        return [Polygon(poly.exterior)]
     hole = Polygon(poly.interiors[0])
     x = hole.representative_point().x
     ymin, ymax = poly.bounds[1] - 1.0, poly.bounds[3] + 1.0
@@ -83,7 +85,7 @@ def _split_holes(poly: Any) -> list[Any]:
     out: list[Any] = []
     for piece in getattr(pieces, "geoms", [pieces]):
         if piece.geom_type == "Polygon" and piece.area > 1e-6:
-            out.extend(_split_holes(piece))
+            out.extend(_split_holes(piece, depth + 1))
     return out
 
 

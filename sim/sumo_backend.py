@@ -338,6 +338,7 @@ class SumoWorld:
                 net,
                 float(self.scenario.ego.random_route_m or 500.0),
                 np.random.default_rng([seed, 0xE60]),
+                min_start_edge_m=self.scenario.ego.depart_pos_m + 15.0,
             )
         routes = write_demand(self.scenario, self.net_file, seed, route)
         route_m = sum(net.getEdge(e).getLength() for e in route)
@@ -817,9 +818,9 @@ class SumoWorld:
     def _event_cut_in(self, ev: EventSpec) -> None:
         """A vehicle in the neighbouring lane ahead of the ego changes into the ego's lane.
 
-        The nearest existing neighbour within ``max(3 * gap_m, 60 m)`` ahead is used (dense traffic always has
-        one); otherwise a vehicle is spawned ``gap_m`` ahead in that lane (subject to SUMO's
-        insertion checks).
+        The nearest existing neighbour ahead within ``max(3 * gap_m, 60 m)`` is used, preferably
+        one that ends up between the ego and its leader (dense traffic always has one); otherwise
+        a vehicle is spawned ``gap_m`` ahead in that lane (subject to SUMO's insertion checks).
         """
         import libsumo
 
@@ -841,7 +842,13 @@ class SumoWorld:
             return
         veh = libsumo.vehicle
         leaders = veh.getLeftLeaders(EGO_ID) if shift > 0 else veh.getRightLeaders(EGO_ID)
-        near = sorted((d, v) for v, d in leaders if 0.0 <= d <= max(3.0 * gap, 60.0))
+        limit = max(3.0 * gap, 60.0)
+        near = sorted((d, v) for v, d in leaders if 0.0 <= d <= limit)
+        leader = veh.getLeader(EGO_ID, limit)
+        if leader and leader[0]:
+            # Prefer a neighbour that ends up between the ego and its current leader.
+            between = [(d, v) for d, v in near if d < leader[1]]
+            near = between or near
 
         def release(vid: str) -> None:
             if vid in veh.getIDList():

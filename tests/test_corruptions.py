@@ -30,14 +30,19 @@ REPO = Path(__file__).resolve().parents[1]
 
 def test_registry_covers_the_catalog() -> None:
     required = {
-        "low_light", "rain", "fog", "snow", "brightness", "overexposure", "motion_blur", "color_quant", "jpeg",
-        "camera_crash", "frame_lost", "frozen_frame", "lens_dirt", "camera_extrinsic",
-        "radar_position_noise", "radar_velocity_noise", "radar_rcs_noise", "radar_dropout", "radar_ghosts",
-        "radar_outage", "radar_blackout", "radar_range_loss", "radar_latency", "night_rain",
+        "low_light", "rain", "fog", "snow", "brightness", "overexposure", "motion_blur",
+        "color_quant", "jpeg", "camera_crash", "frame_lost", "frozen_frame", "lens_dirt",
+        "camera_extrinsic", "radar_position_noise", "radar_velocity_noise", "radar_rcs_noise",
+        "radar_dropout", "radar_ghosts", "radar_outage", "radar_blackout", "radar_range_loss",
+        "radar_latency", "radar_time_shift", "night_rain",
     }  # fmt: skip
     assert required <= set(ALL)
     for c in corruptions.all_corruptions():
-        assert c.description and c.simulates and c.group in ("camera", "camera_failure", "radar", "combined")
+        assert (
+            c.description
+            and c.simulates
+            and c.group in ("camera", "camera_failure", "radar", "combined")
+        )
         assert c.severities == (1, 2, 3, 4, 5)
         for table in c.params.values():
             assert len(table) == 5, (c.name, table)
@@ -81,7 +86,9 @@ def test_parametrised_variants() -> None:
 
 def test_stable_hash_is_fixed() -> None:
     # BLAKE2b-64 of the UTF-8 bytes: must never change, or every published seed changes with it
-    assert stable_hash("rain") == int.from_bytes(hashlib.blake2b(b"rain", digest_size=8).digest(), "little")
+    assert stable_hash("rain") == int.from_bytes(
+        hashlib.blake2b(b"rain", digest_size=8).digest(), "little"
+    )
     a = make_rng(3, "rain", "frame-1", "CAM_FRONT").random(4)
     b = make_rng(3, "rain", "frame-1", "CAM_FRONT").random(4)
     c = make_rng(3, "rain", "frame-1", "CAM_BACK").random(4)
@@ -104,7 +111,9 @@ def test_bit_identical_across_processes_and_hash_seeds() -> None:
         f"print(' '.join(_digest(n) for n in {names!r}))"
     )
     env = {**os.environ, "PYTHONHASHSEED": "12345"}
-    res = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, check=True)
+    res = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, check=True
+    )
     assert res.stdout.split() == here
 
 
@@ -127,7 +136,9 @@ def test_seed_changes_random_corruptions() -> None:
 # --- properties over random inputs --------------------------------------------------------------
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(
+    max_examples=120, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow]
+)
 @given(
     name=st.sampled_from(ALL),
     severity=st.integers(1, 5),
@@ -141,15 +152,21 @@ def test_shape_dtype_range_determinism_no_mutation(
     name: str, severity: int, seed: int, data_seed: int, h: int, w: int, n_points: int
 ) -> None:
     f = random_frame(data_seed, h, w, n_points)
-    history = (random_frame(data_seed + 1, h, w, n_points, frame_id="prev").replace(
-        timestamp_us=f.timestamp_us - 100_000, meta=dict(f.meta)),)
+    history = (
+        random_frame(data_seed + 1, h, w, n_points, frame_id="prev").replace(
+            timestamp_us=f.timestamp_us - 100_000, meta=dict(f.meta)
+        ),
+    )
     before = copy_frame(f)
     c = get_corruption(name)
     out = c(f, severity, seed=seed, history=history)
     assert frames_equal(f, before), "input frame was modified"
     out.validate()
     assert out.images.shape == f.images.shape and out.images.dtype == np.uint8
-    assert out.radar.points.dtype == np.float32 and out.radar.points.shape[1] == f.radar.points.shape[1]
+    assert (
+        out.radar.points.dtype == np.float32
+        and out.radar.points.shape[1] == f.radar.points.shape[1]
+    )
     assert out.radar.sensor.dtype == np.int8 and out.radar.sweep.dtype == np.int8
     assert set(np.unique(out.radar.sensor)) <= set(range(len(RADAR_NAMES)))
     assert len(out.radar) <= max(RADAR_MAX_POINTS, len(f.radar))
@@ -162,7 +179,11 @@ def test_shape_dtype_range_determinism_no_mutation(
 def test_full_native_resolution_and_odd_sizes() -> None:
     for hw in ((900, 1600), (31, 47)):
         f = random_frame(4, *hw, n_points=10)
-        for name in ("night_rain", "snow", "ego_motion_blur", "lens_dirt") if hw[0] < 100 else ("rain", "fog"):
+        for name in (
+            ("night_rain", "snow", "ego_motion_blur", "lens_dirt")
+            if hw[0] < 100
+            else ("rain", "fog")
+        ):
             out = apply(f, name, 5)
             assert out.images.shape == f.images.shape
 
@@ -204,7 +225,9 @@ def test_sequence_corruptor_frozen_frame_and_scene_reset() -> None:
     assert outs[0].meta["corruptions"][-1]["fallback"] == "no history"
     log = outs[5].meta["corruptions"][-1]
     cam = CAMERA_NAMES.index(log["cameras"][0])
-    assert log["source_frame"] == seq[3].frame_id and abs(log["lag_s"] - 0.2) < 1e-9  # 2/12 s -> 0.2 s
+    assert (
+        log["source_frame"] == seq[3].frame_id and abs(log["lag_s"] - 0.2) < 1e-9
+    )  # 2/12 s -> 0.2 s
     assert np.array_equal(outs[5].images[cam], seq[3].images[cam])
     others = [i for i in range(6) if i != cam]
     assert np.array_equal(outs[5].images[others], seq[5].images[others])
@@ -221,9 +244,14 @@ def test_temporal_part_of_composite_sees_corrupted_history() -> None:
 
 def test_history_from_another_scene_is_ignored() -> None:
     f = random_frame(6)
-    foreign = random_frame(7).replace(timestamp_us=f.timestamp_us - 50_000, meta={"scene": "elsewhere"})
+    foreign = random_frame(7).replace(
+        timestamp_us=f.timestamp_us - 50_000, meta={"scene": "elsewhere"}
+    )
     out = apply(f, "camera_latency", 3, history=(foreign,))
-    assert np.array_equal(out.images, f.images) and out.meta["corruptions"][-1]["fallback"] == "no history"
+    assert (
+        np.array_equal(out.images, f.images)
+        and out.meta["corruptions"][-1]["fallback"] == "no history"
+    )
 
 
 # --- I/O and CLI --------------------------------------------------------------------------------
@@ -238,19 +266,88 @@ def test_save_load_round_trip(tmp_path: Path) -> None:
 
 
 def test_cli_list_and_gallery(tmp_path: Path) -> None:
-    res = subprocess.run([sys.executable, "-m", "corruptions", "list", "-v"], cwd=REPO, capture_output=True,
-                         text=True, check=True)
+    res = subprocess.run(
+        [sys.executable, "-m", "corruptions", "list", "-v"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     for name in ALL:
         assert name in res.stdout
     frame_path = save_frame(tmp_path / "frame.npz", demo_frame(32, 64))
     out_dir = tmp_path / "gallery"
     res = subprocess.run(
-        [sys.executable, "-m", "corruptions", "gallery", "--out", str(out_dir), "--frame", str(frame_path),
-         "--only", "rain,camera_crash,camera_extrinsic,radar_dropout,night_rain"],
-        cwd=REPO, capture_output=True, text=True, check=True,
+        [
+            sys.executable,
+            "-m",
+            "corruptions",
+            "gallery",
+            "--out",
+            str(out_dir),
+            "--frame",
+            str(frame_path),
+            "--only",
+            "rain,camera_crash,camera_extrinsic,radar_dropout,night_rain",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        check=True,
     )
     pngs = sorted(p.name for p in out_dir.glob("*.png"))
-    assert pngs == ["camera_failures.png", "camera_photometric.png", "combined.png", "radar_bev.png",
-                    "six_cameras_s3.png"]
-    bad = subprocess.run([sys.executable, "-m", "corruptions", "gallery"], cwd=REPO, capture_output=True, text=True)
+    assert pngs == [
+        "camera_failures.png",
+        "camera_photometric.png",
+        "combined.png",
+        "radar_bev.png",
+        "six_cameras_s3.png",
+    ]
+    bad = subprocess.run(
+        [sys.executable, "-m", "corruptions", "gallery"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     assert bad.returncode != 0
+
+
+def test_cli_errors_are_reported_not_raised(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from corruptions.__main__ import main
+
+    assert (
+        main(
+            [
+                "gallery",
+                "--out",
+                str(tmp_path),
+                "--only",
+                "nope",
+                "--frame",
+                str(save_frame(tmp_path / "f.npz", random_frame(9))),
+            ]
+        )
+        == 2
+    )
+    assert "unknown corruption 'nope'" in capsys.readouterr().err
+    assert main(["list"]) == 0
+
+
+def test_bit_identical_for_any_opencv_thread_count() -> None:
+    import cv2
+
+    seq = demo_sequence(3, 48, 96)
+    hist = (seq[1], seq[0])
+    before = cv2.getNumThreads()
+    try:
+        for name in ALL:
+            cv2.setNumThreads(1)
+            a = apply(seq[2], name, 4, seed=3, history=hist)
+            cv2.setNumThreads(4)
+            b = apply(seq[2], name, 4, seed=3, history=hist)
+            assert frames_equal(a, b), name
+    finally:
+        cv2.setNumThreads(before)

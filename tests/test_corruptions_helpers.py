@@ -5,10 +5,19 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from bevcar.contract import RADAR_FIELDS, RADAR_NAMES, RadarPoints, SensorFrame, rig_cameras, rig_radars
+from bevcar.contract import (
+    RADAR_FIELDS,
+    RADAR_NAMES,
+    RadarPoints,
+    SensorFrame,
+    rig_cameras,
+    rig_radars,
+)
 
 
-def random_frame(seed: int, h: int = 24, w: int = 40, n_points: int = 60, frame_id: str | None = None) -> SensorFrame:
+def random_frame(
+    seed: int, h: int = 24, w: int = 40, n_points: int = 60, frame_id: str | None = None
+) -> SensorFrame:
     """A contract-valid frame with random images and radar points (rig calibration at h x w)."""
     rng = np.random.default_rng(seed)
     k, e = rig_cameras(w, h)

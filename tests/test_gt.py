@@ -133,8 +133,6 @@ def test_occluded_vehicle_gets_visibility_1_and_is_invalid() -> None:
     levels = dict(zip(("truck", "hidden", "free"), vehicle_visibility(world)))
     assert levels == {"truck": 4, "hidden": 1, "free": 4}
     t = rasterize_target(world, ego_T_ref)
-    hidden_cells = np.zeros_like(t.vehicle)
-    hidden_cells[:, :] = 0
     row = int(99.5 + (35.0 - 1.7) / 0.5)
     assert t.vehicle[row, 100] == 1 and t.valid[row, 100] == 0 and t.visibility[row, 100] == 1
     assert t.valid[int(99.5 + 10.3 / 0.5), 100] == 1  # the truck stays valid
@@ -158,9 +156,7 @@ def test_drivable_area_under_the_ego_and_crossing_at_the_junction(turn_state: Wo
     drivable = t.map[CH["drivable_area"]]
     row_ego = int(99.5 - 1.7 / 0.5)
     assert drivable[row_ego - 2 : row_ego + 3, 98:102].all()
-    # Place the ego 25 m before the junction C on SC (the junction is at the net's (300, 250)).
-    import sumolib  # noqa: F401  (just to document the dependency of the scenario build)
-
+    # Place the ego on SC, 30 m before the centre of junction C (at the net's (300, 250)).
     x, y = turn_state.ego.world_T_ego[0, 3], 250.0 - 30.0
     world_T_ego = _pose(x, y, math.pi / 2)
     near = WorldState(0.0, EgoState(world_T_ego, 0.0), (), turn_state.static_map)
@@ -225,3 +221,20 @@ def test_official_corner_order_is_a_subset_of_the_true_footprint() -> None:
     true = rasterize_target(world, ego_T_ref).vehicle
     official = rasterize_target(world, ego_T_ref, official_corner_order=True).vehicle
     assert official.sum() > 0 and np.all(official <= true)
+
+
+def test_polygons_with_holes_are_cut_open_without_losing_area() -> None:
+    from shapely.geometry import Polygon
+
+    from sim.netmap import _polygons
+
+    block = Polygon([(0, 0), (30, 0), (30, 30), (0, 30)], [[(5, 5), (12, 5), (12, 12), (5, 12)]])
+    rings = _polygons(block)
+    assert len(rings) >= 2
+    assert sum(Polygon(r).area for r in rings) == pytest.approx(block.area)
+    smap = StaticMap(drivable_area=tuple(r + (-15.0, -15.0) for r in rings))
+    m = rasterize_map(smap, _ideal_ego_T_ref(0.0, 1.5))[CH["drivable_area"]]
+    # The hole (world x, y in [-10, -3]) stays empty; ego at the origin facing +x, so the row
+    # follows x (forward) and the column follows -y (right).
+    assert m[int((-6.5 + 50) / 0.5), int((6.5 + 50) / 0.5)] == 0
+    assert m[int((10.0 + 50) / 0.5), int((0.0 + 50) / 0.5)] == 1

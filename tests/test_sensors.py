@@ -243,6 +243,37 @@ def test_nearer_box_hides_farther_one() -> None:
     assert not ((labels[ci] == 2) & (ref[ci] == 1) & ~band).any()
 
 
+def test_random_traffic_occlusion_matches_ray_casting() -> None:
+    """Painter's order on random non-overlapping traffic (cars, buses, any yaw) agrees with a
+    per-pixel ray cast in all six cameras (boundary pixels aside)."""
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        boxes: list[tuple[float, ...]] = []
+        while len(boxes) < 12:
+            x, y = rng.uniform(-40, 40), rng.uniform(-15, 15)
+            length = float(rng.choice([4.5, 4.5, 10.0, 12.0]))
+            if np.hypot(x - 1, y) < length / 2 + 3.5:
+                continue  # keep clear of the ego and its cameras
+            if any(np.hypot(x - b[0], y - b[1]) < (length + b[2]) / 2 + 0.5 for b in boxes):
+                continue
+            yaw = (
+                rng.uniform(-np.pi, np.pi)
+                if rng.random() < 0.3
+                else float(rng.choice([0.0, np.pi]))
+            )
+            boxes.append((x, y, length, yaw))
+        vb = tuple(
+            _box(f"b{i}", x, y, yaw, dims=(L, 1.9 if L < 5 else 2.5, 1.5 if L < 5 else 3.3),
+                 colour=MAGENTA if i % 2 else CYAN)
+            for i, (x, y, L, yaw) in enumerate(boxes)
+        )  # fmt: skip
+        world = _world(vb)
+        labels, hit = _labels(_render(world, 320, 160)), _raycast(world, 320, 160)
+        ref = np.where(hit == 0, 0, np.where(hit % 2 == 0, 1, 2))  # hit = index + 1
+        bad = sum(((labels[c] != ref[c]) & ~_boundary(hit[c])).sum() for c in range(6))
+        assert bad / labels.size < 5e-4
+
+
 def test_ground_texture_is_where_the_camera_model_puts_it() -> None:
     """A drivable rectangle on grass: asphalt pixels must be where pixel rays hit the rectangle."""
     T = _world_T_ego()
@@ -275,6 +306,23 @@ def test_ground_texture_is_where_the_camera_model_puts_it() -> None:
     band = (in_rect(0.2) & ~in_rect(-0.2)) | _boundary(inside) | ~ground
     assert ground.sum() > 10000 and (~band & inside).sum() > 1000 and (~band & ~inside).sum() > 1000
     assert (grass == inside)[~band].sum() == 0  # grass exactly where the ray misses the road
+
+
+def test_ground_texture_windows_are_world_aligned() -> None:
+    """Texture windows built around different points agree where they overlap (grain included),
+    so re-centring while driving shows no jump."""
+    from sim.camera import build_ground_texture
+    from sim.frames import demo_map
+
+    m = demo_map()
+    a = build_ground_texture(m, (120.0, 80.0), 60.0, 0.1)
+    b = build_ground_texture(m, (151.3, 97.7), 60.0, 0.1)
+    dx = round((b.origin_xy_m[0] - a.origin_xy_m[0]) / 0.1)
+    dy = round((b.origin_xy_m[1] - a.origin_xy_m[1]) / 0.1)
+    assert dx > 0 and dy > 0
+    h, w = a.image.shape[0] - dy, a.image.shape[1] - dx
+    diff = np.abs(a.image[dy:, dx:].astype(int) - b.image[:h, :w].astype(int))
+    assert diff.mean() < 0.05 and np.percentile(diff, 99.9) <= 2
 
 
 def test_general_pose_path_matches_planar_fast_path() -> None:
@@ -642,6 +690,17 @@ def test_sim_sensors_import_no_torch() -> None:
         [sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=60
     )
     assert res.returncode == 0, res.stdout + res.stderr
+
+
+def test_demo_sequence_is_a_moving_history() -> None:
+    from sim.frames import demo_sequence
+
+    seq = demo_sequence(3)
+    assert [f.timestamp_us for f in seq] == sorted(f.timestamp_us for f in seq)
+    np.testing.assert_allclose(np.diff([f.timestamp_us for f in seq]), 100_000)
+    assert not np.array_equal(seq[0].images, seq[-1].images)
+    d = seq[-1].world_T_ego[:2, 3] - seq[0].world_T_ego[:2, 3]
+    np.testing.assert_allclose(np.linalg.norm(d), 0.2 * 8.0)
 
 
 def test_world_state_replace_keeps_working() -> None:

@@ -1,0 +1,324 @@
+"""nuScenes export of simulated scenes and the nuScenes loader, checked against the simulator.
+
+A short simulated scene (SUMO when it is available, else the hand-built demo world) is written
+with ``sim.export_nuscenes`` and read back through ``bevcar.nuscenes_data``; frames and targets
+must equal what the simulator gives directly (images up to JPEG loss, geometry to float
+tolerance, vehicle masks exactly, map masks up to 1-px edge rasterisation, see
+``test_map_masks_match_up_to_edge_pixels``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from bevcar.contract import RADAR_FIELD_INDEX, RADAR_NAMES, RADAR_SWEEPS, RadarPoints
+from bevcar.nuscenes_data import (
+    DatarootError,
+    NuScenesDataError,
+    NuScenesFrames,
+    SplitError,
+    VersionError,
+    _mask_for_lines_all_parts,
+    drn_condition,
+    drn_val_scenes,
+    load_drn_split,
+    split_scene_names,
+)
+from sim.export_nuscenes import (
+    TIMESTAMP_BASE_US,
+    ExportError,
+    export_scene,
+    main,
+    write_radar_pcd,
+)
+
+N_FRAMES = 3
+
+
+def _simulated_steps() -> tuple[list[tuple[Any, Any]], str]:
+    """(steps, scenario name): SUMO's urban_grid, or the demo world when SUMO is unavailable."""
+    try:
+        from sim.export_nuscenes import simulate_scene
+
+        return simulate_scene("urban_grid", N_FRAMES, 0, size="tiny"), "urban_grid"
+    except ImportError:
+        from sim.frames import advance_world, demo_world
+        from sim.sensors import SensorRig, SensorRigConfig
+
+        rig = SensorRig(SensorRigConfig.named("tiny"))
+        steps = []
+        for k in range(N_FRAMES):
+            world = advance_world(demo_world(), 0.5 * k)
+            steps.append((world, rig.render(world, f"demo-{k}", np.random.default_rng([0, k]))))
+        return steps, "demo"
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """Simulate, export, load (official and cyclic corner order) and rasterise the sim targets."""
+    from sim.gt import rasterize_target
+
+    steps, scenario = _simulated_steps()
+    root = tmp_path_factory.mktemp("sim_nusc")
+    summary = export_scene(steps, root, scenario_name=scenario, seed=0)
+    ds = NuScenesFrames(root, "v1.0-sim", "all")
+    ds_cyclic = NuScenesFrames(root, "v1.0-sim", "all", corner_order="cyclic", nusc=ds.nusc)
+    sim_targets = [rasterize_target(w, f.ego_T_ref()) for w, f in steps]
+    sim_official = [
+        rasterize_target(w, f.ego_T_ref(), official_corner_order=True) for w, f in steps
+    ]
+    return {
+        "root": root,
+        "steps": steps,
+        "summary": summary,
+        "loaded": [ds[i] for i in range(len(ds))],
+        "cyclic": [ds_cyclic[i][1] for i in range(len(ds_cyclic))],
+        "sim_targets": sim_targets,
+        "sim_official": sim_official,
+        "ds": ds,
+    }
+
+
+# --- round trip against the simulator -------------------------------------------------------------------
+
+
+def test_frames_match_simulator(exported: dict[str, Any]) -> None:
+    steps, loaded = exported["steps"], exported["loaded"]
+    assert len(loaded) == len(steps) == N_FRAMES
+    for (_, sim), (frame, target) in zip(steps, loaded, strict=True):
+        frame.validate()
+        target.validate()
+        assert frame.images.shape == sim.images.shape
+        err = np.abs(frame.images.astype(np.int16) - sim.images.astype(np.int16))
+        assert err.mean() < 2.0 and err.max() < 60  # JPEG q95, 4:4:4
+        np.testing.assert_allclose(frame.pix_T_cam, sim.pix_T_cam, atol=1e-9)
+        np.testing.assert_allclose(frame.ego_T_cam, sim.ego_T_cam, atol=1e-9)
+        np.testing.assert_allclose(frame.ego_T_radar, sim.ego_T_radar, atol=1e-9)
+        np.testing.assert_allclose(frame.world_T_ego, sim.world_T_ego, atol=1e-9)
+        assert frame.timestamp_us - TIMESTAMP_BASE_US == sim.timestamp_us
+        assert frame.condition == "day"  # simulated scenes are not in the DRN lists
+        assert frame.meta["location"] == exported["summary"].location
+        assert frame.meta["scene_name"] == exported["summary"].scene_name
+    assert [f.frame_id for f, _ in loaded] == list(exported["summary"].sample_tokens)
+
+
+def _sorted(rp: RadarPoints) -> NDArray[np.float64]:
+    """(N, 21) points + sensor + sweep, in (sensor, sweep, cluster id) order (unique per sweep)."""
+    order = np.lexsort((rp.field("id"), rp.sweep, rp.sensor))
+    return np.concatenate(
+        [rp.points[order], rp.sensor[order, None], rp.sweep[order, None]], axis=1
+    ).astype(np.float64)
+
+
+def test_radar_matches_simulator(exported: dict[str, Any]) -> None:
+    for (_, sim), (frame, _) in zip(exported["steps"], exported["loaded"], strict=True):
+        assert len(frame.radar) == len(sim.radar) > 0
+        a, b = _sorted(frame.radar), _sorted(sim.radar)
+        xyz = slice(0, 3)
+        # xyz went through float32 sensor-frame coordinates, the time lag through µs timestamps
+        np.testing.assert_allclose(a[:, xyz], b[:, xyz], atol=1e-4)
+        t = RADAR_FIELD_INDEX["time"]
+        np.testing.assert_allclose(a[:, t], b[:, t], atol=2e-6)
+        rest = [i for i in range(a.shape[1]) if i not in (0, 1, 2, t)]
+        # velocities stay in the radar frame, so they survive unchanged
+        np.testing.assert_allclose(a[:, rest], b[:, rest], atol=1e-6)
+        assert set(np.unique(frame.radar.sweep)) <= set(range(RADAR_SWEEPS))
+
+
+def test_vehicle_masks_match_simulator(exported: dict[str, Any]) -> None:
+    """Same boxes, same truncation: the masks agree pixel for pixel in both corner orders."""
+    for k, (_, target) in enumerate(exported["loaded"]):
+        sim, sim_off, cyc = (
+            exported["sim_targets"][k],
+            exported["sim_official"][k],
+            exported["cyclic"][k],
+        )
+        assert sim.vehicle.sum() > 0
+        np.testing.assert_array_equal(cyc.vehicle, sim.vehicle)
+        np.testing.assert_array_equal(cyc.valid, sim.valid)
+        np.testing.assert_array_equal(cyc.visibility, sim.visibility)
+        np.testing.assert_array_equal(target.vehicle, sim_off.vehicle)
+        np.testing.assert_array_equal(target.valid, sim_off.valid)
+
+
+def test_map_masks_match_up_to_edge_pixels(exported: dict[str, Any]) -> None:
+    """The devkit clips every polygon / line to the patch before rounding (polygons) or truncating
+    (lines) its vertices; sim.gt rounds the original vertices and lets cv2 clip. Long edges that
+    leave the patch therefore land up to 1 px apart: every differing pixel must lie on an edge of
+    both masks, and the interiors must agree."""
+    import cv2
+
+    ring = np.ones((3, 3), np.uint8)
+    for k, (_, target) in enumerate(exported["loaded"]):
+        sim = exported["sim_targets"][k]
+        assert sim.map[0].sum() > 0
+        for c in range(sim.map.shape[0]):
+            a, b = target.map[c], sim.map[c]
+            diff = a != b
+            for m in (a, b):
+                edge = (cv2.dilate(m, ring) > 0) & ~(cv2.erode(m, ring) > 0)
+                assert not np.any(diff & ~edge), f"class {c}: a difference away from the edges"
+        if sim.map[0].sum():
+            assert (target.map[0] != sim.map[0]).sum() < 0.05 * sim.map[0].sum()
+
+
+# --- the export in nuScenes terms ------------------------------------------------------------------------
+
+
+def test_export_is_nuscenes_shaped(exported: dict[str, Any]) -> None:
+    """Radar prev chains of 4 sweeps with the sim's lags; chains ordered in time; a readable map."""
+    nusc = exported["ds"].nusc
+    for sample in nusc.sample:
+        for name in RADAR_NAMES:
+            sd = nusc.get("sample_data", sample["data"][name])
+            n = 0
+            while sd["prev"] and n < RADAR_SWEEPS - 1:
+                prev = nusc.get("sample_data", sd["prev"])
+                assert prev["timestamp"] < sd["timestamp"]
+                assert prev["next"] == sd["token"]
+                sd, n = prev, n + 1
+            assert n == RADAR_SWEEPS - 1
+    assert len(nusc.sample_annotation) == exported["summary"].n_annotations > 0
+    assert {a["visibility_token"] for a in nusc.sample_annotation} <= {"1", "2", "3", "4"}
+
+
+def test_devkit_multisweep_agrees(exported: dict[str, Any]) -> None:
+    """The devkit's own sweep accumulation (RADAR_FRONT, 5 sweeps) finds the same points."""
+    from nuscenes.utils.data_classes import RadarPointCloud
+
+    from bevcar.contract import invert_rigid, transform_points
+
+    nusc = exported["ds"].nusc
+    frame = exported["loaded"][-1][0]
+    sample = nusc.get("sample", frame.frame_id)
+    RadarPointCloud.disable_filters()
+    try:
+        pc, times = RadarPointCloud.from_file_multisweep(
+            nusc, sample, "RADAR_FRONT", "RADAR_FRONT", nsweeps=RADAR_SWEEPS, min_distance=2.2
+        )
+    finally:
+        RadarPointCloud.default_filters()
+    mine = frame.radar.select(frame.radar.sensor == RADAR_NAMES.index("RADAR_FRONT"))
+    xyz = transform_points(invert_rigid(frame.ego_T_radar[0]), mine.points[:, :3])
+    theirs = np.concatenate([pc.points[:3].T, times.T], axis=1)
+    ours = np.concatenate([xyz, mine.field("time")[:, None]], axis=1)
+    assert len(theirs) == len(ours) > 0
+    np.testing.assert_allclose(_rows_sorted(theirs), _rows_sorted(ours), atol=1e-4)
+
+
+def _rows_sorted(a: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rows in lexicographic order of their (rounded) values, for order-free comparison."""
+    return a[np.lexsort(np.round(a.T[::-1], 3))]
+
+
+def test_pcd_round_trip(tmp_path: Path) -> None:
+    from nuscenes.utils.data_classes import RadarPointCloud
+
+    rng = np.random.default_rng(0)
+    pts = np.zeros((7, 18))
+    pts[:, :2] = rng.normal(0, 30, (7, 2))
+    pts[:, 3:5] = rng.integers(0, 8, (7, 2))
+    pts[:, 5:10] = rng.normal(0, 5, (7, 5))
+    pts[:, 10:] = rng.integers(0, 18, (7, 8))
+    pts[:, 11] = rng.integers(0, 5, 7)  # ambig_state codes are 0..4
+    write_radar_pcd(tmp_path / "a.pcd", pts)
+    pc = RadarPointCloud.from_file(
+        str(tmp_path / "a.pcd"),
+        invalid_states=list(range(18)),
+        dynprop_states=list(range(8)),
+        ambig_states=list(range(5)),
+    )
+    np.testing.assert_allclose(pc.points.T, pts, atol=1e-5)
+    write_radar_pcd(tmp_path / "empty.pcd", np.zeros((0, 18)))
+    assert RadarPointCloud.from_file(str(tmp_path / "empty.pcd")).nbr_points() == 0
+
+
+def test_image_hw_resizes_and_scales_intrinsics(exported: dict[str, Any]) -> None:
+    ds = NuScenesFrames(
+        exported["root"], "v1.0-sim", "all", image_hw=(56, 112), nusc=exported["ds"].nusc
+    )
+    frame = ds.frame(0)
+    full = exported["loaded"][0][0]
+    assert frame.image_hw == (56, 112)
+    sx, sy = 112 / full.image_hw[1], 56 / full.image_hw[0]
+    np.testing.assert_allclose(frame.pix_T_cam[:, 0, [0, 2]], full.pix_T_cam[:, 0, [0, 2]] * sx)
+    np.testing.assert_allclose(frame.pix_T_cam[:, 1, [1, 2]], full.pix_T_cam[:, 1, [1, 2]] * sy)
+
+
+def test_cli_writes_a_loadable_dataset(tmp_path: Path) -> None:
+    pytest.importorskip("libsumo")
+    out = tmp_path / "cli"
+    args = ["--scenario", "highway", "--frames", "1", "--out", str(out), "--size", "tiny"]
+    assert main(args) == 0
+    assert main(args) == 2  # refuses to overwrite without --overwrite
+    assert main([*args, "--overwrite", "--seed", "1"]) == 0
+    frame, target = NuScenesFrames(out, "v1.0-sim", "all")[0]
+    assert frame.meta["log_file"] == "sim-highway-seed1"
+    assert target.map[0].sum() > 0
+
+
+def test_export_rejects_bad_arguments(tmp_path: Path, exported: dict[str, Any]) -> None:
+    with pytest.raises(ExportError, match="at least one"):
+        export_scene([], tmp_path, scenario_name="x")
+    with pytest.raises(ExportError, match="not a nuScenes map name"):
+        export_scene(exported["steps"][:1], tmp_path, scenario_name="x", location="mars")
+    with pytest.raises(ExportError, match="exists"):
+        export_scene(exported["steps"][:1], exported["root"], scenario_name="x")
+
+
+# --- errors and splits -----------------------------------------------------------------------------------
+
+
+def test_bad_dataroot_version_and_split(tmp_path: Path, exported: dict[str, Any]) -> None:
+    with pytest.raises(DatarootError, match="does not exist") as e:
+        NuScenesFrames(tmp_path / "nope", "v1.0-mini", "val")
+    assert isinstance(e.value, ValueError)
+    with pytest.raises(VersionError, match=r"v1\.0-sim"):  # names the version folders it found
+        NuScenesFrames(exported["root"], "v1.0-trainval", "val")
+    (tmp_path / "v1.0-mini").mkdir()
+    with pytest.raises(VersionError, match="lacks the tables"):
+        NuScenesFrames(tmp_path, "v1.0-mini", "val")
+    nusc = exported["ds"].nusc
+    with pytest.raises(SplitError, match="selects no scene"):
+        NuScenesFrames(exported["root"], "v1.0-sim", "val", nusc=nusc)
+    with pytest.raises(SplitError, match="unknown split"):
+        NuScenesFrames(exported["root"], "v1.0-sim", "everything", nusc=nusc)
+    with pytest.raises(NuScenesDataError, match="image_hw"):
+        NuScenesFrames(exported["root"], "v1.0-sim", "all", image_hw=(0, 4), nusc=nusc)
+
+
+def test_drn_split_lists() -> None:
+    from nuscenes.utils.splits import create_splits_scenes
+
+    split = load_drn_split()
+    assert {c: len(v) for c, v in split.items()} == {"day": 111, "rain": 24, "night": 15}
+    order = drn_val_scenes()
+    assert order[:111] == list(split["day"]) and order[-15:] == list(split["night"])
+    assert set(order) == set(create_splits_scenes()["val"]) and len(order) == 150
+    assert drn_condition("scene-0103") == "day" and drn_condition("scene-1059") == "night"
+    assert drn_condition("scene-0625") == "rain" and drn_condition("sim-x", "rain") == "rain"
+    mini = split_scene_names("v1.0-mini", "val", ["scene-0103", "scene-0916", "scene-0061"])
+    assert mini == ["scene-0103", "scene-0916"]
+    assert split_scene_names("v1.0-trainval", "drn", list(reversed(order))) == order
+    with pytest.raises(SplitError):
+        split_scene_names("v1.0-trainval", ["scene-9999"], order)
+
+
+def test_multiline_mask_matches_devkit_drawing() -> None:
+    """The Shapely-2 replacement draws each part exactly as the devkit draws a single line."""
+    import cv2
+    from shapely.geometry import LineString, MultiLineString
+
+    parts = [[(1.2, 3.7), (50.9, 60.1)], [(100.5, 10.2), (180.0, 190.9), (20.0, 199.0)]]
+    got = _mask_for_lines_all_parts(MultiLineString(parts), np.zeros((200, 200), np.uint8))
+    want = np.zeros((200, 200), np.uint8)
+    for p in parts:
+        cv2.polylines(want, [np.asarray(p, np.int32)], False, (1,), 2)
+    np.testing.assert_array_equal(got, want)
+    single = _mask_for_lines_all_parts(LineString(parts[0]), np.zeros((200, 200), np.uint8))
+    assert single.sum() > 0

@@ -1,0 +1,109 @@
+"""The main job end to end on a few simulator frames: tables, records, resume after a real kill,
+sharded evaluation merged by --resume, determinism and one-line errors with exit code 2."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from bevcar.robustness import main
+
+ARGS = ["--corruption", "night,radar_dropout", "--severity", "3", "--frames", "3", "--scenarios", "highway"]
+
+
+def _cli(out: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "bevcar.robustness", *ARGS, "--out", str(out), *extra]
+
+
+def _results(out: Path) -> dict:
+    return json.loads((out / "summary.json").read_text())["results"]
+
+
+def _record_sums(out: Path) -> dict:
+    recs = {}
+    for path in out.glob("records*.jsonl"):
+        for line in path.read_text().splitlines():
+            r = json.loads(line)
+            recs[(r["run"], r["frame_index"])] = r["sums"]
+    return recs
+
+
+@pytest.fixture(scope="module")
+def reference_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("ref")
+    assert main([*ARGS, "--out", str(out)]) == 0
+    return out
+
+
+def test_outputs_and_records(reference_run: Path) -> None:
+    for ext in ("json", "md", "csv", "tex"):
+        assert (reference_run / f"summary.{ext}").stat().st_size > 0
+    recs = [json.loads(line) for line in (reference_run / "records.jsonl").read_text().splitlines()]
+    assert len(recs) == 3 * 3  # 3 frames x (clean, night@3, radar_dropout@3)
+    res = _results(reference_run)["tiny"]
+    assert set(res) == {"clean", "night@3", "radar_dropout@3"}
+    assert all(r["n_frames"] == 3 for r in res.values())
+    # Radar-only corruptions reuse the clean image features: 3 encodes for clean+radar, 3 for night.
+    assert json.loads((reference_run / "speed.json").read_text())["image_encodes"] == 6
+    assert "\\toprule" in (reference_run / "summary.tex").read_text()
+
+
+def test_same_seed_same_numbers(reference_run: Path, tmp_path: Path) -> None:
+    assert main([*ARGS, "--out", str(tmp_path)]) == 0
+    ref, got = _record_sums(reference_run), _record_sums(tmp_path)
+    assert [k for k in ref if ref[k] != got.get(k)] == []
+    assert _results(tmp_path) == _results(reference_run)
+
+
+def test_resume_after_kill_gives_same_summary(reference_run: Path, tmp_path: Path) -> None:
+    proc = subprocess.Popen(_cli(tmp_path), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    records = tmp_path / "records.jsonl"
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if records.is_file() and records.read_text().count("\n") >= 3:  # first frame done
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, "run finished before it could be killed; use more frames"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    n_before = records.read_text().count("\n")
+    assert 3 <= n_before < 9
+    assert main([*ARGS, "--out", str(tmp_path), "--resume"]) == 0
+    assert records.read_text().count("\n") == 9  # finished frames were not redone
+    ref, got = _record_sums(reference_run), _record_sums(tmp_path)
+    assert [k for k in ref if ref[k] != got.get(k)] == []
+    assert _results(tmp_path) == _results(reference_run)
+
+
+def test_two_shards_merge_to_the_same_summary(reference_run: Path, tmp_path: Path) -> None:
+    procs = [subprocess.Popen(_cli(tmp_path, "--shard", f"{k}/2"), stdout=subprocess.DEVNULL) for k in (0, 1)]
+    assert [p.wait() for p in procs] == [0, 0]
+    assert main([*ARGS, "--out", str(tmp_path), "--resume"]) == 0
+    ref, got = _record_sums(reference_run), _record_sums(tmp_path)
+    assert [k for k in ref if ref[k] != got.get(k)] == []
+    assert _results(tmp_path) == _results(reference_run)
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--corruption", "nigth"], "nigth"),
+        (["--severity", "7"], "severities run from 1 to 5"),
+        (["--model", "bevcar-vit"], "unknown"),
+        (["--data", "nuscenes", "--dataroot", "/nonexistent-dataroot"], "not a folder"),
+        (["--checkpoint", "missing.pt"], "does not exist"),
+        (["--out", "/proc/forbidden-out"], "not writable"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(extra: list[str], message: str, capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    argv = ["--out", str(tmp_path), *extra]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and message in err and "\n" not in err
