@@ -137,11 +137,12 @@ def save_checkpoint(
     scheduler: Any | None = None,
     step: int | None = None,
     half: bool = False,
+    extra: dict[str, Any] | None = None,
 ) -> None:
     """Save weights with their config and metadata (optionally optimizer/scheduler for resume).
 
     ``half`` stores floating weights as float16 to keep shipped files small; they are cast back to
-    float32 on load.
+    float32 on load. ``extra`` adds top-level entries (tensors or plain values), e.g. RNG states.
     """
     sd = model.state_dict()
     if half:
@@ -157,6 +158,7 @@ def save_checkpoint(
         obj["optimizer_state_dict"] = optimizer.state_dict()
     if scheduler is not None:
         obj["scheduler_state_dict"] = scheduler.state_dict()
+    obj.update(extra or {})
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(str(path) + ".tmp")
     torch.save(obj, tmp)

@@ -30,6 +30,8 @@ class SimStreamSpec:
         stride: simulation steps between kept keyframes.
         warmup_steps: steps simulated before the first keyframe of an episode (traffic fills in).
         frames_per_episode: keyframes taken from one episode before moving on.
+        randomise: cheap domain randomisation for training: per-episode rig jitter, per-frame
+            lighting (brightness, sun direction), vehicle colours and +-10 % vehicle sizes.
     """
 
     scenarios: tuple[str, ...]
@@ -39,6 +41,7 @@ class SimStreamSpec:
     stride: int = 5
     warmup_steps: int = 20
     frames_per_episode: int = 8
+    randomise: bool = False
 
 
 def sim_frames(spec: SimStreamSpec) -> Iterator[tuple[SensorFrame, BEVTarget]]:
@@ -50,10 +53,13 @@ def sim_frames(spec: SimStreamSpec) -> Iterator[tuple[SensorFrame, BEVTarget]]:
 
     if spec.frames <= 0:
         return
+    from sim.camera import Lighting, RigJitter
+
     h, w = spec.image_hw
-    rig = SensorRig(SensorRigConfig(width=w, height=h))
+    rig = SensorRig(SensorRigConfig(width=w, height=h, jitter=RigJitter() if spec.randomise else None))
     produced = 0
     episode = 0
+    empty_in_a_row = 0
     while produced < spec.frames:
         name = spec.scenarios[episode % len(spec.scenarios)]
         ep_seed = spec.seed + episode
@@ -69,7 +75,15 @@ def sim_frames(spec: SimStreamSpec) -> Iterator[tuple[SensorFrame, BEVTarget]]:
             while taken < spec.frames_per_episode and produced < spec.frames and not world.done:
                 frame_id = f"sim:{world.scenario.name}:seed{ep_seed}:t{state.time_s:.2f}"
                 rng = np.random.default_rng([ep_seed, taken])
-                frame = rig.render(state, frame_id, rng, meta={"scene": f"{world.scenario.name}-{ep_seed}"})
+                lighting = None
+                if spec.randomise:
+                    state = randomise_vehicles(state, rng)
+                    lighting = Lighting(
+                        brightness=float(rng.uniform(0.6, 1.2)),
+                        sun_azimuth_rad=float(rng.uniform(-np.pi, np.pi)),
+                        sun_elevation_rad=float(rng.uniform(0.2, 1.2)),
+                    )
+                frame = rig.render(state, frame_id, rng, lighting=lighting, meta={"scene": f"{world.scenario.name}-{ep_seed}"})
                 target = rasterize_target(state, frame.ego_T_cam[REF_CAMERA_INDEX])
                 yield frame, target
                 produced += 1
@@ -81,3 +95,21 @@ def sim_frames(spec: SimStreamSpec) -> Iterator[tuple[SensorFrame, BEVTarget]]:
         finally:
             world.close()
         episode += 1
+        empty_in_a_row = 0 if taken else empty_in_a_row + 1
+        if empty_in_a_row >= 3 * len(spec.scenarios):
+            raise RuntimeError(
+                f"scenarios {spec.scenarios} end before {spec.warmup_steps} warm-up steps; "
+                "lower warmup_steps or lengthen the scenarios"
+            )
+
+
+def randomise_vehicles(state, rng: np.random.Generator):  # noqa: ANN001, ANN201
+    """Random body colours and +-10 % sizes for every vehicle (a new WorldState)."""
+    import dataclasses
+
+    boxes = []
+    for v in state.vehicles:
+        k = float(rng.uniform(0.9, 1.1))
+        colour = tuple(int(c) for c in rng.integers(20, 235, 3))
+        boxes.append(dataclasses.replace(v, length_m=v.length_m * k, width_m=v.width_m * k, colour_rgb=colour))
+    return dataclasses.replace(state, vehicles=tuple(boxes))

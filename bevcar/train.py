@@ -1,0 +1,203 @@
+"""Train BEVCar: ``python -m bevcar.train --config tiny --data sim --steps 2000 --out runs/train-tiny``.
+
+The official recipe: BCE (vehicle) + focal (map) losses with learned task weights, AdamW
+(lr 3e-4, weight decay 1e-7), OneCycleLR (5 % warm-up, linear annealing, total = steps + 100),
+gradient accumulation, gradient-norm clipping at 5, checkpoints every ``--save-every`` steps and
+``--resume`` from the latest one (model, optimizer, scheduler, step and data position).
+
+Data: ``--data sim`` streams frames from the scenarios with training seeds (below the evaluation
+seed offset, so training and evaluation scenes never share a seed) and cheap domain
+randomisation; ``--data nuscenes --dataroot D --version V`` reads the nuScenes train split.
+
+Multi-GPU: ``torchrun --nproc-per-node G -m bevcar.train --config bevcar-dinov2 --data nuscenes
+--dataroot D --device cuda``: each rank takes every G-th sample, gradients are averaged by
+DistributedDataParallel, BatchNorms are synchronised, and rank 0 writes the checkpoints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import random
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from bevcar.checkpoint import CheckpointError, save_checkpoint
+from bevcar.config import PRESETS, get_config
+from bevcar.contract import BEVTarget, SensorFrame
+from bevcar.inference import batch_to_tensors
+from bevcar.losses import bevcar_loss
+from bevcar.model import BEVCar
+from bevcar.pipeline import collate, collate_targets
+
+TRAIN_SCENARIOS = ("urban_grid", "highway", "onramp_merge", "unprotected_turn", "stopped_vehicle", "stop_and_go")
+
+
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m bevcar.train", description=__doc__.split("\n\n")[0])
+    p.add_argument("--config", default="tiny", choices=sorted(PRESETS))
+    p.add_argument("--data", default="sim", choices=["sim", "nuscenes"])
+    p.add_argument("--dataroot")
+    p.add_argument("--version", default="v1.0-trainval")
+    p.add_argument("--scenarios", default=",".join(TRAIN_SCENARIOS))
+    p.add_argument("--steps", type=int, default=2000, help="optimizer steps")
+    p.add_argument("--batch-size", type=int, default=1)
+    p.add_argument("--grad-acc", type=int, default=5)
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--weight-decay", type=float, default=1e-7)
+    p.add_argument("--seed", type=int, default=125)
+    p.add_argument("--out", default="runs/train")
+    p.add_argument("--save-every", type=int, default=100)
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--stop-at", type=int, default=0, help="end this invocation at this step (time-sliced jobs)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=0, help="CPU threads (0: torch default)")
+    return p.parse_args(argv)
+
+
+def seed_everything(seed: int) -> None:
+    """Seed Python, NumPy and torch (the official scripts seed with 125)."""
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def training_samples(args: argparse.Namespace, image_hw: tuple[int, int], rank: int, world: int) -> Iterator[tuple[SensorFrame, BEVTarget]]:
+    """An endless, deterministic stream of training samples (this rank's share)."""
+    if args.data == "sim":
+        from sim.frame_source import EVAL_SEED_OFFSET, SimStreamSpec, sim_frames
+
+        chunk = 64
+        for block in itertools.count():
+            seed = args.seed * 100 + block * 16  # 8 episodes per block of 64 frames
+            if seed + 16 >= EVAL_SEED_OFFSET:
+                raise RuntimeError("training seeds would reach the evaluation seeds; lower --seed")
+            spec = SimStreamSpec(
+                tuple(args.scenarios.split(",")), chunk, seed, image_hw, stride=3, randomise=True
+            )
+            for i, sample in enumerate(sim_frames(spec)):
+                if i % world == rank:
+                    yield sample
+    else:
+        from bevcar.nuscenes_data import NuScenesFrames
+
+        ds = NuScenesFrames(args.dataroot, args.version, "train")
+        rng = np.random.default_rng(args.seed)
+        for _epoch in itertools.count():
+            for i in rng.permutation(len(ds)):
+                if int(i) % world == rank:
+                    yield ds[int(i)]
+
+
+def make_optimizer(model: BEVCar, args: argparse.Namespace):  # noqa: ANN201
+    opt = torch.optim.AdamW(
+        [p for p in model.parameters() if p.requires_grad], lr=args.lr, weight_decay=args.weight_decay, eps=1e-8
+    )
+    sched = torch.optim.lr_scheduler.OneCycleLR(
+        opt, max_lr=args.lr, total_steps=args.steps + 100, pct_start=0.05, cycle_momentum=False,
+        anneal_strategy="linear",
+    )  # fmt: skip
+    return opt, sched
+
+
+def train(args: argparse.Namespace) -> dict[str, Any]:
+    """Run (or resume) training; returns the final log line as a dict."""
+    from tqdm import tqdm
+
+    rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
+    device = args.device
+    if world > 1:
+        torch.distributed.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+        if device.startswith("cuda"):
+            device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    seed_everything(args.seed + rank)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = get_config(args.config)
+    model = BEVCar(cfg).to(device)
+    opt, sched = make_optimizer(model, args)
+    step, consumed = 0, 0
+    latest = out / "latest.pt"
+    if args.resume and latest.is_file():
+        ck = torch.load(latest, map_location=device, weights_only=True)
+        if ck.get("config") != cfg.to_dict():
+            raise CheckpointError(f"{latest} was saved for another config; train it with --config {ck['config']['name']}")
+        model.load_state_dict(ck["model_state_dict"])
+        opt.load_state_dict(ck["optimizer_state_dict"])
+        sched.load_state_dict(ck["scheduler_state_dict"])
+        step = int(ck["step"])
+        consumed = int(ck["meta"]["samples_consumed"])
+        torch.set_rng_state(ck["torch_rng_state"])  # dropout masks continue as if never stopped
+    net: torch.nn.Module = model
+    if world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(torch.nn.SyncBatchNorm.convert_sync_batchnorm(model))
+    model.train()
+    samples = training_samples(args, cfg.image_hw, rank, world)
+    for _ in range(consumed):  # replay the deterministic stream up to where the run stopped
+        next(samples)
+    log_path = out / "log.jsonl"
+    bar = tqdm(total=args.steps, initial=step, desc="train", unit="step", disable=rank != 0, file=sys.stderr)
+    last: dict[str, Any] = {}
+    stop = min(args.steps, args.stop_at) if args.stop_at else args.steps
+    while step < stop:
+        opt.zero_grad(set_to_none=True)
+        parts_sum: dict[str, float] = {}
+        for _ in range(args.grad_acc):
+            pairs = [next(samples) for _ in range(args.batch_size)]
+            consumed += args.batch_size
+            batch = collate([f for f, _ in pairs], cfg.image_hw, model.grid, radar=cfg.use_radar)
+            rgb, pix, cam0, radar = batch_to_tensors(batch, device)
+            tgt = {k: torch.from_numpy(v).to(device) for k, v in collate_targets([t for _, t in pairs]).items()}
+            logits = net(rgb, pix, cam0, radar)
+            loss, parts = bevcar_loss(logits, tgt, model.ce_weight, model.fc_map_weight)
+            (loss / args.grad_acc).backward()
+            for k, v in parts.items():
+                parts_sum[k] = parts_sum.get(k, 0.0) + v / args.grad_acc
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+        opt.step()
+        sched.step()
+        step += 1
+        last = {"step": step, "lr": sched.get_last_lr()[0], **parts_sum, "time": time.time()}
+        bar.set_postfix(loss=f"{parts_sum['loss']:.3f}")
+        bar.update(1)
+        if rank == 0:
+            with open(log_path, "a") as fh:
+                fh.write(json.dumps(last) + "\n")
+            if step % args.save_every == 0 or step == stop:
+                meta = {"samples_consumed": consumed, "train_args": vars(args), "note": f"trained {step} steps on {args.data}"}
+                save_checkpoint(
+                    latest, model, meta=meta, optimizer=opt, scheduler=sched, step=step,
+                    extra={"torch_rng_state": torch.get_rng_state()},
+                )  # fmt: skip
+    bar.close()
+    if world > 1:
+        torch.distributed.destroy_process_group()
+    return last
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    if args.data == "nuscenes" and not args.dataroot:
+        print("error: --data nuscenes needs --dataroot", file=sys.stderr)
+        return 2
+    try:
+        last = train(args)
+    except (CheckpointError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(json.dumps(last))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

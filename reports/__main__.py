@@ -1,0 +1,69 @@
+"""CLI: ``python -m reports build RUN_DIR... --out DIR`` and ``python -m reports demo --out DIR``.
+
+Errors in the input (a dir that is no run, a broken file) print one ``error:`` line and exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from reports import ReportError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m reports", description="Robustness report: tables, figures, HTML."
+    )
+    sub = p.add_subparsers(dest="cmd", required=True)
+    b = sub.add_parser("build", help="report of existing robustness runs and closed-loop suites")
+    b.add_argument(
+        "runs", nargs="+", help="run directories (bevcar.robustness --out, sim.suite --out)"
+    )
+    b.add_argument("--out", required=True, help="report folder")
+    b.add_argument(
+        "--no-qualitative", action="store_true", help="skip the BEV panels (they re-run the models)"
+    )
+    b.add_argument(
+        "--no-episode", action="store_true", help="skip the rendered demo episode (strip and GIF)"
+    )
+    d = sub.add_parser(
+        "demo", help="small corruption sweep (+ closed-loop suite if available), then the report"
+    )
+    d.add_argument("--out", required=True, help="folder for the runs and the report")
+    d.add_argument("--frames", type=int, default=2, help="frames of the corruption sweep")
+    d.add_argument("--seeds", type=int, default=1, help="episode seeds per suite cell")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ns = build_parser().parse_args(argv)
+    t0 = time.perf_counter()
+    try:
+        if ns.cmd == "build":
+            from reports.build import build_report
+
+            index = build_report(
+                [Path(r) for r in ns.runs],
+                Path(ns.out),
+                qualitative=not ns.no_qualitative,
+                episode=not ns.no_episode,
+            )
+        else:
+            from reports.demo import run_demo
+
+            if ns.frames <= 0 or ns.seeds <= 0:
+                raise ReportError("--frames and --seeds must be positive")
+            index = run_demo(Path(ns.out), frames=ns.frames, seeds=ns.seeds)
+    except ReportError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(f"wrote {index} and {index.with_suffix('.md')} in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,217 @@
+"""Assemble the report: load run dirs, write tables and figures, then index.md and index.html.
+
+Why one function: the CLI's ``build`` and ``demo`` and the tests all go through
+:func:`build_report`, so they produce the same layout::
+
+    OUT/index.md  OUT/index.html  OUT/tables/NAME.{md,csv,tex}  OUT/figures/*.png|gif
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from reports import ReportError
+from reports.figures import driving_vs_iou, iou_vs_severity
+from reports.html import Figure, Section, to_index_html, to_index_markdown
+from reports.loaders import Inputs, load_inputs
+from reports.tables import (
+    closed_loop_table,
+    conditions_table,
+    correlation_table,
+    iou_table,
+    rings_table,
+    robustness_table,
+    write_table,
+)
+
+TITLE = "BEVCar robustness report"
+
+
+def _source_of(args: dict) -> str:
+    """'sim highway,urban_grid' or 'nuscenes drn': where a run's frames came from."""
+    data = args.get("data", "sim")
+    where = ",".join(args.get("scenarios", [])) if data == "sim" else args.get("split", "")
+    return f"{data} {where}"
+
+
+def _robustness_sections(inputs: Inputs, out: Path, qualitative: bool) -> list[Section]:
+    runs = inputs.robustness
+    tdir, fdir = out / "tables", out / "figures"
+    notes = [
+        f"{r.path.name}: models {', '.join(r.models)}; {r.args.get('frames', '?')} frames of "
+        f"{_source_of(r.args)}; "
+        f"results from {r.source}" + ("" if r.complete else " (INCOMPLETE: some frames missing)")
+        for r in runs
+    ]
+    iou = Section("Open-loop IoU per corruption and severity", notes=notes)
+    for name, table in (("iou", iou_table(runs)),):
+        write_table(table, tdir, name)
+        iou.tables.append((name, table))
+    fig = iou_vs_severity(runs, fdir / "iou_vs_severity.png")
+    if fig is not None:
+        iou.figures.append(
+            Figure(
+                fig, "IoU vs severity per corruption (solid: camera+radar, dashed: camera-only)."
+            )
+        )
+    rob = Section("Robustness: mRR and mCE")
+    rt = robustness_table(runs)
+    if rt.rows:
+        write_table(rt, tdir, "robustness")
+        rob.tables.append(("robustness", rt))
+    else:
+        rob.notes.append("No robustness figures: the runs hold no clean result or no corruption.")
+    if not any("mCE" in b for r in runs for m in r.robustness.values() for b in m.values()):
+        rob.notes.append(
+            "mCE needs a baseline: run bevcar.robustness with --baseline SUMMARY.json."
+        )
+    rings = Section("Distance rings")
+    write_table(rings_table(runs), tdir, "rings")
+    rings.tables.append(("rings", rings_table(runs)))
+    cond = Section("Day / rain / night")
+    write_table(conditions_table(runs), tdir, "conditions")
+    cond.tables.append(("conditions", conditions_table(runs)))
+    sections = [iou, rob, rings, cond]
+    qual = Section("Qualitative BEV panels")
+    if qualitative:
+        from reports.qualitative import qualitative_panels
+
+        path, note = qualitative_panels(runs[0], fdir / "qualitative_bev.png")
+        qual.notes.append(note)
+        if path is not None:
+            qual.figures.append(
+                Figure(
+                    path,
+                    "GT, baseline (camera-only) and model (camera+radar) BEV, "
+                    "and the vehicle error map.",
+                )
+            )
+    else:
+        qual.notes.append("qualitative panels skipped (--no-qualitative)")
+    sections.append(qual)
+    return sections
+
+
+def _suite_sections(inputs: Inputs, out: Path) -> list[Section]:
+    suites = inputs.suites
+    tdir, fdir = out / "tables", out / "figures"
+    n_eps = sum(len(s.episodes) for s in suites)
+    n_fail = sum(not e.ok for s in suites for e in s.episodes)
+    cl = Section(
+        "Closed loop per perception mode and corruption",
+        notes=[
+            (
+                f"{', '.join(s.path.name for s in suites)}: {n_eps} episodes, {n_fail} failed "
+                "(excluded from the metrics)."
+            )
+        ],
+    )
+    failed = sorted(
+        {
+            f"{e.scenario} seed {e.seed}: {e.reason or 'no reason given'}"
+            for s in suites
+            for e in s.episodes
+            if not e.ok
+        }
+    )
+    if failed:
+        cl.notes.append(
+            "failed episodes: " + "; ".join(failed[:10]) + (" ..." if len(failed) > 10 else "")
+        )
+    t = closed_loop_table(suites)
+    write_table(t, tdir, "closed_loop")
+    cl.tables.append(("closed_loop", t))
+    corr = Section("Perception metrics vs driving outcomes")
+    ct = correlation_table(suites)
+    write_table(ct, tdir, "correlation")
+    corr.tables.append(("correlation", ct))
+    fig = driving_vs_iou(suites, fdir / "driving_vs_iou.png")
+    if fig is not None:
+        corr.figures.append(Figure(fig, "Driving score vs per-episode IoU, least-squares fit."))
+    else:
+        corr.notes.append("no episode has both a driving score and an IoU: no scatter plot")
+    return [cl, corr]
+
+
+def _episode_section(inputs: Inputs, out: Path) -> Section:
+    from reports.episode import render_demo_episode, write_gif, write_strip
+
+    scenario = next(
+        (e.scenario for s in inputs.suites for e in s.episodes if e.scenario), "highway"
+    )
+    sec = Section("Closed-loop episode")
+    try:
+        frames = render_demo_episode(
+            scenario if _known_scenario(scenario) else "highway", seed=0, steps=20
+        )
+    except (ImportError, RuntimeError, ValueError) as err:
+        sec.notes.append(
+            f"episode pictures skipped: the simulator could not run ({type(err).__name__}: {err})"
+        )
+        return sec
+    sec.notes.append(
+        "The suite stores no episode frames, so this is a short demo episode rendered for the "
+        "report "
+        "(SUMO's own driver, oracle BEV ground truth, 20 steps)."
+    )
+    title = f"demo episode: {scenario}, seed 0"
+    sec.figures.append(
+        Figure(
+            write_strip(frames, out / "figures" / "episode_strip.png", title=title),
+            "Front camera over oracle BEV at evenly spaced steps.",
+        )
+    )
+    sec.figures.append(
+        Figure(
+            write_gif(frames, out / "figures" / "episode.gif"),
+            "The same episode, animated (camera | BEV).",
+        )
+    )
+    return sec
+
+
+def _known_scenario(name: str) -> bool:
+    from scenarios import ScenarioError, load_scenario
+
+    try:
+        load_scenario(name)
+    except (ScenarioError, FileNotFoundError):
+        return False
+    return True
+
+
+def build_report(
+    run_dirs: Sequence[Path],
+    out: Path,
+    *,
+    qualitative: bool = True,
+    episode: bool = True,
+    notes: Sequence[str] = (),
+) -> Path:
+    """Write the whole report for ``run_dirs`` into ``out``; returns the HTML index path."""
+    inputs = load_inputs([Path(p) for p in run_dirs])
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ReportError(f"--out {out}: cannot create it ({err.strerror})") from None
+    all_notes = list(notes)
+    sections: list[Section] = []
+    if inputs.robustness:
+        sections += _robustness_sections(inputs, out, qualitative)
+    else:
+        all_notes.append("No robustness run given: open-loop tables are absent.")
+    if inputs.suites:
+        sections += _suite_sections(inputs, out)
+    else:
+        all_notes.append(
+            "No closed-loop suite given: closed-loop and correlation tables are absent."
+        )
+    if episode:
+        sections.append(_episode_section(inputs, out))
+    (out / "index.md").write_text(
+        to_index_markdown(TITLE, sections, out, all_notes), encoding="utf-8"
+    )
+    index = out / "index.html"
+    index.write_text(to_index_html(TITLE, sections, all_notes), encoding="utf-8")
+    return index

@@ -1,0 +1,129 @@
+"""Figures of the report (matplotlib, Agg backend, PNG): IoU vs severity, driving score vs IoU.
+
+Why Agg: the report runs headless (CI, remote machines); nothing here opens a window. PNGs are
+written without a timestamp so identical inputs give identical files.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from reports.loaders import CLEAN, RobustnessRun, Suite, run_key_order, split_run_key
+from reports.stats import linear_fit, rank_correlation
+from reports.tables import PERCEPTION_METRICS, _labelled, episode_outcomes
+
+PNG_META: dict[str, Any] = {"Software": None}
+METRICS: tuple[tuple[str, str], ...] = (
+    ("vehicle_iou", "vehicle IoU (%)"),
+    ("map_miou", "map mIoU (%)"),
+)
+
+
+def _save(fig: Any, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100, metadata=PNG_META)
+    plt.close(fig)
+    return path
+
+
+def _style(label: str) -> dict[str, Any]:
+    """Camera-only dashed, camera+radar solid, so the fusion gap reads at a glance."""
+    cam_only = "camera-only" in label or "camera_only" in label
+    return {"linestyle": "--" if cam_only else "-", "marker": "s" if cam_only else "o"}
+
+
+def iou_vs_severity(runs: Sequence[RobustnessRun], path: Path) -> Path | None:
+    """One column per corruption, rows vehicle IoU and map mIoU; severity 0 is the clean score.
+
+    Every model of the runs is drawn, so camera-only and camera+radar sit side by side when both
+    were evaluated. None when no run has a corruption.
+    """
+    labelled = _labelled(runs)
+    corruptions = sorted({c for r in runs for c in r.corruptions})
+    if not corruptions:
+        return None
+    ncol = len(corruptions)
+    fig, axes = plt.subplots(2, ncol, figsize=(3.2 * ncol + 0.8, 5.6), squeeze=False, sharey="row")
+    for j, corr in enumerate(corruptions):
+        for i, (metric, ylabel) in enumerate(METRICS):
+            ax = axes[i][j]
+            for label, run, model in labelled:
+                res = run.results[model]
+                pts = []
+                if CLEAN in res and res[CLEAN].get(metric) is not None:
+                    pts.append((0, res[CLEAN][metric]))
+                for key in sorted(res, key=run_key_order):
+                    name, sev = split_run_key(key)
+                    if name == corr and res[key].get(metric) is not None:
+                        pts.append((sev, res[key][metric]))
+                if pts:
+                    xs, ys = zip(*pts, strict=True)
+                    ax.plot(xs, ys, label=label, **_style(label))
+            ax.set_xticks(range(6))
+            ax.grid(alpha=0.3)
+            if i == 0:
+                ax.set_title(corr)
+            else:
+                ax.set_xlabel("severity (0 = clean)")
+            if j == 0:
+                ax.set_ylabel(ylabel)
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, labels, loc="lower center", ncol=min(4, len(labels)), frameon=False)
+    fig.suptitle("IoU vs corruption severity")
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
+    return _save(fig, path)
+
+
+def driving_vs_iou(suites: Sequence[Suite], path: Path) -> Path | None:
+    """Driving score against each per-episode IoU with the least-squares line and Spearman rho.
+
+    None when no episode has both a driving score and an IoU.
+    """
+    data = episode_outcomes(suites)
+    panels = []
+    for key, title in PERCEPTION_METRICS:
+        pairs = [
+            (d[key], d["driving_score"], d["group"])
+            for d in data
+            if d[key] is not None and d["driving_score"] is not None
+        ]
+        if pairs:
+            panels.append((title, pairs))
+    if not panels:
+        return None
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.0 * len(panels), 3.6), squeeze=False)
+    for ax, (title, pairs) in zip(axes[0], panels, strict=True):
+        x = np.array([p[0] for p in pairs])
+        y = np.array([p[1] for p in pairs])
+        groups = [p[2] for p in pairs]
+        for g in sorted(set(groups)):
+            sel = np.array([gg == g for gg in groups])
+            ax.scatter(x[sel], y[sel], s=18, alpha=0.8, label=g)
+        fit = linear_fit(x, y)
+        sp = rank_correlation(x, y, "spearman")
+        if fit is not None:
+            xs = np.linspace(float(x.min()), float(x.max()), 20)
+            ax.plot(
+                xs,
+                fit[0] * xs + fit[1],
+                color="black",
+                linewidth=1.2,
+                label=f"fit: {fit[0]:.2f}x + {fit[1]:.1f}",
+            )
+        ax.legend(loc="lower right", fontsize=7)
+        rho = "n/a" if sp.rho is None else f"{sp.rho:.2f}"
+        ax.set_title(f"{title} (Spearman ρ = {rho}, n = {sp.n})", fontsize=9)
+        ax.set_xlabel(f"{title} (%)")
+        ax.set_ylabel("driving score")
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, path)

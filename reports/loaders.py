@@ -1,0 +1,427 @@
+"""Read run directories: robustness runs (bevcar.robustness) and closed-loop suites (sim.suite).
+
+The kind of a directory is told from its files, so ``reports build`` takes any mix of them:
+
+* robustness: ``summary.json`` and/or ``run.json`` + ``records*.jsonl``. Results are rebuilt from
+  the raw per-frame counts in the records when they exist (exact, and valid for a run whose
+  summary was never written); otherwise ``summary.json``'s results are used as they are.
+* suite: ``episodes.jsonl`` (one JSON object per episode).
+
+Episode fields follow ``sim.driving_metrics`` (``distance_km``, ``collision``, ``phantom_events``,
+``missed_events``, ``min_ttc_s``, ``iou_vehicle``, ``iou_vehicle_0-20m`` as the ring IoU,
+``iou_corridor``, ``iou_map``) and are read through alias lists (:data:`EPISODE_FIELDS`) after
+flattening nested objects, so small naming differences in the suite's output do not break the
+report.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from reports import ReportError
+
+CLEAN = "clean"
+Kind = Literal["robustness", "suite"]
+
+
+# ----------------------------------------------------------------------------- detection
+
+
+def detect_kind(path: Path) -> Kind:
+    """The kind of a run directory, or a one-line :class:`ReportError` naming what is missing."""
+    if not path.exists():
+        raise ReportError(f"{path}: no such directory")
+    if not path.is_dir():
+        raise ReportError(f"{path}: not a directory (pass a run directory)")
+    if (path / "episodes.jsonl").is_file():
+        return "suite"
+    has_records = any(path.glob("records*.jsonl"))
+    if (path / "summary.json").is_file() or ((path / "run.json").is_file() and has_records):
+        return "robustness"
+    if (path / "run.json").is_file():
+        raise ReportError(
+            f"{path}: robustness run without results: records*.jsonl and summary.json are missing"
+        )
+    raise ReportError(
+        f"{path}: not a run directory: expected summary.json or run.json + records*.jsonl "
+        "(bevcar.robustness) or episodes.jsonl (sim.suite)"
+    )
+
+
+# ----------------------------------------------------------------------------- robustness
+
+
+def split_run_key(key: str) -> tuple[str, int]:
+    """("clean", 0) or (corruption, severity) of a summary run key like ``night@3``."""
+    if key == CLEAN:
+        return CLEAN, 0
+    name, _, sev = key.rpartition("@")
+    try:
+        return name, int(sev)
+    except ValueError:
+        raise ReportError(
+            f"unexpected run key {key!r}: expected 'clean' or 'name@severity'"
+        ) from None
+
+
+def run_key_order(key: str) -> tuple[int, str, int]:
+    """Sort key: clean first, then by corruption name and severity."""
+    name, sev = split_run_key(key)
+    return (0 if name == CLEAN else 1, name, sev)
+
+
+@dataclass
+class RobustnessRun:
+    """One robustness run: per-model, per-run-key IoU results and robustness figures."""
+
+    path: Path
+    args: dict[str, Any]
+    results: dict[str, dict[str, dict[str, Any]]]
+    robustness: dict[str, dict[str, Any]]
+    complete: bool
+    source: str  # "records" or "summary"
+
+    @property
+    def models(self) -> list[str]:
+        return list(self.results)
+
+    @property
+    def corruptions(self) -> list[str]:
+        """Corruptions evaluated by any model, sorted."""
+        names = {split_run_key(k)[0] for r in self.results.values() for k in r}
+        return sorted(names - {CLEAN})
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as err:
+        raise ReportError(f"{path}: not valid JSON ({err.msg} at line {err.lineno})") from None
+
+
+def _records(path: Path) -> list[dict[str, Any]]:
+    """Complete record lines of every records file (a torn last line is skipped, like the CLI)."""
+    out: list[dict[str, Any]] = []
+    for f in sorted(path.glob("records*.jsonl")):
+        for line in f.read_text(encoding="utf-8").splitlines():
+            if line.strip():
+                try:
+                    out.append(json.loads(line))
+                except json.JSONDecodeError:
+                    continue
+    return out
+
+
+def _results_from_records(
+    recs: list[dict[str, Any]], where: Path
+) -> dict[str, dict[str, dict[str, Any]]]:
+    """Merge per-frame counts into per-(model, run) results like ``bevcar.robustness.summarise``."""
+    from bevcar.metrics import IoUAccumulator
+
+    groups: dict[tuple[str, str], dict[int, dict[str, Any]]] = {}
+    for r in recs:
+        try:
+            groups.setdefault((str(r["model"]), str(r["run"])), {})[int(r["frame_index"])] = r
+        except KeyError as err:
+            raise ReportError(f"{where}: a record lacks the field {err.args[0]!r}") from None
+    results: dict[str, dict[str, dict[str, Any]]] = {}
+    for model, run in sorted(groups, key=lambda mr: (mr[0], run_key_order(mr[1]))):
+        acc = None
+        frames = groups[(model, run)]
+        for idx in sorted(frames):
+            try:
+                part = IoUAccumulator.from_result({"sums": frames[idx]["sums"]})
+            except (KeyError, ValueError) as err:
+                raise ReportError(
+                    f"{where}: bad record ({model}, {run}, frame {idx}): {err}"
+                ) from None
+            acc = part if acc is None else acc.merge(part)
+        assert acc is not None
+        res = acc.result()
+        res.pop("sums", None)
+        res["n_frames"] = acc.n_frames
+        results.setdefault(model, {})[run] = res
+    return results
+
+
+def _robustness_block(res: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    """Relative drop, mean drop and mRR of vehicle IoU and map mIoU (mCE needs a baseline)."""
+    from bevcar.metrics import mean_relative_drop, mrr, relative_drop
+
+    if CLEAN not in res:
+        return {}
+    out: dict[str, Any] = {}
+    for metric in ("vehicle_iou", "map_miou"):
+        scores: dict[str, dict[int, float]] = {}
+        for key in sorted(res, key=run_key_order):
+            name, sev = split_run_key(key)
+            if name != CLEAN and res[key].get(metric) is not None:
+                scores.setdefault(name, {})[sev] = float(res[key][metric])
+        clean = res[CLEAN].get(metric)
+        if not scores or not clean:
+            continue
+        out[metric] = {
+            "clean": clean,
+            "relative_drop": relative_drop(scores, clean),
+            "mean_relative_drop": mean_relative_drop(scores, clean),
+            "mRR": mrr(scores, clean),
+        }
+    return out
+
+
+def load_robustness(path: Path) -> RobustnessRun:
+    """A robustness run from its records (preferred) or its summary.json."""
+    summary = _read_json(path / "summary.json") if (path / "summary.json").is_file() else None
+    if summary is not None and not isinstance(summary, dict):
+        raise ReportError(f"{path / 'summary.json'}: expected a JSON object")
+    run_args = (
+        _read_json(path / "run.json")
+        if (path / "run.json").is_file()
+        else (summary or {}).get("args", {})
+    )
+    recs = _records(path)
+    if recs:
+        results = _results_from_records(recs, path)
+        source = "records"
+        frames = int(run_args.get("frames", 0) or 0)
+        complete = all(r["n_frames"] >= frames for m in results.values() for r in m.values())
+    else:
+        if summary is None:
+            raise ReportError(
+                f"{path}: records*.jsonl hold no complete line and summary.json is missing"
+            )
+        if "results" not in summary:
+            raise ReportError(f"{path / 'summary.json'}: no 'results' key")
+        results = {
+            m: {k: runs[k] for k in sorted(runs, key=run_key_order)}
+            for m, runs in summary["results"].items()
+        }
+        source = "summary"
+        complete = bool(summary.get("complete", True))
+    robustness = {m: _robustness_block(results[m]) for m in results}
+    # mCE needs the baseline the CLI was given; keep it from the summary when present.
+    for m, block in (summary or {}).get("robustness", {}).items():
+        for metric, b in block.items():
+            if "mCE" in b and metric in robustness.get(m, {}):
+                robustness[m][metric]["mCE"] = b["mCE"]
+    if not results:
+        raise ReportError(f"{path}: the run holds no results")
+    return RobustnessRun(path, dict(run_args), results, robustness, complete, source)
+
+
+# ----------------------------------------------------------------------------- suites
+
+#: Canonical episode field -> accepted keys (after flattening nested objects with "_").
+EPISODE_FIELDS: dict[str, tuple[str, ...]] = {
+    "scenario": ("scenario", "scenario_name"),
+    "seed": ("seed", "episode_seed"),
+    "perception": ("perception", "perception_mode", "mode"),
+    "model": ("model", "model_name"),
+    "corruption": ("corruption", "corruption_name"),
+    "severity": ("severity", "corruption_severity"),
+    "status": ("status",),
+    "reason": ("reason", "failure_reason", "error"),
+    "driving_score": ("driving_score", "metrics_driving_score", "score"),
+    "route_completion": ("route_completion", "metrics_route_completion", "route_completion_pct"),
+    "collisions": (
+        "collisions",
+        "collision",
+        "n_collisions",
+        "metrics_collisions",
+        "collision_count",
+    ),
+    "km": ("km_driven", "km", "distance_km", "metrics_km_driven"),
+    "phantom_braking": (
+        "phantom_events",
+        "phantom_braking",
+        "phantom_braking_events",
+        "n_phantom_braking",
+    ),
+    "missed_obstacles": (
+        "missed_events",
+        "missed_obstacles",
+        "missed_obstacle_events",
+        "n_missed_obstacles",
+    ),
+    "min_ttc_s": ("min_ttc_s", "minimum_ttc_s", "min_ttc", "ttc_min_s"),
+    "success": ("success", "succeeded", "metrics_success"),
+    "iou_global": ("iou_vehicle", "iou_global", "mean_iou_global", "global_iou"),
+    "iou_ring": ("iou_vehicle_0-20m", "iou_ring", "mean_iou_ring", "ring_iou"),
+    "iou_corridor": ("iou_corridor", "mean_iou_corridor", "corridor_iou"),
+    "iou_map": ("iou_map", "mean_iou_map", "map_iou"),
+}
+REQUIRED_EPISODE_FIELDS = ("perception", "status")
+
+
+def _flatten(obj: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in obj.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, Mapping):
+            out.update(_flatten(v, f"{key}_"))
+            out.setdefault(key, v)
+        else:
+            out[key] = v
+    return out
+
+
+def _pick(flat: Mapping[str, Any], aliases: Sequence[str]) -> Any:
+    for a in aliases:
+        if a in flat:
+            return flat[a]
+    # nested spellings such as {"metrics": {"collisions": 1}} or {"iou": {"global": 40}}
+    for a in aliases:
+        for k, v in flat.items():
+            if k.endswith(f"_{a}") and not isinstance(v, Mapping):
+                return v
+    return None
+
+
+def _num(v: Any) -> float | None:
+    if isinstance(v, bool):
+        return float(v)
+    if isinstance(v, (int, float)) and math.isfinite(float(v)):
+        return float(v)
+    if isinstance(v, list):  # a list of events counts its entries
+        return float(len(v))
+    return None
+
+
+@dataclass
+class Episode:
+    """One closed-loop episode in canonical field names (numbers as floats, None when absent)."""
+
+    scenario: str
+    seed: int
+    perception: str
+    model: str
+    corruption: str
+    severity: int
+    ok: bool
+    reason: str
+    values: dict[str, float | None] = field(default_factory=dict)
+
+    @property
+    def condition(self) -> str:
+        """``clean`` or ``name@severity``, as in robustness runs."""
+        return (
+            CLEAN
+            if self.corruption in ("", CLEAN, "none")
+            else f"{self.corruption}@{self.severity}"
+        )
+
+    @property
+    def group(self) -> str:
+        """Perception mode (and model when it is not implied), e.g. ``camera+radar (tiny)``."""
+        return (
+            self.perception
+            if not self.model or self.model == self.perception
+            else f"{self.perception} ({self.model})"
+        )
+
+
+@dataclass
+class Suite:
+    """The episodes of one closed-loop suite directory."""
+
+    path: Path
+    episodes: list[Episode]
+    meta: dict[str, Any]
+
+
+def _episode(raw: Mapping[str, Any], where: str) -> Episode:
+    flat = _flatten(raw)
+    got = {name: _pick(flat, aliases) for name, aliases in EPISODE_FIELDS.items()}
+    missing = [n for n in REQUIRED_EPISODE_FIELDS if got[n] is None]
+    if missing:
+        raise ReportError(f"{where}: episode lacks {', '.join(missing)}")
+    status = str(got["status"]).lower()
+    ok = status in ("ok", "success", "done", "completed")
+    sev = _num(got["severity"])
+    values = {
+        n: _num(got[n])
+        for n in (
+            "driving_score",
+            "route_completion",
+            "collisions",
+            "km",
+            "phantom_braking",
+            "missed_obstacles",
+            "min_ttc_s",
+            "success",
+            "iou_global",
+            "iou_ring",
+            "iou_corridor",
+            "iou_map",
+        )
+    }
+    corruption = got["corruption"]
+    return Episode(
+        scenario=str(got["scenario"] or ""),
+        seed=int(_num(got["seed"]) or 0),
+        perception=str(got["perception"]),
+        model=str(got["model"] or ""),
+        corruption=CLEAN if corruption in (None, "", "none") else str(corruption),
+        severity=int(sev or 0),
+        ok=ok,
+        reason=str(got["reason"] or ""),
+        values=values,
+    )
+
+
+def load_suite(path: Path) -> Suite:
+    """Episodes of a suite dir; a torn last line (a killed suite) is skipped."""
+    lines = (path / "episodes.jsonl").read_text(encoding="utf-8").splitlines()
+    episodes = []
+    for i, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            raw = json.loads(line)
+        except json.JSONDecodeError:
+            if i == len(lines):
+                continue
+            raise ReportError(f"{path / 'episodes.jsonl'}:{i}: not valid JSON") from None
+        if not isinstance(raw, dict):
+            raise ReportError(f"{path / 'episodes.jsonl'}:{i}: expected a JSON object")
+        episodes.append(_episode(raw, f"{path / 'episodes.jsonl'}:{i}"))
+    if not episodes:
+        raise ReportError(f"{path / 'episodes.jsonl'}: holds no episode")
+    episodes.sort(key=lambda e: (e.group, run_key_order(e.condition), e.scenario, e.seed))
+    meta: dict[str, Any] = {}
+    for name in ("suite.json", "run.json", "summary.json"):
+        if (path / name).is_file():
+            data = _read_json(path / name)
+            if isinstance(data, dict):
+                meta[name] = data
+    return Suite(path, episodes, meta)
+
+
+# ----------------------------------------------------------------------------- all inputs
+
+
+@dataclass
+class Inputs:
+    """Every run directory given to ``reports build``, sorted by kind."""
+
+    robustness: list[RobustnessRun] = field(default_factory=list)
+    suites: list[Suite] = field(default_factory=list)
+
+
+def load_inputs(paths: Sequence[Path]) -> Inputs:
+    """Load each directory by its detected kind; the first bad one raises a one-line error."""
+    if not paths:
+        raise ReportError("no run directory given")
+    inputs = Inputs()
+    for p in paths:
+        kind = detect_kind(p)
+        if kind == "suite":
+            inputs.suites.append(load_suite(p))
+        else:
+            inputs.robustness.append(load_robustness(p))
+    return inputs

@@ -1,0 +1,189 @@
+"""Qualitative BEV panels: regenerate one frame of a robustness run and run both models on it.
+
+Why regenerate: robustness runs store IoU counts, not predictions. Their inputs are deterministic
+(``bevcar.robustness.frame_stream`` from the run's arguments), so the frame can be rebuilt and
+the models re-run. torch is imported here only, and lazily, so the rest of the report stays
+torch-free.
+
+Error map colours follow the paper's qualitative figure, for the vehicle channel inside the valid
+mask: green where the model fixes the baseline's error, blue where the model adds an error the
+baseline did not make, red where both err.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from reports.loaders import RobustnessRun
+
+GREEN = (0.10, 0.70, 0.20)
+BLUE = (0.15, 0.35, 0.95)
+RED = (0.90, 0.15, 0.10)
+
+
+def error_map(
+    pred: NDArray[np.bool_],
+    base: NDArray[np.bool_],
+    gt: NDArray[np.bool_],
+    valid: NDArray[np.bool_],
+) -> NDArray[np.float32]:
+    """(Z, X, 3) RGB: green model fixes baseline, blue model adds error, red both wrong; grey GT."""
+    err_m = (pred != gt) & valid
+    err_b = (base != gt) & valid
+    img = np.ones((*gt.shape, 3), np.float32)
+    img[gt & valid] = (0.78, 0.78, 0.78)
+    img[~valid] = (0.93, 0.93, 0.85)
+    img[err_b & ~err_m] = GREEN
+    img[err_m & ~err_b] = BLUE
+    img[err_m & err_b] = RED
+    return img
+
+
+def bev_rgb(vehicle: NDArray[Any], drivable: NDArray[Any]) -> NDArray[np.float32]:
+    """(Z, X, 3) picture of a BEV: drivable area grey, vehicles dark blue, rest white."""
+    img = np.ones((*vehicle.shape, 3), np.float32)
+    img[drivable > 0] = (0.75, 0.75, 0.75)
+    img[vehicle > 0] = (0.05, 0.15, 0.55)
+    return img
+
+
+def _pick_models(run: RobustnessRun) -> tuple[str, str] | str:
+    """(model with radar, camera-only baseline) or the reason why the run has no such pair."""
+    from bevcar.config import PRESETS
+
+    fused = [m for m in run.models if m in PRESETS and PRESETS[m].use_radar]
+    cam = [m for m in run.models if m in PRESETS and not PRESETS[m].use_radar]
+    if not fused or not cam:
+        return "the run has no camera+radar / camera-only model pair to compare"
+    return min(fused), min(cam)
+
+
+def qualitative_panels(
+    run: RobustnessRun, path: Path, *, frame_index: int = 0
+) -> tuple[Path | None, str]:
+    """Write the BEV panel figure of one frame (clean and the worst corruption); (path, note).
+
+    Returns (None, reason) when the frame or the models cannot be regenerated: nuScenes data not
+    at hand, a checkpoint that is gone, or no camera / camera+radar pair in the run.
+    """
+    args = run.args
+    pair = _pick_models(run)
+    if isinstance(pair, str):
+        return None, f"qualitative panels skipped: {pair}"
+    if args.get("checkpoint"):
+        return (
+            None,
+            "qualitative panels skipped: the run used --checkpoint for one model only (no pair)",
+        )
+    if args.get("data", "sim") != "sim" and not (
+        args.get("dataroot") and Path(args["dataroot"]).is_dir()
+    ):
+        return None, "qualitative panels skipped: the run's nuScenes dataroot is not available here"
+    try:
+        import torch
+    except ImportError:
+        return None, "qualitative panels skipped: torch is not installed"
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from bevcar.contract import MAP_CLASSES, REF_CAMERA_INDEX, VEHICLE_CHANNEL
+    from bevcar.inference import predict
+    from bevcar.metrics import MAP_THRESHOLD, VEHICLE_THRESHOLD
+    from bevcar.robustness import EvalArgs, UsageError, frame_stream, load_model
+    from corruptions import get_corruption
+
+    model_name, base_name = pair
+    eargs = EvalArgs(
+        corruptions=list(args.get("corruptions", [])),
+        severities=list(args.get("severities", [1])),
+        data=args.get("data", "sim"),
+        dataroot=args.get("dataroot"),
+        version=args.get("version", "v1.0-trainval"),
+        split=args.get("split", "drn"),
+        models=[model_name, base_name],
+        checkpoint=None,
+        frames=frame_index + 1,
+        seed=int(args.get("seed", 0)),
+        out=Path("."),
+        resume=False,
+        device="cpu",
+        shard=None,
+        scenarios=list(args.get("scenarios", ["highway"])),
+        baseline=None,
+    )
+    torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
+    try:
+        models = {n: load_model(n, eargs, "cpu")[0] for n in (model_name, base_name)}
+        hw = max(m.config.image_hw for m in models.values())
+        frame = target = None
+        for i, (f, t) in enumerate(frame_stream(eargs, hw)):
+            if i == frame_index:
+                frame, target = f, t
+                break
+    except UsageError as err:
+        return None, f"qualitative panels skipped: {err}"
+    if frame is None or target is None:
+        return None, f"qualitative panels skipped: the run's stream has no frame {frame_index}"
+    conditions: list[tuple[str, Any]] = [("clean", frame)]
+    if eargs.corruptions:
+        name, sev = eargs.corruptions[0], max(eargs.severities)
+        conditions.append(
+            (f"{name}@{sev}", get_corruption(name)(frame, sev, seed=eargs.seed, history=()))
+        )
+    gt_veh = np.asarray(target.vehicle) > 0
+    valid = np.asarray(target.valid) > 0
+    drivable = np.asarray(target.map[MAP_CLASSES.index("drivable_area")])
+    cols = [
+        "front camera",
+        "ground truth",
+        f"baseline: {base_name}",
+        f"model: {model_name}",
+        "error map",
+    ]
+    fig, axes = plt.subplots(
+        len(conditions), len(cols), figsize=(3.0 * len(cols), 3.1 * len(conditions)), squeeze=False
+    )
+    for r, (cname, f) in enumerate(conditions):
+        probs = {n: predict(m, [f])[0] for n, m in models.items()}
+        veh = {n: p[VEHICLE_CHANNEL] > VEHICLE_THRESHOLD for n, p in probs.items()}
+        drv = {n: p[MAP_CLASSES.index("drivable_area")] >= MAP_THRESHOLD for n, p in probs.items()}
+        panels = [
+            bev_rgb(gt_veh, drivable),
+            bev_rgb(veh[base_name], drv[base_name]),
+            bev_rgb(veh[model_name], drv[model_name]),
+            error_map(veh[model_name], veh[base_name], gt_veh, valid),
+        ]
+        axes[r][0].imshow(np.asarray(f.images[REF_CAMERA_INDEX]))
+        for c, img in enumerate(panels, 1):
+            axes[r][c].imshow(
+                img, origin="lower", interpolation="nearest"
+            )  # row 0 is behind: forward up
+        for c, ax in enumerate(axes[r]):
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if r == 0:
+                ax.set_title(cols[c], fontsize=9)
+        axes[r][0].set_ylabel(cname)
+    fig.suptitle(
+        f"{frame.frame_id} — error map (vehicle): green = model fixes baseline error, "
+        "blue = model adds error, red = both wrong",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90, metadata={"Software": None})
+    plt.close(fig)
+    return (
+        path,
+        (
+            f"qualitative panels: frame {frame_index} ({frame.frame_id}) re-run with {model_name} "
+            f"and {base_name}"
+        ),
+    )

@@ -1,0 +1,358 @@
+"""The report's tables as :class:`bevcar.tables.Table` (rendered to Markdown, CSV, LaTeX there).
+
+Every builder returns rows in a fixed order (model, then clean first, then corruption and
+severity) so the same inputs always give the same text, which the golden tests rely on.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bevcar.contract import CONDITIONS, MAP_CLASSES
+from bevcar.metrics import RING_NAMES
+from bevcar.tables import Column, Table, to_csv, to_latex, to_markdown
+from reports.loaders import CLEAN, Episode, RobustnessRun, Suite, run_key_order, split_run_key
+from reports.stats import poisson_rate_ci, rank_correlation
+
+#: Perception metrics of closed-loop episodes, correlated against the driving outcomes.
+PERCEPTION_METRICS: tuple[tuple[str, str], ...] = (
+    ("iou_global", "global IoU"),
+    ("iou_ring", "ring IoU (0-20 m)"),
+    ("iou_corridor", "corridor IoU"),
+    ("iou_map", "map IoU"),
+)
+#: Driving outcomes of the correlation table.
+OUTCOMES: tuple[tuple[str, str], ...] = (
+    ("driving_score", "driving score"),
+    ("success", "success"),
+    ("collisions_per_km", "collisions / km"),
+    ("phantom_per_km", "phantom braking / km"),
+    ("missed_per_km", "missed obstacles / km"),
+)
+
+
+def _labelled(runs: Sequence[RobustnessRun]) -> list[tuple[str, RobustnessRun, str]]:
+    """(label, run, model) per model; the label names the run dir when runs share a model."""
+    counts: dict[str, int] = {}
+    for r in runs:
+        for m in r.models:
+            counts[m] = counts.get(m, 0) + 1
+    out = []
+    for r in runs:
+        for m in sorted(r.models):
+            out.append((m if counts[m] == 1 else f"{r.path.name}/{m}", r, m))
+    return out
+
+
+def _runs_of(run: RobustnessRun, model: str) -> list[tuple[str, dict[str, Any]]]:
+    res = run.results[model]
+    return [(k, res[k]) for k in sorted(res, key=run_key_order)]
+
+
+def iou_table(runs: Sequence[RobustnessRun]) -> Table:
+    """IoU per model x corruption x severity: vehicle, each map class, map mIoU (ours, official)."""
+    rows = []
+    for label, run, model in _labelled(runs):
+        for key, r in _runs_of(run, model):
+            name, sev = split_run_key(key)
+            row: dict[str, Any] = {
+                "model": label,
+                "corruption": name,
+                "severity": None if name == CLEAN else sev,
+                "frames": r.get("n_frames"),
+                "vehicle": r.get("vehicle_iou"),
+            }
+            per_class = r.get("map_iou") or {}
+            if not isinstance(per_class, dict):
+                per_class = dict(zip(MAP_CLASSES, per_class, strict=False))
+            for cls in MAP_CLASSES:
+                row[cls] = per_class.get(cls)
+            row["map_miou"] = r.get("map_miou")
+            row["map_miou_official"] = r.get("map_miou_official")
+            rows.append(row)
+    cols = [Column("model"), Column("corruption"), Column("severity", "sev"), Column("frames")]
+    cols += [Column("vehicle", decimals=1)] + [Column(c, decimals=1) for c in MAP_CLASSES]
+    cols += [
+        Column("map_miou", "map mIoU", decimals=1),
+        Column("map_miou_official", "mIoU (official)", decimals=1),
+    ]
+    return Table(
+        cols,
+        rows,
+        caption="BEV IoU (%) clean and per corruption x severity. "
+        "map mIoU: mean over all 7 classes; "
+        "mIoU (official): mean over classes with non-zero IoU.",
+        label="tab:iou",
+    )
+
+
+def robustness_table(runs: Sequence[RobustnessRun]) -> Table:
+    """mRR, mCE (when the run had a baseline) and the mean relative drop per corruption."""
+    corruptions = sorted({c for r in runs for c in r.corruptions})
+    rows = []
+    for label, run, model in _labelled(runs):
+        block = run.robustness.get(model, {})
+        for metric, title in (("vehicle_iou", "vehicle IoU"), ("map_miou", "map mIoU")):
+            b = block.get(metric)
+            if not b:
+                continue
+            row: dict[str, Any] = {
+                "model": label,
+                "metric": title,
+                "clean": b["clean"],
+                "mRR": b["mRR"],
+                "mCE": b.get("mCE"),
+            }
+            for c in corruptions:
+                row[f"drop_{c}"] = b["mean_relative_drop"].get(c)
+            rows.append(row)
+    cols = [
+        Column("model"),
+        Column("metric"),
+        Column("clean", decimals=1),
+        Column("mRR", decimals=1),
+    ]
+    cols += [Column("mCE", decimals=1)] + [
+        Column(f"drop_{c}", f"drop {c} (%)", decimals=1) for c in corruptions
+    ]
+    return Table(
+        cols,
+        rows,
+        caption="Robustness: clean IoU (%), "
+        "mRR (%) = mean over corruptions and severities of corrupted / clean, "
+        "mCE (%) against the run's baseline, and mean relative drop (%) per corruption.",
+        label="tab:robustness",
+    )
+
+
+def rings_table(runs: Sequence[RobustnessRun]) -> Table:
+    """Vehicle IoU per distance ring (Chebyshev squares around the reference camera)."""
+    rows = []
+    for label, run, model in _labelled(runs):
+        for key, r in _runs_of(run, model):
+            rings = r.get("vehicle_iou_rings") or {}
+            rows.append(
+                {"model": label, "run": key, **{ring: rings.get(ring) for ring in RING_NAMES}}
+            )
+    cols = [Column("model"), Column("run")] + [Column(ring, decimals=1) for ring in RING_NAMES]
+    return Table(cols, rows, caption="Vehicle IoU (%) per distance ring.", label="tab:rings")
+
+
+def conditions_table(runs: Sequence[RobustnessRun]) -> Table:
+    """Vehicle IoU and map mIoU split by scene condition (day / rain / night)."""
+    rows = []
+    for label, run, model in _labelled(runs):
+        for key, r in _runs_of(run, model):
+            row: dict[str, Any] = {"model": label, "run": key}
+            conds = r.get("conditions") or {}
+            for c in CONDITIONS:
+                block = conds.get(c) or {}
+                row[f"veh_{c}"] = block.get("vehicle_iou")
+                row[f"map_{c}"] = block.get("map_miou")
+                row[f"n_{c}"] = block.get("n_frames")
+            rows.append(row)
+    cols = [Column("model"), Column("run")]
+    cols += [Column(f"n_{c}", f"frames {c}", align="r") for c in CONDITIONS]
+    cols += [Column(f"veh_{c}", f"vehicle {c}", decimals=1, align="r") for c in CONDITIONS]
+    cols += [Column(f"map_{c}", f"mIoU {c}", decimals=1, align="r") for c in CONDITIONS]
+    return Table(
+        cols,
+        rows,
+        caption="IoU (%) by scene condition; '-' where the run held no frame of that condition.",
+        label="tab:conditions",
+    )
+
+
+# ----------------------------------------------------------------------------- closed loop
+
+
+def _mean_std(values: list[float]) -> tuple[float, float] | None:
+    if not values:
+        return None
+    a = np.asarray(values, dtype=np.float64)
+    return float(a.mean()), float(a.std(ddof=1)) if a.size > 1 else float("nan")
+
+
+def _present(eps: list[Episode], key: str) -> list[float]:
+    return [v for e in eps if (v := e.values.get(key)) is not None]
+
+
+def closed_loop_groups(suites: Sequence[Suite]) -> dict[tuple[str, str], list[Episode]]:
+    """Episodes of all suites grouped by (perception mode, condition), in report order."""
+    groups: dict[tuple[str, str], list[Episode]] = {}
+    for s in suites:
+        for e in s.episodes:
+            groups.setdefault((e.group, e.condition), []).append(e)
+    return {k: groups[k] for k in sorted(groups, key=lambda g: (g[0], run_key_order(g[1])))}
+
+
+def closed_loop_table(suites: Sequence[Suite]) -> Table:
+    """Driving metrics per perception mode x corruption; failed episodes counted, not averaged."""
+    rows = []
+    full = _full_route(e for s in suites for e in s.episodes if e.ok)
+    for (group, cond), eps in closed_loop_groups(suites).items():
+        ok = [e for e in eps if e.ok]
+        km = sum(_present(ok, "km"))
+        coll = sum(_present(ok, "collisions"))
+        rate, lo, hi = poisson_rate_ci(coll, km, per=1000.0)
+        ttc = _present(ok, "min_ttc_s")
+        succ = [v for e in ok if (v := _success(e, full)) is not None]
+        rows.append(
+            {
+                "perception": group,
+                "condition": cond,
+                "episodes": len(eps),
+                "failed": len(eps) - len(ok),
+                "driving_score": _mean_std(_present(ok, "driving_score")),
+                "route_completion": _mean_std(_present(ok, "route_completion")),
+                "success": 100.0 * sum(succ) / len(succ) if succ else None,
+                "km": km,
+                "collisions": int(coll),
+                "coll_per_1000km": rate,
+                "coll_lo": lo,
+                "coll_hi": hi,
+                "phantom_per_km": sum(_present(ok, "phantom_braking")) / km if km > 0 else None,
+                "missed_per_km": sum(_present(ok, "missed_obstacles")) / km if km > 0 else None,
+                "min_ttc": min(ttc) if ttc else None,
+                "mean_min_ttc": float(np.mean(ttc)) if ttc else None,
+            }
+        )
+    cols = [
+        Column("perception"),
+        Column("condition"),
+        Column("episodes"),
+        Column("failed"),
+        Column("driving_score", "driving score", decimals=1, best="max"),
+        Column("route_completion", "route completion", decimals=1),
+        Column("success", "success (%)", decimals=0),
+        Column("km", decimals=2),
+        Column("collisions"),
+        Column("coll_per_1000km", "coll. / 1000 km", decimals=1, best="min"),
+        Column("coll_lo", "95% CI low", decimals=1),
+        Column("coll_hi", "95% CI high", decimals=1),
+        Column("phantom_per_km", "phantom brakes / km", decimals=2),
+        Column("missed_per_km", "missed obstacles / km", decimals=2),
+        Column("min_ttc", "min TTC (s)", decimals=2),
+        Column("mean_min_ttc", "mean min TTC (s)", decimals=2),
+    ]
+    return Table(
+        cols,
+        rows,
+        caption="Closed loop per perception mode and corruption "
+        "(mean and std over successful episodes). "
+        "Success: the suite's flag, else no collision and >= 95% of the route. "
+        "Collisions per 1000 km with exact Poisson (Garwood) 95% intervals; "
+        "min TTC: lowest over episodes.",
+        label="tab:closed_loop",
+    )
+
+
+def _full_route(eps: Iterable[Episode]) -> float:
+    """100 when route completion is given in percent (as sim.driving_metrics does), else 1."""
+    rcs = _present(list(eps), "route_completion")
+    return 100.0 if rcs and max(rcs) > 1.5 else 1.0
+
+
+def _success(e: Episode, full: float) -> float | None:
+    if e.values.get("success") is not None:
+        return e.values["success"]
+    coll, rc = e.values.get("collisions"), e.values.get("route_completion")
+    if coll is None or rc is None:
+        return None
+    return float(coll == 0 and rc >= 0.95 * full)
+
+
+def episode_outcomes(suites: Sequence[Suite]) -> list[dict[str, Any]]:
+    """Per successful episode: perception metrics and driving outcomes of the correlation table.
+
+    Success, when the suite does not report it, is "no collision and >= 95% of the route".
+    """
+    eps = [e for s in suites for e in s.episodes if e.ok]
+    full = _full_route(eps)
+    out = []
+    for e in eps:
+        km = e.values.get("km")
+        row: dict[str, Any] = {k: e.values.get(k) for k, _ in PERCEPTION_METRICS}
+        row["group"] = e.group
+        row["driving_score"] = e.values.get("driving_score")
+        row["success"] = _success(e, full)
+        for key, src in (
+            ("collisions_per_km", "collisions"),
+            ("phantom_per_km", "phantom_braking"),
+            ("missed_per_km", "missed_obstacles"),
+        ):
+            v = e.values.get(src)
+            row[key] = v / km if v is not None and km else None
+        out.append(row)
+    return out
+
+
+def correlation_table(suites: Sequence[Suite]) -> Table:
+    """Spearman and Kendall of each perception metric against each driving outcome, with CIs."""
+    data = episode_outcomes(suites)
+    rows = []
+    present = [(k, t) for k, t in PERCEPTION_METRICS if any(d[k] is not None for d in data)]
+    for pkey, ptitle in present:
+        for okey, otitle in OUTCOMES:
+            pairs = [
+                (d[pkey], d[okey]) for d in data if d[pkey] is not None and d[okey] is not None
+            ]
+            x = [p[0] for p in pairs]
+            y = [p[1] for p in pairs]
+            sp = rank_correlation(x, y, "spearman")
+            kt = rank_correlation(x, y, "kendall")
+            rows.append(
+                {
+                    "metric": ptitle,
+                    "outcome": otitle,
+                    "n": len(pairs),
+                    "spearman": sp.rho,
+                    "sp_lo": sp.low,
+                    "sp_hi": sp.high,
+                    "sp_p": sp.p,
+                    "kendall": kt.rho,
+                    "kt_lo": kt.low,
+                    "kt_hi": kt.high,
+                    "kt_p": kt.p,
+                }
+            )
+    cols = [
+        Column("metric", "perception metric"),
+        Column("outcome"),
+        Column("n"),
+        Column("spearman", "Spearman rho", decimals=3),
+        Column("sp_lo", "rho CI low", decimals=3),
+        Column("sp_hi", "rho CI high", decimals=3),
+        Column("sp_p", "rho p", decimals=3),
+        Column("kendall", "Kendall tau", decimals=3),
+        Column("kt_lo", "tau CI low", decimals=3),
+        Column("kt_hi", "tau CI high", decimals=3),
+        Column("kt_p", "tau p", decimals=3),
+    ]
+    return Table(
+        cols,
+        rows,
+        caption="Rank correlation of per-episode perception IoU with driving outcomes "
+        "over all successful "
+        "episodes; 95% percentile bootstrap intervals (1000 resamples, seed 0). '-': undefined "
+        "(fewer than 3 episodes or a constant variable).",
+        label="tab:correlation",
+    )
+
+
+# ----------------------------------------------------------------------------- writing
+
+
+def write_table(table: Table, out_dir: Path, name: str) -> dict[str, Path]:
+    """Write ``name``.md/.csv/.tex into ``out_dir``; returns the paths by format."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = {}
+    for ext, fn in ((".md", to_markdown), (".csv", to_csv), (".tex", to_latex)):
+        p = out_dir / f"{name}{ext}"
+        p.write_text(fn(table), encoding="utf-8")
+        paths[ext[1:]] = p
+    return paths

@@ -1,0 +1,263 @@
+"""Tests of the robustness report (``python -m reports``).
+
+Tables are compared with golden text made from the committed fixture runs under
+``tests/fixtures/reports/`` (a real 2-frame bevcar.robustness run and a hand-made closed-loop
+suite in the episodes.jsonl schema). Regenerate the golden files after an intended change with
+``REPORTS_UPDATE_GOLDEN=1 pytest tests/test_reports.py``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from bevcar.tables import to_csv, to_latex, to_markdown
+from reports import ReportError
+from reports.__main__ import main
+from reports.build import build_report
+from reports.figures import driving_vs_iou, iou_vs_severity
+from reports.html import table_html
+from reports.loaders import detect_kind, load_inputs, load_robustness, load_suite
+from reports.qualitative import BLUE, GREEN, RED, error_map
+from reports.stats import poisson_rate_ci, rank_correlation
+from reports.tables import (
+    closed_loop_table,
+    conditions_table,
+    correlation_table,
+    iou_table,
+    rings_table,
+    robustness_table,
+)
+
+FIX = Path(__file__).parent / "fixtures" / "reports"
+ROB = FIX / "robustness"
+SUITE = FIX / "suite"
+GOLDEN = FIX / "golden"
+CHROMIUM = Path("/usr/bin/chromium")
+UPDATE = os.environ.get("REPORTS_UPDATE_GOLDEN") == "1"
+
+
+@pytest.fixture(scope="module")
+def inputs():
+    return load_inputs([ROB, SUITE])
+
+
+def _tables(inputs):
+    runs, suites = inputs.robustness, inputs.suites
+    return {
+        "iou": iou_table(runs),
+        "robustness": robustness_table(runs),
+        "rings": rings_table(runs),
+        "conditions": conditions_table(runs),
+        "closed_loop": closed_loop_table(suites),
+        "correlation": correlation_table(suites),
+    }
+
+
+@pytest.mark.parametrize("fmt", ["md", "csv", "tex"])
+def test_tables_match_golden(inputs, fmt):
+    render = {"md": to_markdown, "csv": to_csv, "tex": to_latex}[fmt]
+    for name, table in _tables(inputs).items():
+        path = GOLDEN / f"{name}.{fmt}"
+        text = render(table)
+        if UPDATE:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(text, encoding="utf-8")
+        assert path.is_file(), f"missing golden file {path.name}; run with REPORTS_UPDATE_GOLDEN=1"
+        assert text == path.read_text(encoding="utf-8"), (
+            f"{name}.{fmt} differs from its golden file"
+        )
+
+
+def test_summary_only_run_gives_same_tables(tmp_path):
+    """A run with only summary.json reads the same numbers as one rebuilt from its records."""
+    shutil.copy(ROB / "summary.json", tmp_path / "summary.json")
+    from_summary = load_robustness(tmp_path)
+    from_records = load_robustness(ROB)
+    assert (from_summary.source, from_records.source) == ("summary", "records")
+    assert to_markdown(iou_table([from_summary])) == to_markdown(iou_table([from_records]))
+    assert to_markdown(robustness_table([from_summary])) == to_markdown(
+        robustness_table([from_records])
+    )
+    assert from_records.robustness["tiny"]["vehicle_iou"]["mCE"] == pytest.approx(99.9625, abs=1e-3)
+
+
+def test_two_runs_with_the_same_model_are_labelled_by_dir(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    shutil.copytree(ROB, a)
+    shutil.copytree(ROB, b)
+    models = [r["model"] for r in iou_table(load_inputs([a, b]).robustness).rows]
+    assert "a/tiny" in models and "b/tiny-camera-only" in models
+
+
+def test_detect_kind_and_one_line_errors(tmp_path, capsys):
+    assert detect_kind(ROB) == "robustness" and detect_kind(SUITE) == "suite"
+    with pytest.raises(ReportError, match="episodes.jsonl"):
+        detect_kind(tmp_path)
+    (tmp_path / "run.json").write_text("{}")
+    with pytest.raises(ReportError, match="records"):
+        detect_kind(tmp_path)
+    with pytest.raises(ReportError, match="no such directory"):
+        detect_kind(tmp_path / "nope")
+    assert main(["build", str(tmp_path), "--out", str(tmp_path / "rep")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "\n" not in err and "records" in err
+
+
+def test_suite_reader_accepts_nested_fields_and_torn_lines(tmp_path):
+    eps = [
+        {
+            "scenario": "highway",
+            "seed": s,
+            "perception": "camera-only",
+            "corruption": "night",
+            "severity": 2,
+            "status": "ok",
+            "metrics": {
+                "driving_score": 50.0 + s,
+                "collisions": 0,
+                "km_driven": 1.0,
+                "phantom_braking": [1.0, 2.0],
+            },
+            "iou": {"global": 30.0 + s, "ring": 20.0, "corridor": 10.0},
+        }
+        for s in range(3)
+    ]
+    text = "\n".join(json.dumps(e) for e in eps) + '\n{"scenario": "hig'
+    (tmp_path / "episodes.jsonl").write_text(text)
+    suite = load_suite(tmp_path)
+    assert len(suite.episodes) == 3
+    e = suite.episodes[2]
+    assert e.condition == "night@2" and e.values["driving_score"] == 52.0
+    assert (
+        e.values["iou_global"] == 32.0
+        and e.values["phantom_braking"] == 2.0
+        and e.values["km"] == 1.0
+    )
+    row = closed_loop_table([suite]).rows[0]
+    assert row["phantom_per_km"] == pytest.approx(2.0) and row["coll_hi"] == pytest.approx(
+        1229.7, abs=0.1
+    )
+    (tmp_path / "episodes.jsonl").write_text('{"scenario": "x"}\n')
+    with pytest.raises(ReportError, match="lacks perception, status"):
+        load_suite(tmp_path)
+
+
+def test_poisson_interval_is_exact_garwood():
+    rate, lo, hi = poisson_rate_ci(0, 2.0, per=1000.0)
+    assert rate == 0.0 and lo == 0.0 and hi == pytest.approx(3.6889 / 2 * 1000, rel=1e-4)
+    rate, lo, hi = poisson_rate_ci(1, 1.0)
+    assert (rate, lo, hi) == pytest.approx((1.0, 0.02532, 5.5716), rel=1e-3)
+    assert poisson_rate_ci(3, 0.0) == (None, None, None)
+
+
+def test_rank_correlation_is_deterministic_and_defined():
+    x = [1, 2, 3, 4, 5, 6, 7, 8]
+    y = [2, 1, 4, 3, 6, 5, 8, 7]
+    a, b = rank_correlation(x, y, "spearman"), rank_correlation(x, y, "spearman")
+    assert a == b and a.rho == pytest.approx(0.9048, abs=1e-4) and a.low <= a.rho <= a.high
+    k = rank_correlation(x, y, "kendall")
+    assert k.rho == pytest.approx(0.7143, abs=1e-4) and k.low is not None
+    assert rank_correlation([1, 1, 1], [1, 2, 3]).rho is None
+    assert rank_correlation([1, 2], [1, 2]).rho is None
+
+
+def _non_blank(path: Path) -> None:
+    assert path.is_file() and path.stat().st_size > 1000
+    px = np.asarray(Image.open(path).convert("RGB"), dtype=np.float32)
+    assert px.std() > 5.0, f"{path.name} looks blank"
+
+
+def test_figures_are_written_and_non_empty(inputs, tmp_path):
+    _non_blank(iou_vs_severity(inputs.robustness, tmp_path / "sev.png"))
+    _non_blank(driving_vs_iou(inputs.suites, tmp_path / "drv.png"))
+
+
+def test_error_map_colours():
+    gt = np.array([[1, 1, 0, 0]], bool)
+    base = np.array([[0, 1, 1, 0]], bool)
+    pred = np.array([[1, 0, 1, 0]], bool)
+    img = error_map(pred, base, gt, np.ones_like(gt))
+    assert tuple(img[0, 0]) == pytest.approx(GREEN)  # baseline missed, model right
+    assert tuple(img[0, 1]) == pytest.approx(BLUE)  # model missed, baseline right
+    assert tuple(img[0, 2]) == pytest.approx(RED)  # both wrong
+    assert tuple(img[0, 3]) == pytest.approx((1.0, 1.0, 1.0))
+
+
+def test_html_table_keeps_cell_text(inputs):
+    html = table_html(robustness_table(inputs.robustness))
+    assert '<td class="num">103.3</td>' in html and "<th>mRR</th>" in html
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    out = tmp_path_factory.mktemp("report")
+    build_report([ROB, SUITE], out, qualitative=False, episode=False)
+    return out
+
+
+def test_report_layout_and_self_contained_html(report):
+    html = (report / "index.html").read_text()
+    md = (report / "index.md").read_text()
+    for name in ("iou", "robustness", "rings", "conditions", "closed_loop", "correlation"):
+        for ext in ("md", "csv", "tex"):
+            assert (report / "tables" / f"{name}.{ext}").is_file()
+    assert html.count("data:image/png;base64,") == 2 and "<table>" in html
+    assert 'src="http' not in html and "file://" not in html and str(FIX) not in html
+    for link in ("figures/iou_vs_severity.png", "figures/driving_vs_iou.png", "tables/iou.csv"):
+        assert link in md and (report / link).is_file()
+    assert str(FIX.parent) not in md
+
+
+@pytest.mark.skipif(
+    not CHROMIUM.is_file(), reason="headless Chromium (/usr/bin/chromium) is not installed"
+)
+def test_html_renders_in_headless_chromium(report, tmp_path):
+    shot = tmp_path / "shot.png"
+    cmd = [
+        str(CHROMIUM),
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        f"--user-data-dir={tmp_path / 'profile'}",
+        f"--screenshot={shot}",
+        "--window-size=1200,900",
+        (report / "index.html").resolve().as_uri(),
+    ]
+    subprocess.run(cmd, check=False, capture_output=True, timeout=60)
+    _non_blank(shot)
+    px = np.asarray(Image.open(shot).convert("L"))
+    assert px.shape == (900, 1200) and (px < 128).mean() > 0.01  # some dark text on the page
+
+
+def test_demo_episode_strip_and_gif(tmp_path):
+    from reports.episode import render_demo_episode, write_gif, write_strip
+
+    frames = render_demo_episode("highway", seed=0, steps=3, image_hw=(32, 64))
+    assert len(frames) == 3 and frames[0].camera.shape == (32, 64, 3)
+    _non_blank(write_strip(frames, tmp_path / "strip.png"))
+    gif = Image.open(write_gif(frames, tmp_path / "ep.gif"))
+    assert gif.n_frames == 3
+
+
+def test_reports_import_neither_torch_nor_traci():
+    code = (
+        "import sys, reports.build, reports.__main__, reports.demo, reports.episode, "
+        "reports.qualitative; "
+        "bad = [m for m in ('torch', 'traci', 'libsumo') if m in sys.modules]; "
+        "assert not bad, bad"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
