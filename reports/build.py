@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from reports import ReportError
 from reports.figures import driving_vs_iou, iou_vs_severity
@@ -28,7 +29,7 @@ from reports.tables import (
 TITLE = "BEVCar robustness report"
 
 
-def _source_of(args: dict) -> str:
+def _source_of(args: dict[str, Any]) -> str:
     """'sim highway,urban_grid' or 'nuscenes drn': where a run's frames came from."""
     data = args.get("data", "sim")
     where = ",".join(args.get("scenarios", [])) if data == "sim" else args.get("split", "")

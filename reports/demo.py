@@ -33,65 +33,83 @@ def suite_available() -> bool:
     return importlib.util.find_spec("sim.suite") is not None
 
 
-def suite_command(out: Path, seeds: int) -> list[str]:
-    """The sim.suite command line of the demo (small: one scenario, few seeds)."""
-    return [
-        sys.executable,
-        "-m",
-        "sim.suite",
-        "--scenarios",
-        DEMO_SCENARIO,
-        "--seeds",
-        str(seeds),
-        "--perception",
-        "oracle,tiny,tiny-camera-only",
-        "--corruption",
-        "night",
-        "--severity",
-        "3",
-        "--out",
-        str(out),
+#: (surrogate profile, corruption) cells of the demo suite; each runs its oracle pair too.
+DEMO_SUITE_CELLS: tuple[tuple[str, str], ...] = (
+    ("bevcar", "none"),
+    ("bevcar", "night"),
+    ("camera-only", "none"),
+    ("camera-only", "night"),
+)
+DEMO_SUITE_SCENARIOS = ("highway", "stop_and_go")
+DEMO_SUITE_DURATION_S = 15.0
+
+
+def write_demo_suite(path: Path) -> Path:
+    """A suite YAML with the demo's scenarios (sim.suite takes a suite file)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lines = [
+        "name: report_demo",
+        "description: small suite of python -m reports demo",
+        "scenarios:",
     ]
+    lines += [f"  - {s}" for s in DEMO_SUITE_SCENARIOS] + ["seeds: [0]"]
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path
 
 
-def run_demo(out: Path, *, frames: int = 2, seeds: int = 1) -> Path:
+def suite_command(
+    suite_yaml: Path, out: Path, profile: str, corruption: str, seeds: int
+) -> list[str]:
+    """The sim.suite command of one demo cell: surrogate perception, capped episode duration.
+
+    The surrogate (not the network) keeps a closed-loop step cheap enough for a CPU demo.
+    """
+    cmd = [
+        sys.executable, "-m", "sim.suite", str(suite_yaml), "--perception", "surrogate",
+        "--profile", profile, "--seeds", str(seeds), "--duration-s", str(DEMO_SUITE_DURATION_S),
+        "--out", str(out),
+    ]  # fmt: skip
+    if corruption != "none":
+        cmd += ["--corruption", corruption, "--severity", "3"]
+    if (out / "episodes.jsonl").is_file():
+        cmd.append("--resume")
+    return cmd
+
+
+def run_demo(out: Path, *, frames: int = 2, seeds: int = 2) -> Path:
     """Run the sweep (and the suite when available) into out/runs, the report into out/report."""
     runs = out / "runs"
     rob = runs / "robustness"
     dirs = [rob]
     notes = [
         (
-            f"Demo: {frames} simulator frames of {DEMO_SCENARIO}, models {DEMO_MODELS}, corruptions "
-            f"{DEMO_CORRUPTIONS} at severities {DEMO_SEVERITIES}. Sizes are tiny: the numbers show the "
-            "machinery, not the models' quality."
+            f"Demo: {frames} simulator frames of {DEMO_SCENARIO}, models {DEMO_MODELS}, "
+            "corruptions "
+            f"{DEMO_CORRUPTIONS} at severities {DEMO_SEVERITIES}. Sizes are tiny: the numbers show "
+            "the machinery, not the models' quality."
         )
     ]
     resume = ["--resume"] if (rob / "run.json").is_file() else []
     _run(
         [
-            sys.executable,
-            "-m",
-            "bevcar.robustness",
-            "--corruption",
-            DEMO_CORRUPTIONS,
-            "--severity",
-            DEMO_SEVERITIES,
-            "--frames",
-            str(frames),
-            "--model",
-            DEMO_MODELS,
-            "--scenarios",
-            DEMO_SCENARIO,
-            "--out",
-            str(rob),
-            *resume,
+            sys.executable, "-m", "bevcar.robustness", "--corruption", DEMO_CORRUPTIONS,
+            "--severity", DEMO_SEVERITIES, "--frames", str(frames), "--model", DEMO_MODELS,
+            "--scenarios", DEMO_SCENARIO, "--out", str(rob), *resume,
         ],
         "corruption sweep",
-    )
+    )  # fmt: skip
     if suite_available():
-        suite = runs / "suite"
-        _run(suite_command(suite, seeds), "closed-loop suite")
-        dirs.append(suite)
+        suite_yaml = write_demo_suite(runs / "demo_suite.yaml")
+        for profile, corruption in DEMO_SUITE_CELLS:
+            cell = runs / f"suite_{profile}_{corruption}"
+            _run(suite_command(suite_yaml, cell, profile, corruption, seeds), "closed-loop suite")
+            dirs.append(cell)
+        notes.append(
+            "Closed loop: sim.suite with the surrogate perception (profiles bevcar and "
+            "camera-only, "
+            f"clean and night@3), scenarios {', '.join(DEMO_SUITE_SCENARIOS)}, {seeds} seeds, "
+            f"episodes capped at {DEMO_SUITE_DURATION_S:.0f} s (so route completion stays low)."
+        )
     else:
         notes.append(
             "sim.suite is not available in this checkout: the closed-loop part of the demo was "

@@ -18,7 +18,7 @@ import numpy as np
 
 from reports.loaders import CLEAN, RobustnessRun, Suite, run_key_order, split_run_key
 from reports.stats import linear_fit, rank_correlation
-from reports.tables import PERCEPTION_METRICS, _labelled, episode_outcomes
+from reports.tables import PERCEPTION_METRICS, episode_outcomes, labelled_models
 
 PNG_META: dict[str, Any] = {"Software": None}
 METRICS: tuple[tuple[str, str], ...] = (
@@ -46,7 +46,7 @@ def iou_vs_severity(runs: Sequence[RobustnessRun], path: Path) -> Path | None:
     Every model of the runs is drawn, so camera-only and camera+radar sit side by side when both
     were evaluated. None when no run has a corruption.
     """
-    labelled = _labelled(runs)
+    labelled = labelled_models(runs)
     corruptions = sorted({c for r in runs for c in r.corruptions})
     if not corruptions:
         return None

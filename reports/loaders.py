@@ -177,6 +177,10 @@ def _robustness_block(res: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
 def load_robustness(path: Path) -> RobustnessRun:
     """A robustness run from its records (preferred) or its summary.json."""
     summary = _read_json(path / "summary.json") if (path / "summary.json").is_file() else None
+    if isinstance(summary, list):
+        raise ReportError(
+            f"{path}: looks like a sim.suite dir (summary.json) but episodes.jsonl is missing"
+        )
     if summary is not None and not isinstance(summary, dict):
         raise ReportError(f"{path / 'summary.json'}: expected a JSON object")
     run_args = (
@@ -317,11 +321,31 @@ class Episode:
 
     @property
     def group(self) -> str:
-        """Perception mode (and model when it is not implied), e.g. ``camera+radar (tiny)``."""
+        """The row label: ``oracle (gt)``, ``surrogate:camera-only``, ``network (tiny:...)``.
+
+        A surrogate model name ends in its condition (``surrogate:<profile>:<condition>``); that
+        part is dropped so one profile is one row group across corruptions.
+        """
+        model = self.model
+        if not model or model == self.perception:
+            return self.perception
+        if model.startswith(f"{self.perception}:"):
+            parts = model.split(":")
+            return (
+                ":".join(parts[:2]) if self.perception == "surrogate" and len(parts) > 2 else model
+            )
+        return f"{self.perception} ({model})"
+
+    @property
+    def key(self) -> tuple[str, int, str, str, str, int]:
+        """What identifies an episode across suite dirs (non-oracle suites rerun the oracle)."""
         return (
-            self.perception
-            if not self.model or self.model == self.perception
-            else f"{self.perception} ({self.model})"
+            self.scenario,
+            self.seed,
+            self.perception,
+            self.model,
+            self.corruption,
+            self.severity,
         )
 
 
@@ -418,10 +442,15 @@ def load_inputs(paths: Sequence[Path]) -> Inputs:
     if not paths:
         raise ReportError("no run directory given")
     inputs = Inputs()
+    seen: set[tuple[str, int, str, str, str, int]] = set()
     for p in paths:
         kind = detect_kind(p)
         if kind == "suite":
-            inputs.suites.append(load_suite(p))
+            suite = load_suite(p)
+            fresh = [e for e in suite.episodes if e.key not in seen]
+            seen.update(e.key for e in fresh)
+            suite.episodes = fresh  # an oracle episode shared by several suites counts once
+            inputs.suites.append(suite)
         else:
             inputs.robustness.append(load_robustness(p))
     return inputs

@@ -35,7 +35,7 @@ OUTCOMES: tuple[tuple[str, str], ...] = (
 )
 
 
-def _labelled(runs: Sequence[RobustnessRun]) -> list[tuple[str, RobustnessRun, str]]:
+def labelled_models(runs: Sequence[RobustnessRun]) -> list[tuple[str, RobustnessRun, str]]:
     """(label, run, model) per model; the label names the run dir when runs share a model."""
     counts: dict[str, int] = {}
     for r in runs:
@@ -56,7 +56,7 @@ def _runs_of(run: RobustnessRun, model: str) -> list[tuple[str, dict[str, Any]]]
 def iou_table(runs: Sequence[RobustnessRun]) -> Table:
     """IoU per model x corruption x severity: vehicle, each map class, map mIoU (ours, official)."""
     rows = []
-    for label, run, model in _labelled(runs):
+    for label, run, model in labelled_models(runs):
         for key, r in _runs_of(run, model):
             name, sev = split_run_key(key)
             row: dict[str, Any] = {
@@ -94,7 +94,7 @@ def robustness_table(runs: Sequence[RobustnessRun]) -> Table:
     """mRR, mCE (when the run had a baseline) and the mean relative drop per corruption."""
     corruptions = sorted({c for r in runs for c in r.corruptions})
     rows = []
-    for label, run, model in _labelled(runs):
+    for label, run, model in labelled_models(runs):
         block = run.robustness.get(model, {})
         for metric, title in (("vehicle_iou", "vehicle IoU"), ("map_miou", "map mIoU")):
             b = block.get(metric)
@@ -132,7 +132,7 @@ def robustness_table(runs: Sequence[RobustnessRun]) -> Table:
 def rings_table(runs: Sequence[RobustnessRun]) -> Table:
     """Vehicle IoU per distance ring (Chebyshev squares around the reference camera)."""
     rows = []
-    for label, run, model in _labelled(runs):
+    for label, run, model in labelled_models(runs):
         for key, r in _runs_of(run, model):
             rings = r.get("vehicle_iou_rings") or {}
             rows.append(
@@ -145,7 +145,7 @@ def rings_table(runs: Sequence[RobustnessRun]) -> Table:
 def conditions_table(runs: Sequence[RobustnessRun]) -> Table:
     """Vehicle IoU and map mIoU split by scene condition (day / rain / night)."""
     rows = []
-    for label, run, model in _labelled(runs):
+    for label, run, model in labelled_models(runs):
         for key, r in _runs_of(run, model):
             row: dict[str, Any] = {"model": label, "run": key}
             conds = r.get("conditions") or {}
@@ -267,11 +267,14 @@ def _success(e: Episode, full: float) -> float | None:
 
 
 def episode_outcomes(suites: Sequence[Suite]) -> list[dict[str, Any]]:
-    """Per successful episode: perception metrics and driving outcomes of the correlation table.
+    """Per successful non-oracle episode: perception metrics and driving outcomes.
+
+    Oracle episodes are left out: their IoU is 100 by construction and says nothing about how
+    perception quality relates to driving.
 
     Success, when the suite does not report it, is "no collision and >= 95% of the route".
     """
-    eps = [e for s in suites for e in s.episodes if e.ok]
+    eps = [e for s in suites for e in s.episodes if e.ok and e.perception != "oracle"]
     full = _full_route(eps)
     out = []
     for e in eps:
@@ -337,7 +340,7 @@ def correlation_table(suites: Sequence[Suite]) -> Table:
         cols,
         rows,
         caption="Rank correlation of per-episode perception IoU with driving outcomes "
-        "over all successful "
+        "over all successful non-oracle "
         "episodes; 95% percentile bootstrap intervals (1000 resamples, seed 0). '-': undefined "
         "(fewer than 3 episodes or a constant variable).",
         label="tab:correlation",

@@ -13,7 +13,7 @@ Spaces:
 
 * action ``Box([-1, -1], [1, 1], float32)``: ``a[0] * 6`` m/s^2 longitudinal acceleration (clipped to
   [-6, 3]); ``a[1]`` = steering angle ``a[1] * 0.5`` rad (``action="steer"``, kinematic bicycle,
-  wheelbase 2.588 m) or curvature ``a[1] * 0.25`` 1/m (``action="curvature"``).
+  wheelbase 2.588 m) or curvature ``a[1] * 0.5`` 1/m (``action="curvature"``).
   :meth:`SumoDriveEnv.action_from` converts physical commands.
 * observation ``"bev"`` (default): the perception provider's BEV probabilities, Box(0, 1,
   (8, 200, 200), float32) in OUTPUT_CHANNELS order in the contract grid; ``"sensors"``: a Dict of
@@ -34,7 +34,7 @@ parallel runs.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -51,7 +51,7 @@ ENV_ID = "bevcar/SumoDrive-v0"
 ACCEL_SCALE_MPS2 = 6.0
 ACCEL_MAX_MPS2 = 3.0
 STEER_SCALE_RAD = 0.5
-CURVATURE_SCALE_1PM = 0.25
+CURVATURE_SCALE_1PM = 0.5
 WHEELBASE_M = 2.588
 HIGHWAY_PREFIX = "highway-env:"
 _OFFROAD_M = 1.0
@@ -77,6 +77,7 @@ class RouteJunction:
     tls_id: str
     link_index: int
     stop_sign: bool
+    minor: bool = False
 
 
 class RoutePath:
@@ -212,8 +213,12 @@ def sumo_route_path(net: Any, route_edges: tuple[str, ...], start_lane_index: in
         c = conn_to_next[k]
         if c is not None:
             node_type = net.getEdge(route_edges[k]).getToNode().getType()
+            state = c.getState() if hasattr(c, "getState") else ""
             junctions.append(
-                RouteJunction(s_acc, c.getTLSID() or "", int(c.getTLLinkIndex()), node_type in ("priority_stop", "allway_stop"))
+                RouteJunction(
+                    s_acc, c.getTLSID() or "", int(c.getTLLinkIndex()),
+                    node_type in ("priority_stop", "allway_stop"), state in ("m", "=", "s", "w"),
+                )
             )
             via = c.getViaLaneID()
             if via:
@@ -383,10 +388,37 @@ class SumoDriveEnv(gym.Env):
                 break
         return None
 
+    def yield_required_at(self, s_ego_m: float) -> tuple[float, NDArray[np.float64]] | None:
+        """(path distance, world conflict point) of the next junction where the ego gives way."""
+        if self.route is None:
+            return None
+        front = EGO_REAR_AXLE_TO_CENTRE_M + 4.084 / 2.0
+        for j in self.route.junctions:
+            d = j.s_m - s_ego_m
+            if d < front - 0.5:
+                continue
+            if d > 50.0:
+                break
+            minor = j.minor
+            if j.tls_id:
+                st = self._signal_chars_cache.get(j.tls_id, "")
+                minor = 0 <= j.link_index < len(st) and st[j.link_index] == "g"
+            if minor:
+                k = int(np.clip(np.searchsorted(self.route.s_m, j.s_m + 8.0), 0, len(self.route.s_m) - 1))
+                return d, self.route.xy_m[k]
+            break
+        return None
+
     def route_view(self) -> RouteView:
         """The planner's route input at the current state."""
         assert self.state is not None and self.route is not None
-        return self.route.view(self.state.ego.world_T_ego, self.s_ego_m, self.stop_required_at(self.s_ego_m))
+        view = self.route.view(self.state.ego.world_T_ego, self.s_ego_m, self.stop_required_at(self.s_ego_m))
+        y = self.yield_required_at(self.s_ego_m)
+        if y is None:
+            return view
+        m = self.state.ego.world_T_ego
+        cxy = (y[1] - m[:2, 3]) @ m[:2, :2]
+        return replace(view, yield_at_m=float(y[0]), conflict_ego_xy_m=(float(cxy[0]), float(cxy[1])))
 
     def _rear_axle_xy(self, state: WorldState) -> NDArray[np.float64]:
         return state.ego.world_T_ego[:2, 3]
@@ -522,7 +554,10 @@ class SumoDriveEnv(gym.Env):
             reward -= 10.0
         elif not state.ego_active or self.s_ego_m >= self.route.length_m - 1.0:
             terminated, reason = True, "success"
-        elif abs(self.lat_m) - state.ego.width_m / 2 - self.route.lane_width_m / 2 > _OFFROAD_M:
+        elif (
+            abs(self.lat_m) - state.ego.width_m / 2 - self.route.lane_width_m / 2 > _OFFROAD_M
+            and not any(abs(j.s_m - self.s_ego_m) < 15.0 for j in self.route.junctions)
+        ):
             terminated, reason = True, "offroad"
             reward -= 5.0
         t = float(state.time_s)

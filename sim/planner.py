@@ -55,15 +55,18 @@ class PlannerConfig:
     alpha: float = 0.5
     beta: float = 0.2
     persist_frames: int = 1
-    lookahead_min_m: float = 4.0
+    lookahead_min_m: float = 3.0
     lookahead_s: float = 1.0
-    curvature_max_1pm: float = 0.25
+    curvature_max_1pm: float = 0.5
+    lat_accel_max_mps2: float = 2.0
     stop_margin_m: float = 1.0
     stop_search_before_m: float = 15.0
     stop_search_after_m: float = 3.0
     stop_fallback: bool = True
     drivable_gap_m: float = 3.0
     drivable_check_m: float = 20.0
+    yield_radius_m: float = 22.0
+    yield_min_cells: int = 4
     sight_distance_m: float = 44.0
     sight_decel_mps2: float = 5.0
     ego_length_m: float = 4.084
@@ -87,6 +90,8 @@ class RouteView:
     speed_limit_mps: float
     stop_at_m: float | None = None
     remaining_m: float = math.inf
+    yield_at_m: float | None = None
+    conflict_ego_xy_m: tuple[float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -163,6 +168,7 @@ class Planner:
         n_lat = max(3, int(round(2 * half / 0.5)) + 1)
         self._lat = np.linspace(-half, half, n_lat)
         self.front_offset_m = EGO_REAR_AXLE_TO_CENTRE_M + config.ego_length_m / 2.0
+        self._cell_xy: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
         self.reset()
 
     def reset(self) -> None:
@@ -225,6 +231,9 @@ class Planner:
         v0 = min(float(route.speed_limit_mps), math.sqrt(2.0 * cfg.sight_decel_mps2 * cfg.sight_distance_m))
         a_lead = idm_accel(v, v0, lead_gap, v_lead, cfg)
         accel, reason = a_lead, ("lead" if math.isfinite(lead_gap) else "free")
+        a_curve = self._curve_accel(path, s, v)
+        if a_curve < accel:
+            accel, reason = a_curve, "curve"
 
         stop_target = math.inf
         # stopping targets from perceived stop lines / crossings at a required stop
@@ -250,6 +259,14 @@ class Planner:
                         accel, reason = a_stop, "stop"
                 else:
                     stop_target = math.inf
+        # give way at minor links: wait at the entry while the conflict zone holds perceived vehicles
+        if route.yield_at_m is not None and route.conflict_ego_xy_m is not None:
+            entry = route.yield_at_m - cfg.stop_margin_m - self.front_offset_m
+            if entry > -0.5 and self._zone_busy(probs, route.conflict_ego_xy_m, rows, cols):
+                if entry > v * v / (2 * 5.0) or v < 3.0:
+                    a_y = idm_accel(v, v0, max(entry, 0.05) + cfg.s0_m, 0.0, cfg)
+                    if a_y < accel:
+                        accel, reason, stop_target = a_y, "yield", min(stop_target, entry)
         # end of perceived drivable area
         centre_idx = np.nonzero((s >= self.front_offset_m) & (s <= self.front_offset_m + cfg.drivable_check_m))[0]
         if len(centre_idx):
@@ -277,6 +294,39 @@ class Planner:
             accel, curv, lead_gap, v_lead, ttc, emergency, stop_target, reason,
             rows, cols, sl, self.front_offset_m,
         )
+
+    def _zone_busy(self, probs: NDArray[np.floating], centre_xy: tuple[float, float], rows: NDArray[np.int64], cols: NDArray[np.int64]) -> bool:
+        """Perceived vehicle cells near the conflict point, the ego's own corridor excluded."""
+        if self._cell_xy is None:
+            inv = np.linalg.inv(np.vstack([self.rowcol_A, [0.0, 0.0, 1.0]]))
+            rr, cc = np.meshgrid(np.arange(self.grid.Z), np.arange(self.grid.X), indexing="ij")
+            pts = np.stack([rr.ravel(), cc.ravel(), np.ones(rr.size)])
+            xy = inv @ pts
+            self._cell_xy = (xy[0].reshape(rr.shape), xy[1].reshape(rr.shape))
+        x, y = self._cell_xy
+        disc = (x - centre_xy[0]) ** 2 + (y - centre_xy[1]) ** 2 < self.cfg.yield_radius_m**2
+        occ = (probs[VEHICLE_CH] >= self.cfg.tau) & disc
+        occ[rows, cols] = False
+        return int(occ.sum()) >= self.cfg.yield_min_cells
+
+    def _curve_accel(self, path: NDArray[np.float64], s: NDArray[np.float64], v: float) -> float:
+        """Constant deceleration that reaches every curve ahead at its comfortable speed (inf if none needed)."""
+        if len(path) < 9:
+            return math.inf
+        step = 4  # 2 m baseline for the heading difference
+        d = path[step:] - path[:-step]
+        head = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+        kappa = np.abs(np.diff(head)) / SLICE_M
+        kappa = np.convolve(kappa, np.ones(5) / 5.0, mode="same")
+        v_c = np.sqrt(self.cfg.lat_accel_max_mps2 / np.maximum(kappa, 1e-4))
+        v_c = np.maximum(v_c, 2.0)
+        dist = s[: len(v_c)] + step * SLICE_M / 2
+        need = (v_c**2 - v * v) / (2.0 * np.maximum(dist - self.front_offset_m, 1.0))
+        a = float(need.min())
+        if a >= 0.0:
+            # in the curve at its speed: hold speed (no acceleration beyond it)
+            return math.inf if float(v_c[:8].min()) > v + 0.5 else 0.0
+        return max(a, -self.cfg.b_comf_mps2 * 1.5)
 
     def _track(self, gap: float, v: float, dt: float) -> float:
         """Alpha-beta filter on the gap; returns the lead speed estimate (0 while the track is young)."""

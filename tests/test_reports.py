@@ -29,6 +29,7 @@ from reports.loaders import detect_kind, load_inputs, load_robustness, load_suit
 from reports.qualitative import BLUE, GREEN, RED, error_map
 from reports.stats import poisson_rate_ci, rank_correlation
 from reports.tables import (
+    closed_loop_groups,
     closed_loop_table,
     conditions_table,
     correlation_table,
@@ -40,6 +41,7 @@ from reports.tables import (
 FIX = Path(__file__).parent / "fixtures" / "reports"
 ROB = FIX / "robustness"
 SUITE = FIX / "suite"
+SUITE_SIM = FIX / "suite_sim"
 GOLDEN = FIX / "golden"
 CHROMIUM = Path("/usr/bin/chromium")
 UPDATE = os.environ.get("REPORTS_UPDATE_GOLDEN") == "1"
@@ -107,6 +109,11 @@ def test_detect_kind_and_one_line_errors(tmp_path, capsys):
         detect_kind(tmp_path)
     with pytest.raises(ReportError, match="no such directory"):
         detect_kind(tmp_path / "nope")
+    suite_dir = tmp_path / "suite"
+    suite_dir.mkdir()
+    (suite_dir / "summary.json").write_text("[]")
+    with pytest.raises(ReportError, match="episodes.jsonl is missing"):
+        load_inputs([suite_dir])
     assert main(["build", str(tmp_path), "--out", str(tmp_path / "rep")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and "\n" not in err and "records" in err
@@ -149,6 +156,19 @@ def test_suite_reader_accepts_nested_fields_and_torn_lines(tmp_path):
     (tmp_path / "episodes.jsonl").write_text('{"scenario": "x"}\n')
     with pytest.raises(ReportError, match="lacks perception, status"):
         load_suite(tmp_path)
+
+
+def test_sim_suite_output_is_read_and_shared_oracle_counted_once(tmp_path):
+    """episodes.jsonl as sim.suite writes it; two suites repeat the same oracle episodes."""
+    for name in ("a", "b"):
+        shutil.copytree(SUITE_SIM, tmp_path / name)
+    suites = load_inputs([tmp_path / "a", tmp_path / "b"]).suites
+    groups = closed_loop_groups(suites)
+    assert sorted(groups) == [("oracle (gt)", "clean"), ("surrogate:camera-only", "night@3")]
+    assert [len(v) for v in groups.values()] == [2, 2]
+    e = groups[("surrogate:camera-only", "night@3")][0]
+    assert e.values["km"] > 0 and e.values["iou_ring"] is not None and e.values["success"] == 0
+    assert [r["n"] for r in correlation_table(suites).rows][:1] == [2]  # oracle rows left out
 
 
 def test_poisson_interval_is_exact_garwood():

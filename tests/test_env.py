@@ -1,0 +1,119 @@
+"""The gymnasium environment: API compliance, registration, libsumo ownership, vectorisation, backends."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import sim.env
+from sim.env import ENV_ID, SumoDriveEnv
+
+
+def test_check_env_passes_through_make() -> None:
+    env = gym.make(f"sim.env:{ENV_ID}", scenario="highway", duration_s=4.0)
+    try:
+        check_env(env.unwrapped)
+    finally:
+        env.close()
+
+
+def test_registration_is_idempotent_and_module_prefixed() -> None:
+    sim.env.register()
+    sim.env.register()
+    assert ENV_ID in gym.registry
+    env = gym.make(f"sim.env:{ENV_ID}", scenario="stopped_vehicle", duration_s=2.0)
+    obs, info = env.reset(seed=3)
+    assert obs.dtype == np.float32 and obs.shape == (8, 200, 200)
+    assert env.observation_space.contains(obs)
+    env.close()
+    env.close()
+
+
+def test_sim_imports_no_torch() -> None:
+    code = (
+        "import sys, sim.env, sim.suite, sim.perception, sim.planner, sim.surrogate, "
+        "sim.driving_metrics, sim.highway_backend; assert 'torch' not in sys.modules, 'torch imported'"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_last_reset_wins_and_detached_step_is_a_clear_error() -> None:
+    a = SumoDriveEnv("highway", duration_s=3.0)
+    b = SumoDriveEnv("stopped_vehicle", duration_s=3.0)
+    try:
+        a.reset(seed=0)
+        b.reset(seed=0)
+        with pytest.raises(RuntimeError, match="one simulation per process"):
+            a.step(a.action_space.sample())
+        b.step(np.zeros(2, np.float32))
+        a.reset(seed=1)  # reclaims libsumo
+        a.step(np.zeros(2, np.float32))
+    finally:
+        a.close()
+        b.close()
+
+
+def test_options_and_bad_args() -> None:
+    with pytest.raises(ValueError, match="observation"):
+        SumoDriveEnv("highway", observation="pixels")
+    with pytest.raises(ValueError, match="unknown perception"):
+        SumoDriveEnv("highway", perception="lidar")
+    env = SumoDriveEnv("highway", duration_s=3.0)
+    try:
+        env.reset(seed=0, options={"scenario": "stopped_vehicle"})
+        assert env.scenario_name == "stopped_vehicle"
+        o1, *_ = env.step(env.action_from(0.0, 0.0))
+        o2, *_ = env.step(env.action_from(0.0, 0.0))
+        assert not np.shares_memory(o1, o2)
+    finally:
+        env.close()
+
+
+def test_async_vector_env_runs_sumo_in_separate_processes() -> None:
+    fns = [lambda: gym.make(f"sim.env:{ENV_ID}", scenario="highway", duration_s=3.0) for _ in range(2)]
+    venv = gym.vector.AsyncVectorEnv(fns, context="spawn")
+    try:
+        obs, _ = venv.reset(seed=[0, 1])
+        assert obs.shape == (2, 8, 200, 200) and obs.dtype == np.float32
+        for _ in range(3):
+            obs, rew, term, trunc, info = venv.step(np.zeros((2, 2), np.float32))
+        assert np.all(rew >= 0.0)
+    finally:
+        venv.close()
+
+
+def test_highway_env_backend_axes_and_loop() -> None:
+    env = SumoDriveEnv("highway-env:highway", duration_s=3.0)
+    try:
+        obs, info = env.reset(seed=0)
+        st = env.state
+        # highway-env lanes with a higher index lie to the ego's right: y < 0 in the ego frame
+        hv = env.world.env.vehicle
+        for v, box in zip([v for v in env.world.env.road.vehicles if v is not hv], st.vehicles):
+            rel = np.asarray(box.centre_xy_m) - st.ego.world_T_ego[:2, 3]
+            y_left = float(rel @ st.ego.world_T_ego[:2, 1])
+            if v.lane_index[2] > hv.lane_index[2] and abs(v.position[0] - hv.position[0]) < 40:
+                assert y_left < 0.0
+        assert obs[0].sum() > 0, "drivable area rasterised"
+        for _ in range(5):
+            obs, r, term, trunc, info = env.step(env.action_from(0.0, 0.0))
+        assert info["progress_m"] > 5.0
+        assert abs(info["lateral_offset_m"]) < 0.5
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("name", ["merge", "roundabout", "intersection"])
+def test_highway_env_scenarios_reset_with_continuous_actions(name: str) -> None:
+    env = SumoDriveEnv(f"highway-env:{name}", duration_s=2.0)
+    try:
+        obs, _ = env.reset(seed=0)
+        obs, *_ = env.step(env.action_from(0.5, 0.0))
+        assert obs.shape == (8, 200, 200)
+    finally:
+        env.close()

@@ -1,0 +1,98 @@
+"""The section-7 planner and the driving metrics in closed loop (SUMO, scripted events)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from sim.perception import FunctionProvider
+from sim.planner import Planner, PlannerConfig, RouteView, SLICE_M, default_ego_T_ref, idm_accel
+from sim.suite import EpisodeSpec, run_episode
+
+
+def _straight_route(length_m: float = 60.0) -> RouteView:
+    s = np.arange(0.0, length_m, SLICE_M)
+    return RouteView(np.stack([s, np.zeros_like(s)], 1), 20.0)
+
+
+def _blob_ahead(ahead_m: float, lateral_m: float = 0.0) -> np.ndarray:
+    """(8, 200, 200) BEV with drivable area everywhere and a car-size vehicle blob ``ahead_m`` in front."""
+    from bevcar.contract import DEFAULT_GRID
+
+    probs = np.zeros((8, 200, 200), np.float32)
+    probs[0] = 1.0
+    xy = np.array([[ahead_m + dx, lateral_m + dy, 0.0] for dx in np.arange(0, 4.5, 0.25) for dy in np.arange(-0.9, 0.91, 0.25)])
+    rc = DEFAULT_GRID.ego_to_rowcol(xy, default_ego_T_ref())
+    r, c = np.floor(rc[:, 0] + 0.5).astype(int), np.floor(rc[:, 1] + 0.5).astype(int)
+    probs[7, r, c] = 1.0
+    return probs
+
+
+def test_lead_gap_from_bev_matches_geometry() -> None:
+    pl = Planner()
+    out = pl.plan(_blob_ahead(25.0), _straight_route(), 10.0)
+    # gap from the front bumper (rear axle + 1.0 + 4.084 / 2 = 3.04 m) to the blob's rear
+    assert abs(out.lead_gap_m - (25.0 - 3.042)) < 1.0
+    assert out.accel_mps2 < 0.0 and out.reason == "lead"
+    side = pl.plan(_blob_ahead(25.0, lateral_m=4.0), _straight_route(), 10.0)
+    assert math.isinf(side.lead_gap_m)
+
+
+def test_idm_and_emergency() -> None:
+    cfg = PlannerConfig()
+    assert idm_accel(0.0, 20.0, math.inf, 0.0, cfg) == cfg.a_max_mps2
+    assert idm_accel(20.0, 20.0, 5.0, 0.0, cfg) < -6.0
+    out = Planner().plan(_blob_ahead(12.0), _straight_route(), 15.0)
+    assert out.emergency and out.accel_mps2 == cfg.accel_min_mps2
+
+
+def test_pure_pursuit_turns_towards_the_path() -> None:
+    s = np.arange(0.0, 40.0, SLICE_M)
+    left = RouteView(np.stack([s, 0.02 * s**2], 1), 10.0)
+    assert Planner().plan(_blob_ahead(45.0), left, 8.0).curvature_1pm > 0.0
+
+
+def test_lead_brakes_hard_oracle_stops_without_collision() -> None:
+    # highway.yaml: a spawned lead brakes at 8 m/s^2 to a standstill at t = 12 s
+    rec = run_episode(EpisodeSpec("highway", 0, "oracle", duration_s=22.0))
+    assert rec["status"] == "ok", rec["reason"]
+    assert rec["collision"] == 0
+    assert rec["min_ttc_s"] > 0.0
+    assert rec["phantom_events"] == 0 and rec["missed_events"] == 0
+
+
+def test_empty_vehicle_bev_collides_or_records_missed_obstacle() -> None:
+    def no_vehicles(world, target, frame):  # noqa: ANN001, ANN202
+        p = target.stack().astype(np.float32)
+        p[7] = 0.0
+        return p
+
+    rec = run_episode(EpisodeSpec("highway", 0, "custom", duration_s=22.0), provider=FunctionProvider(no_vehicles, "empty"))
+    assert rec["status"] == "ok", rec["reason"]
+    assert rec["collision"] == 1 or rec["missed_events"] >= 1
+    assert rec["missed_events"] >= 1
+    assert rec["iou_vehicle"] < 5.0
+
+
+def test_ghost_vehicle_produces_phantom_braking() -> None:
+    ghost = _blob_ahead(18.0)[7]
+
+    def with_ghost(world, target, frame):  # noqa: ANN001, ANN202
+        p = target.stack().astype(np.float32)
+        if 4.0 <= world.time_s <= 6.0:
+            p[7] = np.maximum(p[7], ghost)
+        return p
+
+    rec = run_episode(EpisodeSpec("stopped_vehicle", 0, "custom", duration_s=8.0), provider=FunctionProvider(with_ghost, "ghost"))
+    assert rec["status"] == "ok", rec["reason"]
+    assert rec["phantom_events"] >= 1
+    assert rec["phantom_dv_mps"] > 0.5
+
+
+def test_same_seed_same_episode() -> None:
+    a = run_episode(EpisodeSpec("stop_and_go", 2, "surrogate", duration_s=6.0))
+    b = run_episode(EpisodeSpec("stop_and_go", 2, "surrogate", duration_s=6.0))
+    for k in ("wall_s", "steps_per_s"):
+        a.pop(k), b.pop(k)
+    assert a == b
