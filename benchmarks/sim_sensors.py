@@ -105,10 +105,15 @@ def main() -> None:
         r = bench(size, args.repeats, args.vehicles)
         h, w = IMAGE_SIZES[size]
         fps = 1.0 / r["frame_s"]
-        ok = "ok" if fps >= targets[size] else "BELOW TARGET"
+        target = targets[size]
+        verdict = (
+            "no target"
+            if target <= 0
+            else f"target {target:.0f}, " + ("ok" if fps >= target else "BELOW TARGET")
+        )
         print(
             f"{size:8s} {h}x{w}: cameras {1e3 * r['camera_s']:6.1f} ms  radar {1e3 * r['radar_s']:5.1f} ms  "
-            f"frame {1e3 * r['frame_s']:6.1f} ms  -> {fps:6.1f} frames/s (target {targets[size]:.0f}, {ok}); "
+            f"frame {1e3 * r['frame_s']:6.1f} ms  -> {fps:6.1f} frames/s ({verdict}); "
             f"{r['radar_points']:.0f} radar points"
         )
 

@@ -60,10 +60,13 @@ class ImageFeatures:
     Attributes:
         levels: 4 maps (B*S, C, h_l, w_l) for the lifting cross-attention.
         init_map: the 1/8 map (B*S, C, h, w) that is ray-lifted for the query initialisation.
+        bev_tokens: the ray-lifted, compressed image BEV (B, Z*X, C); filled by the first
+            ``forward_from_features`` and reused by later ones (it does not depend on radar).
     """
 
     levels: list[torch.Tensor]
     init_map: torch.Tensor
+    bev_tokens: torch.Tensor | None = None
 
 
 class BEVCar(nn.Module):
@@ -235,11 +238,13 @@ class BEVCar(nn.Module):
         out = (numer / (1e-6 + denom)).view(B, C, Z, Y, X)
         return out.permute(0, 1, 3, 2, 4).reshape(B, C * Y, Z, X)
 
-    def init_queries(
-        self, img_bev_hc: torch.Tensor, radar_bev: torch.Tensor | None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Initial lifting queries (B, Z*X, C) and the compressed image BEV tokens (B, Z*X, C)."""
-        img_tokens = self.imgs_bev_compressor(img_bev_hc).flatten(2).permute(0, 2, 1)
+    def image_bev_tokens(self, img_bev_hc: torch.Tensor) -> torch.Tensor:
+        """3x3 height compression of the lifted image BEV -> tokens (B, Z*X, C)."""
+        return self.imgs_bev_compressor(img_bev_hc).flatten(2).permute(0, 2, 1)
+
+    def init_queries(self, img_tokens: torch.Tensor, radar_bev: torch.Tensor | None) -> torch.Tensor:
+        """Initial lifting queries (B, Z*X, C): radar-guided attention into the image BEV tokens
+        (camera-only: the tokens themselves) plus the learned queries and positional embedding."""
         if radar_bev is not None:
             rad_tokens = radar_bev.flatten(2).permute(0, 2, 1)
             q = self.image_based_query_attention(rad_tokens, img_tokens)
@@ -248,7 +253,7 @@ class BEVCar(nn.Module):
         B = q.shape[0]
         learned = self.bev_queries.flatten(1).t()[None].expand(B, -1, -1)
         pos = self.bev_queries_enc_pos.flatten(1).t()[None].expand(B, -1, -1)
-        return q + learned + pos, img_tokens
+        return q + learned + pos
 
     def lift(
         self,
@@ -311,10 +316,12 @@ class BEVCar(nn.Module):
         cam0_T_camXs: torch.Tensor,
         radar: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
     ) -> torch.Tensor:
-        """Everything after the image encoder (reuse ``feats`` when only the radar changes)."""
+        """Everything after the image encoder (reuse ``feats`` when only the radar changes, with
+        the same calibration: the lifted image BEV is cached in ``feats``)."""
         radar_bev = self.encode_radar(radar[0], radar[1]) if self.config.use_radar and radar else None
-        img_hc = self.lift_image_bev(feats.init_map, pix_T_cams, cam0_T_camXs)
-        queries, _ = self.init_queries(img_hc, radar_bev)
+        if feats.bev_tokens is None:
+            feats.bev_tokens = self.image_bev_tokens(self.lift_image_bev(feats.init_map, pix_T_cams, cam0_T_camXs))
+        queries = self.init_queries(feats.bev_tokens, radar_bev)
         bev = self.lift(queries, feats, pix_T_cams, cam0_T_camXs)
         if radar_bev is not None:
             bev = self.fuse(bev, radar_bev)

@@ -324,7 +324,13 @@ def evaluate(args: EvalArgs, log=print) -> dict[str, Any]:  # noqa: ANN001
                         f = frame
                     else:
                         f = corr[run.key](frame, run.severity, seed=args.seed, history=tuple(history[scene]))
-                    radar_only = run.corruption != CLEAN and corr[run.key].group == "radar"
+                    # Radar-only corruptions leave images and calibration untouched (checked, not assumed).
+                    radar_only = (
+                        run.corruption != CLEAN
+                        and corr[run.key].group == "radar"
+                        and f.images is frame.images
+                        and np.array_equal(f.ego_T_cam, frame.ego_T_cam)
+                    )
                     batch = collate([f], model.config.image_hw, model.grid, radar=model.config.use_radar)
                     rgb, pix, cam0, radar = batch_to_tensors(batch, device)
                     with torch.no_grad():

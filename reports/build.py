@@ -15,7 +15,7 @@ from typing import Any
 from reports import ReportError
 from reports.figures import driving_vs_iou, iou_vs_severity
 from reports.html import Figure, Section, to_index_html, to_index_markdown
-from reports.loaders import Inputs, load_inputs
+from reports.loaders import Inputs, add_model_mce, load_inputs
 from reports.tables import (
     closed_loop_table,
     conditions_table,
@@ -189,9 +189,20 @@ def build_report(
     qualitative: bool = True,
     episode: bool = True,
     notes: Sequence[str] = (),
+    mce_baseline: str | None = None,
 ) -> Path:
-    """Write the whole report for ``run_dirs`` into ``out``; returns the HTML index path."""
+    """Write the whole report for ``run_dirs`` into ``out``; returns the HTML index path.
+
+    ``mce_baseline`` names a model of the robustness runs (e.g. ``tiny-camera-only``) against
+    which the other models' mCE is computed.
+    """
     inputs = load_inputs([Path(p) for p in run_dirs])
+    if mce_baseline is not None:
+        found = [add_model_mce(r, mce_baseline) for r in inputs.robustness]
+        if not any(found):
+            raise ReportError(
+                f"--mce-baseline {mce_baseline!r}: no robustness run holds that model"
+            )
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:

@@ -157,11 +157,7 @@ def _robustness_block(res: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
         return {}
     out: dict[str, Any] = {}
     for metric in ("vehicle_iou", "map_miou"):
-        scores: dict[str, dict[int, float]] = {}
-        for key in sorted(res, key=run_key_order):
-            name, sev = split_run_key(key)
-            if name != CLEAN and res[key].get(metric) is not None:
-                scores.setdefault(name, {})[sev] = float(res[key][metric])
+        scores = _scores(res, metric)
         clean = res[CLEAN].get(metric)
         if not scores or not clean:
             continue
@@ -172,6 +168,37 @@ def _robustness_block(res: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
             "mRR": mrr(scores, clean),
         }
     return out
+
+
+def _scores(res: Mapping[str, Mapping[str, Any]], metric: str) -> dict[str, dict[int, float]]:
+    out: dict[str, dict[int, float]] = {}
+    for key in sorted(res, key=run_key_order):
+        name, sev = split_run_key(key)
+        if name != CLEAN and res[key].get(metric) is not None:
+            out.setdefault(name, {})[sev] = float(res[key][metric])
+    return out
+
+
+def add_model_mce(run: RobustnessRun, baseline: str) -> bool:
+    """Fill mCE of every other model of ``run`` against its model ``baseline`` (e.g. camera-only).
+
+    Why: bevcar.robustness computes mCE only against a separate ``--baseline`` summary; a run
+    that holds both models can be compared directly. Returns False when the run lacks the model.
+    """
+    from bevcar.metrics import mce
+
+    if baseline not in run.results:
+        return False
+    for model, block in run.robustness.items():
+        if model == baseline:
+            continue
+        for metric, b in block.items():
+            ms, bs = _scores(run.results[model], metric), _scores(run.results[baseline], metric)
+            common = sorted(c for c in ms if c in bs and set(ms[c]) <= set(bs[c]))
+            if common:
+                b["mCE"] = mce(ms, bs, corruptions=common)
+                b["mCE_baseline"] = baseline
+    return True
 
 
 def load_robustness(path: Path) -> RobustnessRun:

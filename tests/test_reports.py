@@ -212,6 +212,15 @@ def test_error_map_colours():
     assert tuple(img[0, 3]) == pytest.approx((1.0, 1.0, 1.0))
 
 
+def test_qualitative_panels_skip_with_a_note_without_a_model_pair(tmp_path):
+    from reports.qualitative import qualitative_panels
+
+    run = load_robustness(ROB)
+    run.results = {"tiny": run.results["tiny"]}
+    path, note = qualitative_panels(run, tmp_path / "q.png")
+    assert path is None and "skipped" in note and "pair" in note
+
+
 def test_html_table_keeps_cell_text(inputs):
     html = table_html(robustness_table(inputs.robustness))
     assert '<td class="num">103.3</td>' in html and "<th>mRR</th>" in html

@@ -1,0 +1,79 @@
+"""Speed-up of reusing image features across radar-only corruptions (as bevcar.robustness does).
+
+For one frame and K radar-only corruptions, compare (a) K full forwards with (b) one image
+encoding plus K ``forward_from_features`` calls, in the same process and run; prints both
+medians and their ratio, and checks the outputs are identical.
+
+    .venv/bin/python benchmarks/feature_reuse.py --config bevcar-dinov2 --corruptions 4
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+from bevcar.config import get_config
+from bevcar.contract import RADAR_FIELDS, RadarPoints, SensorFrame, rig_cameras, rig_radars
+from bevcar.inference import batch_to_tensors
+from bevcar.model import BEVCar
+from bevcar.pipeline import collate
+
+RADAR_ONLY = ("radar_dropout", "radar_position_noise", "radar_ghosts", "radar_outage", "radar_rcs_noise", "radar_range_loss")
+
+
+def frame() -> SensorFrame:
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    K, E = rig_cameras(1600, 900)
+    n = 800
+    pts = np.zeros((n, len(RADAR_FIELDS)), np.float32)
+    pts[:, :2] = rng.uniform(-45, 45, (n, 2))
+    pts[:, 2] = rng.uniform(0.2, 1.5, n)
+    pts[:, 5] = rng.uniform(-5, 25, n)
+    return SensorFrame(
+        images=rng.integers(0, 256, (6, 900, 1600, 3), dtype=np.uint8), pix_T_cam=K, ego_T_cam=E,
+        radar=RadarPoints(pts, rng.integers(0, 5, n).astype(np.int8), np.zeros(n, np.int8)),
+        ego_T_radar=rig_radars(), world_T_ego=np.eye(4), timestamp_us=0, frame_id="bench",
+        meta={"scene": "bench"},
+    )  # fmt: skip
+
+
+def main() -> None:
+    from corruptions import apply
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--config", default="bevcar-dinov2")
+    ap.add_argument("--corruptions", type=int, default=4)
+    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    model = BEVCar(get_config(args.config)).eval()
+    clean = frame()
+    frames = [apply(clean, RADAR_ONLY[i % len(RADAR_ONLY)], 3, seed=0) for i in range(args.corruptions)]
+    batches = [batch_to_tensors(collate([f], model.config.image_hw)) for f in frames]
+    with torch.no_grad():
+        model(*batches[0])  # warm the per-rig geometry cache for both paths
+        full_t, reuse_t = [], []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            full = [model(*b) for b in batches]
+            full_t.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            feats = model.encode_images(batches[0][0])
+            reuse = [model.forward_from_features(feats, b[1], b[2], b[3]) for b in batches]
+            reuse_t.append(time.perf_counter() - t0)
+    same = all(torch.equal(a, b) for a, b in zip(full, reuse))
+    f, r = statistics.median(full_t), statistics.median(reuse_t)
+    print(f"{args.config}: {args.corruptions} radar-only corruptions, 1 frame")
+    print(f"  recompute every forward : {f:8.2f} s")
+    print(f"  reuse image features    : {r:8.2f} s")
+    print(f"  speed-up                : {f / r:8.2f} x   (outputs identical: {same})")
+
+
+if __name__ == "__main__":
+    main()
