@@ -27,6 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument(
         "--no-qualitative", action="store_true", help="skip the BEV panels (they re-run the models)"
     )
+    b.add_argument("--mce-baseline", metavar="MODEL", help="model of the runs to take mCE against")
     b.add_argument(
         "--no-episode", action="store_true", help="skip the rendered demo episode (strip and GIF)"
     )
@@ -51,6 +52,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 Path(ns.out),
                 qualitative=not ns.no_qualitative,
                 episode=not ns.no_episode,
+                mce_baseline=ns.mce_baseline,
             )
         else:
             from reports.demo import run_demo

@@ -63,9 +63,16 @@ def _robustness_sections(inputs: Inputs, out: Path, qualitative: bool) -> list[S
         rob.tables.append(("robustness", rt))
     else:
         rob.notes.append("No robustness figures: the runs hold no clean result or no corruption.")
-    if not any("mCE" in b for r in runs for m in r.robustness.values() for b in m.values()):
+    blocks = [b for r in runs for m in r.robustness.values() for b in m.values()]
+    bases = sorted({b["mCE_baseline"] for b in blocks if "mCE_baseline" in b})
+    if bases:
         rob.notes.append(
-            "mCE needs a baseline: run bevcar.robustness with --baseline SUMMARY.json."
+            f"mCE against the model {', '.join(bases)} of the same run (--mce-baseline)."
+        )
+    elif not any("mCE" in b for b in blocks):
+        rob.notes.append(
+            "mCE needs a baseline: pass --mce-baseline MODEL (a model of the run) or run "
+            "bevcar.robustness with --baseline SUMMARY.json."
         )
     rings = Section("Distance rings")
     write_table(rings_table(runs), tdir, "rings")

@@ -116,4 +116,4 @@ def run_demo(out: Path, *, frames: int = 2, seeds: int = 2) -> Path:
             "skipped (no closed-loop or correlation tables); the episode pictures below are a "
             "rendered demo."
         )
-    return build_report(dirs, out / "report", notes=notes)
+    return build_report(dirs, out / "report", notes=notes, mce_baseline="tiny-camera-only")

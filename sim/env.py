@@ -78,6 +78,7 @@ class RouteJunction:
     link_index: int
     stop_sign: bool
     minor: bool = False
+    length_m: float = 0.0
 
 
 class RoutePath:
@@ -221,11 +222,13 @@ def sumo_route_path(net: Any, route_edges: tuple[str, ...], start_lane_index: in
                 )
             )
             via = c.getViaLaneID()
+            s_before = s_acc
             if via:
                 try:
                     add(net.getLane(via).getShape(), ln.getSpeed())
                 except (KeyError, AttributeError):
                     pass
+            junctions[-1].length_m = s_acc - s_before
     return RoutePath(np.array(xy), np.array(speed), float(np.mean(widths)), junctions)
 
 
@@ -259,6 +262,7 @@ class SumoDriveEnv(gym.Env):
         image_size: str = "tiny",
         gt_visibility: bool | None = None,
         duration_s: float | None = None,
+        perception_every: int = 1,
         render_mode: str | None = None,
     ) -> None:
         super().__init__()
@@ -277,6 +281,9 @@ class SumoDriveEnv(gym.Env):
         self.provider = make_provider(perception, **(perception_kwargs or {}))
         self.image_size = image_size
         self.duration_s = duration_s
+        if int(perception_every) < 1:
+            raise UsageError(f"perception_every must be >= 1, got {perception_every!r}")
+        self.perception_every = int(perception_every)
         self.gt_visibility = (self.provider.name != "oracle") if gt_visibility is None else gt_visibility
         self.ego_T_ref = default_ego_T_ref()
         self.grid = DEFAULT_GRID
@@ -413,6 +420,13 @@ class SumoDriveEnv(gym.Env):
         """The planner's route input at the current state."""
         assert self.state is not None and self.route is not None
         view = self.route.view(self.state.ego.world_T_ego, self.s_ego_m, self.stop_required_at(self.s_ego_m))
+        zones = tuple(
+            (j.s_m - 2.0 - self.s_ego_m, j.s_m + j.length_m + 12.0 - self.s_ego_m)
+            for j in self.route.junctions
+            if -60.0 < j.s_m - self.s_ego_m < 60.0
+        )
+        if zones:
+            view = replace(view, junction_zones_m=zones)
         y = self.yield_required_at(self.s_ego_m)
         if y is None:
             return view
@@ -427,6 +441,8 @@ class SumoDriveEnv(gym.Env):
         from sim.gt import rasterize_target
 
         self.target = rasterize_target(state, self.ego_T_ref, self.grid, with_visibility=self.gt_visibility)
+        if self.probs is not None and self._step_i % self.perception_every != 0:
+            return  # hold the last perception (e.g. 2 Hz keyframes: perception_every=5)
         need_frame = self.provider.needs_sensors or self.observation_mode == "sensors"
         self.frame = None
         if need_frame:
@@ -503,6 +519,7 @@ class SumoDriveEnv(gym.Env):
         self._progress_hist: list[tuple[float, float]] = [(self.t0_s, self.s_ego_m)]
         self._signal_chars_cache = self._signal_chars()
         self.provider.reset(world_seed)
+        self.probs = None
         self._perceive(state)
         return self._obs(), self._info()
 

@@ -58,14 +58,16 @@ class PlannerConfig:
     lookahead_min_m: float = 3.0
     lookahead_s: float = 1.0
     curvature_max_1pm: float = 0.5
-    lat_accel_max_mps2: float = 2.0
+    lat_accel_max_mps2: float = 2.5
     stop_margin_m: float = 1.0
     stop_search_before_m: float = 15.0
     stop_search_after_m: float = 3.0
     stop_fallback: bool = True
     drivable_gap_m: float = 3.0
     drivable_check_m: float = 20.0
-    yield_radius_m: float = 22.0
+    yield_radius_m: float = 30.0
+    near_range_m: float = 8.0
+    near_widen_m: float = 1.5
     yield_min_cells: int = 4
     sight_distance_m: float = 44.0
     sight_decel_mps2: float = 5.0
@@ -92,6 +94,7 @@ class RouteView:
     remaining_m: float = math.inf
     yield_at_m: float | None = None
     conflict_ego_xy_m: tuple[float, float] | None = None
+    junction_zones_m: tuple[tuple[float, float], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -214,6 +217,23 @@ class Planner:
             rows, cols = r[ok], c[ok]
             sl = np.broadcast_to(sel[:, None], ok.shape)[ok]
 
+        # junction interiors: widened near-field corridor (crossing / merging vehicles)
+        if route.junction_zones_m and len(sel):
+            sj = s[sel]
+            near = (sj - self.front_offset_m) <= cfg.near_range_m
+            inz = np.zeros(len(sel), bool)
+            for a, b in route.junction_zones_m:
+                inz |= (sj >= a) & (sj <= b + self.front_offset_m)
+            k = np.nonzero(near & inz)[0]
+            if len(k):
+                half = self._lat[-1]
+                wide = np.concatenate([np.linspace(-half - cfg.near_widen_m, -half, 4), np.linspace(half, half + cfg.near_widen_m, 4)])
+                pts = path[sel[k], None, :] + normal[sel[k], None, :] * wide[None, :, None]
+                r, c, ok = self._cells(pts)
+                hit = ((probs[VEHICLE_CH][r, c] >= cfg.tau) & ok).sum(axis=1) >= cfg.min_hits
+                if hit.any():
+                    lead_gap = min(lead_gap, float(sj[k[np.argmax(hit)]] - self.front_offset_m))
+
         # persistence filter (temporal-smoothing variant)
         if math.isfinite(lead_gap):
             self._seen += 1
@@ -319,7 +339,7 @@ class Planner:
         kappa = np.abs(np.diff(head)) / SLICE_M
         kappa = np.convolve(kappa, np.ones(5) / 5.0, mode="same")
         v_c = np.sqrt(self.cfg.lat_accel_max_mps2 / np.maximum(kappa, 1e-4))
-        v_c = np.maximum(v_c, 2.0)
+        v_c = np.maximum(v_c, 3.0)
         dist = s[: len(v_c)] + step * SLICE_M / 2
         need = (v_c**2 - v * v) / (2.0 * np.maximum(dist - self.front_offset_m, 1.0))
         a = float(need.min())

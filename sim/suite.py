@@ -93,6 +93,7 @@ class EpisodeSpec:
     checkpoint: str | None = None
     duration_s: float | None = None
     model: str = ""
+    perception_every: int = 1
 
 
 def _jsonable(v: Any) -> Any:
@@ -157,6 +158,7 @@ def run_episode(
             perception_kwargs=None if provider is not None else _provider_kwargs(spec),
             action="curvature",
             duration_s=spec.duration_s,
+            perception_every=spec.perception_every,
         )
         rec["model"] = env.provider.model
         obs, info = env.reset(seed=int(spec.seed))
@@ -370,7 +372,10 @@ def build_specs(args: argparse.Namespace) -> list[EpisodeSpec]:
         corruption, severity = "none", 0
     names = [s.name for s in scns]
     return [
-        EpisodeSpec(n, int(seed), args.perception, corruption, severity, condition, args.profile, args.model, args.checkpoint, args.duration_s)
+        EpisodeSpec(
+            n, int(seed), args.perception, corruption, severity, condition, args.profile, args.model,
+            args.checkpoint, args.duration_s, perception_every=args.perception_every,
+        )
         for n in names
         for seed in seeds
     ]
@@ -392,6 +397,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--checkpoint", default=None)
     ap.add_argument("--profile", default="bevcar", help="surrogate profile: bevcar | camera-only")
     ap.add_argument("--duration-s", type=float, default=None, help="cap every scenario's duration (CI / smoke runs)")
+    ap.add_argument("--perception-every", type=int, default=1, help="perceive every k-th step and hold (5 = 2 Hz keyframes)")
     try:
         args = ap.parse_args(argv)
     except SystemExit as exc:
@@ -401,6 +407,8 @@ def main(argv: list[str] | None = None) -> int:
             raise UsageError(f"unknown perception {args.perception!r}; use oracle, surrogate or network")
         if args.executor not in ("inproc", "ray"):
             raise UsageError(f"unknown executor {args.executor!r}; use inproc or ray")
+        if args.perception_every < 1:
+            raise UsageError("--perception-every must be >= 1")
         if args.seeds is not None and args.seeds < 1:
             raise UsageError("--seeds must be >= 1")
         if not 1 <= args.severity <= 5:

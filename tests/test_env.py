@@ -117,3 +117,15 @@ def test_highway_env_scenarios_reset_with_continuous_actions(name: str) -> None:
         assert obs.shape == (8, 200, 200)
     finally:
         env.close()
+
+
+def test_sensor_observation_mode() -> None:
+    env = SumoDriveEnv("stopped_vehicle", observation="sensors", duration_s=2.0)
+    try:
+        check_env(env, skip_render_check=True, skip_close_check=True)
+        obs, _ = env.reset(seed=0)
+        assert env.observation_space.contains(obs)
+        assert obs["images"].shape[0] == 6 and obs["images"].dtype == np.uint8
+        assert obs["radar"].dtype == np.float32 and obs["radar_count"].dtype == np.int32
+    finally:
+        env.close()

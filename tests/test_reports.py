@@ -25,7 +25,7 @@ from reports.__main__ import main
 from reports.build import build_report
 from reports.figures import driving_vs_iou, iou_vs_severity
 from reports.html import table_html
-from reports.loaders import detect_kind, load_inputs, load_robustness, load_suite
+from reports.loaders import add_model_mce, detect_kind, load_inputs, load_robustness, load_suite
 from reports.qualitative import BLUE, GREEN, RED, error_map
 from reports.stats import poisson_rate_ci, rank_correlation
 from reports.tables import (
@@ -90,6 +90,18 @@ def test_summary_only_run_gives_same_tables(tmp_path):
         robustness_table([from_records])
     )
     assert from_records.robustness["tiny"]["vehicle_iou"]["mCE"] == pytest.approx(99.9625, abs=1e-3)
+
+
+def test_mce_against_a_model_of_the_run(tmp_path):
+    shutil.copy(ROB / "summary.json", tmp_path / "summary.json")
+    run = load_robustness(tmp_path)
+    for block in run.robustness.values():
+        for b in block.values():
+            b.pop("mCE", None)
+    assert add_model_mce(run, "tiny-camera-only") and not add_model_mce(run, "nope")
+    # the fixture summary's mCE was made the same way (tiny against tiny-camera-only)
+    assert run.robustness["tiny"]["vehicle_iou"]["mCE"] == pytest.approx(99.9625, abs=1e-3)
+    assert "mCE" not in run.robustness["tiny-camera-only"]["vehicle_iou"]
 
 
 def test_two_runs_with_the_same_model_are_labelled_by_dir(tmp_path):

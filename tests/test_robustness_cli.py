@@ -35,10 +35,15 @@ def _record_sums(out: Path) -> dict:
     return recs
 
 
+def _run(out: Path, *extra: str) -> None:
+    """One CLI run in a fresh process, as a user runs it."""
+    subprocess.run(_cli(out, *extra), check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
 @pytest.fixture(scope="module")
 def reference_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("ref")
-    assert main([*ARGS, "--out", str(out)]) == 0
+    _run(out)
     return out
 
 
@@ -56,7 +61,7 @@ def test_outputs_and_records(reference_run: Path) -> None:
 
 
 def test_same_seed_same_numbers(reference_run: Path, tmp_path: Path) -> None:
-    assert main([*ARGS, "--out", str(tmp_path)]) == 0
+    _run(tmp_path)
     ref, got = _record_sums(reference_run), _record_sums(tmp_path)
     assert [k for k in ref if ref[k] != got.get(k)] == []
     assert _results(tmp_path) == _results(reference_run)
@@ -75,7 +80,7 @@ def test_resume_after_kill_gives_same_summary(reference_run: Path, tmp_path: Pat
     proc.wait()
     n_before = records.read_text().count("\n")
     assert 3 <= n_before < 9
-    assert main([*ARGS, "--out", str(tmp_path), "--resume"]) == 0
+    _run(tmp_path, "--resume")
     assert records.read_text().count("\n") == 9  # finished frames were not redone
     ref, got = _record_sums(reference_run), _record_sums(tmp_path)
     assert [k for k in ref if ref[k] != got.get(k)] == []
@@ -85,7 +90,7 @@ def test_resume_after_kill_gives_same_summary(reference_run: Path, tmp_path: Pat
 def test_two_shards_merge_to_the_same_summary(reference_run: Path, tmp_path: Path) -> None:
     procs = [subprocess.Popen(_cli(tmp_path, "--shard", f"{k}/2"), stdout=subprocess.DEVNULL) for k in (0, 1)]
     assert [p.wait() for p in procs] == [0, 0]
-    assert main([*ARGS, "--out", str(tmp_path), "--resume"]) == 0
+    _run(tmp_path, "--resume")
     ref, got = _record_sums(reference_run), _record_sums(tmp_path)
     assert [k for k in ref if ref[k] != got.get(k)] == []
     assert _results(tmp_path) == _results(reference_run)

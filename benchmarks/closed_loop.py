@@ -1,0 +1,100 @@
+"""Closed-loop throughput: env steps per second per process, and the Ray speed-up.
+
+Why: the suites run thousands of episodes; the targets are oracle >= 300 steps/s, surrogate >= 150,
+network (tiny) >= 3 on CPU, and Ray with 2 workers >= 1.7x one worker on a 40-episode suite.
+
+Usage::
+
+    .venv/bin/python benchmarks/closed_loop.py [--steps 300] [--scenario highway] [--no-ray] [--no-network]
+
+Prints, per mode, the median over 3 repeats of (a) env.step with the planner in the loop and
+(b) the full closed loop (planner, shadow planner and metrics recorder), then the Ray timing.
+The 2-core machine is shared: rerun on an idle machine before quoting numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+
+def env_steps_per_s(scenario: str, perception: str, steps: int, full_loop: bool, seed: int = 0) -> float:
+    """Steps per second of one episode segment (reset excluded)."""
+    from sim.driving_metrics import EpisodeRecorder
+    from sim.env import SumoDriveEnv
+    from sim.planner import Planner
+
+    env = SumoDriveEnv(scenario, perception=perception, action="curvature")
+    try:
+        env.reset(seed=seed)
+        planner, shadow = Planner(ego_T_ref=env.ego_T_ref), Planner(ego_T_ref=env.ego_T_ref)
+        oracle = env.provider.name == "oracle"
+        rec = EpisodeRecorder(env.route_len_m, env.dt_s, oracle, env.ego_T_ref) if full_loop else None
+        n = 0
+        t0 = time.perf_counter()
+        while n < steps:
+            rv = env.route_view()
+            v = env.state.ego.speed_mps
+            plan = planner.plan(env.probs, rv, v)
+            if rec is not None:
+                orc = plan if oracle else shadow.plan(env.target.stack(), rv, v)
+                rec.record(env.state, env.target, env.probs, plan, orc, env.s_ego_m, env.lat_m, env.route.lane_width_m, rv.speed_limit_mps)
+            _, _, term, trunc, _ = env.step(env.action_from(plan.accel_mps2, plan.curvature_1pm))
+            n += 1
+            if term or trunc:
+                env.reset(seed=seed + n)
+        return n / (time.perf_counter() - t0)
+    finally:
+        env.close()
+
+
+def ray_suite_seconds(workers: int, episodes: int, duration_s: float) -> float:
+    """Wall time of a smoke-suite run with the Ray executor (ray.init included)."""
+    from sim.suite import EpisodeSpec, run_suite
+
+    specs = [EpisodeSpec(name, seed, "oracle", duration_s=duration_s) for seed in range(episodes // 2) for name in ("highway", "stopped_vehicle")]
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        run_suite(specs, Path(tmp), executor="ray", workers=workers, log=lambda *_: None)
+        return time.perf_counter() - t0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--scenario", default="highway")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--no-ray", action="store_true")
+    ap.add_argument("--no-network", action="store_true")
+    ap.add_argument("--episodes", type=int, default=40)
+    ap.add_argument("--episode-duration-s", type=float, default=6.0)
+    args = ap.parse_args(argv)
+    modes = [("oracle", args.steps), ("surrogate", args.steps)]
+    if not args.no_network:
+        modes.append(("network", 6))
+    for scenario in (args.scenario, "highway-env:highway"):
+        for mode, steps in modes:
+            if mode == "network" and scenario.startswith("highway-env"):
+                continue
+            for full in (False, True):
+                reps = 1 if mode == "network" else args.repeats
+                vals = [env_steps_per_s(scenario, mode, steps, full) for _ in range(reps)]
+                what = "full loop (planner+shadow+metrics)" if full else "env.step + planner"
+                print(f"{scenario:22s} {mode:9s} {what:36s} {statistics.median(vals):8.1f} steps/s  (runs: {', '.join(f'{v:.1f}' for v in vals)})")
+    if not args.no_ray:
+        t1 = ray_suite_seconds(1, args.episodes, args.episode_duration_s)
+        t2 = ray_suite_seconds(2, args.episodes, args.episode_duration_s)
+        print(f"ray {args.episodes}-episode suite ({args.episode_duration_s:.0f} s episodes): 1 worker {t1:.1f} s, 2 workers {t2:.1f} s, speed-up {t1 / t2:.2f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

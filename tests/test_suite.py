@@ -1,0 +1,105 @@
+"""Closed-loop suites: CLI errors, episode records, resume after a kill, fault isolation, Ray."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from sim.suite import EpisodeSpec, main, read_episodes, run_suite
+
+ROOT = Path(__file__).resolve().parents[1]
+SCHEMA = (
+    "scenario", "seed", "perception", "model", "corruption", "severity", "status", "reason",
+    "route_completion", "driving_score", "cls", "ep", "collision", "collision_at_fault", "min_ttc_s",
+    "phantom_events", "missed_events", "iou_vehicle", "iou_vehicle_0-20m", "iou_vehicle_20-35m",
+    "iou_vehicle_35-50m", "iou_corridor", "iou_map",
+)
+
+
+def _suite_file(tmp_path: Path, scenarios: list[str], seeds: list[int]) -> Path:
+    p = tmp_path / "mini.yaml"
+    p.write_text(json.dumps({"name": "mini", "scenarios": scenarios, "seeds": seeds}))
+    return p
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["default", "--perception", "lidar", "--out", "x"],
+        ["no_such_suite", "--out", "x"],
+        ["default", "--perception", "surrogate", "--corruption", "fog", "--out", "x"],
+        ["default", "--seeds", "0", "--out", "x"],
+        ["default", "--executor", "slurm", "--out", "x"],
+    ],
+)
+def test_bad_arguments_exit_2_with_one_line(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "\n" not in err
+
+
+def test_suite_records_schema_and_summary(tmp_path: Path) -> None:
+    suite = _suite_file(tmp_path, ["stopped_vehicle"], [0])
+    out = tmp_path / "out"
+    assert main([str(suite), "--perception", "surrogate", "--corruption", "night", "--severity", "3", "--duration-s", "4", "--out", str(out)]) == 0
+    recs = read_episodes(out / "episodes.jsonl")
+    assert [r["perception"] for r in recs] == ["oracle", "surrogate"]  # oracle reference first (CRN)
+    for r in recs:
+        assert r["status"] == "ok", r["reason"]
+        for k in SCHEMA:
+            assert k in r, k
+    assert recs[1]["corruption"] == "night" and recs[1]["model"] == "surrogate:bevcar:night"
+    assert 0.0 < recs[1]["ep"] <= 1.0
+    for ext in ("md", "csv", "tex", "json"):
+        assert (out / f"summary.{ext}").is_file()
+    rows = json.loads((out / "summary.json").read_text())
+    assert [r["perception"] for r in rows] == ["oracle", "surrogate"]
+
+
+def test_fault_in_one_episode_is_recorded_and_the_suite_goes_on(tmp_path: Path) -> None:
+    bad = tmp_path / "broken.yaml"
+    bad.write_text("name: broken\nnetwork: {file: missing.net.xml}\nduration_s: 5\n")
+    specs = [EpisodeSpec(str(bad), 0), EpisodeSpec("stopped_vehicle", 0, duration_s=2.0)]
+    run_suite(specs, tmp_path / "o", log=lambda *_: None)
+    recs = read_episodes(tmp_path / "o" / "episodes.jsonl")
+    assert recs[0]["status"] == "failed" and recs[0]["reason"]
+    assert recs[1]["status"] == "ok"
+
+
+def test_resume_after_kill_gives_the_same_summary(tmp_path: Path) -> None:
+    suite = _suite_file(tmp_path, ["stopped_vehicle", "highway"], [0, 1])
+    args = [str(suite), "--perception", "oracle", "--duration-s", "5"]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "sim.suite", *args, "--out", str(killed)], cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 60
+    path = killed / "episodes.jsonl"
+    while time.time() < deadline and not (path.is_file() and len(read_episodes(path)) >= 1):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    n_before = len(read_episodes(path))
+    assert 1 <= n_before < 4, "kill must land mid-suite"
+    assert main([*args, "--out", str(killed), "--resume"]) == 0
+    recs = read_episodes(path)
+    assert len({(r["scenario"], r["seed"]) for r in recs}) == 4
+    fresh = tmp_path / "fresh"
+    assert main([*args, "--out", str(fresh)]) == 0
+    assert (killed / "summary.json").read_text() == (fresh / "summary.json").read_text()
+
+
+def test_ray_executor_runs_episodes_in_worker_processes(tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    suite = _suite_file(tmp_path, ["stopped_vehicle"], [0, 1])
+    out = tmp_path / "ray"
+    assert main([str(suite), "--perception", "oracle", "--duration-s", "2", "--executor", "ray", "--workers", "2", "--out", str(out)]) == 0
+    recs = read_episodes(out / "episodes.jsonl")
+    assert sorted(r["seed"] for r in recs) == [0, 1]
+    assert all(r["status"] == "ok" for r in recs)
