@@ -56,7 +56,7 @@ def env_steps_per_s(scenario: str, perception: str, steps: int, full_loop: bool,
         env.close()
 
 
-def ray_suite_seconds(workers: int, episodes: int, duration_s: float) -> float:
+def ray_suite_seconds(workers: int, episodes: int, duration_s: float | None) -> float:
     """Wall time of a smoke-suite run with the Ray executor (ray.init included)."""
     from sim.suite import EpisodeSpec, run_suite
 
@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-ray", action="store_true")
     ap.add_argument("--no-network", action="store_true")
     ap.add_argument("--episodes", type=int, default=40)
-    ap.add_argument("--episode-duration-s", type=float, default=6.0)
+    ap.add_argument("--episode-duration-s", type=float, default=None, help="cap episode length (default: full scenarios)")
     args = ap.parse_args(argv)
     modes = [("oracle", args.steps), ("surrogate", args.steps)]
     if not args.no_network:
@@ -92,7 +92,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_ray:
         t1 = ray_suite_seconds(1, args.episodes, args.episode_duration_s)
         t2 = ray_suite_seconds(2, args.episodes, args.episode_duration_s)
-        print(f"ray {args.episodes}-episode suite ({args.episode_duration_s:.0f} s episodes): 1 worker {t1:.1f} s, 2 workers {t2:.1f} s, speed-up {t1 / t2:.2f}x")
+        dur = "full-length" if args.episode_duration_s is None else f"{args.episode_duration_s:.0f} s"
+        print(f"ray {args.episodes}-episode suite ({dur} episodes, actor pool): 1 worker {t1:.1f} s, 2 workers {t2:.1f} s, speed-up {t1 / t2:.2f}x")
     return 0
 
 

@@ -129,6 +129,21 @@ def load_checkpoint(
     return model, meta
 
 
+def load_dinov2_backbone(model: BEVCar, path: str | Path) -> None:
+    """Initialise the ViT of a DINOv2 config from the released ``dinov2_vitb14_pretrain.pth``.
+
+    This is how the official training starts (the BEVCar checkpoints already contain these
+    weights); ``mask_token`` is dropped, every other key must match the ViT-B/14.
+    """
+    if model.config.image_encoder != "dinov2_vitb14":
+        raise CheckpointError(f"config {model.config.name!r} has no DINOv2 backbone")
+    obj = _read(path)
+    try:
+        model.encoder.load_dinov2_weights(obj)  # type: ignore[operator]
+    except ValueError as err:
+        raise CheckpointError(f"{path}: {err}") from err
+
+
 def save_checkpoint(
     path: str | Path,
     model: BEVCar,

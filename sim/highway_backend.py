@@ -244,10 +244,8 @@ class HighwayWorld:
                 continue
             others.append((v, self._box(v, f"v{id(v) % 100000}_{i}")))
         collisions: tuple[Collision, ...] = ()
-        if ego_v.crashed and not self._collided:
+        if ego_v.crashed:  # reported on every step while in contact, like the SUMO backend
             self._collided = True
-            collisions = (self._collision(ego, ego_box, others),)
-        elif ego_v.crashed:
             collisions = (self._collision(ego, ego_box, others),)
         return WorldState(self._time, ego, tuple(b for _, b in others), self._static, np.zeros((0, 2)), collisions, True)
 

@@ -16,7 +16,21 @@ Pipeline per step (10 Hz):
 3. IDM (a_max 1.5, b 2.0, T 1.5 s, s0 2 m, v0 = speed limit) on the lead and on every stopping
    target (treated as a standing obstacle), clamped to [-6, 2] m/s^2; emergency brake at
    -6 m/s^2 when the TTC to the lead along the path is < 1 s;
-4. pure pursuit (lookahead max(4 m, 1 s * v)) on the reference path -> curvature (1/m).
+4. pure pursuit (lookahead max(3 m, 1 s * v)) on the reference path -> curvature (1/m).
+
+Additions needed for a < 2 % oracle collision rate in the SUMO suites (all configurable in
+:class:`PlannerConfig`):
+
+* assured clear distance: v0 is capped so the ego can stop within the BEV range
+  (``sqrt(2 * 5 m/s^2 * 44 m)`` ~ 21 m/s); the 50 m grid cannot see further;
+* curve speed: a constant deceleration that reaches each curve ahead at ``a_lat <= 2.5 m/s^2``;
+* give way at minor links and permissive greens (``RouteView.yield_at_m``): wait at the entry
+  while perceived vehicles occupy 30 m around the conflict point (ego corridor excluded);
+* junction caution: inside junction interiors (and 12 m after) the first 8 m of the corridor are
+  widened by 1.5 m per side, so crossing or corner-cutting vehicles are braked for.
+
+All of them read only the perceived BEV (plus privileged route data), so their failures are
+perception failures and stay attributable.
 """
 
 from __future__ import annotations

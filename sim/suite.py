@@ -194,7 +194,11 @@ def run_episode(
         rec["status"], rec["reason"] = "failed", f"{type(exc).__name__}: {exc}"[:300]
     finally:
         if env is not None:
-            env.close()
+            try:
+                env.close()
+            except Exception as exc:  # noqa: BLE001 - a broken libsumo must not stop the suite
+                if rec["status"] == "ok":
+                    rec["status"], rec["reason"] = "failed", f"close: {type(exc).__name__}: {exc}"[:300]
     wall = time.perf_counter() - t_start
     rec["wall_s"] = wall
     rec["steps_per_s"] = steps / wall if wall > 0 else math.nan
@@ -227,6 +231,63 @@ def run_pair(spec: EpisodeSpec, duration_s: float | None = None) -> list[dict[st
 
 def _ray_pair(spec_dict: dict[str, Any]) -> list[dict[str, Any]]:
     return run_pair(EpisodeSpec(**spec_dict))
+
+
+class _EpisodeWorker:
+    """A Ray actor: one process owning (at most) one libsumo simulation at a time."""
+
+    def run(self, spec_dict: dict[str, Any]) -> list[dict[str, Any]]:
+        return run_pair(EpisodeSpec(**spec_dict))
+
+
+def _ray_map(ray: Any, specs: list[EpisodeSpec], workers: int, isolate: bool) -> Any:
+    """Yield (spec, records) as Ray finishes them.
+
+    Default: a pool of ``workers`` actors (separate processes), each running one episode at a
+    time, so libsumo's one-simulation-per-process rule holds and the process start-up is paid once
+    per worker. ``isolate``: one task per episode in a fresh worker process (``max_calls=1``).
+    """
+    if isolate:
+        task = ray.remote(num_cpus=1, max_calls=1)(_ray_pair)
+        refs = {task.remote(asdict(s)): s for s in specs}
+        while refs:
+            ready, _ = ray.wait(list(refs), num_returns=1)
+            for ref in ready:
+                s = refs.pop(ref)
+                yield s, _ray_result(ray, ref, s)
+        return
+    actor_cls = ray.remote(num_cpus=1)(_EpisodeWorker)
+    actors = [actor_cls.remote() for _ in range(max(1, min(workers, len(specs))))]
+    queue = list(specs)
+    running: dict[Any, tuple[EpisodeSpec, Any]] = {}
+    for a in actors:
+        if queue:
+            s = queue.pop(0)
+            running[a.run.remote(asdict(s))] = (s, a)
+    while running:
+        ready, _ = ray.wait(list(running), num_returns=1)
+        for ref in ready:
+            s, a = running.pop(ref)
+            recs = _ray_result(ray, ref, s)
+            if recs[-1]["reason"].startswith("worker crashed"):
+                a = actor_cls.remote()  # the process died (e.g. a SUMO segfault): replace it
+            if queue:
+                nxt = queue.pop(0)
+                running[a.run.remote(asdict(nxt))] = (nxt, a)
+            yield s, recs
+
+
+def _ray_result(ray: Any, ref: Any, spec: EpisodeSpec) -> list[dict[str, Any]]:
+    """The records of a finished Ray call, or one failed record when its worker process died."""
+    try:
+        return ray.get(ref)
+    except ray.exceptions.RayError as exc:
+        rec = {
+            "scenario": spec.scenario, "seed": spec.seed, "perception": spec.perception, "model": spec.model,
+            "corruption": spec.corruption, "severity": spec.severity, "condition": spec.condition,
+            "status": "failed", "reason": f"worker crashed: {type(exc).__name__}: {str(exc)[:200]}",
+        }
+        return [rec]
 
 
 # --- suite driver ------------------------------------------------------------------------------
@@ -302,6 +363,7 @@ def run_suite(
     executor: str = "inproc",
     address: str | None = None,
     workers: int = 2,
+    isolate: bool = False,
     log: Any = print,
 ) -> list[dict[str, Any]]:
     """Run every spec (skipping done ones with ``resume``), append records, write the summary."""
@@ -322,15 +384,9 @@ def run_suite(
 
         ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False, logging_level="warning", ignore_reinit_error=True)
         try:
-            task = ray.remote(num_cpus=1, max_calls=1)(_ray_pair)  # one worker process per episode (libsumo)
-            refs = {task.remote(asdict(s)): s for s in pending}
-            while refs:
-                ready, _ = ray.wait(list(refs), num_returns=1)
-                for ref in ready:
-                    spec = refs.pop(ref)
-                    recs = ray.get(ref)
-                    _append(path, recs)
-                    log(f"{spec.scenario} seed {spec.seed}: {recs[-1]['status']} {recs[-1].get('end_reason', recs[-1]['reason'])}")
+            for spec, recs in _ray_map(ray, pending, workers, isolate):
+                _append(path, recs)
+                log(f"{spec.scenario} seed {spec.seed}: {recs[-1]['status']} {recs[-1].get('end_reason', recs[-1]['reason'])}")
         finally:
             ray.shutdown()
     else:
@@ -393,6 +449,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--executor", default="inproc")
     ap.add_argument("--address", default=None)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--isolate", action="store_true", help="ray: a fresh worker process per episode (max_calls=1)")
     ap.add_argument("--model", default="tiny", help="BEVCar preset for --perception network")
     ap.add_argument("--checkpoint", default=None)
     ap.add_argument("--profile", default="bevcar", help="surrogate profile: bevcar | camera-only")
@@ -421,7 +478,7 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    run_suite(specs, Path(args.out), resume=args.resume, executor=args.executor, address=args.address, workers=args.workers)
+    run_suite(specs, Path(args.out), resume=args.resume, executor=args.executor, address=args.address, workers=args.workers, isolate=args.isolate)
     return 0
 
 

@@ -86,3 +86,23 @@ def test_own_checkpoint_round_trip_gives_identical_outputs(tmp_path: Path) -> No
     assert (predict(model, [frame]) == predict(loaded, [frame])).all()
     with pytest.raises(CheckpointError, match="saved for config 'tiny'"):
         load_checkpoint(path, "bevcar-resnet101")
+
+
+def test_dinov2_pretrained_file_loads_into_the_vit(tmp_path: Path) -> None:
+    import timm
+
+    from bevcar.checkpoint import load_dinov2_backbone
+
+    vit = timm.create_model("vit_base_patch14_dinov2", pretrained=False, num_classes=0, img_size=518)
+    sd = {k: torch.randn_like(v) for k, v in vit.state_dict().items()}
+    sd["mask_token"] = torch.zeros(1, 768)  # present in the released file, dropped officially
+    path = tmp_path / "dinov2_vitb14_pretrain.pth"
+    torch.save(sd, path)
+    model = BEVCar(get_config("camera-only"))
+    load_dinov2_backbone(model, path)
+    torch.testing.assert_close(model.encoder.blocks[11].mlp.fc2.weight, sd["blocks.11.mlp.fc2.weight"])
+    torch.testing.assert_close(model.encoder.pos_embed, sd["pos_embed"])
+    del sd["norm.weight"]
+    torch.save(sd, path)
+    with pytest.raises(CheckpointError, match="missing"):
+        load_dinov2_backbone(model, path)

@@ -74,8 +74,8 @@ def test_fault_in_one_episode_is_recorded_and_the_suite_goes_on(tmp_path: Path) 
 
 
 def test_resume_after_kill_gives_the_same_summary(tmp_path: Path) -> None:
-    suite = _suite_file(tmp_path, ["stopped_vehicle", "highway"], [0, 1])
-    args = [str(suite), "--perception", "oracle", "--duration-s", "5"]
+    suite = _suite_file(tmp_path, ["stopped_vehicle", "highway"], [0, 1, 2])
+    args = [str(suite), "--perception", "oracle", "--duration-s", "8"]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     killed = tmp_path / "killed"
     proc = subprocess.Popen([sys.executable, "-m", "sim.suite", *args, "--out", str(killed)], cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -86,10 +86,10 @@ def test_resume_after_kill_gives_the_same_summary(tmp_path: Path) -> None:
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     n_before = len(read_episodes(path))
-    assert 1 <= n_before < 4, "kill must land mid-suite"
+    assert 1 <= n_before < 6, "kill must land mid-suite"
     assert main([*args, "--out", str(killed), "--resume"]) == 0
     recs = read_episodes(path)
-    assert len({(r["scenario"], r["seed"]) for r in recs}) == 4
+    assert len({(r["scenario"], r["seed"]) for r in recs}) == 6
     fresh = tmp_path / "fresh"
     assert main([*args, "--out", str(fresh)]) == 0
     assert (killed / "summary.json").read_text() == (fresh / "summary.json").read_text()
