@@ -26,13 +26,13 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 
-def env_steps_per_s(scenario: str, perception: str, steps: int, full_loop: bool, seed: int = 0) -> float:
+def env_steps_per_s(scenario: str, perception: str, steps: int, full_loop: bool, seed: int = 0, every: int = 1) -> float:
     """Steps per second of one episode segment (reset excluded)."""
     from sim.driving_metrics import EpisodeRecorder
     from sim.env import SumoDriveEnv
     from sim.planner import Planner
 
-    env = SumoDriveEnv(scenario, perception=perception, action="curvature")
+    env = SumoDriveEnv(scenario, perception=perception, action="curvature", perception_every=every)
     try:
         env.reset(seed=seed)
         planner, shadow = Planner(ego_T_ref=env.ego_T_ref), Planner(ego_T_ref=env.ego_T_ref)
@@ -89,6 +89,9 @@ def main(argv: list[str] | None = None) -> int:
                 vals = [env_steps_per_s(scenario, mode, steps, full) for _ in range(reps)]
                 what = "full loop (planner+shadow+metrics)" if full else "env.step + planner"
                 print(f"{scenario:22s} {mode:9s} {what:36s} {statistics.median(vals):8.1f} steps/s  (runs: {', '.join(f'{v:.1f}' for v in vals)})")
+    if not args.no_network:
+        v = env_steps_per_s(args.scenario, "network", 20, False, every=5)
+        print(f"{args.scenario:22s} network   env.step + planner, 2 Hz keyframes (hold 5) {v:8.1f} steps/s")
     if not args.no_ray:
         t1 = ray_suite_seconds(1, args.episodes, args.episode_duration_s)
         t2 = ray_suite_seconds(2, args.episodes, args.episode_duration_s)

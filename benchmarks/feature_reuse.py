@@ -11,35 +11,24 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
+from pathlib import Path
+
+from forward import bench_frame  # noqa: E402  (sibling benchmark script)
+
+# Run as a script, this folder comes first on sys.path and its corruptions.py (the corruption
+# benchmark) would shadow the corruptions package.
+sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
 import torch
 
 from bevcar.config import get_config
-from bevcar.contract import RADAR_FIELDS, RadarPoints, SensorFrame, rig_cameras, rig_radars
 from bevcar.inference import batch_to_tensors
 from bevcar.model import BEVCar
 from bevcar.pipeline import collate
 
 RADAR_ONLY = ("radar_dropout", "radar_position_noise", "radar_ghosts", "radar_outage", "radar_rcs_noise", "radar_range_loss")
-
-
-def frame() -> SensorFrame:
-    import numpy as np
-
-    rng = np.random.default_rng(0)
-    K, E = rig_cameras(1600, 900)
-    n = 800
-    pts = np.zeros((n, len(RADAR_FIELDS)), np.float32)
-    pts[:, :2] = rng.uniform(-45, 45, (n, 2))
-    pts[:, 2] = rng.uniform(0.2, 1.5, n)
-    pts[:, 5] = rng.uniform(-5, 25, n)
-    return SensorFrame(
-        images=rng.integers(0, 256, (6, 900, 1600, 3), dtype=np.uint8), pix_T_cam=K, ego_T_cam=E,
-        radar=RadarPoints(pts, rng.integers(0, 5, n).astype(np.int8), np.zeros(n, np.int8)),
-        ego_T_radar=rig_radars(), world_T_ego=np.eye(4), timestamp_us=0, frame_id="bench",
-        meta={"scene": "bench"},
-    )  # fmt: skip
 
 
 def main() -> None:
@@ -53,7 +42,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     model = BEVCar(get_config(args.config)).eval()
-    clean = frame()
+    clean = bench_frame()
     frames = [apply(clean, RADAR_ONLY[i % len(RADAR_ONLY)], 3, seed=0) for i in range(args.corruptions)]
     batches = [batch_to_tensors(collate([f], model.config.image_hw)) for f in frames]
     with torch.no_grad():

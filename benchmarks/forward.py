@@ -20,19 +20,12 @@ TARGETS_S = {"bevcar-dinov2": 25.0, "bevcar-resnet101": 10.0, "camera-only": 22.
 OFFICIAL_S = {"bevcar-dinov2": 66.0, "bevcar-resnet101": 31.0, "camera-only": 63.0}
 
 
-def worker(name: str, repeats: int, device: str, threads: int) -> dict:
+def bench_frame():  # noqa: ANN201
+    """A native 1600x900 frame with random images and 800 radar points (shared by the benchmarks)."""
     import numpy as np
-    import torch
 
-    from bevcar.config import get_config
     from bevcar.contract import RADAR_FIELDS, RadarPoints, SensorFrame, rig_cameras, rig_radars
-    from bevcar.inference import batch_to_tensors
-    from bevcar.model import BEVCar
-    from bevcar.pipeline import collate
 
-    torch.set_num_threads(threads)
-    cfg = get_config(name)
-    model = BEVCar(cfg).eval().to(device)
     rng = np.random.default_rng(0)
     K, E = rig_cameras(1600, 900)
     n = 800
@@ -40,11 +33,26 @@ def worker(name: str, repeats: int, device: str, threads: int) -> dict:
     pts[:, :2] = rng.uniform(-45, 45, (n, 2))
     pts[:, 2] = rng.uniform(0.2, 1.5, n)
     pts[:, 5] = rng.uniform(-5, 25, n)
-    frame = SensorFrame(
+    return SensorFrame(
         images=rng.integers(0, 256, (6, 900, 1600, 3), dtype=np.uint8), pix_T_cam=K, ego_T_cam=E,
-        radar=RadarPoints(pts, np.zeros(n, np.int8), np.zeros(n, np.int8)), ego_T_radar=rig_radars(),
-        world_T_ego=np.eye(4), timestamp_us=0, frame_id="bench",
+        radar=RadarPoints(pts, rng.integers(0, 5, n).astype(np.int8), np.zeros(n, np.int8)),
+        ego_T_radar=rig_radars(), world_T_ego=np.eye(4), timestamp_us=0, frame_id="bench",
+        meta={"scene": "bench"},
     )  # fmt: skip
+
+
+def worker(name: str, repeats: int, device: str, threads: int) -> dict:
+    import torch
+
+    from bevcar.config import get_config
+    from bevcar.inference import batch_to_tensors
+    from bevcar.model import BEVCar
+    from bevcar.pipeline import collate
+
+    torch.set_num_threads(threads)
+    cfg = get_config(name)
+    model = BEVCar(cfg).eval().to(device)
+    frame = bench_frame()
     batch = collate([frame], cfg.image_hw, radar=cfg.use_radar)
     rgb, pix, cam0, radar = batch_to_tensors(batch, device)
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)

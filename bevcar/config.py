@@ -74,33 +74,23 @@ PRESETS: dict[str, BEVCarConfig] = {
     "bevcar-dinov2": BEVCarConfig(name="bevcar-dinov2", image_encoder="dinov2_vitb14", use_radar=True),
     "bevcar-resnet101": BEVCarConfig(name="bevcar-resnet101", image_encoder="resnet101", use_radar=True),
     "camera-only": BEVCarConfig(name="camera-only", image_encoder="dinov2_vitb14", use_radar=False),
-    # Same family at reduced size: 112 x 224 images, ResNet-18 image encoder, 32-wide BEV tokens,
-    # 2 lifting + 2 fusion blocks and a slimmer BEV encoder-decoder.
-    "tiny": BEVCarConfig(
-        name="tiny",
-        image_encoder="resnet18",
-        use_radar=True,
-        image_hw=(112, 224),
-        latent_dim=32,
-        num_layers=2,
-        num_heads=4,
-        ffn_dim=128,
-        bev_encdec_channels=(16, 32, 64),
-        upsample_concat_dim=64,
-    ),
-    "tiny-camera-only": BEVCarConfig(
-        name="tiny-camera-only",
-        image_encoder="resnet18",
-        use_radar=False,
-        image_hw=(112, 224),
-        latent_dim=32,
-        num_layers=2,
-        num_heads=4,
-        ffn_dim=128,
-        bev_encdec_channels=(16, 32, 64),
-        upsample_concat_dim=64,
-    ),
 }
+
+# Same family at reduced size: 112 x 224 images, ResNet-18 image encoder, 32-wide BEV tokens,
+# 2 lifting + 2 fusion blocks and a slimmer BEV encoder-decoder.
+PRESETS["tiny"] = BEVCarConfig(
+    name="tiny",
+    image_encoder="resnet18",
+    use_radar=True,
+    image_hw=(112, 224),
+    latent_dim=32,
+    num_layers=2,
+    num_heads=4,
+    ffn_dim=128,
+    bev_encdec_channels=(16, 32, 64),
+    upsample_concat_dim=64,
+)
+PRESETS["tiny-camera-only"] = dataclasses.replace(PRESETS["tiny"], name="tiny-camera-only", use_radar=False)
 
 #: Presets that correspond to the authors' released checkpoints.
 RELEASED = ("bevcar-dinov2", "bevcar-resnet101", "camera-only")

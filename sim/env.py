@@ -25,6 +25,14 @@ leaving the road (> 1 m), ``-1`` per red-light violation. Termination: success (
 collision, off-road. Truncation: timeout ``L / (0.4 v_limit) + 20 s`` or the scenario
 duration, blocked (< 1 m progress in 30 s, not counting waits at red signals).
 
+Constructor options: ``perception`` ("oracle" | "surrogate" | "network" | a provider | a callable,
+with ``perception_kwargs``), ``duration_s`` (cap the scenario duration), ``perception_every``
+(perceive every k-th step and hold, e.g. 5 = the 2 Hz keyframe rate), ``image_size`` (sensor
+rendering size, "tiny" by default). Cameras and radar are rendered only when the provider or the
+observation needs them. ``info`` holds scenario, seed, time_s, speed_mps, progress_m,
+route_length_m, lateral_offset_m, red_light_violations, collided (and end_reason after a step).
+The privileged route input of the planner is :meth:`SumoDriveEnv.route_view`.
+
 libsumo runs one simulation per process: the environment uses "last reset wins" semantics. A
 reset closes whichever SumoDriveEnv instance of this process owns libsumo; stepping a detached
 instance raises a clear RuntimeError. Use AsyncVectorEnv or Ray (one process per env) for

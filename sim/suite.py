@@ -78,6 +78,14 @@ class UsageError(ValueError):
     """Bad command-line input: printed as one line, exit code 2."""
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (exit code 2)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        print(f"error: {message} (see --help)", file=sys.stderr)
+        raise SystemExit(2)
+
+
 @dataclass(frozen=True)
 class EpisodeSpec:
     """What one episode runs (JSON-serialisable, so it can go to a Ray worker)."""
@@ -438,7 +446,7 @@ def build_specs(args: argparse.Namespace) -> list[EpisodeSpec]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m sim.suite", description="Run a closed-loop suite (see module docstring).")
+    ap = _Parser(prog="python -m sim.suite", description="Run a closed-loop suite (see module docstring).")
     ap.add_argument("suite", help="suite YAML path or name in scenarios/suites/")
     ap.add_argument("--perception", default="oracle")
     ap.add_argument("--corruption", default=None)

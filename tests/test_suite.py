@@ -37,6 +37,8 @@ def _suite_file(tmp_path: Path, scenarios: list[str], seeds: list[int]) -> Path:
         ["default", "--perception", "surrogate", "--corruption", "fog", "--out", "x"],
         ["default", "--seeds", "0", "--out", "x"],
         ["default", "--executor", "slurm", "--out", "x"],
+        ["default"],
+        ["default", "--seeds", "three", "--out", "x"],
     ],
 )
 def test_bad_arguments_exit_2_with_one_line(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
