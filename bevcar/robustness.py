@@ -100,7 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default="drn", help="nuScenes split: train, val, mini_val, drn (day/rain/night val)")
     p.add_argument("--model", default="tiny", help="config name(s), comma separated (bevcar.config.PRESETS)")
     p.add_argument("--checkpoint", help="weights file (released BEVCar .pth or this project's .pt)")
-    p.add_argument("--frames", type=int, default=16, help="frames to evaluate (sim: generated; nuScenes: first N)")
+    p.add_argument("--frames", type=int, default=8, help="frames to evaluate (sim: generated; nuScenes: first N)")
     p.add_argument("--seed", type=int, default=0, help="seed of the corruptions and of the simulated scenes")
     p.add_argument("--out", default="runs/robustness", help="output folder")
     p.add_argument("--resume", action="store_true", help="continue a killed run in --out")

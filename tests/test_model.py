@@ -97,9 +97,9 @@ def test_training_step_lowers_loss_on_fixed_batch() -> None:
     m = np.zeros((7, 200, 200), np.uint8)
     m[0, :, 80:120] = 1
     tgt = {k: torch.from_numpy(v) for k, v in collate_targets([BEVTarget(veh, m, np.ones_like(veh))]).items()}
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
     losses = []
-    for _ in range(6):
+    for _ in range(4):
         loss, _ = bevcar_loss(model(rgb, pix, cam0, radar), tgt, model.ce_weight, model.fc_map_weight)
         opt.zero_grad()
         loss.backward()

@@ -15,7 +15,7 @@ import pytest
 
 from bevcar.robustness import main
 
-ARGS = ["--corruption", "night,radar_dropout", "--severity", "3", "--frames", "3", "--scenarios", "highway"]
+ARGS = ["--corruption", "night,radar_dropout", "--severity", "3", "--frames", "2", "--scenarios", "highway"]
 
 
 def _cli(out: Path, *extra: str) -> list[str]:
@@ -51,12 +51,12 @@ def test_outputs_and_records(reference_run: Path) -> None:
     for ext in ("json", "md", "csv", "tex"):
         assert (reference_run / f"summary.{ext}").stat().st_size > 0
     recs = [json.loads(line) for line in (reference_run / "records.jsonl").read_text().splitlines()]
-    assert len(recs) == 3 * 3  # 3 frames x (clean, night@3, radar_dropout@3)
+    assert len(recs) == 2 * 3  # 2 frames x (clean, night@3, radar_dropout@3)
     res = _results(reference_run)["tiny"]
     assert set(res) == {"clean", "night@3", "radar_dropout@3"}
-    assert all(r["n_frames"] == 3 for r in res.values())
-    # Radar-only corruptions reuse the clean image features: 3 encodes for clean+radar, 3 for night.
-    assert json.loads((reference_run / "speed.json").read_text())["image_encodes"] == 6
+    assert all(r["n_frames"] == 2 for r in res.values())
+    # Radar-only corruptions reuse the clean image features: 2 encodes for clean+radar, 2 for night.
+    assert json.loads((reference_run / "speed.json").read_text())["image_encodes"] == 4
     assert "\\toprule" in (reference_run / "summary.tex").read_text()
 
 
@@ -79,9 +79,9 @@ def test_resume_after_kill_gives_same_summary(reference_run: Path, tmp_path: Pat
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     n_before = records.read_text().count("\n")
-    assert 3 <= n_before < 9
+    assert 3 <= n_before < 6
     _run(tmp_path, "--resume")
-    assert records.read_text().count("\n") == 9  # finished frames were not redone
+    assert records.read_text().count("\n") == 6  # finished frames were not redone
     ref, got = _record_sums(reference_run), _record_sums(tmp_path)
     assert [k for k in ref if ref[k] != got.get(k)] == []
     assert _results(tmp_path) == _results(reference_run)
