@@ -1,6 +1,6 @@
 """The data contract every part of the testbed speaks (numpy only; importable without torch).
 
-Producers (the simulator in ``sim/``, the nuScenes loader in ``bevcar.nuscenes``) emit
+Producers (the simulator in ``sim/``, the nuScenes loader in ``bevcar.nuscenes_data``) emit
 :class:`SensorFrame` and :class:`BEVTarget`; ``corruptions/`` maps ``SensorFrame -> SensorFrame``;
 ``bevcar.pipeline.collate`` turns frames into the network's input batch.
 
@@ -358,6 +358,19 @@ class SensorFrame:
         values = {f: getattr(self, f) for f in self.__dataclass_fields__}
         values.update(changes)
         return SensorFrame(**values)
+
+    def copy(self) -> SensorFrame:
+        """A deep copy of every array (and of meta), for callers that modify frames in place."""
+        r = self.radar
+        return self.replace(
+            images=self.images.copy(),
+            pix_T_cam=self.pix_T_cam.copy(),
+            ego_T_cam=self.ego_T_cam.copy(),
+            radar=RadarPoints(r.points.copy(), r.sensor.copy(), r.sweep.copy()),
+            ego_T_radar=self.ego_T_radar.copy(),
+            world_T_ego=self.world_T_ego.copy(),
+            meta=dict(self.meta),
+        )
 
     def validate(self) -> SensorFrame:
         """Check shapes, dtypes and finiteness; raise ContractError naming the field."""

@@ -276,17 +276,7 @@ def demo_frame(
 
     Returns fresh arrays each call (the rendering is cached), so callers may modify them freely.
     """
-    f = _build(int(height), int(width), int(index), int(seed), float(speed_mps), float(dt_s))
-    r = f.radar
-    return f.replace(
-        images=f.images.copy(),
-        pix_T_cam=f.pix_T_cam.copy(),
-        ego_T_cam=f.ego_T_cam.copy(),
-        radar=RadarPoints(r.points.copy(), r.sensor.copy(), r.sweep.copy()),
-        ego_T_radar=f.ego_T_radar.copy(),
-        world_T_ego=f.world_T_ego.copy(),
-        meta=dict(f.meta),
-    )
+    return _build(int(height), int(width), int(index), int(seed), float(speed_mps), float(dt_s)).copy()
 
 
 def demo_sequence(n: int, height: int = 448, width: int = 896, seed: int = 0) -> list[SensorFrame]:

@@ -48,16 +48,7 @@ def random_frame(
 
 def copy_frame(f: SensorFrame) -> SensorFrame:
     """Deep copy of the arrays (to check that corruptions never modify their input)."""
-    r = f.radar
-    return f.replace(
-        images=f.images.copy(),
-        pix_T_cam=f.pix_T_cam.copy(),
-        ego_T_cam=f.ego_T_cam.copy(),
-        radar=RadarPoints(r.points.copy(), r.sensor.copy(), r.sweep.copy()),
-        ego_T_radar=f.ego_T_radar.copy(),
-        world_T_ego=f.world_T_ego.copy(),
-        meta=dict(f.meta),
-    )
+    return f.copy()
 
 
 def frames_equal(a: SensorFrame, b: SensorFrame) -> bool:
