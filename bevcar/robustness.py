@@ -276,13 +276,15 @@ def evaluate(args: EvalArgs, log=print) -> dict[str, Any]:  # noqa: ANN001
     from corruptions import get_corruption
 
     run_file = args.out / "run.json"
-    if run_file.is_file() and not args.resume and any(args.out.glob("records*.jsonl")):
+    # Shards of one run share --out, so a shard may find its siblings' run.json and records.
+    joins_existing = args.resume or args.shard is not None
+    if run_file.is_file() and not joins_existing and any(args.out.glob("records*.jsonl")):
         raise UsageError(f"--out {str(args.out)!r} already holds a run; pass --resume or choose another --out")
-    if args.resume and run_file.is_file():
+    if joins_existing and run_file.is_file():
         old = json.loads(run_file.read_text())
         if old != args.identity():
             diff = sorted(k for k in old.keys() | args.identity().keys() if old.get(k) != args.identity().get(k))
-            raise UsageError(f"--resume: this command differs from the run in {str(args.out)!r} in {diff}")
+            raise UsageError(f"this command differs from the run in {str(args.out)!r} in {diff}")
     run_file.write_text(json.dumps(args.identity(), indent=1))
 
     device = args.device
