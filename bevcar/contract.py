@@ -442,3 +442,52 @@ class BEVTarget:
             if arr.dtype != np.uint8 or arr.max(initial=0) > 1:
                 raise ContractError(f"BEVTarget.{name} must be uint8 in {{0, 1}}")
         return self
+
+
+# --- archive fields (shared by every on-disk frame format) ----------------------------------------
+
+
+def json_default(o: Any) -> Any:
+    """``json.dumps(default=...)`` for numpy scalars and arrays; anything else is an error."""
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"frame.meta value of type {type(o).__name__} is not JSON-serialisable")
+
+
+def frame_fields(frame: SensorFrame) -> dict[str, NDArray[Any]]:
+    """Every SensorFrame field except the images as plain numpy arrays (no pickling needed).
+
+    ``meta`` is stored as JSON text; the on-disk formats (``sim.dataset``, ``corruptions.io``) add
+    the images in their own encoding.
+    """
+    return {
+        "pix_T_cam": np.asarray(frame.pix_T_cam, np.float64),
+        "ego_T_cam": np.asarray(frame.ego_T_cam, np.float64),
+        "ego_T_radar": np.asarray(frame.ego_T_radar, np.float64),
+        "world_T_ego": np.asarray(frame.world_T_ego, np.float64),
+        "radar_points": np.asarray(frame.radar.points, np.float32),
+        "radar_sensor": np.asarray(frame.radar.sensor, np.int8),
+        "radar_sweep": np.asarray(frame.radar.sweep, np.int8),
+        "timestamp_us": np.asarray(frame.timestamp_us, np.int64),
+        "frame_id": np.asarray(frame.frame_id, dtype=np.str_),
+        "condition": np.asarray(frame.condition, dtype=np.str_),
+        "meta_json": np.asarray(json.dumps(frame.meta, sort_keys=True, default=json_default), dtype=np.str_),
+    }
+
+
+def frame_from_fields(z: Any, images: NDArray[np.uint8]) -> SensorFrame:
+    """Inverse of :func:`frame_fields` (``z`` is a mapping such as an open ``np.load``)."""
+    return SensorFrame(
+        images=images,
+        pix_T_cam=z["pix_T_cam"],
+        ego_T_cam=z["ego_T_cam"],
+        radar=RadarPoints(z["radar_points"], z["radar_sensor"], z["radar_sweep"]),
+        ego_T_radar=z["ego_T_radar"],
+        world_T_ego=z["world_T_ego"],
+        timestamp_us=int(z["timestamp_us"]),
+        frame_id=str(z["frame_id"]),
+        condition=str(z["condition"]),  # type: ignore[arg-type]
+        meta=json.loads(str(z["meta_json"])),
+    )

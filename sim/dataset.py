@@ -43,7 +43,15 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract import CAMERA_NAMES, RADAR_FIELDS, BEVTarget, RadarPoints, SensorFrame
+from bevcar.contract import (
+    CAMERA_NAMES,
+    RADAR_FIELDS,
+    BEVTarget,
+    SensorFrame,
+    frame_fields,
+    frame_from_fields,
+    json_default,
+)
 
 FORMAT_NAME: str = "bevcar-sim-frames"
 FORMAT_VERSION: int = 1
@@ -80,20 +88,8 @@ def frame_arrays(
     else:
         for i in range(frame.images.shape[0]):
             out[f"image_{i}"] = _encode_image(frame.images[i], image_codec, jpeg_quality)
+    out.update(frame_fields(frame))
     out.update(
-        pix_T_cam=np.asarray(frame.pix_T_cam, np.float64),
-        ego_T_cam=np.asarray(frame.ego_T_cam, np.float64),
-        ego_T_radar=np.asarray(frame.ego_T_radar, np.float64),
-        world_T_ego=np.asarray(frame.world_T_ego, np.float64),
-        radar_points=np.asarray(frame.radar.points, np.float32),
-        radar_sensor=np.asarray(frame.radar.sensor, np.int8),
-        radar_sweep=np.asarray(frame.radar.sweep, np.int8),
-        timestamp_us=np.asarray(frame.timestamp_us, np.int64),
-        frame_id=np.asarray(frame.frame_id, dtype=np.str_),
-        condition=np.asarray(frame.condition, dtype=np.str_),
-        meta_json=np.asarray(
-            json.dumps(frame.meta, sort_keys=True, default=_json_default), dtype=np.str_
-        ),
         target_vehicle=np.asarray(target.vehicle, np.uint8),
         target_map=np.asarray(target.map, np.uint8),
         target_valid=np.asarray(target.valid, np.uint8),
@@ -101,14 +97,6 @@ def frame_arrays(
     if target.visibility is not None:
         out["target_visibility"] = np.asarray(target.visibility, np.uint8)
     return out
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"frame.meta value of type {type(o).__name__} is not JSON-serialisable")
 
 
 def write_frame(
@@ -148,18 +136,7 @@ def read_frame(path: Path | str) -> tuple[SensorFrame, BEVTarget]:
                     raise DatasetFormatError(f"{path}: {k} is not a decodable PNG/JPEG")
                 decoded.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
             images = np.stack(decoded)
-        frame = SensorFrame(
-            images=images,
-            pix_T_cam=z["pix_T_cam"],
-            ego_T_cam=z["ego_T_cam"],
-            radar=RadarPoints(z["radar_points"], z["radar_sensor"], z["radar_sweep"]),
-            ego_T_radar=z["ego_T_radar"],
-            world_T_ego=z["world_T_ego"],
-            timestamp_us=int(z["timestamp_us"]),
-            frame_id=str(z["frame_id"]),
-            condition=str(z["condition"]),  # type: ignore[arg-type]
-            meta=json.loads(str(z["meta_json"])),
-        )
+        frame = frame_from_fields(z, images)
         target = BEVTarget(
             vehicle=z["target_vehicle"],
             map=z["target_map"],
@@ -233,7 +210,7 @@ class DatasetWriter:
             "args": self.args,
         }
         tmp = self.out / "index.json.tmp"
-        tmp.write_text(json.dumps(index, indent=1, default=_json_default))
+        tmp.write_text(json.dumps(index, indent=1, default=json_default))
         tmp.replace(self.out / "index.json")
         return self.out / "index.json"
 
