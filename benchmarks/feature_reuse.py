@@ -44,7 +44,7 @@ def main() -> None:
     model = BEVCar(get_config(args.config)).eval()
     clean = bench_frame()
     frames = [apply(clean, RADAR_ONLY[i % len(RADAR_ONLY)], 3, seed=0) for i in range(args.corruptions)]
-    batches = [batch_to_tensors(collate([f], model.config.image_hw)) for f in frames]
+    batches = [batch_to_tensors(collate([f], model.config.image_hw, model.grid)) for f in frames]
     with torch.no_grad():
         model(*batches[0])  # warm the per-rig geometry cache for both paths
         full_t, reuse_t = [], []

@@ -53,7 +53,7 @@ def worker(name: str, repeats: int, device: str, threads: int) -> dict:
     cfg = get_config(name)
     model = BEVCar(cfg).eval().to(device)
     frame = bench_frame()
-    batch = collate([frame], cfg.image_hw, radar=cfg.use_radar)
+    batch = collate([frame], cfg.image_hw, model.grid, radar=cfg.use_radar)
     rgb, pix, cam0, radar = batch_to_tensors(batch, device)
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     times = []

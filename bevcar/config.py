@@ -34,7 +34,11 @@ class BEVCarConfig:
         bev_encdec_channels: widths of the ResNet-18 BEV encoder-decoder stages.
         upsample_concat_dim: width of the ResNet encoder's "output" branch (UpsamplingConcat).
         dropout: dropout on the attention residuals.
-        grid_zyx: BEV grid (Z, Y, X); fixed by the data contract.
+        grid_zyx: output BEV grid (Z, Y, X); fixed by the data contract (100 m at 0.5 m cells).
+        bev_downsample: the transformer and the BEV decoder run on a grid this many times coarser
+            (same 100 m extent); the logits are upsampled bilinearly to ``grid_zyx`` so losses,
+            metrics and the planner always see the contract grid. 1 for the released models; 2
+            for ``tiny`` (a quarter of the BEV queries, which is what makes CPU training feasible).
     """
 
     name: str
@@ -51,6 +55,20 @@ class BEVCarConfig:
     upsample_concat_dim: int = 512
     dropout: float = 0.1
     grid_zyx: tuple[int, int, int] = (200, 8, 200)
+    bev_downsample: int = 1
+
+    def __post_init__(self) -> None:
+        Z, _, X = self.grid_zyx
+        if self.bev_downsample < 1 or Z % self.bev_downsample or X % self.bev_downsample:
+            raise ValueError(
+                f"bev_downsample={self.bev_downsample} must be >= 1 and divide the grid {self.grid_zyx}"
+            )
+
+    @property
+    def network_grid_zyx(self) -> tuple[int, int, int]:
+        """(Z, Y, X) of the grid the transformer and decoder run on."""
+        Z, Y, X = self.grid_zyx
+        return Z // self.bev_downsample, Y, X // self.bev_downsample
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable form (stored in the project's own checkpoints)."""
@@ -77,7 +95,8 @@ PRESETS: dict[str, BEVCarConfig] = {
 }
 
 # Same family at reduced size: 112 x 224 images, ResNet-18 image encoder, 32-wide BEV tokens,
-# 2 lifting + 2 fusion blocks and a slimmer BEV encoder-decoder.
+# 2 lifting + 2 fusion blocks, a slimmer BEV encoder-decoder, and a 100 x 100 (1 m) network BEV
+# grid whose logits are upsampled to the 200 x 200 contract grid.
 PRESETS["tiny"] = BEVCarConfig(
     name="tiny",
     image_encoder="resnet18",
@@ -89,6 +108,7 @@ PRESETS["tiny"] = BEVCarConfig(
     ffn_dim=128,
     bev_encdec_channels=(16, 32, 64),
     upsample_concat_dim=64,
+    bev_downsample=2,
 )
 PRESETS["tiny-camera-only"] = dataclasses.replace(PRESETS["tiny"], name="tiny-camera-only", use_radar=False)
 

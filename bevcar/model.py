@@ -76,8 +76,11 @@ class BEVCar(nn.Module):
         super().__init__()
         self.config = config
         cfg = config
-        Z, Y, X = cfg.grid_zyx
+        # self.grid: the network's voxel grid (radar voxelisation, lifting, BEV tokens);
+        # self.output_grid: the contract grid of the logits (the same when bev_downsample == 1).
+        Z, Y, X = cfg.network_grid_zyx
         self.grid = BEVGrid(Z=Z, Y=Y, X=X)
+        self.output_grid = BEVGrid(Z=cfg.grid_zyx[0], Y=cfg.grid_zyx[1], X=cfg.grid_zyx[2])
         C = cfg.latent_dim
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
@@ -100,7 +103,7 @@ class BEVCar(nn.Module):
             self.encoder = ResNetEncoder(cfg.image_encoder, C, cfg.upsample_concat_dim)
 
         if cfg.use_radar:
-            self.radar_encoder = VoxelNet(cfg.grid_zyx, svfe_dim=C, cmid=C // 2)
+            self.radar_encoder = VoxelNet(cfg.network_grid_zyx, svfe_dim=C, cmid=C // 2)
         self.imgs_bev_compressor = nn.Sequential(
             nn.Conv2d(C * Y, C, 3, padding=1, bias=False), nn.InstanceNorm2d(C), nn.GELU()
         )
@@ -165,6 +168,14 @@ class BEVCar(nn.Module):
                 raise ModelInputError(
                     f"radar voxel features must be (B, K, T, 7) with coords (B, K, 3); got "
                     f"{tuple(feats.shape)} and {tuple(coords.shape)}"
+                )
+            gz, gy, gx = self.grid.Z, self.grid.Y, self.grid.X
+            if coords.numel() and (
+                (coords < 0).any() or (coords[..., 0] >= gz).any() or (coords[..., 1] >= gy).any() or (coords[..., 2] >= gx).any()
+            ):
+                raise ModelInputError(
+                    f"radar voxel coords fall outside this model's {gz}x{gy}x{gx} network grid; voxelise with "
+                    "bevcar.pipeline.collate(frames, image_hw, model.grid)"
                 )
             tensors.append(("radar voxel features", feats))
         for name, t in tensors:
@@ -304,10 +315,15 @@ class BEVCar(nn.Module):
         return q
 
     def decode(self, bev_tokens: torch.Tensor) -> torch.Tensor:
-        """(B, Z*X, C) -> logits (B, 8, Z, X) in OUTPUT_CHANNELS order."""
+        """(B, Z*X, C) on the network grid -> logits (B, 8, Z, X) on the output grid, OUTPUT_CHANNELS order."""
         B, _, C = bev_tokens.shape
         bev = bev_tokens.permute(0, 2, 1).reshape(B, C, self.grid.Z, self.grid.X)
-        return self.shared_decoder(self.feat_enc_dec(bev))
+        logits = self.shared_decoder(self.feat_enc_dec(bev))
+        if self.config.bev_downsample > 1:
+            logits = F.interpolate(
+                logits, size=(self.output_grid.Z, self.output_grid.X), mode="bilinear", align_corners=False
+            )
+        return logits
 
     def forward_from_features(
         self,

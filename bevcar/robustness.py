@@ -349,7 +349,7 @@ def evaluate(args: EvalArgs, log=print) -> dict[str, Any]:  # noqa: ANN001
                             stats["image_encodes"] += 1
                     stats["forwards"] += 1
                     probs = torch.sigmoid(logits)[0].cpu().numpy()
-                    acc = IoUAccumulator(model.grid)
+                    acc = IoUAccumulator(model.output_grid)
                     acc.update(probs, target, frame.condition, scene=scene)
                     lines.append(json.dumps({
                         "model": mname, "run": run.key, "frame_index": index, "frame_id": frame.frame_id,

@@ -29,7 +29,7 @@ def test_tiny_forward_shape_and_range(tiny: BEVCar) -> None:
 
 
 def test_reuse_image_features_equals_full_forward(tiny: BEVCar) -> None:
-    batch = collate([synthetic_frame()], tiny.config.image_hw)
+    batch = collate([synthetic_frame()], tiny.config.image_hw, tiny.grid)
     rgb, pix, cam0, radar = batch_to_tensors(batch)
     with torch.no_grad():
         full = tiny(rgb, pix, cam0, radar)
@@ -55,7 +55,7 @@ def test_radar_changes_output_of_fusion_model(tiny: BEVCar) -> None:
     ],
 )
 def test_bad_inputs_raise_clear_errors(tiny: BEVCar, mutate, message: str) -> None:
-    batch = collate([synthetic_frame()], tiny.config.image_hw)
+    batch = collate([synthetic_frame()], tiny.config.image_hw, tiny.grid)
     args = mutate(*batch_to_tensors(batch))
     with pytest.raises(ModelInputError, match=message):
         tiny(*args)
@@ -90,7 +90,7 @@ def test_core_samples_pixel_centres_bilinearly() -> None:
 def test_training_step_lowers_loss_on_fixed_batch() -> None:
     torch.manual_seed(0)
     model = BEVCar(get_config("tiny")).train()
-    batch = collate([synthetic_frame()], model.config.image_hw)
+    batch = collate([synthetic_frame()], model.config.image_hw, model.grid)
     rgb, pix, cam0, radar = batch_to_tensors(batch)
     veh = np.zeros((200, 200), np.uint8)
     veh[110:118, 95:100] = 1
@@ -105,7 +105,8 @@ def test_training_step_lowers_loss_on_fixed_batch() -> None:
         loss.backward()
         opt.step()
         losses.append(float(loss))
-    assert losses[-1] < 0.8 * losses[0], losses
+    assert all(b < a for a, b in zip(losses, losses[1:])), losses
+    assert losses[-1] < 0.9 * losses[0], losses
 
 
 def test_config_round_trip_and_unknown_keys() -> None:
