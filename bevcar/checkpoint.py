@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 from functools import lru_cache
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +26,10 @@ ALIASED_KEYS = (
     ("shared_decoder.upsample_conv_layer.0.weight", "shared_decoder.first_conv_block.0.0.weight"),
     ("shared_decoder.upsample_skip_layer.0.weight", "shared_decoder.skip_conv1_1.0.weight"),
 )
+
+
+#: Weights shipped inside the package, trained on simulated data (see bevcar/weights/MODEL_CARD.md).
+SHIPPED_WEIGHTS = {"tiny": "weights/tiny.pt", "tiny-camera-only": "weights/tiny-camera-only.pt"}
 
 
 class CheckpointError(ValueError):
@@ -178,3 +183,29 @@ def save_checkpoint(
     tmp = Path(str(path) + ".tmp")
     torch.save(obj, tmp)
     tmp.replace(path)  # atomic: a killed save never leaves a truncated checkpoint
+
+
+def shipped_weights(config: str) -> Path | None:
+    """The packaged checkpoint of preset ``config``, or None if the package ships none."""
+    rel = SHIPPED_WEIGHTS.get(config)
+    if rel is None:
+        return None
+    cand = resources.files("bevcar").joinpath(rel)
+    return Path(str(cand)) if cand.is_file() else None
+
+
+def load_model(
+    config: str, checkpoint: str | Path | None = None, device: str | torch.device = "cpu", seed: int = 0
+) -> tuple[BEVCar, str]:
+    """The model every entry point evaluates, and one line saying what its weights are.
+
+    ``checkpoint`` wins; else the shipped weights of the preset; else seeded random weights,
+    which the returned line flags as UNTRAINED so no table is mistaken for a result.
+    """
+    path = Path(checkpoint) if checkpoint else shipped_weights(config)
+    if path is None:
+        torch.manual_seed(seed)
+        model = BEVCar(get_config(config)).to(device).eval()
+        return model, f"{config}: UNTRAINED random weights (seed {seed}); numbers are not meaningful"
+    model, meta = load_checkpoint(path, config, device)
+    return model, f"{config}: weights {path.name} ({meta.get('note', meta.get('source', 'project checkpoint'))})"

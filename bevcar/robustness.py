@@ -21,7 +21,6 @@ import time
 from collections import defaultdict, deque
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +32,6 @@ from bevcar.tables import Column, Table, to_latex, to_markdown, to_text, to_csv
 
 CLEAN = "clean"
 DEFAULT_SCENARIOS = ("urban_grid", "highway", "unprotected_turn")
-SHIPPED_WEIGHTS = {"tiny": "weights/tiny.pt", "tiny-camera-only": "weights/tiny-camera-only.pt"}
 
 
 class UsageError(ValueError):
@@ -210,27 +208,14 @@ def frame_stream(args: EvalArgs, image_hw: tuple[int, int]) -> Iterator[tuple[Se
 
 
 def load_model(name: str, args: EvalArgs, device: str):  # noqa: ANN201 (torch types stay local)
-    """The model to evaluate and a line describing its weights."""
-    import torch
+    """The model to evaluate and a line describing its weights (shipped weights by default)."""
+    from bevcar.checkpoint import CheckpointError
+    from bevcar.checkpoint import load_model as load
 
-    from bevcar.checkpoint import CheckpointError, load_checkpoint
-    from bevcar.config import get_config
-    from bevcar.model import BEVCar
-
-    path: Path | None = Path(args.checkpoint) if args.checkpoint else None
-    if path is None and name in SHIPPED_WEIGHTS:
-        shipped = resources.files("bevcar").joinpath(SHIPPED_WEIGHTS[name])
-        if shipped.is_file():
-            path = Path(str(shipped))
-    if path is None:
-        torch.manual_seed(args.seed)
-        model = BEVCar(get_config(name)).eval().to(device)
-        return model, f"{name}: UNTRAINED random weights (seed {args.seed}); numbers are not meaningful"
     try:
-        model, meta = load_checkpoint(path, name, device)
+        return load(name, args.checkpoint, device, seed=args.seed)
     except CheckpointError as err:
         raise UsageError(str(err)) from None
-    return model, f"{name}: weights {path.name} ({meta.get('note', meta.get('source', 'project checkpoint'))})"
 
 
 # ----------------------------------------------------------------------------- records

@@ -9,6 +9,10 @@ Data: ``--data sim`` streams frames from the scenarios with training seeds (belo
 seed offset, so training and evaluation scenes never share a seed) and cheap domain
 randomisation; ``--data nuscenes --dataroot D --version V`` reads the nuScenes train split.
 
+Shipping: ``python -m bevcar.train --out runs/train-tiny --export bevcar/weights/tiny.pt`` writes
+the run's latest weights as a float16, weights-only checkpoint with the training metadata (no
+optimizer state), the form the package ships.
+
 Multi-GPU: ``torchrun --nproc-per-node G -m bevcar.train --config bevcar-dinov2 --data nuscenes
 --dataroot D --device cuda``: each rank takes every G-th sample, gradients are averaged by
 DistributedDataParallel, BatchNorms are synchronised, and rank 0 writes the checkpoints.
@@ -60,6 +64,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--stop-at", type=int, default=0, help="end this invocation at this step (time-sliced jobs)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=0, help="CPU threads (0: torch default)")
+    p.add_argument("--export", metavar="DST", help="write --out's latest weights as a float16 shipped checkpoint and exit")
     return p.parse_args(argv)
 
 
@@ -128,6 +133,9 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     opt, sched = make_optimizer(model, args)
     step, consumed = 0, 0
     latest = out / "latest.pt"
+    log_path = out / "log.jsonl"
+    if not args.resume and (latest.exists() or log_path.exists()):
+        raise ValueError(f"{out} already holds a training run; pass --resume to continue it or choose a new --out")
     if args.resume and latest.is_file():
         ck = torch.load(latest, map_location=device, weights_only=True)
         if ck.get("config") != cfg.to_dict():
@@ -138,6 +146,9 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         step = int(ck["step"])
         consumed = int(ck["meta"]["samples_consumed"])
         torch.set_rng_state(ck["torch_rng_state"])  # dropout masks continue as if never stopped
+        if log_path.exists():  # drop log lines of steps after the checkpoint (they will be redone)
+            kept = [ln for ln in log_path.read_text().splitlines() if ln and json.loads(ln)["step"] <= step]
+            log_path.write_text("".join(ln + "\n" for ln in kept))
     net: torch.nn.Module = model
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(torch.nn.SyncBatchNorm.convert_sync_batchnorm(model))
@@ -145,7 +156,6 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     samples = training_samples(args, cfg.image_hw, rank, world)
     for _ in range(consumed):  # replay the deterministic stream up to where the run stopped
         next(samples)
-    log_path = out / "log.jsonl"
     bar = tqdm(total=args.steps, initial=step, desc="train", unit="step", disable=rank != 0, file=sys.stderr)
     last: dict[str, Any] = {}
     stop = min(args.steps, args.stop_at) if args.stop_at else args.steps
@@ -185,8 +195,35 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     return last
 
 
+def export_shipped(run_dir: Path, dst: Path) -> dict[str, Any]:
+    """Write ``run_dir/latest.pt`` as a float16 weights-only checkpoint; returns its metadata."""
+    from bevcar.checkpoint import load_checkpoint
+
+    src = run_dir / "latest.pt"
+    if not src.is_file():
+        raise CheckpointError(f"{src} does not exist; train first (python -m bevcar.train --out {run_dir})")
+    model, meta = load_checkpoint(src)
+    log = [json.loads(ln) for ln in (run_dir / "log.jsonl").read_text().splitlines() if ln]
+    meta = {
+        **meta,
+        "note": f"trained {meta['step']} steps ({meta['samples_consumed']} samples) on {meta['train_args']['data']}",
+        "train_seconds": round(log[-1]["time"] - log[0]["time"], 1) if len(log) > 1 else None,
+        "final_loss": log[-1]["loss"] if log else None,
+    }
+    save_checkpoint(dst, model, meta=meta, step=meta["step"], half=True)
+    return meta
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.export:
+        try:
+            meta = export_shipped(Path(args.out), Path(args.export))
+        except CheckpointError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        print(f"wrote {args.export}: {meta['note']}")
+        return 0
     if args.data == "nuscenes" and not args.dataroot:
         print("error: --data nuscenes needs --dataroot", file=sys.stderr)
         return 2

@@ -127,29 +127,16 @@ class NetworkProvider(PerceptionProvider):
         device: str = "cpu",
     ) -> None:
         super().__init__(condition)
-        from importlib import resources
         from pathlib import Path
 
         import torch
 
-        from bevcar.checkpoint import load_checkpoint
-        from bevcar.config import get_config
-        from bevcar.model import BEVCar
+        from bevcar.checkpoint import load_model, shipped_weights
 
         self._torch = torch
-        path = Path(checkpoint) if checkpoint else None
-        shipped = {"tiny": "weights/tiny.pt", "tiny-camera-only": "weights/tiny-camera-only.pt"}
-        if path is None and config in shipped:
-            cand = resources.files("bevcar").joinpath(shipped[config])
-            if cand.is_file():
-                path = Path(str(cand))
-        if path is None:
-            torch.manual_seed(seed)
-            self.net = BEVCar(get_config(config)).eval().to(device)
-            self.model = f"{config}:untrained-seed{seed}"
-        else:
-            self.net, _ = load_checkpoint(path, config, device)
-            self.model = f"{config}:{path.name}"
+        path = Path(checkpoint) if checkpoint else shipped_weights(config)
+        self.net, _ = load_model(config, path, device, seed=seed)
+        self.model = f"{config}:{path.name if path else f'untrained-seed{seed}'}"
         self.device = device
         self.corruption = corruption if corruption not in (None, "", "none", "clean") else None
         self.severity = int(severity)

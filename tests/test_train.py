@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from bevcar.train import main
@@ -34,3 +35,28 @@ def test_resume_continues_at_the_same_step_with_the_same_optimizer_state(tmp_pat
     assert all(int(sa[k]["step"]) == int(sb[k]["step"]) == 2 for k in sa)
     logs = [json.loads(line) for line in (part / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in logs] == [1, 2]
+
+
+def test_existing_run_needs_resume_and_export_ships_float16_weights(tmp_path: Path, capsys) -> None:  # noqa: ANN001
+    from bevcar.checkpoint import load_checkpoint
+    from bevcar.inference import predict
+    from sim.frames import demo_frame
+
+    run = tmp_path / "run"
+    args = ["--config", "tiny", "--scenarios", "highway", "--grad-acc", "1", "--steps", "1", "--threads", "2", "--out", str(run)]
+    assert main(args) == 0
+    assert main(args) == 2  # a second run into the same folder must not silently append
+    assert "--resume" in capsys.readouterr().err
+    assert main(["--out", str(tmp_path / "nothing"), "--export", str(tmp_path / "x.pt")]) == 2
+    dst = tmp_path / "ship" / "tiny.pt"
+    assert main(["--out", str(run), "--export", str(dst)]) == 0
+    shipped = torch.load(dst, map_location="cpu", weights_only=True)
+    assert "optimizer_state_dict" not in shipped
+    assert all(v.dtype == torch.float16 for v in shipped["model_state_dict"].values() if v.is_floating_point())
+    assert shipped["meta"]["samples_consumed"] == 1 and shipped["step"] == 1
+    full, _ = load_checkpoint(run / "latest.pt")
+    half, meta = load_checkpoint(dst)
+    assert meta["note"].startswith("trained 1 steps")
+    frame = demo_frame(seed=3)
+    # float16 storage rounds weights to ~1e-3 relative: probabilities stay within a few 1e-3.
+    assert np.abs(predict(full, [frame]) - predict(half, [frame])).max() < 2e-2
