@@ -35,7 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
         "demo", help="small corruption sweep (+ closed-loop suite if available), then the report"
     )
     d.add_argument("--out", required=True, help="folder for the runs and the report")
-    d.add_argument("--frames", type=int, default=2, help="frames of the corruption sweep")
+    d.add_argument("--frames", type=int, default=8, help="frames of the corruption sweep")
     d.add_argument("--seeds", type=int, default=2, help="episode seeds per suite cell")
     return p
 

@@ -7,7 +7,6 @@ not share one. Sizes are kept small so the whole demo finishes in minutes on a l
 
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -28,20 +27,22 @@ def _run(cmd: list[str], what: str) -> None:
         raise ReportError(f"demo: {what} failed with exit code {proc.returncode}")
 
 
-def suite_available() -> bool:
-    """True when the closed-loop suite CLI (sim.suite) is part of this checkout."""
-    return importlib.util.find_spec("sim.suite") is not None
-
-
-#: (surrogate profile, corruption) cells of the demo suite; each runs its oracle pair too.
-DEMO_SUITE_CELLS: tuple[tuple[str, str], ...] = (
-    ("bevcar", "none"),
-    ("bevcar", "night"),
-    ("camera-only", "none"),
-    ("camera-only", "night"),
+#: (perception, model preset or surrogate profile, corruption) cells of the demo suite. The
+#: network cells use the shipped tiny weights; the surrogate cells add the paper-calibrated
+#: full-size profiles at a fraction of the cost.
+DEMO_SUITE_CELLS: tuple[tuple[str, str, str], ...] = (
+    ("network", "tiny", "none"),
+    ("network", "tiny", "night"),
+    ("network", "tiny-camera-only", "night"),
+    ("surrogate", "bevcar", "none"),
+    ("surrogate", "bevcar", "night"),
+    ("surrogate", "camera-only", "none"),
+    ("surrogate", "camera-only", "night"),
 )
 DEMO_SUITE_SCENARIOS = ("highway", "stop_and_go")
 DEMO_SUITE_DURATION_S = 15.0
+#: The network perceives at the 2 Hz keyframe rate (every 5th 10 Hz step) and holds its BEV.
+DEMO_PERCEPTION_EVERY = 5
 
 
 def write_demo_suite(path: Path) -> Path:
@@ -58,17 +59,17 @@ def write_demo_suite(path: Path) -> Path:
 
 
 def suite_command(
-    suite_yaml: Path, out: Path, profile: str, corruption: str, seeds: int
+    suite_yaml: Path, out: Path, perception: str, model: str, corruption: str, seeds: int
 ) -> list[str]:
-    """The sim.suite command of one demo cell: surrogate perception, capped episode duration.
-
-    The surrogate (not the network) keeps a closed-loop step cheap enough for a CPU demo.
-    """
+    """The sim.suite command of one demo cell, with a capped episode duration."""
     cmd = [
-        sys.executable, "-m", "sim.suite", str(suite_yaml), "--perception", "surrogate",
-        "--profile", profile, "--seeds", str(seeds), "--duration-s", str(DEMO_SUITE_DURATION_S),
-        "--out", str(out),
+        sys.executable, "-m", "sim.suite", str(suite_yaml), "--perception", perception,
+        "--seeds", str(seeds), "--duration-s", str(DEMO_SUITE_DURATION_S), "--out", str(out),
     ]  # fmt: skip
+    if perception == "network":
+        cmd += ["--model", model, "--perception-every", str(DEMO_PERCEPTION_EVERY)]
+    else:
+        cmd += ["--profile", model]
     if corruption != "none":
         cmd += ["--corruption", corruption, "--severity", "3"]
     if (out / "episodes.jsonl").is_file():
@@ -76,7 +77,7 @@ def suite_command(
     return cmd
 
 
-def run_demo(out: Path, *, frames: int = 2, seeds: int = 2) -> Path:
+def run_demo(out: Path, *, frames: int = 8, seeds: int = 2) -> Path:
     """Run the sweep (and the suite when available) into out/runs, the report into out/report."""
     runs = out / "runs"
     rob = runs / "robustness"
@@ -86,7 +87,7 @@ def run_demo(out: Path, *, frames: int = 2, seeds: int = 2) -> Path:
             f"Demo: {frames} simulator frames of {DEMO_SCENARIO}, models {DEMO_MODELS}, "
             "corruptions "
             f"{DEMO_CORRUPTIONS} at severities {DEMO_SEVERITIES}. Sizes are tiny: the numbers show "
-            "the machinery, not the models' quality."
+            "the machinery; the shipped models' own figures are in bevcar/weights/MODEL_CARD.md."
         )
     ]
     resume = ["--resume"] if (rob / "run.json").is_file() else []
@@ -98,22 +99,15 @@ def run_demo(out: Path, *, frames: int = 2, seeds: int = 2) -> Path:
         ],
         "corruption sweep",
     )  # fmt: skip
-    if suite_available():
-        suite_yaml = write_demo_suite(runs / "demo_suite.yaml")
-        for profile, corruption in DEMO_SUITE_CELLS:
-            cell = runs / f"suite_{profile}_{corruption}"
-            _run(suite_command(suite_yaml, cell, profile, corruption, seeds), "closed-loop suite")
-            dirs.append(cell)
-        notes.append(
-            "Closed loop: sim.suite with the surrogate perception (profiles bevcar and "
-            "camera-only, "
-            f"clean and night@3), scenarios {', '.join(DEMO_SUITE_SCENARIOS)}, {seeds} seeds, "
-            f"episodes capped at {DEMO_SUITE_DURATION_S:.0f} s (so route completion stays low)."
-        )
-    else:
-        notes.append(
-            "sim.suite is not available in this checkout: the closed-loop part of the demo was "
-            "skipped (no closed-loop or correlation tables); the episode pictures below are a "
-            "rendered demo."
-        )
+    suite_yaml = write_demo_suite(runs / "demo_suite.yaml")
+    for perception, model, corruption in DEMO_SUITE_CELLS:
+        cell = runs / f"suite_{perception}_{model}_{corruption}"
+        _run(suite_command(suite_yaml, cell, perception, model, corruption, seeds), "closed-loop suite")
+        dirs.append(cell)
+    notes.append(
+        "Closed loop: sim.suite with the shipped tiny network (clean and night@3, camera-only "
+        f"at night@3; perception at 2 Hz) and the paper-calibrated surrogate profiles bevcar and "
+        f"camera-only (clean and night@3), scenarios {', '.join(DEMO_SUITE_SCENARIOS)}, {seeds} "
+        f"seeds, episodes capped at {DEMO_SUITE_DURATION_S:.0f} s (so route completion stays low)."
+    )
     return build_report(dirs, out / "report", notes=notes, mce_baseline="tiny-camera-only")
