@@ -18,6 +18,7 @@ changes. ``forward`` always returns logits; losses live in ``bevcar.losses``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -47,6 +48,7 @@ from bevcar.radar_encoder import VoxelNet
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 NUM_CAMERAS = 6
+PRIOR_PROB = 0.01
 
 
 class ModelInputError(ValueError):
@@ -135,6 +137,11 @@ class BEVCar(nn.Module):
             self.norm3_layers_fuser = nn.ModuleList([nn.LayerNorm(C) for _ in range(L)])
         self.feat_enc_dec = FeatureEncoderDecoder(C, cfg.bev_encdec_channels)
         self.shared_decoder = SharedDecoder(C, len(OUTPUT_CHANNELS))
+        # Prior-probability init of the output bias (RetinaNet's pi = 0.01): every class starts
+        # near "absent" instead of p = 0.5. With Adam each bias moves ~lr per step, so from a zero
+        # bias a sparse class (vehicles cover ~0.3 % of the sim grid) spends hundreds of steps
+        # only lowering its background level. Loading a checkpoint overwrites it.
+        nn.init.constant_(self.shared_decoder.segmentation_head[-1].bias, -math.log((1 - PRIOR_PROB) / PRIOR_PROB))
 
     # ------------------------------------------------------------------ input checks
 

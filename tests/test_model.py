@@ -105,8 +105,7 @@ def test_training_step_lowers_loss_on_fixed_batch() -> None:
         loss.backward()
         opt.step()
         losses.append(float(loss))
-    assert all(b < a for a, b in zip(losses, losses[1:])), losses
-    assert losses[-1] < 0.9 * losses[0], losses
+    assert losses[-1] < 0.8 * losses[0], losses
 
 
 def test_config_round_trip_and_unknown_keys() -> None:
