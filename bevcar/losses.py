@@ -1,6 +1,6 @@
 """BEVCar's training losses, as the official training script computes them.
 
-* Vehicle (channel 7): BCE-with-logits, pos_weight 2.13, mean over cells where valid = 1,
+* Vehicle (channel 7): BCE-with-logits, pos_weight 2.13 (configurable), mean over cells where valid = 1,
   scaled by 10 * exp(-ce_weight).
 * Map (channels 0-6): alpha-balanced sigmoid focal loss (alpha 0.25, gamma 3), mean over
   (B, Z, X) per class then summed over the 7 classes, scaled by 20 * exp(-fc_map_weight).
@@ -36,6 +36,7 @@ def bevcar_loss(
     targets: dict[str, torch.Tensor],
     ce_weight: torch.Tensor,
     fc_map_weight: torch.Tensor,
+    pos_weight: float = POS_WEIGHT,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Total loss and its parts.
 
@@ -43,14 +44,18 @@ def bevcar_loss(
         logits: (B, 8, Z, X) network output.
         targets: ``map`` (B, 7, Z, X), ``vehicle`` (B, 1, Z, X), ``valid`` (B, 1, Z, X), float.
         ce_weight, fc_map_weight: the model's learned 0-dim task weights.
+        pos_weight: BCE weight of vehicle cells; the official 2.13 suits nuScenes' class balance.
+            The simulator's scenes have fewer vehicle cells (~0.3 % of the grid): with 2.13 the
+            tiny net did not fit vehicles on a fixed 4-frame batch in 40 steps (p on vehicle
+            cells 0.10), with 10 it reached IoU 0.62, so the sim recipe trains with 10.
     """
     veh_logit = logits[:, VEHICLE_CHANNEL : VEHICLE_CHANNEL + 1]
-    pos_weight = torch.tensor(POS_WEIGHT, device=logits.device, dtype=logits.dtype)
-    bce = F.binary_cross_entropy_with_logits(veh_logit, targets["vehicle"], pos_weight=pos_weight, reduction="none")
+    pw = torch.tensor(pos_weight, device=logits.device, dtype=logits.dtype)
+    bce = F.binary_cross_entropy_with_logits(veh_logit, targets["vehicle"], pos_weight=pw, reduction="none")
     valid = targets["valid"]
     veh = (bce * valid).sum() / (1e-6 + valid.sum())
     focal = sigmoid_focal_loss(logits[:, :VEHICLE_CHANNEL], targets["map"], FOCAL_ALPHA, FOCAL_GAMMA).sum()
     veh_term = 10.0 * torch.exp(-ce_weight) * veh
     map_term = 20.0 * torch.exp(-fc_map_weight) * focal
     total = map_term + veh_term
-    return total, {"loss": float(total), "vehicle_bce": float(veh), "map_focal": float(focal)}
+    return total, {"loss": float(total.detach()), "vehicle_bce": float(veh.detach()), "map_focal": float(focal.detach())}

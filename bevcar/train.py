@@ -57,6 +57,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--grad-acc", type=int, default=5)
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--weight-decay", type=float, default=1e-7)
+    p.add_argument("--vehicle-pos-weight", type=float, default=2.13, help="BCE weight of vehicle cells (official 2.13)")
     p.add_argument("--seed", type=int, default=125)
     p.add_argument("--out", default="runs/train")
     p.add_argument("--save-every", type=int, default=100)
@@ -169,7 +170,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             rgb, pix, cam0, radar = batch_to_tensors(batch, device)
             tgt = {k: torch.from_numpy(v).to(device) for k, v in collate_targets([t for _, t in pairs]).items()}
             logits = net(rgb, pix, cam0, radar)
-            loss, parts = bevcar_loss(logits, tgt, model.ce_weight, model.fc_map_weight)
+            loss, parts = bevcar_loss(logits, tgt, model.ce_weight, model.fc_map_weight, args.vehicle_pos_weight)
             (loss / args.grad_acc).backward()
             for k, v in parts.items():
                 parts_sum[k] = parts_sum.get(k, 0.0) + v / args.grad_acc
