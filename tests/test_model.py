@@ -122,3 +122,20 @@ def test_grid_centres_match_official_convention() -> None:
     assert x[0] == pytest.approx(-49.75) and z[199] == pytest.approx(49.75)
     assert DEFAULT_GRID.height_centres_ref()[[0, 7]] == pytest.approx([-3.375, 5.375])
     np.testing.assert_allclose(DEFAULT_GRID.mem_T_ref()[:3, 3], [99.5, 2.7, 99.5])
+
+
+def test_vehicle_bce_known_answer_and_pos_weight() -> None:
+    """Logit 0 everywhere: BCE = ln 2 per cell, positives weighted by pos_weight, mean inside valid."""
+    logits = torch.zeros(1, 8, 4, 4)
+    veh = np.zeros((4, 4), np.uint8)
+    veh[0, 0] = 1
+    valid = np.ones((4, 4), np.uint8)
+    valid[3] = 0  # 12 valid cells, one of them positive
+    tgt = {k: torch.from_numpy(v) for k, v in collate_targets([BEVTarget(veh, np.zeros((7, 4, 4), np.uint8), valid)]).items()}
+    zero = torch.tensor(0.0)
+    for pw in (2.13, 10.0):
+        total, parts = bevcar_loss(logits, tgt, zero, zero, pos_weight=pw)
+        assert parts["vehicle_bce"] == pytest.approx(np.log(2) * (pw + 11) / 12, rel=1e-5)
+    # focal at p = 0.5, target 0: (1 - 0.25) * ln2 * 0.5**3 per cell and class, summed over 7 classes
+    assert parts["map_focal"] == pytest.approx(7 * 0.75 * np.log(2) * 0.125, rel=1e-5)
+    assert float(total) == pytest.approx(20 * parts["map_focal"] + 10 * parts["vehicle_bce"], rel=1e-5)
