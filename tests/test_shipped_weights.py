@@ -2,7 +2,7 @@
 
 Scores are measured on held-out simulator seeds (evaluation seeds, never used for training);
 the floors sit well below the model card's figures so noise in a few frames cannot fail them,
-while random weights (vehicle IoU ~0-2, drivable ~20) fail every one.
+while untrained weights (prior-initialised: no cell above threshold, IoU 0) fail every one.
 """
 
 from __future__ import annotations
@@ -17,9 +17,9 @@ from bevcar.metrics import IoUAccumulator
 from corruptions import get_corruption
 from sim.frame_source import EVAL_SEED_OFFSET, SimStreamSpec, sim_frames
 
-FLOORS = {  # preset -> (vehicle IoU by day, drivable-area IoU by day)
-    "tiny": (VEH_TINY, DRIV_TINY),
-    "tiny-camera-only": (VEH_CAM, DRIV_CAM),
+FLOORS = {  # preset -> (vehicle IoU by day, drivable-area IoU by day); measured 16.7 / 67.1, 11.7 / 69.2
+    "tiny": (8.0, 50.0),
+    "tiny-camera-only": (5.0, 50.0),
 }
 
 
