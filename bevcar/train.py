@@ -38,7 +38,7 @@ from bevcar.checkpoint import CheckpointError, save_checkpoint
 from bevcar.config import PRESETS, get_config
 from bevcar.contract import BEVTarget, SensorFrame
 from bevcar.inference import batch_to_tensors
-from bevcar.losses import bevcar_loss
+from bevcar.losses import POS_WEIGHT, bevcar_loss
 from bevcar.model import BEVCar
 from bevcar.pipeline import collate, collate_targets
 
@@ -57,7 +57,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--grad-acc", type=int, default=5)
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--weight-decay", type=float, default=1e-7)
-    p.add_argument("--vehicle-pos-weight", type=float, default=2.13, help="BCE weight of vehicle cells (official 2.13)")
+    p.add_argument("--vehicle-pos-weight", type=float, default=POS_WEIGHT, help=f"BCE weight of vehicle cells (official {POS_WEIGHT})")
     p.add_argument("--seed", type=int, default=125)
     p.add_argument("--out", default="runs/train")
     p.add_argument("--save-every", type=int, default=100)
@@ -147,9 +147,9 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         step = int(ck["step"])
         consumed = int(ck["meta"]["samples_consumed"])
         torch.set_rng_state(ck["torch_rng_state"])  # dropout masks continue as if never stopped
-        if log_path.exists():  # drop log lines of steps after the checkpoint (they will be redone)
-            kept = [ln for ln in log_path.read_text().splitlines() if ln and json.loads(ln)["step"] <= step]
-            log_path.write_text("".join(ln + "\n" for ln in kept))
+    if args.resume and log_path.exists():  # drop log lines past the checkpoint (they will be redone)
+        kept = [ln for ln in log_path.read_text().splitlines() if ln and json.loads(ln)["step"] <= step]
+        log_path.write_text("".join(ln + "\n" for ln in kept))
     net: torch.nn.Module = model
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(torch.nn.SyncBatchNorm.convert_sync_batchnorm(model))
