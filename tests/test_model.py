@@ -113,6 +113,8 @@ def test_config_round_trip_and_unknown_keys() -> None:
         assert BEVCarConfig.from_dict(cfg.to_dict()) == cfg
     with pytest.raises(ValueError, match="valid keys"):
         BEVCarConfig.from_dict({**PRESETS["tiny"].to_dict(), "num_layer": 2})
+    with pytest.raises(ValueError, match="bev_downsample=3 must be >= 1 and divide"):
+        BEVCarConfig.from_dict({**PRESETS["tiny"].to_dict(), "bev_downsample": 3})
     with pytest.raises(ValueError, match="choose one of"):
         get_config("bevcar-vit")
 
@@ -139,3 +141,13 @@ def test_vehicle_bce_known_answer_and_pos_weight() -> None:
     # focal at p = 0.5, target 0: (1 - 0.25) * ln2 * 0.5**3 per cell and class, summed over 7 classes
     assert parts["map_focal"] == pytest.approx(7 * 0.75 * np.log(2) * 0.125, rel=1e-5)
     assert float(total) == pytest.approx(20 * parts["map_focal"] + 10 * parts["vehicle_bce"], rel=1e-5)
+
+
+def test_tiny_runs_on_a_coarse_grid_but_outputs_the_contract_grid(tiny: BEVCar) -> None:
+    assert (tiny.grid.Z, tiny.grid.X) == (100, 100) and (tiny.output_grid.Z, tiny.output_grid.X) == (200, 200)
+    probs = predict(tiny, [synthetic_frame()])
+    assert probs.shape == (1, 8, 200, 200)
+    # Radar voxelised on the 200 x 200 contract grid does not fit the 100 x 100 network grid.
+    rgb, pix, cam0, radar = batch_to_tensors(collate([synthetic_frame(n_radar=200)], tiny.config.image_hw))
+    with pytest.raises(ModelInputError, match="network grid"):
+        tiny(rgb, pix, cam0, radar)

@@ -38,6 +38,17 @@ def _scores(model, pairs, corruption: str | None = None) -> dict:  # noqa: ANN00
     return acc.result()
 
 
+@pytest.fixture(scope="module")
+def scores(held_out: list) -> dict:
+    """(preset, run) -> IoU result, clean and night@3, computed once for the module."""
+    out = {}
+    for name in SHIPPED_WEIGHTS:
+        model, _ = load_model(name)
+        out[name, "clean"] = _scores(model, held_out)
+        out[name, "night"] = _scores(model, held_out, "night")
+    return out
+
+
 @pytest.mark.parametrize("name", sorted(SHIPPED_WEIGHTS))
 def test_shipped_checkpoint_is_small_and_loads_as_its_preset(name: str) -> None:
     path = shipped_weights(name)
@@ -49,19 +60,15 @@ def test_shipped_checkpoint_is_small_and_loads_as_its_preset(name: str) -> None:
 
 
 @pytest.mark.parametrize("name", sorted(SHIPPED_WEIGHTS))
-def test_shipped_model_segments_held_out_frames(name: str, held_out: list) -> None:
-    model, _ = load_model(name)
-    res = _scores(model, held_out)
+def test_shipped_model_segments_held_out_frames(name: str, scores: dict) -> None:
+    res = scores[name, "clean"]
     veh_floor, driv_floor = FLOORS[name]
     assert res["vehicle_iou"] >= veh_floor, res["vehicle_iou"]
     assert res["map_iou"]["drivable_area"] >= driv_floor, res["map_iou"]
     assert np.isfinite(list(res["vehicle_iou_rings"].values())).all()
 
 
-def test_radar_keeps_vehicles_at_night(held_out: list) -> None:
+def test_radar_keeps_vehicles_at_night(scores: dict) -> None:
     """The paper's finding on the shipped pair: night costs camera-only far more vehicle IoU."""
-    drops = {}
-    for name in ("tiny", "tiny-camera-only"):
-        model, _ = load_model(name)
-        drops[name] = _scores(model, held_out)["vehicle_iou"] - _scores(model, held_out, "night")["vehicle_iou"]
+    drops = {n: scores[n, "clean"]["vehicle_iou"] - scores[n, "night"]["vehicle_iou"] for n in SHIPPED_WEIGHTS}
     assert drops["tiny-camera-only"] > max(2.0 * drops["tiny"], 5.0), drops
