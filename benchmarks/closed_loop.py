@@ -28,9 +28,9 @@ if str(ROOT) not in sys.path:
 
 def env_steps_per_s(scenario: str, perception: str, steps: int, full_loop: bool, seed: int = 0, every: int = 1) -> float:
     """Steps per second of one episode segment (reset excluded)."""
-    from sim.driving_metrics import EpisodeRecorder
-    from sim.env import SumoDriveEnv
-    from sim.planner import Planner
+    from sim.closedloop.recorder import EpisodeRecorder
+    from sim.closedloop.env import SumoDriveEnv
+    from sim.closedloop.planner import Planner
 
     env = SumoDriveEnv(scenario, perception=perception, action="curvature", perception_every=every)
     try:
@@ -58,7 +58,7 @@ def env_steps_per_s(scenario: str, perception: str, steps: int, full_loop: bool,
 
 def ray_suite_seconds(workers: int, episodes: int, duration_s: float | None) -> float:
     """Wall time of a smoke-suite run with the Ray executor (ray.init included)."""
-    from sim.suite import EpisodeSpec, run_suite
+    from bevcar.suite import EpisodeSpec, run_suite
 
     specs = [EpisodeSpec(name, seed, "oracle", duration_s=duration_s) for seed in range(episodes // 2) for name in ("highway", "stopped_vehicle")]
     with tempfile.TemporaryDirectory() as tmp:

@@ -23,10 +23,10 @@ sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).re
 
 import torch
 
-from bevcar.config import get_config
-from bevcar.inference import batch_to_tensors
-from bevcar.model import BEVCar
-from bevcar.pipeline import collate
+from bevcar.network.config import get_config
+from bevcar.predictor import batch_to_tensors
+from bevcar.network.model import BEVCar
+from bevcar.data.pipeline import collate
 
 RADAR_ONLY = ("radar_dropout", "radar_position_noise", "radar_ghosts", "radar_outage", "radar_rcs_noise", "radar_range_loss")
 

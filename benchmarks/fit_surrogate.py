@@ -26,9 +26,9 @@ if str(ROOT) not in sys.path:
 def gt_targets(n_frames: int, seed: int = 500) -> list:
     """GT targets (with visibility) from a mix of scenarios, one every 5 steps."""
     from scenarios import load_scenario
-    from sim.gt import rasterize_target
-    from sim.planner import default_ego_T_ref
-    from sim.sumo_backend import SumoWorld
+    from sim.sensors.gt import rasterize_target
+    from sim.closedloop.planner import default_ego_T_ref
+    from sim.world.sumo import SumoWorld
 
     ego_T_ref = default_ego_T_ref()
     names = ["urban_grid", "highway", "stop_and_go", "onramp_merge", "unprotected_turn"]
@@ -51,8 +51,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=120)
     ap.add_argument("--out", default=str(ROOT / "sim" / "surrogate_params.json"))
     args = ap.parse_args(argv)
-    from bevcar.tables import Table, to_markdown
-    from sim.surrogate import PROFILES, fit_profile, fit_report
+    from reports.format import Table, to_markdown
+    from sim.closedloop.surrogate import PROFILES, fit_profile, fit_report
 
     targets = gt_targets(args.frames)
     fit_t, eval_t = targets[0::2], targets[1::2]

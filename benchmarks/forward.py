@@ -44,10 +44,10 @@ def bench_frame():  # noqa: ANN201
 def worker(name: str, repeats: int, device: str, threads: int) -> dict:
     import torch
 
-    from bevcar.config import get_config
-    from bevcar.inference import batch_to_tensors
-    from bevcar.model import BEVCar
-    from bevcar.pipeline import collate
+    from bevcar.network.config import get_config
+    from bevcar.predictor import batch_to_tensors
+    from bevcar.network.model import BEVCar
+    from bevcar.data.pipeline import collate
 
     torch.set_num_threads(threads)
     cfg = get_config(name)

@@ -19,9 +19,9 @@ from dataclasses import replace
 
 import numpy as np
 
-from sim.frames import DEMO_ROAD_HEADING_RAD, advance_world, demo_road_to_world, demo_world
-from sim.sensors import IMAGE_SIZES, SensorRig, SensorRigConfig
-from sim.world import VehicleBox, WorldState
+from sim.sensors.demo import DEMO_ROAD_HEADING_RAD, advance_world, demo_road_to_world, demo_world
+from sim.sensors.rig import IMAGE_SIZES, SensorRig, SensorRigConfig
+from sim.world.state import VehicleBox, WorldState
 
 
 def busy_world(n_extra: int, seed: int = 0) -> WorldState:

@@ -36,7 +36,7 @@ def main() -> None:
 
     from bevcar.contract import REF_CAMERA_INDEX, rig_cameras
     from scenarios import DemandSpec, load_scenario
-    from sim.sumo_backend import SumoWorld
+    from sim.world.sumo import SumoWorld
 
     base = load_scenario("urban_grid")
     scn = base.with_(
@@ -93,7 +93,7 @@ def main() -> None:
 
 def _bench_gt(label: str, states: list[Any], ego_T_ref: np.ndarray) -> None:
     """Time rasterize_target (and its map / visibility parts) over ``states``."""
-    from sim.gt import rasterize_map, rasterize_target, vehicle_visibility
+    from sim.sensors.gt import rasterize_map, rasterize_target, vehicle_visibility
 
     gt_ms, map_ms, vis_ms, in_grid = [], [], [], []
     for s in states:

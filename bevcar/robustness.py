@@ -18,7 +18,7 @@ import json
 import os
 import sys
 import time
-from collections import defaultdict, deque
+from collections import defaultdict
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -27,8 +27,9 @@ from typing import Any
 import numpy as np
 
 from bevcar.contract import BEVTarget, SensorFrame
-from bevcar.metrics import IoUAccumulator, mean_relative_drop, mrr, relative_drop, mce
-from bevcar.tables import Column, Table, to_latex, to_markdown, to_text, to_csv
+from metrics.iou import IoUAccumulator
+from metrics.robustness import mean_relative_drop, mrr, relative_drop, mce
+from reports.format import Column, Table, to_latex, to_markdown, to_text, to_csv
 
 CLEAN = "clean"
 DEFAULT_SCENARIOS = ("urban_grid", "highway", "unprotected_turn")
@@ -96,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dataroot", help="nuScenes root folder (with --data nuscenes)")
     p.add_argument("--version", default="v1.0-trainval", help="nuScenes version, e.g. v1.0-mini")
     p.add_argument("--split", default="drn", help="nuScenes split: train, val, mini_val, drn (day/rain/night val)")
-    p.add_argument("--model", default="tiny", help="config name(s), comma separated (bevcar.config.PRESETS)")
+    p.add_argument("--model", default="tiny", help="config name(s), comma separated (bevcar.network.config.PRESETS)")
     p.add_argument("--checkpoint", help="weights file (released BEVCar .pth or this project's .pt)")
     p.add_argument("--frames", type=int, default=8, help="frames to evaluate (sim: generated; nuScenes: first N)")
     p.add_argument("--seed", type=int, default=0, help="seed of the corruptions and of the simulated scenes")
@@ -110,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def parse_args(argv: Sequence[str] | None) -> EvalArgs:
-    from bevcar.config import PRESETS
+    from bevcar.network.config import PRESETS
     from corruptions import CorruptionError, get_corruption, list_corruptions
 
     ns = build_parser().parse_args(argv)
@@ -195,7 +196,7 @@ def frame_stream(args: EvalArgs, image_hw: tuple[int, int]) -> Iterator[tuple[Se
         spec = SimStreamSpec(tuple(args.scenarios), args.frames, EVAL_SEED_OFFSET + args.seed, image_hw)
         yield from sim_frames(spec)
         return
-    from bevcar.nuscenes_data import NuScenesError, NuScenesFrames
+    from bevcar.data.nuscenes import NuScenesError, NuScenesFrames
 
     try:
         ds = NuScenesFrames(args.dataroot, args.version, args.split)
@@ -209,8 +210,8 @@ def frame_stream(args: EvalArgs, image_hw: tuple[int, int]) -> Iterator[tuple[Se
 
 def load_model(name: str, args: EvalArgs, device: str):  # noqa: ANN201 (torch types stay local)
     """The model to evaluate and a line describing its weights (shipped weights by default)."""
-    from bevcar.checkpoint import CheckpointError
-    from bevcar.checkpoint import load_model as load
+    from bevcar.network.checkpoint import CheckpointError
+    from bevcar.network.checkpoint import load_model as load
 
     try:
         return load(name, args.checkpoint, device, seed=args.seed)
@@ -256,9 +257,9 @@ def evaluate(args: EvalArgs, log=print) -> dict[str, Any]:  # noqa: ANN001
     import torch
     from tqdm import tqdm
 
-    from bevcar.inference import batch_to_tensors
-    from bevcar.pipeline import collate
-    from corruptions import get_corruption
+    from bevcar.predictor import batch_to_tensors
+    from bevcar.data.pipeline import collate
+    from corruptions import CorruptionStream, get_corruption
 
     run_file = args.out / "run.json"
     # Shards of one run share --out, so a shard may find its siblings' run.json and records.
@@ -287,9 +288,12 @@ def evaluate(args: EvalArgs, log=print) -> dict[str, Any]:  # noqa: ANN001
 
     done = {(r["model"], r["run"], r["frame_index"]) for r in read_records(args.out)}
     corr = {r.key: get_corruption(r.corruption) for r in args.runs if r.corruption != CLEAN}
+    run_sev = {r.key: r.severity for r in args.runs if r.corruption != CLEAN}
     rec_path = records_path(args)
     truncate_torn_line(rec_path)
-    history: dict[str, deque[SensorFrame]] = defaultdict(lambda: deque(maxlen=32))
+    # One corruption stream per run: each sees every clean frame in order (the history temporal
+    # corruptions read), whether or not this shard evaluates it. Frames are shared, not copied.
+    streams = {key: CorruptionStream(c, run_sev[key], seed=args.seed) for key, c in corr.items()}
     stats = {"forwards": 0, "image_encodes": 0}
     bar = tqdm(total=args.frames, desc="frames", unit="frame", file=sys.stderr, dynamic_ncols=True)
     with open(rec_path, "a") as fh:
@@ -300,6 +304,7 @@ def evaluate(args: EvalArgs, log=print) -> dict[str, Any]:  # noqa: ANN001
                 (m, r) for m in args.models for r in args.runs if mine and (m, r.key, index) not in done
             ]
             lines = []
+            corrupted: dict[str, SensorFrame] = {}
             for mname in args.models:
                 model = models[mname]
                 runs = [r for (m, r) in todo if m == mname]
@@ -310,7 +315,9 @@ def evaluate(args: EvalArgs, log=print) -> dict[str, Any]:  # noqa: ANN001
                     if run.corruption == CLEAN:
                         f = frame
                     else:
-                        f = corr[run.key](frame, run.severity, seed=args.seed, history=tuple(history[scene]))
+                        if run.key not in corrupted:  # once per frame, shared by all models
+                            corrupted[run.key] = streams[run.key](frame)
+                        f = corrupted[run.key]
                     # Radar-only corruptions leave images and calibration untouched (checked, not assumed).
                     radar_only = (
                         run.corruption != CLEAN
@@ -344,7 +351,9 @@ def evaluate(args: EvalArgs, log=print) -> dict[str, Any]:  # noqa: ANN001
                 fh.write("\n".join(lines) + "\n")
                 fh.flush()
                 os.fsync(fh.fileno())
-            history[scene].appendleft(frame)
+            for key, stream in streams.items():
+                if key not in corrupted:
+                    stream.push(frame)  # not evaluated here: still part of the history
             bar.update(1)
     bar.close()
     stats_path = args.out / "speed.json"

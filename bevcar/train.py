@@ -34,13 +34,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from bevcar.checkpoint import CheckpointError, save_checkpoint
-from bevcar.config import PRESETS, get_config
+from bevcar.network.checkpoint import CheckpointError, save_checkpoint
+from bevcar.network.config import PRESETS, get_config
 from bevcar.contract import BEVTarget, SensorFrame
-from bevcar.inference import batch_to_tensors
-from bevcar.losses import POS_WEIGHT, bevcar_loss
-from bevcar.model import BEVCar
-from bevcar.pipeline import collate, collate_targets
+from bevcar.predictor import batch_to_tensors
+from bevcar.network.losses import POS_WEIGHT, bevcar_loss
+from bevcar.network.model import BEVCar
+from bevcar.data.pipeline import collate, collate_targets
 
 TRAIN_SCENARIOS = ("urban_grid", "highway", "onramp_merge", "unprotected_turn", "stopped_vehicle", "stop_and_go")
 
@@ -93,7 +93,7 @@ def training_samples(args: argparse.Namespace, image_hw: tuple[int, int], rank: 
                 if i % world == rank:
                     yield sample
     else:
-        from bevcar.nuscenes_data import NuScenesFrames
+        from bevcar.data.nuscenes import NuScenesFrames
 
         ds = NuScenesFrames(args.dataroot, args.version, "train")
         rng = np.random.default_rng(args.seed)
@@ -198,7 +198,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
 
 def export_shipped(run_dir: Path, dst: Path) -> dict[str, Any]:
     """Write ``run_dir/latest.pt`` as a float16 weights-only checkpoint; returns its metadata."""
-    from bevcar.checkpoint import load_checkpoint
+    from bevcar.network.checkpoint import load_checkpoint
 
     src = run_dir / "latest.pt"
     if not src.is_file():

@@ -8,7 +8,8 @@ Public API::
 
 Every corruption maps SensorFrame -> SensorFrame without touching the input, is bit-identical for
 the same (frame, severity, seed, history), and appends what it did to ``meta['corruptions']``.
-See corruptions.base (seeding), corruptions.compose (composites, temporal corruptions) and
+See corruptions.base (seeding), corruptions.compose (composites), corruptions.stream (the one
+way to run a corruption over a drive, in both loops) and
 ``python -m corruptions list``. Specification: corruptions.md (the project's reference notes).
 """
 
@@ -19,14 +20,15 @@ from collections.abc import Sequence
 from bevcar.contract import SensorFrame
 
 from .base import Context, Corruption, CorruptionError, make_rng, stable_hash
-from .compose import SequenceCorruptor, compose
+from .compose import compose
 from .registry import all_corruptions, compose_names, get_corruption, list_corruptions
+from .stream import CorruptionStream
 
 __all__ = [
     "Context",
     "Corruption",
     "CorruptionError",
-    "SequenceCorruptor",
+    "CorruptionStream",
     "all_corruptions",
     "apply",
     "compose",

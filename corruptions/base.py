@@ -61,7 +61,7 @@ class Context:
         seed: the run seed (non-negative int).
         history: previous *clean* frames of the same scene, most recent first (``history[0]`` is
             the frame before the current one). Only temporal corruptions read it; see
-            :class:`corruptions.compose.SequenceCorruptor`.
+            :class:`corruptions.stream.CorruptionStream`.
     """
 
     seed: int = 0

@@ -7,7 +7,7 @@ Persistent failures (which camera crashed, which one is stuck, the extrinsic err
 
 Temporal failures (``frozen_frame``, ``camera_latency``) read previous frames from
 ``ctx.history`` (most recent first, same scene, clean). Use
-:class:`corruptions.compose.SequenceCorruptor` to keep that history over a frame stream; a frame
+:class:`corruptions.stream.CorruptionStream` to keep that history over a frame stream; a frame
 with no usable history is returned unchanged and the fallback is logged in ``meta['corruptions']``.
 """
 

@@ -7,18 +7,17 @@
   them as ``history`` (previous *clean* frames, most recent first). Inside a composite, a part that
   reads history sees the history frames already passed through the parts before it (lazily, only
   the frames it actually reads), so "night + frozen_frame" freezes a night image.
-* :class:`SequenceCorruptor` keeps that history over a stream of frames and resets it at scene
-  changes; it is the intended way to run temporal corruptions over a drive.
+* :class:`corruptions.stream.CorruptionStream` keeps that history over a stream of frames; it is
+  the one way both the open-loop sweep and the closed loop run a corruption over a drive.
 """
 
 from __future__ import annotations
 
-from collections import deque
 from collections.abc import Iterator, Sequence
 
 from bevcar.contract import SensorFrame
 
-from .base import Context, Corruption, CorruptionError, check_seed, check_severity, scene_key
+from .base import Context, Corruption, CorruptionError
 
 
 class _PrefixedHistory(Sequence[SensorFrame]):
@@ -89,37 +88,3 @@ def compose(
         needs_history=any(p.needs_history for p in parts),
         anchor="composite of " + ", ".join(p.name for p in parts),
     )
-
-
-class SequenceCorruptor:
-    """Apply a corruption to a stream of frames, feeding it the previous clean frames.
-
-    Call it with frames in time order; it keeps up to ``max_history`` clean frames of the current
-    scene (``meta['scene']``) and clears them when the scene changes or time goes backwards. For a
-    non-temporal corruption it is equivalent to calling the corruption frame by frame.
-    """
-
-    def __init__(self, corruption: Corruption, severity: int, seed: int = 0, max_history: int = 32):
-        check_severity(corruption, severity)
-        check_seed(seed)
-        self.corruption = corruption
-        self.severity = int(severity)
-        self.seed = int(seed)
-        self._history: deque[SensorFrame] = deque(maxlen=max_history)
-
-    def reset(self) -> None:
-        """Forget the history (e.g. at a scene start)."""
-        self._history.clear()
-
-    def __call__(self, frame: SensorFrame) -> SensorFrame:
-        if self._history:
-            last = self._history[0]
-            if (
-                scene_key(last) != scene_key(frame)
-                and not scene_key(frame).startswith("frame:")
-                or last.timestamp_us >= frame.timestamp_us
-            ):
-                self.reset()
-        out = self.corruption(frame, self.severity, seed=self.seed, history=tuple(self._history))
-        self._history.appendleft(frame)
-        return out

@@ -1,7 +1,7 @@
 """PNG grids (corruption x severity) of a camera view and of the radar points in BEV.
 
-Default input: the simulator's frame if ``sim.frames.demo_frame()`` exists (the hook
-:func:`sim_demo_frame_hook`; ``sim.frames.demo_sequence(n)`` is used for history when present),
+Default input: the simulator's frame if ``sim.sensors.demo.demo_frame()`` exists (the hook
+:func:`sim_demo_frame_hook`; ``sim.sensors.demo.demo_sequence(n)`` is used for history when present),
 else the synthetic frame of :mod:`corruptions.demo_frame`. ``--frame PATH`` loads a saved .npz
 (corruptions.io); temporal corruptions then have no history and are shown unchanged (labelled).
 """
@@ -33,9 +33,9 @@ RADAR_COLOURS = ((230, 60, 60), (60, 200, 60), (70, 110, 240), (230, 200, 40), (
 
 
 def sim_demo_frame_hook() -> Callable[..., Any] | None:
-    """``sim.frames.demo_frame`` if the simulator provides it, else None (the lead wires it)."""
+    """``sim.sensors.demo.demo_frame`` if the simulator provides it, else None (the lead wires it)."""
     try:
-        mod = importlib.import_module("sim.frames")
+        mod = importlib.import_module("sim.sensors.demo")
     except ImportError:
         return None
     fn = getattr(mod, "demo_frame", None)
@@ -49,28 +49,28 @@ def default_frame_and_history(
 
     Default size 224 x 448 (tiles are 320 px wide; keeps the demo render quick).
     ``source``: "sim" (the hook, error if missing), "demo" (corruptions.demo_frame) or "auto" (sim
-    when the hook exists). The simulator frame has no history unless ``sim.frames`` also offers
+    when the hook exists). The simulator frame has no history unless ``sim.sensors.demo`` also offers
     ``demo_sequence(n)``; the demo source provides 10 previous frames (1 s).
     """
     if source not in ("auto", "sim", "demo"):
         raise ValueError(f"source must be auto, sim or demo, got {source!r}")
     hook = sim_demo_frame_hook() if source != "demo" else None
     if source == "sim" and hook is None:
-        raise RuntimeError("sim.frames.demo_frame() is not importable")
+        raise RuntimeError("sim.sensors.demo.demo_frame() is not importable")
     if hook is not None:
-        mod = importlib.import_module("sim.frames")
+        mod = importlib.import_module("sim.sensors.demo")
         seq_fn = getattr(mod, "demo_sequence", None)
         if callable(seq_fn):
             try:
                 seq = list(seq_fn(11, width=width, height=height))
             except TypeError:  # a hook without size arguments
                 seq = list(seq_fn(11))
-            return seq[-1], tuple(reversed(seq[:-1])), "sim.frames.demo_sequence"
+            return seq[-1], tuple(reversed(seq[:-1])), "sim.sensors.demo.demo_sequence"
         try:
             frame = hook(width=width, height=height)
         except TypeError:  # a hook without size arguments
             frame = hook()
-        return frame, (), "sim.frames.demo_frame"
+        return frame, (), "sim.sensors.demo.demo_frame"
     seq = demo_sequence(11, height, width)
     return seq[-1], tuple(reversed(seq[:-1])), "corruptions.demo_frame"
 

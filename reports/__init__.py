@@ -1,7 +1,7 @@
 """The robustness report: ``python -m reports build RUN_DIR... --out DIR``.
 
 Turns robustness runs (``python -m bevcar.robustness``) and closed-loop suites
-(``python -m sim.suite``) into tables (Markdown, CSV, LaTeX booktabs), figures (PNG, GIF), a
+(``python -m bevcar.suite``) into tables (Markdown, CSV, LaTeX booktabs), figures (PNG, GIF), a
 Markdown index and one self-contained HTML page. ``python -m reports demo --out DIR`` produces
 small runs with the shipped model first, then the report.
 

@@ -21,7 +21,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="cmd", required=True)
     b = sub.add_parser("build", help="report of existing robustness runs and closed-loop suites")
     b.add_argument(
-        "runs", nargs="+", help="run directories (bevcar.robustness --out, sim.suite --out)"
+        "runs", nargs="+", help="run directories (bevcar.robustness --out, bevcar.suite --out)"
     )
     b.add_argument("--out", required=True, help="report folder")
     b.add_argument(

@@ -46,7 +46,7 @@ DEMO_PERCEPTION_EVERY = 5
 
 
 def write_demo_suite(path: Path) -> Path:
-    """A suite YAML with the demo's scenarios (sim.suite takes a suite file)."""
+    """A suite YAML with the demo's scenarios (bevcar.suite takes a suite file)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     lines = [
         "name: report_demo",
@@ -61,9 +61,9 @@ def write_demo_suite(path: Path) -> Path:
 def suite_command(
     suite_yaml: Path, out: Path, perception: str, model: str, corruption: str, seeds: int
 ) -> list[str]:
-    """The sim.suite command of one demo cell, with a capped episode duration."""
+    """The bevcar.suite command of one demo cell, with a capped episode duration."""
     cmd = [
-        sys.executable, "-m", "sim.suite", str(suite_yaml), "--perception", perception,
+        sys.executable, "-m", "bevcar.suite", str(suite_yaml), "--perception", perception,
         "--seeds", str(seeds), "--duration-s", str(DEMO_SUITE_DURATION_S), "--out", str(out),
     ]  # fmt: skip
     if perception == "network":
@@ -105,7 +105,7 @@ def run_demo(out: Path, *, frames: int = 8, seeds: int = 2) -> Path:
         _run(suite_command(suite_yaml, cell, perception, model, corruption, seeds), "closed-loop suite")
         dirs.append(cell)
     notes.append(
-        "Closed loop: sim.suite with the shipped tiny network (clean and night@3, camera-only "
+        "Closed loop: bevcar.suite with the shipped tiny network (clean and night@3, camera-only "
         f"at night@3; perception at 2 Hz) and the paper-calibrated surrogate profiles bevcar and "
         f"camera-only (clean and night@3), scenarios {', '.join(DEMO_SUITE_SCENARIOS)}, {seeds} "
         f"seeds, episodes capped at {DEMO_SUITE_DURATION_S:.0f} s (so route completion stays low)."

@@ -2,7 +2,7 @@
 
 Why a demo episode: the suite stores metrics, not frames. When a suite directory holds no frames,
 a short episode is rendered here with the simulator (SUMO world, sensor rig, oracle BEV from
-``sim.gt.rasterize_target``) so the report still shows what the car sees. Kept tiny (small images,
+``sim.sensors.gt.rasterize_target``) so the report still shows what the car sees. Kept tiny (small images,
 about 20 steps) because it runs on CPU inside the report build. libsumo is imported lazily.
 """
 
@@ -32,9 +32,9 @@ def render_demo_episode(
     """Drive ``steps`` steps of ``scenario`` with SUMO's own ego control; oracle BEV per step."""
     from bevcar.contract import MAP_CLASSES, REF_CAMERA_INDEX
     from scenarios import load_scenario
-    from sim.gt import rasterize_target
-    from sim.sensors import SensorRig, SensorRigConfig
-    from sim.sumo_backend import SumoWorld
+    from sim.sensors.gt import rasterize_target
+    from sim.sensors.rig import SensorRig, SensorRigConfig
+    from sim.world.sumo import SumoWorld
 
     h, w = image_hw
     rig = SensorRig(SensorRigConfig(width=w, height=h, render_radar=False), episode_seed=seed)

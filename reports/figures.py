@@ -17,7 +17,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from reports.loaders import CLEAN, RobustnessRun, Suite, run_key_order, split_run_key
-from reports.stats import linear_fit, rank_correlation
+from metrics.stats import linear_fit, rank_correlation
 from reports.tables import PERCEPTION_METRICS, episode_outcomes, labelled_models
 
 PNG_META: dict[str, Any] = {"Software": None}

@@ -1,4 +1,4 @@
-"""Read run directories: robustness runs (bevcar.robustness) and closed-loop suites (sim.suite).
+"""Read run directories: robustness runs (bevcar.robustness) and closed-loop suites (bevcar.suite).
 
 The kind of a directory is told from its files, so ``reports build`` takes any mix of them:
 
@@ -7,7 +7,7 @@ The kind of a directory is told from its files, so ``reports build`` takes any m
   summary was never written); otherwise ``summary.json``'s results are used as they are.
 * suite: ``episodes.jsonl`` (one JSON object per episode).
 
-Episode fields follow ``sim.driving_metrics`` (``distance_km``, ``collision``, ``phantom_events``,
+Episode fields follow ``sim.closedloop.recorder`` (``distance_km``, ``collision``, ``phantom_events``,
 ``missed_events``, ``min_ttc_s``, ``iou_vehicle``, ``iou_vehicle_0-20m`` as the ring IoU,
 ``iou_corridor``, ``iou_map``) and are read through alias lists (:data:`EPISODE_FIELDS`) after
 flattening nested objects, so small naming differences in the suite's output do not break the
@@ -49,7 +49,7 @@ def detect_kind(path: Path) -> Kind:
         )
     raise ReportError(
         f"{path}: not a run directory: expected summary.json or run.json + records*.jsonl "
-        "(bevcar.robustness) or episodes.jsonl (sim.suite)"
+        "(bevcar.robustness) or episodes.jsonl (bevcar.suite)"
     )
 
 
@@ -121,7 +121,7 @@ def _results_from_records(
     recs: list[dict[str, Any]], where: Path
 ) -> dict[str, dict[str, dict[str, Any]]]:
     """Merge per-frame counts into per-(model, run) results like ``bevcar.robustness.summarise``."""
-    from bevcar.metrics import IoUAccumulator
+    from metrics.iou import IoUAccumulator
 
     groups: dict[tuple[str, str], dict[int, dict[str, Any]]] = {}
     for r in recs:
@@ -151,7 +151,7 @@ def _results_from_records(
 
 def _robustness_block(res: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     """Relative drop, mean drop and mRR of vehicle IoU and map mIoU (mCE needs a baseline)."""
-    from bevcar.metrics import mean_relative_drop, mrr, relative_drop
+    from metrics.robustness import mean_relative_drop, mrr, relative_drop
 
     if CLEAN not in res:
         return {}
@@ -185,7 +185,7 @@ def add_model_mce(run: RobustnessRun, baseline: str) -> bool:
     Why: bevcar.robustness computes mCE only against a separate ``--baseline`` summary; a run
     that holds both models can be compared directly. Returns False when the run lacks the model.
     """
-    from bevcar.metrics import mce
+    from metrics.robustness import mce
 
     if baseline not in run.results:
         return False
@@ -206,7 +206,7 @@ def load_robustness(path: Path) -> RobustnessRun:
     summary = _read_json(path / "summary.json") if (path / "summary.json").is_file() else None
     if isinstance(summary, list):
         raise ReportError(
-            f"{path}: looks like a sim.suite dir (summary.json) but episodes.jsonl is missing"
+            f"{path}: looks like a bevcar.suite dir (summary.json) but episodes.jsonl is missing"
         )
     if summary is not None and not isinstance(summary, dict):
         raise ReportError(f"{path / 'summary.json'}: expected a JSON object")

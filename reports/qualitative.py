@@ -53,7 +53,7 @@ def bev_rgb(vehicle: NDArray[Any], drivable: NDArray[Any]) -> NDArray[np.float32
 
 def _pick_models(run: RobustnessRun) -> tuple[str, str] | str:
     """(model with radar, camera-only baseline) or the reason why the run has no such pair."""
-    from bevcar.config import PRESETS
+    from bevcar.network.config import PRESETS
 
     fused = [m for m in run.models if m in PRESETS and PRESETS[m].use_radar]
     cam = [m for m in run.models if m in PRESETS and not PRESETS[m].use_radar]
@@ -94,8 +94,8 @@ def qualitative_panels(
     import matplotlib.pyplot as plt
 
     from bevcar.contract import MAP_CLASSES, REF_CAMERA_INDEX, VEHICLE_CHANNEL
-    from bevcar.inference import predict
-    from bevcar.metrics import MAP_THRESHOLD, VEHICLE_THRESHOLD
+    from bevcar.predictor import predict
+    from metrics.iou import MAP_THRESHOLD, VEHICLE_THRESHOLD
     from bevcar.robustness import EvalArgs, UsageError, frame_stream, load_model
     from corruptions import get_corruption
 

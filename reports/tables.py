@@ -1,4 +1,4 @@
-"""The report's tables as :class:`bevcar.tables.Table` (rendered to Markdown, CSV, LaTeX there).
+"""The report's tables as :class:`reports.format.Table` (rendered to Markdown, CSV, LaTeX there).
 
 Every builder returns rows in a fixed order (model, then clean first, then corruption and
 severity) so the same inputs always give the same text, which the golden tests rely on.
@@ -13,10 +13,10 @@ from typing import Any
 import numpy as np
 
 from bevcar.contract import CONDITIONS, MAP_CLASSES
-from bevcar.metrics import RING_NAMES
-from bevcar.tables import Column, Table, to_csv, to_latex, to_markdown
+from metrics.iou import RING_NAMES
+from reports.format import Column, Table, to_csv, to_latex, to_markdown
 from reports.loaders import CLEAN, Episode, RobustnessRun, Suite, run_key_order, split_run_key
-from reports.stats import poisson_rate_ci, rank_correlation
+from metrics.stats import poisson_rate_ci, rank_correlation
 
 #: Perception metrics of closed-loop episodes, correlated against the driving outcomes.
 PERCEPTION_METRICS: tuple[tuple[str, str], ...] = (
@@ -252,7 +252,7 @@ def closed_loop_table(suites: Sequence[Suite]) -> Table:
 
 
 def _full_route(eps: Iterable[Episode]) -> float:
-    """100 when route completion is given in percent (as sim.driving_metrics does), else 1."""
+    """100 when route completion is given in percent (as sim.closedloop.recorder does), else 1."""
     rcs = _present(list(eps), "route_completion")
     return 100.0 if rcs and max(rcs) > 1.5 else 1.0
 

@@ -10,6 +10,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from bevcar.contract.errors import ScenarioError
+
 SCENARIO_DIR: Path = Path(__file__).resolve().parent
 SUITE_DIR: Path = SCENARIO_DIR / "suites"
 
@@ -57,10 +59,6 @@ _FLOW_KEYS = (
 )
 _EGO_KEYS = ("route", "random_route_m", "depart_pos_m", "depart_speed_mps", "depart_lane")
 _SUITE_KEYS = ("name", "description", "scenarios", "seeds")
-
-
-class ScenarioError(ValueError):
-    """A scenario or suite file is invalid; the message names the file, the key and what is allowed."""
 
 
 # --- the typed scenario -----------------------------------------------------------------------------

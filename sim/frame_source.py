@@ -47,13 +47,13 @@ class SimStreamSpec:
 def sim_frames(spec: SimStreamSpec) -> Iterator[tuple[SensorFrame, BEVTarget]]:
     """Yield ``spec.frames`` (frame, target) pairs; frame ids are stable across runs."""
     from scenarios import load_scenario
-    from sim.gt import rasterize_target
-    from sim.sensors import SensorRig, SensorRigConfig
-    from sim.sumo_backend import SumoWorld
+    from sim.sensors.gt import rasterize_target
+    from sim.sensors.rig import SensorRig, SensorRigConfig
+    from sim.world.sumo import SumoWorld
 
     if spec.frames <= 0:
         return
-    from sim.camera import Lighting, RigJitter
+    from sim.sensors.camera import Lighting, RigJitter
 
     h, w = spec.image_hw
     rig = SensorRig(SensorRigConfig(width=w, height=h, jitter=RigJitter() if spec.randomise else None))

@@ -16,9 +16,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from golden_rule import rule_state_dict  # noqa: E402
 
-from bevcar.checkpoint import load_checkpoint  # noqa: E402
+from bevcar.network.checkpoint import load_checkpoint  # noqa: E402
 from bevcar.contract import RADAR_NAMES, RadarPoints, SensorFrame, make_rigid, quaternion_wxyz_to_matrix  # noqa: E402
-from bevcar.pipeline import camera_inputs, radar_inputs  # noqa: E402
+from bevcar.data.pipeline import camera_inputs, radar_inputs  # noqa: E402
 
 REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference"
 
@@ -140,7 +140,7 @@ def run(npz_path: Path) -> dict[str, dict]:
 
 def camera_inputs_from_native(frame: SensorFrame):
     """camera_inputs with 1600x900 intrinsics on images already at 448x896 (the rule's shortcut)."""
-    from bevcar.pipeline import resize_images  # noqa: F401  (documented path of the scaling)
+    from bevcar.data.pipeline import resize_images  # noqa: F401  (documented path of the scaling)
 
     K = frame.pix_T_cam.astype(np.float32).copy()
     sx, sy = np.float32(896 / 1600), np.float32(448 / 900)

@@ -8,10 +8,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from bevcar.checkpoint import CheckpointError, diff_state_dict, load_checkpoint, save_checkpoint
-from bevcar.config import RELEASED, get_config
-from bevcar.model import BEVCar
-from bevcar.inference import predict
+from bevcar.network.checkpoint import CheckpointError, diff_state_dict, load_checkpoint, save_checkpoint
+from bevcar.network.config import RELEASED, get_config
+from bevcar.network.model import BEVCar
+from bevcar.predictor import predict
 from conftest import synthetic_frame
 
 REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference"
@@ -99,7 +99,7 @@ def test_own_checkpoint_round_trip_gives_identical_outputs(tmp_path: Path) -> No
 def test_dinov2_pretrained_file_loads_into_the_vit(tmp_path: Path) -> None:
     import timm
 
-    from bevcar.checkpoint import load_dinov2_backbone
+    from bevcar.network.checkpoint import load_dinov2_backbone
 
     vit = timm.create_model("vit_base_patch14_dinov2", pretrained=False, num_classes=0, img_size=518)
     sd = {k: torch.randn_like(v) for k, v in vit.state_dict().items()}

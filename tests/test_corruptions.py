@@ -16,7 +16,7 @@ from test_corruptions_helpers import copy_frame, frames_equal, random_frame
 
 import corruptions
 from bevcar.contract import CAMERA_NAMES, RADAR_MAX_POINTS, RADAR_NAMES
-from corruptions import CorruptionError, SequenceCorruptor, apply, get_corruption, list_corruptions
+from corruptions import CorruptionError, CorruptionStream, apply, get_corruption, list_corruptions
 from corruptions.base import make_rng, stable_hash
 from corruptions.demo_frame import demo_frame, demo_sequence
 from corruptions.io import load_frame, save_frame
@@ -62,7 +62,7 @@ def test_bad_severity_is_an_error_listing_valid_levels(bad: object) -> None:
     with pytest.raises(CorruptionError, match=r"\[1, 2, 3, 4, 5\]"):
         get_corruption("fog")(f, bad)  # type: ignore[arg-type]
     with pytest.raises(CorruptionError):
-        SequenceCorruptor(get_corruption("fog"), bad)  # type: ignore[arg-type]
+        CorruptionStream(get_corruption("fog"), bad)  # type: ignore[arg-type]
 
 
 def test_bad_seed_is_an_error() -> None:
@@ -220,7 +220,7 @@ def test_composite_of_composites_and_lists() -> None:
 
 def test_sequence_corruptor_frozen_frame_and_scene_reset() -> None:
     seq = demo_sequence(6, 24, 48)
-    run = SequenceCorruptor(get_corruption("frozen_frame"), 2, seed=0)
+    run = CorruptionStream(get_corruption("frozen_frame"), 2, seed=0)
     outs = [run(f) for f in seq]
     assert outs[0].meta["corruptions"][-1]["fallback"] == "no history"
     log = outs[5].meta["corruptions"][-1]

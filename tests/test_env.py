@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import sim.env
-from sim.env import ENV_ID, SumoDriveEnv
+import sim.closedloop.env
+from sim.closedloop.env import ENV_ID, SumoDriveEnv
 
 
 def test_check_env_passes_through_make() -> None:
-    env = gym.make(f"sim.env:{ENV_ID}", scenario="highway", duration_s=4.0)
+    env = gym.make(f"sim.closedloop.env:{ENV_ID}", scenario="highway", duration_s=4.0)
     try:
         check_env(env.unwrapped)
     finally:
@@ -23,10 +23,10 @@ def test_check_env_passes_through_make() -> None:
 
 
 def test_registration_is_idempotent_and_module_prefixed() -> None:
-    sim.env.register()
-    sim.env.register()
+    sim.closedloop.env.register()
+    sim.closedloop.env.register()
     assert ENV_ID in gym.registry
-    env = gym.make(f"sim.env:{ENV_ID}", scenario="stopped_vehicle", duration_s=2.0)
+    env = gym.make(f"sim.closedloop.env:{ENV_ID}", scenario="stopped_vehicle", duration_s=2.0)
     obs, info = env.reset(seed=3)
     assert obs.dtype == np.float32 and obs.shape == (8, 200, 200)
     assert env.observation_space.contains(obs)
@@ -36,8 +36,8 @@ def test_registration_is_idempotent_and_module_prefixed() -> None:
 
 def test_sim_imports_no_torch() -> None:
     code = (
-        "import sys, sim.env, sim.suite, sim.perception, sim.planner, sim.surrogate, "
-        "sim.driving_metrics, sim.highway_backend; assert 'torch' not in sys.modules, 'torch imported'"
+        "import sys, sim.closedloop.env, bevcar.suite, sim.closedloop.perception, sim.closedloop.planner, sim.closedloop.surrogate, "
+        "sim.closedloop.recorder, sim.world.highway; assert 'torch' not in sys.modules, 'torch imported'"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
 
@@ -75,7 +75,7 @@ def test_options_and_bad_args() -> None:
 
 
 def test_async_vector_env_runs_sumo_in_separate_processes() -> None:
-    fns = [lambda: gym.make(f"sim.env:{ENV_ID}", scenario="highway", duration_s=3.0) for _ in range(2)]
+    fns = [lambda: gym.make(f"sim.closedloop.env:{ENV_ID}", scenario="highway", duration_s=3.0) for _ in range(2)]
     venv = gym.vector.AsyncVectorEnv(fns, context="spawn")
     try:
         obs, _ = venv.reset(seed=[0, 1])

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from bevcar.contract import MAP_CLASSES, REF_CAMERA_INDEX, rig_cameras
-from sim.gt import rasterize_map, rasterize_target, vehicle_visibility
-from sim.world import EgoState, StaticMap, VehicleBox, WorldState
+from sim.sensors.gt import rasterize_map, rasterize_target, vehicle_visibility
+from sim.world.state import EgoState, StaticMap, VehicleBox, WorldState
 
 CH = {name: i for i, name in enumerate(MAP_CLASSES)}
 
@@ -144,7 +144,7 @@ def test_occluded_vehicle_gets_visibility_1_and_is_invalid() -> None:
 
 @pytest.fixture(scope="module")
 def turn_state() -> WorldState:
-    from sim.sumo_backend import SumoWorld
+    from sim.world.sumo import SumoWorld
 
     with SumoWorld("unprotected_turn") as w:
         return w.reset(0)
@@ -181,7 +181,7 @@ def test_drivable_area_under_the_ego_and_crossing_at_the_junction(turn_state: Wo
 
 def test_carpark_where_the_network_has_one() -> None:
     from scenarios import load_scenario
-    from sim.netmap import static_map
+    from sim.world.netmap import static_map
 
     scn = load_scenario("urban_grid", validate=False)
     smap = static_map(scn.net_file(), scn.network.additional)
@@ -198,7 +198,7 @@ def test_parking_area_stalls_become_carpark(tmp_path: object) -> None:
     from pathlib import Path
 
     from scenarios import load_scenario
-    from sim.netmap import build_static_map
+    from sim.world.netmap import build_static_map
 
     scn = load_scenario("highway", validate=False)
     add = Path(str(tmp_path)) / "pa.add.xml"
@@ -226,7 +226,7 @@ def test_official_corner_order_is_a_subset_of_the_true_footprint() -> None:
 def test_polygons_with_holes_are_cut_open_without_losing_area() -> None:
     from shapely.geometry import Polygon
 
-    from sim.netmap import _polygons
+    from sim.world.netmap import _polygons
 
     block = Polygon([(0, 0), (30, 0), (30, 30), (0, 30)], [[(5, 5), (12, 5), (12, 12), (5, 12)]])
     rings = _polygons(block)

@@ -1,4 +1,4 @@
-"""Hand-checkable scenarios for bevcar.metrics (official IoU rules and robustness metrics)."""
+"""Hand-checkable scenarios for metrics.iou (official IoU rules and robustness metrics)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from bevcar import metrics as M
+from metrics import iou as M
+from metrics import robustness as R
 from bevcar.contract import DEFAULT_GRID, MAP_CLASSES, BEVGrid, BEVTarget, ring_masks
 
 TINY = BEVGrid(Z=2, X=2)  # 2 x 2 cells of 50 m; rings degenerate but valid
@@ -372,78 +373,78 @@ BASE = {"fog": {1: 70.0, 2: 60.0}, "snow": {1: 70.0, 2: 50.0}}
 
 
 def test_ce_and_mce_worked_example():
-    ce = M.corruption_error(MODEL, BASE)
+    ce = R.corruption_error(MODEL, BASE)
     # fog: (40 + 50) / (30 + 40); snow: (30 + 60) / (30 + 50)
     assert ce["fog"] == pytest.approx(100 * 90 / 70)
     assert ce["snow"] == pytest.approx(100 * 90 / 80)
-    assert M.mce(MODEL, BASE) == pytest.approx((100 * 90 / 70 + 100 * 90 / 80) / 2)
-    assert M.mce(BASE, BASE) == pytest.approx(100.0)  # the baseline scores 100 % by definition
-    assert M.mce(MODEL, BASE, corruptions=["fog"]) == pytest.approx(100 * 90 / 70)
+    assert R.mce(MODEL, BASE) == pytest.approx((100 * 90 / 70 + 100 * 90 / 80) / 2)
+    assert R.mce(BASE, BASE) == pytest.approx(100.0)  # the baseline scores 100 % by definition
+    assert R.mce(MODEL, BASE, corruptions=["fog"]) == pytest.approx(100 * 90 / 70)
     frac = {c: {s: v / 100 for s, v in d.items()} for c, d in MODEL.items()}
     frac_b = {c: {s: v / 100 for s, v in d.items()} for c, d in BASE.items()}
-    assert M.mce(frac, frac_b, max_score=1.0) == pytest.approx(M.mce(MODEL, BASE))
+    assert R.mce(frac, frac_b, max_score=1.0) == pytest.approx(R.mce(MODEL, BASE))
 
 
 def test_relative_ce_rr_drop_rra_worked_example():
     # model clean 80, baseline clean 75; fog drops: model 20 + 30 = 50, baseline 5 + 15 = 20
-    rce = M.relative_corruption_error(MODEL, 80.0, BASE, 75.0)
+    rce = R.relative_corruption_error(MODEL, 80.0, BASE, 75.0)
     assert rce["fog"] == pytest.approx(250.0)
-    rr = M.resilience_rate(MODEL, 80.0)
+    rr = R.resilience_rate(MODEL, 80.0)
     assert rr["fog"] == pytest.approx(100 * (60 / 80 + 50 / 80) / 2)
     assert rr["snow"] == pytest.approx(100 * (70 / 80 + 40 / 80) / 2)
-    assert M.mrr(MODEL, 80.0) == pytest.approx((rr["fog"] + rr["snow"]) / 2)
-    drop = M.relative_drop(MODEL, 80.0)
+    assert R.mrr(MODEL, 80.0) == pytest.approx((rr["fog"] + rr["snow"]) / 2)
+    drop = R.relative_drop(MODEL, 80.0)
     assert drop["fog"] == pytest.approx({1: 25.0, 2: 37.5})
-    assert M.mean_relative_drop(MODEL, 80.0)["fog"] == pytest.approx(100 - rr["fog"])
-    rra = M.relative_robustness_accuracy(MODEL, BASE)
+    assert R.mean_relative_drop(MODEL, 80.0)["fog"] == pytest.approx(100 - rr["fog"])
+    rra = R.relative_robustness_accuracy(MODEL, BASE)
     assert rra["fog"] == pytest.approx(100 * (110 / 130 - 1))
-    assert M.mrra(BASE, BASE) == pytest.approx(0.0)
-    assert M.mpc(MODEL) == pytest.approx((55 + 55) / 2)
-    assert M.rpc(MODEL, 80.0) == pytest.approx(100 * 55 / 80)
+    assert R.mrra(BASE, BASE) == pytest.approx(0.0)
+    assert R.mpc(MODEL) == pytest.approx((55 + 55) / 2)
+    assert R.rpc(MODEL, 80.0) == pytest.approx(100 * 55 / 80)
 
 
 def test_fusion_gain():
     fusion = {"fog": {1: 60.0, 2: 50.0}, "radar_dropout": {1: 57.0, 3: 45.0}}
     camera = {"fog": {1: 55.0, 2: 52.0}}
-    g = M.fusion_gain(fusion, camera, camera_clean=48.8)
+    g = R.fusion_gain(fusion, camera, camera_clean=48.8)
     assert g["fog"] == pytest.approx({1: 5.0, 2: -2.0})
     assert g["radar_dropout"] == pytest.approx({1: 57.0 - 48.8, 3: 45.0 - 48.8})
     with pytest.raises(ValueError, match="camera_clean"):
-        M.fusion_gain(fusion, camera)
+        R.fusion_gain(fusion, camera)
 
 
 def test_robustness_key_errors():
     with pytest.raises(ValueError, match="lacks"):
-        M.corruption_error(MODEL, {"fog": BASE["fog"]})
+        R.corruption_error(MODEL, {"fog": BASE["fog"]})
     with pytest.raises(ValueError, match="severities of 'fog' differ"):
-        M.corruption_error(MODEL, {"fog": {1: 70.0}, "snow": BASE["snow"]})
+        R.corruption_error(MODEL, {"fog": {1: 70.0}, "snow": BASE["snow"]})
     with pytest.raises(ValueError, match="no scores for corruption"):
-        M.mce(MODEL, BASE, corruptions=["rain"])
+        R.mce(MODEL, BASE, corruptions=["rain"])
     with pytest.raises(ValueError, match="zero"):
-        M.corruption_error({"fog": {1: 50.0}}, {"fog": {1: 100.0}})
+        R.corruption_error({"fog": {1: 50.0}}, {"fog": {1: 100.0}})
     with pytest.raises(ValueError, match="above max_score"):
-        M.corruption_error({"fog": {1: 150.0}}, {"fog": {1: 50.0}})
+        R.corruption_error({"fog": {1: 150.0}}, {"fog": {1: 50.0}})
     with pytest.raises(ValueError, match="clean"):
-        M.resilience_rate(MODEL, 0.0)
+        R.resilience_rate(MODEL, 0.0)
     with pytest.raises(ValueError, match="non-empty"):
-        M.mrr({}, 50.0)
+        R.mrr({}, 50.0)
     with pytest.raises(ValueError, match="finite"):
-        M.mrr({"fog": {1: math.nan}}, 50.0)
+        R.mrr({"fog": {1: math.nan}}, 50.0)
     with pytest.raises(ValueError, match="twice"):
-        M.mrr({"fog": {1: 1.0, "1": 2.0}}, 50.0)
+        R.mrr({"fog": {1: 1.0, "1": 2.0}}, 50.0)
 
 
 def test_json_string_severities_match_int_ones():
     from_json = json.loads(json.dumps(BASE))  # keys became "1", "2"
-    assert M.corruption_error(MODEL, from_json) == M.corruption_error(MODEL, BASE)
+    assert R.corruption_error(MODEL, from_json) == R.corruption_error(MODEL, BASE)
 
 
 def test_mean_std_and_summary():
-    m, s = M.mean_std([1.0, 2.0, 3.0])
+    m, s = R.mean_std([1.0, 2.0, 3.0])
     assert (m, s) == pytest.approx((2.0, 1.0))
-    assert M.mean_std([4.0]) == (4.0, 0.0)
-    summary = M.robustness_summary(MODEL, 80.0, baseline_scores=BASE, baseline_clean=75.0)
-    assert summary["mce"] == pytest.approx(M.mce(MODEL, BASE))
+    assert R.mean_std([4.0]) == (4.0, 0.0)
+    summary = R.robustness_summary(MODEL, 80.0, baseline_scores=BASE, baseline_clean=75.0)
+    assert summary["mce"] == pytest.approx(R.mce(MODEL, BASE))
     assert summary["per_corruption"]["fog"]["rel_ce"] == pytest.approx(250.0)
     assert summary["per_corruption"]["fog"]["mean"] == pytest.approx(55.0)
     json.dumps(summary, allow_nan=False)
@@ -463,7 +464,7 @@ def test_custom_rings_must_be_given_again_on_reload():
 
 
 def test_rows_feed_the_table_writer():
-    from bevcar.tables import Table, to_markdown
+    from reports.format import Table, to_markdown
 
     acc = M.IoUAccumulator(TINY)
     acc.update(
@@ -474,8 +475,8 @@ def test_rows_feed_the_table_writer():
     assert rows[2]["vehicle"] is None and rows[1]["frames"] == 1
     md = to_markdown(Table.from_rows(rows, decimals=1))
     assert md.splitlines()[2].startswith("| ALL   |      1 |   100.0 |")
-    summary = M.robustness_summary(MODEL, 80.0, baseline_scores=BASE, baseline_clean=75.0)
-    rrows = M.robustness_rows(summary)
+    summary = R.robustness_summary(MODEL, 80.0, baseline_scores=BASE, baseline_clean=75.0)
+    rrows = R.robustness_rows(summary)
     assert [r["corruption"] for r in rrows] == ["fog", "snow", "mean"]
     assert rrows[-1]["ce"] == pytest.approx(summary["mce"])
     assert rrows[-1]["drop"] == pytest.approx(100 - summary["mrr"])

@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from bevcar.config import PRESETS, BEVCarConfig, get_config
+from bevcar.network.config import PRESETS, BEVCarConfig, get_config
 from bevcar.contract import DEFAULT_GRID, BEVTarget
-from bevcar.deform_attn import MSDeformAttn, bev_reference_points, ms_deform_attn_core
-from bevcar.inference import batch_to_tensors, predict
-from bevcar.losses import bevcar_loss
-from bevcar.model import BEVCar, ModelInputError
-from bevcar.pipeline import collate, collate_targets
+from bevcar.network.deform_attn import MSDeformAttn, bev_reference_points, ms_deform_attn_core
+from bevcar.predictor import batch_to_tensors, predict
+from bevcar.network.losses import bevcar_loss
+from bevcar.network.model import BEVCar, ModelInputError
+from bevcar.data.pipeline import collate, collate_targets
 from conftest import synthetic_frame
 
 

@@ -1,7 +1,7 @@
 """nuScenes export of simulated scenes and the nuScenes loader, checked against the simulator.
 
 A short simulated scene (SUMO when it is available, else the hand-built demo world) is written
-with ``sim.export_nuscenes`` and read back through ``bevcar.nuscenes_data``; frames and targets
+with ``sim.tools.export_nuscenes`` and read back through ``bevcar.data.nuscenes``; frames and targets
 must equal what the simulator gives directly (images up to JPEG loss, geometry to float
 tolerance, vehicle masks exactly, map masks up to 1-px edge rasterisation, see
 ``test_map_masks_match_up_to_edge_pixels``).
@@ -17,7 +17,7 @@ import pytest
 from numpy.typing import NDArray
 
 from bevcar.contract import RADAR_FIELD_INDEX, RADAR_NAMES, RADAR_SWEEPS, RadarPoints
-from bevcar.nuscenes_data import (
+from bevcar.data.nuscenes import (
     DatarootError,
     NuScenesDataError,
     NuScenesFrames,
@@ -29,7 +29,7 @@ from bevcar.nuscenes_data import (
     load_drn_split,
     split_scene_names,
 )
-from sim.export_nuscenes import (
+from sim.tools.export_nuscenes import (
     TIMESTAMP_BASE_US,
     ExportError,
     export_scene,
@@ -43,12 +43,12 @@ N_FRAMES = 3
 def _simulated_steps() -> tuple[list[tuple[Any, Any]], str]:
     """(steps, scenario name): SUMO's urban_grid, or the demo world when SUMO is unavailable."""
     try:
-        from sim.export_nuscenes import simulate_scene
+        from sim.tools.export_nuscenes import simulate_scene
 
         return simulate_scene("urban_grid", N_FRAMES, 0, size="tiny"), "urban_grid"
     except ImportError:
-        from sim.frames import advance_world, demo_world
-        from sim.sensors import SensorRig, SensorRigConfig
+        from sim.sensors.demo import advance_world, demo_world
+        from sim.sensors.rig import SensorRig, SensorRigConfig
 
         rig = SensorRig(SensorRigConfig.named("tiny"))
         steps = []
@@ -61,7 +61,7 @@ def _simulated_steps() -> tuple[list[tuple[Any, Any]], str]:
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     """Simulate, export, load (official and cyclic corner order) and rasterise the sim targets."""
-    from sim.gt import rasterize_target
+    from sim.sensors.gt import rasterize_target
 
     steps, scenario = _simulated_steps()
     root = tmp_path_factory.mktemp("sim_nusc")
@@ -117,8 +117,8 @@ def _sorted(rp: RadarPoints) -> NDArray[np.float64]:
 
 def test_radar_matches_simulator(exported: dict[str, Any]) -> None:
     for (_, sim), (frame, _) in zip(exported["steps"], exported["loaded"], strict=True):
-        assert len(frame.radar) == len(sim.radar) > 0
-        a, b = _sorted(frame.radar), _sorted(sim.radar)
+        assert len(frame.radar) == len(sim.sensors.radar) > 0
+        a, b = _sorted(frame.radar), _sorted(sim.sensors.radar)
         xyz = slice(0, 3)
         # xyz went through float32 sensor-frame coordinates, the time lag through µs timestamps
         np.testing.assert_allclose(a[:, xyz], b[:, xyz], atol=1e-4)
@@ -148,7 +148,7 @@ def test_vehicle_masks_match_simulator(exported: dict[str, Any]) -> None:
 
 def test_map_masks_match_up_to_edge_pixels(exported: dict[str, Any]) -> None:
     """The devkit clips every polygon / line to the patch before rounding (polygons) or truncating
-    (lines) its vertices; sim.gt rounds the original vertices and lets cv2 clip. Long edges that
+    (lines) its vertices; sim.sensors.gt rounds the original vertices and lets cv2 clip. Long edges that
     leave the patch therefore land up to 1 px apart: every differing pixel must lie on an edge of
     both masks, and the interiors must agree."""
     import cv2

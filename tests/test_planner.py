@@ -6,9 +6,9 @@ import math
 
 import numpy as np
 
-from sim.perception import FunctionProvider
-from sim.planner import Planner, PlannerConfig, RouteView, SLICE_M, default_ego_T_ref, idm_accel
-from sim.suite import EpisodeSpec, run_episode
+from sim.closedloop.perception import FunctionProvider
+from sim.closedloop.planner import Planner, PlannerConfig, RouteView, SLICE_M, default_ego_T_ref, idm_accel
+from bevcar.suite import EpisodeSpec, run_episode
 
 
 def _straight_route(length_m: float = 60.0) -> RouteView:

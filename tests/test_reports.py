@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from bevcar.tables import to_csv, to_latex, to_markdown
+from reports.format import to_csv, to_latex, to_markdown
 from reports import ReportError
 from reports.__main__ import main
 from reports.build import build_report
@@ -27,7 +27,7 @@ from reports.figures import driving_vs_iou, iou_vs_severity
 from reports.html import table_html
 from reports.loaders import add_model_mce, detect_kind, load_inputs, load_robustness, load_suite
 from reports.qualitative import BLUE, GREEN, RED, error_map
-from reports.stats import poisson_rate_ci, rank_correlation
+from metrics.stats import poisson_rate_ci, rank_correlation
 from reports.tables import (
     closed_loop_groups,
     closed_loop_table,
@@ -171,7 +171,7 @@ def test_suite_reader_accepts_nested_fields_and_torn_lines(tmp_path):
 
 
 def test_sim_suite_output_is_read_and_shared_oracle_counted_once(tmp_path):
-    """episodes.jsonl as sim.suite writes it; two suites repeat the same oracle episodes."""
+    """episodes.jsonl as bevcar.suite writes it; two suites repeat the same oracle episodes."""
     for name in ("a", "b"):
         shutil.copytree(SUITE_SIM, tmp_path / name)
     suites = load_inputs([tmp_path / "a", tmp_path / "b"]).suites

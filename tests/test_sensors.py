@@ -1,4 +1,4 @@
-"""Tests of the synthetic sensors (sim.camera, sim.radar, sim.sensors, sim.frames, sim.dataset).
+"""Tests of the synthetic sensors (sim.sensors.camera, sim.sensors.radar, sim.sensors.rig, sim.sensors.demo, sim.tools.dataset).
 
 Geometry is checked against an independent per-pixel ray caster written here (ray-box slab test
 and ray-ground intersection from K^-1 and the rig extrinsics), and against the pinhole formula
@@ -30,7 +30,7 @@ from bevcar.contract import (
     rig_radars,
     transform_points,
 )
-from sim.camera import (
+from sim.sensors.camera import (
     CameraRenderer,
     Lighting,
     RigJitter,
@@ -38,9 +38,9 @@ from sim.camera import (
     rig_camera_models,
     vehicle_pixels,
 )
-from sim.radar import RadarConfig, RadarSimulator, in_field_of_view
-from sim.sensors import SensorRig, SensorRigConfig
-from sim.world import EgoState, StaticMap, VehicleBox, WorldState
+from sim.sensors.radar import RadarConfig, RadarSimulator, in_field_of_view
+from sim.sensors.rig import SensorRig, SensorRigConfig
+from sim.world.state import EgoState, StaticMap, VehicleBox, WorldState
 
 W, H = 224, 112  # tiny, as the network's tiny config
 MAGENTA = (250, 0, 250)
@@ -114,7 +114,7 @@ def _labels(images: np.ndarray) -> np.ndarray:
 
 def _raycast(world: WorldState, w: int = W, h: int = H) -> np.ndarray:
     """(6, H, W) int: 1 + index of the first vehicle each pixel ray hits (0: none). Independent of
-    sim.camera: rays from K^-1 and ego_T_cam, slab test in each box frame."""
+    sim.sensors.camera: rays from K^-1 and ego_T_cam, slab test in each box frame."""
     K, E = rig_cameras(w, h)
     world_T_ego = world.ego.world_T_ego
     out = np.zeros((6, h, w), int)
@@ -311,8 +311,8 @@ def test_ground_texture_is_where_the_camera_model_puts_it() -> None:
 def test_ground_texture_windows_are_world_aligned() -> None:
     """Texture windows built around different points agree where they overlap (grain included),
     so re-centring while driving shows no jump."""
-    from sim.camera import build_ground_texture
-    from sim.frames import demo_map
+    from sim.sensors.camera import build_ground_texture
+    from sim.sensors.demo import demo_map
 
     m = demo_map()
     a = build_ground_texture(m, (120.0, 80.0), 60.0, 0.1)
@@ -327,7 +327,7 @@ def test_ground_texture_windows_are_world_aligned() -> None:
 
 def test_general_pose_path_matches_planar_fast_path() -> None:
     """The slow ray-plane path (used for non-planar ego poses) agrees with the precomputed one."""
-    from sim.frames import demo_world
+    from sim.sensors.demo import demo_world
 
     world = demo_world()
     r = CameraRenderer(rig_camera_models(W, H))
@@ -475,7 +475,7 @@ def test_radar_nearer_vehicle_shadows_farther_one() -> None:
 
 
 def test_radar_fields_sweeps_and_time_lags() -> None:
-    from sim.frames import demo_world
+    from sim.sensors.demo import demo_world
 
     cfg = RadarConfig()
     pts = RadarSimulator(rig_radars(), cfg).simulate(demo_world(), np.random.default_rng(5))
@@ -527,7 +527,7 @@ def test_radar_fields_sweeps_and_time_lags() -> None:
 
 
 def test_same_seed_same_frame_and_seed_changes_radar() -> None:
-    from sim.frames import demo_world
+    from sim.sensors.demo import demo_world
 
     rig = SensorRig(SensorRigConfig(width=W, height=H))
     a = rig.render(demo_world(), "f", np.random.default_rng(7))
@@ -544,7 +544,7 @@ def test_same_seed_same_frame_and_seed_changes_radar() -> None:
 
 
 def test_sensor_frame_contract_and_demo_frame() -> None:
-    from sim.frames import demo_frame
+    from sim.sensors.demo import demo_frame
 
     f = demo_frame()
     f.validate()
@@ -567,7 +567,7 @@ def test_sensor_frame_contract_and_demo_frame() -> None:
 
 
 def f_world() -> WorldState:
-    from sim.frames import demo_world
+    from sim.sensors.demo import demo_world
 
     return demo_world()
 
@@ -587,8 +587,8 @@ def _target(seed: int) -> BEVTarget:
 
 @pytest.mark.parametrize("codec", ["png", "jpg"])
 def test_dataset_write_read_round_trip(tmp_path, codec: str) -> None:
-    from sim.dataset import DatasetFormatError, DatasetWriter, FrameDataset
-    from sim.frames import advance_world, demo_world
+    from sim.tools.dataset import DatasetFormatError, DatasetWriter, FrameDataset
+    from sim.sensors.demo import advance_world, demo_world
 
     rig = SensorRig(SensorRigConfig(width=W, height=H))
     frames = [
@@ -637,7 +637,7 @@ def test_dataset_write_read_round_trip(tmp_path, codec: str) -> None:
 
 
 def test_render_cli_demo_writes_png(tmp_path) -> None:
-    from sim.render import main
+    from sim.tools.render import main
 
     assert (
         main(["--demo", "--steps", "2", "--every", "2", "--size", "tiny", "--out", str(tmp_path)])
@@ -649,8 +649,8 @@ def test_render_cli_demo_writes_png(tmp_path) -> None:
 
 
 def test_dataset_cli_demo(tmp_path) -> None:
-    pytest.importorskip("sim.gt")
-    from sim.dataset import FrameDataset, main
+    pytest.importorskip("sim.sensors.gt")
+    from sim.tools.dataset import FrameDataset, main
 
     out = tmp_path / "ds"
     assert (
@@ -669,8 +669,8 @@ def test_dataset_cli_demo(tmp_path) -> None:
 
 
 def test_cli_argument_errors_name_the_fix(tmp_path, capsys) -> None:
-    from sim.dataset import main as dataset_main
-    from sim.render import main as render_main
+    from sim.tools.dataset import main as dataset_main
+    from sim.tools.render import main as render_main
 
     with pytest.raises(SystemExit):
         render_main(["--out", str(tmp_path)])
@@ -682,8 +682,8 @@ def test_cli_argument_errors_name_the_fix(tmp_path, capsys) -> None:
 
 def test_sim_sensors_import_no_torch() -> None:
     code = (
-        "import sys, sim.camera, sim.radar, sim.sensors, sim.frames, sim.dataset, sim.render; "
-        "bad = [m for m in ('torch', 'corruptions', 'reports', 'bevcar.model') if m in sys.modules]; "
+        "import sys, sim.sensors.camera, sim.sensors.radar, sim.sensors.rig, sim.sensors.demo, sim.tools.dataset, sim.tools.render; "
+        "bad = [m for m in ('torch', 'corruptions', 'reports', 'bevcar.network.model') if m in sys.modules]; "
         "print(bad); sys.exit(1 if bad else 0)"
     )
     res = subprocess.run(
@@ -693,7 +693,7 @@ def test_sim_sensors_import_no_torch() -> None:
 
 
 def test_demo_sequence_is_a_moving_history() -> None:
-    from sim.frames import demo_sequence
+    from sim.sensors.demo import demo_sequence
 
     seq = demo_sequence(3)
     assert [f.timestamp_us for f in seq] == sorted(f.timestamp_us for f in seq)
@@ -705,7 +705,7 @@ def test_demo_sequence_is_a_moving_history() -> None:
 
 def test_world_state_replace_keeps_working() -> None:
     """advance_world moves ego and vehicles at constant velocity (used by the demo CLIs)."""
-    from sim.frames import advance_world, demo_world
+    from sim.sensors.demo import advance_world, demo_world
 
     w0 = demo_world()
     w1 = advance_world(w0, 2.0)

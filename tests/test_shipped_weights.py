@@ -10,10 +10,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bevcar.checkpoint import SHIPPED_WEIGHTS, load_model, shipped_weights
-from bevcar.config import get_config
-from bevcar.inference import predict
-from bevcar.metrics import IoUAccumulator
+from bevcar.network.checkpoint import SHIPPED_WEIGHTS, load_model, shipped_weights
+from bevcar.network.config import get_config
+from bevcar.predictor import predict
+from metrics.iou import IoUAccumulator
 from corruptions import get_corruption
 from sim.frame_source import EVAL_SEED_OFFSET, SimStreamSpec, sim_frames
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from sim.suite import EpisodeSpec, main, read_episodes, run_suite
+from bevcar.suite import EpisodeSpec, main, read_episodes, run_suite
 
 ROOT = Path(__file__).resolve().parents[1]
 SCHEMA = (
@@ -80,7 +80,7 @@ def test_resume_after_kill_gives_the_same_summary(tmp_path: Path) -> None:
     args = [str(suite), "--perception", "oracle", "--duration-s", "8"]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     killed = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-m", "sim.suite", *args, "--out", str(killed)], cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen([sys.executable, "-m", "bevcar.suite", *args, "--out", str(killed)], cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 60
     path = killed / "episodes.jsonl"
     while time.time() < deadline and not (path.is_file() and len(read_episodes(path)) >= 1):

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from scenarios import DemandSpec, EventSpec, list_scenarios, load_scenario, scenario_from_net
-from sim.sumo_backend import SumoAlreadyRunningError, SumoWorld
-from sim.world import EGO_REAR_AXLE_TO_CENTRE_M, WorldState
+from sim.world.sumo import SumoAlreadyRunningError, SumoWorld
+from sim.world.state import EGO_REAR_AXLE_TO_CENTRE_M, WorldState
 
 
 @pytest.fixture
@@ -200,8 +200,8 @@ class _LaneStub:
 
 
 def test_at_fault_rule_follows_nuplan_classes() -> None:
-    from sim.sumo_backend import _clip_convex
-    from sim.world import EgoState, VehicleBox
+    from sim.world.sumo import _clip_convex
+    from sim.world.state import EgoState, VehicleBox
 
     square = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]])
     np.testing.assert_allclose(_clip_convex(square, square + 1.0).mean(axis=0), (1.5, 1.5))

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from bevcar.contract import BEVTarget
-from sim.perception import SurrogateProvider, make_provider
-from sim.surrogate import PAPER_TARGETS, PROFILES, SurrogatePEM, dataset_iou, load_params
+from sim.closedloop.perception import SurrogateProvider, make_provider
+from sim.closedloop.surrogate import PAPER_TARGETS, PROFILES, SurrogatePEM, dataset_iou, load_params
 
 
 def _targets(n: int = 30, seed: int = 0) -> list[BEVTarget]:

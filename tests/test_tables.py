@@ -1,4 +1,4 @@
-"""Golden-string tests of bevcar.tables (Markdown, CSV, LaTeX booktabs, console text)."""
+"""Golden-string tests of reports.format (Markdown, CSV, LaTeX booktabs, console text)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from bevcar.tables import (
+from reports.format import (
     Column,
     Table,
     as_table,

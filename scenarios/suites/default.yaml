@@ -1,5 +1,5 @@
 name: default
-description: Every shipped scenario, three seeds each (used by sim.suite).
+description: Every shipped scenario, three seeds each (used by bevcar.suite).
 scenarios:
   - urban_grid
   - highway

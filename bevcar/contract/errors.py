@@ -1,0 +1,54 @@
+"""Error types of the testbed's boundaries, and the one way a CLI turns them into one line.
+
+Every input that crosses a boundary (command line, config, file, checkpoint, scenario) is checked
+there; a bad one raises the error type of that boundary kind with a message that names the problem
+and the fix. The entry points catch :class:`BoundaryError` in :func:`run_cli` and print it as one
+``prog: error: ...`` line with exit status 2, the same status argparse uses for its own errors.
+Anything else is a bug and keeps its traceback.
+
+Domain errors (``CorruptionError``, ``ContractError``, ``ReportError``, ...) subclass one of these
+kinds, so callers can catch either the precise type or the kind.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+
+#: Exit status of a run stopped by bad input (argparse's own usage errors exit 2 as well).
+EXIT_USAGE = 2
+
+
+class BoundaryError(ValueError):
+    """Bad input at a boundary of the testbed; shown to the user as one line, exit status 2."""
+
+
+class UsageError(BoundaryError):
+    """A command-line argument or option value that cannot work (names the option and the fix)."""
+
+
+class ConfigError(BoundaryError):
+    """A configuration value (preset, corruption, profile, planner setting) that does not exist
+    or is out of range."""
+
+
+class FileFormatError(BoundaryError):
+    """A file or folder that is missing, of the wrong kind, or not in the expected format."""
+
+
+class CheckpointError(BoundaryError):
+    """A weights file that cannot be loaded into the requested model (missing, unexpected or
+    mis-shaped keys are listed, and the preset that would fit is named)."""
+
+
+class ScenarioError(BoundaryError):
+    """A scenario, suite or SUMO network that is malformed or missing."""
+
+
+def run_cli(prog: str, body: Callable[[], int]) -> int:
+    """Run a CLI body; a :class:`BoundaryError` becomes ``prog: error: message`` and exit 2."""
+    try:
+        return body()
+    except BoundaryError as err:
+        print(f"{prog}: error: {err}", file=sys.stderr)
+        return EXIT_USAGE

@@ -1,0 +1,115 @@
+"""VoxelNet radar encoder (stacked VFE + 3-D conv middle layers), as the official BEVCar uses it.
+
+Input: the voxel buffers built by ``bevcar.data.pipeline.voxelize_radar`` -- per voxel up to T = 10
+points of 7 features [z_mem, y_mem, x_mem, rcs, vx, vy, 1]. Output: a (B, 2 * C_mid, Z, X) BEV
+map with channel index 2 * c + y.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class FCN(nn.Module):
+    """Linear -> BatchNorm1d over every (voxel, slot) position (padding included) -> ReLU."""
+
+    def __init__(self, cin: int, cout: int) -> None:
+        super().__init__()
+        self.linear = nn.Linear(cin, cout)
+        self.bn = nn.BatchNorm1d(cout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        shape = x.shape[:-1]
+        y = self.linear(x.reshape(-1, x.shape[-1]))
+        return torch.relu(self.bn(y)).view(*shape, -1)
+
+
+class VFE(nn.Module):
+    """Voxel feature encoding: pointwise FCN, max over slots, concat, then the point mask.
+
+    Official quirk kept: the max over the T slots also sees empty slots (their FCN output is
+    ReLU(BN(bias)), not zero); the mask is multiplied in only after the concatenation.
+    """
+
+    def __init__(self, cin: int, cout: int) -> None:
+        super().__init__()
+        self.fcn = FCN(cin, cout // 2)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        pwf = self.fcn(x)  # (B, K, T, cout/2)
+        laf = pwf.max(dim=2, keepdim=True)[0].expand_as(pwf)
+        return torch.cat((pwf, laf), dim=-1) * mask[..., None]
+
+
+class SVFE(nn.Module):
+    """Stacked VFE: VFE(7->32), VFE(32->128), FCN(128->128), mask, max over slots."""
+
+    def __init__(self, cin: int = 7, cout: int = 128) -> None:
+        super().__init__()
+        self.vfe_1 = VFE(cin, 32)
+        self.vfe_2 = VFE(32, cout)
+        self.fcn = FCN(cout, cout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x (B, K, T, 7) -> (B, K, C)."""
+        mask = (x.max(dim=-1)[0] != 0).to(x.dtype)  # (B, K, T): a point exists
+        x = self.vfe_2(self.vfe_1(x, mask), mask)
+        x = self.fcn(x) * mask[..., None]
+        return x.max(dim=2)[0]
+
+
+class Conv3dBN(nn.Module):
+    """Conv3d (bias) -> BatchNorm3d -> ReLU."""
+
+    def __init__(self, cin: int, cout: int, stride: tuple[int, int, int], padding: tuple[int, int, int]) -> None:
+        super().__init__()
+        self.conv = nn.Conv3d(cin, cout, 3, stride=stride, padding=padding)
+        self.bn = nn.BatchNorm3d(cout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.relu(self.bn(self.conv(x)))
+
+
+class CML(nn.Module):
+    """Convolutional middle layers: height 8 -> 4 -> 2 at full BEV resolution."""
+
+    def __init__(self, cin: int = 128, cmid: int = 64) -> None:
+        super().__init__()
+        self.conv3d_1 = Conv3dBN(cin, cmid, (2, 1, 1), (1, 1, 1))
+        self.conv3d_2 = Conv3dBN(cmid, cmid, (1, 1, 1), (0, 1, 1))
+        self.conv3d_3 = Conv3dBN(cmid, cmid, (1, 1, 1), (1, 1, 1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.conv3d_3(self.conv3d_2(self.conv3d_1(x)))
+
+
+class VoxelNet(nn.Module):
+    """Radar voxels -> BEV map (B, 2 * cmid, Z, X), channel = 2 * c + y."""
+
+    def __init__(self, grid_zyx: tuple[int, int, int], svfe_dim: int = 128, cmid: int = 64) -> None:
+        super().__init__()
+        self.Z, self.Y, self.X = grid_zyx
+        self.svfe = SVFE(7, svfe_dim)
+        self.cml = CML(svfe_dim, cmid)
+
+    def scatter(self, voxel_feats: torch.Tensor, voxel_coords: torch.Tensor) -> torch.Tensor:
+        """Write (B, K, C) voxel features to a dense (B, C, Y, Z, X) grid at their (z, y, x) coords.
+
+        Every unused slot has coords (0, 0, 0); that cell is cleared afterwards (official "singularity").
+        """
+        B, K, C = voxel_feats.shape
+        Z, Y, X = self.Z, self.Y, self.X
+        c = voxel_coords.long()
+        lin = c[..., 0] * (Y * X) + c[..., 1] * X + c[..., 2]  # (B, K)
+        dense = voxel_feats.new_zeros(B, Z * Y * X, C)
+        dense.scatter_(1, lin[..., None].expand(B, K, C), voxel_feats)
+        dense[:, 0] = 0
+        return dense.view(B, Z, Y, X, C).permute(0, 4, 2, 1, 3)
+
+    def forward(self, voxel_features: torch.Tensor, voxel_coords: torch.Tensor) -> torch.Tensor:
+        """voxel_features (B, K, T, 7), voxel_coords (B, K, 3) -> (B, 2 * cmid, Z, X)."""
+        x = self.scatter(self.svfe(voxel_features), voxel_coords)
+        x = self.cml(x)  # (B, cmid, 2, Z, X)
+        B, C, Yr, Z, X = x.shape
+        return x.reshape(B, C * Yr, Z, X)

@@ -1,0 +1,394 @@
+"""A deterministic, attributable BEV planner (closed-loop-metrics.md section 7).
+
+Why this design: it has no learned parameters, so closed-loop outcomes reflect perception, and
+every decision can be traced to a BEV channel: vehicle cells in the corridor -> IDM lead gap
+(phantom braking / missed obstacles), perceived stop lines and crossings -> stopping targets at
+red signals, perceived drivable area -> end-of-road stops. Route and reference path are
+privileged simulator data (:class:`RouteView`); the planner never sees the environment.
+
+Pipeline per step (10 Hz):
+
+1. corridor = ego footprint width + 2 x 0.3 m swept along the reference path in 0.5 m slices up
+   to ``H = min(50 m, 4 s * v + 10 m)``; a slice is *occupied* when at least
+   ``min_hits`` lateral samples (0.5 m apart, i.e. about 0.5 m^2) have P(vehicle) >= tau;
+2. lead gap = distance from the ego's front bumper to the first occupied slice; an alpha-beta
+   tracker on the gap gives the lead speed (v_lead = 0 while the track is younger than 3 frames);
+3. IDM (a_max 1.5, b 2.0, T 1.5 s, s0 2 m, v0 = speed limit) on the lead and on every stopping
+   target (treated as a standing obstacle), clamped to [-6, 2] m/s^2; emergency brake at
+   -6 m/s^2 when the TTC to the lead along the path is < 1 s;
+4. pure pursuit (lookahead max(3 m, 1 s * v)) on the reference path -> curvature (1/m).
+
+Additions needed for a < 2 % oracle collision rate in the SUMO suites (all configurable in
+:class:`PlannerConfig`):
+
+* assured clear distance: v0 is capped so the ego can stop within the BEV range
+  (``sqrt(2 * 5 m/s^2 * 44 m)`` ~ 21 m/s); the 50 m grid cannot see further;
+* curve speed: a constant deceleration that reaches each curve ahead at ``a_lat <= 2.5 m/s^2``;
+* give way at minor links and permissive greens (``RouteView.yield_at_m``): wait at the entry
+  while perceived vehicles occupy 30 m around the conflict point (ego corridor excluded);
+* junction caution: inside junction interiors (and 12 m after) the first 8 m of the corridor are
+  widened by 1.5 m per side, so crossing or corner-cutting vehicles are braked for.
+
+All of them read only the perceived BEV (plus privileged route data), so their failures are
+perception failures and stay attributable.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from bevcar.contract import DEFAULT_GRID, BEVGrid, invert_rigid, rig_cameras, REF_CAMERA_INDEX
+from sim.world.state import EGO_REAR_AXLE_TO_CENTRE_M
+
+#: BEV channels the planner reads.
+DRIVABLE_CH, CROSSING_CH, STOP_LINE_CH, VEHICLE_CH = 0, 2, 4, 7
+#: Slice length along the path (m).
+SLICE_M = 0.5
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Planner parameters (defaults from closed-loop-metrics.md section 7)."""
+
+    tau: float = 0.5
+    a_max_mps2: float = 1.5
+    b_comf_mps2: float = 2.0
+    headway_s: float = 1.5
+    s0_m: float = 2.0
+    accel_min_mps2: float = -6.0
+    accel_max_mps2: float = 2.0
+    emergency_ttc_s: float = 1.0
+    corridor_margin_m: float = 0.3
+    horizon_max_m: float = 50.0
+    min_hits: int = 2
+    track_min_age: int = 3
+    alpha: float = 0.5
+    beta: float = 0.2
+    persist_frames: int = 1
+    lookahead_min_m: float = 3.0
+    lookahead_s: float = 1.0
+    curvature_max_1pm: float = 0.5
+    lat_accel_max_mps2: float = 2.5
+    stop_margin_m: float = 1.0
+    stop_search_before_m: float = 15.0
+    stop_search_after_m: float = 3.0
+    stop_fallback: bool = True
+    drivable_gap_m: float = 3.0
+    drivable_check_m: float = 20.0
+    yield_radius_m: float = 30.0
+    near_range_m: float = 8.0
+    near_widen_m: float = 1.5
+    yield_min_cells: int = 4
+    sight_distance_m: float = 44.0
+    sight_decel_mps2: float = 5.0
+    ego_length_m: float = 4.084
+    ego_width_m: float = 1.73
+
+
+@dataclass(frozen=True)
+class RouteView:
+    """Privileged route input, in the ego frame (x forward, y left, metres, rear-axle origin).
+
+    Attributes:
+        path_ego_xy_m: (K, 2) reference path points from the ego's projection onto the route,
+            spaced SLICE_M apart along the path.
+        speed_limit_mps: the lane speed limit (IDM v0).
+        stop_at_m: path distance (from the rear axle) of the junction entry where the ego must
+            stop (red / yellow signal or stop sign), None when no stop is required.
+        remaining_m: remaining route length.
+    """
+
+    path_ego_xy_m: NDArray[np.float64]
+    speed_limit_mps: float
+    stop_at_m: float | None = None
+    remaining_m: float = math.inf
+    yield_at_m: float | None = None
+    conflict_ego_xy_m: tuple[float, float] | None = None
+    junction_zones_m: tuple[tuple[float, float], ...] = ()
+
+
+@dataclass(frozen=True)
+class PlanOutput:
+    """One planner decision and the evidence behind it (for attribution)."""
+
+    accel_mps2: float
+    curvature_1pm: float
+    lead_gap_m: float
+    lead_speed_mps: float
+    lead_ttc_s: float
+    emergency: bool
+    stop_target_m: float
+    reason: str
+    corridor_rows: NDArray[np.int64] = field(repr=False, default_factory=lambda: np.zeros(0, np.int64))
+    corridor_cols: NDArray[np.int64] = field(repr=False, default_factory=lambda: np.zeros(0, np.int64))
+    corridor_slice: NDArray[np.int64] = field(repr=False, default_factory=lambda: np.zeros(0, np.int64))
+    front_offset_m: float = 0.0
+
+    def corridor_mask(self, grid: BEVGrid = DEFAULT_GRID) -> NDArray[np.bool_]:
+        """(Z, X) bool corridor of this step."""
+        m = np.zeros((grid.Z, grid.X), dtype=bool)
+        m[self.corridor_rows, self.corridor_cols] = True
+        return m
+
+
+def default_ego_T_ref() -> NDArray[np.float64]:
+    """CAM_FRONT pose in the ego frame of the nuScenes rig (the BEV grid's frame)."""
+    return rig_cameras()[1][REF_CAMERA_INDEX]
+
+
+def ego_xy_to_rowcol_affine(
+    ego_T_ref: NDArray[np.floating], grid: BEVGrid = DEFAULT_GRID
+) -> NDArray[np.float64]:
+    """(2, 3) affine A with (row, col) = A @ (x_ego, y_ego, 1) on the ground plane."""
+    mem_T_ego = grid.mem_T_ref() @ invert_rigid(ego_T_ref)
+    a = np.zeros((2, 3))
+    a[0] = mem_T_ego[2, [0, 1, 3]]  # row = z_mem
+    a[1] = mem_T_ego[0, [0, 1, 3]]  # col = x_mem
+    return a
+
+
+def idm_accel(
+    v_mps: float, v0_mps: float, gap_m: float, v_lead_mps: float, cfg: PlannerConfig
+) -> float:
+    """IDM acceleration for speed v behind an obstacle ``gap_m`` ahead moving at ``v_lead_mps``."""
+    v0 = max(v0_mps, 0.1)
+    free = 1.0 - (max(v_mps, 0.0) / v0) ** 4
+    if not math.isfinite(gap_m):
+        return cfg.a_max_mps2 * free
+    s_star = cfg.s0_m + max(
+        0.0,
+        v_mps * cfg.headway_s
+        + v_mps * (v_mps - v_lead_mps) / (2.0 * math.sqrt(cfg.a_max_mps2 * cfg.b_comf_mps2)),
+    )
+    return cfg.a_max_mps2 * (free - (s_star / max(gap_m, 0.1)) ** 2)
+
+
+class Planner:
+    """The section-7 planner; stateful only through its lead tracker (reset per episode)."""
+
+    def __init__(
+        self,
+        config: PlannerConfig = PlannerConfig(),
+        ego_T_ref: NDArray[np.floating] | None = None,
+        grid: BEVGrid = DEFAULT_GRID,
+    ) -> None:
+        self.cfg = config
+        self.grid = grid
+        self.rowcol_A = ego_xy_to_rowcol_affine(
+            default_ego_T_ref() if ego_T_ref is None else ego_T_ref, grid
+        )
+        half = config.ego_width_m / 2.0 + config.corridor_margin_m
+        n_lat = max(3, int(round(2 * half / 0.5)) + 1)
+        self._lat = np.linspace(-half, half, n_lat)
+        self.front_offset_m = EGO_REAR_AXLE_TO_CENTRE_M + config.ego_length_m / 2.0
+        self._cell_xy: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the lead track (new episode)."""
+        self._gap = math.nan
+        self._gap_rate = 0.0
+        self._age = 0
+        self._seen = 0
+
+    def _cells(self, pts_xy: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]]:
+        rc = pts_xy @ self.rowcol_A[:, :2].T + self.rowcol_A[:, 2]
+        r = np.floor(rc[..., 0] + 0.5).astype(np.int64)
+        c = np.floor(rc[..., 1] + 0.5).astype(np.int64)
+        ok = (r >= 0) & (r < self.grid.Z) & (c >= 0) & (c < self.grid.X)
+        return np.clip(r, 0, self.grid.Z - 1), np.clip(c, 0, self.grid.X - 1), ok
+
+    def plan(self, probs: NDArray[np.floating], route: RouteView, speed_mps: float, dt_s: float = 0.1) -> PlanOutput:
+        """Accel and curvature for BEV probabilities ``probs`` (8, Z, X) and the route."""
+        cfg = self.cfg
+        v = max(float(speed_mps), 0.0)
+        path = np.asarray(route.path_ego_xy_m, dtype=np.float64)
+        if len(path) < 2:
+            return PlanOutput(cfg.accel_min_mps2 / 3, 0.0, math.inf, 0.0, math.inf, False, 0.0, "no path")
+        s = np.arange(len(path)) * SLICE_M
+        seg = np.diff(path, axis=0)
+        tang = np.vstack([seg, seg[-1:]])
+        tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-9)
+        normal = np.stack([-tang[:, 1], tang[:, 0]], axis=1)
+
+        horizon = min(cfg.horizon_max_m, 4.0 * v + 10.0) + self.front_offset_m
+        start = self.front_offset_m + 0.5
+        sel = np.nonzero((s >= start) & (s <= horizon))[0]
+        lead_gap = math.inf
+        rows = cols = sl = np.zeros(0, np.int64)
+        if len(sel):
+            pts = path[sel, None, :] + normal[sel, None, :] * self._lat[None, :, None]
+            r, c, ok = self._cells(pts)
+            occ = (probs[VEHICLE_CH][r, c] >= cfg.tau) & ok
+            hits = occ.sum(axis=1)
+            occ_slices = np.nonzero(hits >= cfg.min_hits)[0]
+            if len(occ_slices):
+                lead_gap = float(s[sel[occ_slices[0]]] - self.front_offset_m)
+            rows, cols = r[ok], c[ok]
+            sl = np.broadcast_to(sel[:, None], ok.shape)[ok]
+
+        # junction interiors: widened near-field corridor (crossing / merging vehicles)
+        if route.junction_zones_m and len(sel):
+            sj = s[sel]
+            near = (sj - self.front_offset_m) <= cfg.near_range_m
+            inz = np.zeros(len(sel), bool)
+            for a, b in route.junction_zones_m:
+                inz |= (sj >= a) & (sj <= b + self.front_offset_m)
+            k = np.nonzero(near & inz)[0]
+            if len(k):
+                half = self._lat[-1]
+                wide = np.concatenate([np.linspace(-half - cfg.near_widen_m, -half, 4), np.linspace(half, half + cfg.near_widen_m, 4)])
+                pts = path[sel[k], None, :] + normal[sel[k], None, :] * wide[None, :, None]
+                r, c, ok = self._cells(pts)
+                hit = ((probs[VEHICLE_CH][r, c] >= cfg.tau) & ok).sum(axis=1) >= cfg.min_hits
+                if hit.any():
+                    lead_gap = min(lead_gap, float(sj[k[np.argmax(hit)]] - self.front_offset_m))
+
+        # persistence filter (temporal-smoothing variant)
+        if math.isfinite(lead_gap):
+            self._seen += 1
+        else:
+            self._seen = 0
+        if self._seen < cfg.persist_frames:
+            lead_gap = math.inf
+
+        v_lead = self._track(lead_gap, v, dt_s)
+        ttc = math.inf
+        if math.isfinite(lead_gap) and v > v_lead + 1e-3:
+            ttc = max(lead_gap, 0.0) / (v - v_lead)
+
+        # assured clear distance: never faster than what stops within the perception range
+        v0 = min(float(route.speed_limit_mps), math.sqrt(2.0 * cfg.sight_decel_mps2 * cfg.sight_distance_m))
+        a_lead = idm_accel(v, v0, lead_gap, v_lead, cfg)
+        accel, reason = a_lead, ("lead" if math.isfinite(lead_gap) else "free")
+        a_curve = self._curve_accel(path, s, v)
+        if a_curve < accel:
+            accel, reason = a_curve, "curve"
+
+        stop_target = math.inf
+        # stopping targets from perceived stop lines / crossings at a required stop
+        if route.stop_at_m is not None:
+            lo, hi = route.stop_at_m - cfg.stop_search_before_m, route.stop_at_m + cfg.stop_search_after_m
+            idx = np.nonzero((s >= max(lo, self.front_offset_m)) & (s <= hi))[0]
+            found = math.inf
+            if len(idx):
+                pts = path[idx, None, :] + normal[idx, None, :] * self._lat[None, :, None]
+                r, c, ok = self._cells(pts)
+                mark = ((probs[STOP_LINE_CH][r, c] >= cfg.tau) | (probs[CROSSING_CH][r, c] >= cfg.tau)) & ok
+                k = np.nonzero(mark.sum(axis=1) >= cfg.min_hits)[0]
+                if len(k):
+                    found = float(s[idx[k[0]]])
+            if not math.isfinite(found) and cfg.stop_fallback:
+                found = float(route.stop_at_m)
+            if math.isfinite(found):
+                stop_target = found - cfg.stop_margin_m - self.front_offset_m
+                # only stop if physically possible without exceeding the emergency decel
+                if stop_target > -0.5 and (stop_target > v * v / (2 * 5.0) or v < 3.0):
+                    a_stop = idm_accel(v, v0, max(stop_target, 0.05) + cfg.s0_m, 0.0, cfg)
+                    if a_stop < accel:
+                        accel, reason = a_stop, "stop"
+                else:
+                    stop_target = math.inf
+        # give way at minor links: wait at the entry while the conflict zone holds perceived vehicles
+        if route.yield_at_m is not None and route.conflict_ego_xy_m is not None:
+            entry = route.yield_at_m - cfg.stop_margin_m - self.front_offset_m
+            if entry > -0.5 and self._zone_busy(probs, route.conflict_ego_xy_m, rows, cols):
+                if entry > v * v / (2 * 5.0) or v < 3.0:
+                    a_y = idm_accel(v, v0, max(entry, 0.05) + cfg.s0_m, 0.0, cfg)
+                    if a_y < accel:
+                        accel, reason, stop_target = a_y, "yield", min(stop_target, entry)
+        # end of perceived drivable area
+        centre_idx = np.nonzero((s >= self.front_offset_m) & (s <= self.front_offset_m + cfg.drivable_check_m))[0]
+        if len(centre_idx):
+            r, c, ok = self._cells(path[centre_idx])
+            low = (probs[DRIVABLE_CH][r, c] < cfg.tau) & ok
+            run = 0
+            for j, flag in enumerate(low):
+                run = run + 1 if flag else 0
+                if run * SLICE_M > cfg.drivable_gap_m:
+                    end = float(s[centre_idx[j - run + 1]]) - self.front_offset_m
+                    a_end = idm_accel(v, v0, max(end, 0.05) + cfg.s0_m, 0.0, cfg)
+                    if a_end < accel:
+                        accel, reason, stop_target = a_end, "drivable_end", min(stop_target, end)
+                    break
+
+        emergency = ttc < cfg.emergency_ttc_s
+        accel = float(np.clip(accel, cfg.accel_min_mps2, cfg.accel_max_mps2))
+        if emergency:
+            accel, reason = cfg.accel_min_mps2, "emergency"
+        if v < 0.05 and accel < 0:
+            accel = 0.0 if reason == "free" else accel
+        # near the route end: come to a stop gently at the end
+        curv = self._pure_pursuit(path, s, v)
+        return PlanOutput(
+            accel, curv, lead_gap, v_lead, ttc, emergency, stop_target, reason,
+            rows, cols, sl, self.front_offset_m,
+        )
+
+    def _zone_busy(self, probs: NDArray[np.floating], centre_xy: tuple[float, float], rows: NDArray[np.int64], cols: NDArray[np.int64]) -> bool:
+        """Perceived vehicle cells near the conflict point, the ego's own corridor excluded."""
+        if self._cell_xy is None:
+            inv = np.linalg.inv(np.vstack([self.rowcol_A, [0.0, 0.0, 1.0]]))
+            rr, cc = np.meshgrid(np.arange(self.grid.Z), np.arange(self.grid.X), indexing="ij")
+            pts = np.stack([rr.ravel(), cc.ravel(), np.ones(rr.size)])
+            xy = inv @ pts
+            self._cell_xy = (xy[0].reshape(rr.shape), xy[1].reshape(rr.shape))
+        x, y = self._cell_xy
+        disc = (x - centre_xy[0]) ** 2 + (y - centre_xy[1]) ** 2 < self.cfg.yield_radius_m**2
+        occ = (probs[VEHICLE_CH] >= self.cfg.tau) & disc
+        occ[rows, cols] = False
+        return int(occ.sum()) >= self.cfg.yield_min_cells
+
+    def _curve_accel(self, path: NDArray[np.float64], s: NDArray[np.float64], v: float) -> float:
+        """Constant deceleration that reaches every curve ahead at its comfortable speed (inf if none needed)."""
+        if len(path) < 9:
+            return math.inf
+        step = 4  # 2 m baseline for the heading difference
+        d = path[step:] - path[:-step]
+        head = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+        kappa = np.abs(np.diff(head)) / SLICE_M
+        kappa = np.convolve(kappa, np.ones(5) / 5.0, mode="same")
+        v_c = np.sqrt(self.cfg.lat_accel_max_mps2 / np.maximum(kappa, 1e-4))
+        v_c = np.maximum(v_c, 3.0)
+        dist = s[: len(v_c)] + step * SLICE_M / 2
+        need = (v_c**2 - v * v) / (2.0 * np.maximum(dist - self.front_offset_m, 1.0))
+        a = float(need.min())
+        if a >= 0.0:
+            # in the curve at its speed: hold speed (no acceleration beyond it)
+            return math.inf if float(v_c[:8].min()) > v + 0.5 else 0.0
+        return max(a, -self.cfg.b_comf_mps2 * 1.5)
+
+    def _track(self, gap: float, v: float, dt: float) -> float:
+        """Alpha-beta filter on the gap; returns the lead speed estimate (0 while the track is young)."""
+        cfg = self.cfg
+        if not math.isfinite(gap):
+            self._gap, self._gap_rate, self._age = math.nan, 0.0, 0
+            return 0.0
+        if not math.isfinite(self._gap) or abs(gap - (self._gap + self._gap_rate * dt)) > 5.0:
+            self._gap, self._gap_rate, self._age = gap, -v, 1
+            return 0.0
+        pred = self._gap + self._gap_rate * dt
+        res = gap - pred
+        self._gap = pred + cfg.alpha * res
+        self._gap_rate += cfg.beta * res / dt
+        self._age += 1
+        if self._age < cfg.track_min_age:
+            return 0.0
+        return max(0.0, v + self._gap_rate)
+
+    def _pure_pursuit(self, path: NDArray[np.float64], s: NDArray[np.float64], v: float) -> float:
+        cfg = self.cfg
+        look = max(cfg.lookahead_min_m, cfg.lookahead_s * v)
+        d = np.hypot(path[:, 0], path[:, 1])
+        idx = np.nonzero(d >= look)[0]
+        j = int(idx[0]) if len(idx) else len(path) - 1
+        x, y = path[j]
+        l2 = x * x + y * y
+        if l2 < 1e-6:
+            return 0.0
+        kappa = 2.0 * y / l2
+        return float(np.clip(kappa, -cfg.curvature_max_1pm, cfg.curvature_max_1pm))

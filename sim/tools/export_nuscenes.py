@@ -1,0 +1,842 @@
+"""Write a simulated scene as a nuScenes-format dataset (tables, JPEGs, radar .pcd, map expansion).
+
+Why: any nuScenes-based model or tool (the devkit, BEVCar's own loader, :mod:`bevcar.data.nuscenes`)
+can then run on simulated scenes unchanged, and the loader can be checked against the simulator.
+
+Usage::
+
+    python -m sim.tools.export_nuscenes --scenario urban_grid --frames 10 --out /tmp/sim_nusc [--seed 0]
+
+Layout written under ``--out`` (``--version`` default ``v1.0-sim``)::
+
+    v1.0-sim/*.json                   the 13 nuScenes tables
+    samples/CAM_*/<log>__CAM_*__<t>.jpg        keyframe images (the rendered size)
+    samples/RADAR_*/<log>__RADAR_*__<t>.pcd    keyframe radar sweeps (sensor frame, binary PCD)
+    sweeps/RADAR_*/<log>__RADAR_*__<t>.pcd     the 4 earlier sweeps of every keyframe
+    samples/LIDAR_TOP/...pcd.bin               empty (no lidar is simulated; it carries the pose)
+    maps/expansion/<location>.json             the simulated map, expansion format v1.3
+    maps/<token>.png                           a 1 x 1 placeholder semantic prior (devkit needs a file)
+
+Choices (documented, because nuScenes tools rely on them):
+
+* **Location.** The devkit's map API accepts only the four nuScenes location names, so the map
+  is written under one of them (default ``boston-seaport``: SUMO networks drive on the right, as
+  Boston does, while the three Singapore maps are left-hand traffic). Each export is its own
+  dataroot, so nothing clashes with real maps. The real scenario name is kept in the log table
+  (``logfile`` = ``sim-<scenario>-seed<seed>``, ``vehicle`` = ``sim``) and in the scene name and
+  description. Map coordinates are the simulator's world coordinates.
+* **Time.** Timestamps are ``TIMESTAMP_BASE_US + round(sim_time_s * 1e6)`` (µs, Unix-like like
+  nuScenes, and positive even for the sweeps before the first keyframe).
+* **Radar sweeps.** The simulator gives each frame 5 sweeps per radar with time lags; sweep k of a
+  keyframe becomes the k-th ``prev`` of its keyframe sample_data, timestamps keyframe - lag, each
+  with its own ego pose (the simulator's constant-velocity back-extrapolation along the ego x
+  axis). Points go back to each radar's sensor frame with ``ego_T_radar``. With the default
+  keyframe interval (0.5 s, nuScenes' 2 Hz) the chains are monotonic in time; much shorter
+  intervals interleave timestamps of neighbouring keyframes (the loader still works).
+* **Annotations.** Every vehicle within ``annotation_range_m`` of the ego: global box centre
+  (ground height + h/2), size w, l, h, yaw quaternion, category from the simulator, visibility
+  token from ``sim.sensors.gt.vehicle_visibility`` (levels 1..4), attribute moving/stopped (cycles: with
+  rider). ``num_lidar_pts`` is 0 (no lidar); ``num_radar_pts`` counts keyframe-sweep returns in
+  the footprint.
+* **Cameras.** Intrinsics are written at the rendered image size, which is also the stored
+  ``width``/``height``; there are no camera sweeps (keyframes only).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import itertools
+import json
+import shutil
+import struct
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from bevcar.contract import (
+    CAMERA_NAMES,
+    CONDITIONS,
+    MAP_CLASSES,
+    RADAR_NAMES,
+    RADAR_SWEEPS,
+    SensorFrame,
+    invert_rigid,
+    make_rigid,
+    quaternion_wxyz_to_matrix,
+)
+from sim.world.state import StaticMap, VehicleBox, WorldState
+
+#: The four map names the devkit accepts.
+NUSCENES_LOCATIONS: tuple[str, ...] = (
+    "singapore-onenorth",
+    "singapore-hollandvillage",
+    "singapore-queenstown",
+    "boston-seaport",
+)
+DEFAULT_LOCATION: str = "boston-seaport"
+DEFAULT_VERSION: str = "v1.0-sim"
+#: Added to simulation time (µs) for every timestamp: 2020-09-13 12:26:40 UTC.
+TIMESTAMP_BASE_US: int = 1_600_000_000_000_000
+#: Radar fields of the .pcd files: name, size in bytes, type (devkit ``RadarPointCloud`` layout).
+PCD_FIELDS: tuple[tuple[str, int, str], ...] = (
+    ("x", 4, "F"), ("y", 4, "F"), ("z", 4, "F"), ("dyn_prop", 1, "I"), ("id", 2, "I"),
+    ("rcs", 4, "F"), ("vx", 4, "F"), ("vy", 4, "F"), ("vx_comp", 4, "F"), ("vy_comp", 4, "F"),
+    ("is_quality_valid", 1, "I"), ("ambig_state", 1, "I"), ("x_rms", 1, "I"), ("y_rms", 1, "I"),
+    ("invalid_state", 1, "I"), ("pdh0", 1, "I"), ("vx_rms", 1, "I"), ("vy_rms", 1, "I"),
+)  # fmt: skip
+_PCD_STRUCT = "<" + "".join(
+    {("F", 4): "f", ("I", 1): "b", ("I", 2): "h"}[(t, s)] for _, s, t in PCD_FIELDS
+)
+#: Nominal LIDAR_TOP calibration of the nuScenes n015 vehicle (only its ego pose is used).
+_LIDAR_TRANSLATION_M = (0.943713, 0.0, 1.84023)
+_LIDAR_ROTATION_WXYZ = (
+    0.7077955119163518,
+    -0.006492242056004365,
+    0.010646214713995808,
+    -0.7063073142877817,
+)
+#: The 23 nuScenes categories (the simulator's are added when they are not among them).
+NUSCENES_CATEGORIES: tuple[str, ...] = (
+    "animal", "human.pedestrian.adult", "human.pedestrian.child",
+    "human.pedestrian.construction_worker", "human.pedestrian.personal_mobility",
+    "human.pedestrian.police_officer", "human.pedestrian.stroller", "human.pedestrian.wheelchair",
+    "movable_object.barrier", "movable_object.debris", "movable_object.pushable_pullable",
+    "movable_object.trafficcone", "static_object.bicycle_rack", "vehicle.bicycle",
+    "vehicle.bus.bendy", "vehicle.bus.rigid", "vehicle.car", "vehicle.construction",
+    "vehicle.emergency.ambulance", "vehicle.emergency.police", "vehicle.motorcycle",
+    "vehicle.trailer", "vehicle.truck",
+)  # fmt: skip
+NUSCENES_ATTRIBUTES: tuple[str, ...] = (
+    "vehicle.moving", "vehicle.stopped", "vehicle.parked", "cycle.with_rider",
+    "cycle.without_rider", "pedestrian.sitting_lying_down", "pedestrian.standing",
+    "pedestrian.moving",
+)  # fmt: skip
+VISIBILITY_LEVELS: dict[str, str] = {"1": "v0-40", "2": "v40-60", "3": "v60-80", "4": "v80-100"}
+_MARKER = ".bevcar-sim-export"
+
+
+class ExportError(ValueError):
+    """Bad export arguments or an output folder that cannot be written; the message says why."""
+
+
+@dataclass(frozen=True)
+class ExportSummary:
+    """What :func:`export_scene` wrote."""
+
+    out_dir: Path
+    version: str
+    scene_name: str
+    location: str
+    sample_tokens: tuple[str, ...]
+    n_annotations: int
+    n_radar_files: int
+    invalid_polygons: int
+
+
+def token(*parts: object) -> str:
+    """A deterministic 32-hex token (nuScenes tokens look like this) from its key parts."""
+    return hashlib.md5("/".join(str(p) for p in parts).encode()).hexdigest()
+
+
+def quaternion_wxyz(rotation: NDArray[np.floating]) -> list[float]:
+    """w, x, y, z quaternion of a 3x3 rotation (nuScenes order)."""
+    from pyquaternion import Quaternion
+
+    q = Quaternion(matrix=np.asarray(rotation, dtype=np.float64), atol=1e-6)
+    return [float(v) for v in q.elements]
+
+
+def yaw_quaternion_wxyz(yaw_rad: float) -> list[float]:
+    """w, x, y, z quaternion of a rotation about z (box headings)."""
+    return [float(np.cos(yaw_rad / 2)), 0.0, 0.0, float(np.sin(yaw_rad / 2))]
+
+
+# --- radar .pcd ----------------------------------------------------------------------------------------
+
+
+def write_radar_pcd(path: Path, points_sensor: NDArray[np.floating]) -> None:
+    """Write (N, 18) returns (sensor frame, RADAR_FIELDS[:18] order) as a devkit-readable PCD.
+
+    An empty sweep is stored the nuScenes way, one all-NaN point (the devkit reads it as empty).
+    The devkit's reader asserts that the data continue after the last field, so a newline ends it.
+    """
+    pts = np.asarray(points_sensor, dtype=np.float64).reshape(-1, len(PCD_FIELDS))
+    empty = len(pts) == 0
+    if empty:
+        pts = np.full((1, len(PCD_FIELDS)), np.nan)
+    header = "\n".join(
+        [
+            "# .PCD v0.7 - Point Cloud Data file format",
+            "VERSION 0.7",
+            "FIELDS " + " ".join(f[0] for f in PCD_FIELDS),
+            "SIZE " + " ".join(str(f[1]) for f in PCD_FIELDS),
+            "TYPE " + " ".join(f[2] for f in PCD_FIELDS),
+            "COUNT " + " ".join("1" for _ in PCD_FIELDS),
+            f"WIDTH {len(pts)}",
+            "HEIGHT 1",
+            "VIEWPOINT 0 0 0 1 0 0 0",
+            f"POINTS {len(pts)}",
+            "DATA binary",
+        ]
+    )
+    rows = []
+    for p in pts:
+        vals: list[float | int] = []
+        for (_, _, typ), v in zip(PCD_FIELDS, p, strict=True):
+            vals.append(float(v) if typ == "F" else (0 if np.isnan(v) else round(v)))
+        rows.append(struct.pack(_PCD_STRUCT, *vals))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(header.encode() + b"\n" + b"".join(rows) + b"\n")
+
+
+def sweep_lags_s(
+    frame: SensorFrame, period_s: float, n_sweeps: int = RADAR_SWEEPS
+) -> NDArray[np.float64]:
+    """(5, n_sweeps) time lag of every radar sweep behind the keyframe, read from the returns.
+
+    A sweep without returns gets its radar's phase (from its other sweeps) plus k periods; a radar
+    without any return gets phase 0. That is exact for the simulator's timing model.
+    """
+    t = frame.radar.field("time").astype(np.float64)
+    lags = np.zeros((len(RADAR_NAMES), n_sweeps))
+    for r in range(len(RADAR_NAMES)):
+        mine = frame.radar.sensor == r
+        phases = [
+            float(np.median(t[mine & (frame.radar.sweep == k)])) - k * period_s
+            for k in range(n_sweeps)
+            if np.any(mine & (frame.radar.sweep == k))
+        ]
+        phase = float(np.median(phases)) if phases else 0.0
+        for k in range(n_sweeps):
+            sel = mine & (frame.radar.sweep == k)
+            lags[r, k] = float(np.median(t[sel])) if np.any(sel) else phase + k * period_s
+    lags[RADAR_NAMES.index("RADAR_FRONT"), 0] = 0.0  # the RADAR_FRONT keyframe defines time zero
+    return lags
+
+
+# --- map expansion --------------------------------------------------------------------------------------
+
+
+def map_expansion(smap: StaticMap, name: str) -> tuple[dict[str, Any], int]:
+    """(expansion JSON v1.3 holding the 7 BEVCar layers of ``smap``, number of invalid polygons).
+
+    Polygon layers become polygon records (no holes); dividers become line records. The devkit
+    skips invalid polygons of every layer but drivable_area, so the count is reported.
+    """
+    from shapely.geometry import Polygon
+
+    nodes: list[dict[str, Any]] = []
+    polygons: list[dict[str, Any]] = []
+    lines: list[dict[str, Any]] = []
+    layers: dict[str, list[dict[str, Any]]] = {c: [] for c in MAP_CLASSES}
+    invalid = 0
+
+    def add_nodes(kind: str, i: int, pts: NDArray[np.float64]) -> list[str]:
+        toks = []
+        for j, (x, y) in enumerate(np.asarray(pts, dtype=np.float64)[:, :2]):
+            tok = token(name, "node", kind, i, j)
+            nodes.append({"token": tok, "x": float(x), "y": float(y)})
+            toks.append(tok)
+        return toks
+
+    for layer in MAP_CLASSES:
+        for i, item in enumerate(getattr(smap, layer)):
+            pts = np.asarray(item, dtype=np.float64)
+            rec_tok = token(name, layer, i)
+            if layer in ("road_divider", "lane_divider"):
+                if len(pts) < 2:
+                    continue
+                line_tok = token(name, "line", layer, i)
+                lines.append({"token": line_tok, "node_tokens": add_nodes(layer, i, pts)})
+                rec: dict[str, Any] = {"token": rec_tok, "line_token": line_tok}
+                if layer == "road_divider":
+                    rec["road_segment_token"] = None
+                else:
+                    rec["lane_divider_segments"] = []
+                layers[layer].append(rec)
+                continue
+            if len(pts) < 3:
+                continue
+            invalid += int(not Polygon(pts[:, :2]).is_valid)
+            poly_tok = token(name, "polygon", layer, i)
+            polygons.append(
+                {"token": poly_tok, "exterior_node_tokens": add_nodes(layer, i, pts), "holes": []}
+            )
+            if layer == "drivable_area":
+                layers[layer].append({"token": rec_tok, "polygon_tokens": [poly_tok]})
+            elif layer == "stop_line":
+                layers[layer].append(
+                    {
+                        "token": rec_tok,
+                        "polygon_token": poly_tok,
+                        "stop_line_type": "STOP_SIGN",
+                        "ped_crossing_tokens": [],
+                        "traffic_light_tokens": [],
+                        "road_block_token": None,
+                    }
+                )
+            elif layer == "ped_crossing":
+                layers[layer].append(
+                    {"token": rec_tok, "polygon_token": poly_tok, "road_segment_token": None}
+                )
+            elif layer == "carpark_area":
+                layers[layer].append(
+                    {
+                        "token": rec_tok,
+                        "polygon_token": poly_tok,
+                        "orientation": 0.0,
+                        "road_block_token": None,
+                    }
+                )
+            else:
+                layers[layer].append({"token": rec_tok, "polygon_token": poly_tok})
+    b = smap.bounds_xy_m
+    return (
+        {
+            "version": "1.3",
+            "canvas_edge": [float(max(b[2], 1.0)), float(max(b[3], 1.0))],
+            "polygon": polygons,
+            "line": lines,
+            "node": nodes,
+            **layers,
+            "road_segment": [],
+            "road_block": [],
+            "lane": [],
+            "traffic_light": [],
+            "lane_connector": [],
+            "arcline_path_3": {},
+            "connectivity": {},
+        },
+        invalid,
+    )
+
+
+# --- the scene ------------------------------------------------------------------------------------------
+
+
+def _attribute(box: VehicleBox) -> str:
+    """nuScenes attribute name of a vehicle box (moving / stopped, cycles with rider)."""
+    if box.category in ("vehicle.bicycle", "vehicle.motorcycle"):
+        return "cycle.with_rider"
+    return "vehicle.moving" if float(np.hypot(*box.velocity_xy_mps)) > 0.5 else "vehicle.stopped"
+
+
+def _prepare_out(out_dir: Path, version: str, overwrite: bool) -> None:
+    """Create ``out_dir``; refuse to write over an existing export unless ``overwrite``."""
+    if (out_dir / version).exists():
+        if not overwrite:
+            raise ExportError(
+                f"{str(out_dir / version)!r} exists: pass overwrite=True (--overwrite) or another --out"
+            )
+        if not (out_dir / _MARKER).exists():
+            raise ExportError(
+                f"{str(out_dir)!r} holds a {version} folder that this exporter did not write: "
+                "refusing to delete it; choose another --out"
+            )
+        for sub in (version, "samples", "sweeps", "maps"):
+            if (out_dir / sub).exists():
+                shutil.rmtree(out_dir / sub)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / _MARKER).write_text("written by sim.tools.export_nuscenes\n")
+
+
+class _Tables:
+    """The 13 nuScenes tables of one export being filled, with deterministic tokens."""
+
+    def __init__(self, ns: str, logfile: str) -> None:
+        self.ns, self.logfile = ns, logfile
+        self.rows: dict[str, list[dict[str, Any]]] = {name: [] for name in _TABLE_NAMES}
+        self._category: dict[str, str] = {}
+        self._calibrated: dict[tuple[Any, ...], str] = {}
+        self._filenames: set[str] = set()
+        for name in NUSCENES_CATEGORIES:
+            self.category(name)
+        self.attribute = {a: token("attribute", a) for a in NUSCENES_ATTRIBUTES}
+        self.rows["attribute"] = [
+            {"token": v, "name": k, "description": k} for k, v in self.attribute.items()
+        ]
+        self.rows["visibility"] = [
+            {"token": k, "level": v, "description": f"visibility of whole object is {v[1:]} %"}
+            for k, v in VISIBILITY_LEVELS.items()
+        ]
+        self.sensor = {c: token("sensor", c) for c in _CHANNELS}
+        self.rows["sensor"] = [
+            {"token": self.sensor[c], "channel": c, "modality": m} for c, m in _CHANNELS.items()
+        ]
+        #: sample_data records per channel in time order (prev/next linked by :meth:`finish`)
+        self.chains: dict[str, list[dict[str, Any]]] = {c: [] for c in _CHANNELS}
+        self.annotations: dict[str, list[dict[str, Any]]] = {}  # per instance, in time order
+        self.instances: dict[str, dict[str, Any]] = {}
+
+    def category(self, name: str) -> str:
+        """Token of category ``name`` (added when the simulator uses a non-nuScenes one)."""
+        if name not in self._category:
+            self._category[name] = token("category", name)
+            self.rows["category"].append(
+                {"token": self._category[name], "name": name, "description": f"{name} (simulated)"}
+            )
+        return self._category[name]
+
+    def calibrated(
+        self, channel: str, ego_T_sensor: NDArray[np.float64], K: NDArray[np.float64] | None
+    ) -> str:
+        """Token of the calibrated_sensor record (one per distinct calibration of a channel)."""
+        key = (
+            channel,
+            tuple(np.round(ego_T_sensor, 12).ravel()),
+            None if K is None else tuple(np.asarray(K).ravel()),
+        )
+        if key not in self._calibrated:
+            self._calibrated[key] = token(
+                self.ns, "calibrated_sensor", channel, len(self._calibrated)
+            )
+            self.rows["calibrated_sensor"].append(
+                {
+                    "token": self._calibrated[key],
+                    "sensor_token": self.sensor[channel],
+                    "translation": [float(v) for v in ego_T_sensor[:3, 3]],
+                    "rotation": quaternion_wxyz(ego_T_sensor[:3, :3]),
+                    "camera_intrinsic": [] if K is None else np.asarray(K).tolist(),
+                }
+            )
+        return self._calibrated[key]
+
+    def ego_pose(self, key: str, ts_us: int, world_T_ego: NDArray[np.float64]) -> str:
+        """Add an ego_pose record; returns its token."""
+        tok = token(self.ns, "ego_pose", key)
+        self.rows["ego_pose"].append(
+            {
+                "token": tok,
+                "timestamp": int(ts_us),
+                "rotation": quaternion_wxyz(world_T_ego[:3, :3]),
+                "translation": [float(v) for v in world_T_ego[:3, 3]],
+            }
+        )
+        return tok
+
+    def filename(self, folder: str, channel: str, ts_us: int, ext: str) -> str:
+        """A nuScenes-style relative file name, unique within the export."""
+        base = f"{folder}/{channel}/{self.logfile}__{channel}__{ts_us}"
+        name, n = f"{base}.{ext}", 1
+        while name in self._filenames:
+            name, n = f"{base}-{n}.{ext}", n + 1
+        self._filenames.add(name)
+        return name
+
+    def sample_data(
+        self,
+        channel: str,
+        key: tuple[int, int],
+        sample_tok: str,
+        pose_tok: str,
+        ts_us: int,
+        filename: str,
+        calibrated_tok: str,
+        hw: tuple[int, int] = (0, 0),
+    ) -> None:
+        """Append a sample_data record to ``channel``'s chain (``key`` = (frame, sweep))."""
+        self.chains[channel].append(
+            {
+                "token": token(self.ns, "sample_data", channel, *key),
+                "sample_token": sample_tok,
+                "ego_pose_token": pose_tok,
+                "calibrated_sensor_token": calibrated_tok,
+                "timestamp": int(ts_us),
+                "fileformat": "jpg" if filename.endswith(".jpg") else "pcd",
+                "is_key_frame": key[1] == 0,
+                "height": int(hw[0]),
+                "width": int(hw[1]),
+                "filename": filename,
+                "prev": "",
+                "next": "",
+            }
+        )
+
+    def finish(self) -> None:
+        """Link prev/next of sample_data and annotation chains; fill the instance records."""
+        for recs in self.chains.values():
+            for a, b in itertools.pairwise(recs):
+                a["next"], b["prev"] = b["token"], a["token"]
+            self.rows["sample_data"].extend(recs)
+        for inst_tok, anns in self.annotations.items():
+            for a, b in itertools.pairwise(anns):
+                a["next"], b["prev"] = b["token"], a["token"]
+            inst = self.instances[inst_tok]
+            inst.update(
+                nbr_annotations=len(anns),
+                first_annotation_token=anns[0]["token"],
+                last_annotation_token=anns[-1]["token"],
+            )
+            self.rows["instance"].append(inst)
+
+
+_TABLE_NAMES: tuple[str, ...] = (
+    "category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose",
+    "log", "scene", "sample", "sample_data", "sample_annotation", "map",
+)  # fmt: skip
+_CHANNELS: dict[str, str] = {
+    **{c: "camera" for c in CAMERA_NAMES},
+    **{r: "radar" for r in RADAR_NAMES},
+    "LIDAR_TOP": "lidar",
+}
+
+
+def _write_cameras(
+    tables: _Tables, out: Path, i: int, frame: SensorFrame, sample_tok: str, pose_tok: str,
+    key_ts_us: int, jpeg_quality: int,
+) -> None:  # fmt: skip
+    """Keyframe JPEGs (4:4:4 chroma, to keep the JPEG loss small) and their sample_data."""
+    from PIL import Image
+
+    for c, name in enumerate(CAMERA_NAMES):
+        fn = tables.filename("samples", name, key_ts_us, "jpg")
+        (out / fn).parent.mkdir(parents=True, exist_ok=True)
+        Image.fromarray(frame.images[c]).save(out / fn, quality=jpeg_quality, subsampling=0)
+        cal = tables.calibrated(name, frame.ego_T_cam[c], frame.pix_T_cam[c])
+        tables.sample_data(name, (i, 0), sample_tok, pose_tok, key_ts_us, fn, cal, frame.image_hw)
+
+
+def _write_radars(
+    tables: _Tables, out: Path, i: int, world: WorldState, frame: SensorFrame, sample_tok: str,
+    key_pose_tok: str, key_ts_us: int, sweep_period_s: float,
+) -> int:  # fmt: skip
+    """Every radar's 5 sweeps as .pcd files in its sensor frame; returns the number of files.
+
+    Sweep k of radar r was taken ``lag_s`` before the keyframe by an ego shifted back along its
+    x axis by ``speed * lag_s`` (the simulator's model); that pose gets its own ego_pose record.
+    """
+    lags_s = sweep_lags_s(frame, sweep_period_s)
+    speed_mps = float(world.ego.speed_mps)
+    world_T_ego = np.asarray(frame.world_T_ego, dtype=np.float64)
+    pts_all = frame.radar.points.astype(np.float64)
+    n_files = 0
+    for r, name in enumerate(RADAR_NAMES):
+        ego_T_radar = np.asarray(frame.ego_T_radar[r], dtype=np.float64)
+        cal = tables.calibrated(name, ego_T_radar, None)
+        for k in reversed(range(RADAR_SWEEPS)):  # oldest first: the chain is in time order
+            lag_s = float(lags_s[r, k])
+            ts_us = key_ts_us - round(lag_s * 1e6)
+            keyego_T_ego = make_rigid(np.eye(3), np.array([-speed_mps * lag_s, 0.0, 0.0]))
+            if lag_s == 0.0:
+                pose_tok = key_pose_tok
+            else:
+                pose_tok = tables.ego_pose(f"radar{i}-{r}-{k}", ts_us, world_T_ego @ keyego_T_ego)
+            sel = (frame.radar.sensor == r) & (frame.radar.sweep == k)
+            pts = pts_all[sel, : len(PCD_FIELDS)].copy()
+            radar_T_keyego = invert_rigid(keyego_T_ego @ ego_T_radar)
+            pts[:, :3] = pts[:, :3] @ radar_T_keyego[:3, :3].T + radar_T_keyego[:3, 3]
+            fn = tables.filename("samples" if k == 0 else "sweeps", name, ts_us, "pcd")
+            write_radar_pcd(out / fn, pts)
+            n_files += 1
+            tables.sample_data(name, (i, k), sample_tok, pose_tok, ts_us, fn, cal)
+    return n_files
+
+
+def _add_annotations(
+    tables: _Tables, i: int, world: WorldState, frame: SensorFrame, sample_tok: str,
+    annotation_range_m: float,
+) -> None:  # fmt: skip
+    """One sample_annotation per vehicle near the ego, with the simulator's visibility level."""
+    from sim.sensors.gt import vehicle_visibility
+
+    world_T_ego = np.asarray(frame.world_T_ego, dtype=np.float64)
+    ego_xy = world_T_ego[:2, 3]
+    boxes = [
+        v
+        for v in world.vehicles
+        if float(np.hypot(v.centre_xy_m[0] - ego_xy[0], v.centre_xy_m[1] - ego_xy[1]))
+        < annotation_range_m
+    ]
+    if not boxes:
+        return
+    levels = vehicle_visibility(world, boxes)
+    key_xyz = frame.radar.points[frame.radar.sweep == 0, :3].astype(np.float64)
+    key_xyz_world = key_xyz @ world_T_ego[:3, :3].T + world_T_ego[:3, 3]
+    for box, level in zip(boxes, levels, strict=True):
+        inst_tok = token(tables.ns, "instance", box.vid)
+        if inst_tok not in tables.instances:
+            tables.instances[inst_tok] = {
+                "token": inst_tok,
+                "category_token": tables.category(box.category),
+                "nbr_annotations": 0,
+                "first_annotation_token": "",
+                "last_annotation_token": "",
+            }
+            tables.annotations[inst_tok] = []
+        ann: dict[str, Any] = {
+            "token": token(tables.ns, "sample_annotation", i, box.vid),
+            "sample_token": sample_tok,
+            "instance_token": inst_tok,
+            "visibility_token": str(int(level)),
+            "attribute_tokens": [tables.attribute[_attribute(box)]],
+            "translation": [
+                float(box.centre_xy_m[0]),
+                float(box.centre_xy_m[1]),
+                float(box.z_m + box.height_m / 2.0),
+            ],
+            "size": [float(box.width_m), float(box.length_m), float(box.height_m)],
+            "rotation": yaw_quaternion_wxyz(box.heading_rad),
+            "prev": "",
+            "next": "",
+            "num_lidar_pts": 0,
+            "num_radar_pts": _points_in_box(key_xyz_world, box),
+        }
+        tables.annotations[inst_tok].append(ann)  # per instance, for the prev/next chain
+        tables.rows["sample_annotation"].append(ann)  # in the simulator's drawing order
+
+
+def export_scene(
+    steps: Sequence[tuple[WorldState, SensorFrame]],
+    out_dir: str | Path,
+    *,
+    scenario_name: str,
+    seed: int = 0,
+    version: str = DEFAULT_VERSION,
+    location: str = DEFAULT_LOCATION,
+    scene_name: str | None = None,
+    sweep_period_s: float = 1.0 / 13.0,
+    jpeg_quality: int = 95,
+    annotation_range_m: float = 100.0,
+    overwrite: bool = False,
+) -> ExportSummary:
+    """Write the keyframes ``steps`` (world state and the frame rendered from it) as one scene.
+
+    ``sweep_period_s`` must be the radar model's sweep period (``RadarConfig.sweep_period_s``);
+    it places sweeps that have no returns. The map comes from the first step's world.
+    """
+    from PIL import Image
+
+    if not steps:
+        raise ExportError("export_scene needs at least one (WorldState, SensorFrame) step")
+    if location not in NUSCENES_LOCATIONS:
+        raise ExportError(
+            f"location {location!r} is not a nuScenes map name; the devkit accepts only "
+            f"{list(NUSCENES_LOCATIONS)}"
+        )
+    if not version.startswith("v"):
+        raise ExportError(f"version {version!r} must look like a nuScenes version, e.g. v1.0-sim")
+    conditions = sorted({f.condition for _, f in steps})
+    if any(c not in CONDITIONS for c in conditions):
+        raise ExportError(f"frame conditions must be among {CONDITIONS}, got {conditions}")
+    for _, frame in steps:
+        frame.validate()
+    out = Path(out_dir)
+    _prepare_out(out, version, overwrite)
+    scene_name = scene_name or f"sim-{scenario_name}-seed{seed}"
+    logfile = f"sim-{scenario_name}-seed{seed}"
+    tables = _Tables(f"{version}/{scene_name}", logfile)
+    ns = tables.ns
+    log_tok, scene_tok, map_tok = token(ns, "log"), token(ns, "scene"), token(ns, "map")
+    sample_toks = [token(ns, "sample", i) for i in range(len(steps))]
+    lidar_cal = tables.calibrated(
+        "LIDAR_TOP",
+        make_rigid(
+            quaternion_wxyz_to_matrix(list(_LIDAR_ROTATION_WXYZ)), np.array(_LIDAR_TRANSLATION_M)
+        ),
+        None,
+    )
+    n_radar_files = 0
+    for i, (world, frame) in enumerate(steps):
+        key_ts_us = TIMESTAMP_BASE_US + int(frame.timestamp_us)
+        s_tok = sample_toks[i]
+        tables.rows["sample"].append(
+            {
+                "token": s_tok,
+                "timestamp": key_ts_us,
+                "prev": sample_toks[i - 1] if i > 0 else "",
+                "next": sample_toks[i + 1] if i + 1 < len(steps) else "",
+                "scene_token": scene_tok,
+            }
+        )
+        key_pose = tables.ego_pose(f"key{i}", key_ts_us, np.asarray(frame.world_T_ego, np.float64))
+        _write_cameras(tables, out, i, frame, s_tok, key_pose, key_ts_us, jpeg_quality)
+        fn = tables.filename("samples", "LIDAR_TOP", key_ts_us, "pcd.bin")  # carries the pose only
+        (out / fn).parent.mkdir(parents=True, exist_ok=True)
+        (out / fn).write_bytes(b"")
+        tables.sample_data("LIDAR_TOP", (i, 0), s_tok, key_pose, key_ts_us, fn, lidar_cal)
+        n_radar_files += _write_radars(
+            tables, out, i, world, frame, s_tok, key_pose, key_ts_us, sweep_period_s
+        )
+        _add_annotations(tables, i, world, frame, s_tok, annotation_range_m)
+    tables.finish()
+
+    tables.rows["log"] = [
+        {
+            "token": log_tok,
+            "logfile": logfile,
+            "vehicle": "sim",
+            "date_captured": _date_of(TIMESTAMP_BASE_US + int(steps[0][1].timestamp_us)),
+            "location": location,
+        }
+    ]
+    tables.rows["scene"] = [
+        {
+            "token": scene_tok,
+            "log_token": log_tok,
+            "nbr_samples": len(steps),
+            "first_sample_token": sample_toks[0],
+            "last_sample_token": sample_toks[-1],
+            "name": scene_name,
+            "description": (
+                f"Simulated scenario {scenario_name}, seed {seed}, condition "
+                f"{'/'.join(conditions)}; map stored as location {location}"
+            ),
+        }
+    ]
+    png = f"maps/{map_tok}.png"
+    (out / "maps" / "expansion").mkdir(parents=True, exist_ok=True)
+    Image.fromarray(np.zeros((1, 1), np.uint8)).save(out / png)
+    tables.rows["map"] = [
+        {"token": map_tok, "log_tokens": [log_tok], "category": "semantic_prior", "filename": png}
+    ]
+    expansion, invalid = map_expansion(steps[0][0].static_map, f"{scenario_name}-{seed}")
+    (out / "maps" / "expansion" / f"{location}.json").write_text(json.dumps(expansion))
+    (out / version).mkdir(parents=True, exist_ok=True)
+    for name, rows in tables.rows.items():
+        (out / version / f"{name}.json").write_text(json.dumps(rows, indent=0))
+    return ExportSummary(
+        out_dir=out,
+        version=version,
+        scene_name=scene_name,
+        location=location,
+        sample_tokens=tuple(sample_toks),
+        n_annotations=len(tables.rows["sample_annotation"]),
+        n_radar_files=n_radar_files,
+        invalid_polygons=invalid,
+    )
+
+
+def _points_in_box(pts_world: NDArray[np.float64], box: VehicleBox) -> int:
+    """Number of points whose ground position lies in the box footprint."""
+    if len(pts_world) == 0:
+        return 0
+    c, s = np.cos(box.heading_rad), np.sin(box.heading_rad)
+    d = pts_world[:, :2] - np.asarray(box.centre_xy_m)
+    along, across = d[:, 0] * c + d[:, 1] * s, -d[:, 0] * s + d[:, 1] * c
+    return int(np.sum((np.abs(along) <= box.length_m / 2) & (np.abs(across) <= box.width_m / 2)))
+
+
+def _date_of(ts_us: int) -> str:
+    from datetime import UTC, datetime
+
+    return datetime.fromtimestamp(ts_us / 1e6, tz=UTC).strftime("%Y-%m-%d")
+
+
+# --- simulation -----------------------------------------------------------------------------------------
+
+
+def simulate_scene(
+    scenario: str,
+    n_frames: int,
+    seed: int = 0,
+    *,
+    size: str = "network",
+    keyframe_interval_s: float = 0.5,
+    warmup_s: float = 1.0,
+    condition: str = "day",
+) -> list[tuple[WorldState, SensorFrame]]:
+    """Run ``scenario`` in SUMO and render ``n_frames`` keyframes ``keyframe_interval_s`` apart.
+
+    Each frame's radar noise comes from ``default_rng([seed, k])``, so a run is reproducible.
+    """
+    from scenarios import load_scenario
+    from sim.sensors.rig import SensorRig, SensorRigConfig
+    from sim.world.sumo import SumoWorld
+
+    if n_frames < 1:
+        raise ExportError(f"n_frames must be >= 1, got {n_frames}")
+    scn = load_scenario(scenario)
+    stride = max(1, round(keyframe_interval_s / scn.step_length_s))
+    warmup = max(0, round(warmup_s / scn.step_length_s))
+    rig = SensorRig(SensorRigConfig.named(size, condition=condition), episode_seed=seed)
+    out: list[tuple[WorldState, SensorFrame]] = []
+    with SumoWorld(scn) as sim:
+        world = sim.reset(seed)
+        for _ in range(warmup):
+            world = sim.step()
+        for k in range(n_frames):
+            if k > 0:
+                for _ in range(stride):
+                    if sim.done:
+                        return out
+                    world = sim.step()
+            frame = rig.render(
+                world,
+                f"{scn.name}-s{seed}-{k:05d}",
+                np.random.default_rng([seed, k]),
+                meta={"scenario": scn.name},
+            )
+            out.append((world, frame))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``python -m sim.tools.export_nuscenes``."""
+    from sim.sensors.rig import IMAGE_SIZES
+
+    ap = argparse.ArgumentParser(
+        prog="python -m sim.tools.export_nuscenes",
+        description="Simulate a scenario and write it as a nuScenes-format dataset.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    ap.add_argument("--scenario", required=True, help="scenario name or YAML path")
+    ap.add_argument("--frames", type=int, required=True, help="keyframes to write")
+    ap.add_argument("--out", type=Path, required=True, help="dataroot to write")
+    ap.add_argument("--seed", type=int, default=0, help="SUMO seed and radar noise seed")
+    ap.add_argument("--version", default=DEFAULT_VERSION, help="version folder name")
+    ap.add_argument("--location", default=DEFAULT_LOCATION, choices=NUSCENES_LOCATIONS,
+                    help="devkit map name the simulated map is stored under")  # fmt: skip
+    ap.add_argument("--size", default="native", choices=sorted(IMAGE_SIZES), help="image size")
+    ap.add_argument("--keyframe-interval-s", type=float, default=0.5, help="time between keyframes")
+    ap.add_argument("--warmup-s", type=float, default=1.0, help="simulated time before frame 0")
+    ap.add_argument("--condition", default="day", choices=CONDITIONS, help="scene condition")
+    ap.add_argument("--jpeg-quality", type=int, default=95, help="JPEG quality")
+    ap.add_argument("--overwrite", action="store_true", help="replace an earlier export in --out")
+    args = ap.parse_args(argv)
+    if args.frames < 1:
+        ap.error("--frames must be >= 1")
+    try:
+        steps = simulate_scene(
+            args.scenario,
+            args.frames,
+            args.seed,
+            size=args.size,
+            keyframe_interval_s=args.keyframe_interval_s,
+            warmup_s=args.warmup_s,
+            condition=args.condition,
+        )
+        summary = export_scene(
+            steps,
+            args.out,
+            scenario_name=Path(args.scenario).stem,
+            seed=args.seed,
+            version=args.version,
+            location=args.location,
+            jpeg_quality=args.jpeg_quality,
+            overwrite=args.overwrite,
+        )
+    except (ValueError, FileExistsError) as e:  # ExportError, ScenarioError, bad paths
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(
+        f"wrote {len(summary.sample_tokens)} samples, {summary.n_annotations} annotations, "
+        f"{summary.n_radar_files} radar files of scene {summary.scene_name} to {summary.out_dir} "
+        f"(version {summary.version}, map as {summary.location})"
+    )
+    if summary.invalid_polygons:
+        print(
+            f"note: {summary.invalid_polygons} invalid map polygons; the devkit skips those "
+            "outside drivable_area",
+            file=sys.stderr,
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,924 @@
+"""The SUMO world: runs a Scenario through libsumo and emits one :class:`WorldState` per step.
+
+libsumo runs **one simulation per process** and silently replaces a running simulation when
+started again, so this module refuses a second live :class:`SumoWorld` with
+:class:`SumoAlreadyRunningError`. Use one process per world for parallel runs.
+
+Ego control (``step(accel_mps2, curvature_1pm)``):
+
+* both None: SUMO's car-following and lane-change models drive the ego along its route;
+* ``accel_mps2`` only: longitudinal control. The commanded speed ``v + a * dt`` (>= 0) is set with
+  every SUMO safety check off (speed mode 32) and no autonomous lane changes, so the ego can
+  crash; SUMO keeps it on its lane and route;
+* ``curvature_1pm`` given: the ego becomes a kinematic unicycle integrated here (arc of
+  curvature kappa over ``v * dt``) and is placed with ``moveToXY(keepRoute=2)`` each step, so it
+  can leave its lane or the road. Once lateral control is used it stays on for the episode;
+  a later ``curvature_1pm=None`` means straight ahead, ``accel_mps2=None`` means constant speed.
+
+Collisions: SUMO's own checks (``--collision.action warn``, physical overlap only, junctions on)
+plus an oriented-footprint overlap test of the ego against nearby vehicles (SUMO skips egos
+moved off their lane). Both land in ``WorldState.collisions`` with the contact kind (front /
+rear / lateral) and nuPlan's at-fault rule (see :class:`sim.world.state.Collision`). With ``warn`` the
+vehicles keep overlapping, so a contact is reported on every step until they separate; closed-loop
+metrics should end the episode on the first ego collision.
+
+Scripted events (``scenario.events``) fire at their ``at_s``; what happened is appended to
+``SumoWorld.event_log``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import zlib
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, Self
+
+import numpy as np
+from numpy.typing import NDArray
+
+from scenarios.spec import EventSpec, Scenario, ScenarioError
+from sim.world.state import (
+    EGO_REAR_AXLE_TO_CENTRE_M,
+    Collision,
+    EgoState,
+    StaticMap,
+    VehicleBox,
+    WorldState,
+)
+
+#: SUMO vClass -> nuScenes category.
+CATEGORY_OF_VCLASS: dict[str, str] = {
+    "passenger": "vehicle.car",
+    "private": "vehicle.car",
+    "taxi": "vehicle.car",
+    "delivery": "vehicle.car",
+    "evehicle": "vehicle.car",
+    "hov": "vehicle.car",
+    "custom1": "vehicle.car",
+    "custom2": "vehicle.car",
+    "truck": "vehicle.truck",
+    "trailer": "vehicle.trailer",
+    "bus": "vehicle.bus.rigid",
+    "coach": "vehicle.bus.rigid",
+    "tram": "vehicle.bus.bendy",
+    "motorcycle": "vehicle.motorcycle",
+    "moped": "vehicle.motorcycle",
+    "bicycle": "vehicle.bicycle",
+    "scooter": "vehicle.bicycle",
+    "emergency": "vehicle.emergency.ambulance",
+    "authority": "vehicle.emergency.police",
+    "army": "vehicle.military",
+}
+#: Plausible body colours (RGB): common car paints, then commercial vehicles.
+_CAR_COLOURS: tuple[tuple[int, int, int], ...] = (
+    (235, 235, 235),
+    (20, 20, 22),
+    (128, 130, 135),
+    (190, 192, 196),
+    (30, 50, 110),
+    (140, 20, 25),
+    (60, 65, 70),
+    (200, 200, 190),
+    (25, 80, 50),
+    (170, 120, 40),
+    (90, 30, 40),
+    (70, 110, 160),
+)
+_LARGE_COLOURS: tuple[tuple[int, int, int], ...] = (
+    (240, 240, 240),
+    (230, 190, 30),
+    (200, 40, 30),
+    (40, 90, 160),
+    (220, 220, 210),
+    (60, 120, 60),
+)
+
+_SUMO_OPTIONS: tuple[str, ...] = (
+    "--collision.action",
+    "warn",
+    "--collision.mingap-factor",
+    "0",
+    "--collision.check-junctions",
+    "true",
+    "--time-to-teleport",
+    "-1",
+    "--ignore-route-errors",
+    "true",
+    "--no-step-log",
+    "true",
+    "--duration-log.disable",
+    "true",
+    "--xml-validation",
+    "never",
+)
+#: Scripted vehicles that SUMO cannot insert within this time (blocked spot) are cancelled.
+_INSERT_TIMEOUT_S = 3.0
+#: Radius (m) around the ego within which footprints are tested for overlap.
+_COLLISION_RADIUS_M = 12.0
+
+# The one SumoWorld that owns this process's libsumo simulation (libsumo has no labels).
+_OWNER: SumoWorld | None = None
+
+
+class SumoAlreadyRunningError(RuntimeError):
+    """A second libsumo simulation was requested in a process that already runs one."""
+
+
+def vehicle_colour(vid: str, category: str) -> tuple[int, int, int]:
+    """A deterministic, plausible body colour for vehicle ``vid`` (stable across runs and seeds)."""
+    h = zlib.crc32(vid.encode())
+    palette = (
+        _LARGE_COLOURS
+        if category.startswith(("vehicle.bus", "vehicle.truck", "vehicle.trailer"))
+        else _CAR_COLOURS
+    )
+    return palette[h % len(palette)]
+
+
+def nav_deg_to_yaw_rad(angle_deg: float) -> float:
+    """SUMO navigational angle (0 = north, clockwise, degrees) -> math yaw (CCW from +x, radians)."""
+    return math.radians(90.0 - angle_deg)
+
+
+def _clip_convex(subject: NDArray[np.float64], clip: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Intersection polygon (K, 2) of two convex polygons (Sutherland-Hodgman); K = 0 if disjoint."""
+
+    def side(p: NDArray[np.float64], a: NDArray[np.float64], b: NDArray[np.float64]) -> float:
+        return float((b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0]))
+
+    # Orient the clip polygon counter-clockwise so that "inside" is the left side of each edge.
+    area2 = float(
+        np.sum(clip[:, 0] * np.roll(clip[:, 1], -1) - np.roll(clip[:, 0], -1) * clip[:, 1])
+    )
+    clip = clip if area2 > 0 else clip[::-1]
+    out = [np.asarray(p, dtype=np.float64) for p in subject]
+    for a, b in zip(clip, np.roll(clip, -1, axis=0), strict=True):
+        pts, out = out, []
+        for j, p in enumerate(pts):
+            q = pts[j - 1]
+            sp, sq = side(p, a, b), side(q, a, b)
+            if sp >= 0:
+                if sq < 0:
+                    out.append(q + (p - q) * (sq / (sq - sp)))
+                out.append(p)
+            elif sq >= 0:
+                out.append(q + (p - q) * (sq / (sq - sp)))
+        if not out:
+            return np.zeros((0, 2))
+    return np.array(out)
+
+
+def _obb_overlap(a: NDArray[np.float64], b: NDArray[np.float64]) -> bool:
+    """Separating-axis test of two convex quadrilaterals (4, 2)."""
+    for poly in (a, b):
+        edges = np.roll(poly, -1, axis=0) - poly
+        normals = np.stack([-edges[:, 1], edges[:, 0]], axis=1)
+        pa, pb = a @ normals.T, b @ normals.T
+        if np.any(pa.max(0) < pb.min(0)) or np.any(pb.max(0) < pa.min(0)):
+            return False
+    return True
+
+
+class SumoWorld:
+    """A scenario running in libsumo; ``reset`` / ``step`` return WorldState snapshots.
+
+    Example::
+
+        with SumoWorld(load_scenario("highway")) as world:
+            state = world.reset(seed=0)
+            while not world.done:
+                state = world.step()
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario | str | Path,
+        *,
+        extra_sumo_args: tuple[str, ...] = (),
+        verbose: bool = False,
+    ) -> None:
+        from scenarios import load_scenario
+
+        self.scenario: Scenario = (
+            scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+        )
+        self.net_file: Path = self.scenario.net_file()
+        self.extra_sumo_args = tuple(extra_sumo_args)
+        self.verbose = verbose
+        self._running = False
+        self._static_map: StaticMap | None = None
+        self.event_log: list[str] = []
+        self._reset_episode_state()
+
+    # --- lifecycle -----------------------------------------------------------------------------
+
+    def _reset_episode_state(self) -> None:
+        self._time_s = 0.0
+        self._events: list[EventSpec] = []
+        self._timers: list[tuple[float, int, Callable[[], None]]] = []
+        self._on_insert: dict[str, Callable[[], None]] = {}
+        self._type_info: dict[str, tuple[float, float, float, str]] = {}
+        self._colour: dict[str, tuple[int, int, int]] = {}
+        self._lon_control = False
+        self._lat_control = False
+        self._ego_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)  # rear axle x, y, yaw
+        self._ego_speed_mps = 0.0
+        self._ego_accel_mps2 = 0.0
+        self._ego_z_m = 0.0
+        self._ego_lane = ""
+        self._ego_route: tuple[str, ...] = ()
+        self._ego_active = False
+        self._ego_dims = (4.084, 1.73, 1.56)
+        self._spawn_count = 0
+        self._last_state: WorldState | None = None
+        self._timer_seq = 0
+
+    @property
+    def static_map(self) -> StaticMap:
+        """The scenario's map geometry (computed once, cached per network content)."""
+        if self._static_map is None:
+            from sim.world.netmap import static_map
+
+            self._static_map = static_map(self.net_file, self.scenario.network.additional)
+        return self._static_map
+
+    @property
+    def time_s(self) -> float:
+        """Current simulation time."""
+        return self._time_s
+
+    @property
+    def done(self) -> bool:
+        """True when the scenario duration is reached or the ego has left the network."""
+        return self._running and (
+            self._time_s >= self.scenario.duration_s - 1e-9 or not self._ego_active
+        )
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Stop the simulation and release libsumo for this process (safe to call repeatedly)."""
+        global _OWNER
+        if self._running:
+            import libsumo
+
+            try:
+                libsumo.close()
+            finally:
+                self._running = False
+        if _OWNER is self:
+            _OWNER = None
+
+    def __del__(self) -> None:  # best effort: a forgotten world must not block the process
+        # Interpreter shutdown may already have torn libsumo down; nothing is left to release then.
+        with contextlib.suppress(Exception):
+            self.close()
+
+    def _sumo_args(self, seed: int, routes: Path) -> list[str]:
+        from scenarios.build import sumo_binary
+
+        scn = self.scenario
+        args = [
+            str(sumo_binary("sumo")),
+            "-n",
+            str(self.net_file),
+            "-r",
+            str(routes),
+            "--step-length",
+            f"{scn.step_length_s}",
+            "--seed",
+            str(int(seed)),
+            "--begin",
+            "0",
+            *_SUMO_OPTIONS,
+        ]
+        if scn.network.additional:
+            args += ["--additional-files", ",".join(str(p) for p in scn.network.additional)]
+        if not self.verbose:
+            args += ["--no-warnings", "true"]
+        return args + list(self.extra_sumo_args)
+
+    def reset(self, seed: int | None = None) -> WorldState:
+        """Start (or restart) the episode with ``seed`` (default: the scenario's) and return t = 1 step.
+
+        Demand, the random ego route and SUMO's own randomness all derive from ``seed``, so the
+        same seed gives identical world states.
+        """
+        global _OWNER
+        import libsumo
+
+        from scenarios.build import EGO_ID, check_route, random_route, read_net, write_demand
+
+        if _OWNER is not None and _OWNER is not self:
+            raise SumoAlreadyRunningError(
+                f"libsumo runs only one simulation per process and SumoWorld({_OWNER.scenario.name!r}) is still "
+                f"running; call its close() first, or run SumoWorld({self.scenario.name!r}) in another process"
+            )
+        if _OWNER is None and libsumo.simulation.isLoaded():
+            raise SumoAlreadyRunningError(
+                "libsumo already runs a simulation in this process that was started outside SumoWorld; "
+                "close it (libsumo.close()) or use another process"
+            )
+        seed = self.scenario.seed if seed is None else int(seed)
+        self._reset_episode_state()
+        self.event_log = []
+        net = read_net(self.net_file)
+        if self.scenario.ego.route:
+            route = self.scenario.ego.route
+            check_route(net, route, f"{self.scenario.name}: ego.route")
+        else:
+            route = random_route(
+                net,
+                float(self.scenario.ego.random_route_m or 500.0),
+                np.random.default_rng([seed, 0xE60]),
+                min_start_edge_m=self.scenario.ego.depart_pos_m + 15.0,
+            )
+        routes = write_demand(self.scenario, self.net_file, seed, route)
+        route_m = sum(net.getEdge(e).getLength() for e in route)
+        args = self._sumo_args(seed, routes)
+        _OWNER = self
+        try:
+            if self._running:
+                libsumo.load(args[1:])
+            else:
+                libsumo.start(args)
+                self._running = True
+        except Exception:
+            _OWNER = None
+            self._running = False
+            raise
+        self._events = list(self.scenario.events)
+        self._log(
+            f"ego route: {len(route)} edges, {route_m:.0f} m, from {route[0]!r} to {route[-1]!r}"
+        )
+        dt = self.scenario.step_length_s
+        for _ in range(max(1, round(5.0 / dt))):
+            libsumo.simulationStep()
+            self._time_s = float(libsumo.simulation.getTime())
+            self._subscribe_departed()
+            if EGO_ID in libsumo.vehicle.getIDList():
+                break
+        else:
+            raise ScenarioError(
+                f"{self.scenario.name}: the ego could not be inserted within 5 s at edge {route[0]!r} "
+                f"pos {self.scenario.ego.depart_pos_m} m (blocked or too short an edge)"
+            )
+        self._ego_active = True
+        tid = libsumo.vehicle.getTypeID(EGO_ID)
+        self._ego_dims = (
+            libsumo.vehicletype.getLength(tid),
+            libsumo.vehicletype.getWidth(tid),
+            libsumo.vehicletype.getHeight(tid),
+        )
+        self._read_ego()
+        self._fire_due()
+        self._last_state = self._state(())
+        return self._last_state
+
+    # --- stepping --------------------------------------------------------------------------------
+
+    def step(
+        self, accel_mps2: float | None = None, curvature_1pm: float | None = None
+    ) -> WorldState:
+        """Advance one step (see the module docstring for the meaning of the ego commands)."""
+        import libsumo
+
+        from scenarios.build import EGO_ID
+
+        if not self._running or _OWNER is not self:
+            raise RuntimeError(
+                "SumoWorld.step() before reset() (or after close()); call reset(seed) first"
+            )
+        dt = self.scenario.step_length_s
+        if self._ego_active:
+            self._apply_ego_control(libsumo, EGO_ID, accel_mps2, curvature_1pm, dt)
+        libsumo.simulationStep()
+        self._time_s = float(libsumo.simulation.getTime())
+        self._subscribe_departed()
+        collisions: list[Collision] = []
+        if self._ego_active:
+            arrived = libsumo.simulation.getArrivedIDList()
+            if arrived and (EGO_ID in arrived or EGO_ID not in libsumo.vehicle.getIDList()):
+                self._ego_active = False
+                self._ego_speed_mps = 0.0
+            else:
+                self._read_ego()
+                collisions = self._sumo_collisions(libsumo, EGO_ID)
+        self._fire_due()
+        state = self._state(collisions)
+        self._last_state = state
+        return state
+
+    def _apply_ego_control(
+        self, ls: Any, ego: str, accel: float | None, curv: float | None, dt: float
+    ) -> None:
+        if curv is not None and not self._lat_control:
+            self._lat_control = True
+        if self._lat_control:
+            a = 0.0 if accel is None else float(accel)
+            kappa = 0.0 if curv is None else float(curv)
+            v0 = self._ego_speed_mps
+            v1 = max(0.0, v0 + a * dt)
+            ds = 0.5 * (v0 + v1) * dt
+            x, y, yaw = self._ego_pose
+            dyaw = kappa * ds
+            if abs(dyaw) < 1e-9:
+                x, y = x + ds * math.cos(yaw), y + ds * math.sin(yaw)
+            else:
+                r = 1.0 / kappa
+                x, y = (
+                    x + r * (math.sin(yaw + dyaw) - math.sin(yaw)),
+                    y - r * (math.cos(yaw + dyaw) - math.cos(yaw)),
+                )
+            yaw = (yaw + dyaw + math.pi) % (2 * math.pi) - math.pi
+            self._ego_pose = (x, y, yaw)
+            self._ego_accel_mps2 = (v1 - v0) / dt
+            self._ego_speed_mps = v1
+            fx, fy = self._front_from_rear(x, y, yaw)
+            ls.vehicle.setSpeedMode(ego, 32)
+            ls.vehicle.setLaneChangeMode(ego, 0)
+            ls.vehicle.moveToXY(ego, "", -1, fx, fy, 90.0 - math.degrees(yaw), 2)
+            ls.vehicle.setSpeed(ego, v1)
+        elif accel is not None:
+            if not self._lon_control:
+                self._lon_control = True
+                ls.vehicle.setSpeedMode(ego, 32)
+                ls.vehicle.setLaneChangeMode(ego, 0)
+            ls.vehicle.setSpeed(ego, max(0.0, self._ego_speed_mps + float(accel) * dt))
+        elif self._lon_control:
+            self._lon_control = False
+            ls.vehicle.setSpeed(ego, -1.0)
+            ls.vehicle.setSpeedMode(ego, 31)
+            ls.vehicle.setLaneChangeMode(ego, 1621)
+
+    def _front_from_rear(self, x: float, y: float, yaw: float) -> tuple[float, float]:
+        d = EGO_REAR_AXLE_TO_CENTRE_M + self._ego_dims[0] / 2.0
+        return x + d * math.cos(yaw), y + d * math.sin(yaw)
+
+    def _read_ego(self) -> None:
+        import libsumo
+
+        from scenarios.build import EGO_ID
+
+        v = libsumo.vehicle
+        if not self._lat_control:
+            fx, fy, z = v.getPosition3D(EGO_ID)
+            yaw = nav_deg_to_yaw_rad(v.getAngle(EGO_ID))
+            d = EGO_REAR_AXLE_TO_CENTRE_M + self._ego_dims[0] / 2.0
+            self._ego_pose = (fx - d * math.cos(yaw), fy - d * math.sin(yaw), yaw)
+            self._ego_z_m = z
+            self._ego_speed_mps = v.getSpeed(EGO_ID)
+            self._ego_accel_mps2 = v.getAcceleration(EGO_ID)
+        self._ego_lane = v.getLaneID(EGO_ID)
+        if not self._ego_route:
+            self._ego_route = tuple(v.getRoute(EGO_ID))
+
+    def _subscribe_departed(self) -> None:
+        import libsumo
+        import traci.constants as tc
+
+        from scenarios.build import EGO_ID
+
+        for vid in libsumo.simulation.getDepartedIDList():
+            if vid != EGO_ID:
+                libsumo.vehicle.subscribe(
+                    vid, [tc.VAR_POSITION3D, tc.VAR_ANGLE, tc.VAR_SPEED, tc.VAR_TYPE]
+                )
+            hook = self._on_insert.pop(vid, None)
+            if hook is not None:
+                self._log(f"{vid}: inserted")
+                hook()
+
+    def _type(self, tid: str) -> tuple[float, float, float, str]:
+        info = self._type_info.get(tid)
+        if info is None:
+            import libsumo
+
+            vt = libsumo.vehicletype
+            vclass = vt.getVehicleClass(tid)
+            info = (
+                vt.getLength(tid),
+                vt.getWidth(tid),
+                vt.getHeight(tid),
+                CATEGORY_OF_VCLASS.get(vclass, "vehicle.car"),
+            )
+            self._type_info[tid] = info
+        return info
+
+    def _vehicles(self) -> tuple[VehicleBox, ...]:
+        import libsumo
+        import traci.constants as tc
+
+        out = []
+        P3, ANG, SPD, TYP = tc.VAR_POSITION3D, tc.VAR_ANGLE, tc.VAR_SPEED, tc.VAR_TYPE
+        cos, sin, radians = math.cos, math.sin, math.radians
+        types, colours = self._type_info, self._colour
+        for vid, r in sorted(libsumo.vehicle.getAllSubscriptionResults().items()):
+            tid = r[TYP]
+            length, width, height, cat = types[tid] if tid in types else self._type(tid)
+            fx, fy, z = r[P3]
+            if fx < -1e6:  # SUMO's "not on the network" sentinel
+                continue
+            colour = colours.get(vid)
+            if colour is None:
+                colour = colours[vid] = vehicle_colour(vid, cat)
+            yaw = radians(90.0 - r[ANG])
+            c, s = cos(yaw), sin(yaw)
+            spd = r[SPD]
+            out.append(
+                VehicleBox(
+                    vid,
+                    (fx - 0.5 * length * c, fy - 0.5 * length * s),
+                    z,
+                    yaw,
+                    length,
+                    width,
+                    height,
+                    (spd * c, spd * s),
+                    cat,
+                    colour,
+                )
+            )
+        return tuple(out)
+
+    def _pedestrians(self) -> NDArray[np.float64]:
+        import libsumo
+
+        ids = libsumo.person.getIDList()
+        if not ids:
+            return np.zeros((0, 2))
+        return np.array([libsumo.person.getPosition(p) for p in sorted(ids)], dtype=np.float64)
+
+    def _ego_state(self) -> EgoState:
+        x, y, yaw = self._ego_pose
+        c, s = math.cos(yaw), math.sin(yaw)
+        world_T_ego = np.array(
+            [[c, -s, 0, x], [s, c, 0, y], [0, 0, 1, self._ego_z_m], [0, 0, 0, 1]], dtype=np.float64
+        )
+        length, width, height = self._ego_dims
+        return EgoState(
+            world_T_ego,
+            float(self._ego_speed_mps),
+            float(self._ego_accel_mps2),
+            length,
+            width,
+            self._ego_route,
+            self._ego_lane if self._ego_active else "",
+            height,
+        )
+
+    def _state(self, sumo_collisions: list[Collision]) -> WorldState:
+        ego = self._ego_state()
+        vehicles = self._vehicles()
+        collisions: list[Collision] = []
+        if self._ego_active:
+            geometric = {c.other_id: c for c in self._geometric_collisions(ego, vehicles)}
+            for c in sumo_collisions:
+                g = geometric.pop(c.other_id, None)
+                # Prefer the geometric classification (contact point); keep SUMO's otherwise.
+                collisions.append(replace(g, source="sumo+geometry") if g is not None else c)
+            collisions += geometric.values()
+        return WorldState(
+            self._time_s,
+            ego,
+            vehicles,
+            self.static_map,
+            self._pedestrians(),
+            tuple(collisions),
+            self._ego_active,
+        )
+
+    def _sumo_collisions(self, ls: Any, ego: str) -> list[Collision]:
+        """SUMO's ego collisions; SUMO's "collider" (the follower) is taken as at fault."""
+        out = []
+        for col in ls.simulation.getCollisions():
+            if ego not in (col.collider, col.victim):
+                continue
+            at_fault = col.collider == ego
+            other = col.victim if at_fault else col.collider
+            other_type = col.victimType if at_fault else col.colliderType
+            out.append(
+                Collision(
+                    other,
+                    at_fault,
+                    "sumo",
+                    float(col.colliderSpeed if at_fault else col.victimSpeed),
+                    float(col.victimSpeed if at_fault else col.colliderSpeed),
+                    self._type(other_type)[3],
+                    "front" if at_fault else "rear",
+                )
+            )
+        return out
+
+    def _ego_in_one_lane(self) -> bool:
+        """Whether the ego's footprint lies fully inside its current lane (for lateral fault)."""
+        import libsumo
+
+        from scenarios.build import EGO_ID
+
+        lane = self._ego_lane
+        if not lane:
+            return False
+        lat = libsumo.vehicle.getLateralLanePosition(EGO_ID)
+        half = libsumo.lane.getWidth(lane) / 2.0
+        return abs(lat) + self._ego_dims[1] / 2.0 <= half + 1e-3
+
+    def _geometric_collisions(
+        self, ego: EgoState, vehicles: tuple[VehicleBox, ...]
+    ) -> list[Collision]:
+        """Footprint overlaps of the ego, classified with nuPlan's at-fault rule.
+
+        Not at fault when the ego stands still (< 0.05 m/s); at fault when the other vehicle
+        stands still; otherwise by the contact point (centroid of the overlap) in the ego box:
+        front -> at fault, rear -> not at fault, lateral -> at fault iff the ego is not fully
+        inside one lane.
+        """
+        if not vehicles:
+            return []
+        box = ego.box()
+        ego_c = np.asarray(box.centre_xy_m)
+        ego_corners = box.corners_xy()
+        fwd = ego.world_T_ego[:2, 0]
+        left = np.array([-fwd[1], fwd[0]])
+        centres = np.array([v.centre_xy_m for v in vehicles])
+        near = np.nonzero(np.sum((centres - ego_c) ** 2, axis=1) < _COLLISION_RADIUS_M**2)[0]
+        out = []
+        for i in near:
+            v = vehicles[i]
+            other = v.corners_xy()
+            if not _obb_overlap(ego_corners, other):
+                continue
+            overlap = _clip_convex(ego_corners, other)
+            contact = overlap.mean(axis=0) if len(overlap) else 0.5 * (ego_c + centres[i])
+            u = float((contact - ego_c) @ fwd) / (box.length_m / 2.0)
+            w = float((contact - ego_c) @ left) / (box.width_m / 2.0)
+            kind = "front" if u >= abs(w) else "rear" if -u >= abs(w) else "lateral"
+            other_speed = float(np.hypot(*v.velocity_xy_mps))
+            if ego.speed_mps < 0.05:
+                at_fault = False
+            elif other_speed < 0.05:
+                at_fault = True
+            elif kind == "lateral":
+                at_fault = not self._ego_in_one_lane()
+            else:
+                at_fault = kind == "front"
+            out.append(
+                Collision(v.vid, at_fault, "geometry", ego.speed_mps, other_speed, v.category, kind)
+            )
+        return out
+
+    # --- scripted events -----------------------------------------------------------------------------
+
+    def _log(self, text: str) -> None:
+        self.event_log.append(f"t={self._time_s:.2f}s {text}")
+
+    def _after(self, delay_s: float, fn: Callable[[], None]) -> None:
+        self._timer_seq += 1
+        self._timers.append((self._time_s + delay_s, self._timer_seq, fn))
+
+    def _fire_due(self) -> None:
+        eps = 1e-6
+        while self._events and self._events[0].at_s <= self._time_s + eps:
+            ev = self._events.pop(0)
+            if not self._ego_active:
+                self._log(f"{ev.kind}: skipped, the ego has left the network")
+                continue
+            getattr(self, f"_event_{ev.kind}")(ev)
+        due = sorted(t for t in self._timers if t[0] <= self._time_s + eps)
+        self._timers = [t for t in self._timers if t[0] > self._time_s + eps]
+        for _, _, fn in due:
+            fn()
+
+    def _ego_lane_pos(self) -> tuple[str, int, float, int]:
+        """(edge, lane index, lane position of the front bumper, route index) of the ego."""
+        import libsumo
+
+        from scenarios.build import EGO_ID
+
+        v = libsumo.vehicle
+        lane = v.getLaneID(EGO_ID)
+        if not lane or lane.startswith(":"):
+            raise LookupError("the ego is not on a normal lane")
+        return (
+            v.getRoadID(EGO_ID),
+            v.getLaneIndex(EGO_ID),
+            v.getLanePosition(EGO_ID),
+            v.getRouteIndex(EGO_ID),
+        )
+
+    def _place_ahead(self, ahead_m: float, lane_shift: int = 0) -> tuple[list[str], int, float]:
+        """Route (remaining ego route from the target edge), lane index and position ``ahead_m`` in front of the ego."""
+        import libsumo
+
+        edge, lane_idx, pos, ridx = self._ego_lane_pos()
+        route = list(self._ego_route[ridx:]) if ridx >= 0 else [edge]
+        target = pos + ahead_m
+        for i, e in enumerate(route):
+            length = libsumo.lane.getLength(f"{e}_0")
+            if target <= length - 1.0 or i == len(route) - 1:
+                n_lanes = libsumo.edge.getLaneNumber(e)
+                idx = lane_idx + lane_shift
+                allowed = libsumo.lane.getAllowed(f"{e}_{idx}") if 0 <= idx < n_lanes else ()
+                if not 0 <= idx < n_lanes or (allowed and "passenger" not in allowed):
+                    raise LookupError(f"edge {e!r} has no car lane {idx}")
+                return route[i:], idx, min(target, length - 1.0)
+            target -= length
+        raise LookupError("ego route exhausted")
+
+    def _spawn(
+        self, route: list[str], lane: int, pos: float, speed: float, vtype: str, tag: str
+    ) -> str:
+        import libsumo
+
+        self._spawn_count += 1
+        vid = f"{tag}{self._spawn_count}"
+        rid = f"r_{vid}"
+        libsumo.route.add(rid, route)
+        libsumo.vehicle.add(
+            vid,
+            rid,
+            typeID=vtype,
+            depart="now",
+            departLane=str(lane),
+            departPos=f"{pos:.2f}",
+            departSpeed=f"{max(0.0, speed):.2f}",
+        )
+        self._after(_INSERT_TIMEOUT_S, lambda: self._cancel_if_pending(vid))
+        return vid
+
+    def _cancel_if_pending(self, vid: str) -> None:
+        """Drop a scripted vehicle SUMO could not insert in time (a late event would mislead)."""
+        import libsumo
+
+        if vid in self._on_insert:
+            del self._on_insert[vid]
+            with contextlib.suppress(libsumo.TraCIException):
+                libsumo.vehicle.remove(vid)
+            self._log(f"{vid}: not inserted within {_INSERT_TIMEOUT_S:.0f} s (blocked), cancelled")
+
+    def _event_spawn_lead(self, ev: EventSpec) -> None:
+        import libsumo
+
+        try:
+            gap = float(ev.get("gap_m", 30.0))
+            vtype = str(ev.get("type", "car"))
+            route, lane, pos = self._place_ahead(gap + libsumo.vehicletype.getLength(vtype))
+        except LookupError as exc:
+            self._log(f"spawn_lead: skipped ({exc})")
+            return
+        speed = float(ev.get("speed_mps", self._ego_speed_mps))
+        vid = self._spawn(route, lane, pos, speed, vtype, "lead")
+
+        def hold_lane() -> None:
+            libsumo.vehicle.setLaneChangeMode(vid, 0)
+
+        self._on_insert[vid] = hold_lane
+        self._log(f"spawn_lead: {vid} on lane {route[0]}_{lane} at {pos:.1f} m")
+
+    def _event_lead_brake(self, ev: EventSpec) -> None:
+        import libsumo
+
+        from scenarios.build import EGO_ID
+
+        leader = libsumo.vehicle.getLeader(EGO_ID, float(ev.get("search_m", 100.0)))
+        if not leader or not leader[0]:
+            self._log("lead_brake: skipped, no leader within search_m")
+            return
+        vid = leader[0]
+        decel = float(ev.get("decel_mps2", 8.0))
+        to_speed = float(ev.get("to_speed_mps", 0.0))
+        v0 = libsumo.vehicle.getSpeed(vid)
+        duration = max((v0 - to_speed) / max(decel, 0.1), self.scenario.step_length_s)
+        libsumo.vehicle.setSpeedMode(vid, 0)
+        libsumo.vehicle.setLaneChangeMode(vid, 0)
+        libsumo.vehicle.slowDown(vid, to_speed, duration)
+        self._log(f"lead_brake: {vid} {v0:.1f} -> {to_speed:.1f} m/s at {decel:.1f} m/s^2")
+        hold = ev.get("hold_s")
+
+        def hold_speed() -> None:
+            if vid in libsumo.vehicle.getIDList():
+                libsumo.vehicle.setSpeed(vid, to_speed)
+
+        def release() -> None:
+            if vid in libsumo.vehicle.getIDList():
+                libsumo.vehicle.setSpeed(vid, -1.0)
+                libsumo.vehicle.setSpeedMode(vid, 31)
+
+        self._after(duration, hold_speed)
+        if hold is not None:
+            self._after(duration + float(hold), release)
+
+    def _event_cut_in(self, ev: EventSpec) -> None:
+        """A vehicle in the neighbouring lane ahead of the ego changes into the ego's lane.
+
+        The nearest existing neighbour ahead within ``max(3 * gap_m, 60 m)`` is used, preferably
+        one that ends up between the ego and its leader (dense traffic always has one); otherwise
+        a vehicle is spawned ``gap_m`` ahead in that lane (subject to SUMO's insertion checks).
+        """
+        import libsumo
+
+        from scenarios.build import EGO_ID
+
+        side = str(ev.get("side", "left"))
+        if side not in ("left", "right"):
+            raise ScenarioError(
+                f"{self.scenario.name}: cut_in side must be 'left' or 'right', got {side!r}"
+            )
+        shift = 1 if side == "left" else -1
+        gap = float(ev.get("gap_m", 10.0))
+        speed = max(0.0, self._ego_speed_mps + float(ev.get("speed_delta_mps", -2.0)))
+        duration = float(ev.get("duration_s", 2.0))
+        try:
+            _, ego_lane, _, _ = self._ego_lane_pos()
+        except LookupError as exc:
+            self._log(f"cut_in: skipped ({exc})")
+            return
+        veh = libsumo.vehicle
+        leaders = veh.getLeftLeaders(EGO_ID) if shift > 0 else veh.getRightLeaders(EGO_ID)
+        limit = max(3.0 * gap, 60.0)
+        near = sorted((d, v) for v, d in leaders if 0.0 <= d <= limit)
+        leader = veh.getLeader(EGO_ID, limit)
+        if leader and leader[0]:
+            # Prefer a neighbour that ends up between the ego and its current leader.
+            between = [(d, v) for d, v in near if d < leader[1]]
+            near = between or near
+
+        def release(vid: str) -> None:
+            if vid in veh.getIDList():
+                veh.setSpeed(vid, -1.0)
+                veh.setLaneChangeMode(vid, 1621)
+
+        def cut(vid: str) -> None:
+            veh.setLaneChangeMode(vid, 0)
+            veh.setSpeed(vid, speed)
+            veh.changeLane(vid, ego_lane, duration)
+            self._after(duration + 3.0, lambda: release(vid))
+
+        if near:
+            vid = near[0][1]
+            cut(vid)
+            self._log(f"cut_in: {vid} ({near[0][0]:.1f} m ahead) into lane {ego_lane}")
+            return
+        vtype = str(ev.get("type", "car"))
+        try:
+            route, lane, pos = self._place_ahead(gap + libsumo.vehicletype.getLength(vtype), shift)
+        except LookupError as exc:
+            self._log(f"cut_in: skipped ({exc})")
+            return
+        vid = self._spawn(route, lane, pos, speed, vtype, "cutin")
+        self._on_insert[vid] = lambda: cut(vid)
+        self._log(
+            f"cut_in: spawned {vid} in lane {lane} at {pos:.1f} m to cut into lane {ego_lane}"
+        )
+
+    def _event_stopped_vehicle(self, ev: EventSpec) -> None:
+        import libsumo
+
+        vtype = str(ev.get("type", "car"))
+        if ev.get("edge") is not None:
+            route, lane, pos = (
+                [str(ev.get("edge"))],
+                int(ev.get("lane", 0)),
+                float(ev.get("pos_m", 50.0)),
+            )
+        else:
+            try:
+                route, lane, pos = self._place_ahead(float(ev.get("ahead_of_ego_m", 100.0)))
+            except LookupError as exc:
+                self._log(f"stopped_vehicle: skipped ({exc})")
+                return
+            route = route[:1]
+        vid = self._spawn(route, lane, pos, 0.0, vtype, "stopped")
+
+        def stay() -> None:
+            libsumo.vehicle.setSpeedMode(vid, 0)
+            libsumo.vehicle.setLaneChangeMode(vid, 0)
+            libsumo.vehicle.setSpeed(vid, 0.0)
+
+        self._on_insert[vid] = stay
+        self._log(f"stopped_vehicle: {vid} on lane {route[0]}_{lane} at {pos:.1f} m")
+
+
+def run_scenario(
+    scenario: Scenario | str | Path, seed: int | None = None, steps: int | None = None
+) -> list[WorldState]:
+    """Convenience: run a scenario with SUMO driving the ego and return every WorldState."""
+    with SumoWorld(scenario) as world:
+        states = [world.reset(seed)]
+        n = (
+            steps
+            if steps is not None
+            else round(world.scenario.duration_s / world.scenario.step_length_s)
+        )
+        for _ in range(n):
+            if world.done:
+                break
+            states.append(world.step())
+        return states
