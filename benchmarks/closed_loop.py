@@ -25,14 +25,17 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from bevcar.perception import NetworkProvider  # noqa: E402  (after the path set-up above)
+from bevcar.suite import EpisodeSpec, run_suite  # noqa: E402
+from sim.closedloop.env import SumoDriveEnv  # noqa: E402
+from sim.closedloop.planner import Planner  # noqa: E402
+from sim.closedloop.recorder import EpisodeRecorder  # noqa: E402
+
 
 def env_steps_per_s(scenario: str, perception: str, steps: int, full_loop: bool, seed: int = 0, every: int = 1) -> float:
     """Steps per second of one episode segment (reset excluded)."""
-    from sim.closedloop.recorder import EpisodeRecorder
-    from sim.closedloop.env import SumoDriveEnv
-    from sim.closedloop.planner import Planner
-
-    env = SumoDriveEnv(scenario, perception=perception, action="curvature", perception_every=every)
+    provider = NetworkProvider("tiny") if perception == "network" else perception
+    env = SumoDriveEnv(scenario, perception=provider, action="curvature", perception_every=every)
     try:
         env.reset(seed=seed)
         planner, shadow = Planner(ego_T_ref=env.ego_T_ref), Planner(ego_T_ref=env.ego_T_ref)
@@ -46,7 +49,7 @@ def env_steps_per_s(scenario: str, perception: str, steps: int, full_loop: bool,
             plan = planner.plan(env.probs, rv, v)
             if rec is not None:
                 orc = plan if oracle else shadow.plan(env.target.stack(), rv, v)
-                rec.record(env.state, env.target, env.probs, plan, orc, env.s_ego_m, env.lat_m, env.route.lane_width_m, rv.speed_limit_mps)
+                rec.record(env.step_record(plan, orc, rv))
             _, _, term, trunc, _ = env.step(env.action_from(plan.accel_mps2, plan.curvature_1pm))
             n += 1
             if term or trunc:
@@ -58,8 +61,6 @@ def env_steps_per_s(scenario: str, perception: str, steps: int, full_loop: bool,
 
 def ray_suite_seconds(workers: int, episodes: int, duration_s: float | None) -> float:
     """Wall time of a smoke-suite run with the Ray executor (ray.init included)."""
-    from bevcar.suite import EpisodeSpec, run_suite
-
     specs = [EpisodeSpec(name, seed, "oracle", duration_s=duration_s) for seed in range(episodes // 2) for name in ("highway", "stopped_vehicle")]
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()

@@ -3,10 +3,10 @@
     python benchmarks/corruptions.py [--repeats 7] [--severity 3] [--height 448 --width 896]
                                      [--threads 1] [--only rain,fog]
 
-Prints median and minimum wall time in ms over the repeats (after one warm-up call) and the target
-of the issue: <= 2 ms for radar, <= 300 ms for the algorithms corruptions.md 2.3 / 3 calls heavier
-(Poisson noise, weather textures, blur kernels, lens layers, composites of them), <= 100 ms for the
-rest. OpenCV runs single-threaded by default, like one data-loader worker (corruptions.md 2.3).
+Prints median and minimum wall time in ms over the repeats (after one warm-up call) and the budget
+(docs/corruptions.md, "Cost budget"): <= 2 ms for radar, <= 300 ms for the inherently heavy
+algorithms (Poisson noise, weather textures, blur kernels, lens layers, composites of them),
+<= 100 ms for the rest. OpenCV runs single-threaded by default, like one data-loader worker.
 On a shared machine the minimum is the better estimate of the uncontended cost.
 """
 
@@ -27,7 +27,7 @@ from bevcar.contract import RadarPoints
 from corruptions import all_corruptions
 from corruptions.demo_frame import demo_sequence
 
-#: Corruptions the note lists as inherently heavier (target 300 ms instead of 100 ms).
+#: Corruptions that are inherently heavy (target 300 ms instead of 100 ms; docs/corruptions.md).
 HEAVY = {
     "low_light",
     "rain",
@@ -45,7 +45,7 @@ HEAVY = {
 
 
 def target_ms(name: str, group: str) -> float:
-    """The issue's per-frame budget for a corruption."""
+    """The per-frame budget for a corruption (docs/corruptions.md, "Cost budget")."""
     if group == "radar":
         return 2.0
     return 300.0 if name in HEAVY else 100.0

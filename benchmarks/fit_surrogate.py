@@ -5,7 +5,7 @@ and per day / rain / night on *simulated* frames, so its closed-loop effects are
 
 Usage::
 
-    .venv/bin/python benchmarks/fit_surrogate.py [--frames 120] [--out sim/surrogate_params.json]
+    .venv/bin/python benchmarks/fit_surrogate.py [--frames 120] [--out sim/closedloop/surrogate_params.json]
 
 Generates GT targets from SUMO scenarios (deterministic seeds), fits every profile, prints a
 target-vs-achieved table per cell (evaluated with a different noise seed) and writes the JSON.
@@ -22,14 +22,16 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from reports.format import Table, to_markdown  # noqa: E402  (after the path set-up above)
+from scenarios import load_scenario  # noqa: E402
+from sim.closedloop.planner import default_ego_T_ref  # noqa: E402
+from sim.closedloop.surrogate import PROFILES, fit_profile, fit_report  # noqa: E402
+from sim.sensors.gt import rasterize_target  # noqa: E402
+from sim.world.sumo import SumoWorld  # noqa: E402
+
 
 def gt_targets(n_frames: int, seed: int = 500) -> list:
     """GT targets (with visibility) from a mix of scenarios, one every 5 steps."""
-    from scenarios import load_scenario
-    from sim.sensors.gt import rasterize_target
-    from sim.closedloop.planner import default_ego_T_ref
-    from sim.world.sumo import SumoWorld
-
     ego_T_ref = default_ego_T_ref()
     names = ["urban_grid", "highway", "stop_and_go", "onramp_merge", "unprotected_turn"]
     per = max(1, n_frames // len(names))
@@ -49,11 +51,8 @@ def gt_targets(n_frames: int, seed: int = 500) -> list:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=120)
-    ap.add_argument("--out", default=str(ROOT / "sim" / "surrogate_params.json"))
+    ap.add_argument("--out", default=str(ROOT / "sim" / "closedloop" / "surrogate_params.json"))
     args = ap.parse_args(argv)
-    from reports.format import Table, to_markdown
-    from sim.closedloop.surrogate import PROFILES, fit_profile, fit_report
-
     targets = gt_targets(args.frames)
     fit_t, eval_t = targets[0::2], targets[1::2]
     data = {"note": "fitted by benchmarks/fit_surrogate.py on simulated GT frames (even frames fit, odd frames report)", "frames": len(targets), "profiles": {}}

@@ -1,6 +1,6 @@
 """Benchmark of the synthetic sensors: frames/s of six cameras + five radars on one core.
 
-Targets (issue "Part 2 of 7"): >= 10 frames/s at 448x896 (network) and >= 40 frames/s at 112x224
+Targets: >= 10 frames/s at 448x896 (network) and >= 40 frames/s at 112x224
 (tiny), cameras and radars together. Prints medians over ``--repeats`` frames of the demo world
 made busier with extra traffic; pin to one core for the official figure, e.g.
 ``taskset -c 0 python benchmarks/sim_sensors.py``.

@@ -3,7 +3,9 @@
 With no dataset and no download it evaluates the project's shipped model on simulator frames it
 generates. Every (model, run, frame) result is appended to ``--out/records*.jsonl`` as soon as the
 frame is done, as raw IoU counts; the summary is always rebuilt from those counts, so a killed run
-restarted with ``--resume`` skips finished frames and ends with the same numbers.
+restarted with ``--resume`` skips finished frames and ends with the same numbers. Records follow
+:mod:`bevcar.contract.records`: a last line without its newline was cut by a kill, so its frame
+is not counted as done; ``--resume`` cuts it and computes that frame again.
 
 Scale-out: ``--shard K/N`` evaluates frames K, K+N, ... into its own records file; under torchrun
 (``torchrun --nproc-per-node G -m bevcar.robustness ...``) the shard is taken from RANK and
@@ -19,24 +21,31 @@ import os
 import sys
 import time
 from collections import defaultdict
-from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from tqdm import tqdm
 
-from bevcar.contract import BEVTarget, SensorFrame
+from bevcar.contract import MAP_CLASSES, SensorFrame, records
+from bevcar.contract.errors import FileFormatError, UsageError, run_cli
+from bevcar.data.nuscenes import check_dataroot
+from bevcar.data.pipeline import collate
+from bevcar.frames import DATA_SOURCES, DEFAULT_SCENARIOS, EvalFrames, eval_frames
+from bevcar.network.checkpoint import load_model
+from bevcar.network.config import PRESETS
+from bevcar.predictor import batch_to_tensors
+from corruptions import CorruptionError, CorruptionStream, get_corruption, list_corruptions
 from metrics.iou import IoUAccumulator
-from metrics.robustness import mean_relative_drop, mrr, relative_drop, mce
-from reports.format import Column, Table, to_latex, to_markdown, to_text, to_csv
+from metrics.robustness import mce, mean_relative_drop, mrr, relative_drop
+from reports.format import Column, Table, to_csv, to_latex, to_markdown, to_text
+from scenarios import ScenarioError, load_scenario
 
+PROG = "python -m bevcar.robustness"
 CLEAN = "clean"
-DEFAULT_SCENARIOS = ("urban_grid", "highway", "unprotected_turn")
-
-
-class UsageError(ValueError):
-    """Bad command-line input; printed as one line, exit code 2."""
 
 
 @dataclass(frozen=True)
@@ -74,7 +83,7 @@ class EvalArgs:
     runs: list[RunKey] = field(default_factory=list)
 
     def identity(self) -> dict[str, Any]:
-        """What must match between a run and its --resume."""
+        """What must match between a run and its --resume (written to ``run.json``)."""
         return {
             "corruptions": self.corruptions, "severities": self.severities, "data": self.data,
             "dataroot": self.dataroot, "version": self.version, "split": self.split,
@@ -82,18 +91,23 @@ class EvalArgs:
             "seed": self.seed, "scenarios": self.scenarios,
         }  # fmt: skip
 
+    @property
+    def source(self) -> EvalFrames:
+        """The frames this run evaluates (the report rebuilds them from ``run.json`` the same way)."""
+        return EvalFrames.from_run_args(self.identity())
+
 
 # ----------------------------------------------------------------------------- argument parsing
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m bevcar.robustness",
+        prog=PROG,
         description="Evaluate BEVCar clean and under corruptions; writes per-frame records and tables.",
     )
     p.add_argument("--corruption", default="night", help="NAME[,NAME...] or 'all' (python -m corruptions list)")
     p.add_argument("--severity", default="all", help="1-5, a list like 1,3,5, or 'all'")
-    p.add_argument("--data", default="sim", choices=["sim", "nuscenes"])
+    p.add_argument("--data", default="sim", choices=list(DATA_SOURCES))
     p.add_argument("--dataroot", help="nuScenes root folder (with --data nuscenes)")
     p.add_argument("--version", default="v1.0-trainval", help="nuScenes version, e.g. v1.0-mini")
     p.add_argument("--split", default="drn", help="nuScenes split: train, val, mini_val, drn (day/rain/night val)")
@@ -111,16 +125,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def parse_args(argv: Sequence[str] | None) -> EvalArgs:
-    from bevcar.network.config import PRESETS
-    from corruptions import CorruptionError, get_corruption, list_corruptions
-
+    """The validated command line; bad input raises a BoundaryError that names the option."""
     ns = build_parser().parse_args(argv)
     names = list_corruptions() if ns.corruption == "all" else [c.strip() for c in ns.corruption.split(",") if c.strip()]
     for n in names:
         try:
             get_corruption(n)
         except CorruptionError as err:
-            raise UsageError(str(err)) from None
+            raise UsageError(f"--corruption: {err}") from None
     if ns.severity == "all":
         sev = [1, 2, 3, 4, 5]
     else:
@@ -143,10 +155,19 @@ def parse_args(argv: Sequence[str] | None) -> EvalArgs:
         raise UsageError(f"--checkpoint {ns.checkpoint!r} does not exist")
     if ns.frames <= 0:
         raise UsageError("--frames must be positive")
-    if ns.data == "nuscenes" and not ns.dataroot:
-        raise UsageError("--data nuscenes needs --dataroot (the folder holding the version folder, e.g. v1.0-mini)")
-    if ns.data == "nuscenes" and not Path(ns.dataroot).is_dir():
-        raise UsageError(f"--dataroot {ns.dataroot!r} is not a folder")
+    scenarios = [s.strip() for s in ns.scenarios.split(",") if s.strip()]
+    if ns.data == "nuscenes":
+        if not ns.dataroot:
+            raise UsageError("--data nuscenes needs --dataroot (the folder holding the version folder, e.g. v1.0-mini)")
+        check_dataroot(ns.dataroot, ns.version)  # a FileFormatError naming the folder and the fix
+    else:
+        if not scenarios:
+            raise UsageError("--scenarios is empty; give names like highway,urban_grid")
+        for s in scenarios:
+            try:
+                load_scenario(s)
+            except ScenarioError as err:
+                raise UsageError(f"--scenarios: {err}") from None
     shard = None
     if ns.shard:
         try:
@@ -172,193 +193,144 @@ def parse_args(argv: Sequence[str] | None) -> EvalArgs:
     args = EvalArgs(
         corruptions=names, severities=sev, data=ns.data, dataroot=ns.dataroot, version=ns.version,
         split=ns.split, models=models, checkpoint=ns.checkpoint, frames=ns.frames, seed=ns.seed,
-        out=out, resume=ns.resume, device=ns.device, shard=shard,
-        scenarios=[s.strip() for s in ns.scenarios.split(",") if s.strip()], baseline=baseline,
+        out=out, resume=ns.resume, device=ns.device, shard=shard, scenarios=scenarios, baseline=baseline,
     )  # fmt: skip
     args.runs = [RunKey(CLEAN, 0)] + [RunKey(c, s) for c in names for s in sev]
     return args
-
-
-# ----------------------------------------------------------------------------- inputs
-
-
-def frame_stream(args: EvalArgs, image_hw: tuple[int, int]) -> Iterator[tuple[SensorFrame, BEVTarget]]:
-    """The evaluation frames, in a fixed order."""
-    if args.data == "sim":
-        from scenarios import ScenarioError, load_scenario
-        from sim.frame_source import EVAL_SEED_OFFSET, SimStreamSpec, sim_frames
-
-        for s in args.scenarios:
-            try:
-                load_scenario(s)
-            except (ScenarioError, FileNotFoundError) as err:
-                raise UsageError(f"--scenarios: {err}") from None
-        spec = SimStreamSpec(tuple(args.scenarios), args.frames, EVAL_SEED_OFFSET + args.seed, image_hw)
-        yield from sim_frames(spec)
-        return
-    from bevcar.data.nuscenes import NuScenesError, NuScenesFrames
-
-    try:
-        ds = NuScenesFrames(args.dataroot, args.version, args.split)
-    except NuScenesError as err:
-        raise UsageError(str(err)) from None
-    if len(ds) == 0:
-        raise UsageError(f"split {args.split!r} of {args.version} is empty")
-    for i in range(min(args.frames, len(ds))):
-        yield ds[i]
-
-
-def load_model(name: str, args: EvalArgs, device: str):  # noqa: ANN201 (torch types stay local)
-    """The model to evaluate and a line describing its weights (shipped weights by default)."""
-    from bevcar.network.checkpoint import CheckpointError
-    from bevcar.network.checkpoint import load_model as load
-
-    try:
-        return load(name, args.checkpoint, device, seed=args.seed)
-    except CheckpointError as err:
-        raise UsageError(str(err)) from None
 
 
 # ----------------------------------------------------------------------------- records
 
 
 def records_path(args: EvalArgs) -> Path:
+    """This process's records file: one per shard, so shards never append to the same file."""
     return args.out / (f"records-{args.shard[0]}-of-{args.shard[1]}.jsonl" if args.shard else "records.jsonl")
 
 
 def read_records(out: Path) -> list[dict[str, Any]]:
-    """Every complete record line of every records file (a torn last line is ignored)."""
-    recs = []
-    for path in sorted(out.glob("records*.jsonl")):
-        for line in path.read_text().splitlines():
-            if not line.strip():
-                continue
-            try:
-                recs.append(json.loads(line))
-            except json.JSONDecodeError:
-                continue  # a line cut by a kill; its frame is simply redone
-    return recs
+    """The complete records of every records file of ``out`` (torn last lines do not count)."""
+    return [r for f in records.read_all(sorted(out.glob("records*.jsonl"))) for r in f.records]
 
 
-def truncate_torn_line(path: Path) -> None:
-    """Drop a partial last line left by a kill so appends start on a fresh line."""
-    if not path.is_file():
-        return
-    data = path.read_bytes()
-    if data and not data.endswith(b"\n"):
-        path.write_bytes(data[: data.rfind(b"\n") + 1])
+def _read_json(path: Path, what: str) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise FileFormatError(f"{path} is not valid JSON ({what}); restore it or choose another --out") from None
 
 
 # ----------------------------------------------------------------------------- evaluation
 
 
-def evaluate(args: EvalArgs, log=print) -> dict[str, Any]:  # noqa: ANN001
-    """Run (or resume) the evaluation and return the summary."""
-    import torch
-    from tqdm import tqdm
-
-    from bevcar.predictor import batch_to_tensors
-    from bevcar.data.pipeline import collate
-    from corruptions import CorruptionStream, get_corruption
-
+def _check_run_folder(args: EvalArgs) -> None:
+    """Refuse to mix a new run into an old one; write ``run.json``."""
     run_file = args.out / "run.json"
     # Shards of one run share --out, so a shard may find its siblings' run.json and records.
     joins_existing = args.resume or args.shard is not None
     if run_file.is_file() and not joins_existing and any(args.out.glob("records*.jsonl")):
         raise UsageError(f"--out {str(args.out)!r} already holds a run; pass --resume or choose another --out")
     if joins_existing and run_file.is_file():
-        old = json.loads(run_file.read_text())
+        old = _read_json(run_file, "the run's arguments")
         if old != args.identity():
             diff = sorted(k for k in old.keys() | args.identity().keys() if old.get(k) != args.identity().get(k))
             raise UsageError(f"this command differs from the run in {str(args.out)!r} in {diff}")
     run_file.write_text(json.dumps(args.identity(), indent=1))
 
+
+def _device(args: EvalArgs) -> str:
     device = args.device
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
     if device.startswith("cuda") and args.shard and "LOCAL_RANK" in os.environ:
         device = f"cuda:{os.environ['LOCAL_RANK']}"
+    return device
+
+
+def evaluate(args: EvalArgs, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run (or resume) the evaluation and return the summary."""
+    lock_name = f".lock-{args.shard[0]}-of-{args.shard[1]}" if args.shard else ".lock"
+    with records.RunLock(args.out, lock_name):
+        _check_run_folder(args)
+        _evaluate_locked(args, log)
+    return summarise(args)
+
+
+def _evaluate_locked(args: EvalArgs, log: Callable[[str], None]) -> None:
+    device = _device(args)
     models = {}
     for name in args.models:
-        model, line = load_model(name, args, device)
+        model, line = load_model(name, args.checkpoint, device, seed=args.seed)
         models[name] = model
         log(line)
-    hws = {m.config.image_hw for m in models.values()}
-    image_hw = max(hws)  # render at the largest input size; collate resizes for the others
+    image_hw = max(m.config.image_hw for m in models.values())  # collate resizes for the others
 
+    rec_path = records_path(args)
+    cut = records.repair(rec_path)  # a kill mid-write: that frame is not done and is redone
+    if cut:
+        log(f"{rec_path.name}: cut a torn last line ({cut} bytes) left by a kill; its frame is computed again")
     done = {(r["model"], r["run"], r["frame_index"]) for r in read_records(args.out)}
     corr = {r.key: get_corruption(r.corruption) for r in args.runs if r.corruption != CLEAN}
     run_sev = {r.key: r.severity for r in args.runs if r.corruption != CLEAN}
-    rec_path = records_path(args)
-    truncate_torn_line(rec_path)
     # One corruption stream per run: each sees every clean frame in order (the history temporal
     # corruptions read), whether or not this shard evaluates it. Frames are shared, not copied.
     streams = {key: CorruptionStream(c, run_sev[key], seed=args.seed) for key, c in corr.items()}
     stats = {"forwards": 0, "image_encodes": 0}
     bar = tqdm(total=args.frames, desc="frames", unit="frame", file=sys.stderr, dynamic_ncols=True)
-    with open(rec_path, "a") as fh:
-        for index, (frame, target) in enumerate(frame_stream(args, image_hw)):
-            scene = str(frame.meta.get("scene", "scene"))
-            mine = args.shard is None or index % args.shard[1] == args.shard[0]
-            todo = [
-                (m, r) for m in args.models for r in args.runs if mine and (m, r.key, index) not in done
-            ]
-            lines = []
-            corrupted: dict[str, SensorFrame] = {}
-            for mname in args.models:
-                model = models[mname]
-                runs = [r for (m, r) in todo if m == mname]
-                if not runs:
-                    continue
-                clean_feats = None
-                for run in runs:
-                    if run.corruption == CLEAN:
-                        f = frame
-                    else:
-                        if run.key not in corrupted:  # once per frame, shared by all models
-                            corrupted[run.key] = streams[run.key](frame)
-                        f = corrupted[run.key]
-                    # Radar-only corruptions leave images and calibration untouched (checked, not assumed).
-                    radar_only = (
-                        run.corruption != CLEAN
-                        and corr[run.key].group == "radar"
-                        and f.images is frame.images
-                        and np.array_equal(f.ego_T_cam, frame.ego_T_cam)
-                    )
-                    batch = collate([f], model.config.image_hw, model.grid, radar=model.config.use_radar)
-                    rgb, pix, cam0, radar = batch_to_tensors(batch, device)
-                    with torch.no_grad():
-                        if radar_only or run.corruption == CLEAN:
-                            # The image branch depends only on the (clean) images: compute it once
-                            # per frame and reuse it for every radar-only corruption.
-                            if clean_feats is None:
-                                clean_feats = model.encode_images(rgb)
-                                stats["image_encodes"] += 1
-                            model.check_inputs(rgb, pix, cam0, radar)
-                            logits = model.forward_from_features(clean_feats, pix, cam0, radar)
-                        else:
-                            logits = model(rgb, pix, cam0, radar)
+    for index, (frame, target) in enumerate(eval_frames(args.source, image_hw)):
+        scene = str(frame.meta.get("scene", "scene"))
+        mine = args.shard is None or index % args.shard[1] == args.shard[0]
+        todo = [(m, r) for m in args.models for r in args.runs if mine and (m, r.key, index) not in done]
+        recs: list[dict[str, Any]] = []
+        corrupted: dict[str, SensorFrame] = {}
+        for mname in args.models:
+            model = models[mname]
+            runs = [r for (m, r) in todo if m == mname]
+            if not runs:
+                continue
+            clean_feats = None
+            for run in runs:
+                if run.corruption == CLEAN:
+                    f = frame
+                else:
+                    if run.key not in corrupted:  # once per frame, shared by all models
+                        corrupted[run.key] = streams[run.key](frame)
+                    f = corrupted[run.key]
+                # Radar-only corruptions leave images and calibration untouched (checked, not assumed).
+                radar_only = (
+                    run.corruption != CLEAN
+                    and corr[run.key].group == "radar"
+                    and f.images is frame.images
+                    and np.array_equal(f.ego_T_cam, frame.ego_T_cam)
+                )
+                batch = collate([f], model.config.image_hw, model.grid, radar=model.config.use_radar)
+                rgb, pix, cam0, radar = batch_to_tensors(batch, device)
+                with torch.no_grad():
+                    if radar_only or run.corruption == CLEAN:
+                        # The image branch depends only on the (clean) images: compute it once
+                        # per frame and reuse it for every radar-only corruption.
+                        if clean_feats is None:
+                            clean_feats = model.encode_images(rgb)
                             stats["image_encodes"] += 1
-                    stats["forwards"] += 1
-                    probs = torch.sigmoid(logits)[0].cpu().numpy()
-                    acc = IoUAccumulator(model.output_grid)
-                    acc.update(probs, target, frame.condition, scene=scene)
-                    lines.append(json.dumps({
-                        "model": mname, "run": run.key, "frame_index": index, "frame_id": frame.frame_id,
-                        "condition": frame.condition, "sums": acc.sums(),
-                    }))  # fmt: skip
-            if lines:
-                fh.write("\n".join(lines) + "\n")
-                fh.flush()
-                os.fsync(fh.fileno())
-            for key, stream in streams.items():
-                if key not in corrupted:
-                    stream.push(frame)  # not evaluated here: still part of the history
-            bar.update(1)
+                        model.check_inputs(rgb, pix, cam0, radar)
+                        logits = model.forward_from_features(clean_feats, pix, cam0, radar)
+                    else:
+                        logits = model(rgb, pix, cam0, radar)
+                        stats["image_encodes"] += 1
+                stats["forwards"] += 1
+                probs = torch.sigmoid(logits)[0].cpu().numpy()
+                acc = IoUAccumulator(model.output_grid)
+                acc.update(probs, target, frame.condition, scene=scene)
+                recs.append({
+                    "model": mname, "run": run.key, "frame_index": index, "frame_id": frame.frame_id,
+                    "condition": frame.condition, "sums": acc.sums(),
+                })  # fmt: skip
+        records.append(rec_path, recs)  # one fsynced write per frame: a kill loses at most this frame
+        for key, stream in streams.items():
+            if key not in corrupted:
+                stream.push(frame)  # not evaluated here: still part of the history
+        bar.update(1)
     bar.close()
-    stats_path = args.out / "speed.json"
-    stats_path.write_text(json.dumps(stats))
-    return summarise(args)
+    (args.out / "speed.json").write_text(json.dumps(stats))
 
 
 def summarise(args: EvalArgs) -> dict[str, Any]:
@@ -409,9 +381,15 @@ def robustness_block(res: dict[str, Any], args: EvalArgs) -> dict[str, Any]:
             "mRR": mrr(scores, clean),
         }
         if args.baseline is not None:
-            base = json.loads(args.baseline.read_text())
-            bres = next(iter(base["results"].values()))
-            bscores = {c: {s: bres[f"{c}@{s}"][metric] for s in scores[c]} for c in scores}
+            base = _read_json(args.baseline, "--baseline summary")
+            try:
+                bres = next(iter(base["results"].values()))
+                bscores = {c: {s: bres[f"{c}@{s}"][metric] for s in scores[c]} for c in scores}
+            except (KeyError, TypeError, StopIteration, AttributeError) as err:
+                raise FileFormatError(
+                    f"--baseline {args.baseline}: lacks results for {err} (pass the summary.json of a "
+                    "run with the same corruptions and severities)"
+                ) from None
             block["mCE"] = mce(scores, bscores)
         out[metric] = block
     return out
@@ -422,8 +400,6 @@ def robustness_block(res: dict[str, Any], args: EvalArgs) -> dict[str, Any]:
 
 def summary_table(summary: dict[str, Any]) -> Table:
     """One row per (model, run): vehicle IoU, rings, conditions, each map class, mIoU both ways."""
-    from bevcar.contract import MAP_CLASSES
-
     rows = []
     for m, runs in summary["results"].items():
         for key, r in runs.items():
@@ -457,14 +433,10 @@ def write_outputs(summary: dict[str, Any], out: Path) -> Table:
     return table
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    try:
-        args = parse_args(argv)
-        t0 = time.perf_counter()
-        summary = evaluate(args)
-    except UsageError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+def _run(argv: Sequence[str] | None) -> int:
+    t0 = time.perf_counter()
+    args = parse_args(argv)
+    summary = evaluate(args)
     table = write_outputs(summary, args.out)
     print(to_text(table))
     for m, block in summary["robustness"].items():
@@ -478,6 +450,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("note: some frames are missing (other shards?); run again with --resume to complete the summary")
     print(f"wrote {args.out}/summary.{{json,md,csv,tex}} and per-frame records in {time.perf_counter() - t0:.0f} s")
     return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; bad input prints one ``error:`` line and exits 2."""
+    return run_cli(PROG, lambda: _run(argv))
 
 
 if __name__ == "__main__":

@@ -5,16 +5,24 @@ Usage::
     python -m bevcar.suite scenarios/suites/default.yaml --perception surrogate --corruption night \\
         --severity 3 --seeds 20 --out runs/sur_night [--resume] [--executor ray [--address ADDR]]
 
-Each (scenario, seed) episode runs the section-7 planner (:mod:`sim.closedloop.planner`) on the chosen
-perception, with the shadow planner on the GT BEV at every step, and scores it with
-:mod:`sim.closedloop.recorder`. For non-oracle modes the oracle episode of the same (scenario, seed)
-is run too (it is the EP reference and the always-shown oracle row). The SUMO seed is the episode
-seed in every mode (common random numbers).
+Each (scenario, seed) episode runs the BEV planner (:mod:`sim.closedloop.planner`, see
+docs/planner.md) on the chosen perception, with the shadow planner on the GT BEV at every step,
+and scores it with :mod:`sim.closedloop.recorder`. For non-oracle modes the oracle episode of the
+same (scenario, seed) is run too (it is the EP reference and the always-shown oracle row). The
+SUMO seed is the episode seed in every mode (common random numbers).
+
+This job assembles the episode: the perception provider (the network,
+:class:`bevcar.perception.NetworkProvider`, is built here because it needs torch) and, for a sensor
+corruption, one :class:`corruptions.stream.CorruptionStream` per episode seeded with
+``--corruption-seed`` (the run's corruption seed, as ``--seed`` of the open-loop sweep; the
+corruptions key their draws on frame and scene ids, which hold the episode seed). The environment
+passes every rendered frame through the stream before perception. The surrogate has no sensors:
+its ``--corruption`` picks the condition it models (night, rain).
 
 Output directory:
 
 * ``episodes.jsonl``: one JSON object per line, appended (and flushed) as each episode ends.
-  Schema (stable; part 7's report builder reads it):
+  Schema (stable; the report builder, :mod:`reports.loaders`, reads it):
 
   - ``scenario`` (str), ``seed`` (int), ``perception`` ("oracle" | "surrogate" | "network"),
     ``model`` (str: "gt", "surrogate:<profile>:<condition>", "<preset>:<weights>"),
@@ -25,15 +33,20 @@ Output directory:
   - every per-episode metric of :mod:`sim.closedloop.recorder` (``route_completion``,
     ``driving_score``, ``cls``, ``ep``, ``collision``, ``min_ttc_s``, ``phantom_events``,
     ``missed_events``, ``iou_vehicle``, ``iou_vehicle_0-20m`` / ``20-35m`` / ``35-50m``,
-    ``iou_corridor``, ``iou_map``, ...); NaN is written as null;
+    ``iou_corridor``, ``iou_map``, ...: per-episode means of per-frame IoU); NaN is written as null;
+  - ``corruption_seed`` (int);
   - ``wall_s`` and ``steps_per_s`` (timing; not part of the summary).
 
-* ``summary.{md,csv,tex,json}``: one row per (perception, model, corruption, severity) with means
-  over ok episodes, DS 95 % bootstrap CI and per-km event rates.
+  Written and read with :mod:`bevcar.contract.records` (whole fsynced lines; the torn-line rule).
 
-``--resume`` skips episodes already in ``episodes.jsonl`` (a torn last line is ignored), so a
-killed suite continues and ends with the same summary. A SUMO fault in one episode marks it
-failed with its reason and the suite goes on. Bad arguments: one line on stderr, exit code 2.
+* ``summary.{md,csv,tex,json}``: one row per (perception, model, corruption, severity) with means
+  over ok episodes (:func:`metrics.driving.aggregate`), DS 95 % bootstrap CI and per-km event
+  rates; the IoU columns are means over episodes of per-episode means of per-frame IoU.
+
+``--resume`` skips episodes already in ``episodes.jsonl`` (a torn last line is cut and its episode
+redone), so a killed suite continues and ends with the same summary. The run folder is locked
+(:class:`bevcar.contract.records.RunLock`). A SUMO fault in one episode marks it failed with its
+reason and the suite goes on. Bad arguments: one line on stderr, exit code 2.
 """
 
 from __future__ import annotations
@@ -41,14 +54,28 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
-import sys
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import ray
+
+from bevcar.contract import records
+from bevcar.contract.errors import UsageError, run_cli
+from corruptions import get_corruption
+from corruptions.stream import CorruptionStream
+from metrics.driving import IOU_AGGREGATION, aggregate
+from reports.format import Column, Table, to_csv, to_latex, to_markdown
+from scenarios import ScenarioError, load_suite, suite_seeds
+from sim.closedloop.env import HIGHWAY_PREFIX, SumoDriveEnv
+from sim.closedloop.perception import PerceptionProvider, make_provider
+from sim.closedloop.planner import Planner, PlannerConfig
+from sim.closedloop.recorder import EpisodeRecorder
+
+PROG = "python -m bevcar.suite"
 
 SUMMARY_COLUMNS: tuple[tuple[str, str], ...] = (
     ("perception", "perception"),
@@ -74,16 +101,11 @@ SUMMARY_COLUMNS: tuple[tuple[str, str], ...] = (
 _KEY_FIELDS = ("scenario", "seed", "perception", "model", "corruption", "severity")
 
 
-class UsageError(ValueError):
-    """Bad command-line input: printed as one line, exit code 2."""
-
-
 class _Parser(argparse.ArgumentParser):
-    """argparse with one-line errors (exit code 2)."""
+    """argparse whose errors are UsageErrors (one line, exit code 2 through run_cli)."""
 
     def error(self, message: str) -> None:  # type: ignore[override]
-        print(f"error: {message} (see --help)", file=sys.stderr)
-        raise SystemExit(2)
+        raise UsageError(f"{message} (see --help)")
 
 
 @dataclass(frozen=True)
@@ -102,6 +124,7 @@ class EpisodeSpec:
     duration_s: float | None = None
     model: str = ""
     perception_every: int = 1
+    corruption_seed: int = 0
 
 
 def _jsonable(v: Any) -> Any:
@@ -117,18 +140,23 @@ def _jsonable(v: Any) -> Any:
     return v
 
 
-def _provider_kwargs(spec: EpisodeSpec) -> dict[str, Any]:
-    if spec.perception == "oracle":
-        return {}
+def make_perception(spec: EpisodeSpec) -> PerceptionProvider:
+    """The episode's perception provider."""
+    if spec.perception == "network":
+        # torch is loaded only for network episodes (oracle / surrogate suites stay torch-free)
+        from bevcar.perception import NetworkProvider
+
+        return NetworkProvider(spec.config, spec.checkpoint, condition=spec.condition)
     if spec.perception == "surrogate":
-        return {"condition": spec.condition, "profile": spec.profile}
-    return {
-        "config": spec.config,
-        "checkpoint": spec.checkpoint,
-        "corruption": None if spec.corruption == "none" else spec.corruption,
-        "severity": spec.severity,
-        "condition": spec.condition,
-    }
+        return make_provider("surrogate", condition=spec.condition, profile=spec.profile)
+    return make_provider(spec.perception)
+
+
+def make_corruption(spec: EpisodeSpec, provider: PerceptionProvider) -> CorruptionStream | None:
+    """The episode's corruption stream (sensor-based perception only; None when clean)."""
+    if spec.corruption == "none" or not provider.needs_sensors:
+        return None
+    return CorruptionStream(get_corruption(spec.corruption), int(spec.severity), seed=int(spec.corruption_seed))
 
 
 def run_episode(
@@ -140,10 +168,6 @@ def run_episode(
     max_steps: int | None = None,
 ) -> dict[str, Any]:
     """Run one closed-loop episode; returns its record (status ok or failed, never raises on SUMO faults)."""
-    from sim.closedloop.recorder import EpisodeRecorder
-    from sim.closedloop.env import HIGHWAY_PREFIX, SumoDriveEnv
-    from sim.closedloop.planner import Planner, PlannerConfig
-
     rec: dict[str, Any] = {
         "scenario": spec.scenario,
         "seed": int(spec.seed),
@@ -151,6 +175,7 @@ def run_episode(
         "model": spec.model,
         "corruption": spec.corruption,
         "severity": int(spec.severity),
+        "corruption_seed": int(spec.corruption_seed),
         "condition": spec.condition,
         "backend": "highway-env" if spec.scenario.startswith(HIGHWAY_PREFIX) else "sumo",
         "status": "ok",
@@ -160,10 +185,11 @@ def run_episode(
     env = None
     steps = 0
     try:
+        perception = provider if provider is not None else make_perception(spec)
         env = SumoDriveEnv(
             spec.scenario,
-            perception=provider if provider is not None else spec.perception,
-            perception_kwargs=None if provider is not None else _provider_kwargs(spec),
+            perception=perception,
+            corruption=make_corruption(spec, perception),
             action="curvature",
             duration_s=spec.duration_s,
             perception_every=spec.perception_every,
@@ -180,9 +206,8 @@ def run_episode(
             rv = env.route_view()
             v = env.state.ego.speed_mps
             plan = planner.plan(env.probs, rv, v, env.dt_s)
-            gt = env.target.stack() if not oracle_mode else None
-            plan_orc = plan if oracle_mode else shadow.plan(gt, rv, v, env.dt_s)
-            recorder.record(env.state, env.target, env.probs, plan, plan_orc, env.s_ego_m, env.lat_m, env.route.lane_width_m, rv.speed_limit_mps)
+            plan_orc = plan if oracle_mode else shadow.plan(env.target.stack(), rv, v, env.dt_s)
+            recorder.record(env.step_record(plan, plan_orc, rv))
             obs, _, term, trunc, info = env.step(env.action_from(plan.accel_mps2, plan.curvature_1pm))
             steps += 1
             fault = _sumo_fault(env)
@@ -214,14 +239,8 @@ def run_episode(
 
 
 def _sumo_fault(env: Any) -> str:
-    """'teleport: ego' when SUMO teleported the ego this step, else ''."""
-    if not env.is_sumo:
-        return ""
-    import libsumo
-
-    if "ego" in libsumo.simulation.getStartingTeleportIDList():
-        return "teleport: ego"
-    return ""
+    """'teleport: ego' when SUMO teleported the ego this step, else '' (see SumoWorld.fault_text)."""
+    return env.world.fault_text() if env.is_sumo else ""
 
 
 def run_pair(spec: EpisodeSpec, duration_s: float | None = None) -> list[dict[str, Any]]:
@@ -248,7 +267,7 @@ class _EpisodeWorker:
         return run_pair(EpisodeSpec(**spec_dict))
 
 
-def _ray_map(ray: Any, specs: list[EpisodeSpec], workers: int, isolate: bool) -> Any:
+def _ray_map(specs: list[EpisodeSpec], workers: int, isolate: bool) -> Iterator[tuple[EpisodeSpec, list[dict[str, Any]]]]:
     """Yield (spec, records) as Ray finishes them.
 
     Default: a pool of ``workers`` actors (separate processes), each running one episode at a
@@ -262,7 +281,7 @@ def _ray_map(ray: Any, specs: list[EpisodeSpec], workers: int, isolate: bool) ->
             ready, _ = ray.wait(list(refs), num_returns=1)
             for ref in ready:
                 s = refs.pop(ref)
-                yield s, _ray_result(ray, ref, s)
+                yield s, _ray_result(ref, s)
         return
     actor_cls = ray.remote(num_cpus=1)(_EpisodeWorker)
     actors = [actor_cls.remote() for _ in range(max(1, min(workers, len(specs))))]
@@ -276,7 +295,7 @@ def _ray_map(ray: Any, specs: list[EpisodeSpec], workers: int, isolate: bool) ->
         ready, _ = ray.wait(list(running), num_returns=1)
         for ref in ready:
             s, a = running.pop(ref)
-            recs = _ray_result(ray, ref, s)
+            recs = _ray_result(ref, s)
             if recs[-1]["reason"].startswith("worker crashed"):
                 a = actor_cls.remote()  # the process died (e.g. a SUMO segfault): replace it
             if queue:
@@ -285,7 +304,7 @@ def _ray_map(ray: Any, specs: list[EpisodeSpec], workers: int, isolate: bool) ->
             yield s, recs
 
 
-def _ray_result(ray: Any, ref: Any, spec: EpisodeSpec) -> list[dict[str, Any]]:
+def _ray_result(ref: Any, spec: EpisodeSpec) -> list[dict[str, Any]]:
     """The records of a finished Ray call, or one failed record when its worker process died."""
     try:
         return ray.get(ref)
@@ -305,26 +324,8 @@ def episode_key(rec: dict[str, Any]) -> tuple[Any, ...]:
     return tuple(rec.get(k) for k in _KEY_FIELDS)
 
 
-def read_episodes(path: Path) -> list[dict[str, Any]]:
-    """Records of an episodes.jsonl (a torn last line from a kill is skipped)."""
-    if not path.is_file():
-        return []
-    out = []
-    for line in path.read_text().splitlines():
-        line = line.strip()
-        if not line:
-            continue
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return out
-
-
 def summarize(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per (perception, model, corruption, severity), oracle first; deterministic."""
-    from sim.closedloop.recorder import aggregate
-
     latest: dict[tuple[Any, ...], dict[str, Any]] = {}
     for r in records:
         latest[episode_key(r)] = r
@@ -343,24 +344,15 @@ def summarize(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 def write_summary(rows: list[dict[str, Any]], out_dir: Path) -> str:
     """Write summary.{md,csv,tex,json}; returns the Markdown table."""
-    from reports.format import Column, Table, to_csv, to_latex, to_markdown
-
     cols = [Column(k, h) for k, h in SUMMARY_COLUMNS]
-    table = Table(cols, rows, caption="Closed-loop suite summary (means over ok episodes)", label="tab:closed-loop", decimals=2)
+    caption = f"Closed-loop suite summary (means over ok episodes; {IOU_AGGREGATION})"
+    table = Table(cols, rows, caption=caption, label="tab:closed-loop", decimals=2)
     md = to_markdown(table)
     (out_dir / "summary.md").write_text(md + "\n")
     (out_dir / "summary.csv").write_text(to_csv(table))
     (out_dir / "summary.tex").write_text(to_latex(table) + "\n")
     (out_dir / "summary.json").write_text(json.dumps(rows, indent=1, sort_keys=True) + "\n")
     return md
-
-
-def _append(path: Path, recs: list[dict[str, Any]]) -> None:
-    with path.open("a") as fh:
-        for r in recs:
-            fh.write(json.dumps(r, sort_keys=True) + "\n")
-        fh.flush()
-        os.fsync(fh.fileno())
 
 
 def run_suite(
@@ -376,42 +368,41 @@ def run_suite(
 ) -> list[dict[str, Any]]:
     """Run every spec (skipping done ones with ``resume``), append records, write the summary."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / "episodes.jsonl"
-    if path.exists() and not resume:
-        path.unlink()
-    done = {episode_key(r) for r in read_episodes(path)}
+    with records.RunLock(out_dir):
+        path = out_dir / "episodes.jsonl"
+        if path.exists() and not resume:
+            path.unlink()
+        records.repair(path)  # a torn last line from a kill: its episode is redone
+        done = {episode_key(r) for r in records.read(path).records}
 
-    def todo(spec: EpisodeSpec) -> bool:
-        want = (spec.scenario, spec.seed, spec.perception, spec.corruption, spec.severity)
-        return not any((k[0], k[1], k[2], k[4], k[5]) == want for k in done)
+        def todo(spec: EpisodeSpec) -> bool:
+            want = (spec.scenario, spec.seed, spec.perception, spec.corruption, spec.severity)
+            return not any((k[0], k[1], k[2], k[4], k[5]) == want for k in done)
 
-    pending = [s for s in specs if todo(s)]
-    log(f"{len(specs) - len(pending)} episodes done, {len(pending)} to run ({executor})")
-    if executor == "ray":
-        import ray
-
-        ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False, logging_level="warning", ignore_reinit_error=True)
-        try:
-            for spec, recs in _ray_map(ray, pending, workers, isolate):
-                _append(path, recs)
-                log(f"{spec.scenario} seed {spec.seed}: {recs[-1]['status']} {recs[-1].get('end_reason', recs[-1]['reason'])}")
-        finally:
-            ray.shutdown()
-    else:
-        for spec in pending:
-            recs = run_pair(spec)
-            _append(path, recs)
-            last = recs[-1]
-            log(f"{spec.scenario} seed {spec.seed} {spec.perception}: {last['status']} {last.get('end_reason', '') or last['reason']} DS={last.get('driving_score')}")
-    rows = summarize(read_episodes(path))
-    md = write_summary(rows, out_dir)
+        pending = [s for s in specs if todo(s)]
+        log(f"{len(specs) - len(pending)} episodes done, {len(pending)} to run ({executor})")
+        if executor == "ray":
+            ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False, logging_level="warning", ignore_reinit_error=True)
+            try:
+                for spec, recs in _ray_map(pending, workers, isolate):
+                    records.append(path, recs)
+                    log(f"{spec.scenario} seed {spec.seed}: {recs[-1]['status']} {recs[-1].get('end_reason', recs[-1]['reason'])}")
+            finally:
+                ray.shutdown()
+        else:
+            for spec in pending:
+                recs = run_pair(spec)
+                records.append(path, recs)
+                last = recs[-1]
+                log(f"{spec.scenario} seed {spec.seed} {spec.perception}: {last['status']} {last.get('end_reason', '') or last['reason']} DS={last.get('driving_score')}")
+        rows = summarize(records.read(path).records)
+        md = write_summary(rows, out_dir)
     log(md)
     return rows
 
 
 def build_specs(args: argparse.Namespace) -> list[EpisodeSpec]:
-    from scenarios import ScenarioError, load_suite, suite_seeds
-
+    """The suite's episodes from the parsed command line (raises UsageError on bad input)."""
     try:
         scns = load_suite(args.suite)
         seeds = list(range(args.seeds)) if args.seeds is not None else suite_seeds(args.suite)
@@ -426,8 +417,6 @@ def build_specs(args: argparse.Namespace) -> list[EpisodeSpec]:
             raise UsageError(f"the surrogate models day/rain/night only; --corruption {corruption!r} needs --perception network")
         condition = cmap[corruption]
     if args.perception == "network" and corruption != "none":
-        from corruptions import get_corruption
-
         try:
             get_corruption(corruption)
         except (KeyError, ValueError) as exc:
@@ -439,18 +428,20 @@ def build_specs(args: argparse.Namespace) -> list[EpisodeSpec]:
         EpisodeSpec(
             n, int(seed), args.perception, corruption, severity, condition, args.profile, args.model,
             args.checkpoint, args.duration_s, perception_every=args.perception_every,
+            corruption_seed=args.corruption_seed,
         )
         for n in names
         for seed in seeds
     ]
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = _Parser(prog="python -m bevcar.suite", description="Run a closed-loop suite (see module docstring).")
+def _parser() -> _Parser:
+    ap = _Parser(prog=PROG, description="Run a closed-loop suite (see module docstring).")
     ap.add_argument("suite", help="suite YAML path or name in scenarios/suites/")
     ap.add_argument("--perception", default="oracle")
     ap.add_argument("--corruption", default=None)
     ap.add_argument("--severity", type=int, default=3)
+    ap.add_argument("--corruption-seed", type=int, default=0, help="seed of the sensor corruptions (the run's corruption seed)")
     ap.add_argument("--seeds", type=int, default=None, help="run seeds 0..N-1 (default: the suite's seeds)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--resume", action="store_true")
@@ -463,31 +454,43 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--profile", default="bevcar", help="surrogate profile: bevcar | camera-only")
     ap.add_argument("--duration-s", type=float, default=None, help="cap every scenario's duration (CI / smoke runs)")
     ap.add_argument("--perception-every", type=int, default=1, help="perceive every k-th step and hold (5 = 2 Hz keyframes)")
-    try:
-        args = ap.parse_args(argv)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    try:
-        if args.perception not in ("oracle", "surrogate", "network"):
-            raise UsageError(f"unknown perception {args.perception!r}; use oracle, surrogate or network")
-        if args.executor not in ("inproc", "ray"):
-            raise UsageError(f"unknown executor {args.executor!r}; use inproc or ray")
-        if args.perception_every < 1:
-            raise UsageError("--perception-every must be >= 1")
-        if args.seeds is not None and args.seeds < 1:
-            raise UsageError("--seeds must be >= 1")
-        if not 1 <= args.severity <= 5:
-            raise UsageError("--severity must be in 1..5")
-        if args.profile not in ("bevcar", "camera-only"):
-            raise UsageError(f"unknown surrogate profile {args.profile!r}")
-        if args.checkpoint and not Path(args.checkpoint).is_file():
-            raise UsageError(f"checkpoint not found: {args.checkpoint}")
+    return ap
+
+
+def _check(args: argparse.Namespace) -> None:
+    """Option values that argparse cannot check (raises UsageError naming the option)."""
+    if args.perception not in ("oracle", "surrogate", "network"):
+        raise UsageError(f"unknown perception {args.perception!r}; use oracle, surrogate or network")
+    if args.executor not in ("inproc", "ray"):
+        raise UsageError(f"unknown executor {args.executor!r}; use inproc or ray")
+    if args.perception_every < 1:
+        raise UsageError("--perception-every must be >= 1")
+    if args.seeds is not None and args.seeds < 1:
+        raise UsageError("--seeds must be >= 1")
+    if not 1 <= args.severity <= 5:
+        raise UsageError("--severity must be in 1..5")
+    if args.corruption_seed < 0:
+        raise UsageError("--corruption-seed must be >= 0")
+    if args.profile not in ("bevcar", "camera-only"):
+        raise UsageError(f"unknown surrogate profile {args.profile!r}")
+    if args.checkpoint and not Path(args.checkpoint).is_file():
+        raise UsageError(f"checkpoint not found: {args.checkpoint}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: bad input is one line on stderr and exit code 2."""
+
+    def body() -> int:
+        try:
+            args = _parser().parse_args(argv)
+        except SystemExit as exc:  # --help
+            return int(exc.code or 0)
+        _check(args)
         specs = build_specs(args)
-    except UsageError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    run_suite(specs, Path(args.out), resume=args.resume, executor=args.executor, address=args.address, workers=args.workers, isolate=args.isolate)
-    return 0
+        run_suite(specs, Path(args.out), resume=args.resume, executor=args.executor, address=args.address, workers=args.workers, isolate=args.isolate)
+        return 0
+
+    return run_cli(PROG, body)
 
 
 if __name__ == "__main__":

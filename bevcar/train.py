@@ -33,20 +33,25 @@ from typing import Any
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
-from bevcar.network.checkpoint import CheckpointError, save_checkpoint
+from bevcar.contract import BEVTarget, SensorFrame, records
+from bevcar.contract.errors import CheckpointError, UsageError, run_cli
+from bevcar.data.nuscenes import NuScenesFrames
+from bevcar.data.pipeline import collate, collate_targets
+from bevcar.network.checkpoint import load_checkpoint, save_checkpoint
 from bevcar.network.config import PRESETS, get_config
-from bevcar.contract import BEVTarget, SensorFrame
-from bevcar.predictor import batch_to_tensors
 from bevcar.network.losses import POS_WEIGHT, bevcar_loss
 from bevcar.network.model import BEVCar
-from bevcar.data.pipeline import collate, collate_targets
+from bevcar.predictor import batch_to_tensors
+from sim.frame_source import EVAL_SEED_OFFSET, SimStreamSpec, sim_frames
 
+PROG = "python -m bevcar.train"
 TRAIN_SCENARIOS = ("urban_grid", "highway", "onramp_merge", "unprotected_turn", "stopped_vehicle", "stop_and_go")
 
 
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m bevcar.train", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
     p.add_argument("--config", default="tiny", choices=sorted(PRESETS))
     p.add_argument("--data", default="sim", choices=["sim", "nuscenes"])
     p.add_argument("--dataroot")
@@ -79,8 +84,6 @@ def seed_everything(seed: int) -> None:
 def training_samples(args: argparse.Namespace, image_hw: tuple[int, int], rank: int, world: int) -> Iterator[tuple[SensorFrame, BEVTarget]]:
     """An endless, deterministic stream of training samples (this rank's share)."""
     if args.data == "sim":
-        from sim.frame_source import EVAL_SEED_OFFSET, SimStreamSpec, sim_frames
-
         chunk = 64
         for block in itertools.count():
             seed = args.seed * 100 + block * 16  # 8 episodes per block of 64 frames
@@ -93,8 +96,6 @@ def training_samples(args: argparse.Namespace, image_hw: tuple[int, int], rank: 
                 if i % world == rank:
                     yield sample
     else:
-        from bevcar.data.nuscenes import NuScenesFrames
-
         ds = NuScenesFrames(args.dataroot, args.version, "train")
         rng = np.random.default_rng(args.seed)
         for _epoch in itertools.count():
@@ -116,8 +117,6 @@ def make_optimizer(model: BEVCar, args: argparse.Namespace):  # noqa: ANN201
 
 def train(args: argparse.Namespace) -> dict[str, Any]:
     """Run (or resume) training; returns the final log line as a dict."""
-    from tqdm import tqdm
-
     rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
     device = args.device
     if world > 1:
@@ -136,7 +135,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     latest = out / "latest.pt"
     log_path = out / "log.jsonl"
     if not args.resume and (latest.exists() or log_path.exists()):
-        raise ValueError(f"{out} already holds a training run; pass --resume to continue it or choose a new --out")
+        raise UsageError(f"{out} already holds a training run; pass --resume to continue it or choose a new --out")
     if args.resume and latest.is_file():
         ck = torch.load(latest, map_location=device, weights_only=True)
         if ck.get("config") != cfg.to_dict():
@@ -147,9 +146,8 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         step = int(ck["step"])
         consumed = int(ck["meta"]["samples_consumed"])
         torch.set_rng_state(ck["torch_rng_state"])  # dropout masks continue as if never stopped
-    if args.resume and log_path.exists():  # drop log lines past the checkpoint (they will be redone)
-        kept = [ln for ln in log_path.read_text().splitlines() if ln and json.loads(ln)["step"] <= step]
-        log_path.write_text("".join(ln + "\n" for ln in kept))
+    if args.resume and log_path.exists():
+        trim_log(log_path, step)
     net: torch.nn.Module = model
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(torch.nn.SyncBatchNorm.convert_sync_batchnorm(model))
@@ -182,8 +180,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         bar.set_postfix(loss=f"{parts_sum['loss']:.3f}")
         bar.update(1)
         if rank == 0:
-            with open(log_path, "a") as fh:
-                fh.write(json.dumps(last) + "\n")
+            records.append(log_path, [last])
             if step % args.save_every == 0 or step == stop:
                 meta = {"samples_consumed": consumed, "train_args": vars(args), "note": f"trained {step} steps on {args.data}"}
                 save_checkpoint(
@@ -196,15 +193,27 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     return last
 
 
+def trim_log(log_path: Path, step: int) -> None:
+    """Keep the log lines up to the checkpoint's ``step``: the steps after it are trained again.
+
+    A torn last line (a kill mid-write) is dropped with them, by the torn-line rule of
+    :mod:`bevcar.contract.records`.
+    """
+    kept = [r for r in records.read(log_path).records if r["step"] <= step]
+    tmp = log_path.with_name(log_path.name + ".tmp")
+    tmp.unlink(missing_ok=True)
+    records.append(tmp, kept)
+    tmp.touch()
+    tmp.replace(log_path)  # atomic: a kill while trimming leaves the old log, not a half one
+
+
 def export_shipped(run_dir: Path, dst: Path) -> dict[str, Any]:
     """Write ``run_dir/latest.pt`` as a float16 weights-only checkpoint; returns its metadata."""
-    from bevcar.network.checkpoint import load_checkpoint
-
     src = run_dir / "latest.pt"
     if not src.is_file():
         raise CheckpointError(f"{src} does not exist; train first (python -m bevcar.train --out {run_dir})")
     model, meta = load_checkpoint(src)
-    log = [json.loads(ln) for ln in (run_dir / "log.jsonl").read_text().splitlines() if ln]
+    log = records.read(run_dir / "log.jsonl").records
     meta = {
         **meta,
         "note": f"trained {meta['step']} steps ({meta['samples_consumed']} samples) on {meta['train_args']['data']}",
@@ -215,26 +224,22 @@ def export_shipped(run_dir: Path, dst: Path) -> dict[str, Any]:
     return meta
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def _run(argv: Sequence[str] | None) -> int:
     args = parse_args(argv)
     if args.export:
-        try:
-            meta = export_shipped(Path(args.out), Path(args.export))
-        except CheckpointError as err:
-            print(f"error: {err}", file=sys.stderr)
-            return 2
+        meta = export_shipped(Path(args.out), Path(args.export))
         print(f"wrote {args.export}: {meta['note']}")
         return 0
     if args.data == "nuscenes" and not args.dataroot:
-        print("error: --data nuscenes needs --dataroot", file=sys.stderr)
-        return 2
-    try:
-        last = train(args)
-    except (CheckpointError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        raise UsageError("--data nuscenes needs --dataroot (the folder holding the version folder)")
+    last = train(args)
     print(json.dumps(last))
     return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; bad input (options, checkpoints, datasets) prints one line and exits 2."""
+    return run_cli(PROG, lambda: _run(argv))
 
 
 if __name__ == "__main__":

@@ -10,7 +10,7 @@ Every corruption maps SensorFrame -> SensorFrame without touching the input, is 
 the same (frame, severity, seed, history), and appends what it did to ``meta['corruptions']``.
 See corruptions.base (seeding), corruptions.compose (composites), corruptions.stream (the one
 way to run a corruption over a drive, in both loops) and
-``python -m corruptions list``. Specification: corruptions.md (the project's reference notes).
+``python -m corruptions list``. Rules, catalog and metrics: docs/corruptions.md.
 """
 
 from __future__ import annotations

@@ -1,14 +1,23 @@
-"""Command line: ``python -m corruptions list`` and ``python -m corruptions gallery --out DIR``."""
+"""Command line: ``python -m corruptions list`` and ``python -m corruptions gallery --out DIR``.
+
+The gallery's default input is the simulator's demo drive (``--source sim``); this entry point,
+not the library, imports the simulator, because the corruptions package sits below it.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
 
-from bevcar.contract import CAMERA_NAMES, RADAR_NAMES, ContractError
+from bevcar.contract import CAMERA_NAMES, RADAR_NAMES
+from bevcar.contract.errors import run_cli
+from sim.sensors.demo import demo_sequence as sim_demo_sequence
 
-from .base import CorruptionError
+from .gallery import GALLERY_HW, HISTORY_FRAMES, default_frame_and_history, write_gallery
+from .io import load_frame
 from .registry import ALIASES, all_corruptions
+
+PROG = "python -m corruptions"
 
 
 def _format_param(values: tuple) -> str:  # type: ignore[type-arg]
@@ -38,21 +47,27 @@ def cmd_list(args: argparse.Namespace) -> int:
 
 def cmd_gallery(args: argparse.Namespace) -> int:
     """Write the PNG grids."""
-    from .gallery import write_gallery
-    from .io import load_frame
-
-    frame = load_frame(args.frame) if args.frame else None
+    history: tuple = ()  # type: ignore[type-arg]
+    if args.frame:
+        frame, label = load_frame(args.frame), f"frame {args.frame}"
+    elif args.source == "demo":
+        frame, history, label = default_frame_and_history()
+    else:  # the simulator's hand-built demo world, oldest frame first
+        h, w = GALLERY_HW
+        seq = sim_demo_sequence(HISTORY_FRAMES + 1, width=w, height=h)
+        frame, history, label = seq[-1], tuple(reversed(seq[:-1])), "sim.sensors.demo"
     names = [n for n in args.only.split(",") if n] or None
     for p in write_gallery(
-        args.out, frame=frame, camera=args.camera, seed=args.seed, names=names, source=args.source
-    ):
+        args.out, frame=frame, history=history, camera=args.camera, seed=args.seed, names=names,
+        label=label,
+    ):  # fmt: skip
         print(p)
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m corruptions", description="Corruption registry tools."
+        prog=PROG, description="Corruption registry tools."
     )
     sub = ap.add_subparsers(dest="cmd", required=True)
     p_list = sub.add_parser("list", help="print the corruption registry")
@@ -69,18 +84,15 @@ def main(argv: list[str] | None = None) -> int:
         "--source",
         default="auto",
         choices=("auto", "sim", "demo"),
-        help="default frame when --frame is not given: sim hook, own demo frame, or auto",
+        help="frames when --frame is not given: the simulator's demo drive (sim, auto) or the "
+        "package's own synthetic drive (demo)",
     )
     p_gal.add_argument("--camera", default="CAM_FRONT", choices=CAMERA_NAMES)
     p_gal.add_argument("--seed", type=int, default=0)
     p_gal.add_argument("--only", default="", help="comma-separated corruption names")
     p_gal.set_defaults(func=cmd_gallery)
     args = ap.parse_args(argv)
-    try:
-        return int(args.func(args))
-    except (CorruptionError, ContractError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    return run_cli(PROG, lambda: int(args.func(args)))
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """Core types of the corruption package: the Corruption record, errors, seeding, image helpers.
 
-Seeding policy (see corruptions.md 5.2)
----------------------------------------
+Seeding policy (docs/corruptions.md, "Seeding")
+-----------------------------------------------
 Every random draw comes from a ``numpy.random.Generator`` built by :func:`make_rng` from
 ``SeedSequence([run_seed, H(family), H(key), H(sensor)])`` where ``H`` is a BLAKE2b hash of the
 UTF-8 string (stable across processes; Python's salted ``hash()`` is never used), ``family`` is the
@@ -12,9 +12,8 @@ such as the rain slant shared by all six cameras).
 **Severity is deliberately not part of the seed** (common random numbers): a corruption draws the
 same uniforms / textures at every level and thresholds or scales them by the level, so levels are
 nested (points dropped at level s are also dropped at s+1, the cameras lost at s are lost at s+1)
-and distortion curves are monotone rather than noisy. The issue text lists severity among the seed
-inputs; corruptions.md 5.2 argues against it and we follow the note. Results therefore do not depend
-on call order, worker count or process.
+and distortion curves are monotone rather than noisy. Results therefore do not depend on call
+order, worker count or process.
 
 Frames of reference: camera corruptions work on uint8 RGB HWC images of any size; radar corruptions
 document their frame (ego frame at the keyframe, or the radar sensor frame at the keyframe obtained
@@ -33,6 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bevcar.contract import SensorFrame
+from bevcar.contract.errors import ConfigError
 
 #: Severity levels of every graded corruption.
 SEVERITIES: tuple[int, ...] = (1, 2, 3, 4, 5)
@@ -40,7 +40,7 @@ SEVERITIES: tuple[int, ...] = (1, 2, 3, 4, 5)
 #: Native nuScenes image size; pixel parameters in the tables are given at this size.
 NATIVE_HW: tuple[int, int] = (900, 1600)
 
-#: Processing stages (corruptions.md 3.4): a composite given as "a+b" is applied in stage order.
+#: Processing stages: a composite given as "a+b" is applied in stage order (docs/corruptions.md).
 STAGE_SCENE = 0  # weather / illumination of the scene (rain, fog, snow)
 STAGE_OPTICS = 1  # lens dirt, motion blur, calibration
 STAGE_EXPOSURE = 2  # brightness, over-exposure, low light (adds sensor noise)
@@ -49,7 +49,7 @@ STAGE_TRANSPORT = 4  # camera/radar drop, frozen frames, latency
 STAGE_RADAR = 5  # radar measurement errors (independent of the camera chain)
 
 
-class CorruptionError(ValueError):
+class CorruptionError(ConfigError):
     """Unknown corruption name, bad severity or bad seed; the message lists the valid values."""
 
 
@@ -189,7 +189,7 @@ def to_float(images: NDArray[np.uint8]) -> NDArray[np.float32]:
 
 
 def to_uint8(x: NDArray[np.floating]) -> NDArray[np.uint8]:
-    """float [0, 1] -> uint8 with round-then-clip (corruptions.md 2.2; never truncation).
+    """float [0, 1] -> uint8 with round-then-clip (never truncation; docs/corruptions.md).
 
     cv2.convertScaleAbs rounds to nearest (ties to even, like np.rint) and saturates at 255; the
     clip at 0 first makes its absolute value a no-op. 3x faster than the numpy chain.
@@ -210,7 +210,7 @@ def pixel_scale(hw: tuple[int, int]) -> float:
 
     Blur radii, streak lengths and drop sizes in the tables are native pixels; on a 448x896 image
     they shrink by sqrt((448*896)/(900*1600)) = 0.528, so the corruption looks the same relative to
-    the scene at any resolution (corruptions.md pitfall 8).
+    the scene at any resolution (docs/corruptions.md, "Conventions").
     """
     h, w = hw
     return float(np.sqrt((h * w) / (NATIVE_HW[0] * NATIVE_HW[1])))

@@ -1,4 +1,4 @@
-"""Camera photometric corruptions (corruptions.md 3.1), written on numpy + OpenCV.
+"""Camera photometric corruptions (docs/corruptions.md, "Catalog"), written on numpy + OpenCV.
 
 All functions take and return uint8 RGB images (6, H, W, 3) in CAMERA_NAMES order, compute in
 float32 in [0, 1] and round-then-clip back to uint8. Frame-level parameters (rain slant, snow fall
@@ -8,8 +8,8 @@ by all six cameras; textures (streaks, flakes, noise) come from per-camera strea
 and are multiplied by :func:`corruptions.base.pixel_scale` for other resolutions.
 
 Parameter tables follow ImageNet-C (Hendrycks & Dietterich, ICLR 2019; the ``imagecorruptions``
-package, Apache-2.0) and RoboBEV (Xie et al., arXiv 2304.06719) where those exist, as transcribed in
-corruptions.md; the code is our own.
+package, Apache-2.0) and RoboBEV (Xie et al., arXiv 2304.06719) where those exist, as listed in
+docs/corruptions.md; the code is our own.
 """
 
 from __future__ import annotations
@@ -587,7 +587,7 @@ def ego_motion_blur_images(
 
     Radial: zoom blur about the principal point up to 1 + z; sides: horizontal box of z W / 2 px.
     z from Dong et al. (CVPR 2023) with their front/back vs side assignment corrected
-    (corruptions.md 1.2); both are resolution-independent (relative to W).
+    (docs/corruptions.md, P6b); both are resolution-independent (relative to W).
     """
     z = level(EGO_BLUR_ZOOM, severity)
     w = images.shape[2]
@@ -649,7 +649,7 @@ def jpeg(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
     return frame.replace(images=imgs, meta=record(frame, "jpeg", severity, ctx.seed))
 
 
-# --- extras from the ImageNet-C tables (corruptions.md 3.1 "optional extras") -------------------
+# --- extras from the ImageNet-C tables (docs/corruptions.md, X1-X3) ----------------------------
 
 GAUSSIAN_NOISE_SIGMA = (0.08, 0.12, 0.18, 0.26, 0.38)  # ImageNet-C gaussian_noise
 DEFOCUS_RADIUS_PX = (3, 4, 6, 8, 10)  # ImageNet-C defocus_blur radius, taken as native px

@@ -1,4 +1,4 @@
-"""Camera sensor failures (corruptions.md 3.2): drop, loss, frozen frames, lens dirt, calibration.
+"""Camera sensor failures (docs/corruptions.md): drop, loss, frozen frames, lens dirt, calibration.
 
 Persistent failures (which camera crashed, which one is stuck, the extrinsic error) are drawn per
 *scene* (``base.scene_key``: ``meta['scene']`` if present, else the frame id), transient ones
@@ -98,7 +98,7 @@ def frame_lost(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
 
 # --- F3 frozen frame / camera latency -----------------------------------------------------------
 
-#: Staleness in seconds: [1, 2, 3, 6, 12] camera sweeps at 12 Hz (corruptions.md F3).
+#: Staleness in seconds: [1, 2, 3, 6, 12] camera sweeps at 12 Hz (docs/corruptions.md, F3).
 FROZEN_LAG_S = (1 / 12, 2 / 12, 3 / 12, 6 / 12, 1.0)
 
 
@@ -122,8 +122,8 @@ def pick_stale(
     """History frame whose time is closest to ``now - lag_s`` (at least one frame back).
 
     Returns (frame or None when there is no usable history, realised lag in seconds). When the
-    chain is shorter than the lag the oldest frame is used (corruptions.md F3: "use the oldest
-    available").
+    chain is shorter than the lag the oldest frame is used (docs/corruptions.md, "Temporal
+    corruptions and the history").
     """
     hist = usable_history(frame, history)
     if not hist:
@@ -339,11 +339,12 @@ def camera_extrinsic(frame: SensorFrame, severity: int, ctx: Context) -> SensorF
     """Every camera's stored ego_T_cam perturbed on SE(3) by a fixed magnitude, per scene (F5).
 
     ego_T_cam' = ego_T_cam [R_delta | t_delta] with a random unit axis / direction per camera and
-    magnitudes theta, tau from the table (rotation on SO(3), translation in metres: pitfall 12).
+    magnitudes theta, tau from the table (rotation on SO(3), translation in metres;
+    docs/corruptions.md, F5).
     Images, radar and ground truth are untouched. The true calibration is kept in
     ``meta['ego_T_cam_true']`` (nested lists, JSON-able) because GT and radar must stay in the true
     reference-camera frame
-    (pitfall 5h): a consumer building ``cam0_T_camXs`` should use
+    (docs/corruptions.md, F5): a consumer building ``cam0_T_camXs`` should use
     inv(ego_T_cam_true[ref]) @ ego_T_cam'[X].
     """
     name = "camera_extrinsic"

@@ -1,7 +1,7 @@
 """A small deterministic synthetic SensorFrame: a ray-cast road scene in six cameras, plus radar.
 
-Used in tests and benchmarks, and by the gallery when the simulator hook
-(``sim.sensors.demo.demo_frame``) is not importable or ``--source demo`` is given. The scene is a
+Used in tests and benchmarks, and by the gallery with ``--source demo`` (this package's own
+input, for when the simulator's demo drive is not wanted). The scene is a
 straight four-lane road along world x with lane markings, sidewalks, grass, building facades at
 |y| = 20 m, a sky gradient and a few box cars. The cameras use the nuScenes rig intrinsics and
 extrinsics from ``bevcar.contract.rig_cameras`` scaled to the requested size, so geometry-aware

@@ -1,17 +1,15 @@
 """PNG grids (corruption x severity) of a camera view and of the radar points in BEV.
 
-Default input: the simulator's frame if ``sim.sensors.demo.demo_frame()`` exists (the hook
-:func:`sim_demo_frame_hook`; ``sim.sensors.demo.demo_sequence(n)`` is used for history when present),
-else the synthetic frame of :mod:`corruptions.demo_frame`. ``--frame PATH`` loads a saved .npz
+Input: a given frame and its history, e.g. the simulator's demo drive, which ``python -m
+corruptions gallery`` passes in (this package never imports the simulator: it sits below it), else
+the synthetic drive of :mod:`corruptions.demo_frame`. ``--frame PATH`` loads a saved .npz
 (corruptions.io); temporal corruptions then have no history and are shown unchanged (labelled).
 """
 
 from __future__ import annotations
 
-import importlib
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
@@ -32,46 +30,17 @@ BEV_RANGE_M = 60.0
 RADAR_COLOURS = ((230, 60, 60), (60, 200, 60), (70, 110, 240), (230, 200, 40), (200, 70, 220))
 
 
-def sim_demo_frame_hook() -> Callable[..., Any] | None:
-    """``sim.sensors.demo.demo_frame`` if the simulator provides it, else None (the lead wires it)."""
-    try:
-        mod = importlib.import_module("sim.sensors.demo")
-    except ImportError:
-        return None
-    fn = getattr(mod, "demo_frame", None)
-    return fn if callable(fn) else None
+#: Gallery frames are 224 x 448 (tiles are 320 px wide; keeps the demo render quick), with 10
+#: previous frames (1 s) of history for the temporal corruptions.
+GALLERY_HW: tuple[int, int] = (224, 448)
+HISTORY_FRAMES = 10
 
 
 def default_frame_and_history(
-    height: int = 224, width: int = 448, source: str = "auto"
+    height: int = GALLERY_HW[0], width: int = GALLERY_HW[1]
 ) -> tuple[SensorFrame, tuple[SensorFrame, ...], str]:
-    """(frame, history most recent first, source label) for the gallery.
-
-    Default size 224 x 448 (tiles are 320 px wide; keeps the demo render quick).
-    ``source``: "sim" (the hook, error if missing), "demo" (corruptions.demo_frame) or "auto" (sim
-    when the hook exists). The simulator frame has no history unless ``sim.sensors.demo`` also offers
-    ``demo_sequence(n)``; the demo source provides 10 previous frames (1 s).
-    """
-    if source not in ("auto", "sim", "demo"):
-        raise ValueError(f"source must be auto, sim or demo, got {source!r}")
-    hook = sim_demo_frame_hook() if source != "demo" else None
-    if source == "sim" and hook is None:
-        raise RuntimeError("sim.sensors.demo.demo_frame() is not importable")
-    if hook is not None:
-        mod = importlib.import_module("sim.sensors.demo")
-        seq_fn = getattr(mod, "demo_sequence", None)
-        if callable(seq_fn):
-            try:
-                seq = list(seq_fn(11, width=width, height=height))
-            except TypeError:  # a hook without size arguments
-                seq = list(seq_fn(11))
-            return seq[-1], tuple(reversed(seq[:-1])), "sim.sensors.demo.demo_sequence"
-        try:
-            frame = hook(width=width, height=height)
-        except TypeError:  # a hook without size arguments
-            frame = hook()
-        return frame, (), "sim.sensors.demo.demo_frame"
-    seq = demo_sequence(11, height, width)
+    """(frame, history most recent first, label) of the synthetic drive of corruptions.demo_frame."""
+    seq = demo_sequence(HISTORY_FRAMES + 1, height, width)
     return seq[-1], tuple(reversed(seq[:-1])), "corruptions.demo_frame"
 
 
@@ -175,7 +144,7 @@ def write_gallery(
     camera: str = "CAM_FRONT",
     seed: int = 0,
     names: Sequence[str] | None = None,
-    source: str = "auto",
+    label: str = "given frame",
 ) -> list[Path]:
     """Write the gallery PNGs to ``out_dir``; returns the files written.
 
@@ -187,9 +156,7 @@ def write_gallery(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     if frame is None:
-        frame, history, label = default_frame_and_history(source=source)
-    else:
-        label = "given frame"
+        frame, history, label = default_frame_and_history()
     history = tuple(history)
     cam = CAMERA_NAMES.index(camera)
     header = ["clean", "s1", "s2", "s3", "s4", "s5"]

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from bevcar.contract import SensorFrame, frame_fields, frame_from_fields
+from bevcar.contract.errors import FileFormatError
 
 FORMAT_VERSION = 1
 
@@ -32,11 +33,20 @@ def save_frame(path: str | Path, frame: SensorFrame) -> Path:
 
 def load_frame(path: str | Path) -> SensorFrame:
     """Read a frame written by :func:`save_frame` (validated against the contract)."""
-    with np.load(Path(path), allow_pickle=False) as z:
+    if not Path(path).is_file():
+        raise FileFormatError(f"frame file {str(path)!r} does not exist (write one with save_frame)")
+    try:
+        z = np.load(Path(path), allow_pickle=False)
+    except (OSError, ValueError) as err:
+        raise FileFormatError(f"{path} is not a frame .npz written by save_frame ({err})") from None
+    with z:
+        if "format_version" not in z.files:
+            raise FileFormatError(f"{path} is not a frame .npz written by save_frame (no format_version)")
         version = int(z["format_version"])
         if version != FORMAT_VERSION:
-            raise ValueError(
-                f"{path}: frame format version {version}, this code reads {FORMAT_VERSION}"
+            raise FileFormatError(
+                f"{path}: frame format version {version}, this code reads {FORMAT_VERSION}; "
+                "write the frame again with this version's save_frame"
             )
         frame = frame_from_fields(z, z["images"])
     return frame.validate()

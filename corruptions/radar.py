@@ -1,4 +1,4 @@
-"""Radar corruptions (corruptions.md 3.3) on the contract's accumulated RadarPoints.
+"""Radar corruptions (docs/corruptions.md, "Radar") on the contract's accumulated RadarPoints.
 
 Frames. The contract stores xyz in the **ego frame at the keyframe** and velocities in each
 radar's **sensor frame**. Measurement-model corruptions (range/azimuth noise, range cut, ghosts,
@@ -7,7 +7,7 @@ inv(ego_T_radar[sensor]), changed and mapped back. For older sweeps this is the 
 keyframe rather than at the sweep time (the contract keeps no per-sweep pose); the difference is the
 ego motion over <= 0.4 s and does not matter for these error models. Velocity / RCS noise act on the
 sensor-frame columns directly; dropout and outages are frame-free. Every corruption acts on all
-accumulated sweeps (pitfall 3).
+accumulated sweeps (BEVCar reads all five per radar).
 
 Random draws come from one stream per radar (seeded by radar name) and are made for every point of
 that radar in array order, independently of severity (nested levels, see corruptions.base).
@@ -206,7 +206,7 @@ def radar_ghosts(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame
     static-world velocity (compensated N(0, 0.5^2), raw = compensated + the ego term of a real point
     of the same sweep, whose other fields it also copies). Injected points closer than 2.2 m are
     removed, and the merged cloud is capped at RADAR_MAX_POINTS (3500) by keeping a uniform random
-    subset of the injected points, so that real returns are never lost (pitfall 5b).
+    subset of the injected points, so that real returns are never lost.
     """
     name = "radar_ghosts"
     radar = frame.radar
@@ -287,7 +287,8 @@ def radar_ghosts(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame
 def radar_outage(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
     """k = severity distinct radars (per scene, nested permutation) deliver nothing (R6).
 
-    All their sweeps are removed (pitfall 3); severity 5 equals radar_blackout.
+    All their sweeps are removed (a dead radar sends no older sweep either); severity 5 equals
+    radar_blackout.
     """
     name = "radar_outage"
     perm = make_rng(ctx.seed, name, scene_key(frame), "frame").permutation(len(RADAR_NAMES))
@@ -366,7 +367,7 @@ def radar_latency(frame: SensorFrame, severity: int, ctx: Context) -> SensorFram
 
     The stale frame's points are in *its* keyframe ego frame and are passed on unchanged, i.e. the
     newest stale sweep is treated as taken at the reference pose and the relative compensation
-    between stale sweeps is kept (corruptions.md R9). Needs ``ctx.history``; the closest older
+    between stale sweeps is kept (docs/corruptions.md, R9). Needs ``ctx.history``; the closest older
     frame in time is used (at least one frame back); without history the frame is unchanged and
     the fallback logged.
     """

@@ -4,8 +4,8 @@ Names:
 * plain names (``rain``, ``radar_dropout``, ...), see :func:`list_corruptions`;
 * per-sensor variants ``camera_crash:<CAMERA>`` and ``radar_outage:<RADAR>`` (binary);
 * composites ``"a+b+..."`` (or ``"night+rain"`` with the aliases in ALIASES), applied in stage
-  order (scene -> optics -> exposure/noise -> compression -> transport, corruptions.md 3.4 and
-  pitfall 15) unless ``order="given"``.
+  order (scene -> optics -> exposure/noise -> compression -> transport; docs/corruptions.md,
+  "Stage order and composites") unless ``order="given"``.
 """
 
 from __future__ import annotations
@@ -419,7 +419,7 @@ ALIASES: dict[str, str] = {
     "dirt": "lens_dirt",
 }
 
-#: Named composites (corruptions.md 3.4), given in application order.
+#: Named composites (docs/corruptions.md, "Combined"), given in application order.
 COMBINED: dict[str, tuple[tuple[str, ...], str]] = {
     "night_rain": (
         ("rain", "low_light"),

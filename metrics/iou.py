@@ -524,7 +524,7 @@ class IoUAccumulator:
     def scene_bootstrap(
         self, *, n_resamples: int = 1000, confidence: float = 0.95, seed: int = 0
     ) -> dict[str, tuple[float, float]]:
-        """Percentile intervals of the headline IoUs by resampling scenes (``corruptions.md`` §4.3).
+        """Percentile intervals of the headline IoUs by resampling scenes (docs/metrics.md).
 
         Scenes are drawn with replacement and the dataset-level sums recomputed, so the intervals
         reflect scene-to-scene variance of the same sum-based metric. Needs ``scene=`` in update.

@@ -344,7 +344,7 @@ def fusion_gain(
 
 
 def mean_std(values: Iterable[float]) -> tuple[float, float]:
-    """Mean and sample standard deviation (ddof=1) over corruption seeds (§4.3: >= 3 seeds).
+    """Mean and sample standard deviation (ddof=1) over corruption seeds (>= 3, docs/corruptions.md).
 
     A single value gets std 0.0 so that tables still render; report the seed count with it.
     """

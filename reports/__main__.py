@@ -6,17 +6,20 @@ Errors in the input (a dir that is no run, a broken file) print one ``error:`` l
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from reports import ReportError
+from bevcar.contract.errors import UsageError, run_cli
+from reports.build import build_report
+from reports.demo import run_demo
+
+PROG = "python -m reports"
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m reports", description="Robustness report: tables, figures, HTML."
+        prog=PROG, description="Robustness report: tables, figures, HTML."
     )
     sub = p.add_subparsers(dest="cmd", required=True)
     b = sub.add_parser("build", help="report of existing robustness runs and closed-loop suites")
@@ -40,31 +43,28 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def _run(argv: Sequence[str] | None) -> int:
     ns = build_parser().parse_args(argv)
     t0 = time.perf_counter()
-    try:
-        if ns.cmd == "build":
-            from reports.build import build_report
-
-            index = build_report(
-                [Path(r) for r in ns.runs],
-                Path(ns.out),
-                qualitative=not ns.no_qualitative,
-                episode=not ns.no_episode,
-                mce_baseline=ns.mce_baseline,
-            )
-        else:
-            from reports.demo import run_demo
-
-            if ns.frames <= 0 or ns.seeds <= 0:
-                raise ReportError("--frames and --seeds must be positive")
-            index = run_demo(Path(ns.out), frames=ns.frames, seeds=ns.seeds)
-    except ReportError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    if ns.cmd == "build":
+        index = build_report(
+            [Path(r) for r in ns.runs],
+            Path(ns.out),
+            qualitative=not ns.no_qualitative,
+            episode=not ns.no_episode,
+            mce_baseline=ns.mce_baseline,
+        )
+    else:
+        if ns.frames <= 0 or ns.seeds <= 0:
+            raise UsageError("--frames and --seeds must be positive")
+        index = run_demo(Path(ns.out), frames=ns.frames, seeds=ns.seeds)
     print(f"wrote {index} and {index.with_suffix('.md')} in {time.perf_counter() - t0:.0f} s")
     return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; bad input (no run dir, a broken file) prints one line and exits 2."""
+    return run_cli(PROG, lambda: _run(argv))
 
 
 if __name__ == "__main__":

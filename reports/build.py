@@ -8,11 +8,14 @@ Why one function: the CLI's ``build`` and ``demo`` and the tests all go through
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from bevcar.contract.errors import UsageError
 from reports import ReportError
+from reports.episode import render_demo_episode, write_gif, write_strip
 from reports.figures import driving_vs_iou, iou_vs_severity
 from reports.html import Figure, Section, to_index_html, to_index_markdown
 from reports.loaders import Inputs, add_model_mce, load_inputs
@@ -25,6 +28,7 @@ from reports.tables import (
     robustness_table,
     write_table,
 )
+from scenarios import ScenarioError, load_scenario
 
 TITLE = "BEVCar robustness report"
 
@@ -83,6 +87,8 @@ def _robustness_sections(inputs: Inputs, out: Path, qualitative: bool) -> list[S
     sections = [iou, rob, rings, cond]
     qual = Section("Qualitative BEV panels")
     if qualitative:
+        # Imported here, not at the top: it is the one module of the report that needs torch
+        # (seconds to import), and a report built with --no-qualitative must not pay for it.
         from reports.qualitative import qualitative_panels
 
         path, note = qualitative_panels(runs[0], fdir / "qualitative_bev.png")
@@ -143,8 +149,6 @@ def _suite_sections(inputs: Inputs, out: Path) -> list[Section]:
 
 
 def _episode_section(inputs: Inputs, out: Path) -> Section:
-    from reports.episode import render_demo_episode, write_gif, write_strip
-
     scenario = next(
         (e.scenario for s in inputs.suites for e in s.episodes if e.scenario), "highway"
     )
@@ -153,7 +157,7 @@ def _episode_section(inputs: Inputs, out: Path) -> Section:
         frames = render_demo_episode(
             scenario if _known_scenario(scenario) else "highway", seed=0, steps=20
         )
-    except (ImportError, RuntimeError, ValueError) as err:
+    except (RuntimeError, ValueError) as err:  # SUMO failed to start, or a bad scenario
         sec.notes.append(
             f"episode pictures skipped: the simulator could not run ({type(err).__name__}: {err})"
         )
@@ -180,11 +184,9 @@ def _episode_section(inputs: Inputs, out: Path) -> Section:
 
 
 def _known_scenario(name: str) -> bool:
-    from scenarios import ScenarioError, load_scenario
-
     try:
         load_scenario(name)
-    except (ScenarioError, FileNotFoundError):
+    except ScenarioError:
         return False
     return True
 
@@ -207,14 +209,15 @@ def build_report(
     if mce_baseline is not None:
         found = [add_model_mce(r, mce_baseline) for r in inputs.robustness]
         if not any(found):
-            raise ReportError(
-                f"--mce-baseline {mce_baseline!r}: no robustness run holds that model"
-            )
+            raise UsageError(f"--mce-baseline {mce_baseline!r}: no robustness run holds that model")
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise ReportError(f"--out {out}: cannot create it ({err.strerror})") from None
     all_notes = list(notes)
+    for warning in inputs.warnings:  # torn record lines: counted out, and said so
+        print(f"reports: warning: {warning}", file=sys.stderr)
+        all_notes.append(f"warning: {warning}")
     sections: list[Section] = []
     if inputs.robustness:
         sections += _robustness_sections(inputs, out, qualitative)

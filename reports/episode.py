@@ -3,7 +3,7 @@
 Why a demo episode: the suite stores metrics, not frames. When a suite directory holds no frames,
 a short episode is rendered here with the simulator (SUMO world, sensor rig, oracle BEV from
 ``sim.sensors.gt.rasterize_target``) so the report still shows what the car sees. Kept tiny (small images,
-about 20 steps) because it runs on CPU inside the report build. libsumo is imported lazily.
+about 20 steps) because it runs on CPU inside the report build.
 """
 
 from __future__ import annotations
@@ -11,10 +11,20 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
 import numpy as np
 from numpy.typing import NDArray
+from PIL import Image
 
-from reports.qualitative import bev_rgb
+from bevcar.contract import MAP_CLASSES, REF_CAMERA_INDEX
+from reports.bev import bev_rgb
+from scenarios import load_scenario
+from sim.sensors.gt import rasterize_target
+from sim.sensors.rig import SensorRig, SensorRigConfig
+from sim.world.sumo import SumoWorld
 
 
 @dataclass(frozen=True)
@@ -30,12 +40,6 @@ def render_demo_episode(
     scenario: str = "highway", seed: int = 0, steps: int = 20, image_hw: tuple[int, int] = (64, 128)
 ) -> list[EpisodeFrame]:
     """Drive ``steps`` steps of ``scenario`` with SUMO's own ego control; oracle BEV per step."""
-    from bevcar.contract import MAP_CLASSES, REF_CAMERA_INDEX
-    from scenarios import load_scenario
-    from sim.sensors.gt import rasterize_target
-    from sim.sensors.rig import SensorRig, SensorRigConfig
-    from sim.world.sumo import SumoWorld
-
     h, w = image_hw
     rig = SensorRig(SensorRigConfig(width=w, height=h, render_radar=False), episode_seed=seed)
     frames: list[EpisodeFrame] = []
@@ -71,8 +75,6 @@ def _u8(img: NDArray[np.floating]) -> NDArray[np.uint8]:
 
 def _composite(f: EpisodeFrame, height: int = 200) -> NDArray[np.uint8]:
     """Camera and BEV side by side at one height (nearest-neighbour scaling keeps it crisp)."""
-    from PIL import Image
-
     cam = Image.fromarray(f.camera)
     cam = cam.resize((max(1, round(cam.width * height / cam.height)), height), Image.NEAREST)
     bev = Image.fromarray(f.bev).resize((height, height), Image.NEAREST)
@@ -84,11 +86,6 @@ def _composite(f: EpisodeFrame, height: int = 200) -> NDArray[np.uint8]:
 
 def write_strip(frames: list[EpisodeFrame], path: Path, n: int = 5, title: str = "") -> Path:
     """A 2 x n strip (front camera over oracle BEV) at evenly spaced steps."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     if not frames:
         raise ValueError("no episode frames to draw")
     idx = sorted({round(i) for i in np.linspace(0, len(frames) - 1, min(n, len(frames)))})
@@ -113,8 +110,6 @@ def write_strip(frames: list[EpisodeFrame], path: Path, n: int = 5, title: str =
 
 def write_gif(frames: list[EpisodeFrame], path: Path, fps: float = 5.0) -> Path:
     """Animated GIF of camera + BEV per step, looping."""
-    from PIL import Image
-
     if not frames:
         raise ValueError("no episode frames to animate")
     images = [

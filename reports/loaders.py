@@ -7,6 +7,10 @@ The kind of a directory is told from its files, so ``reports build`` takes any m
   summary was never written); otherwise ``summary.json``'s results are used as they are.
 * suite: ``episodes.jsonl`` (one JSON object per episode).
 
+Record files are read with :mod:`bevcar.contract.records`, the same reader the jobs use: a last
+line without its newline was cut by a kill and is not counted; it is reported in
+:attr:`Inputs.warnings` (``reports build`` prints one line per torn file), never dropped silently.
+
 Episode fields follow ``sim.closedloop.recorder`` (``distance_km``, ``collision``, ``phantom_events``,
 ``missed_events``, ``min_ttc_s``, ``iou_vehicle``, ``iou_vehicle_0-20m`` as the ring IoU,
 ``iou_corridor``, ``iou_map``) and are read through alias lists (:data:`EPISODE_FIELDS`) after
@@ -23,6 +27,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from bevcar.contract import records
+from metrics.iou import IoUAccumulator
+from metrics.robustness import mce, mean_relative_drop, mrr, relative_drop
 from reports import ReportError
 
 CLEAN = "clean"
@@ -85,6 +92,7 @@ class RobustnessRun:
     robustness: dict[str, dict[str, Any]]
     complete: bool
     source: str  # "records" or "summary"
+    warnings: list[str] = field(default_factory=list)  #: e.g. a torn last record line
 
     @property
     def models(self) -> list[str]:
@@ -104,25 +112,31 @@ def _read_json(path: Path) -> Any:
         raise ReportError(f"{path}: not valid JSON ({err.msg} at line {err.lineno})") from None
 
 
-def _records(path: Path) -> list[dict[str, Any]]:
-    """Complete record lines of every records file (a torn last line is skipped, like the CLI)."""
+def torn_warning(rf: records.RecordFile, what: str) -> str:
+    """The one-line warning of a record file whose last line was cut by a kill."""
+    return (
+        f"{rf.path}: torn last line ({rf.torn_bytes} bytes without a newline, a write cut by a "
+        f"kill) is not counted; {what}"
+    )
+
+
+def _records(path: Path) -> tuple[list[dict[str, Any]], list[str]]:
+    """Complete records of every records file, and a warning per file with a torn last line."""
     out: list[dict[str, Any]] = []
-    for f in sorted(path.glob("records*.jsonl")):
-        for line in f.read_text(encoding="utf-8").splitlines():
-            if line.strip():
-                try:
-                    out.append(json.loads(line))
-                except json.JSONDecodeError:
-                    continue
-    return out
+    warnings: list[str] = []
+    for rf in records.read_all(sorted(path.glob("records*.jsonl"))):
+        out.extend(rf.records)
+        if rf.torn:
+            warnings.append(
+                torn_warning(rf, "rerun the job with --resume to compute that frame again")
+            )
+    return out, warnings
 
 
 def _results_from_records(
     recs: list[dict[str, Any]], where: Path
 ) -> dict[str, dict[str, dict[str, Any]]]:
     """Merge per-frame counts into per-(model, run) results like ``bevcar.robustness.summarise``."""
-    from metrics.iou import IoUAccumulator
-
     groups: dict[tuple[str, str], dict[int, dict[str, Any]]] = {}
     for r in recs:
         try:
@@ -151,8 +165,6 @@ def _results_from_records(
 
 def _robustness_block(res: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     """Relative drop, mean drop and mRR of vehicle IoU and map mIoU (mCE needs a baseline)."""
-    from metrics.robustness import mean_relative_drop, mrr, relative_drop
-
     if CLEAN not in res:
         return {}
     out: dict[str, Any] = {}
@@ -185,8 +197,6 @@ def add_model_mce(run: RobustnessRun, baseline: str) -> bool:
     Why: bevcar.robustness computes mCE only against a separate ``--baseline`` summary; a run
     that holds both models can be compared directly. Returns False when the run lacks the model.
     """
-    from metrics.robustness import mce
-
     if baseline not in run.results:
         return False
     for model, block in run.robustness.items():
@@ -215,7 +225,7 @@ def load_robustness(path: Path) -> RobustnessRun:
         if (path / "run.json").is_file()
         else (summary or {}).get("args", {})
     )
-    recs = _records(path)
+    recs, warnings = _records(path)
     if recs:
         results = _results_from_records(recs, path)
         source = "records"
@@ -242,7 +252,7 @@ def load_robustness(path: Path) -> RobustnessRun:
                 robustness[m][metric]["mCE"] = b["mCE"]
     if not results:
         raise ReportError(f"{path}: the run holds no results")
-    return RobustnessRun(path, dict(run_args), results, robustness, complete, source)
+    return RobustnessRun(path, dict(run_args), results, robustness, complete, source, warnings)
 
 
 # ----------------------------------------------------------------------------- suites
@@ -383,6 +393,7 @@ class Suite:
     path: Path
     episodes: list[Episode]
     meta: dict[str, Any]
+    warnings: list[str] = field(default_factory=list)  #: e.g. a torn last episode line
 
 
 def _episode(raw: Mapping[str, Any], where: str) -> Episode:
@@ -426,21 +437,13 @@ def _episode(raw: Mapping[str, Any], where: str) -> Episode:
 
 
 def load_suite(path: Path) -> Suite:
-    """Episodes of a suite dir; a torn last line (a killed suite) is skipped."""
-    lines = (path / "episodes.jsonl").read_text(encoding="utf-8").splitlines()
-    episodes = []
-    for i, line in enumerate(lines, 1):
-        if not line.strip():
-            continue
-        try:
-            raw = json.loads(line)
-        except json.JSONDecodeError:
-            if i == len(lines):
-                continue
-            raise ReportError(f"{path / 'episodes.jsonl'}:{i}: not valid JSON") from None
-        if not isinstance(raw, dict):
-            raise ReportError(f"{path / 'episodes.jsonl'}:{i}: expected a JSON object")
-        episodes.append(_episode(raw, f"{path / 'episodes.jsonl'}:{i}"))
+    """Episodes of a suite dir; a torn last line (a killed suite) is not counted, with a warning."""
+    rf = records.read(path / "episodes.jsonl")  # a damaged (not torn) line: FileFormatError
+    episodes = [
+        _episode(raw, f"{path / 'episodes.jsonl'} episode {i}")
+        for i, raw in enumerate(rf.records, 1)
+    ]
+    warnings = [torn_warning(rf, "rerun the suite with --resume to redo that episode")] if rf.torn else []
     if not episodes:
         raise ReportError(f"{path / 'episodes.jsonl'}: holds no episode")
     episodes.sort(key=lambda e: (e.group, run_key_order(e.condition), e.scenario, e.seed))
@@ -450,7 +453,7 @@ def load_suite(path: Path) -> Suite:
             data = _read_json(path / name)
             if isinstance(data, dict):
                 meta[name] = data
-    return Suite(path, episodes, meta)
+    return Suite(path, episodes, meta, warnings)
 
 
 # ----------------------------------------------------------------------------- all inputs
@@ -462,6 +465,13 @@ class Inputs:
 
     robustness: list[RobustnessRun] = field(default_factory=list)
     suites: list[Suite] = field(default_factory=list)
+
+    @property
+    def warnings(self) -> list[str]:
+        """One line per problem worth telling the user that does not stop the report."""
+        return [w for r in self.robustness for w in r.warnings] + [
+            w for s in self.suites for w in s.warnings
+        ]
 
 
 def load_inputs(paths: Sequence[Path]) -> Inputs:

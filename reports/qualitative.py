@@ -1,13 +1,9 @@
 """Qualitative BEV panels: regenerate one frame of a robustness run and run both models on it.
 
 Why regenerate: robustness runs store IoU counts, not predictions. Their inputs are deterministic
-(``bevcar.robustness.frame_stream`` from the run's arguments), so the frame can be rebuilt and
-the models re-run. torch is imported here only, and lazily, so the rest of the report stays
-torch-free.
-
-Error map colours follow the paper's qualitative figure, for the vehicle channel inside the valid
-mask: green where the model fixes the baseline's error, blue where the model adds an error the
-baseline did not make, red where both err.
+(:func:`bevcar.frames.eval_frames` of the run's ``run.json``, the stream the job evaluated), so the
+frame can be rebuilt and the models re-run. This is the one module of the report that needs torch;
+:mod:`reports.build` imports it only when the panels are asked for. Colours: :mod:`reports.bev`.
 """
 
 from __future__ import annotations
@@ -15,46 +11,27 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
 import numpy as np
-from numpy.typing import NDArray
+import torch
 
+from bevcar.contract import MAP_CLASSES, REF_CAMERA_INDEX, VEHICLE_CHANNEL
+from bevcar.contract.errors import BoundaryError
+from bevcar.frames import EvalFrames, eval_frames
+from bevcar.network.checkpoint import load_model
+from bevcar.network.config import PRESETS
+from bevcar.predictor import predict
+from corruptions import get_corruption
+from metrics.iou import MAP_THRESHOLD, VEHICLE_THRESHOLD
+from reports.bev import bev_rgb, error_map
 from reports.loaders import RobustnessRun
-
-GREEN = (0.10, 0.70, 0.20)
-BLUE = (0.15, 0.35, 0.95)
-RED = (0.90, 0.15, 0.10)
-
-
-def error_map(
-    pred: NDArray[np.bool_],
-    base: NDArray[np.bool_],
-    gt: NDArray[np.bool_],
-    valid: NDArray[np.bool_],
-) -> NDArray[np.float32]:
-    """(Z, X, 3) RGB: green model fixes baseline, blue model adds error, red both wrong; grey GT."""
-    err_m = (pred != gt) & valid
-    err_b = (base != gt) & valid
-    img = np.ones((*gt.shape, 3), np.float32)
-    img[gt & valid] = (0.78, 0.78, 0.78)
-    img[~valid] = (0.93, 0.93, 0.85)
-    img[err_b & ~err_m] = GREEN
-    img[err_m & ~err_b] = BLUE
-    img[err_m & err_b] = RED
-    return img
-
-
-def bev_rgb(vehicle: NDArray[Any], drivable: NDArray[Any]) -> NDArray[np.float32]:
-    """(Z, X, 3) picture of a BEV: drivable area grey, vehicles dark blue, rest white."""
-    img = np.ones((*vehicle.shape, 3), np.float32)
-    img[drivable > 0] = (0.75, 0.75, 0.75)
-    img[vehicle > 0] = (0.05, 0.15, 0.55)
-    return img
 
 
 def _pick_models(run: RobustnessRun) -> tuple[str, str] | str:
     """(model with radar, camera-only baseline) or the reason why the run has no such pair."""
-    from bevcar.network.config import PRESETS
-
     fused = [m for m in run.models if m in PRESETS and PRESETS[m].use_radar]
     cam = [m for m in run.models if m in PRESETS and not PRESETS[m].use_radar]
     if not fused or not cam:
@@ -83,60 +60,27 @@ def qualitative_panels(
         args.get("dataroot") and Path(args["dataroot"]).is_dir()
     ):
         return None, "qualitative panels skipped: the run's nuScenes dataroot is not available here"
-    try:
-        import torch
-    except ImportError:
-        return None, "qualitative panels skipped: torch is not installed"
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from bevcar.contract import MAP_CLASSES, REF_CAMERA_INDEX, VEHICLE_CHANNEL
-    from bevcar.predictor import predict
-    from metrics.iou import MAP_THRESHOLD, VEHICLE_THRESHOLD
-    from bevcar.robustness import EvalArgs, UsageError, frame_stream, load_model
-    from corruptions import get_corruption
-
     model_name, base_name = pair
-    eargs = EvalArgs(
-        corruptions=list(args.get("corruptions", [])),
-        severities=list(args.get("severities", [1])),
-        data=args.get("data", "sim"),
-        dataroot=args.get("dataroot"),
-        version=args.get("version", "v1.0-trainval"),
-        split=args.get("split", "drn"),
-        models=[model_name, base_name],
-        checkpoint=None,
-        frames=frame_index + 1,
-        seed=int(args.get("seed", 0)),
-        out=Path("."),
-        resume=False,
-        device="cpu",
-        shard=None,
-        scenarios=list(args.get("scenarios", ["highway"])),
-        baseline=None,
-    )
+    source = EvalFrames.from_run_args(args, frames=frame_index + 1)
+    seed = int(args.get("seed", 0))
+    corruptions = list(args.get("corruptions", []))
     torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
     try:
-        models = {n: load_model(n, eargs, "cpu")[0] for n in (model_name, base_name)}
+        models = {n: load_model(n, None, "cpu", seed=seed)[0] for n in (model_name, base_name)}
         hw = max(m.config.image_hw for m in models.values())
         frame = target = None
-        for i, (f, t) in enumerate(frame_stream(eargs, hw)):
+        for i, (f, t) in enumerate(eval_frames(source, hw)):
             if i == frame_index:
                 frame, target = f, t
                 break
-    except UsageError as err:
+    except BoundaryError as err:  # a scenario, dataset or checkpoint that is gone or changed
         return None, f"qualitative panels skipped: {err}"
     if frame is None or target is None:
         return None, f"qualitative panels skipped: the run's stream has no frame {frame_index}"
     conditions: list[tuple[str, Any]] = [("clean", frame)]
-    if eargs.corruptions:
-        name, sev = eargs.corruptions[0], max(eargs.severities)
-        conditions.append(
-            (f"{name}@{sev}", get_corruption(name)(frame, sev, seed=eargs.seed, history=()))
-        )
+    if corruptions:
+        name, sev = corruptions[0], max(args.get("severities", [1]))
+        conditions.append((f"{name}@{sev}", get_corruption(name)(frame, sev, seed=seed, history=())))
     gt_veh = np.asarray(target.vehicle) > 0
     valid = np.asarray(target.valid) > 0
     drivable = np.asarray(target.map[MAP_CLASSES.index("drivable_area")])

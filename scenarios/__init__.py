@@ -12,10 +12,16 @@ Public API::
     scenario_from_net(path, ...) -> Scenario
     load_suite(name_or_path="default") -> list[Scenario]
     suite_seeds(name_or_path="default") -> list[int]
+
+Scripted events are typed (:mod:`scenarios.events`: ``SpawnLead``, ``LeadBrake``, ``CutIn``,
+``StoppedVehicle``, all :class:`EventSpec`); the ego's id and body are in :mod:`scenarios.vehicles`.
+Module order (no cycles): vehicles -> events -> build (network, routes) -> spec (schema, loading)
+-> demand (the per-episode routes file).
 """
 
 from __future__ import annotations
 
+from scenarios.events import EVENT_TYPES, CutIn, LeadBrake, SpawnLead, StoppedVehicle
 from scenarios.spec import (
     SCENARIO_DIR,
     SUITE_DIR,
@@ -35,15 +41,20 @@ from scenarios.spec import (
 )
 
 __all__ = [
+    "EVENT_TYPES",
     "SCENARIO_DIR",
     "SUITE_DIR",
+    "CutIn",
     "DemandSpec",
     "EgoSpec",
     "EventSpec",
     "FlowSpec",
+    "LeadBrake",
     "NetworkSpec",
     "Scenario",
     "ScenarioError",
+    "SpawnLead",
+    "StoppedVehicle",
     "list_scenarios",
     "list_suites",
     "load_scenario",

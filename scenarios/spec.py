@@ -10,20 +10,38 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import sumo
+import yaml
+
 from bevcar.contract.errors import ScenarioError
+from scenarios.build import NetworkSpec, build_network, check_route, read_net
+from scenarios.events import EVENT_PARAMS, EventSpec, StoppedVehicle, parse_event
+from scenarios.vehicles import VEHICLE_TYPES
 
 SCENARIO_DIR: Path = Path(__file__).resolve().parent
 SUITE_DIR: Path = SCENARIO_DIR / "suites"
 
-#: Vehicle classes a scenario may put into ``demand.vehicle_mix`` (our vType ids, see build.py).
-VEHICLE_TYPES: tuple[str, ...] = ("car", "van", "truck", "bus", "motorcycle", "bicycle")
-#: Scripted event kinds and the parameters each accepts (besides ``kind`` and ``at_s``).
-EVENT_PARAMS: dict[str, tuple[str, ...]] = {
-    "spawn_lead": ("gap_m", "speed_mps", "type"),
-    "lead_brake": ("decel_mps2", "to_speed_mps", "hold_s", "search_m"),
-    "cut_in": ("gap_m", "side", "speed_delta_mps", "duration_s", "type"),
-    "stopped_vehicle": ("ahead_of_ego_m", "edge", "lane", "pos_m", "type"),
-}
+__all__ = [
+    "EVENT_PARAMS",
+    "SCENARIO_DIR",
+    "SUITE_DIR",
+    "VEHICLE_TYPES",
+    "DemandSpec",
+    "EgoSpec",
+    "EventSpec",
+    "FlowSpec",
+    "NetworkSpec",
+    "Scenario",
+    "ScenarioError",
+    "list_scenarios",
+    "list_suites",
+    "load_scenario",
+    "load_suite",
+    "parse_scenario",
+    "scenario_from_net",
+    "suite_seeds",
+    "validate_scenario",
+]
 
 _TOP_KEYS = (
     "name",
@@ -62,26 +80,6 @@ _SUITE_KEYS = ("name", "description", "scenarios", "seeds")
 
 
 # --- the typed scenario -----------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class NetworkSpec:
-    """Where the road network comes from.
-
-    Attributes:
-        kind: "file" (a ready .net.xml / .net.xml.gz), "plain" (nod/edg/con XML built with
-            netconvert) or "netgenerate" (options passed to netgenerate).
-        files: the source files ("file": the net; "plain": nodes, edges[, connections[, types]]).
-        file_roles: netconvert option per file for "plain" (e.g. "--node-files").
-        options: extra netconvert / netgenerate options as (name without dashes, value) pairs.
-        additional: SUMO additional files (e.g. parking polygons / parkingAreas) loaded with the net.
-    """
-
-    kind: str
-    files: tuple[Path, ...] = ()
-    file_roles: tuple[str, ...] = ()
-    options: tuple[tuple[str, str], ...] = ()
-    additional: tuple[Path, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -134,19 +132,6 @@ class EgoSpec:
 
 
 @dataclass(frozen=True)
-class EventSpec:
-    """A scripted event fired once when simulation time reaches ``at_s`` (see EVENT_PARAMS)."""
-
-    kind: str
-    at_s: float
-    params: tuple[tuple[str, Any], ...] = ()
-
-    def get(self, key: str, default: Any = None) -> Any:
-        """Parameter ``key`` or ``default``."""
-        return dict(self.params).get(key, default)
-
-
-@dataclass(frozen=True)
 class Scenario:
     """One runnable scenario (immutable; use :meth:`with_` to derive variants)."""
 
@@ -167,8 +152,6 @@ class Scenario:
 
     def net_file(self) -> Path:
         """Path of the built (cached) .net.xml of this scenario's network."""
-        from scenarios.build import build_network
-
         return build_network(self.network)
 
 
@@ -211,8 +194,6 @@ def _resolve_path(value: Any, base: Path, src: str, key: str) -> Path:
     if not isinstance(value, str) or not value:
         raise ScenarioError(f"{_where(src, key)} must be a file path string, got {value!r}")
     if value.startswith("sumo:"):
-        import sumo
-
         path = Path(sumo.SUMO_HOME) / value[len("sumo:") :]
     else:
         path = Path(value).expanduser()
@@ -379,21 +360,7 @@ def _parse_events(data: Any, src: str) -> tuple[EventSpec, ...]:
         return ()
     if not isinstance(data, list):
         raise ScenarioError(f"{_where(src, 'events')} must be a list of mappings")
-    out = []
-    for i, ev in enumerate(data):
-        if not isinstance(ev, dict) or "kind" not in ev or "at_s" not in ev:
-            raise ScenarioError(
-                f"{src}: 'events[{i}]' needs 'kind' (one of {list(EVENT_PARAMS)}) and 'at_s'"
-            )
-        kind = ev["kind"]
-        if kind not in EVENT_PARAMS:
-            raise ScenarioError(
-                f"{src}: 'events[{i}].kind' is {kind!r}; allowed kinds: {list(EVENT_PARAMS)}"
-            )
-        _check_keys(ev, ("kind", "at_s", *EVENT_PARAMS[kind]), src, f"events[{i}]")
-        at_s = _num(ev["at_s"], src, f"events[{i}].at_s", lo=0.0)
-        params = tuple((k, v) for k, v in ev.items() if k not in ("kind", "at_s"))
-        out.append(EventSpec(kind, at_s, params))
+    out = [parse_event(ev, src, f"events[{i}]") for i, ev in enumerate(data)]
     return tuple(sorted(out, key=lambda e: e.at_s))
 
 
@@ -423,8 +390,6 @@ def parse_scenario(data: Any, source: Path | None = None, base: Path | None = No
 
 
 def _read_yaml(path: Path) -> Any:
-    import yaml
-
     try:
         return yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:
@@ -469,8 +434,6 @@ def load_scenario(name_or_path: str | Path, *, validate: bool = True) -> Scenari
 
 def validate_scenario(scn: Scenario) -> None:
     """Build the network and check that ego route and flows refer to connected, existing edges."""
-    from scenarios.build import check_route, read_net
-
     net = read_net(scn.net_file())
     src = str(scn.source or scn.name)
     if scn.ego.route:
@@ -480,9 +443,8 @@ def validate_scenario(scn: Scenario) -> None:
             if not net.hasEdge(edge):
                 raise ScenarioError(f"{src}: demand.flows[{i}].{key} names unknown edge {edge!r}")
     for i, ev in enumerate(scn.events):
-        edge = ev.get("edge")
-        if edge is not None and not net.hasEdge(edge):
-            raise ScenarioError(f"{src}: events[{i}].edge names unknown edge {edge!r}")
+        if isinstance(ev, StoppedVehicle) and ev.edge is not None and not net.hasEdge(ev.edge):
+            raise ScenarioError(f"{src}: events[{i}].edge names unknown edge {ev.edge!r}")
 
 
 def scenario_from_net(

@@ -7,12 +7,19 @@ process, which is what lets a killed evaluation resume by regenerating its input
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
 
 from bevcar.contract import REF_CAMERA_INDEX, BEVTarget, SensorFrame
+from scenarios import load_scenario
+from sim.sensors.camera import Lighting, RigJitter
+from sim.sensors.gt import rasterize_target
+from sim.sensors.rig import SensorRig, SensorRigConfig
+from sim.world.state import WorldState
+from sim.world.sumo import SumoWorld
 
 #: Episode seeds of evaluation streams start here; training streams must stay below it.
 EVAL_SEED_OFFSET = 100_000
@@ -46,15 +53,8 @@ class SimStreamSpec:
 
 def sim_frames(spec: SimStreamSpec) -> Iterator[tuple[SensorFrame, BEVTarget]]:
     """Yield ``spec.frames`` (frame, target) pairs; frame ids are stable across runs."""
-    from scenarios import load_scenario
-    from sim.sensors.gt import rasterize_target
-    from sim.sensors.rig import SensorRig, SensorRigConfig
-    from sim.world.sumo import SumoWorld
-
     if spec.frames <= 0:
         return
-    from sim.sensors.camera import Lighting, RigJitter
-
     h, w = spec.image_hw
     rig = SensorRig(SensorRigConfig(width=w, height=h, jitter=RigJitter() if spec.randomise else None))
     produced = 0
@@ -103,10 +103,8 @@ def sim_frames(spec: SimStreamSpec) -> Iterator[tuple[SensorFrame, BEVTarget]]:
             )
 
 
-def randomise_vehicles(state, rng: np.random.Generator):  # noqa: ANN001, ANN201
+def randomise_vehicles(state: WorldState, rng: np.random.Generator) -> WorldState:
     """Random body colours and +-10 % sizes for every vehicle (a new WorldState)."""
-    import dataclasses
-
     boxes = []
     for v in state.vehicles:
         k = float(rng.uniform(0.9, 1.1))

@@ -9,6 +9,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
+from gymnasium.utils.passive_env_checker import env_render_passive_checker
 
 import sim.closedloop.env
 from sim.closedloop.env import ENV_ID, SumoDriveEnv
@@ -17,9 +18,18 @@ from sim.closedloop.env import ENV_ID, SumoDriveEnv
 def test_check_env_passes_through_make() -> None:
     env = gym.make(f"sim.closedloop.env:{ENV_ID}", scenario="highway", duration_s=4.0)
     try:
-        check_env(env.unwrapped)
+        # The render check would reset a second SUMO env while this one is live (refused: one
+        # simulation per process), so the render modes are checked on their own below.
+        check_env(env.unwrapped, skip_render_check=True)
     finally:
         env.close()
+    for mode in SumoDriveEnv.metadata["render_modes"]:
+        env = gym.make(f"sim.closedloop.env:{ENV_ID}", scenario="highway", duration_s=2.0, render_mode=mode)
+        try:
+            env.reset(seed=0)
+            env_render_passive_checker(env.unwrapped)
+        finally:
+            env.close()
 
 
 def test_registration_is_idempotent_and_module_prefixed() -> None:
@@ -42,17 +52,20 @@ def test_sim_imports_no_torch() -> None:
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
-def test_last_reset_wins_and_detached_step_is_a_clear_error() -> None:
+def test_one_live_sumo_env_per_process_reset_twice_and_close_frees() -> None:
     a = SumoDriveEnv("highway", duration_s=3.0)
     b = SumoDriveEnv("stopped_vehicle", duration_s=3.0)
     try:
         a.reset(seed=0)
-        b.reset(seed=0)
-        with pytest.raises(RuntimeError, match="one simulation per process"):
-            a.step(a.action_space.sample())
-        b.step(np.zeros(2, np.float32))
-        a.reset(seed=1)  # reclaims libsumo
         a.step(np.zeros(2, np.float32))
+        a.reset(seed=1)  # reset after reset restarts the env's own world
+        a.step(np.zeros(2, np.float32))
+        with pytest.raises(RuntimeError, match=r"one simulation per process.*highway.*close\(\)"):
+            b.reset(seed=0)  # a is still live: refused, the message names a and the fix
+        a.step(np.zeros(2, np.float32))  # a is unaffected
+        a.close()
+        b.reset(seed=0)  # closing a freed libsumo
+        b.step(np.zeros(2, np.float32))
     finally:
         a.close()
         b.close()

@@ -117,8 +117,8 @@ def _sorted(rp: RadarPoints) -> NDArray[np.float64]:
 
 def test_radar_matches_simulator(exported: dict[str, Any]) -> None:
     for (_, sim), (frame, _) in zip(exported["steps"], exported["loaded"], strict=True):
-        assert len(frame.radar) == len(sim.sensors.radar) > 0
-        a, b = _sorted(frame.radar), _sorted(sim.sensors.radar)
+        assert len(frame.radar) == len(sim.radar) > 0
+        a, b = _sorted(frame.radar), _sorted(sim.radar)
         xyz = slice(0, 3)
         # xyz went through float32 sensor-frame coordinates, the time lag through µs timestamps
         np.testing.assert_allclose(a[:, xyz], b[:, xyz], atol=1e-4)

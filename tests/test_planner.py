@@ -1,4 +1,4 @@
-"""The section-7 planner and the driving metrics in closed loop (SUMO, scripted events)."""
+"""The planner (docs/planner.md) and the driving metrics in closed loop (SUMO, scripted events)."""
 
 from __future__ import annotations
 
@@ -96,3 +96,17 @@ def test_same_seed_same_episode() -> None:
     for k in ("wall_s", "steps_per_s"):
         a.pop(k), b.pop(k)
     assert a == b
+
+
+def test_recorder_iou_uses_the_official_thresholds() -> None:
+    # map at p = 0.45 is positive under the official rule (p >= 0.4); vehicle at exactly 0.5 is not
+    def soft(world, target, frame):  # noqa: ANN001, ANN202
+        p = target.stack().astype(np.float32)
+        p[:7] *= 0.45
+        p[7] *= 0.5
+        return p
+
+    rec = run_episode(EpisodeSpec("highway-env:highway", 0, "custom", duration_s=2.0), provider=FunctionProvider(soft, "soft"))
+    assert rec["status"] == "ok", rec["reason"]
+    assert rec["iou_map"] == 100.0
+    assert rec["iou_vehicle"] == 0.0 and rec["iou_corridor"] in (0.0, None)

@@ -3,20 +3,29 @@
 from __future__ import annotations
 
 import dataclasses
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
+import sumo
 
 import scenarios
+from bevcar.contract.errors import BoundaryError
 from scenarios import (
+    CutIn,
+    LeadBrake,
     ScenarioError,
+    SpawnLead,
+    StoppedVehicle,
     list_scenarios,
     load_scenario,
     load_suite,
     scenario_from_net,
     suite_seeds,
 )
-from scenarios.build import build_network, network_key
+from scenarios.build import build_network, network_key, read_net
+from scenarios.events import EVENT_PARAMS
 
 REQUIRED = {
     "urban_grid",
@@ -52,8 +61,6 @@ def test_every_shipped_scenario_loads_and_validates(name: str) -> None:
 
 
 def test_real_network_comes_from_the_sumo_package() -> None:
-    import sumo
-
     scn = load_scenario("braunschweig_fokr")
     assert scn.network.kind == "file"
     assert Path(sumo.SUMO_HOME).resolve() in scn.net_file().resolve().parents
@@ -119,8 +126,6 @@ def test_unknown_scenario_name_lists_shipped() -> None:
 
 
 def test_scenario_from_any_net() -> None:
-    import sumo
-
     net = Path(sumo.SUMO_HOME) / "tools" / "game" / "cross" / "cross.net.xml"
     scn = scenario_from_net(net, seed=4)
     assert scn.ego.random_route_m and scn.network.files == (net.resolve(),)
@@ -150,3 +155,40 @@ def test_network_build_is_cached_by_content(
     edg.write_text('<edges><edge id="AB" from="A" to="B" numLanes="3"/></edges>')
     assert network_key(scn.network) != key
     assert build_network(scn.network) != first
+
+
+def test_events_are_typed_with_defaults_in_one_place(tmp_path: Path) -> None:
+    evs = load_scenario("stop_and_go", validate=False).events
+    assert [type(e) for e in evs[:3]] == [SpawnLead, LeadBrake, CutIn]
+    assert evs[0].gap_m == 20.0 and evs[0].speed_mps is None and evs[0].vtype == "car"
+    assert evs[1].search_m == 100.0  # the default, not in the file
+    assert list(EVENT_PARAMS["stopped_vehicle"]) == ["ahead_of_ego_m", "edge", "lane", "pos_m", "type"]
+    assert StoppedVehicle(at_s=0.0).ahead_of_ego_m == 100.0
+    with pytest.raises(ScenarioError, match=r"cut_in\.side.*'left', 'right'"):
+        CutIn(at_s=1.0, side="up")  # checked in code as well as at load time
+    base = f"network:\n  plain: {{nodes: {NETS / 'cross.nod.xml'}, edges: {NETS / 'cross.edg.xml'}}}\n"
+    with pytest.raises(ScenarioError, match=r"events\[0\]\.side.*one of \['left', 'right'\]"):
+        load_scenario(_write(tmp_path, base + "events: [{kind: cut_in, at_s: 1, side: up}]\n"))
+    with pytest.raises(ScenarioError, match=r"events\[0\]\.gap_m.*number"):
+        load_scenario(
+            _write(tmp_path, base + "events: [{kind: spawn_lead, at_s: 1, gap_m: far}]\n", "c.yaml")
+        )
+    with pytest.raises(ScenarioError, match=r"events\[0\]\.type.*'car'"):
+        load_scenario(
+            _write(tmp_path, base + "events: [{kind: spawn_lead, at_s: 1, type: tank}]\n", "d.yaml")
+        )
+
+
+def test_bad_network_file_is_a_scenario_error(tmp_path: Path) -> None:
+    junk = _write(tmp_path, "not xml at all", "junk.net.xml")
+    with pytest.raises(ScenarioError, match=r"junk\.net\.xml: not a readable SUMO network"):
+        read_net(junk)
+    text = f"network: {{file: {junk}}}\nego: {{random_route_m: 100}}\n"
+    with pytest.raises(BoundaryError, match=r"not a readable SUMO network"):
+        load_scenario(_write(tmp_path, text))
+
+
+def test_scenario_modules_import_without_cycles() -> None:
+    for first in ("scenarios.build", "scenarios.spec", "scenarios.demand", "scenarios.events"):
+        code = f"import {first}, scenarios; import sys; assert 'sim' not in sys.modules"
+        subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from bevcar.suite import EpisodeSpec, main, read_episodes, run_suite
+from bevcar.contract import records
+from bevcar.suite import PROG, EpisodeSpec, main, run_suite
 
 ROOT = Path(__file__).resolve().parents[1]
 SCHEMA = (
@@ -21,6 +22,10 @@ SCHEMA = (
     "phantom_events", "missed_events", "iou_vehicle", "iou_vehicle_0-20m", "iou_vehicle_20-35m",
     "iou_vehicle_35-50m", "iou_corridor", "iou_map",
 )
+
+
+def read_episodes(path: Path) -> list[dict]:
+    return records.read(path).records
 
 
 def _suite_file(tmp_path: Path, scenarios: list[str], seeds: list[int]) -> Path:
@@ -44,7 +49,7 @@ def _suite_file(tmp_path: Path, scenarios: list[str], seeds: list[int]) -> Path:
 def test_bad_arguments_exit_2_with_one_line(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith("error:") and "\n" not in err
+    assert err.startswith(f"{PROG}: error:") and "\n" not in err
 
 
 def test_suite_records_schema_and_summary(tmp_path: Path) -> None:

@@ -2,17 +2,29 @@
 
 from __future__ import annotations
 
+import dataclasses
+import gc
 import hashlib
 import math
 from collections.abc import Iterator
 from pathlib import Path
 
+import libsumo
 import numpy as np
 import pytest
+import sumo
 
-from scenarios import DemandSpec, EventSpec, list_scenarios, load_scenario, scenario_from_net
-from sim.world.sumo import SumoAlreadyRunningError, SumoWorld
-from sim.world.state import EGO_REAR_AXLE_TO_CENTRE_M, WorldState
+from bevcar.contract.errors import ScenarioError, UsageError
+from scenarios import (
+    EVENT_TYPES,
+    DemandSpec,
+    LeadBrake,
+    list_scenarios,
+    load_scenario,
+    scenario_from_net,
+)
+from sim.world.state import EGO_ID, EGO_REAR_AXLE_TO_CENTRE_M, EgoState, VehicleBox, WorldState
+from sim.world.sumo import EVENT_HANDLERS, SumoAlreadyRunningError, SumoWorld, _clip_convex
 
 
 @pytest.fixture
@@ -67,13 +79,11 @@ def test_every_scenario_runs_a_few_steps(world_factory: list[SumoWorld], name: s
 
 
 def test_poses_convert_front_bumper_to_centre_and_rear_axle(world_factory: list[SumoWorld]) -> None:
-    import libsumo
-
     w = _world(world_factory, "highway")
     state = w.reset(0)
     for _ in range(20):
         state = w.step()
-    fx, fy = libsumo.vehicle.getPosition("ego")
+    fx, fy = libsumo.vehicle.getPosition(EGO_ID)
     fwd = state.ego.world_T_ego[:2, 0]
     front = state.ego.world_T_ego[:2, 3] + fwd * (
         EGO_REAR_AXLE_TO_CENTRE_M + state.ego.length_m / 2
@@ -115,6 +125,41 @@ def test_second_simultaneous_start_is_refused(world_factory: list[SumoWorld]) ->
         a.step()
 
 
+def test_one_owner_rule_errors_and_release(world_factory: list[SumoWorld]) -> None:
+    a = _world(world_factory, "highway")
+    b = _world(world_factory, "stopped_vehicle")
+    a.reset(0)
+    a.reset(1)  # a world's own reset restarts it in place
+    with pytest.raises(UsageError, match=r"another process"):  # a boundary error naming the fix
+        b.reset(0)
+    assert issubclass(SumoAlreadyRunningError, RuntimeError)
+    assert a.traffic_light_states([]) == {} and a.fault_text() == ""
+    # A world dropped without close() does not block the process: finalising it frees libsumo.
+    world_factory.remove(a)
+    del a
+    gc.collect()
+    assert b.reset(0).time_s > 0
+    b.close()
+    with pytest.raises(RuntimeError, match=r"reset"):
+        b.fault_text()
+
+
+def test_bad_network_is_a_scenario_error(tmp_path: Path) -> None:
+    bad = tmp_path / "broken.net.xml"
+    bad.write_text("<net><edge id='a'")  # truncated XML
+    with pytest.raises(ScenarioError, match=r"broken\.net\.xml.*not a readable SUMO network"):
+        SumoWorld(scenario_from_net(bad)).reset(0)
+    empty = tmp_path / "routes.net.xml"
+    empty.write_text("<routes/>")
+    with pytest.raises(ScenarioError, match=r"no road edges"):
+        SumoWorld(scenario_from_net(empty)).reset(0)
+    assert not libsumo.simulation.isLoaded()
+
+
+def test_every_event_type_has_a_handler() -> None:
+    assert set(EVENT_HANDLERS) == set(EVENT_TYPES.values())
+
+
 def test_longitudinal_and_lateral_control(world_factory: list[SumoWorld]) -> None:
     w = _world(world_factory, "highway")
     s = w.reset(0)
@@ -128,9 +173,7 @@ def test_longitudinal_and_lateral_control(world_factory: list[SumoWorld]) -> Non
         s = w.step(accel_mps2=0.0, curvature_1pm=0.01)
     yaw1 = math.atan2(s.ego.world_T_ego[1, 0], s.ego.world_T_ego[0, 0])
     assert yaw1 - yaw0 == pytest.approx(0.01 * v * 1.0, rel=1e-6)
-    import libsumo
-
-    fx, fy = libsumo.vehicle.getPosition("ego")
+    fx, fy = libsumo.vehicle.getPosition(EGO_ID)
     front = s.ego.world_T_ego[:2, 3] + s.ego.world_T_ego[:2, 0] * (
         EGO_REAR_AXLE_TO_CENTRE_M + s.ego.length_m / 2
     )
@@ -154,12 +197,10 @@ def test_ego_rear_ends_stopped_vehicle_at_fault(world_factory: list[SumoWorld]) 
 
 
 def test_lead_brake_event_slows_the_leader(world_factory: list[SumoWorld]) -> None:
-    import libsumo
-
     scn = load_scenario("highway")
     scn = scn.with_(
         events=tuple(
-            e if e.kind != "lead_brake" else EventSpec("lead_brake", 3.0, e.params)
+            dataclasses.replace(e, at_s=3.0) if isinstance(e, LeadBrake) else e
             for e in scn.events
         )
     )
@@ -179,8 +220,6 @@ def test_lead_brake_event_slows_the_leader(world_factory: list[SumoWorld]) -> No
 
 
 def test_any_sumo_network_runs_without_a_scenario_file(world_factory: list[SumoWorld]) -> None:
-    import sumo
-
     net = Path(sumo.SUMO_HOME) / "tools" / "game" / "cross" / "cross.net.xml"
     w = _world(world_factory, scenario_from_net(net, seed=1))
     s = w.reset()
@@ -200,9 +239,6 @@ class _LaneStub:
 
 
 def test_at_fault_rule_follows_nuplan_classes() -> None:
-    from sim.world.sumo import _clip_convex
-    from sim.world.state import EgoState, VehicleBox
-
     square = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]])
     np.testing.assert_allclose(_clip_convex(square, square + 1.0).mean(axis=0), (1.5, 1.5))
     assert len(_clip_convex(square, square + 5.0)) == 0

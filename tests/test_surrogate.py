@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from bevcar.contract import BEVTarget
+from metrics.iou import IoUAccumulator
 from sim.closedloop.perception import SurrogateProvider, make_provider
 from sim.closedloop.surrogate import PAPER_TARGETS, PROFILES, SurrogatePEM, dataset_iou, load_params
 
@@ -32,7 +33,7 @@ def _targets(n: int = 30, seed: int = 0) -> list[BEVTarget]:
 
 
 def test_params_json_has_every_profile_condition_and_a_fit_report() -> None:
-    data = json.loads(resources.files("sim").joinpath("surrogate_params.json").read_text())
+    data = json.loads(resources.files("sim.closedloop").joinpath("surrogate_params.json").read_text())
     for prof in PROFILES:
         for cond in ("day", "rain", "night"):
             p = load_params(prof, cond)
@@ -90,3 +91,18 @@ def test_unknown_profile_or_condition() -> None:
         load_params("lidar")
     with pytest.raises(ValueError, match="condition"):
         load_params("bevcar", "snow")
+
+
+def test_calibration_scores_with_the_official_dataset_iou() -> None:
+    ts = _targets(8)
+    pem = SurrogatePEM(load_params())
+    pem.reset(np.random.default_rng(3))
+    preds = [pem.apply(t) for t in ts]
+    acc = IoUAccumulator()
+    for p, t in zip(preds, ts):
+        acc.update(p, t, "day")
+    res = acc.result()
+    got = dataset_iou(preds, ts)
+    assert got["vehicle"] == pytest.approx(res["vehicle_iou"])
+    assert got["vehicle_35-50m"] == pytest.approx(res["vehicle_iou_rings"]["35-50m"])
+    assert got["map"] == pytest.approx(res["map_miou_official"])

@@ -239,7 +239,7 @@ def make_rigid(rotation: NDArray[np.floating], translation_m: NDArray[np.floatin
 
 @lru_cache(maxsize=1)
 def load_rig() -> dict[str, Any]:
-    """The nuScenes n015 sensor rig (cameras at 1600x900, radars), as shipped in bevcar/data."""
+    """The nuScenes n015 sensor rig (cameras at 1600x900, radars), shipped in bevcar/contract."""
     text = resources.files("bevcar.contract").joinpath("nuscenes_rig.json").read_text()
     return json.loads(text)
 

@@ -2,7 +2,8 @@
 
 Why: the testbed compares the network on simulated and on real nuScenes frames, so both sources
 must go through one contract and the nuScenes side must match the official pipeline
-(``nuscenes_data.py`` of robot-learning-freiburg/BEVCar, see the architecture doc §2) item by item:
+(``nuscenes_data.py`` of robot-learning-freiburg/BEVCar; docs/data-contract.md, "Loading
+nuScenes") item by item:
 
 * **Samples**: ``train`` / ``val`` are the devkit's scene splits (``mini_train`` / ``mini_val`` for
   ``v1.0-mini``), samples sorted by (scene token, timestamp) as the official ``NuscData`` does.
@@ -44,10 +45,18 @@ from dataclasses import dataclass
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
+import cv2
 import numpy as np
+import shapely
 from numpy.typing import NDArray
+from nuscenes.map_expansion.map_api import NuScenesMap
+from nuscenes.nuscenes import NuScenes
+from nuscenes.utils.data_classes import RadarPointCloud
+from nuscenes.utils.splits import create_splits_scenes
+from PIL import Image
+from pyquaternion import Quaternion
 
 from bevcar.contract import (
     CAMERA_NAMES,
@@ -66,10 +75,7 @@ from bevcar.contract import (
     invert_rigid,
     make_rigid,
 )
-
-if TYPE_CHECKING:  # heavy imports only for type checkers
-    from nuscenes.map_expansion.map_api import NuScenesMap
-    from nuscenes.nuscenes import NuScenes
+from bevcar.contract.errors import FileFormatError
 
 #: The 13 tables every nuScenes version folder holds.
 NUSCENES_TABLES: tuple[str, ...] = (
@@ -108,7 +114,7 @@ CornerOrder = Literal["official", "cyclic"]
 # --- errors -----------------------------------------------------------------------------------------
 
 
-class NuScenesDataError(ValueError):
+class NuScenesDataError(FileFormatError):
     """Bad input to the nuScenes loader; the message names the problem and the fix."""
 
 
@@ -194,8 +200,6 @@ def split_scene_names(
     ``train``/``val`` map to ``mini_train``/``mini_val`` on ``v1.0-mini``; other devkit split
     names (``test``, ``mini_val``, ``train_detect``, ...) are accepted as is.
     """
-    from nuscenes.utils.splits import create_splits_scenes
-
     have = set(available)
     if not isinstance(split, str):
         names = list(split)
@@ -234,8 +238,6 @@ def split_scene_names(
 
 def pose_matrix(record: dict[str, Any]) -> NDArray[np.float64]:
     """4x4 ``parent_T_child`` of a nuScenes record with ``translation`` and w,x,y,z ``rotation``."""
-    from pyquaternion import Quaternion
-
     return make_rigid(Quaternion(record["rotation"]).rotation_matrix, record["translation"])
 
 
@@ -248,8 +250,6 @@ def load_cameras(
     official loader). The calibrated intrinsic refers to the ``sample_data`` width/height, so it
     is scaled to the delivered size (a no-op on unmodified nuScenes).
     """
-    from PIL import Image
-
     images, Ks, Es = [], [], []
     for name in CAMERA_NAMES:
         sd = nusc.get("sample_data", sample["data"][name])
@@ -288,8 +288,6 @@ def load_radar(
     Sweep k of each radar is the k-th ``prev`` of its keyframe sample_data; the chain ends early
     where ``prev`` is empty, exactly like the official ``get_radar_data``.
     """
-    from nuscenes.utils.data_classes import RadarPointCloud
-
     ref_sd = nusc.get("sample_data", sample["data"]["RADAR_FRONT"])
     ref_time_s = 1e-6 * ref_sd["timestamp"]
     egoref_T_world = invert_rigid(pose_matrix(nusc.get("ego_pose", ref_sd["ego_pose_token"])))
@@ -336,9 +334,6 @@ def vehicle_masks(
     ``ref_T_world`` maps global coordinates into the reference camera frame (built from the
     LIDAR_TOP keyframe ego pose). ``visibility`` holds the nuScenes level 1..4 per vehicle cell.
     """
-    import cv2
-    from pyquaternion import Quaternion
-
     vehicle = np.zeros((grid.Z, grid.X), np.uint8)
     valid = np.ones((grid.Z, grid.X), np.uint8)
     visibility = np.zeros((grid.Z, grid.X), np.uint8)
@@ -376,8 +371,6 @@ def _mask_for_lines_all_parts(lines: Any, mask: NDArray[np.uint8]) -> NDArray[np
     Same drawing as the devkit (truncated vertices, ``cv2.polylines`` 2 px): every LineString part
     is drawn; other parts (points of a line touching the patch edge) are skipped.
     """
-    import cv2
-
     parts = getattr(lines, "geoms", [lines])
     for part in parts:
         if part.geom_type != "LineString" or part.is_empty:
@@ -394,9 +387,6 @@ def open_map(dataroot: str | os.PathLike[str], location: str) -> NuScenesMap:
     this instance gets a drop-in replacement that draws the same pixels (per-instance, the devkit
     class is not touched).
     """
-    import shapely
-    from nuscenes.map_expansion.map_api import NuScenesMap
-
     path = Path(dataroot) / "maps" / "expansion" / f"{location}.json"
     if not path.is_file():
         raise MapExpansionError(
@@ -491,8 +481,6 @@ class NuScenesFrames:
         self.n_sweeps = int(n_sweeps)
         self.load_map = load_map
         if nusc is None:
-            from nuscenes.nuscenes import NuScenes
-
             nusc = NuScenes(version=version, dataroot=str(self.dataroot), verbose=verbose)
         self.nusc = nusc
         scenes = {s["name"]: s for s in nusc.scene}

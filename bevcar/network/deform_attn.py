@@ -3,7 +3,12 @@
 Follows the Deformable-DETR conventions the official BEVCar code uses: reference points in [0, 1]
 with (0, 0) at the top-left corner of a feature map, given as (x, y); offsets divided by each
 level's (W, H); bilinear sampling with zero padding and ``align_corners=False`` (pixel =
-loc * size - 0.5), softmax over the levels x points of each head. No compiled kernel is needed.
+loc * size - 0.5), softmax over the levels x points of each head.
+
+On the CPU the sampling runs in a C++/OpenMP kernel (``bevcar.network.msda_kernel``, built on
+first use, forward and backward); the plain-PyTorch ``ms_deform_attn_reference`` is the
+reference it is tested against and the path on GPUs, for other dtypes, and wherever the kernel
+cannot be built (announced once) or ``BEVCAR_MSDA=reference`` asks for it.
 """
 
 from __future__ import annotations
@@ -13,6 +18,11 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.autograd.function import once_differentiable
+
+from bevcar.network import msda_kernel
+
+_KERNEL_DTYPES = (torch.float32, torch.float64)
 
 
 def ms_deform_attn_core(
@@ -21,7 +31,56 @@ def ms_deform_attn_core(
     sampling_locations: torch.Tensor,
     attention_weights: torch.Tensor,
 ) -> torch.Tensor:
-    """Sample and weight the value maps.
+    """Sample and weight the value maps: (N, S, M, D) -> (N, Lq, M * D).
+
+    Same contract as :func:`ms_deform_attn_reference`; uses the CPU kernel when it applies.
+    """
+    ext = None
+    if (
+        value.device.type == "cpu"
+        and value.dtype in _KERNEL_DTYPES
+        and sampling_locations.dtype == value.dtype
+        and attention_weights.dtype == value.dtype
+    ):
+        ext = msda_kernel.get_kernel()
+    if ext is None:
+        return ms_deform_attn_reference(value, spatial_shapes, sampling_locations, attention_weights)
+    N, _, M, D = value.shape
+    Lq = sampling_locations.shape[1]
+    shapes = torch.tensor(spatial_shapes, dtype=torch.int64).view(-1, 2)
+    starts = torch.cat([shapes.new_zeros(1), (shapes[:, 0] * shapes[:, 1]).cumsum(0)[:-1]])
+    value, loc, aw = (t.contiguous() for t in (value, sampling_locations, attention_weights))
+    if torch.is_grad_enabled() and (value.requires_grad or loc.requires_grad or aw.requires_grad):
+        out = _MSDAFunction.apply(value, loc, aw, shapes, starts, ext)
+    else:
+        out = ext.forward(value, shapes, starts, loc, aw)
+    return out.view(N, Lq, M * D)
+
+
+class _MSDAFunction(torch.autograd.Function):
+    """Autograd wrapper of the CPU kernel (first-order gradients for value, locations, weights)."""
+
+    @staticmethod
+    def forward(ctx, value, loc, aw, shapes, starts, ext):  # noqa: ANN001, ANN205, D102
+        ctx.save_for_backward(value, loc, aw, shapes, starts)
+        ctx.ext = ext
+        return ext.forward(value, shapes, starts, loc, aw)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):  # noqa: ANN001, ANN205, D102
+        value, loc, aw, shapes, starts = ctx.saved_tensors
+        g_value, g_loc, g_aw = ctx.ext.backward(value, shapes, starts, loc, aw, grad_out)
+        return g_value, g_loc, g_aw, None, None, None
+
+
+def ms_deform_attn_reference(
+    value: torch.Tensor,
+    spatial_shapes: list[tuple[int, int]],
+    sampling_locations: torch.Tensor,
+    attention_weights: torch.Tensor,
+) -> torch.Tensor:
+    """Sample and weight the value maps with ``grid_sample`` (the reference implementation).
 
     Args:
         value: (N, S, M, D) values of all levels, flattened row-major per level and concatenated.

@@ -6,9 +6,12 @@ Three providers behind one interface (:class:`PerceptionProvider`), all in the c
 * ``oracle``: the GT BEV (the rasterised target as 0/1 probabilities);
 * ``surrogate``: a perception error model on the GT BEV, fitted to the paper's IoU figures
   (:mod:`sim.closedloop.surrogate`); no sensors rendered;
-* ``network``: a BEVCar model (any preset and checkpoint) on rendered sensor frames, with an
-  optional corruption from :mod:`corruptions` applied first. torch and bevcar are imported lazily
-  in its constructor, so ``sim`` stays torch-free at import.
+* ``network``: a BEVCar model on rendered sensor frames. It needs torch, so it lives in
+  :mod:`bevcar.perception` (``sim`` imports no torch); the job builds it and passes the instance.
+
+Providers never corrupt: a corruption is a transform of the frame stream
+(:class:`corruptions.stream.CorruptionStream`) that the environment applies to every rendered frame
+before perception, the same way the open-loop sweep does.
 
 ``FunctionProvider`` wraps any ``fn(world, target, frame) -> probs`` (tests inject empty or
 ghost BEVs this way).
@@ -16,7 +19,6 @@ ghost BEVs this way).
 
 from __future__ import annotations
 
-import zlib
 from collections.abc import Callable
 from typing import Any
 
@@ -24,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bevcar.contract import CONDITIONS, BEVTarget, SensorFrame
+from sim.closedloop.surrogate import SurrogatePEM, load_params
 from sim.world.state import WorldState
 
 PERCEPTION_MODES: tuple[str, ...] = ("oracle", "surrogate", "network")
@@ -89,13 +92,10 @@ class SurrogateProvider(PerceptionProvider):
 
     def __init__(self, condition: str = "day", profile: str = "bevcar", params: dict[str, Any] | None = None) -> None:
         super().__init__(condition)
-        from sim.closedloop.surrogate import SurrogatePEM, load_params
-
         p = params if params is not None else load_params(profile, condition)
         self.pem = SurrogatePEM(p)
         self.model = f"surrogate:{profile}:{condition}"
         self._seed = 0
-        self._t = 0
 
     def reset(self, seed: int) -> None:
         self._seed = int(seed)
@@ -105,70 +105,12 @@ class SurrogateProvider(PerceptionProvider):
         return self.pem.apply(target)
 
 
-class NetworkProvider(PerceptionProvider):
-    """A BEVCar network on rendered frames (optionally corrupted first).
-
-    ``config`` is a preset name (``tiny`` is the CPU config); ``checkpoint`` a file path, or None
-    for the shipped weights of the preset if any, else seeded random weights (flagged in
-    ``model``).
-    """
-
-    name = "network"
-    needs_sensors = True
-
-    def __init__(
-        self,
-        config: str = "tiny",
-        checkpoint: str | None = None,
-        corruption: str | None = None,
-        severity: int = 3,
-        condition: str = "day",
-        seed: int = 0,
-        device: str = "cpu",
-    ) -> None:
-        super().__init__(condition)
-        from pathlib import Path
-
-        import torch
-
-        from bevcar.network.checkpoint import load_model, shipped_weights
-
-        self._torch = torch
-        path = Path(checkpoint) if checkpoint else shipped_weights(config)
-        self.net, _ = load_model(config, path, device, seed=seed)
-        self.model = f"{config}:{path.name if path else f'untrained-seed{seed}'}"
-        self.device = device
-        self.corruption = corruption if corruption not in (None, "", "none", "clean") else None
-        self.severity = int(severity)
-        if self.corruption is not None:
-            from corruptions import get_corruption
-
-            get_corruption(self.corruption)  # fail early on unknown names
-        self._history: list[SensorFrame] = []
-        self._seed = 0
-
-    def reset(self, seed: int) -> None:
-        self._seed = int(seed)
-        self._history = []
-
-    def perceive(self, world: WorldState, target: BEVTarget, frame: SensorFrame | None) -> NDArray[np.float32]:
-        from bevcar.predictor import predict
-
-        if frame is None:
-            raise ValueError("the network provider needs a rendered SensorFrame")
-        if self.corruption is not None:
-            from corruptions import apply
-
-            seed = zlib.crc32(f"{self._seed}:{frame.frame_id}".encode())
-            corrupted = apply(frame, self.corruption, self.severity, seed=seed, history=tuple(self._history))
-            self._history = (self._history + [frame])[-4:]
-            frame = corrupted
-        with self._torch.inference_mode():
-            return np.ascontiguousarray(predict(self.net, [frame], self.device)[0], dtype=np.float32)
-
-
 def make_provider(spec: Any = "oracle", **kwargs: Any) -> PerceptionProvider:
-    """A provider by name (``oracle``, ``surrogate``, ``network``), an instance, or a callable."""
+    """A provider by name (``oracle``, ``surrogate``), an instance, or a callable.
+
+    ``"network"`` is refused by name: build ``bevcar.perception.NetworkProvider(...)`` in the job
+    and pass the instance (it needs torch, which ``sim`` does not import).
+    """
     if isinstance(spec, PerceptionProvider):
         return spec
     if callable(spec):
@@ -179,5 +121,8 @@ def make_provider(spec: Any = "oracle", **kwargs: Any) -> PerceptionProvider:
         allowed = {"condition", "profile", "params"}
         return SurrogateProvider(**{k: v for k, v in kwargs.items() if k in allowed})
     if spec == "network":
-        return NetworkProvider(**kwargs)
+        raise ValueError(
+            "perception='network' needs torch: build bevcar.perception.NetworkProvider(config, "
+            "checkpoint) and pass the instance as perception="
+        )
     raise ValueError(f"unknown perception {spec!r}; use one of {PERCEPTION_MODES}")

@@ -1,4 +1,4 @@
-"""A deterministic, attributable BEV planner (closed-loop-metrics.md section 7).
+"""A deterministic, attributable BEV planner (design and rationale: docs/planner.md).
 
 Why this design: it has no learned parameters, so closed-loop outcomes reflect perception, and
 every decision can be traced to a BEV channel: vehicle cells in the corridor -> IDM lead gap
@@ -42,17 +42,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bevcar.contract import DEFAULT_GRID, BEVGrid, invert_rigid, rig_cameras, REF_CAMERA_INDEX
-from sim.world.state import EGO_REAR_AXLE_TO_CENTRE_M
+from sim.world.route import SLICE_M, RouteView  # the planner's route input (also re-exported)
+from sim.world.state import EGO_LENGTH_M, EGO_REAR_AXLE_TO_CENTRE_M, EGO_WIDTH_M
 
 #: BEV channels the planner reads.
 DRIVABLE_CH, CROSSING_CH, STOP_LINE_CH, VEHICLE_CH = 0, 2, 4, 7
-#: Slice length along the path (m).
-SLICE_M = 0.5
 
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    """Planner parameters (defaults from closed-loop-metrics.md section 7)."""
+    """Planner parameters (defaults explained in docs/planner.md)."""
 
     tau: float = 0.5
     a_max_mps2: float = 1.5
@@ -85,30 +84,8 @@ class PlannerConfig:
     yield_min_cells: int = 4
     sight_distance_m: float = 44.0
     sight_decel_mps2: float = 5.0
-    ego_length_m: float = 4.084
-    ego_width_m: float = 1.73
-
-
-@dataclass(frozen=True)
-class RouteView:
-    """Privileged route input, in the ego frame (x forward, y left, metres, rear-axle origin).
-
-    Attributes:
-        path_ego_xy_m: (K, 2) reference path points from the ego's projection onto the route,
-            spaced SLICE_M apart along the path.
-        speed_limit_mps: the lane speed limit (IDM v0).
-        stop_at_m: path distance (from the rear axle) of the junction entry where the ego must
-            stop (red / yellow signal or stop sign), None when no stop is required.
-        remaining_m: remaining route length.
-    """
-
-    path_ego_xy_m: NDArray[np.float64]
-    speed_limit_mps: float
-    stop_at_m: float | None = None
-    remaining_m: float = math.inf
-    yield_at_m: float | None = None
-    conflict_ego_xy_m: tuple[float, float] | None = None
-    junction_zones_m: tuple[tuple[float, float], ...] = ()
+    ego_length_m: float = EGO_LENGTH_M
+    ego_width_m: float = EGO_WIDTH_M
 
 
 @dataclass(frozen=True)
@@ -168,7 +145,7 @@ def idm_accel(
 
 
 class Planner:
-    """The section-7 planner; stateful only through its lead tracker (reset per episode)."""
+    """The planner of docs/planner.md; stateful only through its lead tracker (reset per episode)."""
 
     def __init__(
         self,

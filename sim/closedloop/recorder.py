@@ -1,4 +1,4 @@
-"""Closed-loop driving metrics (closed-loop-metrics.md section 6), per episode and aggregated.
+"""Closed-loop driving metrics (definitions in docs/metrics.md) of one episode.
 
 Why: to set perception quality against driving, every episode yields CARLA-comparable (RC, IP,
 DS) and nuPlan-style (CLS-tb) scores plus perception-attributed events (phantom braking from
@@ -23,27 +23,55 @@ Per-episode keys (all JSON-serialisable floats / ints / bools; NaN is written as
 * ``missed_events``, ``perception_collisions``, ``near_misses``, ``reaction_latency_s`` (mean,
   null if none), ``corridor_recall``;
 * ``iou_vehicle``, ``iou_vehicle_0-20m``, ``iou_vehicle_20-35m``, ``iou_vehicle_35-50m``,
-  ``iou_corridor``, ``iou_map`` (per-episode means of per-frame IoU in %, NaN-skipping),
-  ``mean_abs_accel_divergence``.
+  ``iou_corridor``, ``iou_map``: **per-episode means of per-frame IoU** in % (NaN-skipping), with
+  the official thresholds of :func:`metrics.iou.frame_iou` (vehicle ``p > 0.5`` inside the valid
+  mask, also inside the corridor; map ``p >= 0.4``, mean over the classes present in the frame).
+  They are not the dataset-level IoU of :class:`metrics.iou.IoUAccumulator`;
+* ``mean_abs_accel_divergence``.
+
+Aggregation over episodes (means, CIs, per-km rates) is :mod:`metrics.driving`.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
+from scipy.signal import savgol_filter
 
-from bevcar.contract import DEFAULT_GRID, BEVTarget, ring_masks
-from sim.closedloop.planner import PlanOutput, SLICE_M, ego_xy_to_rowcol_affine
-from sim.world.state import WorldState
+from bevcar.contract import DEFAULT_GRID, VEHICLE_CHANNEL, BEVTarget, ring_masks
+from metrics.iou import VEHICLE_THRESHOLD, frame_iou
+from sim.closedloop.planner import PlanOutput, SLICE_M, default_ego_T_ref, ego_xy_to_rowcol_affine
+from sim.world.state import EGO_REAR_AXLE_TO_CENTRE_M, WorldState
 
 P_VEHICLE, P_RED_LIGHT = 0.60, 0.70
 TTC_HORIZON_S, TTC_STEP_S, TTC_MIN_S = 3.0, 0.1, 0.95
 #: nuPlan comfort bounds.
 COMFORT = {"lon_min": -4.05, "lon_max": 2.40, "lat": 4.89, "yaw_rate": 0.95, "yaw_acc": 1.93, "lon_jerk": 4.13, "jerk": 8.37}
 _RING_NAMES = ("0-20m", "20-35m", "35-50m")
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """What the recorder needs of one step, taken after perception and planning of that step.
+
+    ``s_m`` / ``lat_m``: the ego's arc length and signed lateral offset on its route;
+    ``plan_orc``: the shadow planner's decision on the GT BEV (the oracle reference).
+    """
+
+    world: WorldState
+    target: BEVTarget
+    probs: NDArray[np.floating]
+    plan_sys: PlanOutput
+    plan_orc: PlanOutput
+    s_m: float
+    lat_m: float
+    lane_width_m: float
+    speed_limit_mps: float
 
 
 def _runs(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
@@ -96,18 +124,11 @@ class EpisodeRecorder:
     """Accumulates per-step evidence; :meth:`finish` returns the episode's metric dict."""
 
     def __init__(self, route_length_m: float, dt_s: float, perfect_perception: bool, ego_T_ref: NDArray[np.floating] | None = None) -> None:
-        import cv2  # noqa: F401  (fail early, used per step)
-
-        from sim.closedloop.planner import default_ego_T_ref
-
         self.route_length_m = float(route_length_m)
         self.dt = float(dt_s)
         self.perfect = perfect_perception
         self.rowcol_A = ego_xy_to_rowcol_affine(default_ego_T_ref() if ego_T_ref is None else ego_T_ref)
-        rings = ring_masks(DEFAULT_GRID)
-        self._ring_idx = np.zeros((DEFAULT_GRID.Z, DEFAULT_GRID.X), np.int64)
-        for k, name in enumerate(_RING_NAMES):
-            self._ring_idx[rings[name]] = k
+        self._rings = ring_masks(DEFAULT_GRID)
         self._k = np.ones((5, 5), np.uint8)  # dilation by r = 1 m (2 cells)
         self.rows: dict[str, list[float]] = {k: [] for k in (
             "t", "s", "v", "yaw", "lat", "a_sys", "a_orc", "k_sys", "k_orc", "emerg_sys", "emerg_orc", "a_fp",
@@ -117,29 +138,18 @@ class EpisodeRecorder:
         self.collisions: list[tuple[float, Any]] = []
 
     def _perception_evidence(self, target: BEVTarget, probs: NDArray[np.floating], plan_orc: PlanOutput, v: float) -> tuple[float, bool, int, int]:
-        import cv2
-
-        pv = (probs[7] > 0.5).astype(np.uint8)
+        pv = (probs[VEHICLE_CHANNEL] > VEHICLE_THRESHOLD).astype(np.uint8)
         gv = target.vehicle
-        valid = target.valid > 0
         rows, cols, sl = plan_orc.corridor_rows, plan_orc.corridor_cols, plan_orc.corridor_slice
         corr = np.zeros(gv.shape, bool)
         corr[rows, cols] = True
-        # IoU (per frame, %)
-        pb, gb = pv > 0, gv > 0
-        inter = (pb & gb & valid)
-        union = ((pb | gb) & valid)
-        ii = np.bincount(self._ring_idx[inter], minlength=3)
-        uu = np.bincount(self._ring_idx[union], minlength=3)
-        self.iou["vehicle"].append(100.0 * ii.sum() / uu.sum() if uu.sum() else math.nan)
-        for k, r in enumerate(_RING_NAMES):
-            self.iou[f"vehicle_{r}"].append(100.0 * ii[k] / uu[k] if uu[k] else math.nan)
-        ci, cu = int((inter & corr).sum()), int((union & corr).sum())
-        self.iou["corridor"].append(100.0 * ci / cu if cu else math.nan)
-        pm, gm = probs[:7] > 0.5, target.map > 0
-        mi, mu = (pm & gm).sum(axis=(1, 2)), (pm | gm).sum(axis=(1, 2))
-        ok = mu > 0
-        self.iou["map"].append(float(100.0 * np.mean(mi[ok] / mu[ok])) if ok.any() else math.nan)
+        # IoU of this frame (%), the official rules (metrics.iou); NaN where the union is empty
+        f = frame_iou(probs, target, corridor=corr, rings=self._rings)
+        self.iou["vehicle"].append(f["vehicle_iou"])
+        for r in _RING_NAMES:
+            self.iou[f"vehicle_{r}"].append(f[f"vehicle_iou_{r}"])
+        self.iou["corridor"].append(f["corridor_iou"])
+        self.iou["map"].append(f["map_miou"])
         # phantom evidence: FP area in the corridor
         gdil = cv2.dilate(gv, self._k)
         a_fp = float(((pv > 0) & (gdil == 0) & corr).sum()) * 0.25
@@ -166,21 +176,11 @@ class EpisodeRecorder:
                             covered += 1
         return a_fp, missed, relevant, covered
 
-    def record(
-        self,
-        world: WorldState,
-        target: BEVTarget,
-        probs: NDArray[np.floating],
-        plan_sys: PlanOutput,
-        plan_orc: PlanOutput,
-        s_m: float,
-        lat_m: float,
-        lane_width_m: float,
-        speed_limit_mps: float,
-    ) -> None:
+    def record(self, step: StepRecord) -> None:
         """Log one step (call after perception and planning of that step)."""
-        import cv2
-
+        world, target, probs = step.world, step.target, step.probs
+        plan_sys, plan_orc, s_m, lat_m = step.plan_sys, step.plan_orc, step.s_m, step.lat_m
+        lane_width_m, speed_limit_mps = step.lane_width_m, step.speed_limit_mps
         r = self.rows
         ego = world.ego
         fwd = ego.world_T_ego[:2, 0]
@@ -204,8 +204,7 @@ class EpisodeRecorder:
         # drivable-area compliance: every footprint corner within 0.3 m of GT drivable area
         drv = cv2.dilate(target.map[0], np.ones((3, 3), np.uint8))
         L, W = ego.length_m, ego.width_m
-        from sim.world.state import EGO_REAR_AXLE_TO_CENTRE_M as off
-
+        off = EGO_REAR_AXLE_TO_CENTRE_M
         corners = np.array([[off + L / 2, W / 2], [off + L / 2, -W / 2], [off - L / 2, W / 2], [off - L / 2, -W / 2]])
         rc = corners @ self.rowcol_A[:, :2].T + self.rowcol_A[:, 2]
         rr = np.clip(np.floor(rc[:, 0] + 0.5).astype(int), 0, 199)
@@ -230,8 +229,6 @@ class EpisodeRecorder:
         n = len(v)
         if n < 8:
             return 1.0, 1.0
-        from scipy.signal import savgol_filter
-
         dt = self.dt
         yaw_u = np.unwrap(yaw)
         lon = savgol_filter(v, 7, 2, deriv=1, delta=dt)
@@ -361,39 +358,3 @@ class EpisodeRecorder:
             "reaction_latency_s": float(np.mean(lat)) if lat else math.nan,
             "corridor_recall": float(r["covered"].sum() / rel) if rel else math.nan,
         }
-
-
-#: Metrics averaged by :func:`aggregate` (mean over episodes).
-MEAN_KEYS: tuple[str, ...] = (
-    "route_completion", "driving_score", "infraction_penalty", "cls", "ep", "success", "collision",
-    "collision_at_fault", "min_ttc_s", "comfortable", "iou_vehicle", "iou_vehicle_0-20m",
-    "iou_vehicle_20-35m", "iou_vehicle_35-50m", "iou_corridor", "iou_map",
-)
-
-
-def bootstrap_ci(values: NDArray[np.floating], n_boot: int = 1000, seed: int = 0) -> tuple[float, float]:
-    """95 % bootstrap CI of the mean (seeded)."""
-    v = np.asarray(values, dtype=np.float64)
-    v = v[np.isfinite(v)]
-    if len(v) < 2:
-        return (math.nan, math.nan)
-    rng = np.random.default_rng(seed)
-    means = v[rng.integers(len(v), size=(n_boot, len(v)))].mean(axis=1)
-    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
-
-
-def aggregate(records: list[dict[str, Any]]) -> dict[str, Any]:
-    """Means (and DS bootstrap CI) plus per-km event rates over ok episodes of one condition."""
-    ok = [r for r in records if r.get("status") == "ok"]
-    out: dict[str, Any] = {"episodes": len(records), "ok": len(ok), "failed": len(records) - len(ok)}
-    if not ok:
-        return out
-    for k in MEAN_KEYS:
-        a = np.array([np.nan if r.get(k) is None else r.get(k) for r in ok], dtype=np.float64)
-        out[k] = float(np.nanmean(a)) if np.isfinite(a).any() else math.nan
-    out["driving_score_ci"] = bootstrap_ci(np.array([r["driving_score"] for r in ok]))
-    km = sum(r.get("distance_km", 0.0) for r in ok)
-    out["distance_km"] = km
-    for k in ("phantom_events", "missed_events", "perception_collisions", "collision"):
-        out[f"{k}_per_km"] = float(sum(r.get(k, 0) for r in ok) / km) if km > 0 else math.nan
-    return out

@@ -2,7 +2,7 @@
 
 Why: closed-loop studies need thousands of perception calls per second; the network runs at a
 few Hz on CPU. The PEM perturbs the GT the way a BEV segmentation network errs, and its
-parameters are fitted so that its IoU on simulated frames matches the paper (paper-tables.md):
+parameters are fitted so that its IoU on simulated frames matches the paper (docs/perception.md):
 vehicle IoU per distance ring (0-20 / 20-35 / 35-50 m) and vehicle / map IoU per condition
 (day / rain / night), for the ``bevcar`` (C+R, ViT-B/14) and ``camera-only`` profiles.
 
@@ -16,27 +16,31 @@ Error processes (per frame, seeded per episode):
   (jittered per frame), area classes are eroded by ``erode[c]`` cells and dividers get a random
   one-cell lateral offset.
 
-Fitted parameters live in ``sim/surrogate_params.json`` (package data, written by
-``benchmarks/fit_surrogate.py``, which also prints target vs achieved per table cell).
+Fitted parameters live in ``sim/closedloop/surrogate_params.json`` (package data, written by
+``benchmarks/fit_surrogate.py``, which also prints target vs achieved per table cell). The fit
+scores with the official dataset-level IoU of :mod:`metrics.iou` (summed over frames), taking the
+map figure as the paper does: the official mean over classes with non-zero IoU.
 """
 
 from __future__ import annotations
 
 import json
-import math
 from functools import lru_cache
 from importlib import resources
 from typing import Any
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from bevcar.contract import DEFAULT_GRID, MAP_CLASSES, BEVTarget, ring_masks
+from metrics.iou import IoUAccumulator
 
 PROFILES: tuple[str, ...] = ("bevcar", "camera-only")
 RING_NAMES: tuple[str, ...] = ("0-20m", "20-35m", "35-50m")
 
-#: Fit targets (IoU %, paper-tables.md). rings: vehicle IoU per ring; cond: (vehicle, map).
+#: Fit targets (IoU %, BEVCar paper on nuScenes val; docs/perception.md).
+#: rings: vehicle IoU per ring; cond: (vehicle, map).
 PAPER_TARGETS: dict[str, dict[str, Any]] = {
     "bevcar": {
         "rings": {"0-20m": 74.0, "20-35m": 56.5, "35-50m": 41.0},
@@ -120,8 +124,6 @@ class SurrogatePEM:
 
     def apply(self, target: BEVTarget) -> NDArray[np.float32]:
         """(8, Z, X) float32 perceived probabilities for one GT frame."""
-        import cv2
-
         p, rng = self.p, self.rng
         Z, X = target.vehicle.shape
         out = np.full((8, Z, X), _P_OFF, dtype=np.float32)
@@ -173,32 +175,19 @@ class SurrogatePEM:
 
 
 def dataset_iou(preds: list[NDArray[np.float32]], targets: list[BEVTarget]) -> dict[str, float]:
-    """Dataset IoU (%) as the paper computes it: summed I / U; vehicle with the valid mask."""
-    rings = ring_masks(DEFAULT_GRID)
-    vi = {k: 0 for k in ("all", *RING_NAMES)}
-    vu = dict(vi)
-    mi = np.zeros(len(MAP_CLASSES))
-    mu = np.zeros(len(MAP_CLASSES))
-    for pr, t in zip(preds, targets):
-        pv = pr[7] > 0.5
-        gv = t.vehicle > 0
-        valid = t.valid > 0
-        inter = pv & gv & valid
-        union = (pv | gv) & valid
-        vi["all"] += int(inter.sum())
-        vu["all"] += int(union.sum())
-        for name in RING_NAMES:
-            vi[name] += int(inter[rings[name]].sum())
-            vu[name] += int(union[rings[name]].sum())
-        pm = pr[:7] > 0.5
-        gm = t.map > 0
-        mi += (pm & gm).sum(axis=(1, 2))
-        mu += (pm | gm).sum(axis=(1, 2))
-    out = {"vehicle": 100.0 * vi["all"] / max(vu["all"], 1)}
+    """Dataset-level IoU (%) with the official rules (:class:`metrics.iou.IoUAccumulator`).
+
+    Keys: ``vehicle``, ``vehicle_<ring>``, ``map`` (the official mean over classes with non-zero
+    IoU, which is what the paper's map figures are).
+    """
+    acc = IoUAccumulator(DEFAULT_GRID)
+    for pr, t in zip(preds, targets, strict=True):
+        acc.update(pr, t, "day")
+    res = acc.result()
+    out = {"vehicle": float(res["vehicle_iou"])}
     for name in RING_NAMES:
-        out[f"vehicle_{name}"] = 100.0 * vi[name] / max(vu[name], 1)
-    present = mu > 0
-    out["map"] = float(100.0 * np.mean(mi[present] / mu[present])) if present.any() else math.nan
+        out[f"vehicle_{name}"] = float(res["vehicle_iou_rings"][name])
+    out["map"] = float(res["map_miou_official"])
     return out
 
 

@@ -120,8 +120,8 @@ class CameraModel:
 class RigJitter:
     """Half-ranges of the per-episode calibration jitter (uniform), at the native 1600x900.
 
-    The defaults are the spread between the two nuScenes vehicles (nuscenes-rig.md): inside what
-    BEVCar saw in training. ``scale`` multiplies all of them.
+    The defaults are the spread between two nuScenes vehicles (docs/data-contract.md, "The
+    rig"): inside what BEVCar saw in training. ``scale`` multiplies all of them.
     """
 
     translation_m: float = 0.05

@@ -6,10 +6,13 @@ and examples that does not depend on the simulator backend being installed.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 from numpy.typing import NDArray
 
 from bevcar.contract import SensorFrame, make_rigid
+from sim.sensors.rig import SensorRig, SensorRigConfig
 from sim.world.state import EgoState, StaticMap, VehicleBox, WorldState
 
 #: Heading of the demo road in the world (deliberately not axis-aligned, to exercise transforms).
@@ -130,8 +133,6 @@ def demo_world(time_s: float = 10.0) -> WorldState:
 
 def demo_frame(width: int = 224, height: int = 112, seed: int = 0) -> SensorFrame:
     """A small deterministic SensorFrame of :func:`demo_world` (default 112 x 224 images)."""
-    from sim.sensors.rig import SensorRig, SensorRigConfig
-
     rig = SensorRig(SensorRigConfig(width=width, height=height))
     return rig.render(demo_world(), frame_id=f"demo-{seed}", rng=np.random.default_rng(seed))
 
@@ -141,8 +142,6 @@ def advance_world(world: WorldState, dt_s: float) -> WorldState:
 
     Why: lets the demo world move (CLIs, sweeps tests) without a simulator backend.
     """
-    from dataclasses import replace
-
     T = np.asarray(world.ego.world_T_ego, dtype=np.float64).copy()
     T[:2, 3] += dt_s * world.ego.speed_mps * T[:2, 0]
     vehicles = tuple(
@@ -166,8 +165,6 @@ def demo_sequence(
     """``n`` consecutive frames of the demo world, ``dt_s`` apart, oldest first (the last one is
     ``demo_frame``'s scene ``(n - 1) * dt_s`` later). For consumers that need a frame history
     (e.g. temporal corruptions)."""
-    from sim.sensors.rig import SensorRig, SensorRigConfig
-
     if n < 1:
         raise ValueError(f"demo_sequence needs n >= 1 frames, got {n}")
     rig = SensorRig(SensorRigConfig(width=width, height=height))

@@ -23,6 +23,7 @@ import math
 from dataclasses import dataclass
 from functools import lru_cache
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -96,8 +97,6 @@ def rasterize_map(
     smap: StaticMap, world_T_ref: NDArray[np.float64], grid: BEVGrid = DEFAULT_GRID
 ) -> NDArray[np.uint8]:
     """(7, Z, X) uint8 map masks in MAP_CLASSES order for the reference camera pose ``world_T_ref``."""
-    import cv2
-
     out = np.zeros((len(MAP_CLASSES), grid.Z, grid.X), dtype=np.uint8)
     centre, right, forward = _patch_frame(np.asarray(world_T_ref, dtype=np.float64))
     size = grid.voxel_size_m
@@ -349,8 +348,6 @@ def rasterize_target(
     ``ego_T_ref`` is ``frame.ego_T_cam[REF_CAMERA_INDEX]`` (CAM_FRONT). Vehicles are all
     ``vehicle.*`` boxes except the ego; without ``with_visibility`` every box gets level 4.
     """
-    import cv2
-
     ego_T_ref = np.asarray(ego_T_ref, dtype=np.float64)
     world_T_ref = world.ego.world_T_ego @ ego_T_ref
     map_masks = rasterize_map(world.static_map, world_T_ref, grid)

@@ -27,7 +27,7 @@ Model per radar and sweep (all randomness from the Generator passed in):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -40,7 +40,7 @@ _F = RADAR_FIELD_INDEX
 
 @dataclass(frozen=True)
 class RadarConfig:
-    """Parameters of the synthetic ARS 408-21 (datasheet figures as quoted in nuscenes-rig.md)."""
+    """Parameters of the synthetic ARS 408-21 (quoted datasheet figures; docs/data-contract.md)."""
 
     sweep_period_s: float = 1.0 / 13.0
     n_sweeps: int = RADAR_SWEEPS
@@ -75,8 +75,6 @@ class RadarConfig:
 
     def without_clutter(self) -> RadarConfig:
         """The same radar with clutter, kerb scatterers and ghosts off (for geometric checks)."""
-        from dataclasses import replace
-
         return replace(self, clutter_per_sweep=0.0, kerb_detect_prob=0.0, ghost_prob=0.0)
 
 

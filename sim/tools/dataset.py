@@ -35,7 +35,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, Self
 
@@ -52,13 +52,22 @@ from bevcar.contract import (
     frame_from_fields,
     json_default,
 )
+from bevcar.contract.errors import FileFormatError, UsageError, run_cli
+from scenarios import list_scenarios, load_scenario
+from sim.sensors.camera import RigJitter
+from sim.sensors.demo import advance_world, demo_world
+from sim.sensors.gt import rasterize_target
+from sim.sensors.rig import IMAGE_SIZES, SensorRig, SensorRigConfig
+from sim.world.state import WorldState
+from sim.world.sumo import SumoWorld
 
 FORMAT_NAME: str = "bevcar-sim-frames"
 FORMAT_VERSION: int = 1
 IMAGE_CODECS: tuple[str, ...] = ("png", "jpg", "raw")
+PROG = "python -m sim.tools.dataset"
 
 
-class DatasetFormatError(ValueError):
+class DatasetFormatError(FileFormatError):
     """A dataset folder or frame file does not follow the format; the message says what to do."""
 
 
@@ -268,31 +277,26 @@ class FrameDataset:
 def _parse_scenarios(text: str, known: list[str]) -> list[str]:
     names = [s.strip() for s in text.split(",") if s.strip()]
     if not names:
-        raise SystemExit(
-            "error: --scenarios is empty; give comma-separated names, e.g. --scenarios urban_grid,highway"
+        raise UsageError(
+            "--scenarios is empty; give comma-separated names, e.g. --scenarios urban_grid,highway"
         )
     unknown = [n for n in names if n not in known and not Path(n).exists()]
     if unknown:
-        raise SystemExit(
-            f"error: unknown scenario(s) {', '.join(unknown)}; available: {', '.join(known)}"
+        raise UsageError(
+            f"--scenarios: unknown scenario(s) {', '.join(unknown)}; available: {', '.join(known)}"
         )
     return names
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``python -m sim.tools.dataset``."""
-    from sim.sensors.camera import RigJitter
-    from sim.tools.render import SimUnavailable, _require_backend, gt_target
-    from sim.sensors.rig import IMAGE_SIZES, SensorRig, SensorRigConfig
-
+def _run(argv: Sequence[str] | None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m sim.tools.dataset",
+        prog=PROG,
         description="Render synthetic frames + BEV targets to disk.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     ap.add_argument("--scenarios", default="", help="comma-separated scenario names or YAML paths")
     ap.add_argument(
-        "--demo", action="store_true", help="use the hand-built demo world (no SUMO; needs sim.sensors.gt)"
+        "--demo", action="store_true", help="use the hand-built demo world (no SUMO)"
     )
     ap.add_argument("--frames", type=int, required=True, help="frames to write per scenario")
     ap.add_argument(
@@ -321,27 +325,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--stride must be >= 1 and --warmup >= 0")
     if not args.demo and not args.scenarios:
         ap.error("give --scenarios A,B (or --demo)")
-    try:
-        from sim.sensors.gt import rasterize_target  # noqa: F401  (the dataset needs targets)
-    except ImportError as e:
-        print(
-            f"error: sim.sensors.gt.rasterize_target is not available ({e}); datasets need BEV targets",
-            file=sys.stderr,
-        )
-        return 2
-
     # resolve the scenarios before anything is written
-    if args.demo:
-        from sim.sensors.demo import advance_world, demo_world
-
-        jobs: list[str] = ["demo"]
-    else:
-        try:
-            SumoWorld, load_scenario, list_scenarios = _require_backend()
-        except SimUnavailable as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
-        jobs = _parse_scenarios(args.scenarios, list_scenarios())
+    jobs = ["demo"] if args.demo else _parse_scenarios(args.scenarios, list_scenarios())
     cfg = SensorRigConfig.named(args.size, jitter=RigJitter() if args.jitter else None)
     try:
         writer = DatasetWriter(
@@ -352,15 +337,14 @@ def main(argv: list[str] | None = None) -> int:
             args={k: str(v) for k, v in vars(args).items()},
         )
     except FileExistsError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        raise UsageError(str(e)) from None
     rig = SensorRig(cfg, episode_seed=args.seed)
     with writer:
         for j, name in enumerate(jobs):
             episode_seed = args.seed + j
             rig.new_episode(episode_seed)
             if name == "demo" and args.demo:
-                worlds: Iterator[Any] = (
+                worlds: Iterator[WorldState] = (
                     advance_world(demo_world(), 0.5 * k) for k in range(args.frames)
                 )
                 sim = None
@@ -375,9 +359,7 @@ def main(argv: list[str] | None = None) -> int:
                         np.random.default_rng([args.seed, j, k]),
                         meta={"scenario": name},
                     )
-                    target = gt_target(world, frame.ego_T_ref())
-                    if target is None:  # sim.sensors.gt vanished after the check above
-                        raise RuntimeError("sim.sensors.gt.rasterize_target is not importable")
+                    target = rasterize_target(world, frame.ego_T_ref())
                     step = k if args.demo else args.warmup + k * args.stride
                     writer.add(frame, target, scenario=name, seed=episode_seed, step=step)
                     print(f"{name}: frame {k + 1}/{args.frames}", flush=True)
@@ -388,7 +370,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _sumo_worlds(sim: Any, seed: int, n: int, stride: int, warmup: int) -> Iterator[Any]:
+def _sumo_worlds(sim: SumoWorld, seed: int, n: int, stride: int, warmup: int) -> Iterator[WorldState]:
     """Every ``stride``-th world state after ``warmup`` steps, ``n`` of them."""
     world = sim.reset(seed)
     for _ in range(warmup):
@@ -401,6 +383,11 @@ def _sumo_worlds(sim: Any, seed: int, n: int, stride: int, warmup: int) -> Itera
                     return
                 world = sim.step()
         yield world
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``python -m sim.tools.dataset``; bad input prints one line and exits 2."""
+    return run_cli(PROG, lambda: _run(argv))
 
 
 if __name__ == "__main__":

@@ -53,11 +53,15 @@ import struct
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from PIL import Image
+from pyquaternion import Quaternion
+from shapely.geometry import Polygon
 
 from bevcar.contract import (
     CAMERA_NAMES,
@@ -70,7 +74,14 @@ from bevcar.contract import (
     make_rigid,
     quaternion_wxyz_to_matrix,
 )
+from bevcar.contract.errors import UsageError, run_cli
+from scenarios import load_scenario
+from sim.sensors.gt import vehicle_visibility
+from sim.sensors.rig import IMAGE_SIZES, SensorRig, SensorRigConfig
 from sim.world.state import StaticMap, VehicleBox, WorldState
+from sim.world.sumo import SumoWorld
+
+PROG = "python -m sim.tools.export_nuscenes"
 
 #: The four map names the devkit accepts.
 NUSCENES_LOCATIONS: tuple[str, ...] = (
@@ -121,7 +132,7 @@ VISIBILITY_LEVELS: dict[str, str] = {"1": "v0-40", "2": "v40-60", "3": "v60-80",
 _MARKER = ".bevcar-sim-export"
 
 
-class ExportError(ValueError):
+class ExportError(UsageError):
     """Bad export arguments or an output folder that cannot be written; the message says why."""
 
 
@@ -146,8 +157,6 @@ def token(*parts: object) -> str:
 
 def quaternion_wxyz(rotation: NDArray[np.floating]) -> list[float]:
     """w, x, y, z quaternion of a 3x3 rotation (nuScenes order)."""
-    from pyquaternion import Quaternion
-
     q = Quaternion(matrix=np.asarray(rotation, dtype=np.float64), atol=1e-6)
     return [float(v) for v in q.elements]
 
@@ -229,8 +238,6 @@ def map_expansion(smap: StaticMap, name: str) -> tuple[dict[str, Any], int]:
     Polygon layers become polygon records (no holes); dividers become line records. The devkit
     skips invalid polygons of every layer but drivable_area, so the count is reported.
     """
-    from shapely.geometry import Polygon
-
     nodes: list[dict[str, Any]] = []
     polygons: list[dict[str, Any]] = []
     lines: list[dict[str, Any]] = []
@@ -492,8 +499,6 @@ def _write_cameras(
     key_ts_us: int, jpeg_quality: int,
 ) -> None:  # fmt: skip
     """Keyframe JPEGs (4:4:4 chroma, to keep the JPEG loss small) and their sample_data."""
-    from PIL import Image
-
     for c, name in enumerate(CAMERA_NAMES):
         fn = tables.filename("samples", name, key_ts_us, "jpg")
         (out / fn).parent.mkdir(parents=True, exist_ok=True)
@@ -543,8 +548,6 @@ def _add_annotations(
     annotation_range_m: float,
 ) -> None:  # fmt: skip
     """One sample_annotation per vehicle near the ego, with the simulator's visibility level."""
-    from sim.sensors.gt import vehicle_visibility
-
     world_T_ego = np.asarray(frame.world_T_ego, dtype=np.float64)
     ego_xy = world_T_ego[:2, 3]
     boxes = [
@@ -610,8 +613,6 @@ def export_scene(
     ``sweep_period_s`` must be the radar model's sweep period (``RadarConfig.sweep_period_s``);
     it places sweeps that have no returns. The map comes from the first step's world.
     """
-    from PIL import Image
-
     if not steps:
         raise ExportError("export_scene needs at least one (WorldState, SensorFrame) step")
     if location not in NUSCENES_LOCATIONS:
@@ -723,8 +724,6 @@ def _points_in_box(pts_world: NDArray[np.float64], box: VehicleBox) -> int:
 
 
 def _date_of(ts_us: int) -> str:
-    from datetime import UTC, datetime
-
     return datetime.fromtimestamp(ts_us / 1e6, tz=UTC).strftime("%Y-%m-%d")
 
 
@@ -745,10 +744,6 @@ def simulate_scene(
 
     Each frame's radar noise comes from ``default_rng([seed, k])``, so a run is reproducible.
     """
-    from scenarios import load_scenario
-    from sim.sensors.rig import SensorRig, SensorRigConfig
-    from sim.world.sumo import SumoWorld
-
     if n_frames < 1:
         raise ExportError(f"n_frames must be >= 1, got {n_frames}")
     scn = load_scenario(scenario)
@@ -776,12 +771,9 @@ def simulate_scene(
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``python -m sim.tools.export_nuscenes``."""
-    from sim.sensors.rig import IMAGE_SIZES
-
+def _run(argv: Sequence[str] | None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m sim.tools.export_nuscenes",
+        prog=PROG,
         description="Simulate a scenario and write it as a nuScenes-format dataset.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
@@ -801,29 +793,25 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.frames < 1:
         ap.error("--frames must be >= 1")
-    try:
-        steps = simulate_scene(
-            args.scenario,
-            args.frames,
-            args.seed,
-            size=args.size,
-            keyframe_interval_s=args.keyframe_interval_s,
-            warmup_s=args.warmup_s,
-            condition=args.condition,
-        )
-        summary = export_scene(
-            steps,
-            args.out,
-            scenario_name=Path(args.scenario).stem,
-            seed=args.seed,
-            version=args.version,
-            location=args.location,
-            jpeg_quality=args.jpeg_quality,
-            overwrite=args.overwrite,
-        )
-    except (ValueError, FileExistsError) as e:  # ExportError, ScenarioError, bad paths
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    steps = simulate_scene(
+        args.scenario,
+        args.frames,
+        args.seed,
+        size=args.size,
+        keyframe_interval_s=args.keyframe_interval_s,
+        warmup_s=args.warmup_s,
+        condition=args.condition,
+    )
+    summary = export_scene(
+        steps,
+        args.out,
+        scenario_name=Path(args.scenario).stem,
+        seed=args.seed,
+        version=args.version,
+        location=args.location,
+        jpeg_quality=args.jpeg_quality,
+        overwrite=args.overwrite,
+    )
     print(
         f"wrote {len(summary.sample_tokens)} samples, {summary.n_annotations} annotations, "
         f"{summary.n_radar_files} radar files of scene {summary.scene_name} to {summary.out_dir} "
@@ -836,6 +824,11 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
     return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``python -m sim.tools.export_nuscenes``; bad input prints one line, exit 2."""
+    return run_cli(PROG, lambda: _run(argv))
 
 
 if __name__ == "__main__":

@@ -15,9 +15,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
@@ -34,7 +33,16 @@ from bevcar.contract import (
     invert_rigid,
     transform_points,
 )
-from sim.world.state import EGO_REAR_AXLE_TO_CENTRE_M, WorldState
+from bevcar.contract.errors import UsageError, run_cli
+from scenarios import list_scenarios, load_scenario
+from sim.sensors.camera import RigJitter
+from sim.sensors.demo import advance_world, demo_world
+from sim.sensors.gt import rasterize_target
+from sim.sensors.rig import IMAGE_SIZES, SensorRig, SensorRigConfig
+from sim.world.state import EGO_LENGTH_M, EGO_REAR_AXLE_TO_CENTRE_M, EGO_WIDTH_M, WorldState
+from sim.world.sumo import SumoWorld
+
+PROG = "python -m sim.tools.render"
 
 _TILE_W, _TILE_H = 480, 270  # camera tiles shown at the native 16:9 aspect
 _BEV_PX = 540
@@ -50,34 +58,6 @@ _MAP_COLOURS: dict[str, tuple[int, int, int]] = {
 }
 _VEHICLE_COLOUR = (40, 110, 255)
 _SWEEP_COLOURS = ((255, 60, 60), (255, 150, 40), (240, 220, 50), (120, 220, 80), (80, 180, 240))
-
-
-class SimUnavailable(RuntimeError):
-    """The SUMO backend or the GT rasteriser is not importable (yet)."""
-
-
-def _require_backend() -> tuple[Any, Any, Any]:
-    """Import (SumoWorld, load_scenario, list_scenarios) lazily, with a clear error."""
-    try:
-        from scenarios import list_scenarios, load_scenario
-        from sim.world.sumo import SumoWorld
-    except ImportError as e:  # the SUMO half is developed separately
-        raise SimUnavailable(
-            f"the SUMO backend is not available ({e}); install eclipse-sumo/libsumo and make sure "
-            "sim/sumo_backend.py exists, or use --demo for the hand-built world"
-        ) from e
-    return SumoWorld, load_scenario, list_scenarios
-
-
-def gt_target(
-    world: WorldState, ego_T_ref: NDArray[np.float64], grid: BEVGrid = DEFAULT_GRID
-) -> BEVTarget | None:
-    """The BEV target from ``sim.sensors.gt.rasterize_target``, or None when that module is missing."""
-    try:
-        from sim.sensors.gt import rasterize_target
-    except ImportError:
-        return None
-    return rasterize_target(world, ego_T_ref, grid)
 
 
 # --- panels ---------------------------------------------------------------------------------------
@@ -125,7 +105,7 @@ def _ego_outline(
     frame: SensorFrame, grid: BEVGrid, world: WorldState | None
 ) -> NDArray[np.float64]:
     """Ego footprint (4, 2) in display pixels (box centre EGO_REAR_AXLE_TO_CENTRE_M ahead of the axle)."""
-    length, width = (world.ego.length_m, world.ego.width_m) if world is not None else (4.084, 1.73)
+    length, width = (world.ego.length_m, world.ego.width_m) if world is not None else (EGO_LENGTH_M, EGO_WIDTH_M)
     cx = EGO_REAR_AXLE_TO_CENTRE_M
     c = np.array([[cx + length / 2, width / 2, 0], [cx + length / 2, -width / 2, 0],
                   [cx - length / 2, -width / 2, 0], [cx - length / 2, width / 2, 0]])  # fmt: skip
@@ -144,7 +124,7 @@ def bev_target_panel(target: BEVTarget | None, grid: BEVGrid = DEFAULT_GRID) -> 
         )
         img[hatch] = (255, 0, 255)
     img = cv2.resize(img[::-1], (_BEV_PX, _BEV_PX), interpolation=cv2.INTER_NEAREST)
-    _label(img, "BEV target" if target is not None else "BEV target unavailable (sim.sensors.gt missing)")
+    _label(img, "BEV target" if target is not None else "BEV target: none given")
     return img
 
 
@@ -231,18 +211,10 @@ def save_png(path: Path, rgb: NDArray[np.uint8]) -> None:
 def _worlds(args: argparse.Namespace) -> Iterator[WorldState]:
     """World states for the requested steps (demo world or SUMO)."""
     if args.demo:
-        from sim.sensors.demo import advance_world, demo_world
-
         w0 = demo_world()
         for k in range(args.steps):
             yield advance_world(w0, 0.5 * k)  # 2 Hz, like nuScenes keyframes
         return
-    SumoWorld, load_scenario, list_scenarios = _require_backend()
-    names = list_scenarios()
-    if args.scenario not in names and not Path(args.scenario).exists():
-        raise SystemExit(
-            f"error: unknown scenario {args.scenario!r}; choose one of {', '.join(names)} or a YAML path"
-        )
     sim = SumoWorld(load_scenario(args.scenario))
     try:
         world = sim.reset(args.seed)
@@ -257,12 +229,9 @@ def _worlds(args: argparse.Namespace) -> Iterator[WorldState]:
         sim.close()
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``python -m sim.tools.render``."""
-    from sim.sensors.rig import IMAGE_SIZES, SensorRig, SensorRigConfig
-
+def _run(argv: Sequence[str] | None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m sim.tools.render",
+        prog=PROG,
         description=__doc__.split("\n\n")[0],
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
@@ -291,33 +260,37 @@ def main(argv: list[str] | None = None) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         ap.error(f"cannot create --out {args.out}: {e}")
-
-    from sim.sensors.camera import RigJitter
-
+    if not args.demo:
+        names = list_scenarios()
+        if args.scenario not in names and not Path(args.scenario).exists():
+            raise UsageError(
+                f"--scenario {args.scenario!r} is unknown; choose one of {', '.join(names)} or a YAML path"
+            )
     cfg = SensorRigConfig.named(args.size, jitter=RigJitter() if args.jitter else None)
     rig = SensorRig(cfg, episode_seed=args.seed)
     name = "demo" if args.demo else args.scenario
-    try:
-        for k, world in enumerate(_worlds(args)):
-            if k % args.every:
-                continue
-            frame = rig.render(
-                world, f"{name}-{args.seed}-{k:05d}", np.random.default_rng([args.seed, k])
-            )
-            target = gt_target(world, frame.ego_T_ref())
-            img = compose(
-                frame,
-                target,
-                world,
-                f"{name}  seed {args.seed}  step {k}  t={world.time_s:.1f}s  "
-                f"{len(world.vehicles)} vehicles  ego {world.ego.speed_mps:.1f} m/s",
-            )
-            save_png(args.out / f"step_{k:04d}.png", img)
-            print(f"wrote {args.out / f'step_{k:04d}.png'}", flush=True)
-    except SimUnavailable as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    for k, world in enumerate(_worlds(args)):
+        if k % args.every:
+            continue
+        frame = rig.render(
+            world, f"{name}-{args.seed}-{k:05d}", np.random.default_rng([args.seed, k])
+        )
+        target = rasterize_target(world, frame.ego_T_ref())
+        img = compose(
+            frame,
+            target,
+            world,
+            f"{name}  seed {args.seed}  step {k}  t={world.time_s:.1f}s  "
+            f"{len(world.vehicles)} vehicles  ego {world.ego.speed_mps:.1f} m/s",
+        )
+        save_png(args.out / f"step_{k:04d}.png", img)
+        print(f"wrote {args.out / f'step_{k:04d}.png'}", flush=True)
     return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``python -m sim.tools.render``; bad input prints one line and exits 2."""
+    return run_cli(PROG, lambda: _run(argv))
 
 
 if __name__ == "__main__":

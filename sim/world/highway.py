@@ -3,7 +3,7 @@
 Why: highway-env is light and fast for vehicle-channel robustness studies; exposing its state as
 :class:`sim.world.state.WorldState` lets the same sensors, GT, perception and planner run on it.
 
-Conventions handled here (highway-env-notes.md):
+Conventions handled here (docs/sim-conventions.md, "highway-env"):
 
 * highway-env's world y axis points to the *right* of a vehicle heading +x (screen axes). The
   testbed's world frame is right-handed (y left), so every point is mapped ``(x, y) -> (x, -y)``
@@ -27,10 +27,24 @@ import os
 from dataclasses import dataclass
 from typing import Any
 
+import gymnasium as gym
+import highway_env  # noqa: F401  (registers the environment ids with gymnasium)
 import numpy as np
+from gymnasium.envs.registration import load_env_creator
+from highway_env.road.lane import LineType
 from numpy.typing import NDArray
 
-from sim.world.state import EGO_REAR_AXLE_TO_CENTRE_M, Collision, EgoState, StaticMap, VehicleBox, WorldState
+from bevcar.contract.errors import ScenarioError
+from sim.world.route import RoutePath
+from sim.world.state import (
+    EGO_ID,
+    EGO_REAR_AXLE_TO_CENTRE_M,
+    Collision,
+    EgoState,
+    StaticMap,
+    VehicleBox,
+    WorldState,
+)
 
 ENV_IDS: dict[str, str] = {
     "highway": "highway-v0",
@@ -64,11 +78,10 @@ class HighwayWorld:
 
     def __init__(self, name: str, duration_s: float | None = None, vehicles_count: int = 20) -> None:
         if name not in ENV_IDS:
-            raise ValueError(f"unknown highway-env scenario {name!r}; use one of {sorted(ENV_IDS)}")
-        os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
-        import gymnasium as gym
-        import highway_env  # noqa: F401  (registers the ids)
-
+            raise ScenarioError(
+                f"unknown highway-env scenario {name!r}; use one of {sorted(ENV_IDS)}"
+            )
+        os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # headless pygame (read at display init)
         self.scenario = HighwayScenario(name, float(duration_s or 40.0))
         config = {
             "action": {"type": "ContinuousAction", "acceleration_range": (-6.0, 3.0), "steering_range": (-math.pi / 4, math.pi / 4)},
@@ -80,8 +93,6 @@ class HighwayWorld:
         }
         if name.startswith("highway"):
             config["vehicles_count"] = vehicles_count
-        from gymnasium.envs.registration import load_env_creator
-
         base = load_env_creator(gym.spec(ENV_IDS[name]).entry_point)
         # discrete-action reward / info code crashes with continuous actions (already in the
         # constructor's reset): a subclass without them
@@ -135,8 +146,6 @@ class HighwayWorld:
     # --- geometry -------------------------------------------------------------------------------
 
     def _build_static_map(self) -> StaticMap:
-        from highway_env.road.lane import LineType
-
         net = self.env.road.network
         drivable: list[NDArray[np.float64]] = []
         lane_div: list[NDArray[np.float64]] = []
@@ -175,10 +184,8 @@ class HighwayWorld:
         bounds = (float(allpts[:, 0].min()), float(allpts[:, 1].min()), float(allpts[:, 0].max()), float(allpts[:, 1].max()))
         return StaticMap(drivable_area=tuple(drivable), road_divider=tuple(road_div), lane_divider=tuple(lane_div), bounds_xy_m=bounds)
 
-    def route_path(self) -> Any:
+    def route_path(self) -> RoutePath:
         """The ego's reference path: its lane and successors (its planned route where it has one)."""
-        from sim.closedloop.env import RoutePath
-
         net = self.env.road.network
         ego = self.env.vehicle
         rng = np.random.default_rng(0)
@@ -228,7 +235,7 @@ class HighwayWorld:
 
     def _state(self) -> WorldState:
         ego_v = self.env.vehicle
-        ego_box = self._box(ego_v, "ego")
+        ego_box = self._box(ego_v, EGO_ID)
         h = ego_box.heading_rad
         c, s = math.cos(h), math.sin(h)
         rx = ego_box.centre_xy_m[0] - EGO_REAR_AXLE_TO_CENTRE_M * c

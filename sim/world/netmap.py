@@ -1,6 +1,6 @@
 """SUMO network geometry -> :class:`sim.world.state.StaticMap` with BEVCar's seven map classes.
 
-The mapping follows the verified recipe in the project's SUMO notes:
+The mapping (docs/sim-conventions.md, "SUMO geometry to the seven map classes"):
 
 * drivable_area: vehicle lanes of each normal edge (centre line buffered by width/2, flat caps,
   unioned per edge) plus junction polygons (with their internal lanes) minus walking areas;
@@ -19,6 +19,7 @@ result is cached in memory and on disk per content hash of the network and addit
 
 from __future__ import annotations
 
+import gzip
 import hashlib
 import os
 import pickle
@@ -29,7 +30,11 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from shapely.geometry import LineString, Polygon
+from shapely.ops import split, substring, unary_union
 
+from bevcar.contract.errors import ScenarioError
+from scenarios.build import cache_dir, read_net
 from sim.world.state import StaticMap
 
 #: Vehicle classes whose lanes count as drivable road surface.
@@ -51,8 +56,6 @@ def _is_road_lane(lane: Any) -> bool:
 
 
 def _line(shape: Any) -> Any:
-    from shapely.geometry import LineString
-
     pts = np.asarray(shape, dtype=np.float64)[:, :2]
     keep = np.ones(len(pts), dtype=bool)
     keep[1:] = np.any(np.abs(np.diff(pts, axis=0)) > 1e-6, axis=1)
@@ -71,9 +74,6 @@ def _buffer_lane(shape: Any, width_m: float) -> Any:
 
 def _split_holes(poly: Any, depth: int = 0) -> list[Any]:
     """Cut a polygon with holes into hole-free pieces (vertical cuts through each hole)."""
-    from shapely.geometry import LineString, Polygon
-    from shapely.ops import split
-
     if not poly.interiors:
         return [poly]
     if depth > 64:  # pathological geometry: keep the outline rather than recurse forever
@@ -121,8 +121,6 @@ def _lines(geom: Any) -> list[NDArray[np.float64]]:
 
 def _stop_offsets(net_file: Path) -> dict[str, float]:
     """Stop offsets (m) per edge id and per lane id, read from the net XML (sumolib skips them)."""
-    import gzip
-
     opener = gzip.open if str(net_file).endswith(".gz") else open
     out: dict[str, float] = {}
     stack: list[str] = []
@@ -158,11 +156,15 @@ def _stop_line(shape: Any, width_m: float, offset_m: float) -> NDArray[np.float6
 
 
 def _carparks_from_additional(files: tuple[Path, ...], net: Any) -> list[Any]:
-    from shapely.geometry import Polygon
-
     out: list[Any] = []
     for f in files:
-        root = ET.parse(f).getroot()
+        try:
+            root = ET.parse(f).getroot()
+        except (ET.ParseError, OSError) as exc:
+            raise ScenarioError(
+                f"{f}: not a readable SUMO additional file ({exc}); fix or remove it from "
+                "the scenario's network.additional"
+            ) from None
         for poly in root.iter("poly"):
             if "parking" not in poly.get("type", "").lower():
                 continue
@@ -184,8 +186,6 @@ def _carparks_from_additional(files: tuple[Path, ...], net: Any) -> list[Any]:
                 (start + line.length if start < 0 else start),
                 (end + line.length if end < 0 else end),
             )
-            from shapely.ops import substring
-
             piece = substring(line, max(0.0, start), min(line.length, end))
             width = float(pa.get("width", 3.2))
             if piece.length < 0.5:
@@ -197,12 +197,11 @@ def _carparks_from_additional(files: tuple[Path, ...], net: Any) -> list[Any]:
 
 
 def build_static_map(net_file: Path, additional: tuple[Path, ...] = ()) -> StaticMap:
-    """Compute the StaticMap of a network (uncached; prefer :func:`static_map`)."""
-    import sumolib
-    from shapely.geometry import Polygon
-    from shapely.ops import unary_union
+    """Compute the StaticMap of a network (uncached; prefer :func:`static_map`).
 
-    net = sumolib.net.readNet(str(net_file), withInternal=True, withPedestrianConnections=True)
+    Raises ScenarioError when the network or an additional file cannot be read.
+    """
+    net = read_net(Path(net_file))
     offsets = _stop_offsets(net_file)
     drivable: list[NDArray[np.float64]] = []
     walkway: list[NDArray[np.float64]] = []
@@ -334,8 +333,6 @@ def map_key(net_file: Path, additional: tuple[Path, ...] = ()) -> str:
 
 @lru_cache(maxsize=8)
 def _static_map_memo(key: str, net_file: str, additional: tuple[str, ...]) -> StaticMap:
-    from scenarios.build import cache_dir
-
     path = cache_dir() / "maps" / f"{key}.pkl"
     if path.is_file():
         try:
@@ -358,6 +355,9 @@ def static_map(net_file: str | Path, additional: tuple[str | Path, ...] = ()) ->
     """The StaticMap of a network, cached per content hash (in memory and under the cache dir)."""
     net_file = Path(net_file)
     if not net_file.is_file():
-        raise FileNotFoundError(f"network file not found: {net_file}")
+        raise ScenarioError(f"network file not found: {net_file}")
     extra = tuple(Path(a) for a in additional)
+    for a in extra:
+        if not a.is_file():
+            raise ScenarioError(f"additional file not found: {a}")
     return _static_map_memo(map_key(net_file, extra), str(net_file), tuple(str(a) for a in extra))

@@ -3,6 +3,10 @@
 Everything is in the **world** frame of the backend (SUMO network coordinates: x east, y north,
 z up, metres), headings in the math convention (radians, counter-clockwise from +x), speeds in m/s.
 Sensors, the GT rasteriser and the planner receive these values, never the simulator itself.
+
+The ego's id and body constants (``EGO_ID``, ``EGO_LENGTH_M``, ``EGO_WIDTH_M``, ``EGO_HEIGHT_M``,
+``EGO_WHEELBASE_M``, ``EGO_REAR_AXLE_TO_CENTRE_M``) are defined once in :mod:`scenarios.vehicles`
+(the SUMO demand file needs them too) and re-exported here for the ``sim`` side.
 """
 
 from __future__ import annotations
@@ -11,6 +15,29 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
+
+from scenarios.vehicles import (
+    EGO_HEIGHT_M,
+    EGO_ID,
+    EGO_LENGTH_M,
+    EGO_REAR_AXLE_TO_CENTRE_M,
+    EGO_WHEELBASE_M,
+    EGO_WIDTH_M,
+)
+
+__all__ = [
+    "EGO_HEIGHT_M",
+    "EGO_ID",
+    "EGO_LENGTH_M",
+    "EGO_REAR_AXLE_TO_CENTRE_M",
+    "EGO_WHEELBASE_M",
+    "EGO_WIDTH_M",
+    "Collision",
+    "EgoState",
+    "StaticMap",
+    "VehicleBox",
+    "WorldState",
+]
 
 
 @dataclass(frozen=True)
@@ -76,11 +103,6 @@ class StaticMap:
     bounds_xy_m: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
 
-#: Distance (m) from the ego's rear axle (the ego-frame origin) forward to its box centre. BEVCar's
-#: public code uses +1.0 m for the Renault Zoe; every producer converts with this one constant.
-EGO_REAR_AXLE_TO_CENTRE_M: float = 1.0
-
-
 @dataclass(frozen=True)
 class Collision:
     """A contact of the ego with another vehicle during one step (closed-loop metrics).
@@ -115,7 +137,8 @@ class EgoState:
         world_T_ego: (4, 4) ego (x forward, y left, z up; origin at the rear axle) to world.
         speed_mps: forward speed.
         accel_mps2: longitudinal acceleration.
-        length_m, width_m: footprint of the ego (Renault Zoe: 4.084 x 1.73 m).
+        length_m, width_m: footprint of the ego (default: the Renault Zoe, EGO_LENGTH_M x
+            EGO_WIDTH_M).
         route_edges: the ego's route as backend edge ids.
         lane_id: backend lane the ego is on ("" when off-road or unknown).
         height_m: box height of the ego.
@@ -124,11 +147,11 @@ class EgoState:
     world_T_ego: NDArray[np.float64]
     speed_mps: float
     accel_mps2: float = 0.0
-    length_m: float = 4.084
-    width_m: float = 1.73
+    length_m: float = EGO_LENGTH_M
+    width_m: float = EGO_WIDTH_M
     route_edges: tuple[str, ...] = ()
     lane_id: str = ""
-    height_m: float = 1.56
+    height_m: float = EGO_HEIGHT_M
 
     def centre_xy_m(self) -> NDArray[np.float64]:
         """(2,) world position of the box centre, EGO_REAR_AXLE_TO_CENTRE_M ahead of the rear axle."""
@@ -144,7 +167,7 @@ class EgoState:
         velocity = (float(v[0]), float(v[1]))
         z = float(self.world_T_ego[2, 3])
         return VehicleBox(
-            "ego", centre, z, heading, self.length_m, self.width_m, self.height_m, velocity
+            EGO_ID, centre, z, heading, self.length_m, self.width_m, self.height_m, velocity
         )
 
 

@@ -1,15 +1,23 @@
 """The SUMO world: runs a Scenario through libsumo and emits one :class:`WorldState` per step.
 
-libsumo runs **one simulation per process** and silently replaces a running simulation when
-started again, so this module refuses a second live :class:`SumoWorld` with
-:class:`SumoAlreadyRunningError`. Use one process per world for parallel runs.
+This module is the only one that imports libsumo; everything else talks to SUMO through
+:class:`SumoWorld` (e.g. :meth:`SumoWorld.traffic_light_states`, :meth:`SumoWorld.fault_text`).
+
+One simulation per process: libsumo has no connection labels and silently replaces a running
+simulation when started again, so a process has at most one *live* SumoWorld, its owner:
+
+* ``reset()`` of a world while another world of the process is live raises
+  :class:`SumoAlreadyRunningError`, which names the live world and the fix (``close()`` it, or run
+  the second world in its own process: gymnasium's AsyncVectorEnv, Ray);
+* a world's own ``reset()`` restarts its simulation in place, so reset after reset just works;
+* ``close()`` (or dropping the last reference to the world) frees libsumo for the next world.
 
 Ego control (``step(accel_mps2, curvature_1pm)``):
 
 * both None: SUMO's car-following and lane-change models drive the ego along its route;
 * ``accel_mps2`` only: longitudinal control. The commanded speed ``v + a * dt`` (>= 0) is set with
-  every SUMO safety check off (speed mode 32) and no autonomous lane changes, so the ego can
-  crash; SUMO keeps it on its lane and route;
+  every SUMO safety check off (:data:`SPEED_MODE_NO_CHECKS`) and no autonomous lane changes, so
+  the ego can crash; SUMO keeps it on its lane and route;
 * ``curvature_1pm`` given: the ego becomes a kinematic unicycle integrated here (arc of
   curvature kappa over ``v * dt``) and is placed with ``moveToXY(keepRoute=2)`` each step, so it
   can leave its lane or the road. Once lateral control is used it stays on for the episode;
@@ -22,7 +30,8 @@ rear / lateral) and nuPlan's at-fault rule (see :class:`sim.world.state.Collisio
 vehicles keep overlapping, so a contact is reported on every step until they separate; closed-loop
 metrics should end the episode on the first ego collision.
 
-Scripted events (``scenario.events``) fire at their ``at_s``; what happened is appended to
+Scripted events (``scenario.events``, typed in :mod:`scenarios.events`) fire at their ``at_s``
+through the dispatch table :data:`EVENT_HANDLERS`; what happened is appended to
 ``SumoWorld.event_log``.
 """
 
@@ -30,24 +39,55 @@ from __future__ import annotations
 
 import contextlib
 import math
+import weakref
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, Self
 
+import libsumo
 import numpy as np
+import traci.constants as tc
 from numpy.typing import NDArray
 
-from scenarios.spec import EventSpec, Scenario, ScenarioError
+from bevcar.contract.errors import ScenarioError, UsageError
+from scenarios.build import check_route, random_route, read_net, sumo_binary
+from scenarios.demand import write_demand
+from scenarios.events import CutIn, EventSpec, LeadBrake, SpawnLead, StoppedVehicle
+from scenarios.spec import Scenario, load_scenario
+from sim.world.netmap import static_map
 from sim.world.state import (
+    EGO_HEIGHT_M,
+    EGO_ID,
+    EGO_LENGTH_M,
     EGO_REAR_AXLE_TO_CENTRE_M,
+    EGO_WIDTH_M,
     Collision,
     EgoState,
     StaticMap,
     VehicleBox,
     WorldState,
 )
+
+# SUMO speed modes (vehicle.setSpeedMode), a bit field: bit0 keep a safe speed, bit1 respect the
+# maximum acceleration, bit2 respect the maximum deceleration, bit3 respect right of way at
+# intersections, bit4 brake hard rather than pass a red light, bit5 (inverted sense) *disregard*
+# right of way inside intersections.
+#: bits 0-4: every check on (SUMO's default); hand speed control back to the car-following model.
+SPEED_MODE_DEFAULT = 31
+#: bit5 only: every check off, foes inside intersections ignored too, so the ego can crash.
+SPEED_MODE_NO_CHECKS = 32
+#: no bit: the checks of bits 0-4 off; foes already inside an intersection are still respected.
+SPEED_MODE_SCRIPTED = 0
+# SUMO lane-change modes (vehicle.setLaneChangeMode), 2-bit fields: bits 0-1 strategic, 2-3
+# cooperative, 4-5 speed gain, 6-7 keep right (1 = only if not in conflict with a TraCI request),
+# 8-9 how a TraCI-requested change respects others (0 not at all, 1 avoid collisions, 2 also keep
+# safe gaps), 10-11 sublane changes.
+#: 0b01_10_01_01_01_01: SUMO's default (autonomous changes, safe gaps for TraCI changes).
+LANE_CHANGE_MODE_DEFAULT = 1621
+#: no autonomous change; TraCI-requested changes are made without any safety check.
+LANE_CHANGE_MODE_NONE = 0
 
 #: SUMO vClass -> nuScenes category.
 CATEGORY_OF_VCLASS: dict[str, str] = {
@@ -119,12 +159,49 @@ _INSERT_TIMEOUT_S = 3.0
 #: Radius (m) around the ego within which footprints are tested for overlap.
 _COLLISION_RADIUS_M = 12.0
 
-# The one SumoWorld that owns this process's libsumo simulation (libsumo has no labels).
-_OWNER: SumoWorld | None = None
+# --- one libsumo simulation per process (see the module docstring) ----------------------------
+
+# The live SumoWorld that owns this process's libsumo simulation, held weakly so that a world
+# dropped without close() is finalised (its __del__ closes libsumo) instead of blocking the next.
+_OWNER: weakref.ref[SumoWorld] | None = None
 
 
-class SumoAlreadyRunningError(RuntimeError):
-    """A second libsumo simulation was requested in a process that already runs one."""
+class SumoAlreadyRunningError(UsageError, RuntimeError):
+    """A second libsumo simulation was requested in a process that already runs one.
+
+    A :class:`UsageError` (the caller asked for something that cannot work and the message names
+    the fix); also a RuntimeError, the kind callers of earlier versions caught.
+    """
+
+
+def _owner() -> SumoWorld | None:
+    return _OWNER() if _OWNER is not None else None
+
+
+def _claim(world: SumoWorld) -> None:
+    """Make ``world`` the owner, or raise SumoAlreadyRunningError naming the live one and the fix."""
+    global _OWNER
+    live = _owner()
+    if live is not None and live is not world:
+        raise SumoAlreadyRunningError(
+            f"libsumo runs only one simulation per process and SumoWorld({live.scenario.name!r}) "
+            f"is still running; call its close() first (SumoDriveEnv.close() closes its world), "
+            f"or run SumoWorld({world.scenario.name!r}) in another process (gymnasium "
+            "AsyncVectorEnv, Ray)"
+        )
+    if live is None and libsumo.simulation.isLoaded():
+        raise SumoAlreadyRunningError(
+            "libsumo already runs a simulation in this process that was started outside "
+            "SumoWorld; close it (libsumo.close()) or use another process"
+        )
+    _OWNER = weakref.ref(world)
+
+
+def _release(world: SumoWorld) -> None:
+    """Drop ``world``'s ownership (a no-op for a world that does not own libsumo)."""
+    global _OWNER
+    if _OWNER is not None and _OWNER() in (world, None):
+        _OWNER = None
 
 
 def vehicle_colour(vid: str, category: str) -> tuple[int, int, int]:
@@ -200,8 +277,6 @@ class SumoWorld:
         extra_sumo_args: tuple[str, ...] = (),
         verbose: bool = False,
     ) -> None:
-        from scenarios import load_scenario
-
         self.scenario: Scenario = (
             scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
         )
@@ -231,7 +306,7 @@ class SumoWorld:
         self._ego_lane = ""
         self._ego_route: tuple[str, ...] = ()
         self._ego_active = False
-        self._ego_dims = (4.084, 1.73, 1.56)
+        self._ego_dims = (EGO_LENGTH_M, EGO_WIDTH_M, EGO_HEIGHT_M)
         self._spawn_count = 0
         self._last_state: WorldState | None = None
         self._timer_seq = 0
@@ -240,8 +315,6 @@ class SumoWorld:
     def static_map(self) -> StaticMap:
         """The scenario's map geometry (computed once, cached per network content)."""
         if self._static_map is None:
-            from sim.world.netmap import static_map
-
             self._static_map = static_map(self.net_file, self.scenario.network.additional)
         return self._static_map
 
@@ -257,6 +330,25 @@ class SumoWorld:
             self._time_s >= self.scenario.duration_s - 1e-9 or not self._ego_active
         )
 
+    def traffic_light_states(self, tls_ids: Iterable[str]) -> dict[str, str]:
+        """SUMO's signal state string (one of ``rRyYgGuos`` per link index) per traffic light id."""
+        self._check_live("traffic_light_states()")
+        return {t: libsumo.trafficlight.getRedYellowGreenState(t) for t in dict.fromkeys(tls_ids)}
+
+    def fault_text(self) -> str:
+        """``"teleport: ego"`` when SUMO teleported the ego in the last step (the episode is
+        invalid: the ego jumped), else ``""``."""
+        self._check_live("fault_text()")
+        if EGO_ID in libsumo.simulation.getStartingTeleportIDList():
+            return "teleport: ego"
+        return ""
+
+    def _check_live(self, what: str) -> None:
+        if not self._running or _owner() is not self:
+            raise RuntimeError(
+                f"SumoWorld.{what} before reset() (or after close()); call reset(seed) first"
+            )
+
     def __enter__(self) -> Self:
         return self
 
@@ -265,16 +357,12 @@ class SumoWorld:
 
     def close(self) -> None:
         """Stop the simulation and release libsumo for this process (safe to call repeatedly)."""
-        global _OWNER
         if self._running:
-            import libsumo
-
             try:
                 libsumo.close()
             finally:
                 self._running = False
-        if _OWNER is self:
-            _OWNER = None
+        _release(self)
 
     def __del__(self) -> None:  # best effort: a forgotten world must not block the process
         # Interpreter shutdown may already have torn libsumo down; nothing is left to release then.
@@ -282,8 +370,6 @@ class SumoWorld:
             self.close()
 
     def _sumo_args(self, seed: int, routes: Path) -> list[str]:
-        from scenarios.build import sumo_binary
-
         scn = self.scenario
         args = [
             str(sumo_binary("sumo")),
@@ -311,21 +397,7 @@ class SumoWorld:
         Demand, the random ego route and SUMO's own randomness all derive from ``seed``, so the
         same seed gives identical world states.
         """
-        global _OWNER
-        import libsumo
-
-        from scenarios.build import EGO_ID, check_route, random_route, read_net, write_demand
-
-        if _OWNER is not None and _OWNER is not self:
-            raise SumoAlreadyRunningError(
-                f"libsumo runs only one simulation per process and SumoWorld({_OWNER.scenario.name!r}) is still "
-                f"running; call its close() first, or run SumoWorld({self.scenario.name!r}) in another process"
-            )
-        if _OWNER is None and libsumo.simulation.isLoaded():
-            raise SumoAlreadyRunningError(
-                "libsumo already runs a simulation in this process that was started outside SumoWorld; "
-                "close it (libsumo.close()) or use another process"
-            )
+        _claim(self)
         seed = self.scenario.seed if seed is None else int(seed)
         self._reset_episode_state()
         self.event_log = []
@@ -343,16 +415,21 @@ class SumoWorld:
         routes = write_demand(self.scenario, self.net_file, seed, route)
         route_m = sum(net.getEdge(e).getLength() for e in route)
         args = self._sumo_args(seed, routes)
-        _OWNER = self
         try:
             if self._running:
                 libsumo.load(args[1:])
             else:
                 libsumo.start(args)
                 self._running = True
-        except Exception:
-            _OWNER = None
-            self._running = False
+        except libsumo.TraCIException as exc:
+            self._abandon()
+            # SUMO rejected its inputs (network, additional or demand file): a scenario problem.
+            raise ScenarioError(
+                f"{self.scenario.name}: SUMO could not load the scenario ({exc}); check the "
+                f"network {self.net_file} and the additional files {list(self.scenario.network.additional)}"
+            ) from None
+        except BaseException:
+            self._abandon()
             raise
         self._events = list(self.scenario.events)
         self._log(
@@ -382,23 +459,24 @@ class SumoWorld:
         self._last_state = self._state(())
         return self._last_state
 
+    def _abandon(self) -> None:
+        """After a failed start: close whatever libsumo holds and give up ownership."""
+        with contextlib.suppress(Exception):
+            if libsumo.simulation.isLoaded():
+                libsumo.close()
+        self._running = False
+        _release(self)
+
     # --- stepping --------------------------------------------------------------------------------
 
     def step(
         self, accel_mps2: float | None = None, curvature_1pm: float | None = None
     ) -> WorldState:
         """Advance one step (see the module docstring for the meaning of the ego commands)."""
-        import libsumo
-
-        from scenarios.build import EGO_ID
-
-        if not self._running or _OWNER is not self:
-            raise RuntimeError(
-                "SumoWorld.step() before reset() (or after close()); call reset(seed) first"
-            )
+        self._check_live("step()")
         dt = self.scenario.step_length_s
         if self._ego_active:
-            self._apply_ego_control(libsumo, EGO_ID, accel_mps2, curvature_1pm, dt)
+            self._apply_ego_control(accel_mps2, curvature_1pm, dt)
         libsumo.simulationStep()
         self._time_s = float(libsumo.simulation.getTime())
         self._subscribe_departed()
@@ -410,15 +488,14 @@ class SumoWorld:
                 self._ego_speed_mps = 0.0
             else:
                 self._read_ego()
-                collisions = self._sumo_collisions(libsumo, EGO_ID)
+                collisions = self._sumo_collisions()
         self._fire_due()
         state = self._state(collisions)
         self._last_state = state
         return state
 
-    def _apply_ego_control(
-        self, ls: Any, ego: str, accel: float | None, curv: float | None, dt: float
-    ) -> None:
+    def _apply_ego_control(self, accel: float | None, curv: float | None, dt: float) -> None:
+        veh = libsumo.vehicle
         if curv is not None and not self._lat_control:
             self._lat_control = True
         if self._lat_control:
@@ -442,31 +519,28 @@ class SumoWorld:
             self._ego_accel_mps2 = (v1 - v0) / dt
             self._ego_speed_mps = v1
             fx, fy = self._front_from_rear(x, y, yaw)
-            ls.vehicle.setSpeedMode(ego, 32)
-            ls.vehicle.setLaneChangeMode(ego, 0)
-            ls.vehicle.moveToXY(ego, "", -1, fx, fy, 90.0 - math.degrees(yaw), 2)
-            ls.vehicle.setSpeed(ego, v1)
+            veh.setSpeedMode(EGO_ID, SPEED_MODE_NO_CHECKS)
+            veh.setLaneChangeMode(EGO_ID, LANE_CHANGE_MODE_NONE)
+            # keepRoute=2: the exact position, off the lane or the road if need be.
+            veh.moveToXY(EGO_ID, "", -1, fx, fy, 90.0 - math.degrees(yaw), 2)
+            veh.setSpeed(EGO_ID, v1)
         elif accel is not None:
             if not self._lon_control:
                 self._lon_control = True
-                ls.vehicle.setSpeedMode(ego, 32)
-                ls.vehicle.setLaneChangeMode(ego, 0)
-            ls.vehicle.setSpeed(ego, max(0.0, self._ego_speed_mps + float(accel) * dt))
+                veh.setSpeedMode(EGO_ID, SPEED_MODE_NO_CHECKS)
+                veh.setLaneChangeMode(EGO_ID, LANE_CHANGE_MODE_NONE)
+            veh.setSpeed(EGO_ID, max(0.0, self._ego_speed_mps + float(accel) * dt))
         elif self._lon_control:
             self._lon_control = False
-            ls.vehicle.setSpeed(ego, -1.0)
-            ls.vehicle.setSpeedMode(ego, 31)
-            ls.vehicle.setLaneChangeMode(ego, 1621)
+            veh.setSpeed(EGO_ID, -1.0)  # -1: speed back to the car-following model
+            veh.setSpeedMode(EGO_ID, SPEED_MODE_DEFAULT)
+            veh.setLaneChangeMode(EGO_ID, LANE_CHANGE_MODE_DEFAULT)
 
     def _front_from_rear(self, x: float, y: float, yaw: float) -> tuple[float, float]:
         d = EGO_REAR_AXLE_TO_CENTRE_M + self._ego_dims[0] / 2.0
         return x + d * math.cos(yaw), y + d * math.sin(yaw)
 
     def _read_ego(self) -> None:
-        import libsumo
-
-        from scenarios.build import EGO_ID
-
         v = libsumo.vehicle
         if not self._lat_control:
             fx, fy, z = v.getPosition3D(EGO_ID)
@@ -481,11 +555,6 @@ class SumoWorld:
             self._ego_route = tuple(v.getRoute(EGO_ID))
 
     def _subscribe_departed(self) -> None:
-        import libsumo
-        import traci.constants as tc
-
-        from scenarios.build import EGO_ID
-
         for vid in libsumo.simulation.getDepartedIDList():
             if vid != EGO_ID:
                 libsumo.vehicle.subscribe(
@@ -499,8 +568,6 @@ class SumoWorld:
     def _type(self, tid: str) -> tuple[float, float, float, str]:
         info = self._type_info.get(tid)
         if info is None:
-            import libsumo
-
             vt = libsumo.vehicletype
             vclass = vt.getVehicleClass(tid)
             info = (
@@ -513,9 +580,6 @@ class SumoWorld:
         return info
 
     def _vehicles(self) -> tuple[VehicleBox, ...]:
-        import libsumo
-        import traci.constants as tc
-
         out = []
         P3, ANG, SPD, TYP = tc.VAR_POSITION3D, tc.VAR_ANGLE, tc.VAR_SPEED, tc.VAR_TYPE
         cos, sin, radians = math.cos, math.sin, math.radians
@@ -549,8 +613,6 @@ class SumoWorld:
         return tuple(out)
 
     def _pedestrians(self) -> NDArray[np.float64]:
-        import libsumo
-
         ids = libsumo.person.getIDList()
         if not ids:
             return np.zeros((0, 2))
@@ -595,13 +657,13 @@ class SumoWorld:
             self._ego_active,
         )
 
-    def _sumo_collisions(self, ls: Any, ego: str) -> list[Collision]:
+    def _sumo_collisions(self) -> list[Collision]:
         """SUMO's ego collisions; SUMO's "collider" (the follower) is taken as at fault."""
         out = []
-        for col in ls.simulation.getCollisions():
-            if ego not in (col.collider, col.victim):
+        for col in libsumo.simulation.getCollisions():
+            if EGO_ID not in (col.collider, col.victim):
                 continue
-            at_fault = col.collider == ego
+            at_fault = col.collider == EGO_ID
             other = col.victim if at_fault else col.collider
             other_type = col.victimType if at_fault else col.colliderType
             out.append(
@@ -619,10 +681,6 @@ class SumoWorld:
 
     def _ego_in_one_lane(self) -> bool:
         """Whether the ego's footprint lies fully inside its current lane (for lateral fault)."""
-        import libsumo
-
-        from scenarios.build import EGO_ID
-
         lane = self._ego_lane
         if not lane:
             return False
@@ -690,7 +748,7 @@ class SumoWorld:
             if not self._ego_active:
                 self._log(f"{ev.kind}: skipped, the ego has left the network")
                 continue
-            getattr(self, f"_event_{ev.kind}")(ev)
+            EVENT_HANDLERS[type(ev)](self, ev)
         due = sorted(t for t in self._timers if t[0] <= self._time_s + eps)
         self._timers = [t for t in self._timers if t[0] > self._time_s + eps]
         for _, _, fn in due:
@@ -698,10 +756,6 @@ class SumoWorld:
 
     def _ego_lane_pos(self) -> tuple[str, int, float, int]:
         """(edge, lane index, lane position of the front bumper, route index) of the ego."""
-        import libsumo
-
-        from scenarios.build import EGO_ID
-
         v = libsumo.vehicle
         lane = v.getLaneID(EGO_ID)
         if not lane or lane.startswith(":"):
@@ -715,8 +769,6 @@ class SumoWorld:
 
     def _place_ahead(self, ahead_m: float, lane_shift: int = 0) -> tuple[list[str], int, float]:
         """Route (remaining ego route from the target edge), lane index and position ``ahead_m`` in front of the ego."""
-        import libsumo
-
         edge, lane_idx, pos, ridx = self._ego_lane_pos()
         route = list(self._ego_route[ridx:]) if ridx >= 0 else [edge]
         target = pos + ahead_m
@@ -735,8 +787,6 @@ class SumoWorld:
     def _spawn(
         self, route: list[str], lane: int, pos: float, speed: float, vtype: str, tag: str
     ) -> str:
-        import libsumo
-
         self._spawn_count += 1
         vid = f"{tag}{self._spawn_count}"
         rid = f"r_{vid}"
@@ -755,52 +805,42 @@ class SumoWorld:
 
     def _cancel_if_pending(self, vid: str) -> None:
         """Drop a scripted vehicle SUMO could not insert in time (a late event would mislead)."""
-        import libsumo
-
         if vid in self._on_insert:
             del self._on_insert[vid]
             with contextlib.suppress(libsumo.TraCIException):
                 libsumo.vehicle.remove(vid)
             self._log(f"{vid}: not inserted within {_INSERT_TIMEOUT_S:.0f} s (blocked), cancelled")
 
-    def _event_spawn_lead(self, ev: EventSpec) -> None:
-        import libsumo
-
+    def _spawn_lead(self, ev: SpawnLead) -> None:
         try:
-            gap = float(ev.get("gap_m", 30.0))
-            vtype = str(ev.get("type", "car"))
-            route, lane, pos = self._place_ahead(gap + libsumo.vehicletype.getLength(vtype))
+            route, lane, pos = self._place_ahead(
+                ev.gap_m + libsumo.vehicletype.getLength(ev.vtype)
+            )
         except LookupError as exc:
             self._log(f"spawn_lead: skipped ({exc})")
             return
-        speed = float(ev.get("speed_mps", self._ego_speed_mps))
-        vid = self._spawn(route, lane, pos, speed, vtype, "lead")
+        speed = self._ego_speed_mps if ev.speed_mps is None else ev.speed_mps
+        vid = self._spawn(route, lane, pos, speed, ev.vtype, "lead")
 
         def hold_lane() -> None:
-            libsumo.vehicle.setLaneChangeMode(vid, 0)
+            libsumo.vehicle.setLaneChangeMode(vid, LANE_CHANGE_MODE_NONE)
 
         self._on_insert[vid] = hold_lane
         self._log(f"spawn_lead: {vid} on lane {route[0]}_{lane} at {pos:.1f} m")
 
-    def _event_lead_brake(self, ev: EventSpec) -> None:
-        import libsumo
-
-        from scenarios.build import EGO_ID
-
-        leader = libsumo.vehicle.getLeader(EGO_ID, float(ev.get("search_m", 100.0)))
+    def _lead_brake(self, ev: LeadBrake) -> None:
+        leader = libsumo.vehicle.getLeader(EGO_ID, ev.search_m)
         if not leader or not leader[0]:
             self._log("lead_brake: skipped, no leader within search_m")
             return
         vid = leader[0]
-        decel = float(ev.get("decel_mps2", 8.0))
-        to_speed = float(ev.get("to_speed_mps", 0.0))
+        to_speed = ev.to_speed_mps
         v0 = libsumo.vehicle.getSpeed(vid)
-        duration = max((v0 - to_speed) / max(decel, 0.1), self.scenario.step_length_s)
-        libsumo.vehicle.setSpeedMode(vid, 0)
-        libsumo.vehicle.setLaneChangeMode(vid, 0)
+        duration = max((v0 - to_speed) / ev.decel_mps2, self.scenario.step_length_s)
+        libsumo.vehicle.setSpeedMode(vid, SPEED_MODE_SCRIPTED)
+        libsumo.vehicle.setLaneChangeMode(vid, LANE_CHANGE_MODE_NONE)
         libsumo.vehicle.slowDown(vid, to_speed, duration)
-        self._log(f"lead_brake: {vid} {v0:.1f} -> {to_speed:.1f} m/s at {decel:.1f} m/s^2")
-        hold = ev.get("hold_s")
+        self._log(f"lead_brake: {vid} {v0:.1f} -> {to_speed:.1f} m/s at {ev.decel_mps2:.1f} m/s^2")
 
         def hold_speed() -> None:
             if vid in libsumo.vehicle.getIDList():
@@ -809,32 +849,22 @@ class SumoWorld:
         def release() -> None:
             if vid in libsumo.vehicle.getIDList():
                 libsumo.vehicle.setSpeed(vid, -1.0)
-                libsumo.vehicle.setSpeedMode(vid, 31)
+                libsumo.vehicle.setSpeedMode(vid, SPEED_MODE_DEFAULT)
 
         self._after(duration, hold_speed)
-        if hold is not None:
-            self._after(duration + float(hold), release)
+        if ev.hold_s is not None:
+            self._after(duration + ev.hold_s, release)
 
-    def _event_cut_in(self, ev: EventSpec) -> None:
+    def _cut_in(self, ev: CutIn) -> None:
         """A vehicle in the neighbouring lane ahead of the ego changes into the ego's lane.
 
         The nearest existing neighbour ahead within ``max(3 * gap_m, 60 m)`` is used, preferably
         one that ends up between the ego and its leader (dense traffic always has one); otherwise
         a vehicle is spawned ``gap_m`` ahead in that lane (subject to SUMO's insertion checks).
         """
-        import libsumo
-
-        from scenarios.build import EGO_ID
-
-        side = str(ev.get("side", "left"))
-        if side not in ("left", "right"):
-            raise ScenarioError(
-                f"{self.scenario.name}: cut_in side must be 'left' or 'right', got {side!r}"
-            )
-        shift = 1 if side == "left" else -1
-        gap = float(ev.get("gap_m", 10.0))
-        speed = max(0.0, self._ego_speed_mps + float(ev.get("speed_delta_mps", -2.0)))
-        duration = float(ev.get("duration_s", 2.0))
+        shift = 1 if ev.side == "left" else -1
+        speed = max(0.0, self._ego_speed_mps + ev.speed_delta_mps)
+        duration = ev.duration_s
         try:
             _, ego_lane, _, _ = self._ego_lane_pos()
         except LookupError as exc:
@@ -842,7 +872,7 @@ class SumoWorld:
             return
         veh = libsumo.vehicle
         leaders = veh.getLeftLeaders(EGO_ID) if shift > 0 else veh.getRightLeaders(EGO_ID)
-        limit = max(3.0 * gap, 60.0)
+        limit = max(3.0 * ev.gap_m, 60.0)
         near = sorted((d, v) for v, d in leaders if 0.0 <= d <= limit)
         leader = veh.getLeader(EGO_ID, limit)
         if leader and leader[0]:
@@ -853,10 +883,10 @@ class SumoWorld:
         def release(vid: str) -> None:
             if vid in veh.getIDList():
                 veh.setSpeed(vid, -1.0)
-                veh.setLaneChangeMode(vid, 1621)
+                veh.setLaneChangeMode(vid, LANE_CHANGE_MODE_DEFAULT)
 
         def cut(vid: str) -> None:
-            veh.setLaneChangeMode(vid, 0)
+            veh.setLaneChangeMode(vid, LANE_CHANGE_MODE_NONE)
             veh.setSpeed(vid, speed)
             veh.changeLane(vid, ego_lane, duration)
             self._after(duration + 3.0, lambda: release(vid))
@@ -866,44 +896,47 @@ class SumoWorld:
             cut(vid)
             self._log(f"cut_in: {vid} ({near[0][0]:.1f} m ahead) into lane {ego_lane}")
             return
-        vtype = str(ev.get("type", "car"))
         try:
-            route, lane, pos = self._place_ahead(gap + libsumo.vehicletype.getLength(vtype), shift)
+            route, lane, pos = self._place_ahead(
+                ev.gap_m + libsumo.vehicletype.getLength(ev.vtype), shift
+            )
         except LookupError as exc:
             self._log(f"cut_in: skipped ({exc})")
             return
-        vid = self._spawn(route, lane, pos, speed, vtype, "cutin")
+        vid = self._spawn(route, lane, pos, speed, ev.vtype, "cutin")
         self._on_insert[vid] = lambda: cut(vid)
         self._log(
             f"cut_in: spawned {vid} in lane {lane} at {pos:.1f} m to cut into lane {ego_lane}"
         )
 
-    def _event_stopped_vehicle(self, ev: EventSpec) -> None:
-        import libsumo
-
-        vtype = str(ev.get("type", "car"))
-        if ev.get("edge") is not None:
-            route, lane, pos = (
-                [str(ev.get("edge"))],
-                int(ev.get("lane", 0)),
-                float(ev.get("pos_m", 50.0)),
-            )
+    def _stopped_vehicle(self, ev: StoppedVehicle) -> None:
+        if ev.edge is not None:
+            route, lane, pos = [ev.edge], ev.lane, ev.pos_m
         else:
             try:
-                route, lane, pos = self._place_ahead(float(ev.get("ahead_of_ego_m", 100.0)))
+                route, lane, pos = self._place_ahead(ev.ahead_of_ego_m)
             except LookupError as exc:
                 self._log(f"stopped_vehicle: skipped ({exc})")
                 return
             route = route[:1]
-        vid = self._spawn(route, lane, pos, 0.0, vtype, "stopped")
+        vid = self._spawn(route, lane, pos, 0.0, ev.vtype, "stopped")
 
         def stay() -> None:
-            libsumo.vehicle.setSpeedMode(vid, 0)
-            libsumo.vehicle.setLaneChangeMode(vid, 0)
+            libsumo.vehicle.setSpeedMode(vid, SPEED_MODE_SCRIPTED)
+            libsumo.vehicle.setLaneChangeMode(vid, LANE_CHANGE_MODE_NONE)
             libsumo.vehicle.setSpeed(vid, 0.0)
 
         self._on_insert[vid] = stay
         self._log(f"stopped_vehicle: {vid} on lane {route[0]}_{lane} at {pos:.1f} m")
+
+
+#: What each scripted event type does in the SUMO world (one handler per scenarios.events kind).
+EVENT_HANDLERS: dict[type[EventSpec], Callable[[SumoWorld, Any], None]] = {
+    SpawnLead: SumoWorld._spawn_lead,
+    LeadBrake: SumoWorld._lead_brake,
+    CutIn: SumoWorld._cut_in,
+    StoppedVehicle: SumoWorld._stopped_vehicle,
+}
 
 
 def run_scenario(

@@ -1,0 +1,188 @@
+// Multi-scale deformable attention on the CPU: forward and backward, OpenMP through at::parallel_for.
+//
+// Same arithmetic as the plain-PyTorch reference (bevcar/network/deform_attn.py): bilinear
+// sampling with zero padding and align_corners=False, pixel = loc * size - 0.5, weighted by the
+// attention weights and summed over levels and points. Layouts (all contiguous):
+//   value     (N, S, M, D)   S = sum of H_l * W_l, levels flattened row-major and concatenated
+//   shapes    (L, 2) int64   (H_l, W_l);  starts (L,) int64 offset of each level in S
+//   loc       (N, Q, M, L, P, 2) normalised (x, y);  attn (N, Q, M, L, P)
+//   out       (N, Q, M, D)
+// The backward is parallel over (n, m) pairs: each pair owns the slice value[n, :, m, :], so the
+// scatter into grad_value needs no atomics and the result does not depend on the thread count.
+
+#include <torch/extension.h>
+#include <ATen/Parallel.h>
+
+#include <cmath>
+#include <cstdint>
+
+namespace {
+
+// Bilinear corner weights and addresses of one sampling point; valid[k] is false outside the map.
+template <typename scalar_t>
+struct Corners {
+  scalar_t w[4];
+  int64_t off[4];  // element offsets (position * row_stride) from the level's first row
+  bool valid[4];
+  scalar_t lx, ly;
+};
+
+// Returns false when the point reads only zero padding (or is not finite).
+template <typename scalar_t>
+inline bool corners(scalar_t loc_x, scalar_t loc_y, int64_t H, int64_t W, int64_t row_stride,
+                    Corners<scalar_t>& c) {
+  const scalar_t x = loc_x * static_cast<scalar_t>(W) - scalar_t(0.5);
+  const scalar_t y = loc_y * static_cast<scalar_t>(H) - scalar_t(0.5);
+  if (!(x > scalar_t(-1) && y > scalar_t(-1) && x < static_cast<scalar_t>(W) && y < static_cast<scalar_t>(H))) {
+    return false;
+  }
+  const scalar_t fx = std::floor(x), fy = std::floor(y);
+  const int64_t x0 = static_cast<int64_t>(fx), y0 = static_cast<int64_t>(fy);
+  const int64_t x1 = x0 + 1, y1 = y0 + 1;
+  c.lx = x - fx;
+  c.ly = y - fy;
+  const scalar_t hx = scalar_t(1) - c.lx, hy = scalar_t(1) - c.ly;
+  c.w[0] = hy * hx;
+  c.w[1] = hy * c.lx;
+  c.w[2] = c.ly * hx;
+  c.w[3] = c.ly * c.lx;
+  const bool vx0 = x0 >= 0, vx1 = x1 < W, vy0 = y0 >= 0, vy1 = y1 < H;
+  c.valid[0] = vy0 && vx0;
+  c.valid[1] = vy0 && vx1;
+  c.valid[2] = vy1 && vx0;
+  c.valid[3] = vy1 && vx1;
+  c.off[0] = (y0 * W + x0) * row_stride;
+  c.off[1] = (y0 * W + x1) * row_stride;
+  c.off[2] = (y1 * W + x0) * row_stride;
+  c.off[3] = (y1 * W + x1) * row_stride;
+  return true;
+}
+
+void check_inputs(const torch::Tensor& value, const torch::Tensor& shapes, const torch::Tensor& starts,
+                  const torch::Tensor& loc, const torch::Tensor& attn) {
+  TORCH_CHECK(value.device().is_cpu() && loc.device().is_cpu() && attn.device().is_cpu(),
+              "msda CPU kernel: tensors must be on the CPU");
+  TORCH_CHECK(value.dim() == 4 && loc.dim() == 6 && attn.dim() == 5, "msda: bad ranks");
+  TORCH_CHECK(value.is_contiguous() && loc.is_contiguous() && attn.is_contiguous(), "msda: inputs must be contiguous");
+  TORCH_CHECK(loc.scalar_type() == value.scalar_type() && attn.scalar_type() == value.scalar_type(),
+              "msda: value, locations and weights must share a dtype");
+  TORCH_CHECK(shapes.scalar_type() == torch::kInt64 && starts.scalar_type() == torch::kInt64, "msda: int64 shapes");
+  TORCH_CHECK(loc.size(0) == value.size(0) && loc.size(2) == value.size(2) && loc.size(5) == 2, "msda: shape mismatch");
+  TORCH_CHECK(shapes.size(0) == loc.size(3) && starts.size(0) == loc.size(3), "msda: level count mismatch");
+}
+
+}  // namespace
+
+torch::Tensor msda_forward(const torch::Tensor& value, const torch::Tensor& shapes, const torch::Tensor& starts,
+                           const torch::Tensor& loc, const torch::Tensor& attn) {
+  check_inputs(value, shapes, starts, loc, attn);
+  const int64_t N = value.size(0), S = value.size(1), M = value.size(2), D = value.size(3);
+  const int64_t Q = loc.size(1), L = loc.size(3), P = loc.size(4);
+  auto out = torch::zeros({N, Q, M, D}, value.options());
+  const int64_t* hw = shapes.data_ptr<int64_t>();
+  const int64_t* st = starts.data_ptr<int64_t>();
+  AT_DISPATCH_FLOATING_TYPES(value.scalar_type(), "msda_forward", [&] {
+    const scalar_t* v = value.data_ptr<scalar_t>();
+    const scalar_t* lc = loc.data_ptr<scalar_t>();
+    const scalar_t* aw = attn.data_ptr<scalar_t>();
+    scalar_t* o = out.data_ptr<scalar_t>();
+    const int64_t row = M * D;
+    const int64_t grain = std::max<int64_t>(1, 2048 / std::max<int64_t>(1, M * L * P));
+    at::parallel_for(0, N * Q, grain, [&](int64_t begin, int64_t end) {
+      Corners<scalar_t> c;
+      for (int64_t nq = begin; nq < end; ++nq) {
+        const int64_t n = nq / Q;
+        for (int64_t m = 0; m < M; ++m) {
+          scalar_t* op = o + (nq * M + m) * D;
+          const int64_t base = (nq * M + m) * L * P;
+          for (int64_t l = 0; l < L; ++l) {
+            const int64_t H = hw[2 * l], W = hw[2 * l + 1];
+            const scalar_t* vl = v + ((n * S + st[l]) * M + m) * D;
+            for (int64_t p = 0; p < P; ++p) {
+              const int64_t i = base + l * P + p;
+              const scalar_t a = aw[i];
+              if (!corners(lc[2 * i], lc[2 * i + 1], H, W, row, c)) continue;
+              for (int k = 0; k < 4; ++k) {
+                if (!c.valid[k]) continue;
+                const scalar_t wk = a * c.w[k];
+                const scalar_t* vp = vl + c.off[k];
+                for (int64_t d = 0; d < D; ++d) op[d] += wk * vp[d];
+              }
+            }
+          }
+        }
+      }
+    });
+  });
+  return out;
+}
+
+std::vector<torch::Tensor> msda_backward(const torch::Tensor& value, const torch::Tensor& shapes,
+                                         const torch::Tensor& starts, const torch::Tensor& loc,
+                                         const torch::Tensor& attn, const torch::Tensor& grad_out_in) {
+  check_inputs(value, shapes, starts, loc, attn);
+  const auto grad_out = grad_out_in.contiguous();
+  const int64_t N = value.size(0), S = value.size(1), M = value.size(2), D = value.size(3);
+  const int64_t Q = loc.size(1), L = loc.size(3), P = loc.size(4);
+  TORCH_CHECK(grad_out.numel() == N * Q * M * D, "msda: grad_out has the wrong size");
+  auto grad_value = torch::zeros_like(value);
+  auto grad_loc = torch::zeros_like(loc);
+  auto grad_attn = torch::zeros_like(attn);
+  const int64_t* hw = shapes.data_ptr<int64_t>();
+  const int64_t* st = starts.data_ptr<int64_t>();
+  AT_DISPATCH_FLOATING_TYPES(value.scalar_type(), "msda_backward", [&] {
+    const scalar_t* v = value.data_ptr<scalar_t>();
+    const scalar_t* lc = loc.data_ptr<scalar_t>();
+    const scalar_t* aw = attn.data_ptr<scalar_t>();
+    const scalar_t* go = grad_out.data_ptr<scalar_t>();
+    scalar_t* gv = grad_value.data_ptr<scalar_t>();
+    scalar_t* gl = grad_loc.data_ptr<scalar_t>();
+    scalar_t* ga = grad_attn.data_ptr<scalar_t>();
+    const int64_t row = M * D;
+    at::parallel_for(0, N * M, 1, [&](int64_t begin, int64_t end) {
+      Corners<scalar_t> c;
+      for (int64_t nm = begin; nm < end; ++nm) {
+        const int64_t n = nm / M, m = nm % M;
+        for (int64_t q = 0; q < Q; ++q) {
+          const int64_t nqm = (n * Q + q) * M + m;
+          const scalar_t* g = go + nqm * D;
+          for (int64_t l = 0; l < L; ++l) {
+            const int64_t H = hw[2 * l], W = hw[2 * l + 1];
+            const int64_t lvl = ((n * S + st[l]) * M + m) * D;
+            for (int64_t p = 0; p < P; ++p) {
+              const int64_t i = (nqm * L + l) * P + p;
+              if (!corners(lc[2 * i], lc[2 * i + 1], H, W, row, c)) continue;
+              const scalar_t a = aw[i];
+              scalar_t dot[4] = {0, 0, 0, 0};
+              for (int k = 0; k < 4; ++k) {
+                if (!c.valid[k]) continue;
+                const scalar_t* vp = v + lvl + c.off[k];
+                scalar_t* gvp = gv + lvl + c.off[k];
+                const scalar_t wk = a * c.w[k];
+                scalar_t s = 0;
+                for (int64_t d = 0; d < D; ++d) {
+                  s += g[d] * vp[d];
+                  gvp[d] += wk * g[d];
+                }
+                dot[k] = s;
+              }
+              const scalar_t hx = scalar_t(1) - c.lx, hy = scalar_t(1) - c.ly;
+              ga[i] = c.w[0] * dot[0] + c.w[1] * dot[1] + c.w[2] * dot[2] + c.w[3] * dot[3];
+              // d w / d x and d y of the four corners (00, 01, 10, 11), chained through pixel = loc * size.
+              const scalar_t gx = hy * (dot[1] - dot[0]) + c.ly * (dot[3] - dot[2]);
+              const scalar_t gy = hx * (dot[2] - dot[0]) + c.lx * (dot[3] - dot[1]);
+              gl[2 * i] = a * gx * static_cast<scalar_t>(W);
+              gl[2 * i + 1] = a * gy * static_cast<scalar_t>(H);
+            }
+          }
+        }
+      }
+    });
+  });
+  return {grad_value, grad_loc, grad_attn};
+}
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("forward", &msda_forward, "multi-scale deformable attention forward (CPU)");
+  m.def("backward", &msda_backward, "multi-scale deformable attention backward (CPU)");
+}

@@ -1,0 +1,99 @@
+"""Build-on-first-use C++/OpenMP kernel for multi-scale deformable attention on the CPU.
+
+The plain-PyTorch path in ``bevcar.network.deform_attn`` spends most of a CPU forward copying
+each level into a (N*M, D, H, W) layout for ``grid_sample`` and reducing the samples; the kernel
+in ``csrc/msda.cpp`` reads the (N, S, M, D) values in place. It is compiled lazily by
+``torch.utils.cpp_extension`` into the torch extensions cache (``$TORCH_EXTENSIONS_DIR``, default
+``~/.cache/torch_extensions``), never at install time, and rebuilt when the source changes.
+
+``BEVCAR_MSDA`` selects the path: ``auto`` (default: the kernel, or the reference with one
+warning when it cannot be built), ``kernel`` (the kernel or an error), ``reference`` (always the
+plain-PyTorch path, announced once).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import warnings
+from pathlib import Path
+from types import ModuleType
+
+ENV_VAR = "BEVCAR_MSDA"
+MODES = ("auto", "kernel", "reference")
+SOURCE = Path(__file__).resolve().parent / "csrc" / "msda.cpp"
+_EXT_NAME = "bevcar_msda_cpu"
+
+_log = logging.getLogger(__name__)
+_ext: dict[str, ModuleType | None] = {}  # "ext" -> built module, or None once the build failed
+_build_error: list[str] = []
+_announced: set[str] = set()
+
+
+class MSDAFallbackWarning(RuntimeWarning):
+    """Multi-scale deformable attention runs on the slower plain-PyTorch path."""
+
+
+class MSDAKernelError(RuntimeError):
+    """BEVCAR_MSDA=kernel was asked for but the CPU kernel could not be built."""
+
+
+def mode() -> str:
+    """The path ``BEVCAR_MSDA`` asks for; an unknown value is an error naming the valid ones."""
+    value = os.environ.get(ENV_VAR, "auto").strip().lower() or "auto"
+    if value not in MODES:
+        raise ValueError(f"{ENV_VAR}={value!r} is not one of {', '.join(MODES)}; unset it for the default 'auto'")
+    return value
+
+
+def _announce(key: str, message: str) -> None:
+    """One warning per reason and process, so a fallback is visible but not repeated per call."""
+    if key not in _announced:
+        _announced.add(key)
+        warnings.warn(message, MSDAFallbackWarning, stacklevel=4)
+
+
+def _build() -> ModuleType | None:
+    if "ext" in _ext:
+        return _ext["ext"]
+    try:
+        # Function-local: cpp_extension pulls in setuptools and the compiler toolchain, which only
+        # the first deformable attention of a process needs.
+        from torch.utils import cpp_extension
+
+        _log.info("compiling the multi-scale deformable attention CPU kernel (first use only)")
+        ext = cpp_extension.load(
+            name=_EXT_NAME,
+            sources=[str(SOURCE)],
+            extra_cflags=["-O3", "-fopenmp"],
+            extra_ldflags=["-fopenmp"],
+            verbose=False,
+        )
+    except Exception as exc:  # noqa: BLE001 - any toolchain failure means "use the reference"
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        _build_error.append(f"{type(exc).__name__}: {first[:200]}")
+        ext = None
+    _ext["ext"] = ext
+    return ext
+
+
+def get_kernel() -> ModuleType | None:
+    """The compiled kernel module, or None when the reference path is to be used (announced)."""
+    m = mode()
+    if m == "reference":
+        _announce("reference", f"{ENV_VAR}=reference: multi-scale deformable attention uses the plain-PyTorch path")
+        return None
+    ext = _build()
+    if ext is None:
+        reason = _build_error[-1] if _build_error else "unknown error"
+        if m == "kernel":
+            raise MSDAKernelError(
+                f"{ENV_VAR}=kernel but the CPU kernel {SOURCE.name} did not build ({reason}); "
+                "install g++ and ninja, or unset the variable to fall back to the plain-PyTorch path"
+            )
+        _announce(
+            "build",
+            f"multi-scale deformable attention CPU kernel unavailable ({reason}); using the slower "
+            f"plain-PyTorch path. Install g++ and ninja, or set {ENV_VAR}=reference to choose it explicitly",
+        )
+    return ext

@@ -1,0 +1,160 @@
+"""The demand file of one episode: vehicle types, the ego on its route, random trips and flows.
+
+Random trips use a numpy Generator seeded with the episode seed, so the same seed writes the same
+file; files are cached under the build cache (see :mod:`scenarios.build`) by a hash of their text.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import tempfile
+from pathlib import Path
+from typing import Any
+from xml.sax.saxutils import quoteattr
+
+import numpy as np
+
+from scenarios.build import cache_dir, is_drivable, read_net
+from scenarios.spec import Scenario
+from scenarios.vehicles import EGO_ID, EGO_VTYPE, VTYPES, VType
+
+
+def _vtype_xml(vid: str, params: VType, sigma: float) -> str:
+    vclass, length, width, height, vmax, accel, decel = params
+    return (
+        f'    <vType id="{vid}" vClass="{vclass}" length="{length}" width="{width}" height="{height}" '
+        f'maxSpeed="{vmax}" accel="{accel}" decel="{decel}" sigma="{sigma}" minGap="2.5" '
+        f'lcStrategic="1" lcCooperative="1"/>\n'
+    )
+
+
+def _trip_edges(
+    net: Any, vclass: str, fringe_factor: float
+) -> tuple[list[Any], np.ndarray, np.ndarray]:
+    """Candidate edges for ``vclass`` and their origin / destination weights (length x fringe)."""
+    edges = sorted(
+        (e for e in net.getEdges(withInternal=False) if is_drivable(e, vclass)),
+        key=lambda e: e.getID(),
+    )
+    if not edges:
+        return [], np.zeros(0), np.zeros(0)
+    length = np.array([max(e.getLength(), 1.0) for e in edges])
+    is_src = np.array([not any(is_drivable(i, vclass) for i in e.getIncoming()) for e in edges])
+    is_dst = np.array([not any(is_drivable(o, vclass) for o in e.getOutgoing()) for e in edges])
+    w_from = length * np.where(is_src, fringe_factor, 1.0)
+    w_to = length * np.where(is_dst, fringe_factor, 1.0)
+    return edges, w_from / w_from.sum(), w_to / w_to.sum()
+
+
+def write_demand(scn: Scenario, net_file: Path, seed: int, ego_route: tuple[str, ...]) -> Path:
+    """Write the routes file (vTypes, ego, random trips, flows) for one episode; returns its path.
+
+    Random trips use a numpy Generator seeded with ``seed`` (exponential gaps of mean
+    ``period_s``, edge pairs weighted by length with fringe edges preferred); SUMO routes them at
+    insertion and drops unreachable pairs (``--ignore-route-errors``).
+    """
+    net = read_net(net_file)
+    rng = np.random.default_rng([seed, 0x5EED])
+    d = scn.demand
+    lines = ['<?xml version="1.0" encoding="UTF-8"?>\n<routes>\n']
+    lines.append(
+        _vtype_xml("egoType", EGO_VTYPE, 0.0).replace(
+            " sigma=", ' color="1,0,0" speedFactor="1" sigma='
+        )
+    )
+    for vid, params in VTYPES.items():
+        lines.append(_vtype_xml(vid, params, d.sigma))
+    lines.append(f'    <route id="egoRoute" edges="{" ".join(ego_route)}"/>\n')
+    lines.append(
+        f'    <vehicle id="{EGO_ID}" type="egoType" route="egoRoute" depart="0" '
+        f'departLane={quoteattr(scn.ego.depart_lane)} departPos="{scn.ego.depart_pos_m}" '
+        f'departSpeed="{scn.ego.depart_speed_mps}"/>\n'
+    )
+    types = [t for t, _ in d.vehicle_mix]
+    probs = np.array([w for _, w in d.vehicle_mix])
+    probs = probs / probs.sum()
+    cands = {t: _trip_edges(net, VTYPES[t][0], d.fringe_factor) for t in types}
+    trips: list[tuple[float, str]] = []
+
+    def add_trip(k: int, depart: float, initial: bool) -> None:
+        vt = types[int(rng.choice(len(types), p=probs))]
+        edges, w_from, w_to = cands[vt]
+        if len(edges) < 2:
+            return
+        a = int(rng.choice(len(edges), p=w_from if not initial else None))
+        b = int(rng.choice(len(edges), p=w_to))
+        if a == b:
+            b = (b + 1) % len(edges)
+        pos = 'departPos="random_free" ' if initial else ""
+        trips.append(
+            (
+                depart,
+                (
+                    f'    <trip id="bg{k}" type="{vt}" depart="{depart:.2f}" from="{edges[a].getID()}" '
+                    f'to="{edges[b].getID()}" departLane="best" {pos}departSpeed="max"/>\n'
+                ),
+            )
+        )
+
+    k = 0
+    for _ in range(d.initial_vehicles):
+        add_trip(k, 0.0, True)
+        k += 1
+    if d.period_s is not None:
+        t = float(rng.exponential(d.period_s))
+        while t < scn.duration_s + 1.0:
+            add_trip(k, t, False)
+            k += 1
+            t += float(rng.exponential(d.period_s))
+    if d.pedestrian_period_s is not None:
+        trips += _pedestrian_walks(net, scn.duration_s, d.pedestrian_period_s, rng)
+    # SUMO wants the file sorted by departure; the stable sort keeps generation order for ties.
+    lines += [text for _, text in sorted(trips, key=lambda x: x[0])]
+    for i, f in enumerate(d.flows):
+        end = f.end_s if f.end_s is not None else scn.duration_s + 1.0
+        lines.append(
+            f'    <flow id="flow{i}" type="{f.vtype}" begin="{f.begin_s}" end="{end}" from="{f.from_edge}" '
+            f'to="{f.to_edge}" vehsPerHour="{f.vehs_per_hour}" departLane={quoteattr(f.depart_lane)} '
+            f"departSpeed={quoteattr(f.depart_speed)}/>\n"
+        )
+    lines.append("</routes>\n")
+    text = "".join(lines)
+    key = hashlib.sha256(text.encode()).hexdigest()[:16]
+    out = cache_dir() / "demand" / f"{scn.name}-{seed}-{key}.rou.xml"
+    if not out.is_file():
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile("w", dir=out.parent, delete=False, suffix=".tmp") as fh:
+            fh.write(text)
+        Path(fh.name).replace(out)
+    return out
+
+
+def _pedestrian_walks(
+    net: Any, duration_s: float, period_s: float, rng: np.random.Generator
+) -> list[tuple[float, str]]:
+    """Random person trips between sidewalk edges (SUMO routes the walk)."""
+    walk = sorted(
+        (
+            e
+            for e in net.getEdges(withInternal=False)
+            if e.getFunction() == "" and e.allows("pedestrian")
+        ),
+        key=lambda e: e.getID(),
+    )
+    if len(walk) < 2:
+        return []
+    out, t, k = [], float(rng.exponential(period_s)), 0
+    while t < duration_s:
+        a, b = rng.choice(len(walk), size=2, replace=False)
+        out.append(
+            (
+                t,
+                (
+                    f'    <person id="ped{k}" depart="{t:.2f}"><personTrip from="{walk[int(a)].getID()}" '
+                    f'to="{walk[int(b)].getID()}"/></person>\n'
+                ),
+            )
+        )
+        k += 1
+        t += float(rng.exponential(period_s))
+    return out
