@@ -41,13 +41,18 @@ from bevcar.data.nuscenes import NuScenesFrames
 from bevcar.data.pipeline import collate, collate_targets
 from bevcar.network.checkpoint import load_checkpoint, save_checkpoint
 from bevcar.network.config import PRESETS, get_config
-from bevcar.network.losses import POS_WEIGHT, bevcar_loss
+from bevcar.network.losses import FOCAL_ALPHA, POS_WEIGHT, SIM_MAP_ALPHA, bevcar_loss
 from bevcar.network.model import BEVCar
 from bevcar.predictor import batch_to_tensors
-from sim.frame_source import EVAL_SEED_OFFSET, SimStreamSpec, sim_frames
+from scenarios import load_scenario
+from scenarios.build import sumo_home
+from scenarios.procedural import HELD_OUT_SEED_OFFSET, KINDS, procedural_name
+from sim.frame_source import EVAL_SEED_OFFSET, TRAIN_CONDITIONS, SimStreamSpec, sim_frames
 
 PROG = "python -m bevcar.train"
 TRAIN_SCENARIOS = ("urban_grid", "highway", "onramp_merge", "unprotected_turn", "stopped_vehicle", "stop_and_go")
+#: ``--scenarios`` token that stands for the next generated training network (scenarios.procedural).
+PROCEDURAL = "procedural"
 
 
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
@@ -56,7 +61,18 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--data", default="sim", choices=["sim", "nuscenes"])
     p.add_argument("--dataroot")
     p.add_argument("--version", default="v1.0-trainval")
-    p.add_argument("--scenarios", default=",".join(TRAIN_SCENARIOS))
+    p.add_argument(
+        "--scenarios", default=",".join(TRAIN_SCENARIOS),
+        help="sim training scenarios, visited one episode each in turn; the token 'procedural' is the next "
+        "generated network (e.g. procedural,procedural,procedural,urban_grid: 3 generated episodes per hand-written one)",
+    )
+    p.add_argument("--procedural-networks", type=int, default=60, help="size of the generated training-network pool (seeds 0..N-1 per kind)")
+    p.add_argument("--conditions", default="day:0.7,rain:0.15,night:0.15", help="rendered conditions and shares, drawn per episode")
+    p.add_argument(
+        "--map-focal-alpha", default=str(FOCAL_ALPHA),
+        help=f"focal alpha of the map classes: one value (official {FOCAL_ALPHA}), 7 comma-separated, or 'sim' {SIM_MAP_ALPHA}",
+    )
+    p.add_argument("--init", metavar="CKPT", help="start from these weights (e.g. a shipped .pt) instead of the random init")
     p.add_argument("--steps", type=int, default=2000, help="optimizer steps")
     p.add_argument("--batch-size", type=int, default=1)
     p.add_argument("--grad-acc", type=int, default=5)
@@ -81,16 +97,80 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def parse_conditions(text: str) -> tuple[tuple[str, float], ...]:
+    """``day:0.7,rain:0.15,night:0.15`` -> (("day", 0.7), ...); raises UsageError naming the form."""
+    out = []
+    for item in text.split(","):
+        name, _, share = item.partition(":")
+        try:
+            out.append((name.strip(), float(share) if share else 1.0))
+        except ValueError:
+            raise UsageError(f"--conditions: bad item {item!r}; write NAME:SHARE, e.g. day:0.7,rain:0.15,night:0.15") from None
+        if out[-1][0] not in ("day", "rain", "night") or out[-1][1] < 0:
+            raise UsageError(f"--conditions: {item!r}: names are day, rain, night and shares >= 0")
+    return tuple(out)
+
+
+def parse_map_alpha(text: str) -> float | tuple[float, ...]:
+    """``--map-focal-alpha``: 'sim' (SIM_MAP_ALPHA), one float, or seven comma-separated floats."""
+    if text == "sim":
+        return SIM_MAP_ALPHA
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise UsageError(f"--map-focal-alpha: {text!r} is not 'sim', a number or 7 numbers") from None
+    if len(vals) not in (1, 7) or not all(0.0 < v < 1.0 for v in vals):
+        raise UsageError(f"--map-focal-alpha: give 1 or 7 values in (0, 1), got {text!r}")
+    return vals[0] if len(vals) == 1 else vals
+
+
+def check_trainable(name: str) -> None:
+    """Refuse scenarios on networks shipped inside the SUMO package: they are the held-out set."""
+    if name == PROCEDURAL:
+        return
+    scn = load_scenario(name, validate=False)
+    home = Path(sumo_home()).resolve()
+    for f in scn.network.files:
+        if home in Path(f).resolve().parents:
+            raise UsageError(
+                f"--scenarios: {name!r} uses {f}, a network shipped with SUMO; those are held out for "
+                "evaluation, train on the project's scenarios or 'procedural'"
+            )
+
+
+def block_scenarios(tokens: Sequence[str], block: int, episodes: int, pool: int) -> tuple[str, ...]:
+    """The ``episodes`` scenario names of training block ``block``: tokens in turn, each
+    'procedural' token the next generated network (kinds interleaved, seeds cycling below ``pool``)."""
+    if pool < 1 or pool > HELD_OUT_SEED_OFFSET:
+        raise UsageError(f"--procedural-networks must be in 1..{HELD_OUT_SEED_OFFSET}, got {pool}")
+    per_round = sum(t == PROCEDURAL for t in tokens)
+    out = []
+    for e in range(episodes):
+        k = block * episodes + e
+        tok = tokens[k % len(tokens)]
+        if tok == PROCEDURAL:
+            j = (k // len(tokens)) * per_round + tokens[: k % len(tokens)].count(PROCEDURAL)
+            out.append(procedural_name(KINDS[j % len(KINDS)], (j // len(KINDS)) % pool))
+        else:
+            out.append(tok)
+    return tuple(out)
+
+
 def training_samples(args: argparse.Namespace, image_hw: tuple[int, int], rank: int, world: int) -> Iterator[tuple[SensorFrame, BEVTarget]]:
     """An endless, deterministic stream of training samples (this rank's share)."""
     if args.data == "sim":
         chunk = 64
+        tokens = tuple(args.scenarios.split(","))
+        for tok in sorted(set(tokens)):
+            check_trainable(tok)
+        conditions = parse_conditions(args.conditions) if getattr(args, "conditions", None) else TRAIN_CONDITIONS
         for block in itertools.count():
             seed = args.seed * 100 + block * 16  # 8 episodes per block of 64 frames
             if seed + 16 >= EVAL_SEED_OFFSET:
                 raise RuntimeError("training seeds would reach the evaluation seeds; lower --seed")
+            names = block_scenarios(tokens, block, 8, getattr(args, "procedural_networks", 60))
             spec = SimStreamSpec(
-                tuple(args.scenarios.split(",")), chunk, seed, image_hw, stride=3, randomise=True
+                names, chunk, seed, image_hw, stride=3, randomise=True, conditions=conditions
             )
             for i, sample in enumerate(sim_frames(spec)):
                 if i % world == rank:
@@ -130,6 +210,9 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     cfg = get_config(args.config)
     model = BEVCar(cfg).to(device)
+    if getattr(args, "init", None) and not args.resume:
+        init_model, _ = load_checkpoint(args.init, cfg)
+        model.load_state_dict(init_model.state_dict())
     opt, sched = make_optimizer(model, args)
     step, consumed = 0, 0
     latest = out / "latest.pt"
@@ -152,6 +235,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(torch.nn.SyncBatchNorm.convert_sync_batchnorm(model))
     model.train()
+    map_alpha = parse_map_alpha(getattr(args, "map_focal_alpha", str(FOCAL_ALPHA)))
     samples = training_samples(args, cfg.image_hw, rank, world)
     for _ in range(consumed):  # replay the deterministic stream up to where the run stopped
         next(samples)
@@ -168,7 +252,9 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             rgb, pix, cam0, radar = batch_to_tensors(batch, device)
             tgt = {k: torch.from_numpy(v).to(device) for k, v in collate_targets([t for _, t in pairs]).items()}
             logits = net(rgb, pix, cam0, radar)
-            loss, parts = bevcar_loss(logits, tgt, model.ce_weight, model.fc_map_weight, args.vehicle_pos_weight)
+            loss, parts = bevcar_loss(
+                logits, tgt, model.ce_weight, model.fc_map_weight, args.vehicle_pos_weight, map_alpha
+            )
             (loss / args.grad_acc).backward()
             for k, v in parts.items():
                 parts_sum[k] = parts_sum.get(k, 0.0) + v / args.grad_acc

@@ -40,6 +40,8 @@ from scenarios.spec import (
     suite_seeds,
 )
 
+from scenarios import procedural  # noqa: E402,F401  registers the procedural:KIND:SEED names
+
 __all__ = [
     "EVENT_TYPES",
     "SCENARIO_DIR",

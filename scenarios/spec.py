@@ -6,6 +6,7 @@ the message instead of being ignored. See ``scenarios/urban_grid.yaml`` for a co
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -409,6 +410,15 @@ def list_suites() -> list[str]:
     return sorted(p.name.removesuffix(".yaml") for p in SUITE_DIR.glob("*.yaml"))
 
 
+#: Name prefix -> loader of generated scenarios (``PREFIX:...`` names), filled by register_scenario_prefix.
+SCENARIO_PREFIXES: dict[str, Callable[[str], Scenario]] = {}
+
+
+def register_scenario_prefix(prefix: str, loader: Callable[[str], Scenario]) -> None:
+    """Let :func:`load_scenario` resolve names ``PREFIX:...`` with ``loader`` (scenarios.procedural)."""
+    SCENARIO_PREFIXES[prefix] = loader
+
+
 def load_scenario(name_or_path: str | Path, *, validate: bool = True) -> Scenario:
     """Load a shipped scenario by name, a scenario YAML by path, or wrap a bare ``.net.xml``.
 
@@ -416,6 +426,9 @@ def load_scenario(name_or_path: str | Path, *, validate: bool = True) -> Scenari
     connectivity, so bad files fail here rather than inside a running simulation.
     """
     text = str(name_or_path)
+    prefix = text.split(":", 1)[0]
+    if prefix in SCENARIO_PREFIXES:  # generated scenarios, e.g. procedural:grid:17
+        return SCENARIO_PREFIXES[prefix](text)
     path = Path(text).expanduser()
     if text.endswith((".net.xml", ".net.xml.gz")):
         return scenario_from_net(path)

@@ -23,6 +23,8 @@ from sim.world.sumo import SumoWorld
 
 #: Episode seeds of evaluation streams start here; training streams must stay below it.
 EVAL_SEED_OFFSET = 100_000
+#: Conditions the renderer draws for training streams, with their shares (drawn per episode).
+TRAIN_CONDITIONS: tuple[tuple[str, float], ...] = (("day", 0.7), ("rain", 0.15), ("night", 0.15))
 
 
 @dataclass(frozen=True)
@@ -37,8 +39,11 @@ class SimStreamSpec:
         stride: simulation steps between kept keyframes.
         warmup_steps: steps simulated before the first keyframe of an episode (traffic fills in).
         frames_per_episode: keyframes taken from one episode before moving on.
-        randomise: cheap domain randomisation for training: per-episode rig jitter, per-frame
-            lighting (brightness, sun direction), vehicle colours and +-10 % vehicle sizes.
+        randomise: cheap domain randomisation for training: per-episode rig jitter and ground
+            palette, per-frame lighting (brightness, sun direction), vehicle colours and +-10 %
+            vehicle sizes.
+        conditions: (condition, share) pairs; each episode draws its condition from its seed and
+            the renderer draws that look (day, rain or night; see sim.sensors.camera).
     """
 
     scenarios: tuple[str, ...]
@@ -49,6 +54,7 @@ class SimStreamSpec:
     warmup_steps: int = 20
     frames_per_episode: int = 8
     randomise: bool = False
+    conditions: tuple[tuple[str, float], ...] = (("day", 1.0),)
 
 
 def sim_frames(spec: SimStreamSpec) -> Iterator[tuple[SensorFrame, BEVTarget]]:
@@ -56,7 +62,14 @@ def sim_frames(spec: SimStreamSpec) -> Iterator[tuple[SensorFrame, BEVTarget]]:
     if spec.frames <= 0:
         return
     h, w = spec.image_hw
-    rig = SensorRig(SensorRigConfig(width=w, height=h, jitter=RigJitter() if spec.randomise else None))
+    rig = SensorRig(
+        SensorRigConfig(
+            width=w,
+            height=h,
+            jitter=RigJitter() if spec.randomise else None,
+            randomise_appearance=spec.randomise,
+        )
+    )
     produced = 0
     episode = 0
     empty_in_a_row = 0
@@ -64,6 +77,7 @@ def sim_frames(spec: SimStreamSpec) -> Iterator[tuple[SensorFrame, BEVTarget]]:
         name = spec.scenarios[episode % len(spec.scenarios)]
         ep_seed = spec.seed + episode
         rig.new_episode(ep_seed)
+        condition = episode_condition(spec.conditions, ep_seed)
         world = SumoWorld(load_scenario(name))
         try:
             state = world.reset(seed=ep_seed)
@@ -78,12 +92,20 @@ def sim_frames(spec: SimStreamSpec) -> Iterator[tuple[SensorFrame, BEVTarget]]:
                 lighting = None
                 if spec.randomise:
                     state = randomise_vehicles(state, rng)
+                    lo = 0.6 if condition == "day" else 0.8  # rain and night are dark already
                     lighting = Lighting(
-                        brightness=float(rng.uniform(0.6, 1.2)),
+                        brightness=float(rng.uniform(lo, 1.2)),
                         sun_azimuth_rad=float(rng.uniform(-np.pi, np.pi)),
                         sun_elevation_rad=float(rng.uniform(0.2, 1.2)),
                     )
-                frame = rig.render(state, frame_id, rng, lighting=lighting, meta={"scene": f"{world.scenario.name}-{ep_seed}"})
+                frame = rig.render(
+                    state,
+                    frame_id,
+                    rng,
+                    lighting=lighting,
+                    meta={"scene": f"{world.scenario.name}-{ep_seed}"},
+                    condition=condition,
+                )
                 target = rasterize_target(state, frame.ego_T_cam[REF_CAMERA_INDEX])
                 yield frame, target
                 produced += 1
@@ -101,6 +123,17 @@ def sim_frames(spec: SimStreamSpec) -> Iterator[tuple[SensorFrame, BEVTarget]]:
                 f"scenarios {spec.scenarios} end before {spec.warmup_steps} warm-up steps; "
                 "lower warmup_steps or lengthen the scenarios"
             )
+
+
+def episode_condition(conditions: tuple[tuple[str, float], ...], ep_seed: int) -> str:
+    """The condition of episode ``ep_seed``: a draw from ``conditions`` (name, share) by the seed."""
+    if len(conditions) == 1:
+        return conditions[0][0]
+    names = [c for c, _ in conditions]
+    p = np.asarray([w for _, w in conditions], dtype=np.float64)
+    if (p < 0).any() or p.sum() <= 0:
+        raise ValueError(f"condition shares must be >= 0 and not all 0, got {conditions}")
+    return names[int(np.random.default_rng([ep_seed, 0xC0]).choice(len(names), p=p / p.sum()))]
 
 
 def randomise_vehicles(state: WorldState, rng: np.random.Generator) -> WorldState:

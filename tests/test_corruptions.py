@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -17,6 +18,7 @@ from test_corruptions_helpers import copy_frame, frames_equal, random_frame
 import corruptions
 from bevcar.contract import CAMERA_NAMES, RADAR_MAX_POINTS, RADAR_NAMES
 from corruptions import CorruptionError, CorruptionStream, apply, get_corruption, list_corruptions
+from corruptions.__main__ import main
 from corruptions.base import make_rng, stable_hash
 from corruptions.demo_frame import demo_frame, demo_sequence
 from corruptions.io import load_frame, save_frame
@@ -316,8 +318,6 @@ def test_cli_list_and_gallery(tmp_path: Path) -> None:
 def test_cli_errors_are_reported_not_raised(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from corruptions.__main__ import main
-
     assert (
         main(
             [
@@ -337,8 +337,6 @@ def test_cli_errors_are_reported_not_raised(
 
 
 def test_bit_identical_for_any_opencv_thread_count() -> None:
-    import cv2
-
     seq = demo_sequence(3, 48, 96)
     hist = (seq[1], seq[0])
     before = cv2.getNumThreads()

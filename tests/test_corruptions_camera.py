@@ -19,7 +19,7 @@ from corruptions.camera import (
     LOW_LIGHT_READ_SIGMA,
 )
 from corruptions.camera_failures import EXTRINSIC_ROT_DEG, EXTRINSIC_TRANS_M
-from corruptions.demo_frame import demo_frame
+from corruptions.demo_frame import demo_frame, demo_sequence
 from corruptions.geometry import SKY_DEPTH_M, ground_depth_m
 
 GRADED_IMAGE = [
@@ -200,8 +200,6 @@ def test_pixel_scale_and_size_scaling() -> None:
 
 
 def test_frame_lost_hold_repeats_the_previous_image() -> None:
-    from corruptions.demo_frame import demo_sequence
-
     prev, cur = demo_sequence(2, 16, 32)
     for s in (2, 5):
         black = apply(cur, "frame_lost", s, seed=1)

@@ -20,9 +20,11 @@ from corruptions.radar import (
     GHOST_RATIO,
     POSITION_SIGMA_AZ_DEG,
     POSITION_SIGMA_R_M,
+    RADAR_LAG_S,
     RANGE_MAX_M,
     RCS_SIGMA_DB,
     VELOCITY_SIGMA_MPS,
+    estimate_ego_velocity,
     to_ego_xyz,
     to_sensor_xyz,
 )
@@ -224,8 +226,6 @@ def test_side_failure_cameras_and_radars_of_one_side() -> None:
 
 
 def test_ego_velocity_fit_and_time_shift() -> None:
-    from corruptions.radar import RADAR_LAG_S, estimate_ego_velocity
-
     seq = demo_sequence(2, 16, 32)  # demo ego drives at 10 m/s along x, static walls
     f = seq[-1]
     f_no_meta = f.replace(meta={})

@@ -142,3 +142,20 @@ def test_sensor_observation_mode() -> None:
         assert obs["radar"].dtype == np.float32 and obs["radar_count"].dtype == np.int32
     finally:
         env.close()
+
+
+def test_reward_terms_are_named_and_sum_to_the_reward() -> None:
+    env = SumoDriveEnv("highway-env:highway", duration_s=2.0)
+    try:
+        env.reset(seed=0)
+        _, reward, *_, info = env.step(env.action_from(0.0, 0.0))
+        assert set(info["rewards"]) == {"progress", "red_light", "collision", "offroad"}
+        assert reward == pytest.approx(sum(info["rewards"].values()))
+        assert info["rewards"]["progress"] > 0.0
+    finally:
+        env.close()
+
+
+def test_network_perception_is_built_by_the_job() -> None:
+    with pytest.raises(ValueError, match="bevcar.perception.NetworkProvider"):
+        SumoDriveEnv("highway-env:highway", perception="network")

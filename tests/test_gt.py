@@ -3,13 +3,18 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
+from shapely.geometry import Polygon
 
 from bevcar.contract import MAP_CLASSES, REF_CAMERA_INDEX, rig_cameras
+from scenarios import load_scenario
 from sim.sensors.gt import rasterize_map, rasterize_target, vehicle_visibility
+from sim.world.netmap import _polygons, build_static_map, static_map
 from sim.world.state import EgoState, StaticMap, VehicleBox, WorldState
+from sim.world.sumo import SumoWorld
 
 CH = {name: i for i, name in enumerate(MAP_CLASSES)}
 
@@ -144,8 +149,6 @@ def test_occluded_vehicle_gets_visibility_1_and_is_invalid() -> None:
 
 @pytest.fixture(scope="module")
 def turn_state() -> WorldState:
-    from sim.world.sumo import SumoWorld
-
     with SumoWorld("unprotected_turn") as w:
         return w.reset(0)
 
@@ -180,9 +183,6 @@ def test_drivable_area_under_the_ego_and_crossing_at_the_junction(turn_state: Wo
 
 
 def test_carpark_where_the_network_has_one() -> None:
-    from scenarios import load_scenario
-    from sim.world.netmap import static_map
-
     scn = load_scenario("urban_grid", validate=False)
     smap = static_map(scn.net_file(), scn.network.additional)
     world_T_ego = _pose(
@@ -195,11 +195,6 @@ def test_carpark_where_the_network_has_one() -> None:
 
 
 def test_parking_area_stalls_become_carpark(tmp_path: object) -> None:
-    from pathlib import Path
-
-    from scenarios import load_scenario
-    from sim.world.netmap import build_static_map
-
     scn = load_scenario("highway", validate=False)
     add = Path(str(tmp_path)) / "pa.add.xml"
     add.write_text(
@@ -224,10 +219,6 @@ def test_official_corner_order_is_a_subset_of_the_true_footprint() -> None:
 
 
 def test_polygons_with_holes_are_cut_open_without_losing_area() -> None:
-    from shapely.geometry import Polygon
-
-    from sim.world.netmap import _polygons
-
     block = Polygon([(0, 0), (30, 0), (30, 30), (0, 30)], [[(5, 5), (12, 5), (12, 12), (5, 12)]])
     rings = _polygons(block)
     assert len(rings) >= 2

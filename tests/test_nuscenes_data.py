@@ -1,6 +1,6 @@
 """nuScenes export of simulated scenes and the nuScenes loader, checked against the simulator.
 
-A short simulated scene (SUMO when it is available, else the hand-built demo world) is written
+A short simulated scene (SUMO's urban_grid) is written
 with ``sim.tools.export_nuscenes`` and read back through ``bevcar.data.nuscenes``; frames and targets
 must equal what the simulator gives directly (images up to JPEG loss, geometry to float
 tolerance, vehicle masks exactly, map masks up to 1-px edge rasterisation, see
@@ -9,14 +9,27 @@ tolerance, vehicle masks exactly, map masks up to 1-px edge rasterisation, see
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import pytest
 from numpy.typing import NDArray
+from nuscenes.utils.data_classes import RadarPointCloud
+from nuscenes.utils.splits import create_splits_scenes
+from shapely.geometry import LineString, MultiLineString
 
-from bevcar.contract import RADAR_FIELD_INDEX, RADAR_NAMES, RADAR_SWEEPS, RadarPoints
+from bevcar import robustness
+from bevcar.contract import (
+    RADAR_FIELD_INDEX,
+    RADAR_NAMES,
+    RADAR_SWEEPS,
+    RadarPoints,
+    invert_rigid,
+    transform_points,
+)
 from bevcar.data.nuscenes import (
     DatarootError,
     NuScenesDataError,
@@ -34,35 +47,22 @@ from sim.tools.export_nuscenes import (
     ExportError,
     export_scene,
     main,
+    simulate_scene,
     write_radar_pcd,
 )
+from sim.sensors.gt import rasterize_target
 
 N_FRAMES = 3
 
 
 def _simulated_steps() -> tuple[list[tuple[Any, Any]], str]:
-    """(steps, scenario name): SUMO's urban_grid, or the demo world when SUMO is unavailable."""
-    try:
-        from sim.tools.export_nuscenes import simulate_scene
-
-        return simulate_scene("urban_grid", N_FRAMES, 0, size="tiny"), "urban_grid"
-    except ImportError:
-        from sim.sensors.demo import advance_world, demo_world
-        from sim.sensors.rig import SensorRig, SensorRigConfig
-
-        rig = SensorRig(SensorRigConfig.named("tiny"))
-        steps = []
-        for k in range(N_FRAMES):
-            world = advance_world(demo_world(), 0.5 * k)
-            steps.append((world, rig.render(world, f"demo-{k}", np.random.default_rng([0, k]))))
-        return steps, "demo"
+    """(steps, scenario name) of SUMO's urban_grid."""
+    return simulate_scene("urban_grid", N_FRAMES, 0, size="tiny"), "urban_grid"
 
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     """Simulate, export, load (official and cyclic corner order) and rasterise the sim targets."""
-    from sim.sensors.gt import rasterize_target
-
     steps, scenario = _simulated_steps()
     root = tmp_path_factory.mktemp("sim_nusc")
     summary = export_scene(steps, root, scenario_name=scenario, seed=0)
@@ -151,8 +151,6 @@ def test_map_masks_match_up_to_edge_pixels(exported: dict[str, Any]) -> None:
     (lines) its vertices; sim.sensors.gt rounds the original vertices and lets cv2 clip. Long edges that
     leave the patch therefore land up to 1 px apart: every differing pixel must lie on an edge of
     both masks, and the interiors must agree."""
-    import cv2
-
     ring = np.ones((3, 3), np.uint8)
     for k, (_, target) in enumerate(exported["loaded"]):
         sim = exported["sim_targets"][k]
@@ -189,10 +187,6 @@ def test_export_is_nuscenes_shaped(exported: dict[str, Any]) -> None:
 
 def test_devkit_multisweep_agrees(exported: dict[str, Any]) -> None:
     """The devkit's own sweep accumulation (RADAR_FRONT, 5 sweeps) finds the same points."""
-    from nuscenes.utils.data_classes import RadarPointCloud
-
-    from bevcar.contract import invert_rigid, transform_points
-
     nusc = exported["ds"].nusc
     frame = exported["loaded"][-1][0]
     sample = nusc.get("sample", frame.frame_id)
@@ -217,8 +211,6 @@ def _rows_sorted(a: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def test_pcd_round_trip(tmp_path: Path) -> None:
-    from nuscenes.utils.data_classes import RadarPointCloud
-
     rng = np.random.default_rng(0)
     pts = np.zeros((7, 18))
     pts[:, :2] = rng.normal(0, 30, (7, 2))
@@ -293,8 +285,6 @@ def test_bad_dataroot_version_and_split(tmp_path: Path, exported: dict[str, Any]
 
 
 def test_drn_split_lists() -> None:
-    from nuscenes.utils.splits import create_splits_scenes
-
     split = load_drn_split()
     assert {c: len(v) for c, v in split.items()} == {"day": 111, "rain": 24, "night": 15}
     order = drn_val_scenes()
@@ -311,9 +301,6 @@ def test_drn_split_lists() -> None:
 
 def test_multiline_mask_matches_devkit_drawing() -> None:
     """The Shapely-2 replacement draws each part exactly as the devkit draws a single line."""
-    import cv2
-    from shapely.geometry import LineString, MultiLineString
-
     parts = [[(1.2, 3.7), (50.9, 60.1)], [(100.5, 10.2), (180.0, 190.9), (20.0, 199.0)]]
     got = _mask_for_lines_all_parts(MultiLineString(parts), np.zeros((200, 200), np.uint8))
     want = np.zeros((200, 200), np.uint8)
@@ -322,3 +309,20 @@ def test_multiline_mask_matches_devkit_drawing() -> None:
     np.testing.assert_array_equal(got, want)
     single = _mask_for_lines_all_parts(LineString(parts[0]), np.zeros((200, 200), np.uint8))
     assert single.sum() > 0
+
+
+def test_robustness_job_runs_on_nuscenes_data(tmp_path: Path, exported: dict[str, Any]) -> None:
+    """``--data nuscenes`` end to end on the exported scene (it once crashed on a bad import)."""
+    out = tmp_path / "run"
+    argv = [
+        "--data", "nuscenes", "--dataroot", str(exported["root"]), "--version", "v1.0-sim",
+        "--split", "all", "--frames", "1", "--corruption", "radar_dropout", "--severity", "1",
+        "--out", str(out),
+    ]  # fmt: skip
+    assert robustness.main(argv) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"]
+    assert {k: r["n_frames"] for k, r in summary["results"]["tiny"].items()} == {
+        "clean": 1,
+        "radar_dropout@1": 1,
+    }

@@ -19,15 +19,17 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from reports.format import to_csv, to_latex, to_markdown
+from metrics.stats import poisson_rate_ci, rank_correlation
 from reports import ReportError
 from reports.__main__ import main
+from reports.bev import BLUE, GREEN, RED, error_map
 from reports.build import build_report
+from reports.episode import render_demo_episode, write_gif, write_strip
 from reports.figures import driving_vs_iou, iou_vs_severity
+from reports.format import to_csv, to_latex, to_markdown
 from reports.html import table_html
 from reports.loaders import add_model_mce, detect_kind, load_inputs, load_robustness, load_suite
-from reports.qualitative import BLUE, GREEN, RED, error_map
-from metrics.stats import poisson_rate_ci, rank_correlation
+from reports.qualitative import qualitative_panels
 from reports.tables import (
     closed_loop_groups,
     closed_loop_table,
@@ -128,7 +130,7 @@ def test_detect_kind_and_one_line_errors(tmp_path, capsys):
         load_inputs([suite_dir])
     assert main(["build", str(tmp_path), "--out", str(tmp_path / "rep")]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith("error: ") and "\n" not in err and "records" in err
+    assert err.startswith("python -m reports: error: ") and "\n" not in err and "records" in err
 
 
 def test_suite_reader_accepts_nested_fields_and_torn_lines(tmp_path):
@@ -154,6 +156,7 @@ def test_suite_reader_accepts_nested_fields_and_torn_lines(tmp_path):
     (tmp_path / "episodes.jsonl").write_text(text)
     suite = load_suite(tmp_path)
     assert len(suite.episodes) == 3
+    assert len(suite.warnings) == 1 and "episodes.jsonl: torn last line" in suite.warnings[0]
     e = suite.episodes[2]
     assert e.condition == "night@2" and e.values["driving_score"] == 52.0
     assert (
@@ -225,8 +228,6 @@ def test_error_map_colours():
 
 
 def test_qualitative_panels_skip_with_a_note_without_a_model_pair(tmp_path):
-    from reports.qualitative import qualitative_panels
-
     run = load_robustness(ROB)
     run.results = {"tiny": run.results["tiny"]}
     path, note = qualitative_panels(run, tmp_path / "q.png")
@@ -285,8 +286,6 @@ def test_html_renders_in_headless_chromium(report, tmp_path):
 
 
 def test_demo_episode_strip_and_gif(tmp_path):
-    from reports.episode import render_demo_episode, write_gif, write_strip
-
     frames = render_demo_episode("highway", seed=0, steps=3, image_hw=(32, 64))
     assert len(frames) == 3 and frames[0].camera.shape == (32, 64, 3)
     _non_blank(write_strip(frames, tmp_path / "strip.png"))
@@ -294,11 +293,49 @@ def test_demo_episode_strip_and_gif(tmp_path):
     assert gif.n_frames == 3
 
 
-def test_reports_import_neither_torch_nor_traci():
+def test_reports_import_neither_torch_nor_a_job():
+    """torch and timm take seconds to import: only the qualitative panels (imported when asked
+    for) may pull them in. No job module is imported either (the layer rule of .importlinter)."""
     code = (
         "import sys, reports.build, reports.__main__, reports.demo, reports.episode, "
-        "reports.qualitative; "
-        "bad = [m for m in ('torch', 'traci', 'libsumo') if m in sys.modules]; "
+        "reports.loaders, reports.bev; "
+        "bad = [m for m in ('torch', 'timm', 'reports.qualitative', 'bevcar.robustness', "
+        "'bevcar.train', 'bevcar.suite') if m in sys.modules]; "
         "assert not bad, bad"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+def _tear_last_line(path: Path) -> None:
+    """What a kill between a record's JSON and its newline leaves: complete JSON, no newline."""
+    data = path.read_bytes()
+    assert data.endswith(b"\n")
+    path.write_bytes(data[:-1])
+
+
+def test_torn_record_line_is_not_counted_and_is_warned_about(tmp_path, capsys):
+    run = tmp_path / "run"
+    shutil.copytree(ROB, run)
+    (run / "summary.json").unlink()  # results come from the records alone
+    last = json.loads((run / "records.jsonl").read_text().splitlines()[-1])
+    _tear_last_line(run / "records.jsonl")
+    loaded = load_robustness(run)
+    assert len(loaded.warnings) == 1 and str(run / "records.jsonl") in loaded.warnings[0]
+    assert loaded.results[last["model"]][last["run"]]["n_frames"] == 1  # the torn frame is out
+    assert not loaded.complete
+    out = tmp_path / "rep"
+    assert main(["build", str(run), "--out", str(out), "--no-qualitative", "--no-episode"]) == 0
+    warnings = [ln for ln in capsys.readouterr().err.splitlines() if "warning" in ln]
+    assert len(warnings) == 1 and str(run / "records.jsonl") in warnings[0]
+    assert "torn last line" in (out / "index.md").read_text()
+
+
+def test_damaged_record_line_is_one_error_line(tmp_path, capsys):
+    run = tmp_path / "run"
+    shutil.copytree(ROB, run)
+    lines = (run / "records.jsonl").read_text().splitlines(keepends=True)
+    lines[1] = '{"model": "tiny", "run": \n'  # complete line, not JSON: damage, not a kill
+    (run / "records.jsonl").write_text("".join(lines))
+    assert main(["build", str(run), "--out", str(tmp_path / "rep"), "--no-qualitative"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and f"{run / 'records.jsonl'}:2" in err

@@ -1,10 +1,12 @@
-"""The main job end to end on a few simulator frames: tables, records, resume after a real kill,
-sharded evaluation merged by --resume, determinism and one-line errors with exit code 2."""
+"""The main job end to end on a few simulator frames: tables, records, resume after a real kill
+and after a torn record line, sharded evaluation merged by --resume, determinism and one-line
+errors with exit code 2."""
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -87,6 +89,26 @@ def test_resume_after_kill_gives_same_summary(reference_run: Path, tmp_path: Pat
     assert _results(tmp_path) == _results(reference_run)
 
 
+def test_resume_redoes_a_torn_last_record(reference_run: Path, tmp_path: Path) -> None:
+    """A last line that is complete JSON but lacks its newline was cut by a kill: it is not
+    counted as done, so --resume cuts it, computes that record again and completes the summary."""
+    for name in ("run.json", "records.jsonl"):
+        shutil.copy(reference_run / name, tmp_path / name)
+    records = tmp_path / "records.jsonl"
+    data = records.read_bytes()
+    torn = json.loads(data.splitlines()[-1])
+    records.write_bytes(data[:-1])
+    res = subprocess.run(_cli(tmp_path, "--resume"), capture_output=True, text=True, check=False)
+    assert res.returncode == 0, res.stderr
+    assert "torn last line" in res.stdout
+    lines = records.read_text().splitlines(keepends=True)
+    assert len(lines) == 6 and all(ln.endswith("\n") for ln in lines)
+    redone = [r for r in map(json.loads, lines) if (r["model"], r["run"]) == (torn["model"], torn["run"])]
+    assert sorted(r["frame_index"] for r in redone) == [0, 1]  # the torn record, once
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["complete"] and summary["results"] == _results(reference_run)
+
+
 def test_two_shards_merge_to_the_same_summary(reference_run: Path, tmp_path: Path) -> None:
     procs = [subprocess.Popen(_cli(tmp_path, "--shard", f"{k}/2"), stdout=subprocess.DEVNULL) for k in (0, 1)]
     assert [p.wait() for p in procs] == [0, 0]
@@ -103,6 +125,8 @@ def test_two_shards_merge_to_the_same_summary(reference_run: Path, tmp_path: Pat
         (["--severity", "7"], "severities run from 1 to 5"),
         (["--model", "bevcar-vit"], "unknown"),
         (["--data", "nuscenes", "--dataroot", "/nonexistent-dataroot"], "not a folder"),
+        (["--data", "nuscenes", "--dataroot", "."], "version 'v1.0-trainval' not found"),
+        (["--scenarios", "no_such_scenario"], "no_such_scenario"),
         (["--checkpoint", "missing.pt"], "does not exist"),
         (["--out", "/proc/forbidden-out"], "not writable"),
     ],
@@ -111,4 +135,4 @@ def test_bad_input_is_one_line_and_exit_2(extra: list[str], message: str, capsys
     argv = ["--out", str(tmp_path), *extra]
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith("error:") and message in err and "\n" not in err
+    assert err.startswith("python -m bevcar.robustness: error:") and message in err and "\n" not in err

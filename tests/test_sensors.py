@@ -34,12 +34,17 @@ from sim.sensors.camera import (
     CameraRenderer,
     Lighting,
     RigJitter,
+    build_ground_texture,
     jitter_camera_models,
     rig_camera_models,
     vehicle_pixels,
 )
+from sim.sensors.demo import advance_world, demo_frame, demo_map, demo_sequence, demo_world
 from sim.sensors.radar import RadarConfig, RadarSimulator, in_field_of_view
 from sim.sensors.rig import SensorRig, SensorRigConfig
+from sim.tools.dataset import DatasetFormatError, DatasetWriter, FrameDataset
+from sim.tools.dataset import main as dataset_main
+from sim.tools.render import main as render_main
 from sim.world.state import EgoState, StaticMap, VehicleBox, WorldState
 
 W, H = 224, 112  # tiny, as the network's tiny config
@@ -311,9 +316,6 @@ def test_ground_texture_is_where_the_camera_model_puts_it() -> None:
 def test_ground_texture_windows_are_world_aligned() -> None:
     """Texture windows built around different points agree where they overlap (grain included),
     so re-centring while driving shows no jump."""
-    from sim.sensors.camera import build_ground_texture
-    from sim.sensors.demo import demo_map
-
     m = demo_map()
     a = build_ground_texture(m, (120.0, 80.0), 60.0, 0.1)
     b = build_ground_texture(m, (151.3, 97.7), 60.0, 0.1)
@@ -327,8 +329,6 @@ def test_ground_texture_windows_are_world_aligned() -> None:
 
 def test_general_pose_path_matches_planar_fast_path() -> None:
     """The slow ray-plane path (used for non-planar ego poses) agrees with the precomputed one."""
-    from sim.sensors.demo import demo_world
-
     world = demo_world()
     r = CameraRenderer(rig_camera_models(W, H))
     fast = r.render(world).astype(int)
@@ -475,8 +475,6 @@ def test_radar_nearer_vehicle_shadows_farther_one() -> None:
 
 
 def test_radar_fields_sweeps_and_time_lags() -> None:
-    from sim.sensors.demo import demo_world
-
     cfg = RadarConfig()
     pts = RadarSimulator(rig_radars(), cfg).simulate(demo_world(), np.random.default_rng(5))
     P = pts.points
@@ -527,8 +525,6 @@ def test_radar_fields_sweeps_and_time_lags() -> None:
 
 
 def test_same_seed_same_frame_and_seed_changes_radar() -> None:
-    from sim.sensors.demo import demo_world
-
     rig = SensorRig(SensorRigConfig(width=W, height=H))
     a = rig.render(demo_world(), "f", np.random.default_rng(7))
     b = SensorRig(SensorRigConfig(width=W, height=H)).render(
@@ -544,8 +540,6 @@ def test_same_seed_same_frame_and_seed_changes_radar() -> None:
 
 
 def test_sensor_frame_contract_and_demo_frame() -> None:
-    from sim.sensors.demo import demo_frame
-
     f = demo_frame()
     f.validate()
     assert f.images.shape == (6, 112, 224, 3) and f.image_hw == (112, 224)
@@ -567,8 +561,6 @@ def test_sensor_frame_contract_and_demo_frame() -> None:
 
 
 def f_world() -> WorldState:
-    from sim.sensors.demo import demo_world
-
     return demo_world()
 
 
@@ -587,9 +579,6 @@ def _target(seed: int) -> BEVTarget:
 
 @pytest.mark.parametrize("codec", ["png", "jpg"])
 def test_dataset_write_read_round_trip(tmp_path, codec: str) -> None:
-    from sim.tools.dataset import DatasetFormatError, DatasetWriter, FrameDataset
-    from sim.sensors.demo import advance_world, demo_world
-
     rig = SensorRig(SensorRigConfig(width=W, height=H))
     frames = [
         rig.render(advance_world(demo_world(), 0.5 * k), f"demo-{k}", np.random.default_rng(k))
@@ -637,10 +626,8 @@ def test_dataset_write_read_round_trip(tmp_path, codec: str) -> None:
 
 
 def test_render_cli_demo_writes_png(tmp_path) -> None:
-    from sim.tools.render import main
-
     assert (
-        main(["--demo", "--steps", "2", "--every", "2", "--size", "tiny", "--out", str(tmp_path)])
+        render_main(["--demo", "--steps", "2", "--every", "2", "--size", "tiny", "--out", str(tmp_path)])
         == 0
     )
     img = cv2.imread(str(tmp_path / "step_0000.png"))
@@ -649,12 +636,9 @@ def test_render_cli_demo_writes_png(tmp_path) -> None:
 
 
 def test_dataset_cli_demo(tmp_path) -> None:
-    pytest.importorskip("sim.sensors.gt")
-    from sim.tools.dataset import FrameDataset, main
-
     out = tmp_path / "ds"
     assert (
-        main(
+        dataset_main(
             ["--demo", "--frames", "2", "--size", "tiny", "--image-codec", "jpg", "--out", str(out)]
         )
         == 0
@@ -665,13 +649,10 @@ def test_dataset_cli_demo(tmp_path) -> None:
     frame.validate()
     target.validate()
     assert target.vehicle.sum() > 0 and target.map[0].sum() > 0  # the demo road and its cars
-    assert main(["--demo", "--frames", "1", "--out", str(out)]) == 2  # refuses to overwrite
+    assert dataset_main(["--demo", "--frames", "1", "--out", str(out)]) == 2  # refuses to overwrite
 
 
 def test_cli_argument_errors_name_the_fix(tmp_path, capsys) -> None:
-    from sim.tools.dataset import main as dataset_main
-    from sim.tools.render import main as render_main
-
     with pytest.raises(SystemExit):
         render_main(["--out", str(tmp_path)])
     assert "--scenario" in capsys.readouterr().err
@@ -693,8 +674,6 @@ def test_sim_sensors_import_no_torch() -> None:
 
 
 def test_demo_sequence_is_a_moving_history() -> None:
-    from sim.sensors.demo import demo_sequence
-
     seq = demo_sequence(3)
     assert [f.timestamp_us for f in seq] == sorted(f.timestamp_us for f in seq)
     np.testing.assert_allclose(np.diff([f.timestamp_us for f in seq]), 100_000)
@@ -705,8 +684,6 @@ def test_demo_sequence_is_a_moving_history() -> None:
 
 def test_world_state_replace_keeps_working() -> None:
     """advance_world moves ego and vehicles at constant velocity (used by the demo CLIs)."""
-    from sim.sensors.demo import advance_world, demo_world
-
     w0 = demo_world()
     w1 = advance_world(w0, 2.0)
     d = w1.ego.world_T_ego[:2, 3] - w0.ego.world_T_ego[:2, 3]

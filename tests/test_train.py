@@ -8,7 +8,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bevcar.network.checkpoint import load_checkpoint
+from bevcar.predictor import predict
 from bevcar.train import main
+from sim.sensors.demo import demo_frame
 
 
 def _state(path: Path) -> dict:
@@ -38,10 +41,6 @@ def test_resume_continues_at_the_same_step_with_the_same_optimizer_state(tmp_pat
 
 
 def test_existing_run_needs_resume_and_export_ships_float16_weights(tmp_path: Path, capsys) -> None:  # noqa: ANN001
-    from bevcar.network.checkpoint import load_checkpoint
-    from bevcar.predictor import predict
-    from sim.sensors.demo import demo_frame
-
     run = tmp_path / "run"
     args = ["--config", "tiny", "--scenarios", "highway", "--grad-acc", "1", "--steps", "1", "--threads", "2", "--out", str(run)]
     assert main(args) == 0

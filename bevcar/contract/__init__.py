@@ -37,6 +37,8 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from bevcar.contract.errors import FileFormatError
+
 # --- names and orders ---------------------------------------------------------------------------
 
 #: Camera order of the nuScenes dataset list (``data_aug_conf['cams']`` in the official code).
@@ -275,7 +277,7 @@ def rig_radars() -> NDArray[np.float64]:
 # --- frames and targets ---------------------------------------------------------------------------
 
 
-class ContractError(ValueError):
+class ContractError(FileFormatError):
     """A frame or target violates the data contract; the message names the field and the fix."""
 
 

@@ -49,11 +49,13 @@ def ms_deform_attn_core(
     Lq = sampling_locations.shape[1]
     shapes = torch.tensor(spatial_shapes, dtype=torch.int64).view(-1, 2)
     starts = torch.cat([shapes.new_zeros(1), (shapes[:, 0] * shapes[:, 1]).cumsum(0)[:-1]])
-    value, loc, aw = (t.contiguous() for t in (value, sampling_locations, attention_weights))
+    # Head-major (N, M, S, D): the kernel samples one head's maps at a time (cache locality).
+    value_h = value.transpose(1, 2).contiguous()
+    loc, aw = sampling_locations.contiguous(), attention_weights.contiguous()
     if torch.is_grad_enabled() and (value.requires_grad or loc.requires_grad or aw.requires_grad):
-        out = _MSDAFunction.apply(value, loc, aw, shapes, starts, ext)
+        out = _MSDAFunction.apply(value_h, loc, aw, shapes, starts, ext)
     else:
-        out = ext.forward(value, shapes, starts, loc, aw)
+        out = ext.forward(value_h, shapes, starts, loc, aw)
     return out.view(N, Lq, M * D)
 
 

@@ -19,14 +19,29 @@ from bevcar.contract import VEHICLE_CHANNEL
 POS_WEIGHT = 2.13
 FOCAL_ALPHA = 0.25
 FOCAL_GAMMA = 3.0
+#: Per-class focal alpha of the simulator recipe (MAP_CLASSES order): the official 0.25 for the
+#: drivable area, 0.6 for the six thin classes. Why (benchmarks/thin_classes.py): with gamma 3 the
+#: focal loss is so flat that its minimiser for a cell that is positive with probability q is
+#: p* = 0.42 at q = 0.5 under alpha 0.25; an under-trained network is never that sure of a
+#: 1-2 cell wide class, so its class cells sat at mean p 0.1-0.27 (< the 0.4 threshold, IoU 0)
+#: while being 2x higher than elsewhere. alpha 0.6 moves p* = 0.4 down to q ~ 0.15.
+SIM_MAP_ALPHA: tuple[float, ...] = (0.25, 0.6, 0.6, 0.6, 0.6, 0.6, 0.6)
 
 
-def sigmoid_focal_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float, gamma: float) -> torch.Tensor:
-    """Per-class focal loss, (B, K, Z, X) -> (K,): mean over batch and cells of each class."""
+def sigmoid_focal_loss(
+    logits: torch.Tensor, target: torch.Tensor, alpha: float | tuple[float, ...], gamma: float
+) -> torch.Tensor:
+    """Per-class focal loss, (B, K, Z, X) -> (K,): mean over batch and cells of each class.
+
+    ``alpha``: one value for all classes (official) or one per class (K values)."""
     p = torch.sigmoid(logits)
     ce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
     p_t = p * target + (1 - p) * (1 - target)
     loss = ce * (1 - p_t) ** gamma
+    if not isinstance(alpha, (int, float)):
+        if len(alpha) != logits.shape[1]:
+            raise ValueError(f"alpha needs one value per class ({logits.shape[1]}), got {len(alpha)}")
+        alpha = torch.tensor(alpha, device=logits.device, dtype=logits.dtype).view(1, -1, 1, 1)
     alpha_t = alpha * target + (1 - alpha) * (1 - target)
     return (alpha_t * loss).mean(dim=(0, 2, 3))
 
@@ -37,6 +52,7 @@ def bevcar_loss(
     ce_weight: torch.Tensor,
     fc_map_weight: torch.Tensor,
     pos_weight: float = POS_WEIGHT,
+    map_alpha: float | tuple[float, ...] = FOCAL_ALPHA,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Total loss and its parts.
 
@@ -48,13 +64,14 @@ def bevcar_loss(
             The simulator's scenes have fewer vehicle cells (~0.3 % of the grid): with 2.13 the
             tiny net did not fit vehicles on a fixed 4-frame batch in 40 steps (p on vehicle
             cells 0.10), with 10 it reached IoU 0.62, so the sim recipe trains with 10.
+        map_alpha: focal alpha, official 0.25 for every class; the sim recipe uses SIM_MAP_ALPHA.
     """
     veh_logit = logits[:, VEHICLE_CHANNEL : VEHICLE_CHANNEL + 1]
     pw = torch.tensor(pos_weight, device=logits.device, dtype=logits.dtype)
     bce = F.binary_cross_entropy_with_logits(veh_logit, targets["vehicle"], pos_weight=pw, reduction="none")
     valid = targets["valid"]
     veh = (bce * valid).sum() / (1e-6 + valid.sum())
-    focal = sigmoid_focal_loss(logits[:, :VEHICLE_CHANNEL], targets["map"], FOCAL_ALPHA, FOCAL_GAMMA).sum()
+    focal = sigmoid_focal_loss(logits[:, :VEHICLE_CHANNEL], targets["map"], map_alpha, FOCAL_GAMMA).sum()
     veh_term = 10.0 * torch.exp(-ce_weight) * veh
     map_term = 20.0 * torch.exp(-fc_map_weight) * focal
     total = map_term + veh_term

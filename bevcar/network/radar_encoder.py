@@ -97,15 +97,17 @@ class VoxelNet(nn.Module):
         """Write (B, K, C) voxel features to a dense (B, C, Y, Z, X) grid at their (z, y, x) coords.
 
         Every unused slot has coords (0, 0, 0); that cell is cleared afterwards (official "singularity").
+        The grid is stored (B, Y, Z, X, C), i.e. channels-last-3d, so the 3-D convolutions take
+        oneDNN's fast path instead of the slow im2col one a permuted layout falls to.
         """
         B, K, C = voxel_feats.shape
         Z, Y, X = self.Z, self.Y, self.X
         c = voxel_coords.long()
-        lin = c[..., 0] * (Y * X) + c[..., 1] * X + c[..., 2]  # (B, K)
-        dense = voxel_feats.new_zeros(B, Z * Y * X, C)
+        lin = c[..., 1] * (Z * X) + c[..., 0] * X + c[..., 2]  # (B, K) index into (Y, Z, X)
+        dense = voxel_feats.new_zeros(B, Y * Z * X, C)
         dense.scatter_(1, lin[..., None].expand(B, K, C), voxel_feats)
         dense[:, 0] = 0
-        return dense.view(B, Z, Y, X, C).permute(0, 4, 2, 1, 3)
+        return dense.view(B, Y, Z, X, C).permute(0, 4, 1, 2, 3)
 
     def forward(self, voxel_features: torch.Tensor, voxel_coords: torch.Tensor) -> torch.Tensor:
         """voxel_features (B, K, T, 7), voxel_coords (B, K, 3) -> (B, 2 * cmid, Z, X)."""

@@ -21,7 +21,7 @@ and geometrically exact, because the network learns metric geometry from the pix
 from __future__ import annotations
 
 from collections.abc import Iterable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 
 import cv2
@@ -66,6 +66,47 @@ _ASPHALT = (70, 71, 74)
 _WHITE = (222, 222, 216)
 _YELLOW = (214, 178, 60)
 _SHADOW = (34, 35, 38)
+#: Scene conditions the renderer draws differently (bevcar.contract.CONDITIONS).
+RENDER_CONDITIONS: tuple[str, ...] = ("day", "rain", "night")
+
+
+@dataclass(frozen=True)
+class Appearance:
+    """Ground palette and grain of one episode (appearance randomisation; defaults: the day look).
+
+    Colours are RGB 0..255; ``grain`` scales the texture grain of grass, walkway and asphalt.
+    """
+
+    grass: tuple[int, int, int] = _GRASS
+    walkway: tuple[int, int, int] = _WALKWAY
+    kerb: tuple[int, int, int] = _KERB
+    carpark: tuple[int, int, int] = _CARPARK
+    asphalt: tuple[int, int, int] = _ASPHALT
+    white: tuple[int, int, int] = _WHITE
+    yellow: tuple[int, int, int] = _YELLOW
+    grain: float = 1.0
+
+
+def random_appearance(rng: np.random.Generator) -> Appearance:
+    """A plausible random palette: every class keeps its role (markings bright, kerbs light, grass
+    green-ish) but colours, contrasts and grain vary, so no single RGB value identifies a class."""
+
+    def jitter(base: tuple[int, int, int], spread: float, gain: tuple[float, float]) -> tuple[int, int, int]:
+        g = rng.uniform(*gain)
+        c = np.asarray(base, float) * g + rng.uniform(-spread, spread, 3)
+        return tuple(int(v) for v in np.clip(c, 0, 255))
+
+    asphalt = jitter(_ASPHALT, 8, (0.7, 1.5))
+    return Appearance(
+        grass=jitter(_GRASS, 18, (0.7, 1.3)),
+        walkway=jitter(_WALKWAY, 14, (0.75, 1.2)),
+        kerb=jitter(_KERB, 10, (0.8, 1.15)),
+        carpark=tuple(int(v) for v in np.clip(np.asarray(asphalt) * rng.uniform(0.85, 1.35) + rng.uniform(-6, 6, 3), 0, 255)),
+        asphalt=asphalt,
+        white=jitter(_WHITE, 10, (0.8, 1.1)),
+        yellow=jitter(_YELLOW, 16, (0.8, 1.15)),
+        grain=float(rng.uniform(0.5, 1.8)),
+    )
 
 
 @dataclass(frozen=True)
@@ -225,6 +266,8 @@ class GroundTexture:
     origin_xy_m: tuple[float, float]  # world (x0, y0) of texel (0, 0)'s centre
     res_m: float
     anchor_xy_m: tuple[float, float] = (0.0, 0.0)  # the world point the window was built around
+    kind: NDArray[np.uint8] | None = None  # (H, W) 0 grass, 1 walkway, 2 road/car park
+    variants: dict[str, NDArray[np.uint8]] = field(default_factory=dict)  # condition -> image
 
     def centre_xy_m(self) -> tuple[float, float]:
         """World position of the texture centre."""
@@ -275,6 +318,7 @@ def build_ground_texture(
     centre_xy_m: tuple[float, float],
     half_size_m: float = TEXTURE_LEVELS[0].half_size_m,
     res_m: float = TEXTURE_LEVELS[0].res_m,
+    appearance: Appearance = Appearance(),
 ) -> GroundTexture:
     """Rasterise the map into a texture window of ``2 * half_size_m`` around ``centre_xy_m``.
 
@@ -300,7 +344,8 @@ def build_ground_texture(
     shift = 3
 
     img = np.empty((ny, nx, 3), np.uint8)
-    img[:] = _GRASS
+    ap = appearance
+    img[:] = ap.grass
     kind = np.zeros((ny, nx), np.uint8)  # 0 grass, 1 walkway, 2 road/carpark: grain strength
 
     def fill(polys: Iterable[NDArray[np.float64]], colour: tuple[int, int, int], k: int) -> None:
@@ -317,31 +362,40 @@ def build_ground_texture(
             th = max(1, round(width_m / res_m))
             cv2.polylines(img, pts, False, colour, thickness=th, lineType=cv2.LINE_AA, shift=shift)
 
-    fill(static_map.walkway, _WALKWAY, 1)
-    lines([np.vstack([p, p[:1]]) for p in static_map.walkway if len(p) >= 3], _KERB, 0.25)
-    fill(static_map.carpark_area, _CARPARK, 2)
-    fill(static_map.drivable_area, _ASPHALT, 2)
+    fill(static_map.walkway, ap.walkway, 1)
+    lines([np.vstack([p, p[:1]]) for p in static_map.walkway if len(p) >= 3], ap.kerb, 0.25)
+    fill(static_map.carpark_area, ap.carpark, 2)
+    fill(static_map.drivable_area, ap.asphalt, 2)
     # grain: grass strong, walkway medium, asphalt subtle (row blocks keep the memory small)
-    amp = np.array([22.0, 10.0, 7.0], np.float32)
+    amp = np.array([22.0, 10.0, 7.0], np.float32) * np.float32(ap.grain)
     noise_rows = np.tile(tile, (1, -(-nx // tn)))[:, :nx]  # (tn, nx): one row of tiles at a time
     for r in range(0, ny, tn):
         k = kind[r : r + tn]
         grain = (noise_rows[: len(k)] * amp[k]).astype(np.int16)[..., None]
         img[r : r + tn] = np.clip(img[r : r + tn].astype(np.int16) + grain, 0, 255).astype(np.uint8)
 
+    for poly in static_map.carpark_area:  # parking-stall lines: what makes a car park visible
+        _draw_zebra(img, poly, origin, res_m, ap.white, on_m=0.12, period_m=2.5)
     for poly in static_map.ped_crossing:
-        _draw_zebra(img, poly, origin, res_m)
-    fill(static_map.stop_line, _WHITE, 2)
-    lines(static_map.road_divider, _YELLOW, 0.2)
+        _draw_zebra(img, poly, origin, res_m, ap.white)
+    fill(static_map.stop_line, ap.white, 2)
+    lines(static_map.road_divider, ap.yellow, 0.2)
     dashes = [d for line in static_map.lane_divider for d in _dashes(line, 3.0, 6.0)]
-    lines(dashes, _WHITE, 0.15)
-    return GroundTexture(img, origin, res_m, (float(centre_xy_m[0]), float(centre_xy_m[1])))
+    lines(dashes, ap.white, 0.15)
+    return GroundTexture(img, origin, res_m, (float(centre_xy_m[0]), float(centre_xy_m[1])), kind)
 
 
 def _draw_zebra(
-    img: NDArray[np.uint8], poly: NDArray[np.float64], origin: tuple[float, float], res: float
+    img: NDArray[np.uint8],
+    poly: NDArray[np.float64],
+    origin: tuple[float, float],
+    res: float,
+    colour: tuple[int, int, int] = _WHITE,
+    on_m: float = 0.5,
+    period_m: float = 1.0,
 ) -> None:
-    """Paint zebra stripes (0.5 m on, 0.5 m off along the crossing's long axis) inside ``poly``."""
+    """Paint stripes (``on_m`` painted every ``period_m`` along the polygon's long axis) inside
+    ``poly``: zebra crossings (0.5 m on, 0.5 m off) and parking stalls."""
     o_px = np.round(np.asarray(origin) / res)  # integer texel index of the window origin
     p = np.asarray(poly, dtype=np.float64) / res - o_px
     if len(p) < 3:
@@ -361,25 +415,105 @@ def _draw_zebra(
     )
     cc, rr = np.meshgrid(np.arange(c0, c1), np.arange(r0, r1))
     s_m = ((cc + o_px[0]) * axis[0] + (rr + o_px[1]) * axis[1]) * res  # world-aligned stripe phase
-    stripe = (np.floor(s_m / 0.5).astype(np.int64) % 2 == 0) & (mask > 0)
-    img[r0:r1, c0:c1][stripe] = _WHITE
+    stripe = (np.mod(s_m, period_m) < on_m) & (mask > 0)
+    img[r0:r1, c0:c1][stripe] = colour
+
+
+#: Street lights stand along the kerbs of the road polygons, this far apart (metres).
+STREET_LIGHT_SPACING_M: float = 30.0
+#: Radius (1 sigma, metres) and peak gain of a street light's pool on the ground.
+STREET_LIGHT_SIGMA_M: float = 5.0
+STREET_LIGHT_GAIN: float = 0.85
+#: Night ambient light (moonlight, sky glow) per RGB channel, and the sodium tint of street lights.
+NIGHT_AMBIENT_RGB: tuple[float, float, float] = (0.08, 0.09, 0.12)
+STREET_LIGHT_RGB: tuple[float, float, float] = (1.0, 0.84, 0.6)
+
+
+def street_lights(static_map: StaticMap, spacing_m: float = STREET_LIGHT_SPACING_M) -> NDArray[np.float64]:
+    """(N, 2) world positions of street lights: points every ``spacing_m`` along the outline of
+    every road polygon longer than 20 m (so both kerbs of a street are lit, junctions too)."""
+    out = []
+    for ring in static_map.drivable_area:
+        p = np.vstack([ring, ring[:1]]).astype(np.float64)
+        seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+        s = np.concatenate([[0.0], np.cumsum(seg)])
+        if s[-1] < 20.0:
+            continue
+        ts = np.arange(0.5 * spacing_m, s[-1], spacing_m)
+        out.append(np.stack([np.interp(ts, s, p[:, 0]), np.interp(ts, s, p[:, 1])], axis=1))
+    return np.concatenate(out) if out else np.zeros((0, 2))
+
+
+def _night_image(tex: GroundTexture, lights_xy: NDArray[np.float64]) -> NDArray[np.uint8]:
+    """The texture lit by moonlight plus warm street-light pools (a 0.5 m light map, upsampled)."""
+    lm_res = 0.5
+    H, W = tex.image.shape[:2]
+    h, w = max(1, int(np.ceil(H * tex.res_m / lm_res))), max(1, int(np.ceil(W * tex.res_m / lm_res)))
+    lm = np.zeros((h, w), np.float32)
+    if len(lights_xy):
+        cr = np.floor((lights_xy - np.asarray(tex.origin_xy_m)) / lm_res).astype(np.int64)
+        ok = (cr[:, 0] >= 0) & (cr[:, 0] < w) & (cr[:, 1] >= 0) & (cr[:, 1] < h)
+        np.add.at(lm, (cr[ok, 1], cr[ok, 0]), 1.0)
+    sig = STREET_LIGHT_SIGMA_M / lm_res
+    lm = cv2.GaussianBlur(lm, (0, 0), sig) * np.float32(2 * np.pi * sig * sig)
+    lm8 = np.clip(lm * 100.0, 0, 255).astype(np.uint8)  # 100 = one light's peak
+    lm8 = cv2.resize(lm8, (W, H), interpolation=cv2.INTER_LINEAR)
+    x = np.arange(256, dtype=np.float64) / 100.0
+    gains = []
+    for amb, tint in zip(NIGHT_AMBIENT_RGB, STREET_LIGHT_RGB):
+        g = amb + STREET_LIGHT_GAIN * tint * np.minimum(x, 1.4)
+        gains.append(cv2.LUT(lm8, np.clip(g * 128.0, 0, 255).astype(np.uint8)))
+    return cv2.multiply(tex.image, cv2.merge(gains), scale=1.0 / 128.0)
+
+
+def _wet_image(tex: GroundTexture) -> NDArray[np.uint8]:
+    """The texture after rain: everything darker, asphalt most, with glossy puddles on the road."""
+    kind = tex.kind if tex.kind is not None else np.zeros(tex.image.shape[:2], np.uint8)
+    lut = np.zeros(256, np.uint8)
+    lut[:3] = [int(0.85 * 128), int(0.78 * 128), int(0.66 * 128)]  # grass, walkway, road
+    gain = cv2.LUT(kind, lut)
+    img = cv2.multiply(tex.image, cv2.merge([gain, gain, gain]), scale=1.0 / 128.0)
+    tile = _noise_tile(tex.res_m)
+    tn = tile.shape[0]
+    ix0, iy0 = (round(v / tex.res_m) for v in tex.origin_xy_m)
+    tile = np.roll(tile, (-int(iy0 % tn), -int(ix0 % tn)), axis=(0, 1))
+    H, W = img.shape[:2]
+    rows = np.tile(tile, (1, -(-W // tn)))[:, :W]
+    sheen = np.array([150, 155, 164], np.float32)
+    for r in range(0, H, tn):
+        k = kind[r : r + tn]
+        puddle = (rows[: len(k)] > 0.3) & (k == 2)
+        block = img[r : r + tn]
+        block[puddle] = (0.5 * block[puddle] + 0.5 * sheen).astype(np.uint8)
+    return img
 
 
 class TextureCache:
-    """Keeps the texture levels of the current map; re-rasterises a level when the ego leaves its
-    centre region."""
+    """Keeps the texture levels of the current map and appearance; re-rasterises a level when the
+    ego leaves its centre region. Rain and night versions of a level are made on first use."""
 
     def __init__(self, levels: tuple[TextureLevel, ...] = TEXTURE_LEVELS) -> None:
         self.levels = levels
         self._map: StaticMap | None = None
+        self._appearance: Appearance = Appearance()
+        self._lights: NDArray[np.float64] | None = None
         self._tex: list[GroundTexture | None] = [None] * len(levels)
 
     def get(
-        self, static_map: StaticMap, ego_xy_m: tuple[float, float]
+        self,
+        static_map: StaticMap,
+        ego_xy_m: tuple[float, float],
+        appearance: Appearance | None = None,
+        condition: str = "day",
     ) -> tuple[GroundTexture, ...]:
-        """One texture per level for ``static_map``, each covering ``ego_xy_m`` comfortably."""
-        if self._map is not static_map:
+        """One texture per level for ``static_map``, each covering ``ego_xy_m`` comfortably, with
+        its ``condition`` image in ``variants`` (day: ``image`` itself)."""
+        ap = appearance if appearance is not None else self._appearance
+        if self._map is not static_map or ap != self._appearance:
+            if self._map is not static_map:
+                self._lights = None
             self._map = static_map
+            self._appearance = ap
             self._tex = [None] * len(self.levels)
         for k, lv in enumerate(self.levels):
             tex = self._tex[k]
@@ -387,8 +521,20 @@ class TextureCache:
                 cx, cy = tex.anchor_xy_m
                 if max(abs(ego_xy_m[0] - cx), abs(ego_xy_m[1] - cy)) <= lv.recentre_m:
                     continue
-            self._tex[k] = build_ground_texture(static_map, ego_xy_m, lv.half_size_m, lv.res_m)
-        return tuple(t for t in self._tex if t is not None)
+            self._tex[k] = build_ground_texture(static_map, ego_xy_m, lv.half_size_m, lv.res_m, ap)
+        out = tuple(t for t in self._tex if t is not None)
+        for tex in out:
+            if condition == "day" or condition in tex.variants:
+                continue
+            if condition == "night":
+                if self._lights is None:
+                    self._lights = street_lights(static_map)
+                tex.variants[condition] = _night_image(tex, self._lights)
+            elif condition == "rain":
+                tex.variants[condition] = _wet_image(tex)
+            else:
+                raise ValueError(f"condition must be one of {RENDER_CONDITIONS}, got {condition!r}")
+        return out
 
 
 #: Texture cache shared by renderers that are not given their own (one map texture per process).
@@ -425,8 +571,18 @@ def _face_rect(face: int, a0: float, a1: float, z0: float, z1: float) -> NDArray
     return np.array([[a0, -0.5, z0], [a1, -0.5, z0], [a1, -0.5, z1], [a0, -0.5, z1]])
 
 
+def _lamps(z0: float, z1: float) -> list[tuple[int, NDArray[np.float64], str]]:
+    """Head lamps on the front face, tail lamps on the rear face, at unit heights z0..z1."""
+    return [
+        (f, _face_rect(f, a0, a1, z0, z1), kind)
+        for f, kind in ((0, "head"), (1, "tail"))
+        for a0, a1 in ((-0.46, -0.28), (0.28, 0.46))
+    ]
+
+
 def _decals(category: str) -> tuple[tuple[int, NDArray[np.float64], str], ...]:
-    """Windows and wheels per category: (face index, (4, 3) unit-box polygon, 'glass' | 'tyre')."""
+    """Windows, wheels and lamps per category: (face index, (4, 3) unit-box polygon,
+    'glass' | 'tyre' | 'head' | 'tail')."""
     out: list[tuple[int, NDArray[np.float64], str]] = []
     if (
         category.startswith(("vehicle.car", "vehicle.emergency"))
@@ -442,6 +598,7 @@ def _decals(category: str) -> tuple[tuple[int, NDArray[np.float64], str], ...]:
             for f in (2, 3)
             for a0, a1 in ((0.22, 0.38), (-0.38, -0.22))
         ]
+        out += _lamps(0.36, 0.5)
     elif category.startswith("vehicle.bus"):
         out += [(0, _face_rect(0, -0.44, 0.44, 0.35, 0.88), "glass")]
         out += [(f, _face_rect(f, -0.45, 0.42, 0.45, 0.85), "glass") for f in (2, 3)]
@@ -450,6 +607,7 @@ def _decals(category: str) -> tuple[tuple[int, NDArray[np.float64], str], ...]:
             for f in (2, 3)
             for a0, a1 in ((0.28, 0.38), (-0.4, -0.3))
         ]
+        out += _lamps(0.1, 0.18)
     elif category.startswith(("vehicle.truck", "vehicle.trailer")):
         out += [(0, _face_rect(0, -0.42, 0.42, 0.5, 0.8), "glass")]
         out += [
@@ -457,6 +615,7 @@ def _decals(category: str) -> tuple[tuple[int, NDArray[np.float64], str], ...]:
             for f in (2, 3)
             for a0, a1 in ((0.3, 0.42), (-0.42, -0.3), (-0.28, -0.16))
         ]
+        out += _lamps(0.12, 0.2)
     return tuple(out)
 
 
@@ -466,12 +625,22 @@ class _Template:
 
     Rows 0-7: the corners; rows 8-11: the contact shadow (bottom corners grown by 0.15 m, which
     ``offset`` adds after scaling); then 4 rows per decal. ``polys``: (face, first row, kind) with
-    kind 0 body, 1 glass, 2 tyre; a polygon is drawn only when its face is front-facing.
+    kind 0 body, 1 glass, 2 tyre, 3 head lamp, 4 tail lamp; a polygon is drawn only when its face
+    is front-facing.
     """
 
     unit: NDArray[np.float64]  # (N, 3)
     offset: NDArray[np.float64]  # (N, 3) metres added after scaling by the box dims
     polys: tuple[tuple[int, int, int], ...]
+
+
+_DECAL_KINDS = {"glass": 1, "tyre": 2, "head": 3, "tail": 4}
+#: Lamp colours (RGB) by condition: lit at night (emissive: not darkened), unlit otherwise.
+_LAMPS = {
+    "day": ((205.0, 205.0, 196.0), (150.0, 28.0, 28.0)),
+    "rain": ((225.0, 222.0, 205.0), (190.0, 30.0, 28.0)),
+    "night": ((255.0, 252.0, 228.0), (255.0, 44.0, 32.0)),
+}
 
 
 @lru_cache(maxsize=64)
@@ -491,7 +660,7 @@ def _template(category: str) -> _Template:
     for f, poly, kind in _decals(category):
         unit.append(poly)
         offset.append(np.zeros((4, 3)))
-        polys.append((f, row, 1 if kind == "glass" else 2))
+        polys.append((f, row, _DECAL_KINDS[kind]))
         row += 4
     return _Template(np.concatenate(unit), np.concatenate(offset), tuple(polys))
 
@@ -575,10 +744,29 @@ class _CameraCache:
     row_fine: int  # rows from this one on have fine-level pixels
     row_coarse_end: int  # rows from this one on are fine level only
     row_clear: int  # rows from this one on have < 2 % haze (texture only, no blending)
+    looks: dict[str, _Look] = field(default_factory=dict)  # condition -> sky and haze
+
+
+@dataclass
+class _Look:
+    """Sky and haze of one condition for one camera (day: the fields of _CameraCache)."""
+
+    background: NDArray[np.uint8]
+    w_ground: NDArray[np.float32]
+    w_background: NDArray[np.float32]
+    row_clear: int
 
 
 _HORIZON = np.array([196.0, 206.0, 218.0])
 _ZENITH = np.array([92.0, 138.0, 204.0])
+#: Sky (horizon, zenith) and haze e-folding distance (m) of the rain and night looks: overcast
+#: grey and dense haze in rain; a dark sky at night where unlit ground fades into the dark.
+_SKIES = {
+    "rain": (np.array([168.0, 171.0, 176.0]), np.array([126.0, 130.0, 138.0]), 140.0),
+    "night": (np.array([26.0, 28.0, 38.0]), np.array([5.0, 7.0, 16.0]), 160.0),
+}
+#: Body shading per condition: (ambient share, directional share, overall gain).
+_BODY_LIGHT = {"rain": (0.75, 0.25, 0.78), "night": (1.0, 0.0, 0.13)}
 
 
 def _rows(mask: NDArray[np.bool_]) -> NDArray[np.int64]:
@@ -637,6 +825,16 @@ class CameraRenderer:
         row_fine = max(row_ground, int(rf[0]) if len(rf) else H)
         row_coarse_end = max(row_fine, int(rc[-1]) + 1 if len(rc) else row_ground)
         row_clear = max(row_ground, int(rh[-1]) + 1 if len(rh) else 0)
+        looks = {}
+        for cond, (horizon, zenith, haze_c) in _SKIES.items():
+            hz = np.where(ground, 1.0 - np.exp(-np.where(ground, dist, 0.0) / haze_c), 1.0)
+            rh_c = _rows(hz >= 0.02)
+            looks[cond] = _Look(
+                background=np.clip(horizon * (1 - t) + zenith * t, 0, 255).astype(np.uint8),
+                w_ground=(1.0 - hz).astype(np.float32),
+                w_background=hz.astype(np.float32),
+                row_clear=max(row_ground, int(rh_c[-1]) + 1 if len(rh_c) else 0),
+            )
         return _CameraCache(
             ground_xy_ego=np.stack([gx, gy], axis=-1).astype(np.float32),
             w_ground=(1.0 - haze).astype(np.float32),
@@ -648,35 +846,49 @@ class CameraRenderer:
             row_fine=row_fine,
             row_coarse_end=row_coarse_end,
             row_clear=row_clear,
+            looks=looks,
         )
 
     # -- ground ------------------------------------------------------------------------------------
 
     @staticmethod
     def _lookup(
-        tex: GroundTexture, A: NDArray[np.float64], ground_xy: NDArray[np.float32]
+        tex: GroundTexture,
+        A: NDArray[np.float64],
+        ground_xy: NDArray[np.float32],
+        condition: str = "day",
     ) -> NDArray[np.uint8]:
         """Texture colours at ego ground points (h, W, 2) given the ego->world 2-D pose ``A`` (3, 3)."""
         M = (tex.px_T_world() @ A)[:2].astype(np.float32)  # ego ground metres -> texel (col, row)
         maps = cv2.transform(ground_xy, M)
+        image = tex.variants.get(condition, tex.image)
+        border = tuple(int(v) for v in image[0, 0])  # the window's edge is grass (or its look)
         return cv2.remap(
-            tex.image,
+            image,
             maps,
             None,
             cv2.INTER_LINEAR,
             borderMode=cv2.BORDER_CONSTANT,
-            borderValue=_GRASS,
+            borderValue=border,
         )
 
     def _ground(
-        self, i: int, textures: tuple[GroundTexture, ...], world_T_ego: NDArray[np.float64]
+        self,
+        i: int,
+        textures: tuple[GroundTexture, ...],
+        world_T_ego: NDArray[np.float64],
+        condition: str = "day",
     ) -> NDArray[np.uint8]:
         """Ground + sky image of camera ``i`` (H, W, 3): fine texture near, coarse far, haze, sky."""
         c = self._caches[i]
         R = world_T_ego[:3, :3]
         planar = abs(R[2, 2] - 1.0) < 1e-9 and abs(world_T_ego[2, 3]) < 1e-9
         if not planar:
-            return self._ground_general(i, textures, world_T_ego)
+            return self._ground_general(i, textures, world_T_ego, condition)
+        look = c.looks.get(condition)
+        bg, w_g, w_b = (look.background, look.w_ground, look.w_background) if look else (
+            c.background, c.w_ground, c.w_background
+        )
         fine_tex, coarse_tex = textures[0], textures[-1]
         A = np.array(
             [
@@ -686,32 +898,37 @@ class CameraRenderer:
             ]
         )
         H = c.background.shape[0]
-        r0, rf, rc, r1 = c.row_ground, c.row_fine, c.row_coarse_end, c.row_clear
+        r0, rf, rc = c.row_ground, c.row_fine, c.row_coarse_end
+        r1 = look.row_clear if look else c.row_clear
         out = np.empty_like(c.background)
-        out[:r0] = c.background[:r0]
+        out[:r0] = bg[:r0]
         if r0 >= H:
             return out
         g = np.empty_like(out[r0:])  # ground colours of rows r0..H
         if rc > r0:  # coarse rows r0..rc
-            g[: rc - r0] = self._lookup(coarse_tex, A, c.ground_xy_ego[r0:rc])
+            g[: rc - r0] = self._lookup(coarse_tex, A, c.ground_xy_ego[r0:rc], condition)
         if rf < H:  # fine rows rf..H; rows rf..rc hold both levels: take fine where it applies
-            gf = self._lookup(fine_tex, A, c.ground_xy_ego[rf:])
+            gf = self._lookup(fine_tex, A, c.ground_xy_ego[rf:], condition)
             if rc > rf:
                 dst = g[rf - r0 : rc - r0]
                 cv2.copyTo(gf[: rc - rf], c.fine[rf:rc], dst)
             g[max(rc, rf) - r0 :] = gf[max(rc, rf) - rf :]
         if r1 > r0:
-            out[r0:r1] = cv2.blendLinear(
-                g[: r1 - r0], c.background[r0:r1], c.w_ground[r0:r1], c.w_background[r0:r1]
-            )
+            out[r0:r1] = cv2.blendLinear(g[: r1 - r0], bg[r0:r1], w_g[r0:r1], w_b[r0:r1])
         out[r1:] = g[r1 - r0 :]
         return out
 
     def _ground_general(
-        self, i: int, textures: tuple[GroundTexture, ...], world_T_ego: NDArray[np.float64]
+        self,
+        i: int,
+        textures: tuple[GroundTexture, ...],
+        world_T_ego: NDArray[np.float64],
+        condition: str = "day",
     ) -> NDArray[np.uint8]:
         """Slow path for a non-planar ego pose (pitched / raised): full ray-plane intersection."""
         m, c = self.models[i], self._caches[i]
+        haze_m = _SKIES[condition][2] if condition in _SKIES else self.lighting.haze_m
+        background = c.looks[condition].background if condition in c.looks else c.background
         world_T_cam = world_T_ego @ m.ego_T_cam
         o = world_T_cam[:3, 3]
         d = c.rays_ego.astype(np.float64) @ world_T_ego[:3, :3].T
@@ -721,19 +938,17 @@ class CameraRenderer:
         dist = np.hypot(gx - o[0], gy - o[1])
         ground = np.isfinite(s) & (dist < MAX_GROUND_M)
         gx, gy = np.where(ground, gx, o[0]), np.where(ground, gy, o[1])
-        haze = np.where(
-            ground, 1.0 - np.exp(-np.where(ground, dist, 0.0) / self.lighting.haze_m), 1.0
-        )
+        haze = np.where(ground, 1.0 - np.exp(-np.where(ground, dist, 0.0) / haze_m), 1.0)
         world_xy = np.stack([gx, gy], axis=-1).astype(np.float32)
         identity = np.eye(3)
-        g = self._lookup(textures[-1], identity, world_xy)
+        g = self._lookup(textures[-1], identity, world_xy, condition)
         cv2.copyTo(
-            self._lookup(textures[0], identity, world_xy),
+            self._lookup(textures[0], identity, world_xy, condition),
             (ground & (dist < FINE_TEXTURE_RANGE_M)).astype(np.uint8),
             g,
         )
         return cv2.blendLinear(
-            g, c.background, (1 - haze).astype(np.float32), haze.astype(np.float32)
+            g, background, (1 - haze).astype(np.float32), haze.astype(np.float32)
         )
 
     # -- boxes -------------------------------------------------------------------------------------
@@ -746,10 +961,13 @@ class CameraRenderer:
         corners_w: NDArray[np.float64],
         world_T_ego: NDArray[np.float64],
         lighting: Lighting,
+        condition: str = "day",
     ) -> None:
         """Paint contact shadows, then boxes far to near, into camera ``i``'s image.
 
         ``corners_w`` (B, 8, 3): world corners of ``boxes``, shared by all cameras of a frame.
+        In rain, faint mirror images of the bodies are blended into the wet ground first; at
+        night bodies are dark and lamps are lit.
         """
         if not boxes:
             return
@@ -791,6 +1009,8 @@ class CameraRenderer:
         if not items:
             return
         items.sort(key=lambda it: -it[0])
+        if condition == "rain":
+            self._draw_reflections(img, items, cam_T_world, fx, fy, cx, cy)
         # contact shadows first: they lie on the ground, under every box
         for _, _, verts, _, tpl, proj in items:
             if proj is not None:
@@ -798,6 +1018,11 @@ class CameraRenderer:
             else:
                 self._fill(img, fx, fy, cx, cy, verts[8:12], _SHADOW)
         amb = lighting.ambient
+        gain = 1.0
+        if condition in _BODY_LIGHT:
+            amb, directional, gain = _BODY_LIGHT[condition]
+            amb = amb / (amb + directional)
+        head_col, tail_col = _LAMPS.get(condition, _LAMPS["day"])
         for _, b, verts, pc, tpl, proj in items:
             half = 0.5 * b.dims
             sun_box = b.world_T_box[:3, :3].T @ sun
@@ -811,18 +1036,86 @@ class CameraRenderer:
                     shade = amb + (1 - amb) * max(0.0, float(lit[face]))
                     if face == 4:
                         shade = min(1.15, shade + 0.1)
-                    col = tuple(float(c) for c in np.minimum(b.colour * shade, 255))
+                    col = tuple(float(c) for c in np.minimum(b.colour * shade * gain, 255))
                 elif kind == 1:  # glass: dark, a little sky reflection on lit faces
-                    refl = 0.55 + 0.45 * max(0.0, float(lit[face]))
-                    col = (38 * refl + 20, 46 * refl + 22, 58 * refl + 26)
-                else:  # tyre
-                    col = (22.0, 22.0, 24.0)
+                    refl = (0.55 + 0.45 * max(0.0, float(lit[face]))) * gain
+                    col = (38 * refl + 20 * gain, 46 * refl + 22 * gain, 58 * refl + 26 * gain)
+                elif kind == 2:  # tyre
+                    col = (22.0 * gain, 22.0 * gain, 24.0 * gain)
+                else:  # lamps: lit at night, so not shaded
+                    col = head_col if kind == 3 else tail_col
                 if proj is not None:
                     cv2.fillPoly(
                         img, [proj[start : start + 4].reshape(-1, 1, 2)], col, cv2.LINE_8, shift=4
                     )
                 else:
                     self._fill(img, fx, fy, cx, cy, verts[start : start + 4], col)
+
+    def _draw_reflections(
+        self,
+        img: NDArray[np.uint8],
+        items: list,  # noqa: ANN001 (the (key, box, verts, pc, template, proj) tuples above)
+        cam_T_world: NDArray[np.float64],
+        fx: float,
+        fy: float,
+        cx: float,
+        cy: float,
+    ) -> None:
+        """Blend the mirror images of the box bodies (z -> -z, side faces) into the wet ground."""
+        layer = np.zeros_like(img)
+        for _, b, _, pc, tpl, _ in items:
+            if float(np.linalg.norm(pc[:2])) > 60.0:
+                continue
+            half = 0.5 * b.dims
+            px, py = float(pc[0]), float(pc[1])
+            visible = (px > half[0], px < -half[0], py > half[1], py < -half[1])
+            cam_T_box = cam_T_world @ b.world_T_box
+            R, t = cam_T_box[:3, :3], cam_T_box[:3, 3]
+            for face, (idx, _) in enumerate(_FACES[:4]):
+                if not visible[face]:
+                    continue
+                unit = _UNIT_CORNERS[list(idx)] * [1.0, 1.0, -0.8]
+                verts = (unit * b.dims) @ R.T + t
+                col = tuple(float(c) * 0.6 for c in b.colour)
+                self._fill(layer, fx, fy, cx, cy, verts, col)
+        mask = cv2.cvtColor(layer, cv2.COLOR_RGB2GRAY)
+        if cv2.countNonZero(mask):
+            cv2.copyTo(cv2.addWeighted(img, 0.65, layer, 0.35, 0.0), mask, img)
+
+    def _draw_light_pools(
+        self,
+        img: NDArray[np.uint8],
+        i: int,
+        world: WorldState,
+        world_T_ego: NDArray[np.float64],
+    ) -> None:
+        """Add the ground pools of head lamps (ego and every vehicle within 80 m) and tail lamps."""
+        m = self.models[i]
+        K = m.pix_T_cam
+        fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+        cam_T_world = invert_rigid(world_T_ego @ m.ego_T_cam)
+        ego_xy = world_T_ego[:2, 3]
+        ego_yaw = float(np.arctan2(world_T_ego[1, 0], world_T_ego[0, 0]))
+        sources = [(ego_xy + np.array([np.cos(ego_yaw), np.sin(ego_yaw)]) * 3.5, ego_yaw, 1.0, 1.8)]
+        for v in world.vehicles:
+            c = np.asarray(v.centre_xy_m, float)
+            if np.hypot(*(c - ego_xy)) < 80.0 and v.length_m > 1.0:
+                d = np.array([np.cos(v.heading_rad), np.sin(v.heading_rad)])
+                sources.append((c + d * 0.5 * v.length_m, v.heading_rad, 1.0, v.width_m))
+                sources.append((c - d * 0.5 * v.length_m, v.heading_rad + np.pi, 0.0, v.width_m))
+        layer = np.zeros_like(img)
+        for front_xy, yaw, is_head, width in sources:
+            d = np.array([np.cos(yaw), np.sin(yaw)])
+            n = np.array([-d[1], d[0]])
+            reach, spread, col = (22.0, 4.5, (64.0, 60.0, 46.0)) if is_head else (3.0, 0.6, (40.0, 5.0, 3.0))
+            w0 = 0.5 * width
+            quad = np.array([
+                front_xy + n * w0, front_xy + d * reach + n * (w0 + spread),
+                front_xy + d * reach - n * (w0 + spread), front_xy - n * w0,
+            ])  # fmt: skip
+            pts = np.concatenate([quad, np.full((4, 1), 0.02)], axis=1) @ cam_T_world[:3, :3].T + cam_T_world[:3, 3]
+            self._fill(layer, fx, fy, cx, cy, pts, col)
+        cv2.add(img, cv2.blur(layer, (5, 5)) if img.shape[0] >= 64 else layer, dst=img)
 
     @staticmethod
     def _fill(
@@ -846,12 +1139,30 @@ class CameraRenderer:
 
     # -- public ------------------------------------------------------------------------------------
 
-    def render(self, world: WorldState, lighting: Lighting | None = None) -> NDArray[np.uint8]:
-        """Render all cameras: (n_cams, H, W, 3) uint8 RGB, in the order of ``self.models``."""
+    def render(
+        self,
+        world: WorldState,
+        lighting: Lighting | None = None,
+        condition: str = "day",
+        appearance: Appearance | None = None,
+    ) -> NDArray[np.uint8]:
+        """Render all cameras: (n_cams, H, W, 3) uint8 RGB, in the order of ``self.models``.
+
+        ``condition`` (RENDER_CONDITIONS) picks the look: "day" as before; "rain": overcast sky,
+        dense haze, wet darker ground with glossy puddles and mirrored vehicles, lower contrast
+        and rain streaks; "night": dark sky, moonlight plus street-light pools, lit head and tail
+        lamps with their ground pools, and sensor noise. ``appearance``: the ground palette
+        (None keeps the texture cache's current one, initially the default palette).
+        """
+        if condition not in RENDER_CONDITIONS:
+            raise ValueError(f"condition must be one of {RENDER_CONDITIONS}, got {condition!r}")
         light = lighting or self.lighting
         world_T_ego = np.asarray(world.ego.world_T_ego, dtype=np.float64)
         textures = self.textures.get(
-            world.static_map, (float(world_T_ego[0, 3]), float(world_T_ego[1, 3]))
+            world.static_map,
+            (float(world_T_ego[0, 3]), float(world_T_ego[1, 3])),
+            appearance,
+            condition,
         )
         boxes = _boxes_of(world)
         corners_w = (
@@ -869,13 +1180,50 @@ class CameraRenderer:
         lut = None
         if abs(light.brightness - 1.0) > 1e-6:
             lut = np.clip(np.arange(256) * light.brightness, 0, 255).astype(np.uint8)
+        phase = int(round(world.time_s * 10.0))  # per-frame offsets of the noise / streak tiles
         for i in range(len(self.models)):
-            img = self._ground(i, textures, world_T_ego)
-            self._draw_boxes(img, i, boxes, corners_w, world_T_ego, light)
+            img = self._ground(i, textures, world_T_ego, condition)
+            if condition == "night":
+                self._draw_light_pools(img, i, world, world_T_ego)
+            self._draw_boxes(img, i, boxes, corners_w, world_T_ego, light, condition)
+            if condition != "day":
+                img = _weather_post(img, condition, phase * 7 + i * 131)
             if lut is not None:
                 img = cv2.LUT(img, lut)
             out[i] = img
         return out
+
+
+@lru_cache(maxsize=4)
+def _overlay_tiles(h: int, w: int) -> tuple[NDArray[np.uint8], NDArray[np.uint8], NDArray[np.uint8]]:
+    """(2h, 2w, 3) tiles: sensor noise (positive part, negative part) and rain streaks. Fixed
+    seed: per frame only the crop offset changes, which keeps the weather looks cheap."""
+    rng = np.random.default_rng(777)
+    noise = rng.normal(0.0, 7.0, (2 * h, 2 * w, 1)).astype(np.float32)
+    noise = noise + rng.normal(0.0, 3.0, (2 * h, 2 * w, 3)).astype(np.float32)  # luma + chroma
+    pos = np.clip(noise, 0, 255).astype(np.uint8)
+    neg = np.clip(-noise, 0, 255).astype(np.uint8)
+    streak = np.zeros((2 * h, 2 * w), np.uint8)
+    n = int(0.004 * h * w)
+    length = max(3, h // 12)
+    x0 = rng.integers(0, 2 * w, n)
+    y0 = rng.integers(0, 2 * h, n)
+    dx = (rng.uniform(0.1, 0.25, n) * length).astype(int)
+    for x, y, d, v in zip(x0, y0, dx, rng.integers(25, 70, n)):
+        cv2.line(streak, (int(x), int(y)), (int(x + d), int(y + length)), int(v), 1, cv2.LINE_AA)
+    return pos, neg, cv2.merge([streak, streak, streak])
+
+
+def _weather_post(img: NDArray[np.uint8], condition: str, phase: int) -> NDArray[np.uint8]:
+    """Image-space part of a look: rain lowers contrast and adds streaks; night adds sensor noise."""
+    h, w = img.shape[:2]
+    pos, neg, streak = _overlay_tiles(h, w)
+    dy, dx = (phase * 7919) % h, (phase * 104729) % w
+    if condition == "rain":
+        img = cv2.convertScaleAbs(img, alpha=0.8, beta=22)
+        return cv2.add(img, streak[dy : dy + h, dx : dx + w])
+    img = cv2.add(img, pos[dy : dy + h, dx : dx + w])
+    return cv2.subtract(img, neg[dy : dy + h, dx : dx + w])
 
 
 def vehicle_pixels(

@@ -16,10 +16,12 @@ import numpy as np
 from bevcar.contract import CONDITIONS, Condition, RadarPoints, SensorFrame, rig_radars
 from sim.sensors.camera import (
     CameraModel,
+    Appearance,
     CameraRenderer,
     Lighting,
     RigJitter,
     jitter_camera_models,
+    random_appearance,
     rig_camera_models,
 )
 from sim.sensors.radar import RadarConfig, RadarSimulator
@@ -44,6 +46,8 @@ class SensorRigConfig:
         condition: scene condition written into the frame ("day", "rain", "night").
         radar: radar model parameters.
         render_radar: False skips the radar (empty RadarPoints), e.g. for camera-only work.
+        randomise_appearance: draw a ground palette (road, marking, walkway, grass colours and
+            grain) per episode from the episode seed, like the calibration jitter.
     """
 
     width: int = 896
@@ -53,6 +57,7 @@ class SensorRigConfig:
     condition: Condition = "day"
     radar: RadarConfig = field(default_factory=RadarConfig)
     render_radar: bool = True
+    randomise_appearance: bool = False
 
     @staticmethod
     def named(size: str, **kw: Any) -> SensorRigConfig:
@@ -78,6 +83,13 @@ class SensorRig:
         self.radar = RadarSimulator(self.ego_T_radar, config.radar)
         self.episode_seed = episode_seed
         self.cameras = CameraRenderer(self._camera_models(episode_seed), config.lighting)
+        self.appearance = self._appearance(episode_seed)
+
+    def _appearance(self, seed: int) -> Appearance:
+        """The episode's ground palette: drawn from ``seed`` when configured, else the default."""
+        if not self.config.randomise_appearance:
+            return Appearance()
+        return random_appearance(np.random.default_rng([seed, 0xA11]))
 
     def _camera_models(self, seed: int) -> tuple[CameraModel, ...]:
         """The rig's cameras at the configured size, jittered from ``seed`` when configured."""
@@ -89,8 +101,9 @@ class SensorRig:
         return models
 
     def new_episode(self, episode_seed: int) -> None:
-        """Redraw the calibration jitter for a new episode (no-op without jitter)."""
+        """Redraw the calibration jitter and the palette for a new episode (each when configured)."""
         self.episode_seed = episode_seed
+        self.appearance = self._appearance(episode_seed)
         if self.config.jitter is not None:
             textures = self.cameras.textures  # the map texture does not depend on the calibration
             self.cameras = CameraRenderer(
@@ -115,11 +128,13 @@ class SensorRig:
         lighting: Lighting | None = None,
         meta: dict[str, Any] | None = None,
         condition: Condition | None = None,
+        appearance: Appearance | None = None,
     ) -> SensorFrame:
         """Render one keyframe. ``rng`` drives every random draw of this frame (radar noise, clutter,
         radar phases), so the same world and seed give an identical frame. ``lighting`` and
-        ``condition`` override the config for this frame (domain randomisation); ``meta`` is merged
-        into the frame's metadata."""
+        ``condition`` override the config for this frame (domain randomisation); the renderer draws
+        the condition (day, rain or night look); ``appearance`` sets the ground palette (None: keep
+        the current one); ``meta`` is merged into the frame's metadata."""
         cond = condition or self.config.condition
         if cond not in CONDITIONS:
             raise ValueError(f"condition must be one of {CONDITIONS}, got {cond!r}")
@@ -128,7 +143,7 @@ class SensorRig:
                 f"rng must be a numpy Generator (np.random.default_rng(seed)), got {type(rng).__name__}"
             )
         light = lighting or self.config.lighting
-        images = self.cameras.render(world, light)
+        images = self.cameras.render(world, light, cond, appearance or self.appearance)
         radar = self.radar.simulate(world, rng) if self.config.render_radar else None
         frame_meta = {
             "source": "sim",

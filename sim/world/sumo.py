@@ -395,9 +395,9 @@ class SumoWorld:
         """Start (or restart) the episode with ``seed`` (default: the scenario's) and return t = 1 step.
 
         Demand, the random ego route and SUMO's own randomness all derive from ``seed``, so the
-        same seed gives identical world states.
+        same seed gives identical world states. Raises SumoAlreadyRunningError while another
+        world of this process is live, ScenarioError for a network or scenario SUMO cannot run.
         """
-        _claim(self)
         seed = self.scenario.seed if seed is None else int(seed)
         self._reset_episode_state()
         self.event_log = []
@@ -415,6 +415,7 @@ class SumoWorld:
         routes = write_demand(self.scenario, self.net_file, seed, route)
         route_m = sum(net.getEdge(e).getLength() for e in route)
         args = self._sumo_args(seed, routes)
+        _claim(self)  # only now: a failure above leaves libsumo and its ownership untouched
         try:
             if self._running:
                 libsumo.load(args[1:])
@@ -424,9 +425,10 @@ class SumoWorld:
         except libsumo.TraCIException as exc:
             self._abandon()
             # SUMO rejected its inputs (network, additional or demand file): a scenario problem.
+            extra = ", ".join(str(p) for p in self.scenario.network.additional) or "none"
             raise ScenarioError(
-                f"{self.scenario.name}: SUMO could not load the scenario ({exc}); check the "
-                f"network {self.net_file} and the additional files {list(self.scenario.network.additional)}"
+                f"{self.scenario.name}: SUMO could not load the scenario ({exc}; SUMO's own message "
+                f"is on stderr); check the network {self.net_file} and the additional files: {extra}"
             ) from None
         except BaseException:
             self._abandon()
@@ -443,6 +445,7 @@ class SumoWorld:
             if EGO_ID in libsumo.vehicle.getIDList():
                 break
         else:
+            self._abandon()  # a half-started episode must not keep libsumo
             raise ScenarioError(
                 f"{self.scenario.name}: the ego could not be inserted within 5 s at edge {route[0]!r} "
                 f"pos {self.scenario.ego.depart_pos_m} m (blocked or too short an edge)"

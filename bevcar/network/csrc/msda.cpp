@@ -3,12 +3,16 @@
 // Same arithmetic as the plain-PyTorch reference (bevcar/network/deform_attn.py): bilinear
 // sampling with zero padding and align_corners=False, pixel = loc * size - 0.5, weighted by the
 // attention weights and summed over levels and points. Layouts (all contiguous):
-//   value     (N, S, M, D)   S = sum of H_l * W_l, levels flattened row-major and concatenated
+//   value     (N, M, S, D)   head-major: S = sum of H_l * W_l, levels flattened row-major and
+//                            concatenated. One head's maps (S * D values, ~2.5 MB for the
+//                            448 x 896 configs) stay in L2 while all its queries sample them;
+//                            the (N, S, M, D) layout made every corner read a cache miss.
 //   shapes    (L, 2) int64   (H_l, W_l);  starts (L,) int64 offset of each level in S
 //   loc       (N, Q, M, L, P, 2) normalised (x, y);  attn (N, Q, M, L, P)
 //   out       (N, Q, M, D)
-// The backward is parallel over (n, m) pairs: each pair owns the slice value[n, :, m, :], so the
-// scatter into grad_value needs no atomics and the result does not depend on the thread count.
+// Work is split over (n, m) pairs (the forward also over blocks of queries). In the backward
+// each pair owns the slab grad_value[n, m], so its scatter needs no atomics and the result does
+// not depend on the thread count.
 
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
@@ -67,7 +71,7 @@ void check_inputs(const torch::Tensor& value, const torch::Tensor& shapes, const
   TORCH_CHECK(loc.scalar_type() == value.scalar_type() && attn.scalar_type() == value.scalar_type(),
               "msda: value, locations and weights must share a dtype");
   TORCH_CHECK(shapes.scalar_type() == torch::kInt64 && starts.scalar_type() == torch::kInt64, "msda: int64 shapes");
-  TORCH_CHECK(loc.size(0) == value.size(0) && loc.size(2) == value.size(2) && loc.size(5) == 2, "msda: shape mismatch");
+  TORCH_CHECK(loc.size(0) == value.size(0) && loc.size(2) == value.size(1) && loc.size(5) == 2, "msda: shape mismatch");
   TORCH_CHECK(shapes.size(0) == loc.size(3) && starts.size(0) == loc.size(3), "msda: level count mismatch");
 }
 
@@ -76,32 +80,36 @@ void check_inputs(const torch::Tensor& value, const torch::Tensor& shapes, const
 torch::Tensor msda_forward(const torch::Tensor& value, const torch::Tensor& shapes, const torch::Tensor& starts,
                            const torch::Tensor& loc, const torch::Tensor& attn) {
   check_inputs(value, shapes, starts, loc, attn);
-  const int64_t N = value.size(0), S = value.size(1), M = value.size(2), D = value.size(3);
+  const int64_t N = value.size(0), M = value.size(1), S = value.size(2), D = value.size(3);
   const int64_t Q = loc.size(1), L = loc.size(3), P = loc.size(4);
   auto out = torch::zeros({N, Q, M, D}, value.options());
   const int64_t* hw = shapes.data_ptr<int64_t>();
   const int64_t* st = starts.data_ptr<int64_t>();
+  constexpr int64_t kQueryBlock = 512;
+  const int64_t n_qb = (Q + kQueryBlock - 1) / kQueryBlock;
   AT_DISPATCH_FLOATING_TYPES(value.scalar_type(), "msda_forward", [&] {
     const scalar_t* v = value.data_ptr<scalar_t>();
     const scalar_t* lc = loc.data_ptr<scalar_t>();
     const scalar_t* aw = attn.data_ptr<scalar_t>();
     scalar_t* o = out.data_ptr<scalar_t>();
-    const int64_t row = M * D;
-    const int64_t grain = std::max<int64_t>(1, 2048 / std::max<int64_t>(1, M * L * P));
-    at::parallel_for(0, N * Q, grain, [&](int64_t begin, int64_t end) {
+    // Consecutive chunks share a head, so the threads of one step read the same slab.
+    at::parallel_for(0, N * M * n_qb, 1, [&](int64_t begin, int64_t end) {
       Corners<scalar_t> c;
-      for (int64_t nq = begin; nq < end; ++nq) {
-        const int64_t n = nq / Q;
-        for (int64_t m = 0; m < M; ++m) {
-          scalar_t* op = o + (nq * M + m) * D;
-          const int64_t base = (nq * M + m) * L * P;
+      for (int64_t chunk = begin; chunk < end; ++chunk) {
+        const int64_t nm = chunk / n_qb, qb = chunk % n_qb;
+        const int64_t n = nm / M, m = nm % M;
+        const scalar_t* vh = v + nm * S * D;
+        const int64_t q_end = std::min(Q, (qb + 1) * kQueryBlock);
+        for (int64_t q = qb * kQueryBlock; q < q_end; ++q) {
+          const int64_t nqm = (n * Q + q) * M + m;
+          scalar_t* op = o + nqm * D;
           for (int64_t l = 0; l < L; ++l) {
             const int64_t H = hw[2 * l], W = hw[2 * l + 1];
-            const scalar_t* vl = v + ((n * S + st[l]) * M + m) * D;
+            const scalar_t* vl = vh + st[l] * D;
             for (int64_t p = 0; p < P; ++p) {
-              const int64_t i = base + l * P + p;
+              const int64_t i = (nqm * L + l) * P + p;
+              if (!corners(lc[2 * i], lc[2 * i + 1], H, W, D, c)) continue;
               const scalar_t a = aw[i];
-              if (!corners(lc[2 * i], lc[2 * i + 1], H, W, row, c)) continue;
               for (int k = 0; k < 4; ++k) {
                 if (!c.valid[k]) continue;
                 const scalar_t wk = a * c.w[k];
@@ -122,7 +130,7 @@ std::vector<torch::Tensor> msda_backward(const torch::Tensor& value, const torch
                                          const torch::Tensor& attn, const torch::Tensor& grad_out_in) {
   check_inputs(value, shapes, starts, loc, attn);
   const auto grad_out = grad_out_in.contiguous();
-  const int64_t N = value.size(0), S = value.size(1), M = value.size(2), D = value.size(3);
+  const int64_t N = value.size(0), M = value.size(1), S = value.size(2), D = value.size(3);
   const int64_t Q = loc.size(1), L = loc.size(3), P = loc.size(4);
   TORCH_CHECK(grad_out.numel() == N * Q * M * D, "msda: grad_out has the wrong size");
   auto grad_value = torch::zeros_like(value);
@@ -138,7 +146,6 @@ std::vector<torch::Tensor> msda_backward(const torch::Tensor& value, const torch
     scalar_t* gv = grad_value.data_ptr<scalar_t>();
     scalar_t* gl = grad_loc.data_ptr<scalar_t>();
     scalar_t* ga = grad_attn.data_ptr<scalar_t>();
-    const int64_t row = M * D;
     at::parallel_for(0, N * M, 1, [&](int64_t begin, int64_t end) {
       Corners<scalar_t> c;
       for (int64_t nm = begin; nm < end; ++nm) {
@@ -148,10 +155,10 @@ std::vector<torch::Tensor> msda_backward(const torch::Tensor& value, const torch
           const scalar_t* g = go + nqm * D;
           for (int64_t l = 0; l < L; ++l) {
             const int64_t H = hw[2 * l], W = hw[2 * l + 1];
-            const int64_t lvl = ((n * S + st[l]) * M + m) * D;
+            const int64_t lvl = (nm * S + st[l]) * D;
             for (int64_t p = 0; p < P; ++p) {
               const int64_t i = (nqm * L + l) * P + p;
-              if (!corners(lc[2 * i], lc[2 * i + 1], H, W, row, c)) continue;
+              if (!corners(lc[2 * i], lc[2 * i + 1], H, W, D, c)) continue;
               const scalar_t a = aw[i];
               scalar_t dot[4] = {0, 0, 0, 0};
               for (int k = 0; k < 4; ++k) {

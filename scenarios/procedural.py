@@ -1,0 +1,217 @@
+"""Procedurally generated road networks, named ``procedural:KIND:SEED`` (KIND: grid, spider, rand).
+
+Why: a network learned from six hand-written scenarios does not transfer to unseen towns. Every
+seed draws a different netgenerate network (layout, lane counts and widths, junction control,
+sidewalks, crossings, speeds), car parks placed in free space beside the roads, and traffic
+(density, vehicle mix, pedestrians), so training sees many layouts of all seven map classes.
+Everything is a pure function of (kind, seed): the same name gives the same network, car parks and
+demand in any process (the network is built once and cached like any netgenerate scenario).
+
+Seeds below :data:`HELD_OUT_SEED_OFFSET` are for training; seeds from it on are held out for
+evaluation, so a held-out procedural network was never trained on.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+import numpy as np
+from shapely.geometry import LineString, Polygon
+from shapely.ops import unary_union
+
+from bevcar.contract.errors import ScenarioError
+from scenarios.build import NetworkSpec, build_network, cache_dir, is_drivable, read_net
+from scenarios.spec import DemandSpec, EgoSpec, Scenario, register_scenario_prefix
+
+#: Generator kinds (netgenerate modes).
+KINDS: tuple[str, ...] = ("grid", "spider", "rand")
+#: Junction controls drawn per network (all four give different stop-line / right-of-way layouts).
+JUNCTION_TYPES: tuple[str, ...] = ("traffic_light", "priority", "right_before_left", "allway_stop")
+#: Network seeds from here on are evaluation only; training draws seeds below it.
+HELD_OUT_SEED_OFFSET: int = 50_000
+PREFIX = "procedural"
+_VERSION = 1  # part of the car-park file name: bump when the generator below changes
+
+
+def procedural_name(kind: str, seed: int) -> str:
+    """The scenario name of one generated network (``procedural:grid:17``)."""
+    return f"{PREFIX}:{kind}:{int(seed)}"
+
+
+def parse_name(name: str) -> tuple[str, int]:
+    """(kind, seed) of ``procedural:KIND:SEED``; raises ScenarioError naming the allowed form."""
+    parts = name.split(":")
+    if len(parts) != 3 or parts[0] != PREFIX or parts[1] not in KINDS or not parts[2].isdigit():
+        raise ScenarioError(
+            f"bad procedural scenario name {name!r}; write procedural:KIND:SEED with KIND one of "
+            f"{list(KINDS)} and SEED a non-negative integer, e.g. procedural:grid:17"
+        )
+    return parts[1], int(parts[2])
+
+
+def _netgenerate_options(kind: str, rng: np.random.Generator, seed: int) -> tuple[tuple[str, str], ...]:
+    """netgenerate options of one network: layout by kind, then shared road parameters."""
+    opts: list[tuple[str, object]] = []
+    if kind == "grid":
+        opts += [
+            ("grid", "true"),
+            ("grid.x-number", int(rng.integers(3, 6))),
+            ("grid.y-number", int(rng.integers(3, 6))),
+            ("grid.x-length", round(float(rng.uniform(70, 170)), 1)),
+            ("grid.y-length", round(float(rng.uniform(70, 170)), 1)),
+            ("grid.attach-length", round(float(rng.uniform(40, 100)), 1)),
+        ]
+    elif kind == "spider":
+        opts += [
+            ("spider", "true"),
+            ("spider.arm-number", int(rng.integers(4, 8))),
+            ("spider.circle-number", int(rng.integers(2, 4))),
+            ("spider.space-radius", round(float(rng.uniform(60, 120)), 1)),
+        ]
+        if rng.random() < 0.3:
+            opts.append(("spider.omit-center", "true"))
+    else:
+        opts += [
+            ("rand", "true"),
+            ("rand.iterations", int(rng.integers(25, 70))),
+            ("rand.min-distance", round(float(rng.uniform(50, 80)), 1)),
+            ("rand.max-distance", round(float(rng.uniform(120, 220)), 1)),
+            ("rand.min-angle", round(float(rng.uniform(45, 80)), 1)),
+            ("rand.connectivity", round(float(rng.uniform(0.8, 0.98)), 2)),
+        ]
+        if rng.random() < 0.4:
+            opts.append(("rand.grid", "true"))
+    lanes = int(rng.choice([1, 2, 2, 3]))
+    # sidewalks are guessed on roads up to 13.89 m/s: most networks are urban, some are faster
+    speed = float(rng.uniform(11.0, 13.8)) if rng.random() < 0.85 else float(rng.uniform(16.0, 22.0))
+    opts += [
+        ("default.lanenumber", lanes),
+        ("default.lanewidth", round(float(rng.uniform(2.9, 3.8)), 2)),
+        ("default.speed", round(speed, 2)),
+        ("default-junction-type", JUNCTION_TYPES[int(rng.integers(len(JUNCTION_TYPES)))]),
+        ("sidewalks.guess", "true"),
+        ("default.sidewalk-width", round(float(rng.uniform(1.5, 3.5)), 2)),
+        ("crossings.guess", "true"),
+        ("default.crossing-width", round(float(rng.uniform(3.0, 5.0)), 2)),
+        ("no-turnarounds", "true"),
+        ("seed", seed),
+    ]
+    if lanes > 1 and rng.random() < 0.5:
+        opts.append(("random-lanenumber", "true"))  # lane counts drawn per edge in [1, lanes]
+    return tuple((k, str(v)) for k, v in opts)
+
+
+def _carpark_polygons(net_file: Path, rng: np.random.Generator, n: int) -> list[Polygon]:
+    """Up to ``n`` rectangular car parks beside random roads, clear of every lane and junction."""
+    net = read_net(net_file)
+    occupied = []
+    for edge in net.getEdges(withInternal=False):
+        for lane in edge.getLanes():
+            shape = np.asarray(lane.getShape(), dtype=np.float64)[:, :2]
+            if len(shape) >= 2:
+                occupied.append(LineString(shape).buffer(lane.getWidth() / 2.0 + 1.0))
+    for node in net.getNodes():
+        shape = node.getShape()
+        if shape is not None and len(shape) >= 3:
+            occupied.append(Polygon(np.asarray(shape)[:, :2]).buffer(2.0))
+    if not occupied:
+        return []
+    blocked = unary_union(occupied)
+    edges = sorted(
+        (e for e in net.getEdges(withInternal=False) if is_drivable(e) and e.getLength() > 40.0),
+        key=lambda e: e.getID(),
+    )
+    out: list[Polygon] = []
+    for _ in range(4 * n):
+        if len(out) >= n or not edges:
+            break
+        edge = edges[int(rng.integers(len(edges)))]
+        lanes = edge.getLanes()
+        right = np.asarray(lanes[0].getShape(), dtype=np.float64)[:, :2]
+        if len(right) < 2:
+            continue
+        line = LineString(right)
+        length = min(line.length * float(rng.uniform(0.4, 0.8)), 60.0)
+        start = float(rng.uniform(0.1, 0.9)) * (line.length - length)
+        a = np.asarray(line.interpolate(start).coords[0])
+        b = np.asarray(line.interpolate(start + length).coords[0])
+        d = (b - a) / (np.linalg.norm(b - a) + 1e-9)
+        normal = np.array([d[1], -d[0]])  # to the right of the driving direction
+        gap = lanes[0].getWidth() / 2.0 + float(rng.uniform(4.0, 7.0))  # beyond the sidewalk
+        depth = float(rng.uniform(12.0, 30.0))
+        rect = Polygon([a + normal * gap, b + normal * gap, b + normal * (gap + depth), a + normal * (gap + depth)])
+        free = rect.difference(blocked)
+        for other in out:
+            free = free.difference(other.buffer(2.0))
+        if free.is_empty:
+            continue
+        piece = max(getattr(free, "geoms", [free]), key=lambda g: g.area)
+        if piece.geom_type == "Polygon" and piece.area > 150.0:
+            out.append(piece.simplify(0.2))
+    return out
+
+
+def _write_carparks(path: Path, polys: list[Polygon]) -> None:
+    lines = ['<?xml version="1.0" encoding="UTF-8"?>', "<!-- generated by scenarios.procedural -->", "<additional>"]
+    for i, poly in enumerate(polys):
+        shape = " ".join(f"{x:.2f},{y:.2f}" for x, y in np.asarray(poly.exterior.coords)[:-1])
+        lines.append(f'    <poly id="carpark{i}" type="parking" color="0.5,0.5,0.5" fill="1" layer="0" shape="{shape}"/>')
+    lines.append("</additional>")
+    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    tmp.write_text("\n".join(lines) + "\n")
+    tmp.replace(path)  # atomic: concurrent builders never read a half file
+
+
+def procedural_scenario(kind: str, seed: int) -> Scenario:
+    """The scenario of network ``seed`` of ``kind``: built (cached) network, car parks, demand."""
+    if kind not in KINDS:
+        raise ScenarioError(f"unknown procedural kind {kind!r}; use one of {list(KINDS)}")
+    rng = np.random.default_rng([int(seed), KINDS.index(kind), 0xB0AD])
+    spec = NetworkSpec("netgenerate", options=_netgenerate_options(kind, rng, seed))
+    net_file = build_network(spec)
+    key = hashlib.sha256(f"{net_file}|{seed}|{kind}|v{_VERSION}".encode()).hexdigest()[:12]
+    add = cache_dir() / "nets" / net_file.parent.name / f"carparks-{key}.add.xml"
+    park_rng = np.random.default_rng([int(seed), KINDS.index(kind), 0xCA4])
+    if not add.is_file():
+        _write_carparks(add, _carpark_polygons(net_file, park_rng, int(park_rng.integers(2, 6))))
+    n_edges = len(read_net(net_file).getEdges(withInternal=False))
+    mix = rng.dirichlet([8.0, 0.6, 0.5, 0.4, 0.4, 0.3])
+    types = ("car", "van", "truck", "bus", "motorcycle", "bicycle")
+    demand = DemandSpec(
+        period_s=round(float(rng.uniform(0.5, 3.0)), 2),
+        initial_vehicles=int(rng.uniform(0.6, 2.0) * n_edges),
+        fringe_factor=5.0,
+        vehicle_mix=tuple((t, round(float(w), 3)) for t, w in zip(types, mix)),
+        sigma=round(float(rng.uniform(0.2, 0.7)), 2),
+        pedestrian_period_s=round(float(rng.uniform(2.0, 8.0)), 1),
+    )
+    return Scenario(
+        name=procedural_name(kind, seed),
+        network=NetworkSpec("netgenerate", options=spec.options, additional=(add,)),
+        demand=demand,
+        ego=EgoSpec(random_route_m=round(float(rng.uniform(400, 800)), 0)),
+        duration_s=60.0,
+        seed=int(seed),
+        description=f"procedural {kind} network, seed {seed}",
+    )
+
+
+def load_procedural(name: str) -> Scenario:
+    """:func:`procedural_scenario` of ``procedural:KIND:SEED`` (the load_scenario hook)."""
+    return procedural_scenario(*parse_name(name))
+
+
+def procedural_names(seeds: range | list[int], kinds: tuple[str, ...] = KINDS) -> list[str]:
+    """Scenario names for every (seed, kind), kinds interleaved: ``seeds`` must not mix train and held-out."""
+    seeds = list(seeds)
+    if seeds and (min(seeds) < HELD_OUT_SEED_OFFSET <= max(seeds)):
+        raise ScenarioError(
+            f"procedural seeds {min(seeds)}..{max(seeds)} straddle the held-out offset "
+            f"{HELD_OUT_SEED_OFFSET}; keep training seeds below it and evaluation seeds above"
+        )
+    return [procedural_name(k, s) for s in seeds for k in kinds]
+
+
+register_scenario_prefix(PREFIX, load_procedural)
