@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 
+from bevcar.contract import DEFAULT_GRID
 from sim.closedloop.perception import FunctionProvider
 from sim.closedloop.planner import Planner, PlannerConfig, RouteView, SLICE_M, default_ego_T_ref, idm_accel
 from bevcar.suite import EpisodeSpec, run_episode
@@ -18,8 +19,6 @@ def _straight_route(length_m: float = 60.0) -> RouteView:
 
 def _blob_ahead(ahead_m: float, lateral_m: float = 0.0) -> np.ndarray:
     """(8, 200, 200) BEV with drivable area everywhere and a car-size vehicle blob ``ahead_m`` in front."""
-    from bevcar.contract import DEFAULT_GRID
-
     probs = np.zeros((8, 200, 200), np.float32)
     probs[0] = 1.0
     xy = np.array([[ahead_m + dx, lateral_m + dy, 0.0] for dx in np.arange(0, 4.5, 0.25) for dy in np.arange(-0.9, 0.91, 0.25)])

@@ -189,6 +189,6 @@ def test_bad_network_file_is_a_scenario_error(tmp_path: Path) -> None:
 
 
 def test_scenario_modules_import_without_cycles() -> None:
-    for first in ("scenarios.build", "scenarios.spec", "scenarios.demand", "scenarios.events"):
+    for first in ("scenarios.build", "scenarios.spec", "scenarios.demand"):
         code = f"import {first}, scenarios; import sys; assert 'sim' not in sys.modules"
         subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

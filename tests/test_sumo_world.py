@@ -144,16 +144,18 @@ def test_one_owner_rule_errors_and_release(world_factory: list[SumoWorld]) -> No
         b.fault_text()
 
 
-def test_bad_network_is_a_scenario_error(tmp_path: Path) -> None:
+def test_bad_network_is_a_scenario_error(world_factory: list[SumoWorld], tmp_path: Path) -> None:
     bad = tmp_path / "broken.net.xml"
     bad.write_text("<net><edge id='a'")  # truncated XML
+    broken = SumoWorld(scenario_from_net(bad))
     with pytest.raises(ScenarioError, match=r"broken\.net\.xml.*not a readable SUMO network"):
-        SumoWorld(scenario_from_net(bad)).reset(0)
+        broken.reset(0)
     empty = tmp_path / "routes.net.xml"
     empty.write_text("<routes/>")
     with pytest.raises(ScenarioError, match=r"no road edges"):
         SumoWorld(scenario_from_net(empty)).reset(0)
     assert not libsumo.simulation.isLoaded()
+    assert _world(world_factory, "highway").reset(0).time_s > 0  # the failed world holds nothing
 
 
 def test_every_event_type_has_a_handler() -> None:

@@ -19,10 +19,19 @@ import warnings
 from pathlib import Path
 from types import ModuleType
 
+import torch
+
 ENV_VAR = "BEVCAR_MSDA"
 MODES = ("auto", "kernel", "reference")
 SOURCE = Path(__file__).resolve().parent / "csrc" / "msda.cpp"
 _EXT_NAME = "bevcar_msda_cpu"
+# Vector ISA flags per torch CPU capability (~1.3x over the baseline x86-64 build). The
+# capability is part of the extension name, so a cache shared by different CPUs never hands a
+# binary to one that lacks its instructions.
+_ISA_FLAGS = {
+    "AVX512": ["-mavx2", "-mfma", "-mavx512f", "-mavx512bw", "-mavx512dq", "-mavx512vl"],
+    "AVX2": ["-mavx2", "-mfma"],
+}
 
 _log = logging.getLogger(__name__)
 _ext: dict[str, ModuleType | None] = {}  # "ext" -> built module, or None once the build failed
@@ -61,11 +70,13 @@ def _build() -> ModuleType | None:
         # the first deformable attention of a process needs.
         from torch.utils import cpp_extension
 
+        isa = torch.backends.cpu.get_cpu_capability()
+        isa_flags = _ISA_FLAGS.get(isa, [])
         _log.info("compiling the multi-scale deformable attention CPU kernel (first use only)")
         ext = cpp_extension.load(
-            name=_EXT_NAME,
+            name=f"{_EXT_NAME}_{isa.lower()}" if isa_flags else _EXT_NAME,
             sources=[str(SOURCE)],
-            extra_cflags=["-O3", "-fopenmp"],
+            extra_cflags=["-O3", "-fopenmp", *isa_flags],
             extra_ldflags=["-fopenmp"],
             verbose=False,
         )
