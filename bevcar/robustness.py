@@ -1,27 +1,36 @@
 """Evaluate BEVCar under corruptions: ``python -m bevcar.robustness --corruption night``.
 
 With no dataset and no download it evaluates the project's shipped model on simulator frames it
-generates. Every (model, run, frame) result is appended to ``--out/records*.jsonl`` as soon as the
-frame is done, as raw IoU counts; the summary is always rebuilt from those counts, so a killed run
-restarted with ``--resume`` skips finished frames and ends with the same numbers. Records follow
-:mod:`bevcar.contract.records`: a last line without its newline was cut by a kill, so its frame
-is not counted as done; ``--resume`` cuts it and computes that frame again.
+generates, spread over scenarios and episodes (:mod:`bevcar.frames`); ``--net MAP.net.xml``
+evaluates on any SUMO network with random traffic and a random ego route, ``--data nuscenes`` on
+a nuScenes-format dataset. ``--preset robobev`` runs the RoboBEV / nuScenes-C corruption set at
+its three levels under its names.
 
-Scale-out: ``--shard K/N`` evaluates frames K, K+N, ... into its own records file; under torchrun
-(``torchrun --nproc-per-node G -m bevcar.robustness ...``) the shard is taken from RANK and
-WORLD_SIZE and each rank uses its own GPU. When all shards are done, run the same command once
-more with ``--resume`` (no shard) to merge them into the summary.
+Every argument is checked before anything is written to ``--out``; a bad one is one ``error:``
+line and exit status 2. Every (model, run, frame) result is appended to ``--out/records*.jsonl``
+as soon as the frame is done, as raw IoU counts; the summary is always rebuilt from those counts,
+so a killed run restarted with ``--resume`` skips finished frames and ends with the same numbers.
+Records follow :mod:`bevcar.contract.records`: a last line without its newline was cut by a kill,
+so its frame is not counted as done; ``--resume`` cuts it and computes that frame again. A run
+folder is locked while a process computes into it. ``run.json``, ``summary.json`` and every table
+caption name the weights (file, sha256, training provenance or UNTRAINED) and what was evaluated.
+
+Scale-out: ``--shard K/N`` evaluates frames K, K+N, ... into its own records file (one lock per
+shard); under torchrun (``torchrun --nproc-per-node G -m bevcar.robustness ...``) the shard is
+taken from RANK and WORLD_SIZE and each rank uses its own GPU. When all shards are done, run the
+same command once more with ``--resume`` (no shard) to merge them into the summary.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
 import time
-from collections import defaultdict
-from collections.abc import Callable, Sequence
+from collections import Counter, defaultdict
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,30 +39,45 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from bevcar.contract import MAP_CLASSES, SensorFrame, records
-from bevcar.contract.errors import FileFormatError, UsageError, run_cli
+from bevcar.contract import CONDITIONS, MAP_CLASSES, SensorFrame, records
+from bevcar.contract.errors import CheckpointError, FileFormatError, UsageError, run_cli
 from bevcar.data.nuscenes import check_dataroot
 from bevcar.data.pipeline import collate
-from bevcar.frames import DATA_SOURCES, DEFAULT_SCENARIOS, EvalFrames, eval_frames
-from bevcar.network.checkpoint import load_model
+from bevcar.frames import DATA_SOURCES, DEFAULT_SCENARIOS, MAX_SEED, EvalFrames, eval_stream, nuscenes_split
 from bevcar.network.config import PRESETS
+from bevcar.network.model import BEVCar
 from bevcar.predictor import batch_to_tensors
+from bevcar.provenance import caption_text, load_with_provenance
 from corruptions import CorruptionError, CorruptionStream, get_corruption, list_corruptions
+from corruptions.registry import PRESETS as CORRUPTION_PRESETS
+from corruptions.registry import ROBOBEV_LEVELS
 from metrics.iou import IoUAccumulator
 from metrics.robustness import mce, mean_relative_drop, mrr, relative_drop
 from reports.format import Column, Table, to_csv, to_latex, to_markdown, to_text
 from scenarios import ScenarioError, load_scenario
+from scenarios.spec import validate_scenario
+from sim.frame_source import EVAL_SEED_OFFSET
 
 PROG = "python -m bevcar.robustness"
+#: ``run.json["job"]``: how a resumed run recognises a folder this job wrote.
+JOB = "bevcar.robustness"
+#: Version of the run folder layout; a run of another version is not resumed into.
+RUN_FORMAT = 2
 CLEAN = "clean"
+DEFAULT_CORRUPTION = "night"
+#: Fields every record of this job holds (a folder whose records lack them is someone else's).
+RECORD_FIELDS = ("model", "run", "frame_index", "sums")
+#: How summaries and tables name a corruption preset's benchmark.
+PRESET_TITLES = {"robobev": "RoboBEV"}
 
 
 @dataclass(frozen=True)
 class RunKey:
-    """One evaluation condition: clean, or a corruption at a severity."""
+    """One evaluation condition: clean, or a corruption at a severity (and its benchmark name)."""
 
     corruption: str
     severity: int
+    label: str | None = None  #: e.g. "Brightness easy" for ``--preset robobev``
 
     @property
     def key(self) -> str:
@@ -62,7 +86,7 @@ class RunKey:
 
 @dataclass
 class EvalArgs:
-    """The parsed command line (validated)."""
+    """The parsed and validated command line (``prepare`` adds the models and the baseline)."""
 
     corruptions: list[str]
     severities: list[int]
@@ -80,15 +104,25 @@ class EvalArgs:
     shard: tuple[int, int] | None
     scenarios: list[str]
     baseline: Path | None
+    conditions: list[str] = field(default_factory=lambda: ["day"])
+    preset: str | None = None
     runs: list[RunKey] = field(default_factory=list)
+    loaded: dict[str, BEVCar] = field(default_factory=dict)
+    provenance: dict[str, dict[str, Any]] = field(default_factory=dict)
+    baseline_results: dict[str, Any] | None = None
 
     def identity(self) -> dict[str, Any]:
         """What must match between a run and its --resume (written to ``run.json``)."""
         return {
-            "corruptions": self.corruptions, "severities": self.severities, "data": self.data,
+            "job": JOB, "format": RUN_FORMAT,
+            "corruptions": self.corruptions, "severities": self.severities, "preset": self.preset,
+            "runs": [r.key for r in self.runs], "data": self.data,
             "dataroot": self.dataroot, "version": self.version, "split": self.split,
             "models": self.models, "checkpoint": self.checkpoint, "frames": self.frames,
-            "seed": self.seed, "scenarios": self.scenarios,
+            "seed": self.seed, "scenarios": self.scenarios, "conditions": self.conditions,
+            "weights": {
+                m: {k: p.get(k) for k in ("weights", "sha256", "trained")} for m, p in self.provenance.items()
+            },
         }  # fmt: skip
 
     @property
@@ -105,70 +139,134 @@ def build_parser() -> argparse.ArgumentParser:
         prog=PROG,
         description="Evaluate BEVCar clean and under corruptions; writes per-frame records and tables.",
     )
-    p.add_argument("--corruption", default="night", help="NAME[,NAME...] or 'all' (python -m corruptions list)")
-    p.add_argument("--severity", default="all", help="1-5, a list like 1,3,5, or 'all'")
+    p.add_argument("--corruption", help=f"NAME[,NAME...] or 'all' (python -m corruptions list); default {DEFAULT_CORRUPTION}")
+    p.add_argument("--severity", help="1-5, a list like 1,3,5, a range like 2-4, or 'all' (default)")
+    p.add_argument("--preset", choices=sorted(CORRUPTION_PRESETS), help="a benchmark's corruption set at its levels, under its names")
     p.add_argument("--data", default="sim", choices=list(DATA_SOURCES))
     p.add_argument("--dataroot", help="nuScenes root folder (with --data nuscenes)")
     p.add_argument("--version", default="v1.0-trainval", help="nuScenes version, e.g. v1.0-mini")
-    p.add_argument("--split", default="drn", help="nuScenes split: train, val, mini_val, drn (day/rain/night val)")
+    p.add_argument("--split", default="drn", help="nuScenes split: train, val, mini_val, drn (day/rain/night val), all")
     p.add_argument("--model", default="tiny", help="config name(s), comma separated (bevcar.network.config.PRESETS)")
     p.add_argument("--checkpoint", help="weights file (released BEVCar .pth or this project's .pt)")
-    p.add_argument("--frames", type=int, default=8, help="frames to evaluate (sim: generated; nuScenes: first N)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the corruptions and of the simulated scenes")
+    p.add_argument("--frames", default="8", help="frames to evaluate, spread over scenarios/episodes or the split; nuScenes: 'all'")
+    p.add_argument("--seed", type=int, default=0, help=f"seed of the corruptions and of the simulated scenes (0..{MAX_SEED - 1})")
     p.add_argument("--out", default="runs/robustness", help="output folder")
     p.add_argument("--resume", action="store_true", help="continue a killed run in --out")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
     p.add_argument("--shard", help="K/N: evaluate only frames K, K+N, ... (merge with --resume)")
-    p.add_argument("--scenarios", default=",".join(DEFAULT_SCENARIOS), help="sim scenarios (with --data sim)")
-    p.add_argument("--baseline", help="summary.json of a baseline run, for mCE")
+    p.add_argument("--scenarios", help=f"sim scenario names or YAML paths (default {','.join(DEFAULT_SCENARIOS)})")
+    p.add_argument("--net", metavar="NET.net.xml", help="evaluate on this SUMO network: random traffic and a random ego route")
+    p.add_argument("--conditions", default="day", help="sim: rendered conditions, each scenario in each in turn (day,rain,night)")
+    p.add_argument("--baseline", help="summary.json of a baseline run with the same corruptions, for mCE")
     return p
 
 
-def parse_args(argv: Sequence[str] | None) -> EvalArgs:
-    """The validated command line; bad input raises a BoundaryError that names the option."""
-    ns = build_parser().parse_args(argv)
-    names = list_corruptions() if ns.corruption == "all" else [c.strip() for c in ns.corruption.split(",") if c.strip()]
+def _names(text: str, option: str, what: str) -> list[str]:
+    """Comma-separated names; empty items dropped, an empty list or a repeated name refused."""
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise UsageError(f"{option} {text!r} names no {what}; give NAME[,NAME...]")
+    dupes = sorted({n for n in names if names.count(n) > 1})
+    if dupes:
+        raise UsageError(f"{option} names {dupes} more than once; give each {what} once")
+    return names
+
+
+def parse_severities(text: str) -> list[int]:
+    """``all``, ``3``, ``1,3,5``, ``2-4`` or ``1,3-5`` -> sorted severities in 1..5."""
+    if text == "all":
+        return [1, 2, 3, 4, 5]
+    out: set[int] = set()
+    for part in text.split(","):
+        lo, sep, hi = part.strip().partition("-")
+        try:
+            a = int(lo)
+            b = int(hi) if sep else a
+        except ValueError:
+            raise UsageError(f"--severity {text!r}: use 1-5, a list like 1,3,5, a range like 2-4, or 'all'") from None
+        if a > b:
+            raise UsageError(f"--severity {text!r}: the range {part.strip()} is empty; write LOW-HIGH, e.g. 1-3")
+        out.update(range(a, b + 1))
+    if not out or min(out) < 1 or max(out) > 5:
+        raise UsageError(f"--severity {text!r}: severities run from 1 to 5")
+    return sorted(out)
+
+
+def _corruption_runs(ns: argparse.Namespace) -> tuple[list[str], list[int], list[RunKey]]:
+    """(corruptions, severities, runs) of --corruption/--severity or of --preset."""
+    if ns.preset:
+        if ns.corruption is not None or ns.severity is not None:
+            raise UsageError(f"--preset {ns.preset} sets the corruptions and levels; drop --corruption/--severity")
+        table = CORRUPTION_PRESETS[ns.preset]
+        runs = [
+            RunKey(name, sev, f"{bench} {lvl}")
+            for bench, (name, sevs) in table.items()
+            for lvl, sev in zip(ROBOBEV_LEVELS, sevs, strict=True)
+        ]
+        return [name for name, _ in table.values()], sorted({r.severity for r in runs}), runs
+    text = DEFAULT_CORRUPTION if ns.corruption is None else ns.corruption
+    names = list_corruptions() if text == "all" else _names(text, "--corruption", "corruption")
+    resolved: dict[str, str] = {}
     for n in names:
         try:
-            get_corruption(n)
+            canonical = get_corruption(n).name
         except CorruptionError as err:
             raise UsageError(f"--corruption: {err}") from None
-    if ns.severity == "all":
-        sev = [1, 2, 3, 4, 5]
-    else:
+        if canonical in resolved:
+            raise UsageError(f"--corruption names {canonical!r} twice ({resolved[canonical]!r} and {n!r}); give it once")
+        resolved[canonical] = n
+    sev = parse_severities("all" if ns.severity is None else ns.severity)
+    return names, sev, [RunKey(c, s) for c in names for s in sev]
+
+
+def _scenarios(ns: argparse.Namespace) -> list[str]:
+    """The sim scenarios: --scenarios names/YAMLs plus a --net network, each checked."""
+    if ns.data != "sim":
+        if ns.net or ns.scenarios:
+            raise UsageError(f"--net and --scenarios choose simulated scenes; they do not apply to --data {ns.data}")
+        return []
+    names = [] if ns.scenarios is None and ns.net else _names(ns.scenarios or ",".join(DEFAULT_SCENARIOS), "--scenarios", "scenario")
+    for s in names:
+        if s.endswith((".net.xml", ".net.xml.gz")):
+            raise UsageError(f"--scenarios {s!r} is a SUMO network; pass it with --net")
         try:
-            sev = sorted({int(s) for s in ns.severity.replace("-", ",").split(",")})
-            if "-" in ns.severity:
-                lo, hi = (int(s) for s in ns.severity.split("-"))
-                sev = list(range(lo, hi + 1))
-        except ValueError:
-            raise UsageError(f"--severity {ns.severity!r}: use 1-5, a list like 1,3,5, or 'all'") from None
-    if not sev or any(s < 1 or s > 5 for s in sev):
-        raise UsageError(f"--severity {ns.severity!r}: severities run from 1 to 5")
-    models = [m.strip() for m in ns.model.split(",") if m.strip()]
-    for m in models:
-        if m not in PRESETS:
-            raise UsageError(f"--model {m!r} is unknown; choose from {sorted(PRESETS)}")
-    if ns.checkpoint and len(models) != 1:
-        raise UsageError("--checkpoint needs exactly one --model")
-    if ns.checkpoint and not Path(ns.checkpoint).is_file():
-        raise UsageError(f"--checkpoint {ns.checkpoint!r} does not exist")
-    if ns.frames <= 0:
-        raise UsageError("--frames must be positive")
-    scenarios = [s.strip() for s in ns.scenarios.split(",") if s.strip()]
+            load_scenario(s)
+        except ScenarioError as err:
+            raise UsageError(f"--scenarios: {err}") from None
+    if ns.net:
+        net = Path(ns.net).expanduser()
+        if not str(net).endswith((".net.xml", ".net.xml.gz")):
+            raise UsageError(f"--net {ns.net!r}: expected a SUMO network file ending in .net.xml or .net.xml.gz")
+        try:
+            validate_scenario(load_scenario(str(net)))
+        except ScenarioError as err:
+            raise UsageError(f"--net: {err}") from None
+        names.append(str(net.resolve()))
+    return names
+
+
+def _frames(ns: argparse.Namespace) -> int:
+    """--frames as a count; nuScenes 'all' is the split size, more than the split is refused."""
+    text = str(ns.frames).strip()
     if ns.data == "nuscenes":
         if not ns.dataroot:
             raise UsageError("--data nuscenes needs --dataroot (the folder holding the version folder, e.g. v1.0-mini)")
         check_dataroot(ns.dataroot, ns.version)  # a FileFormatError naming the folder and the fix
-    else:
-        if not scenarios:
-            raise UsageError("--scenarios is empty; give names like highway,urban_grid")
-        for s in scenarios:
-            try:
-                load_scenario(s)
-            except ScenarioError as err:
-                raise UsageError(f"--scenarios: {err}") from None
-    shard = None
+        n_split = len(nuscenes_split(str(ns.dataroot), ns.version, ns.split))
+        if text == "all":
+            return n_split
+    try:
+        n = int(text)
+    except ValueError:
+        raise UsageError(f"--frames {text!r}: give a positive number ('all' only with --data nuscenes)") from None
+    if n <= 0:
+        raise UsageError("--frames must be positive")
+    if ns.data == "nuscenes" and n > n_split:
+        raise UsageError(f"--frames {n}: split {ns.split!r} of {ns.version} has {n_split} samples; pass --frames {n_split} or 'all'")
+    return n
+
+
+def _shard(ns: argparse.Namespace) -> tuple[int, int] | None:
     if ns.shard:
         try:
             k, n = (int(v) for v in ns.shard.split("/"))
@@ -176,27 +274,167 @@ def parse_args(argv: Sequence[str] | None) -> EvalArgs:
             raise UsageError(f"--shard {ns.shard!r}: use K/N, e.g. 0/2") from None
         if not (0 <= k < n):
             raise UsageError(f"--shard {ns.shard!r}: need 0 <= K < N")
-        shard = (k, n)
-    elif int(os.environ.get("WORLD_SIZE", "1")) > 1:
-        shard = (int(os.environ.get("RANK", "0")), int(os.environ["WORLD_SIZE"]))
-    out = Path(ns.out)
+        return k, n
+    try:
+        world, rank = int(os.environ.get("WORLD_SIZE", "1")), int(os.environ.get("RANK", "0"))
+    except ValueError:
+        raise UsageError("WORLD_SIZE and RANK must be integers (as torchrun sets them)") from None
+    return (rank, world) if world > 1 else None
+
+
+def resolve_device(text: str) -> str:
+    """A device torch can use here: cpu, cuda, cuda:N, or auto (cuda if a GPU is visible)."""
+    if text == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        dev = torch.device(text)
+    except (RuntimeError, ValueError):
+        raise UsageError(f"--device {text!r} is not a device; use cpu, cuda, cuda:N or auto") from None
+    if dev.type == "cpu":
+        return text
+    if dev.type != "cuda":
+        raise UsageError(f"--device {text!r}: only cpu, cuda, cuda:N and auto are supported")
+    if not torch.cuda.is_available():
+        raise UsageError(f"--device {text}: no CUDA GPU is visible to torch here; use --device cpu or auto")
+    if dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise UsageError(f"--device {text}: only {torch.cuda.device_count()} GPU(s) visible (cuda:0..)")
+    return text
+
+
+def parse_args(argv: Sequence[str] | None) -> EvalArgs:
+    """The validated command line; bad input raises a BoundaryError that names the option.
+
+    Nothing is written here (see :func:`prepare` for the checks that load files).
+    """
+    ns = build_parser().parse_args(argv)
+    names, sev, runs = _corruption_runs(ns)
+    models = _names(ns.model, "--model", "model")
+    for m in models:
+        if m not in PRESETS:
+            raise UsageError(f"--model {m!r} is unknown; choose from {sorted(PRESETS)}")
+    if ns.checkpoint and len(models) != 1:
+        raise UsageError("--checkpoint needs exactly one --model")
+    if ns.checkpoint and Path(ns.checkpoint).is_dir():
+        raise UsageError(f"--checkpoint {ns.checkpoint!r} is a folder; pass the weights file inside it")
+    if ns.checkpoint and not Path(ns.checkpoint).is_file():
+        raise UsageError(f"--checkpoint {ns.checkpoint!r} does not exist")
+    if not 0 <= ns.seed < MAX_SEED:
+        raise UsageError(
+            f"--seed {ns.seed}: use 0..{MAX_SEED - 1} (episode seeds are {EVAL_SEED_OFFSET} + seed + episode; "
+            "other values reach the training seeds or SUMO's 32-bit seed limit)"
+        )
+    conditions = _names(ns.conditions, "--conditions", "condition")
+    bad = [c for c in conditions if c not in CONDITIONS]
+    if bad:
+        raise UsageError(f"--conditions {bad}: the renderer draws {list(CONDITIONS)}")
+    if ns.data != "sim" and conditions != ["day"]:
+        raise UsageError("--conditions applies to --data sim; nuScenes scenes come with their own")
+    scenarios = _scenarios(ns)
+    frames = _frames(ns)
+    shard = _shard(ns)
+    baseline = Path(ns.baseline) if ns.baseline else None
+    if baseline is not None and not baseline.is_file():
+        raise UsageError(f"--baseline {ns.baseline!r} does not exist (pass a run's summary.json)")
+    resolve_device(ns.device)
+    args = EvalArgs(
+        corruptions=names, severities=sev, data=ns.data, dataroot=ns.dataroot, version=ns.version,
+        split=ns.split, models=models, checkpoint=ns.checkpoint, frames=frames, seed=ns.seed,
+        out=Path(ns.out), resume=ns.resume, device=ns.device, shard=shard, scenarios=scenarios,
+        baseline=baseline, conditions=conditions, preset=ns.preset,
+    )  # fmt: skip
+    args.runs = [RunKey(CLEAN, 0)] + runs
+    return args
+
+
+# ----------------------------------------------------------------------------- checks that read files
+
+
+def _read_json(path: Path, what: str) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise FileFormatError(f"{path} is not valid JSON ({what}); restore it or choose another --out") from None
+
+
+def load_baseline(args: EvalArgs) -> dict[str, Any] | None:
+    """The baseline's results for this run's corruption runs (first model of its summary)."""
+    if args.baseline is None:
+        return None
+    try:
+        base = json.loads(args.baseline.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise UsageError(f"--baseline {str(args.baseline)!r} is not JSON; pass the summary.json of a baseline run") from None
+    results = base.get("results") if isinstance(base, dict) else None
+    if not isinstance(results, dict) or not results or not isinstance(next(iter(results.values())), dict):
+        raise UsageError(f"--baseline {str(args.baseline)!r} has no results; pass the summary.json of a {PROG} run")
+    model, bres = next(iter(results.items()))
+    missing = [r.key for r in args.runs if r.corruption != CLEAN and r.key not in bres]
+    if missing:
+        raise UsageError(
+            f"--baseline {str(args.baseline)!r} ({model}) lacks {missing[:6]}{' ...' if len(missing) > 6 else ''}; "
+            "pass the summary of a run with the same corruptions and severities"
+        )
+    return bres
+
+
+def check_run_folder(args: EvalArgs) -> None:
+    """Refuse to mix this run into another one in ``--out`` (read-only; repeated under the lock)."""
+    out = args.out
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {str(out)!r} is a file; pass a folder")
+    run_file = out / "run.json"
+    rec_files = sorted(out.glob("records*.jsonl")) if out.is_dir() else []
+    recs = [r for f in records.read_all(rec_files) for r in f.records]
+    foreign = next((r for r in recs if any(k not in r for k in RECORD_FIELDS)), None)
+    if foreign is not None:
+        raise UsageError(f"--out {str(out)!r} holds records that are not {PROG} records; choose another --out")
+    if not run_file.is_file():
+        if rec_files:
+            raise UsageError(f"--out {str(out)!r} holds records*.jsonl but no run.json: not a {PROG} run; choose another --out")
+        return
+    old = _read_json(run_file, "the run's arguments")
+    if not isinstance(old, dict) or old.get("job") != JOB or old.get("format") != RUN_FORMAT:
+        raise UsageError(
+            f"--out {str(out)!r} holds a run.json that this version of {PROG} did not write; choose another --out"
+        )
+    joins_existing = args.resume or args.shard is not None
+    if not joins_existing:
+        if recs:
+            raise UsageError(f"--out {str(out)!r} already holds a run; pass --resume or choose another --out")
+        return  # a run stopped before its first frame: start it again
+    mine = args.identity()
+    old_identity = {k: v for k, v in old.items() if k != "provenance"}
+    if old_identity != mine:
+        diff = sorted(k for k in old_identity.keys() | mine.keys() if old_identity.get(k) != mine.get(k))
+        raise UsageError(f"this command differs from the run in {str(out)!r} in {diff}")
+
+
+def check_out_writable(out: Path) -> None:
+    """Create ``--out`` (the last check, after every argument was accepted) and probe it."""
     try:
         out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write-test"
+        probe = out / f".write-test-{os.getpid()}"
         probe.write_text("")
         probe.unlink()
     except OSError as err:
         raise UsageError(f"--out {str(out)!r} is not writable ({err.strerror})") from None
-    baseline = Path(ns.baseline) if ns.baseline else None
-    if baseline is not None and not baseline.is_file():
-        raise UsageError(f"--baseline {ns.baseline!r} does not exist (pass a run's summary.json)")
-    args = EvalArgs(
-        corruptions=names, severities=sev, data=ns.data, dataroot=ns.dataroot, version=ns.version,
-        split=ns.split, models=models, checkpoint=ns.checkpoint, frames=ns.frames, seed=ns.seed,
-        out=out, resume=ns.resume, device=ns.device, shard=shard, scenarios=scenarios, baseline=baseline,
-    )  # fmt: skip
-    args.runs = [RunKey(CLEAN, 0)] + [RunKey(c, s) for c in names for s in sev]
-    return args
+
+
+def prepare(args: EvalArgs, log: Callable[[str], None] = print) -> None:
+    """Load the models and the baseline and check the run folder: every check before a write."""
+    args.device = _device(args)
+    for name in args.models:
+        try:
+            model, prov = load_with_provenance(name, args.checkpoint, args.device, seed=args.seed)
+        except CheckpointError as err:
+            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            raise CheckpointError(f"--checkpoint: {first}") from None
+        args.loaded[name] = model
+        args.provenance[name] = prov
+        log(prov["line"])
+    args.baseline_results = load_baseline(args)
+    check_run_folder(args)
+    check_out_writable(args.out)
 
 
 # ----------------------------------------------------------------------------- records
@@ -212,56 +450,53 @@ def read_records(out: Path) -> list[dict[str, Any]]:
     return [r for f in records.read_all(sorted(out.glob("records*.jsonl"))) for r in f.records]
 
 
-def _read_json(path: Path, what: str) -> Any:
-    try:
-        return json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        raise FileFormatError(f"{path} is not valid JSON ({what}); restore it or choose another --out") from None
+def _write_json_atomic(path: Path, obj: Any) -> None:
+    """Shards of one run write the same run.json: never let one read another's half-written file."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=str))
+    tmp.replace(path)
 
 
 # ----------------------------------------------------------------------------- evaluation
 
 
-def _check_run_folder(args: EvalArgs) -> None:
-    """Refuse to mix a new run into an old one; write ``run.json``."""
-    run_file = args.out / "run.json"
-    # Shards of one run share --out, so a shard may find its siblings' run.json and records.
-    joins_existing = args.resume or args.shard is not None
-    if run_file.is_file() and not joins_existing and any(args.out.glob("records*.jsonl")):
-        raise UsageError(f"--out {str(args.out)!r} already holds a run; pass --resume or choose another --out")
-    if joins_existing and run_file.is_file():
-        old = _read_json(run_file, "the run's arguments")
-        if old != args.identity():
-            diff = sorted(k for k in old.keys() | args.identity().keys() if old.get(k) != args.identity().get(k))
-            raise UsageError(f"this command differs from the run in {str(args.out)!r} in {diff}")
-    run_file.write_text(json.dumps(args.identity(), indent=1))
-
-
 def _device(args: EvalArgs) -> str:
-    device = args.device
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
+    device = resolve_device(args.device)
     if device.startswith("cuda") and args.shard and "LOCAL_RANK" in os.environ:
         device = f"cuda:{os.environ['LOCAL_RANK']}"
     return device
 
 
+@contextlib.contextmanager
+def run_locks(args: EvalArgs) -> Iterator[None]:
+    """Lock the run folder: a shard its own lock; an unsharded run (and the merge) every lock, so
+    it never computes while a shard of the same folder still does."""
+    if args.shard:
+        names = [f".lock-{args.shard[0]}-of-{args.shard[1]}"]
+    else:
+        names = [".lock"] + sorted(p.name for p in args.out.glob(".lock-*-of-*"))
+    with contextlib.ExitStack() as stack:
+        for name in names:
+            stack.enter_context(records.RunLock(args.out, name))
+        yield
+
+
 def evaluate(args: EvalArgs, log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Run (or resume) the evaluation and return the summary."""
-    lock_name = f".lock-{args.shard[0]}-of-{args.shard[1]}" if args.shard else ".lock"
-    with records.RunLock(args.out, lock_name):
-        _check_run_folder(args)
+    """Run (or resume) the evaluation of a prepared run and return the summary."""
+    with run_locks(args):
+        check_run_folder(args)  # again, now that no other process can write here
+        _write_json_atomic(args.out / "run.json", {**args.identity(), "provenance": _provenance(args)})
         _evaluate_locked(args, log)
     return summarise(args)
 
 
+def _provenance(args: EvalArgs) -> dict[str, Any]:
+    return {m: {k: v for k, v in p.items() if k != "line"} for m, p in args.provenance.items()}
+
+
 def _evaluate_locked(args: EvalArgs, log: Callable[[str], None]) -> None:
-    device = _device(args)
-    models = {}
-    for name in args.models:
-        model, line = load_model(name, args.checkpoint, device, seed=args.seed)
-        models[name] = model
-        log(line)
+    device = args.device
+    models = args.loaded
     image_hw = max(m.config.image_hw for m in models.values())  # collate resizes for the others
 
     rec_path = records_path(args)
@@ -276,8 +511,15 @@ def _evaluate_locked(args: EvalArgs, log: Callable[[str], None]) -> None:
     streams = {key: CorruptionStream(c, run_sev[key], seed=args.seed) for key, c in corr.items()}
     stats = {"forwards": 0, "image_encodes": 0}
     bar = tqdm(total=args.frames, desc="frames", unit="frame", file=sys.stderr, dynamic_ncols=True)
-    for index, (frame, target) in enumerate(eval_frames(args.source, image_hw)):
-        scene = str(frame.meta.get("scene", "scene"))
+    history = any(c.needs_history for c in corr.values())
+    index = -1
+    for frame, target, evaluated in eval_stream(args.source, image_hw, history=history):
+        if not evaluated:  # an earlier keyframe of the scene: history of the temporal corruptions
+            for stream in streams.values():
+                stream.push(frame)
+            continue
+        index += 1
+        where = _where(frame)
         mine = args.shard is None or index % args.shard[1] == args.shard[0]
         todo = [(m, r) for m in args.models for r in args.runs if mine and (m, r.key, index) not in done]
         recs: list[dict[str, Any]] = []
@@ -319,10 +561,10 @@ def _evaluate_locked(args: EvalArgs, log: Callable[[str], None]) -> None:
                 stats["forwards"] += 1
                 probs = torch.sigmoid(logits)[0].cpu().numpy()
                 acc = IoUAccumulator(model.output_grid)
-                acc.update(probs, target, frame.condition, scene=scene)
+                acc.update(probs, target, frame.condition, scene=where["scene"])
                 recs.append({
                     "model": mname, "run": run.key, "frame_index": index, "frame_id": frame.frame_id,
-                    "condition": frame.condition, "sums": acc.sums(),
+                    "condition": frame.condition, **where, "sums": acc.sums(),
                 })  # fmt: skip
         records.append(rec_path, recs)  # one fsynced write per frame: a kill loses at most this frame
         for key, stream in streams.items():
@@ -333,31 +575,88 @@ def _evaluate_locked(args: EvalArgs, log: Callable[[str], None]) -> None:
     (args.out / "speed.json").write_text(json.dumps(stats))
 
 
+def _where(frame: SensorFrame) -> dict[str, Any]:
+    """Where a frame comes from: scene, and for simulated frames scenario and episode seed."""
+    meta = frame.meta
+    out: dict[str, Any] = {"scene": str(meta.get("scene", meta.get("scene_name", "scene")))}
+    if "scenario" in meta:
+        out["scenario"] = str(meta["scenario"])
+    if "episode_seed" in meta:
+        out["episode_seed"] = int(meta["episode_seed"])
+    return out
+
+
+def evaluated_block(recs: Sequence[dict[str, Any]], data: str) -> dict[str, Any]:
+    """Exactly which frames the records cover: per scenario (sim) or scene (nuScenes), the frame
+    count, episode seeds and conditions, and the conditions overall."""
+    frames: dict[int, dict[str, Any]] = {}
+    for r in recs:
+        frames.setdefault(int(r["frame_index"]), r)
+    group_key = "scenario" if data == "sim" else "scene"
+    groups: dict[str, dict[str, Any]] = {}
+    for idx in sorted(frames):
+        r = frames[idx]
+        g = groups.setdefault(str(r.get(group_key, r.get("scene", "?"))), {"frames": 0, "conditions": Counter()})
+        g["frames"] += 1
+        g["conditions"][r.get("condition", "day")] += 1
+        if "episode_seed" in r:
+            g.setdefault("episode_seeds", set()).add(int(r["episode_seed"]))
+    out_groups = {
+        name: {**g, "conditions": dict(g["conditions"]), **({"episode_seeds": sorted(g["episode_seeds"])} if "episode_seeds" in g else {})}
+        for name, g in groups.items()
+    }  # fmt: skip
+    conditions = Counter(str(r.get("condition", "day")) for r in frames.values())
+    return {
+        "frames": len(frames),
+        "conditions": dict(conditions),
+        ("scenarios" if data == "sim" else "scenes"): out_groups,
+        "frame_ids": [frames[i].get("frame_id") for i in sorted(frames)],
+    }
+
+
 def summarise(args: EvalArgs) -> dict[str, Any]:
     """Merge all records into per-(model, run) results and robustness figures."""
+    recs = read_records(args.out)
     groups: dict[tuple[str, str], dict[int, dict[str, Any]]] = defaultdict(dict)
-    for r in read_records(args.out):
+    for r in recs:
         groups[(r["model"], r["run"])][r["frame_index"]] = r
     results: dict[str, dict[str, Any]] = {}
     complete = True
     for m in args.models:
         results[m] = {}
         for run in args.runs:
-            recs = groups.get((m, run.key), {})
-            if len(recs) < args.frames:
+            recs_mr = groups.get((m, run.key), {})
+            if len(recs_mr) < args.frames:
                 complete = False
             acc = None
-            for idx in sorted(recs):
-                part = IoUAccumulator.from_result({"sums": recs[idx]["sums"]})
+            for idx in sorted(recs_mr):
+                part = IoUAccumulator.from_result({"sums": recs_mr[idx]["sums"]})
                 acc = part if acc is None else acc.merge(part)
             if acc is not None:
                 res = acc.result()
                 res.pop("sums", None)
                 res["n_frames"] = acc.n_frames
                 results[m][run.key] = res
-    summary: dict[str, Any] = {"args": args.identity(), "complete": complete, "results": results}
+    summary: dict[str, Any] = {
+        "job": JOB, "args": args.identity(), "weights": _provenance(args),
+        "evaluated": evaluated_block(recs, args.data), "complete": complete, "results": results,
+    }  # fmt: skip
     summary["robustness"] = {m: robustness_block(results[m], args) for m in args.models}
+    if args.preset:
+        summary["preset"] = {
+            "name": args.preset, "benchmark": PRESET_TITLES.get(args.preset, args.preset),
+            "levels": list(ROBOBEV_LEVELS), "runs": {r.label: r.key for r in args.runs if r.label},
+        }  # fmt: skip
     return summary
+
+
+def _run_scores(res: dict[str, Any], args: EvalArgs, metric: str) -> dict[str, dict[int, float]]:
+    """{corruption: {severity: score}} of this run's corruption runs that have results."""
+    scores: dict[str, dict[int, float]] = {}
+    for r in args.runs:
+        if r.corruption != CLEAN and r.key in res and res[r.key].get(metric) is not None:
+            scores.setdefault(r.corruption, {})[r.severity] = res[r.key][metric]
+    return scores
 
 
 def robustness_block(res: dict[str, Any], args: EvalArgs) -> dict[str, Any]:
@@ -366,11 +665,7 @@ def robustness_block(res: dict[str, Any], args: EvalArgs) -> dict[str, Any]:
         return {}
     out: dict[str, Any] = {}
     for metric in ("vehicle_iou", "map_miou"):
-        scores = {
-            c: {s: res[f"{c}@{s}"][metric] for s in args.severities if f"{c}@{s}" in res}
-            for c in args.corruptions
-        }
-        scores = {c: v for c, v in scores.items() if v}
+        scores = _run_scores(res, args, metric)
         clean = res[CLEAN][metric]
         if not scores or not clean:
             continue
@@ -380,16 +675,9 @@ def robustness_block(res: dict[str, Any], args: EvalArgs) -> dict[str, Any]:
             "mean_relative_drop": mean_relative_drop(scores, clean),
             "mRR": mrr(scores, clean),
         }
-        if args.baseline is not None:
-            base = _read_json(args.baseline, "--baseline summary")
-            try:
-                bres = next(iter(base["results"].values()))
-                bscores = {c: {s: bres[f"{c}@{s}"][metric] for s in scores[c]} for c in scores}
-            except (KeyError, TypeError, StopIteration, AttributeError) as err:
-                raise FileFormatError(
-                    f"--baseline {args.baseline}: lacks results for {err} (pass the summary.json of a "
-                    "run with the same corruptions and severities)"
-                ) from None
+        if args.baseline_results is not None:
+            bres = args.baseline_results  # every key was checked by load_baseline
+            bscores = {c: {s: bres[f"{c}@{s}"][metric] for s in v} for c, v in scores.items()}
             block["mCE"] = mce(scores, bscores)
         out[metric] = block
     return out
@@ -398,12 +686,31 @@ def robustness_block(res: dict[str, Any], args: EvalArgs) -> dict[str, Any]:
 # ----------------------------------------------------------------------------- output
 
 
+def evaluated_text(ev: dict[str, Any], args: dict[str, Any]) -> str:
+    """The caption phrase that says what was evaluated."""
+    conds = ", ".join(f"{c} {n}" for c, n in ev.get("conditions", {}).items())
+    if "scenarios" in ev:
+        parts = []
+        for name, g in ev["scenarios"].items():
+            seeds = ", ".join(str(s) for s in g.get("episode_seeds", []))
+            parts.append(f"{Path(name).name} {g['frames']} (episode seeds {seeds})")
+        where = "; ".join(parts)
+    else:
+        where = f"{len(ev.get('scenes', {}))} scenes of {args.get('version')}/{args.get('split')}"
+    return f"Evaluated {ev.get('frames', 0)} frames: {where}; conditions {conds}."
+
+
 def summary_table(summary: dict[str, Any]) -> Table:
     """One row per (model, run): vehicle IoU, rings, conditions, each map class, mIoU both ways."""
+    preset = summary.get("preset") or {}
+    labels = {key: label for label, key in preset.get("runs", {}).items()}
     rows = []
     for m, runs in summary["results"].items():
         for key, r in runs.items():
-            row: dict[str, Any] = {"model": m, "run": key, "frames": r["n_frames"], "vehicle": r["vehicle_iou"]}
+            row: dict[str, Any] = {"model": m, "run": key}
+            if labels:
+                row[preset.get("benchmark", "benchmark")] = labels.get(key, "clean" if key == CLEAN else "")
+            row.update({"frames": r["n_frames"], "vehicle": r["vehicle_iou"]})
             for ring, v in r["vehicle_iou_rings"].items():
                 row[f"veh {ring}"] = v
             for cond in ("day", "rain", "night"):
@@ -414,12 +721,14 @@ def summary_table(summary: dict[str, Any]) -> Table:
             row["map mIoU"] = r["map_miou"]
             row["map mIoU (official)"] = r["map_miou_official"]
             rows.append(row)
-    cols = list(rows[0].keys()) if rows else []
+    cols = list(rows[0].keys()) if rows else ["model", "run"]
+    weights = "; ".join(caption_text(p) for p in summary.get("weights", {}).values())
     return Table(
         columns=[Column(c, decimals=(0 if c == "frames" else 1)) for c in cols],
         rows=rows,
         caption="BEV IoU (%) clean and under corruptions. map mIoU: mean over all 7 classes; "
-        "(official): mean over classes with non-zero IoU, as the official eval.py.",
+        "(official): mean over classes with non-zero IoU, as the official eval.py. "
+        f"{evaluated_text(summary.get('evaluated', {}), summary.get('args', {}))} Weights: {weights}.",
         label="tab:robustness",
     )
 
@@ -436,6 +745,7 @@ def write_outputs(summary: dict[str, Any], out: Path) -> Table:
 def _run(argv: Sequence[str] | None) -> int:
     t0 = time.perf_counter()
     args = parse_args(argv)
+    prepare(args)
     summary = evaluate(args)
     table = write_outputs(summary, args.out)
     print(to_text(table))

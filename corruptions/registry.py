@@ -504,3 +504,28 @@ def get_corruption(name: str, order: str = "stage") -> Corruption:
 def compose_names(names: Sequence[str], order: str = "given") -> Corruption:
     """Composite from a list of registry names (given order by default)."""
     return get_corruption("+".join(names), order=order)
+
+
+# --- benchmark presets --------------------------------------------------------------------------
+
+#: RoboBEV / nuScenes-C levels, in the benchmark's order of difficulty.
+ROBOBEV_LEVELS: tuple[str, ...] = ("easy", "mid", "hard")
+#: The RoboBEV / nuScenes-C camera corruption set (Xie et al., arXiv 2304.06719,
+#: ``corruptions/project/config/nuscenes_c.py``) in the order of its tables: benchmark name ->
+#: (registry name, our severities for easy / mid / hard). The levels map RoboBEV's arguments onto
+#: our 1..5 tables (docs/corruptions.md, "Severity scale and mapping to anchors"): LowLight and
+#: ColorQuant index their parameter lists differently from ImageNet-C, hence 3/4/5 for both; Snow
+#: is run at 1/2/3; Fog is ImageNet-C's plasma fog (fog_plasma), not our depth fog. CameraCrash
+#: asks for 2/4/5 cameras (RoboBEV draws them with replacement, so it drops fewer on average).
+ROBOBEV_PRESET: dict[str, tuple[str, tuple[int, int, int]]] = {
+    "Camera Crash": ("camera_crash", (2, 4, 5)),
+    "Frame Lost": ("frame_lost", (2, 4, 5)),
+    "Color Quant": ("color_quant", (3, 4, 5)),
+    "Motion Blur": ("motion_blur", (2, 4, 5)),
+    "Brightness": ("brightness", (2, 4, 5)),
+    "Low Light": ("low_light", (3, 4, 5)),
+    "Fog": ("fog_plasma", (2, 4, 5)),
+    "Snow": ("snow", (1, 2, 3)),
+}
+#: Named corruption sets a sweep can run at once (``python -m bevcar.robustness --preset NAME``).
+PRESETS: dict[str, dict[str, tuple[str, tuple[int, int, int]]]] = {"robobev": ROBOBEV_PRESET}

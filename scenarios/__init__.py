@@ -14,14 +14,22 @@ Public API::
     suite_seeds(name_or_path="default") -> list[int]
 
 Scripted events are typed (:mod:`scenarios.events`: ``SpawnLead``, ``LeadBrake``, ``CutIn``,
-``StoppedVehicle``, all :class:`EventSpec`); the ego's id and body are in :mod:`scenarios.vehicles`.
+``StoppedVehicle``, ``CutOut``, ``SpawnVehicle``, all :class:`EventSpec`); the ego's id and body are in :mod:`scenarios.vehicles`.
 Module order (no cycles): vehicles -> events -> build (network, routes) -> spec (schema, loading)
 -> demand (the per-episode routes file).
 """
 
 from __future__ import annotations
 
-from scenarios.events import EVENT_TYPES, CutIn, LeadBrake, SpawnLead, StoppedVehicle
+from scenarios.events import (
+    EVENT_TYPES,
+    CutIn,
+    CutOut,
+    LeadBrake,
+    SpawnLead,
+    SpawnVehicle,
+    StoppedVehicle,
+)
 from scenarios.spec import (
     SCENARIO_DIR,
     SUITE_DIR,
@@ -47,6 +55,7 @@ __all__ = [
     "SCENARIO_DIR",
     "SUITE_DIR",
     "CutIn",
+    "CutOut",
     "DemandSpec",
     "EgoSpec",
     "EventSpec",
@@ -56,6 +65,7 @@ __all__ = [
     "Scenario",
     "ScenarioError",
     "SpawnLead",
+    "SpawnVehicle",
     "StoppedVehicle",
     "list_scenarios",
     "list_suites",

@@ -195,11 +195,13 @@ def random_route(
     rng: np.random.Generator,
     max_tries: int = 50,
     min_start_edge_m: float = 20.0,
+    dirs: tuple[str, ...] = (),
 ) -> tuple[str, ...]:
     """A random connected route of at least ``length_m`` (avoiding U-turns), or the longest found.
 
     The first edge is at least ``min_start_edge_m`` long (where the net has such edges) so that the
-    ego can be inserted at its departure position.
+    ego can be inserted at its departure position. ``dirs`` (SUMO connection directions, e.g.
+    ``("s", "r")``): only turns with one of these directions are taken; empty = any.
     """
     drivable = sorted(
         (e for e in net.getEdges(withInternal=False) if is_drivable(e)), key=lambda e: e.getID()
@@ -214,7 +216,13 @@ def random_route(
         route, total, seen = [edge], edge.getLength(), {edge.getID()}
         while total < length_m:
             nxt = sorted(
-                (e for e in edge.getOutgoing() if is_drivable(e) and e.getID() not in seen),
+                (
+                    e
+                    for e, conns in edge.getOutgoing().items()
+                    if is_drivable(e)
+                    and e.getID() not in seen
+                    and (not dirs or any(c.getDirection() in dirs for c in conns))
+                ),
                 key=lambda e: e.getID(),
             )
             no_uturn = [e for e in nxt if e.getToNode() != edge.getFromNode()]

@@ -16,7 +16,7 @@ import yaml
 
 from bevcar.contract.errors import ScenarioError
 from scenarios.build import NetworkSpec, build_network, check_route, read_net
-from scenarios.events import EVENT_PARAMS, EventSpec, StoppedVehicle, parse_event
+from scenarios.events import EVENT_PARAMS, EventSpec, parse_event
 from scenarios.vehicles import VEHICLE_TYPES
 
 SCENARIO_DIR: Path = Path(__file__).resolve().parent
@@ -76,7 +76,16 @@ _FLOW_KEYS = (
     "depart_lane",
     "depart_speed",
 )
-_EGO_KEYS = ("route", "random_route_m", "depart_pos_m", "depart_speed_mps", "depart_lane")
+_EGO_KEYS = (
+    "route",
+    "random_route_m",
+    "random_route_dirs",
+    "depart_pos_m",
+    "depart_speed_mps",
+    "depart_lane",
+)
+#: SUMO connection directions: straight, right, left, partial right / left, turnaround.
+_ROUTE_DIRS = ("s", "r", "l", "R", "L", "t")
 _SUITE_KEYS = ("name", "description", "scenarios", "seeds")
 
 
@@ -123,10 +132,15 @@ class DemandSpec:
 
 @dataclass(frozen=True)
 class EgoSpec:
-    """The ego's route and departure: ``route`` (edge ids) or ``random_route_m`` metres of random route."""
+    """The ego's route and departure: ``route`` (edge ids) or ``random_route_m`` metres of random route.
+
+    ``random_route_dirs``: the turn directions a random route may take (SUMO's connection ``dir``,
+    e.g. ``("s", "r")`` keeps it off permissive left turns); empty = any.
+    """
 
     route: tuple[str, ...] = ()
     random_route_m: float | None = None
+    random_route_dirs: tuple[str, ...] = ()
     depart_pos_m: float = 5.0
     depart_speed_mps: float = 0.0
     depart_lane: str = "best"
@@ -345,9 +359,18 @@ def _parse_ego(data: Any, src: str) -> EgoSpec:
         raise ScenarioError(
             f"{_where(src, 'ego.route')} must be a non-empty list of edge ids, got {route!r}"
         )
+    dirs = data.get("random_route_dirs", [])
+    if not isinstance(dirs, list) or any(d not in _ROUTE_DIRS for d in dirs):
+        raise ScenarioError(
+            f"{_where(src, 'ego.random_route_dirs')} must be a list of SUMO turn directions "
+            f"{list(_ROUTE_DIRS)}, got {dirs!r}"
+        )
+    if dirs and length is None:
+        raise ScenarioError(f"{_where(src, 'ego.random_route_dirs')} needs 'ego.random_route_m'")
     return EgoSpec(
         route=tuple(route or ()),
         random_route_m=_num(length, src, "ego.random_route_m", lo=1.0, allow_none=True),
+        random_route_dirs=tuple(dirs),
         depart_pos_m=_num(data.get("depart_pos_m", 5.0), src, "ego.depart_pos_m", lo=0.0),
         depart_speed_mps=_num(
             data.get("depart_speed_mps", 0.0), src, "ego.depart_speed_mps", lo=0.0
@@ -456,8 +479,10 @@ def validate_scenario(scn: Scenario) -> None:
             if not net.hasEdge(edge):
                 raise ScenarioError(f"{src}: demand.flows[{i}].{key} names unknown edge {edge!r}")
     for i, ev in enumerate(scn.events):
-        if isinstance(ev, StoppedVehicle) and ev.edge is not None and not net.hasEdge(ev.edge):
-            raise ScenarioError(f"{src}: events[{i}].edge names unknown edge {ev.edge!r}")
+        for key in ("edge", "to_edge"):
+            edge = getattr(ev, key, None)
+            if edge is not None and not net.hasEdge(edge):
+                raise ScenarioError(f"{src}: events[{i}].{key} names unknown edge {edge!r}")
 
 
 def scenario_from_net(

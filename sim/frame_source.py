@@ -44,6 +44,9 @@ class SimStreamSpec:
             vehicle sizes.
         conditions: (condition, share) pairs; each episode draws its condition from its seed and
             the renderer draws that look (day, rain or night; see sim.sensors.camera).
+        condition_cycle: evaluation streams: when set, episode e renders
+            ``condition_cycle[(e // len(scenarios)) % len(condition_cycle)]`` instead of a draw,
+            so every scenario is seen in every condition in turn (overrides ``conditions``).
     """
 
     scenarios: tuple[str, ...]
@@ -55,6 +58,7 @@ class SimStreamSpec:
     frames_per_episode: int = 8
     randomise: bool = False
     conditions: tuple[tuple[str, float], ...] = (("day", 1.0),)
+    condition_cycle: tuple[str, ...] = ()
 
 
 def sim_frames(spec: SimStreamSpec) -> Iterator[tuple[SensorFrame, BEVTarget]]:
@@ -77,7 +81,10 @@ def sim_frames(spec: SimStreamSpec) -> Iterator[tuple[SensorFrame, BEVTarget]]:
         name = spec.scenarios[episode % len(spec.scenarios)]
         ep_seed = spec.seed + episode
         rig.new_episode(ep_seed)
-        condition = episode_condition(spec.conditions, ep_seed)
+        if spec.condition_cycle:
+            condition = spec.condition_cycle[(episode // len(spec.scenarios)) % len(spec.condition_cycle)]
+        else:
+            condition = episode_condition(spec.conditions, ep_seed)
         world = SumoWorld(load_scenario(name))
         try:
             state = world.reset(seed=ep_seed)
@@ -103,7 +110,11 @@ def sim_frames(spec: SimStreamSpec) -> Iterator[tuple[SensorFrame, BEVTarget]]:
                     frame_id,
                     rng,
                     lighting=lighting,
-                    meta={"scene": f"{world.scenario.name}-{ep_seed}"},
+                    meta={
+                        "scene": f"{world.scenario.name}-{ep_seed}",
+                        "scenario": world.scenario.name,
+                        "episode_seed": ep_seed,
+                    },
                     condition=condition,
                 )
                 target = rasterize_target(state, frame.ego_T_cam[REF_CAMERA_INDEX])

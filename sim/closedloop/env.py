@@ -446,7 +446,7 @@ class SumoDriveEnv(gym.Env):
             progress_m=self.s_ego_m - prev_s_m,
             red_lights=red,
             collision=collision,
-            route_completed=rules.route_completed(self.s_ego_m, self.route.length_m, state.ego_active),
+            route_completed=rules.route_completed(self.s_ego_m + front_m, self.route.length_m, state.ego_active),
             offroad=rules.is_offroad(self.lat_m, state.ego.width_m, self.route.lane_width_m, self.s_ego_m, junctions),
             blocked=self._blocked.update(float(state.time_s), self.s_ego_m, waiting),
         )

@@ -75,9 +75,13 @@ def is_offroad(
     return beyond_m > OFFROAD_MARGIN_M and not near_junction
 
 
-def route_completed(s_m: float, route_length_m: float, ego_active: bool) -> bool:
-    """The ego reached the route end (or left the simulation at it)."""
-    return not ego_active or s_m >= route_length_m - ROUTE_END_MARGIN_M
+def route_completed(front_s_m: float, route_length_m: float, ego_active: bool) -> bool:
+    """The ego's front bumper reached the route end (or the ego left the simulation at it).
+
+    The front bumper, not the rear axle: a route often ends where the network does, and a body
+    that has to cross the end before the episode counts as done leaves the drivable area.
+    """
+    return not ego_active or front_s_m >= route_length_m - ROUTE_END_MARGIN_M
 
 
 class BlockedMonitor:

@@ -28,7 +28,14 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract import CAMERA_NAMES, invert_rigid, make_rigid, rig_cameras, transform_points
+from bevcar.contract import (
+    CAMERA_NAMES,
+    MAP_CLASSES,
+    invert_rigid,
+    make_rigid,
+    rig_cameras,
+    transform_points,
+)
 from sim.world.state import StaticMap, VehicleBox, WorldState
 
 #: Near clipping plane (metres along the optical axis).
@@ -1224,6 +1231,52 @@ def _weather_post(img: NDArray[np.uint8], condition: str, phase: int) -> NDArray
         return cv2.add(img, streak[dy : dy + h, dx : dx + w])
     img = cv2.add(img, pos[dy : dy + h, dx : dx + w])
     return cv2.subtract(img, neg[dy : dy + h, dx : dx + w])
+
+
+def class_texture(
+    static_map: StaticMap, centre_xy_m: tuple[float, float], half_size_m: float = 80.0, res_m: float = 0.1
+) -> GroundTexture:
+    """A world-aligned raster of where each map class is *painted* (bit c = MAP_CLASSES[c]), drawn
+    with the widths the ground texture uses (dividers as the painted 0.2 m line / 0.15 m dashes).
+    For measuring what the cameras see of each class (benchmarks/thin_classes.py)."""
+    c = np.asarray(centre_xy_m, dtype=np.float64)
+    ix0, iy0 = np.floor((c - half_size_m) / res_m).astype(np.int64)
+    n = int(round(2 * half_size_m / res_m)) + 1
+    origin = (float(ix0 * res_m), float(iy0 * res_m))
+    img = np.zeros((n, n, 3), np.uint8)
+    for bit, name in enumerate(MAP_CLASSES):
+        layer = np.zeros((n, n), np.uint8)
+        items = getattr(static_map, name)
+        if name == "lane_divider":
+            items = [d for line in items for d in _dashes(line, 3.0, 6.0)]
+        if name in ("lane_divider", "road_divider"):
+            pts = [_to_px(q, origin, res_m, 3) for q in items if len(q) >= 2]
+            th = max(1, round((0.15 if name == "lane_divider" else 0.2) / res_m))
+            if pts:
+                cv2.polylines(layer, pts, False, 1, thickness=th, shift=3)
+        else:
+            pts = [_to_px(q, origin, res_m, 3) for q in items if len(q) >= 3]
+            for q in pts:  # one at a time: cv2 XORs overlapping polygons of one call
+                cv2.fillPoly(layer, [q], 1, shift=3)
+        img[..., 0] |= layer << bit
+    return GroundTexture(img, origin, res_m, (float(c[0]), float(c[1])))
+
+
+def ground_classes(renderer: CameraRenderer, world: WorldState) -> NDArray[np.uint8]:
+    """(n_cams, H, W) bit masks of the map classes painted under each pixel (0 on sky; vehicles
+    are not drawn, so occluded ground counts as seen)."""
+    world_T_ego = np.asarray(world.ego.world_T_ego, dtype=np.float64)
+    tex = class_texture(world.static_map, (float(world_T_ego[0, 3]), float(world_T_ego[1, 3])))
+    R = world_T_ego[:3, :3]
+    A = np.array([[R[0, 0], R[0, 1], world_T_ego[0, 3]], [R[1, 0], R[1, 1], world_T_ego[1, 3]], [0, 0, 1]])
+    M = (tex.px_T_world() @ A)[:2].astype(np.float32)
+    out = []
+    for c in renderer._caches:
+        maps = cv2.transform(c.ground_xy_ego, M)
+        lab = cv2.remap(tex.image[..., 0], maps, None, cv2.INTER_NEAREST, borderValue=0)
+        lab[c.w_ground <= 0] = 0
+        out.append(lab)
+    return np.stack(out)
 
 
 def vehicle_pixels(

@@ -35,7 +35,7 @@ from highway_env.road.lane import LineType
 from numpy.typing import NDArray
 
 from bevcar.contract.errors import ScenarioError
-from sim.world.route import RoutePath
+from sim.world.route import RouteJunction, RoutePath
 from sim.world.state import (
     EGO_ID,
     EGO_REAR_AXLE_TO_CENTRE_M,
@@ -53,6 +53,17 @@ ENV_IDS: dict[str, str] = {
     "roundabout": "roundabout-v0",
     "intersection": "intersection-v1",
 }
+#: Episode length per scenario: at least 1.5 x what the oracle planner needs for the route
+#: (measured over seeds 0-9: highway 25 s, merge 24 s, roundabout 37 s, intersection 33 s).
+DURATION_S: dict[str, float] = {
+    "highway": 40.0,
+    "highway-fast": 40.0,
+    "merge": 40.0,
+    "roundabout": 60.0,
+    "intersection": 50.0,
+}
+#: Traffic of the intersection scenario (see HighwayWorld.__init__).
+INTERSECTION_TRAFFIC: dict[str, float] = {"initial_vehicle_count": 5, "spawn_probability": 0.25}
 _STEP_S = 0.1
 _ROUTE_MAX_M = 500.0
 
@@ -65,6 +76,22 @@ class HighwayScenario:
     duration_s: float = 40.0
     step_length_s: float = _STEP_S
     seed: int = 0
+
+
+def _gives_way(lane_index: Any) -> bool:
+    """Whether the ego gives way on entering this lane: the interior of intersection-v1 seen from
+    the ego's minor approach (``ir*`` -> ``il*``; the horizontal road has the right of way)."""
+    return (
+        bool(lane_index)
+        and str(lane_index[0]).startswith("ir")
+        and str(lane_index[1]).startswith("il")
+    )
+
+
+def _turns_around(lane: Any, nxt: Any) -> bool:
+    """Whether ``nxt`` starts heading back (> 120 degrees) against the end of ``lane``."""
+    d = float(nxt.heading_at(0.0)) - float(lane.heading_at(lane.length))
+    return abs((d + math.pi) % (2 * math.pi) - math.pi) > math.radians(120.0)
 
 
 def _flip(xy: Any) -> NDArray[np.float64]:
@@ -82,7 +109,7 @@ class HighwayWorld:
                 f"unknown highway-env scenario {name!r}; use one of {sorted(ENV_IDS)}"
             )
         os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # headless pygame (read at display init)
-        self.scenario = HighwayScenario(name, float(duration_s or 40.0))
+        self.scenario = HighwayScenario(name, float(duration_s or DURATION_S[name]))
         config = {
             "action": {"type": "ContinuousAction", "acceleration_range": (-6.0, 3.0), "steering_range": (-math.pi / 4, math.pi / 4)},
             "observation": {"type": "AttributesObservation", "attributes": ["time"]},
@@ -93,6 +120,11 @@ class HighwayWorld:
         }
         if name.startswith("highway"):
             config["vehicles_count"] = vehicles_count
+        if name == "intersection":
+            # highway-env's own density (10 + a spawn at p 0.6 per second) gridlocks its IDM
+            # vehicles in the junction about as often as not, whoever drives the ego; at this
+            # density crossing traffic (the challenger included) still meets the ego every episode
+            config.update(INTERSECTION_TRAFFIC)
         base = load_env_creator(gym.spec(ENV_IDS[name]).entry_point)
         # discrete-action reward / info code crashes with continuous actions (already in the
         # constructor's reset): a subclass without them
@@ -193,12 +225,16 @@ class HighwayWorld:
         pts: list[NDArray[np.float64]] = []
         speeds: list[float] = []
         total = 0.0
+        # (point index where the lane starts, lane length) of every give-way junction on the way
+        give_way: list[tuple[int, float]] = []
         route = list(getattr(ego, "route", None) or [])
         seen = set()
         for _ in range(40):
             lane = net.get_lane(index)
             s_start = float(lane.local_coordinates(ego.position)[0]) if not pts else 0.0
             ss = np.arange(max(0.0, s_start - 10.0), lane.length, 1.0)
+            if len(ss) and _gives_way(index):
+                give_way.append((sum(len(q) for q in pts), float(lane.length)))
             if len(ss):
                 p = np.array([lane.position(s, 0.0) for s in ss])
                 pts.append(p)
@@ -211,8 +247,8 @@ class HighwayWorld:
                 nxt = net.next_lane(index, route=route or None, position=ego.position, np_random=rng)
             except (KeyError, IndexError, ValueError):
                 break
-            if nxt == index or nxt in seen:
-                break
+            if nxt == index or nxt in seen or _turns_around(lane, net.get_lane(nxt)):
+                break  # the route ends here (the network's only way on is back where it came from)
             index = nxt
         xy = _flip(np.vstack(pts))
         seglen = np.linalg.norm(np.diff(xy, axis=0), axis=1)
@@ -220,7 +256,12 @@ class HighwayWorld:
         end = min(float(s[-1]), _ROUTE_MAX_M + 10.0)
         keep = s <= end + 1e-6
         width = float(net.get_lane(ego.lane_index).width_at(0.0))
-        return RoutePath(xy[keep], np.array(speeds)[keep], width, [], end_s_m=end)
+        junctions = [
+            RouteJunction(float(s[k]), "", -1, False, minor=True, length_m=length)
+            for k, length in give_way
+            if k < len(s) and s[k] <= end
+        ]
+        return RoutePath(xy[keep], np.array(speeds)[keep], width, junctions, end_s_m=end)
 
     # --- state ----------------------------------------------------------------------------------
 

@@ -30,9 +30,11 @@ rear / lateral) and nuPlan's at-fault rule (see :class:`sim.world.state.Collisio
 vehicles keep overlapping, so a contact is reported on every step until they separate; closed-loop
 metrics should end the episode on the first ego collision.
 
-Scripted events (``scenario.events``, typed in :mod:`scenarios.events`) fire at their ``at_s``
-through the dispatch table :data:`EVENT_HANDLERS`; what happened is appended to
-``SumoWorld.event_log``.
+Scripted events (``scenario.events``, typed in :mod:`scenarios.events`) are resolved per episode
+(parameters written as ranges are drawn from the episode seed, :meth:`EventSpec.resolve`) and fire
+at their ``at_s`` through the dispatch table :data:`EVENT_HANDLERS`; what happened is appended to
+``SumoWorld.event_log``. Events that wait for a condition (a cut-out's trigger gap, a stopped
+vehicle's release) poll it once per step.
 """
 
 from __future__ import annotations
@@ -54,7 +56,15 @@ from numpy.typing import NDArray
 from bevcar.contract.errors import ScenarioError, UsageError
 from scenarios.build import check_route, random_route, read_net, sumo_binary
 from scenarios.demand import write_demand
-from scenarios.events import CutIn, EventSpec, LeadBrake, SpawnLead, StoppedVehicle
+from scenarios.events import (
+    CutIn,
+    CutOut,
+    EventSpec,
+    LeadBrake,
+    SpawnLead,
+    SpawnVehicle,
+    StoppedVehicle,
+)
 from scenarios.spec import Scenario, load_scenario
 from sim.world.netmap import static_map
 from sim.world.state import (
@@ -294,6 +304,7 @@ class SumoWorld:
         self._time_s = 0.0
         self._events: list[EventSpec] = []
         self._timers: list[tuple[float, int, Callable[[], None]]] = []
+        self._pollers: list[Callable[[], bool]] = []
         self._on_insert: dict[str, Callable[[], None]] = {}
         self._type_info: dict[str, tuple[float, float, float, str]] = {}
         self._colour: dict[str, tuple[int, int, int]] = {}
@@ -411,6 +422,7 @@ class SumoWorld:
                 float(self.scenario.ego.random_route_m or 500.0),
                 np.random.default_rng([seed, 0xE60]),
                 min_start_edge_m=self.scenario.ego.depart_pos_m + 15.0,
+                dirs=self.scenario.ego.random_route_dirs,
             )
         routes = write_demand(self.scenario, self.net_file, seed, route)
         route_m = sum(net.getEdge(e).getLength() for e in route)
@@ -433,7 +445,10 @@ class SumoWorld:
         except BaseException:
             self._abandon()
             raise
-        self._events = list(self.scenario.events)
+        draws = np.random.default_rng([seed, 0xE7E])
+        self._events = sorted(
+            (ev.resolve(draws) for ev in self.scenario.events), key=lambda e: e.at_s
+        )
         self._log(
             f"ego route: {len(route)} edges, {route_m:.0f} m, from {route[0]!r} to {route[-1]!r}"
         )
@@ -756,6 +771,8 @@ class SumoWorld:
         self._timers = [t for t in self._timers if t[0] > self._time_s + eps]
         for _, _, fn in due:
             fn()
+        if self._pollers:
+            self._pollers = [poll for poll in self._pollers if not poll()]
 
     def _ego_lane_pos(self) -> tuple[str, int, float, int]:
         """(edge, lane index, lane position of the front bumper, route index) of the ego."""
@@ -921,16 +938,97 @@ class SumoWorld:
             except LookupError as exc:
                 self._log(f"stopped_vehicle: skipped ({exc})")
                 return
-            route = route[:1]
+            route = route[:1] if ev.hold_s is None else route
         vid = self._spawn(route, lane, pos, 0.0, ev.vtype, "stopped")
 
         def stay() -> None:
             libsumo.vehicle.setSpeedMode(vid, SPEED_MODE_SCRIPTED)
             libsumo.vehicle.setLaneChangeMode(vid, LANE_CHANGE_MODE_NONE)
             libsumo.vehicle.setSpeed(vid, 0.0)
+            if ev.hold_s is not None:
+                self._pollers.append(self._release_when_ego_waited(vid, ev.hold_s, ev.release_gap_m))
 
         self._on_insert[vid] = stay
         self._log(f"stopped_vehicle: {vid} on lane {route[0]}_{lane} at {pos:.1f} m")
+
+    def _release_when_ego_waited(self, vid: str, hold_s: float, gap_m: float) -> Callable[[], bool]:
+        """A poller: ``vid`` drives off once the ego has been within ``gap_m`` behind it for ``hold_s``."""
+        since: list[float] = []
+
+        def poll() -> bool:
+            if vid not in libsumo.vehicle.getIDList():
+                return True
+            if not since:
+                leader = libsumo.vehicle.getLeader(EGO_ID, gap_m) if self._ego_active else None
+                if leader and leader[0] == vid:
+                    since.append(self._time_s)
+                return False
+            if self._time_s - since[0] < hold_s - 1e-6:
+                return False
+            libsumo.vehicle.setSpeed(vid, -1.0)
+            libsumo.vehicle.setSpeedMode(vid, SPEED_MODE_DEFAULT)
+            self._log(f"stopped_vehicle: {vid} drives off after the ego waited {hold_s:.1f} s")
+            return True
+
+        return poll
+
+    def _cut_out(self, ev: CutOut) -> None:
+        """The ego's leader holds its speed and swerves out once close to the vehicle ahead of it."""
+        veh = libsumo.vehicle
+        leader = veh.getLeader(EGO_ID, ev.search_m)
+        if not leader or not leader[0]:
+            self._log("cut_out: skipped, no leader within search_m")
+            return
+        vid = leader[0]
+        speed = veh.getSpeed(vid)
+        veh.setSpeedMode(vid, SPEED_MODE_SCRIPTED)
+        veh.setLaneChangeMode(vid, LANE_CHANGE_MODE_NONE)
+        veh.setSpeed(vid, speed)
+        t_end = self._time_s + ev.timeout_s
+        shift = 1 if ev.side == "left" else -1
+        self._log(f"cut_out: {vid} armed at {speed:.1f} m/s, trigger gap {ev.trigger_gap_m:.1f} m")
+
+        def release() -> None:
+            if vid in veh.getIDList():
+                veh.setSpeed(vid, -1.0)
+                veh.setSpeedMode(vid, SPEED_MODE_DEFAULT)
+                veh.setLaneChangeMode(vid, LANE_CHANGE_MODE_DEFAULT)
+
+        def poll() -> bool:
+            if vid not in veh.getIDList():
+                return True
+            ahead = veh.getLeader(vid, ev.trigger_gap_m)
+            if not (ahead and ahead[0]):
+                if self._time_s < t_end:
+                    return False
+                self._log(f"cut_out: {vid} found nothing within {ev.trigger_gap_m:.1f} m, released")
+                release()
+                return True
+            lane = veh.getLaneIndex(vid) + shift
+            road = veh.getRoadID(vid)
+            if road.startswith(":") or not 0 <= lane < libsumo.edge.getLaneNumber(road):
+                self._log(f"cut_out: {vid} has no lane {lane} on {road!r}, released")
+                release()
+                return True
+            veh.changeLane(vid, lane, ev.duration_s)
+            self._log(f"cut_out: {vid} swerves to lane {lane}, {ahead[1]:.1f} m behind {ahead[0]}")
+            self._after(ev.duration_s + 2.0, release)
+            return True
+
+        self._pollers.append(poll)
+
+    def _spawn_vehicle(self, ev: SpawnVehicle) -> None:
+        route = [ev.edge]
+        if ev.to_edge is not None and ev.to_edge != ev.edge:
+            found = libsumo.simulation.findRoute(ev.edge, ev.to_edge, vType=ev.vtype)
+            if not found.edges:
+                self._log(f"spawn_vehicle: skipped, no route from {ev.edge!r} to {ev.to_edge!r}")
+                return
+            route = list(found.edges)
+        length = libsumo.lane.getLength(f"{ev.edge}_{ev.lane}")
+        vid = self._spawn(route, ev.lane, min(ev.pos_m, length - 1.0), ev.speed_mps, ev.vtype, "veh")
+        self._on_insert[vid] = lambda: None  # registered, so a blocked insertion is cancelled
+        self._log(f"spawn_vehicle: {vid} on lane {ev.edge}_{ev.lane} at {ev.pos_m:.1f} m, {ev.speed_mps:.1f} m/s")
 
 
 #: What each scripted event type does in the SUMO world (one handler per scenarios.events kind).
@@ -939,6 +1037,8 @@ EVENT_HANDLERS: dict[type[EventSpec], Callable[[SumoWorld, Any], None]] = {
     LeadBrake: SumoWorld._lead_brake,
     CutIn: SumoWorld._cut_in,
     StoppedVehicle: SumoWorld._stopped_vehicle,
+    CutOut: SumoWorld._cut_out,
+    SpawnVehicle: SumoWorld._spawn_vehicle,
 }
 
 
