@@ -10,6 +10,7 @@ ones the run used.
 from __future__ import annotations
 
 import hashlib
+import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -35,6 +36,13 @@ def sha256_file(path: Path | str) -> str:
     return h.hexdigest()
 
 
+def _looks_like_torch_save(path: Path) -> bool:
+    """torch.save writes a zip archive (PyTorch >= 1.6) or a pickle (protocol byte 0x80)."""
+    with open(path, "rb") as fh:
+        first = fh.read(1)
+    return first == b"\x80" or zipfile.is_zipfile(path)
+
+
 def resolve_weights(preset: str, checkpoint: str | Path | None) -> Path | None:
     """The file an entry point loads for ``preset``: ``checkpoint``, else the shipped weights, else
     None (seeded random weights)."""
@@ -44,6 +52,11 @@ def resolve_weights(preset: str, checkpoint: str | Path | None) -> Path | None:
             raise CheckpointError(f"--checkpoint {str(path)!r} is a folder; pass the weights file inside it")
         if not path.is_file():
             raise CheckpointError(f"--checkpoint {str(path)!r} does not exist")
+        if not _looks_like_torch_save(path):
+            raise CheckpointError(
+                f"--checkpoint {str(path)!r} is not a PyTorch checkpoint (neither a torch.save zip "
+                "archive nor a pickle); pass a .pt/.pth weights file"
+            )
         return path
     return shipped_weights(preset)
 

@@ -428,7 +428,7 @@ def prepare(args: EvalArgs, log: Callable[[str], None] = print) -> None:
             model, prov = load_with_provenance(name, args.checkpoint, args.device, seed=args.seed)
         except CheckpointError as err:
             first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-            raise CheckpointError(f"--checkpoint: {first}") from None
+            raise CheckpointError(first if first.startswith("--checkpoint") else f"--checkpoint: {first}") from None
         args.loaded[name] = model
         args.provenance[name] = prov
         log(prov["line"])

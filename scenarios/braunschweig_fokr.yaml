@@ -3,11 +3,12 @@ description: Real network shipped with SUMO (Braunschweig research airport area,
 network:
   file: "sumo:tools/game/fokr_bs_demo/fokr_bs.net.xml.gz"
 demand:
-  period_s: 2.0
-  initial_vehicles: 30
+  period_s: 3.0
+  initial_vehicles: 15
   vehicle_mix: {car: 0.8, van: 0.05, truck: 0.05, bus: 0.03, motorcycle: 0.03, bicycle: 0.04}
   pedestrian_period_s: 5.0
 ego:
-  random_route_m: 500
+  random_route_m: 450
+  random_route_dirs: [s, r, R]
 duration_s: 60
 seed: 0

@@ -26,7 +26,8 @@ demand:
   vehicle_mix: {car: 0.8, van: 0.06, truck: 0.04, bus: 0.03, motorcycle: 0.04, bicycle: 0.03}
   pedestrian_period_s: 4.0 # mean gap between random pedestrian walks (null = none)
 ego:
-  random_route_m: 600      # or: route: [edge ids]
+  random_route_m: 450      # or: route: [edge ids]
+  random_route_dirs: [s, r]  # turns a random route may take (SUMO dir): no permissive left turns
   depart_pos_m: 5
   depart_speed_mps: 0
 duration_s: 60
