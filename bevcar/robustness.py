@@ -43,6 +43,7 @@ from bevcar.contract import CONDITIONS, MAP_CLASSES, SensorFrame, records
 from bevcar.contract.errors import CheckpointError, FileFormatError, UsageError, run_cli
 from bevcar.data.nuscenes import check_dataroot
 from bevcar.data.pipeline import collate
+from bevcar.device import resolve_device
 from bevcar.frames import DATA_SOURCES, DEFAULT_SCENARIOS, MAX_SEED, EvalFrames, eval_stream, nuscenes_split
 from bevcar.network.config import PRESETS
 from bevcar.network.model import BEVCar
@@ -280,25 +281,6 @@ def _shard(ns: argparse.Namespace) -> tuple[int, int] | None:
     except ValueError:
         raise UsageError("WORLD_SIZE and RANK must be integers (as torchrun sets them)") from None
     return (rank, world) if world > 1 else None
-
-
-def resolve_device(text: str) -> str:
-    """A device torch can use here: cpu, cuda, cuda:N, or auto (cuda if a GPU is visible)."""
-    if text == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    try:
-        dev = torch.device(text)
-    except (RuntimeError, ValueError):
-        raise UsageError(f"--device {text!r} is not a device; use cpu, cuda, cuda:N or auto") from None
-    if dev.type == "cpu":
-        return text
-    if dev.type != "cuda":
-        raise UsageError(f"--device {text!r}: only cpu, cuda, cuda:N and auto are supported")
-    if not torch.cuda.is_available():
-        raise UsageError(f"--device {text}: no CUDA GPU is visible to torch here; use --device cpu or auto")
-    if dev.index is not None and dev.index >= torch.cuda.device_count():
-        raise UsageError(f"--device {text}: only {torch.cuda.device_count()} GPU(s) visible (cuda:0..)")
-    return text
 
 
 def parse_args(argv: Sequence[str] | None) -> EvalArgs:

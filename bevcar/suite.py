@@ -54,6 +54,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import time
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, replace
@@ -62,43 +63,47 @@ from typing import Any
 
 import numpy as np
 import ray
+import yaml
 
 from bevcar.contract import records
-from bevcar.contract.errors import UsageError, run_cli
+from bevcar.contract.errors import BoundaryError, UsageError, run_cli
 from corruptions import get_corruption
 from corruptions.stream import CorruptionStream
-from metrics.driving import IOU_AGGREGATION, aggregate
+from metrics.driving import IOU_AGGREGATION, IOU_DATASET_AGGREGATION, aggregate
 from reports.format import Column, Table, to_csv, to_latex, to_markdown
-from scenarios import ScenarioError, load_suite, suite_seeds
+from scenarios import SCENARIO_DIR, SUITE_DIR, ScenarioError, load_suite, suite_seeds
 from sim.closedloop.env import HIGHWAY_PREFIX, SumoDriveEnv
 from sim.closedloop.perception import PerceptionProvider, make_provider
 from sim.closedloop.planner import Planner, PlannerConfig
 from sim.closedloop.recorder import EpisodeRecorder
+from sim.closedloop.surrogate import SurrogatePEM
 
 PROG = "python -m bevcar.suite"
 
 SUMMARY_COLUMNS: tuple[tuple[str, str], ...] = (
-    ("perception", "perception"),
+    ("cell", "cell"),
     ("model", "model"),
-    ("corruption", "corruption"),
-    ("severity", "sev"),
     ("ok", "episodes"),
     ("failed", "failed"),
-    ("driving_score", "DS"),
-    ("route_completion", "RC"),
-    ("cls", "CLS-tb"),
-    ("ep", "EP"),
-    ("success", "SR"),
-    ("collision", "collision rate"),
-    ("collision_at_fault", "at-fault rate"),
-    ("phantom_events_per_km", "phantom/km"),
-    ("missed_events_per_km", "missed/km"),
-    ("min_ttc_s", "min TTC s"),
+    ("driving_score_txt", "DS [95% CI]"),
+    ("route_completion_txt", "RC [95% CI]"),
+    ("success_txt", "SR [95% CI]"),
+    ("collisions_per_1000km_txt", "coll./1000 km [95% CI]"),
+    ("at_fault_per_1000km_txt", "at-fault/1000 km [95% CI]"),
+    ("phantom_per_km_txt", "phantom/km [95% CI]"),
+    ("missed_per_km_txt", "missed/km [95% CI]"),
+    ("distance_km", "km"),
     ("iou_vehicle", "IoU veh"),
+    ("iou_vehicle_dataset", "IoU veh (dataset)"),
     ("iou_corridor", "IoU corridor"),
+    ("iou_drivable", "IoU drivable"),
     ("iou_map", "IoU map"),
 )
-_KEY_FIELDS = ("scenario", "seed", "perception", "model", "corruption", "severity")
+#: (key, decimals, scale) of the "value [low, high]" text columns of the summary.
+CI_TEXT: tuple[tuple[str, int, float], ...] = (
+    ("driving_score", 1, 1.0), ("route_completion", 1, 1.0), ("success", 1, 100.0),
+    ("collisions_per_1000km", 0, 1.0), ("at_fault_per_1000km", 0, 1.0), ("phantom_per_km", 2, 1.0), ("missed_per_km", 2, 1.0),
+)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -125,6 +130,16 @@ class EpisodeSpec:
     model: str = ""
     perception_every: int = 1
     corruption_seed: int = 0
+    cell: str = ""
+    profiles_file: str | None = None
+    vehicle_error: float = 1.0
+    map_error: float = 1.0
+    iou_every: int = 1
+
+    @property
+    def label(self) -> str:
+        """The cell this episode belongs to (the name a sweep gives it, else one built from the spec)."""
+        return self.cell or cell_label(self)
 
 
 def _jsonable(v: Any) -> Any:
@@ -140,15 +155,66 @@ def _jsonable(v: Any) -> Any:
     return v
 
 
+def cell_label(spec: EpisodeSpec) -> str:
+    """A readable cell name for a spec without one (``surrogate:bevcar:night``, ``oracle``, ...)."""
+    if spec.perception == "oracle":
+        return "oracle"
+    if spec.perception == "network":
+        base = f"network:{spec.config}"
+    else:
+        base = f"surrogate:{spec.profile}:{spec.condition}"
+    if spec.corruption != "none":
+        base += f":{spec.corruption}@{spec.severity}"
+    return base + degrade_tag(spec.vehicle_error, spec.map_error)
+
+
+def degrade_tag(vehicle_error: float, map_error: float) -> str:
+    """``:veh1.5`` / ``:map2`` suffix of a degraded surrogate ('' at the fitted profile)."""
+    tag = ""
+    if vehicle_error != 1.0:
+        tag += f":veh{vehicle_error:g}"
+    if map_error != 1.0:
+        tag += f":map{map_error:g}"
+    return tag
+
+
+def degrade_params(params: dict[str, Any], vehicle_error: float = 1.0, map_error: float = 1.0) -> dict[str, Any]:
+    """A fitted surrogate profile scaled along one quality axis at a time (the sweep's dose).
+
+    Why on top of a fitted profile: the dose-response needs perception quality graded from near
+    perfect to poor while keeping the error *kind* the fit found. ``vehicle_error`` multiplies
+    every vehicle error process (blob miss rates via ``miss_scale``, boundary shift
+    ``shift_cells``, false-positive rate ``fp_rate``): 0 is perfect vehicles, 1 the fitted
+    profile. ``map_error`` divides the map reach (``map_scale``) and multiplies the divider
+    offset probability: 1 is the fitted profile; at 3 the perceived drivable area ends about
+    15 m ahead, inside the planner's 20 m drivable check.
+    """
+    if vehicle_error < 0 or map_error <= 0:
+        raise UsageError(f"degradation needs vehicle_error >= 0 and map_error > 0, got {vehicle_error}, {map_error}")
+    p = dict(params)
+    if vehicle_error != 1.0:
+        p["miss_scale"] = float(p.get("miss_scale", 1.0)) * vehicle_error
+        p["shift_cells"] = [float(x) * vehicle_error for x in p["shift_cells"]]
+        p["fp_rate"] = float(p["fp_rate"]) * vehicle_error
+    if map_error != 1.0:
+        p["map_scale"] = float(p.get("map_scale", 1.0)) / map_error
+        p["line_shift_prob"] = min(1.0, float(p["line_shift_prob"]) * map_error)
+    return p
+
+
 def make_perception(spec: EpisodeSpec) -> PerceptionProvider:
-    """The episode's perception provider."""
+    """The episode's perception provider (a degraded surrogate carries the dose in its model name)."""
     if spec.perception == "network":
         # torch is loaded only for network episodes (oracle / surrogate suites stay torch-free)
         from bevcar.perception import NetworkProvider
 
         return NetworkProvider(spec.config, spec.checkpoint, condition=spec.condition)
     if spec.perception == "surrogate":
-        return make_provider("surrogate", condition=spec.condition, profile=spec.profile)
+        prov = make_provider("surrogate", condition=spec.condition, profile=spec.profile, profiles=spec.profiles_file)
+        if spec.vehicle_error != 1.0 or spec.map_error != 1.0:
+            prov.pem = SurrogatePEM(degrade_params(prov.pem.p, spec.vehicle_error, spec.map_error))
+            prov.model += degrade_tag(spec.vehicle_error, spec.map_error)
+        return prov
     return make_provider(spec.perception)
 
 
@@ -177,6 +243,8 @@ def run_episode(
         "severity": int(spec.severity),
         "corruption_seed": int(spec.corruption_seed),
         "condition": spec.condition,
+        "cell": spec.label,
+        "horizon_s": spec.duration_s,
         "backend": "highway-env" if spec.scenario.startswith(HIGHWAY_PREFIX) else "sumo",
         "status": "ok",
         "reason": "",
@@ -193,6 +261,7 @@ def run_episode(
             action="curvature",
             duration_s=spec.duration_s,
             perception_every=spec.perception_every,
+            iou_every=spec.iou_every,
         )
         rec["model"] = env.provider.model
         obs, info = env.reset(seed=int(spec.seed))
@@ -243,31 +312,41 @@ def _sumo_fault(env: Any) -> str:
     return env.world.fault_text() if env.is_sumo else ""
 
 
-def run_pair(spec: EpisodeSpec, duration_s: float | None = None) -> list[dict[str, Any]]:
-    """The episode and, for non-oracle modes, its oracle reference run first (same seed)."""
+def oracle_spec(spec: EpisodeSpec) -> EpisodeSpec:
+    """The oracle reference episode of ``spec`` (same scenario, seed and horizon)."""
+    return EpisodeSpec(spec.scenario, spec.seed, "oracle", duration_s=spec.duration_s, iou_every=spec.iou_every)
+
+
+def run_pair(spec: EpisodeSpec, oracle_progress_m: float | None = None) -> list[dict[str, Any]]:
+    """The episode and, for non-oracle modes without a known reference, its oracle run first.
+
+    ``oracle_progress_m``: the progress of the oracle episode of the same (scenario, seed) when
+    it already ran (a sweep runs it once for all its cells).
+    """
     out = []
-    oracle_progress = None
-    if spec.perception != "oracle":
-        o = run_episode(replace(spec, perception="oracle", corruption="none", severity=0, model=""))
+    if spec.perception != "oracle" and oracle_progress_m is None:
+        o = run_episode(oracle_spec(spec))
         out.append(o)
         if o["status"] == "ok":
-            oracle_progress = o["progress_m"]
-    out.append(run_episode(spec, oracle_progress_m=oracle_progress))
+            oracle_progress_m = o["progress_m"]
+    out.append(run_episode(spec, oracle_progress_m=oracle_progress_m if spec.perception != "oracle" else None))
     return out
 
 
-def _ray_pair(spec_dict: dict[str, Any]) -> list[dict[str, Any]]:
-    return run_pair(EpisodeSpec(**spec_dict))
+def _ray_pair(spec_dict: dict[str, Any], oracle_progress_m: float | None = None) -> list[dict[str, Any]]:
+    return run_pair(EpisodeSpec(**spec_dict), oracle_progress_m)
 
 
 class _EpisodeWorker:
     """A Ray actor: one process owning (at most) one libsumo simulation at a time."""
 
-    def run(self, spec_dict: dict[str, Any]) -> list[dict[str, Any]]:
-        return run_pair(EpisodeSpec(**spec_dict))
+    def run(self, spec_dict: dict[str, Any], oracle_progress_m: float | None = None) -> list[dict[str, Any]]:
+        return run_pair(EpisodeSpec(**spec_dict), oracle_progress_m)
 
 
-def _ray_map(specs: list[EpisodeSpec], workers: int, isolate: bool) -> Iterator[tuple[EpisodeSpec, list[dict[str, Any]]]]:
+def _ray_map(
+    specs: list[EpisodeSpec], workers: int, isolate: bool, refs_m: dict[tuple[Any, ...], float] | None = None
+) -> Iterator[tuple[EpisodeSpec, list[dict[str, Any]]]]:
     """Yield (spec, records) as Ray finishes them.
 
     Default: a pool of ``workers`` actors (separate processes), each running one episode at a
@@ -276,7 +355,7 @@ def _ray_map(specs: list[EpisodeSpec], workers: int, isolate: bool) -> Iterator[
     """
     if isolate:
         task = ray.remote(num_cpus=1, max_calls=1)(_ray_pair)
-        refs = {task.remote(asdict(s)): s for s in specs}
+        refs = {task.remote(asdict(s), _ref(refs_m, s)): s for s in specs}
         while refs:
             ready, _ = ray.wait(list(refs), num_returns=1)
             for ref in ready:
@@ -290,7 +369,7 @@ def _ray_map(specs: list[EpisodeSpec], workers: int, isolate: bool) -> Iterator[
     for a in actors:
         if queue:
             s = queue.pop(0)
-            running[a.run.remote(asdict(s))] = (s, a)
+            running[a.run.remote(asdict(s), _ref(refs_m, s))] = (s, a)
     while running:
         ready, _ = ray.wait(list(running), num_returns=1)
         for ref in ready:
@@ -300,8 +379,17 @@ def _ray_map(specs: list[EpisodeSpec], workers: int, isolate: bool) -> Iterator[
                 a = actor_cls.remote()  # the process died (e.g. a SUMO segfault): replace it
             if queue:
                 nxt = queue.pop(0)
-                running[a.run.remote(asdict(nxt))] = (nxt, a)
+                running[a.run.remote(asdict(nxt), _ref(refs_m, nxt))] = (nxt, a)
             yield s, recs
+
+
+def _ref(refs_m: dict[tuple[Any, ...], float] | None, spec: EpisodeSpec) -> float | None:
+    """The known oracle progress of ``spec``'s (scenario, seed, horizon), if any."""
+    return None if refs_m is None else refs_m.get(_ref_key(spec.scenario, spec.seed, spec.duration_s))
+
+
+def _ref_key(scenario: str, seed: int, horizon_s: float | None) -> tuple[Any, ...]:
+    return (scenario, int(seed), None if horizon_s is None else float(horizon_s))
 
 
 def _ray_result(ref: Any, spec: EpisodeSpec) -> list[dict[str, Any]]:
@@ -312,7 +400,7 @@ def _ray_result(ref: Any, spec: EpisodeSpec) -> list[dict[str, Any]]:
         rec = {
             "scenario": spec.scenario, "seed": spec.seed, "perception": spec.perception, "model": spec.model,
             "corruption": spec.corruption, "severity": spec.severity, "condition": spec.condition,
-            "status": "failed", "reason": f"worker crashed: {type(exc).__name__}: {str(exc)[:200]}",
+            "cell": spec.label, "horizon_s": spec.duration_s, "status": "failed", "reason": f"worker crashed: {type(exc).__name__}: {str(exc)[:200]}",
         }
         return [rec]
 
@@ -321,38 +409,85 @@ def _ray_result(ref: Any, spec: EpisodeSpec) -> list[dict[str, Any]]:
 
 
 def episode_key(rec: dict[str, Any]) -> tuple[Any, ...]:
-    return tuple(rec.get(k) for k in _KEY_FIELDS)
+    """(cell, scenario, seed): one episode of a run (older records without a cell use the model)."""
+    return (rec.get("cell") or f"{rec.get('perception')}:{rec.get('model')}:{rec.get('corruption')}@{rec.get('severity')}", rec.get("scenario"), rec.get("seed"))
+
+
+def latest_records(recs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The last record of every episode (a resumed or re-run episode counts once), in file order."""
+    latest: dict[tuple[Any, ...], dict[str, Any]] = {}
+    for r in recs:
+        latest.pop(episode_key(r), None)
+        latest[episode_key(r)] = r
+    return list(latest.values())
 
 
 def summarize(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One row per (perception, model, corruption, severity), oracle first; deterministic."""
-    latest: dict[tuple[Any, ...], dict[str, Any]] = {}
-    for r in records:
-        latest[episode_key(r)] = r
+    """One row per cell (perception, model, corruption, severity), oracle first; deterministic."""
     groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
-    for r in latest.values():
-        groups.setdefault((r["perception"], r["model"], r["corruption"], r["severity"]), []).append(r)
+    for r in latest_records(records):
+        key = (r["perception"], str(r.get("model", "")), r["corruption"], r["severity"], episode_key(r)[0])
+        groups.setdefault(key, []).append(r)
     order = {"oracle": 0, "surrogate": 1, "network": 2}
     rows = []
-    for key in sorted(groups, key=lambda k: (order.get(k[0], 9), str(k[1]), str(k[2]), k[3])):
+    for key in sorted(groups, key=lambda k: (order.get(k[0], 9), str(k[1]), str(k[2]), k[3], k[4])):
         eps = sorted(groups[key], key=lambda r: (r["scenario"], r["seed"]))
-        row = {"perception": key[0], "model": key[1], "corruption": key[2], "severity": key[3]}
+        row = {"cell": key[4], "perception": key[0], "model": key[1], "corruption": key[2], "severity": key[3]}
         row.update(aggregate(eps))
         rows.append(_jsonable(row))
     return rows
 
 
+def ci_text(value: Any, ci: Any, decimals: int, scale: float = 1.0) -> str:
+    """``12.3 [10.1, 14.2]`` (empty when the value is missing; ``[-]`` without an interval)."""
+    if value is None or not math.isfinite(float(value)):
+        return ""
+    txt = f"{float(value) * scale:.{decimals}f}"
+    if ci is None or len(ci) != 2 or any(c is None or not math.isfinite(float(c)) for c in ci):
+        return txt + " [-]"
+    return f"{txt} [{float(ci[0]) * scale:.{decimals}f}, {float(ci[1]) * scale:.{decimals}f}]"
+
+
 def write_summary(rows: list[dict[str, Any]], out_dir: Path) -> str:
     """Write summary.{md,csv,tex,json}; returns the Markdown table."""
     cols = [Column(k, h) for k, h in SUMMARY_COLUMNS]
-    caption = f"Closed-loop suite summary (means over ok episodes; {IOU_AGGREGATION})"
-    table = Table(cols, rows, caption=caption, label="tab:closed-loop", decimals=2)
+    caption = (
+        "Closed-loop suite summary: DS, RC and SR (%) are per-episode means over ok episodes with 95 % "
+        "percentile bootstrap CIs (1000 resamples, seed 0); collisions, at-fault collisions, phantom "
+        "braking and missed obstacles are dataset-level rates (summed events over summed km) with exact "
+        f"Poisson 95 % CIs. IoU columns: {IOU_AGGREGATION}; 'IoU veh (dataset)': {IOU_DATASET_AGGREGATION}."
+    )
+    shown = []
+    for r in rows:
+        d = dict(r)
+        for key, dec, scale in CI_TEXT:
+            d[f"{key}_txt"] = ci_text(r.get(key), r.get(f"{key}_ci"), dec, scale)
+        shown.append(d)
+    table = Table(cols, shown, caption=caption, label="tab:closed-loop", decimals=2)
     md = to_markdown(table)
     (out_dir / "summary.md").write_text(md + "\n")
     (out_dir / "summary.csv").write_text(to_csv(table))
     (out_dir / "summary.tex").write_text(to_latex(table) + "\n")
     (out_dir / "summary.json").write_text(json.dumps(rows, indent=1, sort_keys=True) + "\n")
     return md
+
+
+def _spec_key(spec: EpisodeSpec) -> tuple[Any, ...]:
+    return (spec.label, spec.scenario, int(spec.seed))
+
+
+def _oracle_refs(recs: list[dict[str, Any]]) -> dict[tuple[Any, ...], float]:
+    """(scenario, seed, horizon) -> progress of its ok oracle episode (the EP reference)."""
+    return {
+        _ref_key(r["scenario"], r["seed"], r.get("horizon_s")): float(r["progress_m"])
+        for r in recs
+        if r.get("perception") == "oracle" and r.get("status") == "ok" and r.get("progress_m") is not None
+    }
+
+
+def failed_episodes(recs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The episodes whose latest record failed (SUMO fault, crash): the suite's exit code is 1."""
+    return [r for r in latest_records(recs) if r.get("status") != "ok"]
 
 
 def run_suite(
@@ -366,73 +501,202 @@ def run_suite(
     isolate: bool = False,
     log: Any = print,
 ) -> list[dict[str, Any]]:
-    """Run every spec (skipping done ones with ``resume``), append records, write the summary."""
+    """Run every spec (skipping done ones with ``resume``), append records, write the summary.
+
+    Oracle specs run first (phase 1), so every later cell of the same (scenario, seed) reuses its
+    progress as the EP reference instead of driving the oracle again; a non-oracle spec without
+    a reference runs its own oracle episode first (:func:`run_pair`).
+    """
     out_dir.mkdir(parents=True, exist_ok=True)
     with records.RunLock(out_dir):
         path = out_dir / "episodes.jsonl"
         if path.exists() and not resume:
             path.unlink()
         records.repair(path)  # a torn last line from a kill: its episode is redone
-        done = {episode_key(r) for r in records.read(path).records}
-
-        def todo(spec: EpisodeSpec) -> bool:
-            want = (spec.scenario, spec.seed, spec.perception, spec.corruption, spec.severity)
-            return not any((k[0], k[1], k[2], k[4], k[5]) == want for k in done)
-
-        pending = [s for s in specs if todo(s)]
+        existing = records.read(path).records
+        done = {episode_key(r) for r in existing}
+        refs = _oracle_refs(existing)
+        pending = [s for s in specs if _spec_key(s) not in done]
         log(f"{len(specs) - len(pending)} episodes done, {len(pending)} to run ({executor})")
+        phases = [[s for s in pending if s.perception == "oracle"], [s for s in pending if s.perception != "oracle"]]
         if executor == "ray":
             ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False, logging_level="warning", ignore_reinit_error=True)
             try:
-                for spec, recs in _ray_map(pending, workers, isolate):
-                    records.append(path, recs)
-                    log(f"{spec.scenario} seed {spec.seed}: {recs[-1]['status']} {recs[-1].get('end_reason', recs[-1]['reason'])}")
+                for phase in phases:
+                    for spec, recs in _ray_map(phase, workers, isolate, refs):
+                        records.append(path, recs)
+                        refs.update(_oracle_refs(recs))
+                        _log_episode(log, spec, recs[-1])
             finally:
                 ray.shutdown()
         else:
-            for spec in pending:
-                recs = run_pair(spec)
-                records.append(path, recs)
-                last = recs[-1]
-                log(f"{spec.scenario} seed {spec.seed} {spec.perception}: {last['status']} {last.get('end_reason', '') or last['reason']} DS={last.get('driving_score')}")
+            for phase in phases:
+                for spec in phase:
+                    recs = run_pair(spec, _ref(refs, spec))
+                    records.append(path, recs)
+                    refs.update(_oracle_refs(recs))
+                    _log_episode(log, spec, recs[-1])
         rows = summarize(records.read(path).records)
         md = write_summary(rows, out_dir)
     log(md)
     return rows
 
 
+def _log_episode(log: Any, spec: EpisodeSpec, last: dict[str, Any]) -> None:
+    ds = last.get("driving_score")
+    log(f"{spec.label} {spec.scenario} seed {spec.seed}: {last['status']} {last.get('end_reason', '') or last['reason']} DS={'-' if ds is None else f'{ds:.1f}'}")
+
+
+#: Keys a sweep cell may set (scenarios/suites/sweep*.yaml, key ``cells``).
+CELL_KEYS: tuple[str, ...] = (
+    "name", "perception", "profile", "condition", "corruption", "severity", "vehicle_error", "map_error",
+    "model", "checkpoint", "perception_every", "profiles",
+)
+#: Conditions the surrogate models for a corruption name (its --corruption picks the condition).
+SURROGATE_CONDITIONS: dict[str, str] = {"night": "night", "low_light": "night", "rain": "rain", "night_rain": "night", "night+rain": "night"}
+
+
+def _suite_extras(suite: str) -> dict[str, Any]:
+    """The sweep keys of a suite file (``cells``, ``duration_s``, ``iou_every``); {} for a plain suite."""
+    path = Path(suite)
+    if not path.is_file():
+        path = SUITE_DIR / f"{suite}.yaml"
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except (OSError, yaml.YAMLError) as exc:
+        raise UsageError(f"cannot read suite {suite!r}: {exc}") from None
+    return {k: data[k] for k in ("cells", "duration_s", "iou_every") if k in data} if isinstance(data, dict) else {}
+
+
+def _cell_specs(cell: Any, where: str, names: list[str], seeds: list[int], args: argparse.Namespace, extras: dict[str, Any]) -> list[EpisodeSpec]:
+    """The episodes of one sweep cell (raises UsageError naming the cell and the bad key)."""
+    if not isinstance(cell, dict):
+        raise UsageError(f"{where}: a cell must be a mapping with keys from {list(CELL_KEYS)}, got {cell!r}")
+    unknown = sorted(set(cell) - set(CELL_KEYS))
+    if unknown:
+        raise UsageError(f"{where}: unknown cell key(s) {unknown}; allowed: {list(CELL_KEYS)}")
+    if "name" not in cell:
+        raise UsageError(f"{where}: every cell needs a 'name' (its row label and resume key)")
+    perception = str(cell.get("perception", "oracle"))
+    corruption = str(cell.get("corruption", "none"))
+    severity = int(cell.get("severity", 0 if corruption == "none" else 3))
+    condition = str(cell.get("condition", SURROGATE_CONDITIONS.get(corruption, "day") if perception == "surrogate" else "day"))
+    try:
+        v_err, m_err = float(cell.get("vehicle_error", 1.0)), float(cell.get("map_error", 1.0))
+    except (TypeError, ValueError):
+        raise UsageError(f"{where}: vehicle_error and map_error must be numbers") from None
+    if perception != "surrogate" and (v_err != 1.0 or m_err != 1.0):
+        raise UsageError(f"{where}: vehicle_error / map_error degrade a surrogate; set perception: surrogate")
+    duration = args.duration_s if args.duration_s is not None else extras.get("duration_s")
+    iou_every = args.iou_every if args.iou_every is not None else int(extras.get("iou_every", 1))
+    return [
+        EpisodeSpec(
+            n, int(seed), perception, corruption, severity if corruption != "none" else 0, condition,
+            str(cell.get("profile", "bevcar")), str(cell.get("model", args.model)), cell.get("checkpoint", args.checkpoint),
+            None if duration is None else float(duration), perception_every=int(cell.get("perception_every", args.perception_every)),
+            corruption_seed=args.corruption_seed, cell=str(cell["name"]), vehicle_error=v_err, map_error=m_err,
+            profiles_file=cell.get("profiles", args.profiles),
+            iou_every=iou_every,
+        )
+        for n in names
+        for seed in seeds
+    ]
+
+
+def _check_specs(specs: list[EpisodeSpec]) -> None:
+    """Fail before any episode runs on a perception that cannot be built (unknown profile, corruption)."""
+    seen: set[tuple[Any, ...]] = set()
+    for s in specs:
+        key = (s.perception, s.profile, s.condition, s.corruption, s.vehicle_error, s.map_error)
+        if key in seen:
+            continue
+        seen.add(key)
+        if s.perception not in ("oracle", "surrogate", "network"):
+            raise UsageError(f"cell {s.label!r}: unknown perception {s.perception!r}; use oracle, surrogate or network")
+        if s.perception == "surrogate":
+            if s.corruption != "none" and s.corruption not in SURROGATE_CONDITIONS and s.condition == "day":
+                raise UsageError(
+                    f"the surrogate models day/rain/night only; --corruption {s.corruption!r} needs --perception network "
+                    "(or a measured:* profile fitted at that corruption)"
+                )
+            try:
+                make_perception(s)
+            except (ValueError, KeyError, OSError, BoundaryError) as exc:
+                raise UsageError(f"cell {s.label!r}: surrogate profile {s.profile!r} at condition {s.condition!r}: {exc}") from None
+        if s.perception == "network" and s.corruption != "none":
+            try:
+                get_corruption(s.corruption)
+            except (KeyError, ValueError) as exc:
+                raise UsageError(f"unknown corruption {s.corruption!r}: {exc}") from None
+
+
 def build_specs(args: argparse.Namespace) -> list[EpisodeSpec]:
-    """The suite's episodes from the parsed command line (raises UsageError on bad input)."""
+    """The suite's episodes from the parsed command line (raises UsageError on bad input).
+
+    A suite with ``cells`` (a sweep) runs every cell on every (scenario, seed); ``--cells`` picks
+    some by name. A plain suite runs the command line's perception; its oracle reference episodes
+    are listed first.
+    """
     try:
         scns = load_suite(args.suite)
         seeds = list(range(args.seeds)) if args.seeds is not None else suite_seeds(args.suite)
     except (ScenarioError, OSError) as exc:
         raise UsageError(f"bad suite {args.suite!r}: {exc}") from None
-    corruption = args.corruption or "none"
-    severity = int(args.severity) if corruption != "none" else 0
-    condition = "day"
-    if args.perception == "surrogate" and corruption != "none":
-        cmap = {"night": "night", "low_light": "night", "rain": "rain", "night_rain": "night", "night+rain": "night"}
-        if corruption not in cmap:
-            raise UsageError(f"the surrogate models day/rain/night only; --corruption {corruption!r} needs --perception network")
-        condition = cmap[corruption]
-    if args.perception == "network" and corruption != "none":
+    if not seeds:
+        raise UsageError(f"suite {args.suite!r} has no seeds (seeds: []); list at least one seed in the suite file or pass --seeds N")
+    names = [s.name if s.source is None or s.source.parent.resolve() == SCENARIO_DIR.resolve() else str(s.source) for s in scns]
+    extras = _suite_extras(args.suite)
+    if "cells" in extras:
+        cells = extras["cells"]
+        if not isinstance(cells, list) or not cells:
+            raise UsageError(f"suite {args.suite!r}: key 'cells' must be a non-empty list of cell mappings")
+        if args.cells:
+            want = [c.strip() for c in args.cells.split(",") if c.strip()]
+            known = [c.get("name") for c in cells if isinstance(c, dict)]
+            missing = [w for w in want if w not in known]
+            if missing:
+                raise UsageError(f"--cells names unknown cell(s) {missing}; the suite has {known}")
+            cells = [c for c in cells if c.get("name") in want]
+        specs: list[EpisodeSpec] = []
+        for i, cell in enumerate(cells):
+            specs += _cell_specs(cell, f"suite {args.suite!r} cells[{i}]", names, seeds, args, extras)
+        labels = [c["name"] for c in cells]
+        if len(set(labels)) != len(labels):
+            raise UsageError(f"suite {args.suite!r}: cell names must be unique, got {labels}")
+        # seed-major (stable: cell order, then scenario order, within a seed), so a sweep stopped
+        # early holds about as many episodes in every cell
+        pos = {seed: i for i, seed in enumerate(seeds)}
+        specs.sort(key=lambda s: pos[s.seed])
+    else:
+        if args.cells:
+            raise UsageError(f"--cells needs a sweep suite (one with 'cells'); {args.suite!r} has none")
+        corruption = args.corruption or "none"
+        severity = int(args.severity) if corruption != "none" else 0
+        condition = SURROGATE_CONDITIONS.get(corruption, "day") if args.perception == "surrogate" else "day"
+        if args.perception == "oracle":
+            corruption, severity = "none", 0
+        cell = {"name": "", "perception": args.perception, "corruption": corruption, "severity": severity, "condition": condition,
+                "profile": args.profile, "vehicle_error": args.degrade[0], "map_error": args.degrade[1]}
+        specs = _cell_specs(cell, "command line", names, seeds, args, extras)
+        specs = [replace(s, cell="") for s in specs]
+        if args.perception != "oracle":
+            specs = [oracle_spec(s) for s in specs] + specs
+    _check_specs(specs)
+    return specs
+
+
+def _degrade_arg(text: str) -> tuple[float, float]:
+    """``vehicle=1.5,map=2`` -> (1.5, 2.0)."""
+    out = {"vehicle": 1.0, "map": 1.0}
+    for part in text.split(","):
+        key, _, val = part.partition("=")
+        if key.strip() not in out:
+            raise argparse.ArgumentTypeError(f"unknown degradation {key.strip()!r}; write vehicle=E,map=E")
         try:
-            get_corruption(corruption)
-        except (KeyError, ValueError) as exc:
-            raise UsageError(f"unknown corruption {corruption!r}: {exc}") from None
-    if args.perception == "oracle":
-        corruption, severity = "none", 0
-    names = [s.name for s in scns]
-    return [
-        EpisodeSpec(
-            n, int(seed), args.perception, corruption, severity, condition, args.profile, args.model,
-            args.checkpoint, args.duration_s, perception_every=args.perception_every,
-            corruption_seed=args.corruption_seed,
-        )
-        for n in names
-        for seed in seeds
-    ]
+            out[key.strip()] = float(val)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"degradation {key.strip()} needs a number, got {val!r}") from None
+    return out["vehicle"], out["map"]
 
 
 def _parser() -> _Parser:
@@ -446,13 +710,17 @@ def _parser() -> _Parser:
     ap.add_argument("--out", required=True)
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--executor", default="inproc")
-    ap.add_argument("--address", default=None)
+    ap.add_argument("--address", default=None, help="ray: attach to a running cluster (e.g. ray://HEAD:10001 or auto)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--isolate", action="store_true", help="ray: a fresh worker process per episode (max_calls=1)")
     ap.add_argument("--model", default="tiny", help="BEVCar preset for --perception network")
     ap.add_argument("--checkpoint", default=None)
-    ap.add_argument("--profile", default="bevcar", help="surrogate profile: bevcar | camera-only")
+    ap.add_argument("--profile", default="bevcar", help="surrogate profile: bevcar (= paper:bevcar), paper:camera-only, measured:MODEL:RUN (python -m sim.closedloop.surrogate list)")
+    ap.add_argument("--profiles", default=None, help="surrogate profile file of your own fit (measured:* profiles)")
+    ap.add_argument("--degrade", type=_degrade_arg, default=(1.0, 1.0), help="surrogate dose: vehicle=E,map=E (1 = the fitted profile)")
+    ap.add_argument("--cells", default=None, help="sweep suites: run only these cells (comma-separated names)")
     ap.add_argument("--duration-s", type=float, default=None, help="cap every scenario's duration (CI / smoke runs)")
+    ap.add_argument("--iou-every", type=int, default=None, help="score the IoU of every k-th frame (default: the suite's iou_every, else 1)")
     ap.add_argument("--perception-every", type=int, default=1, help="perceive every k-th step and hold (5 = 2 Hz keyframes)")
     return ap
 
@@ -465,20 +733,22 @@ def _check(args: argparse.Namespace) -> None:
         raise UsageError(f"unknown executor {args.executor!r}; use inproc or ray")
     if args.perception_every < 1:
         raise UsageError("--perception-every must be >= 1")
+    if args.iou_every is not None and args.iou_every < 1:
+        raise UsageError("--iou-every must be >= 1")
     if args.seeds is not None and args.seeds < 1:
         raise UsageError("--seeds must be >= 1")
     if not 1 <= args.severity <= 5:
         raise UsageError("--severity must be in 1..5")
     if args.corruption_seed < 0:
         raise UsageError("--corruption-seed must be >= 0")
-    if args.profile not in ("bevcar", "camera-only"):
-        raise UsageError(f"unknown surrogate profile {args.profile!r}")
+    if args.workers < 1:
+        raise UsageError("--workers must be >= 1")
     if args.checkpoint and not Path(args.checkpoint).is_file():
         raise UsageError(f"checkpoint not found: {args.checkpoint}")
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point: bad input is one line on stderr and exit code 2."""
+    """Entry point: bad input is one line on stderr and exit code 2; failed episodes exit 1."""
 
     def body() -> int:
         try:
@@ -487,7 +757,14 @@ def main(argv: list[str] | None = None) -> int:
             return int(exc.code or 0)
         _check(args)
         specs = build_specs(args)
-        run_suite(specs, Path(args.out), resume=args.resume, executor=args.executor, address=args.address, workers=args.workers, isolate=args.isolate)
+        out = Path(args.out)
+        run_suite(specs, out, resume=args.resume, executor=args.executor, address=args.address, workers=args.workers, isolate=args.isolate)
+        failed = failed_episodes(records.read(out / "episodes.jsonl").records)
+        if failed:
+            names = "; ".join(f"{r.get('cell') or r.get('perception')} {r['scenario']} seed {r['seed']}: {r.get('reason', '')}" for r in failed[:20])
+            more = f" (and {len(failed) - 20} more)" if len(failed) > 20 else ""
+            print(f"{PROG}: {len(failed)} episode(s) failed: {names}{more}", file=sys.stderr)
+            return 1
         return 0
 
     return run_cli(PROG, body)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import math
 import os
 import random
 import sys
@@ -36,10 +37,11 @@ import torch
 from tqdm import tqdm
 
 from bevcar.contract import BEVTarget, SensorFrame, records
-from bevcar.contract.errors import CheckpointError, UsageError, run_cli
-from bevcar.data.nuscenes import NuScenesFrames
+from bevcar.contract.errors import CheckpointError, UsageError, check_out_folder, run_cli
+from bevcar.data.nuscenes import NuScenesFrames, check_dataroot
 from bevcar.data.pipeline import collate, collate_targets
-from bevcar.network.checkpoint import load_checkpoint, save_checkpoint
+from bevcar.device import resolve_device
+from bevcar.network.checkpoint import load_checkpoint, save_checkpoint, shipped_weights
 from bevcar.network.config import PRESETS, get_config
 from bevcar.network.losses import FOCAL_ALPHA, POS_WEIGHT, SIM_MAP_ALPHA, bevcar_loss
 from bevcar.network.model import BEVCar
@@ -72,7 +74,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         "--map-focal-alpha", default=str(FOCAL_ALPHA),
         help=f"focal alpha of the map classes: one value (official {FOCAL_ALPHA}), 7 comma-separated, or 'sim' {SIM_MAP_ALPHA}",
     )
-    p.add_argument("--init", metavar="CKPT", help="start from these weights (e.g. a shipped .pt) instead of the random init")
+    p.add_argument("--init", metavar="CKPT", help="start from these weights (a .pt file, or a preset name for its shipped weights) instead of the random init")
     p.add_argument("--steps", type=int, default=2000, help="optimizer steps")
     p.add_argument("--batch-size", type=int, default=1)
     p.add_argument("--grad-acc", type=int, default=5)
@@ -88,6 +90,68 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--threads", type=int, default=0, help="CPU threads (0: torch default)")
     p.add_argument("--export", metavar="DST", help="write --out's latest weights as a float16 shipped checkpoint and exit")
     return p.parse_args(argv)
+
+
+def check_args(args: argparse.Namespace) -> None:
+    """Refuse bad arguments with one line naming the option, before a model is built or --out is
+    touched (a bad value must never train for minutes first)."""
+    if math.isnan(args.lr) or args.lr <= 0:
+        raise UsageError(f"--lr must be a positive number, got {args.lr}")
+    if math.isnan(args.weight_decay) or args.weight_decay < 0:
+        raise UsageError(f"--weight-decay must be >= 0, got {args.weight_decay}")
+    if math.isnan(args.vehicle_pos_weight) or args.vehicle_pos_weight <= 0:
+        raise UsageError(f"--vehicle-pos-weight must be > 0, got {args.vehicle_pos_weight}")
+    for opt, value, low in (
+        ("--steps", args.steps, 1), ("--batch-size", args.batch_size, 1), ("--grad-acc", args.grad_acc, 1),
+        ("--save-every", args.save_every, 1), ("--stop-at", args.stop_at, 0), ("--threads", args.threads, 0),
+        ("--seed", args.seed, 0),
+    ):  # fmt: skip
+        if value < low:
+            raise UsageError(f"{opt} must be >= {low}, got {value}")
+    resolve_device(args.device)
+    out = check_out_folder(args.out)
+    if args.export:
+        return  # --export reads --out's checkpoint (export_shipped names a missing one)
+    if args.resume and not ((out / "latest.pt").is_file() or (out / "log.jsonl").is_file()):
+        raise UsageError(f"--resume: {str(out)!r} holds no training run (no latest.pt, no log.jsonl); drop --resume to start one")
+    if not args.resume and ((out / "latest.pt").exists() or (out / "log.jsonl").exists()):
+        raise UsageError(f"{out} already holds a training run; pass --resume to continue it or choose a new --out")
+    parse_map_alpha(args.map_focal_alpha)
+    if args.init:
+        path = init_path(args.init)
+        if not path.is_file():
+            raise CheckpointError(f"--init {args.init!r} is neither a checkpoint file nor a preset with shipped weights")
+        with open(path, "rb") as fh:
+            head = fh.read(4)
+        if head[:1] != b"\x80" and head != b"PK\x03\x04":
+            raise CheckpointError(f"--init {args.init!r} is not a PyTorch checkpoint (.pt/.pth written by torch.save)")
+    if args.data == "nuscenes":
+        if not args.dataroot:
+            raise UsageError("--data nuscenes needs --dataroot (the folder holding the version folder)")
+        check_dataroot(args.dataroot, args.version)
+        return
+    tokens = [t.strip() for t in args.scenarios.split(",") if t.strip()]
+    if not tokens:
+        raise UsageError("--scenarios is empty; give comma-separated names, e.g. --scenarios urban_grid,highway")
+    args.scenarios = ",".join(tokens)
+    if not 1 <= args.procedural_networks <= HELD_OUT_SEED_OFFSET:
+        raise UsageError(f"--procedural-networks must be in 1..{HELD_OUT_SEED_OFFSET}, got {args.procedural_networks}")
+    shares = parse_conditions(args.conditions)
+    if sum(w for _, w in shares) <= 0:
+        raise UsageError(f"--conditions {args.conditions!r}: the shares are all 0; give at least one > 0")
+    # Training episode seeds are seed * 100 + 16 * block (+ episode < 16); a rank takes 64 / WORLD_SIZE
+    # samples of each block of 64.
+    world = max(1, int(os.environ.get("WORLD_SIZE", "1") or 1))
+    blocks = -(-args.steps * args.grad_acc * args.batch_size * world // 64)
+    last_seed = args.seed * 100 + 16 * blocks
+    if last_seed >= EVAL_SEED_OFFSET:
+        top = max(0, (EVAL_SEED_OFFSET - 16 * blocks) // 100 - 1)
+        raise UsageError(
+            f"--seed {args.seed}: this run's training episode seeds reach {last_seed}, into the evaluation "
+            f"seeds (>= {EVAL_SEED_OFFSET}); use --seed 0..{top} for {args.steps} steps"
+        )
+    for tok in sorted(set(tokens)):
+        check_trainable(tok)  # loads each scenario file (names the bad one)
 
 
 def seed_everything(seed: int) -> None:
@@ -156,15 +220,22 @@ def block_scenarios(tokens: Sequence[str], block: int, episodes: int, pool: int)
     return tuple(out)
 
 
-def training_samples(args: argparse.Namespace, image_hw: tuple[int, int], rank: int, world: int) -> Iterator[tuple[SensorFrame, BEVTarget]]:
-    """An endless, deterministic stream of training samples (this rank's share)."""
+def training_samples(
+    args: argparse.Namespace, image_hw: tuple[int, int], rank: int, world: int, skip: int = 0
+) -> Iterator[tuple[SensorFrame, BEVTarget]]:
+    """An endless, deterministic stream of training samples (this rank's share), from sample ``skip``.
+
+    Simulated blocks depend only on their index, so a resume jumps over whole blocks instead of
+    rendering them again (a resume after 2000 samples starts in seconds, not minutes)."""
     if args.data == "sim":
         chunk = 64
         tokens = tuple(args.scenarios.split(","))
         for tok in sorted(set(tokens)):
             check_trainable(tok)
         conditions = parse_conditions(args.conditions) if getattr(args, "conditions", None) else TRAIN_CONDITIONS
-        for block in itertools.count():
+        per_block = len(range(rank, chunk, world))  # this rank's samples of one block
+        first_block, skip = divmod(skip, per_block)
+        for block in itertools.count(first_block):
             seed = args.seed * 100 + block * 16  # 8 episodes per block of 64 frames
             if seed + 16 >= EVAL_SEED_OFFSET:
                 raise RuntimeError("training seeds would reach the evaluation seeds; lower --seed")
@@ -174,6 +245,9 @@ def training_samples(args: argparse.Namespace, image_hw: tuple[int, int], rank: 
             )
             for i, sample in enumerate(sim_frames(spec)):
                 if i % world == rank:
+                    if skip:
+                        skip -= 1
+                        continue
                     yield sample
     else:
         ds = NuScenesFrames(args.dataroot, args.version, "train")
@@ -181,7 +255,17 @@ def training_samples(args: argparse.Namespace, image_hw: tuple[int, int], rank: 
         for _epoch in itertools.count():
             for i in rng.permutation(len(ds)):
                 if int(i) % world == rank:
+                    if skip:
+                        skip -= 1
+                        continue
                     yield ds[int(i)]
+
+
+def init_path(ref: str) -> Path:
+    """``--init``: a checkpoint file, or a preset name standing for its shipped weights."""
+    if not Path(ref).is_file() and shipped_weights(ref) is not None:
+        return shipped_weights(ref)
+    return Path(ref)
 
 
 def make_optimizer(model: BEVCar, args: argparse.Namespace):  # noqa: ANN201
@@ -210,12 +294,12 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     cfg = get_config(args.config)
     model = BEVCar(cfg).to(device)
-    if getattr(args, "init", None) and not args.resume:
-        init_model, _ = load_checkpoint(args.init, cfg)
+    latest = out / "latest.pt"
+    if getattr(args, "init", None) and not (args.resume and latest.is_file()):
+        init_model, _ = load_checkpoint(init_path(args.init), cfg)
         model.load_state_dict(init_model.state_dict())
     opt, sched = make_optimizer(model, args)
     step, consumed = 0, 0
-    latest = out / "latest.pt"
     log_path = out / "log.jsonl"
     if not args.resume and (latest.exists() or log_path.exists()):
         raise UsageError(f"{out} already holds a training run; pass --resume to continue it or choose a new --out")
@@ -236,9 +320,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         net = torch.nn.parallel.DistributedDataParallel(torch.nn.SyncBatchNorm.convert_sync_batchnorm(model))
     model.train()
     map_alpha = parse_map_alpha(getattr(args, "map_focal_alpha", str(FOCAL_ALPHA)))
-    samples = training_samples(args, cfg.image_hw, rank, world)
-    for _ in range(consumed):  # replay the deterministic stream up to where the run stopped
-        next(samples)
+    samples = training_samples(args, cfg.image_hw, rank, world, skip=consumed)  # resume where the run stopped
     bar = tqdm(total=args.steps, initial=step, desc="train", unit="step", disable=rank != 0, file=sys.stderr)
     last: dict[str, Any] = {}
     stop = min(args.steps, args.stop_at) if args.stop_at else args.steps
@@ -312,6 +394,7 @@ def export_shipped(run_dir: Path, dst: Path) -> dict[str, Any]:
 
 def _run(argv: Sequence[str] | None) -> int:
     args = parse_args(argv)
+    check_args(args)
     if args.export:
         meta = export_shipped(Path(args.out), Path(args.export))
         print(f"wrote {args.export}: {meta['note']}")

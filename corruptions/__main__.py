@@ -9,13 +9,14 @@ from __future__ import annotations
 import argparse
 import sys
 
-from bevcar.contract import CAMERA_NAMES, RADAR_NAMES
-from bevcar.contract.errors import run_cli
+from bevcar.contract import CAMERA_NAMES, RADAR_NAMES, SensorFrame
+from bevcar.contract.errors import UsageError, check_out_folder, run_cli
+from sim.frame_source import EVAL_SEED_OFFSET, SimStreamSpec, checked_scenario, sim_frames
 from sim.sensors.demo import demo_sequence as sim_demo_sequence
 
 from .gallery import GALLERY_HW, HISTORY_FRAMES, default_frame_and_history, write_gallery
 from .io import load_frame
-from .registry import ALIASES, all_corruptions
+from .registry import ALIASES, all_corruptions, get_corruption
 
 PROG = "python -m corruptions"
 
@@ -45,20 +46,42 @@ def cmd_list(args: argparse.Namespace) -> int:
     return 0
 
 
+def _scenario_drive(scenario: str, seed: int) -> tuple[SensorFrame, tuple[SensorFrame, ...], str]:
+    """(frame, history most recent first, label): the last of HISTORY_FRAMES + 1 consecutive
+    simulation steps of ``scenario`` (an evaluation episode seed, so never a training scene)."""
+    h, w = GALLERY_HW
+    spec = SimStreamSpec(
+        (scenario,), HISTORY_FRAMES + 1, EVAL_SEED_OFFSET + seed, (h, w), stride=1,
+        frames_per_episode=HISTORY_FRAMES + 1,
+    )  # fmt: skip
+    seq = [frame for frame, _ in sim_frames(spec)]
+    return seq[-1], tuple(reversed(seq[:-1])), f"{scenario} seed {EVAL_SEED_OFFSET + seed}"
+
+
 def cmd_gallery(args: argparse.Namespace) -> int:
-    """Write the PNG grids."""
+    """Write the PNG grids (every argument is checked before the folder is created)."""
+    if args.frame and args.scenario:
+        raise UsageError("give --frame or --scenario, not both")
+    if args.seed < 0:
+        raise UsageError(f"--seed must be >= 0, got {args.seed}")
+    out = check_out_folder(args.out)
+    names = [n.strip() for n in args.only.split(",") if n.strip()] or None
+    for n in names or ():
+        get_corruption(n)  # a CorruptionError listing the valid names
     history: tuple = ()  # type: ignore[type-arg]
     if args.frame:
         frame, label = load_frame(args.frame), f"frame {args.frame}"
+    elif args.scenario:
+        checked_scenario(args.scenario)
+        frame, history, label = _scenario_drive(args.scenario, args.seed)
     elif args.source == "demo":
         frame, history, label = default_frame_and_history()
     else:  # the simulator's hand-built demo world, oldest frame first
         h, w = GALLERY_HW
         seq = sim_demo_sequence(HISTORY_FRAMES + 1, width=w, height=h)
         frame, history, label = seq[-1], tuple(reversed(seq[:-1])), "sim.sensors.demo"
-    names = [n for n in args.only.split(",") if n] or None
     for p in write_gallery(
-        args.out, frame=frame, history=history, camera=args.camera, seed=args.seed, names=names,
+        out, frame=frame, history=history, camera=args.camera, seed=args.seed, names=names,
         label=label,
     ):  # fmt: skip
         print(p)
@@ -79,6 +102,10 @@ def main(argv: list[str] | None = None) -> int:
     p_gal.add_argument("--out", required=True, help="output directory")
     p_gal.add_argument(
         "--frame", default=None, help="a frame .npz written by corruptions.io.save_frame"
+    )
+    p_gal.add_argument(
+        "--scenario",
+        help="frames of this SUMO scenario (name, YAML or .net.xml) instead of the demo drive",
     )
     p_gal.add_argument(
         "--source",

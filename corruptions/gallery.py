@@ -154,15 +154,15 @@ def write_gallery(
     exposure corruptions, to check that the frame-level conditions match across cameras).
     """
     out_dir = Path(out_dir)
+    if names is not None:  # checked before the folder is created
+        for n in names:
+            get_corruption(n)  # raises CorruptionError listing the valid names
     out_dir.mkdir(parents=True, exist_ok=True)
     if frame is None:
         frame, history, label = default_frame_and_history()
     history = tuple(history)
     cam = CAMERA_NAMES.index(camera)
     header = ["clean", "s1", "s2", "s3", "s4", "s5"]
-    if names is not None:
-        for n in names:
-            get_corruption(n)  # raises CorruptionError listing the valid names
     cs = [c for c in all_corruptions() if names is None or c.name in names]
     written: list[Path] = []
 

@@ -10,7 +10,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from bevcar.contract.errors import UsageError, run_cli
+from bevcar.contract.errors import UsageError, check_out_folder, run_cli
 from reports.build import build_report
 from reports.demo import run_demo
 
@@ -55,9 +55,11 @@ def _run(argv: Sequence[str] | None) -> int:
             mce_baseline=ns.mce_baseline,
         )
     else:
-        if ns.frames <= 0 or ns.seeds <= 0:
-            raise UsageError("--frames and --seeds must be positive")
-        index = run_demo(Path(ns.out), frames=ns.frames, seeds=ns.seeds)
+        if ns.frames <= 0:
+            raise UsageError(f"--frames must be positive, got {ns.frames}")
+        if ns.seeds <= 0:
+            raise UsageError(f"--seeds must be positive, got {ns.seeds}")
+        index = run_demo(check_out_folder(ns.out), frames=ns.frames, seeds=ns.seeds)
     print(f"wrote {index} and {index.with_suffix('.md')} in {time.perf_counter() - t0:.0f} s")
     return 0
 

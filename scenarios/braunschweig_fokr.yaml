@@ -1,5 +1,5 @@
 name: braunschweig_fokr
-description: Real network shipped with SUMO (Braunschweig research airport area, with crossings and walking areas).
+description: Real network shipped with SUMO (Braunschweig research airport area, with crossings and walking areas); a double-parked vehicle and a braking leader.
 network:
   file: "sumo:tools/game/fokr_bs_demo/fokr_bs.net.xml.gz"
 demand:
@@ -10,5 +10,9 @@ demand:
 ego:
   random_route_m: 450
   random_route_dirs: [s, r, R]
-duration_s: 60
+  route_length_m: 340
+duration_s: 90
 seed: 0
+events:
+  - {kind: stopped_vehicle, at_s: [2, 10], ahead_of_ego_m: [40, 100], type: [car, van], hold_s: [2, 4], release_gap_m: 30}
+  - {kind: lead_brake, at_s: [15, 35], decel_mps2: [5, 8], to_speed_mps: 0.0, hold_s: [1, 3], search_m: 50}

@@ -33,7 +33,8 @@ class NetworkSpec:
 
     Attributes:
         kind: "file" (a ready .net.xml / .net.xml.gz), "plain" (nod/edg/con XML built with
-            netconvert) or "netgenerate" (options passed to netgenerate).
+            netconvert), "netgenerate" (options passed to netgenerate), or "highway-env" (a
+            suite entry of the highway-env backend, which has no SUMO network).
         files: the source files ("file": the net; "plain": nodes, edges[, connections[, types]]).
         file_roles: netconvert option per file for "plain" (e.g. "--node-files").
         options: extra netconvert / netgenerate options as (name without dashes, value) pairs.
@@ -103,6 +104,11 @@ def build_network(spec: NetworkSpec) -> Path:
     """Return the .net.xml for ``spec``, running netconvert / netgenerate once per content hash."""
     if spec.kind == "file":
         return spec.files[0]
+    if spec.kind == "highway-env":
+        raise ScenarioError(
+            "a highway-env scenario has no SUMO network; run it through the closed loop "
+            "(sim.closedloop.env.SumoDriveEnv('highway-env:<name>'))"
+        )
     out_dir = cache_dir() / "nets" / network_key(spec)
     net = out_dir / "net.net.xml"
     if net.is_file():

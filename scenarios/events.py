@@ -148,8 +148,9 @@ class StoppedVehicle(EventSpec):
     ``lane`` / ``pos_m`` when ``edge`` is given.
 
     ``hold_s`` None: it stands for the whole episode. Otherwise it drives off once the ego has
-    been within ``release_gap_m`` behind it for ``hold_s`` (a double-parked van, a car waiting
-    to turn): the ego must stop for it, and a driver that does can still finish the route.
+    waited for ``hold_s`` right behind it or standing within ``release_gap_m`` of it (queued
+    behind others): a double-parked van, a car waiting to turn. The ego must stop for it, and a
+    driver that does can still finish the route.
     """
 
     ahead_of_ego_m: float = _param(100.0, float, lo=0.0)

@@ -1,5 +1,5 @@
 name: highway
-description: Dual three-lane motorway; a spawned lead vehicle brakes hard in front of the ego.
+description: Dual three-lane motorway; a lead vehicle spawned 35-50 m ahead at motorway speed brakes hard to a stop.
 network:
   plain: {nodes: nets/highway.nod.xml, edges: nets/highway.edg.xml}
   options: {default.lanewidth: 3.75}
@@ -13,9 +13,11 @@ demand:
 ego:
   route: [AB, BC]
   depart_pos_m: 20
-  depart_speed_mps: 25
+  depart_speed_mps: 21
+  route_length_m: 700
 duration_s: 60
 seed: 0
+# Per seed: the gap, the braking time, its strength and how long the lead stands are drawn.
 events:
-  - {kind: spawn_lead, at_s: 1.0, gap_m: 35}
-  - {kind: lead_brake, at_s: 12.0, decel_mps2: 8.0, to_speed_mps: 0.0, hold_s: 5.0}
+  - {kind: spawn_lead, at_s: 1.0, gap_m: [35, 50], speed_mps: [20, 24]}
+  - {kind: lead_brake, at_s: [8, 16], decel_mps2: [6, 9], to_speed_mps: 0.0, hold_s: [2, 5]}

@@ -31,10 +31,13 @@ __all__ = [
     "EgoSpec",
     "EventSpec",
     "FlowSpec",
+    "HIGHWAY_ENV_PREFIX",
+    "HIGHWAY_ENV_SCENARIOS",
     "NetworkSpec",
     "Scenario",
     "ScenarioError",
     "list_scenarios",
+    "highway_env_scenario",
     "list_suites",
     "load_scenario",
     "load_suite",
@@ -83,10 +86,15 @@ _EGO_KEYS = (
     "depart_pos_m",
     "depart_speed_mps",
     "depart_lane",
+    "route_length_m",
 )
 #: SUMO connection directions: straight, right, left, partial right / left, turnaround.
 _ROUTE_DIRS = ("s", "r", "l", "R", "L", "t")
-_SUITE_KEYS = ("name", "description", "scenarios", "seeds")
+_SUITE_KEYS = ("name", "description", "scenarios", "seeds", "cells", "duration_s", "iou_every")  # the last three: bevcar.suite sweeps
+#: Suite entries ``highway-env:<name>`` run on the highway-env backend (sim.world.highway).
+HIGHWAY_ENV_PREFIX = "highway-env:"
+#: The highway-env scenarios the backend knows (sim.world.highway.ENV_IDS; a test keeps them equal).
+HIGHWAY_ENV_SCENARIOS: tuple[str, ...] = ("highway", "highway-fast", "intersection", "merge", "roundabout")
 
 
 # --- the typed scenario -----------------------------------------------------------------------------
@@ -136,6 +144,10 @@ class EgoSpec:
 
     ``random_route_dirs``: the turn directions a random route may take (SUMO's connection ``dir``,
     e.g. ``("s", "r")`` keeps it off permissive left turns); empty = any.
+
+    ``route_length_m``: the episode's route ends this far (m, along the reference path) past the
+    departure position, so a long network can hold a short route that fits ``duration_s``;
+    None = the route ends where its last edge does.
     """
 
     route: tuple[str, ...] = ()
@@ -144,6 +156,7 @@ class EgoSpec:
     depart_pos_m: float = 5.0
     depart_speed_mps: float = 0.0
     depart_lane: str = "best"
+    route_length_m: float | None = None
 
 
 @dataclass(frozen=True)
@@ -376,6 +389,9 @@ def _parse_ego(data: Any, src: str) -> EgoSpec:
             data.get("depart_speed_mps", 0.0), src, "ego.depart_speed_mps", lo=0.0
         ),
         depart_lane=str(data.get("depart_lane", "best")),
+        route_length_m=_num(
+            data.get("route_length_m"), src, "ego.route_length_m", lo=10.0, allow_none=True
+        ),
     )
 
 
@@ -551,8 +567,31 @@ def suite_seeds(name_or_path: str | Path = "default") -> list[int]:
     return list(seeds)
 
 
+def highway_env_scenario(name: str, src: str = "<suite>") -> Scenario:
+    """The suite entry ``highway-env:<name>``: a Scenario that names a highway-env scenario.
+
+    It carries the name (the closed loop picks the backend from it) and network kind
+    "highway-env"; it has no SUMO network (``net_file()`` raises ScenarioError).
+    """
+    short = name[len(HIGHWAY_ENV_PREFIX) :]
+    if short not in HIGHWAY_ENV_SCENARIOS:
+        raise ScenarioError(
+            f"{src}: unknown highway-env scenario {name!r}; use one of "
+            f"{[HIGHWAY_ENV_PREFIX + n for n in HIGHWAY_ENV_SCENARIOS]}"
+        )
+    return Scenario(
+        name=name,
+        network=NetworkSpec("highway-env"),
+        ego=EgoSpec(),
+        description=f"highway-env {short} (the highway-env backend)",
+    )
+
+
 def load_suite(name_or_path: str | Path = "default") -> list[Scenario]:
-    """Load a suite (a YAML list of scenario names/paths) from scenarios/suites/ or a path."""
+    """Load a suite (a YAML list of scenario names/paths) from scenarios/suites/ or a path.
+
+    Entries ``highway-env:<name>`` become :func:`highway_env_scenario` placeholders.
+    """
     path = _suite_path(name_or_path)
     data = _check_keys(_read_yaml(path), _SUITE_KEYS, str(path), "")
     names = data.get("scenarios")
@@ -562,6 +601,9 @@ def load_suite(name_or_path: str | Path = "default") -> list[Scenario]:
         )
     out = []
     for entry in names:
+        if str(entry).startswith(HIGHWAY_ENV_PREFIX):
+            out.append(highway_env_scenario(str(entry), str(path)))
+            continue
         ref = Path(str(entry))
         if not ref.is_absolute() and (path.parent / ref).is_file():
             ref = path.parent / ref

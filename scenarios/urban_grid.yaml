@@ -1,7 +1,7 @@
 # Urban 4x4 grid with signalised intersections, sidewalks, crossings and a car park.
 # This file documents every scenario key; the other scenarios use the same schema.
 name: urban_grid
-description: 4x4 signalised grid, two lanes per direction, sidewalks and crossings, random traffic.
+description: 4x4 signalised grid, two lanes per direction, random traffic; a double-parked van blocks the ego's lane at a seed-drawn spot.
 network:
   # Exactly one of: file (a .net.xml, relative to this file or "sumo:<path inside the SUMO wheel>"),
   # plain (nodes/edges[/connections/types] XML built with netconvert) or netgenerate (its options).
@@ -30,7 +30,10 @@ ego:
   random_route_dirs: [s, r]  # turns a random route may take (SUMO dir): no permissive left turns
   depart_pos_m: 5
   depart_speed_mps: 0
-duration_s: 60
+  route_length_m: 350      # the route ends this far past the start (m); default: its last edge
+duration_s: 120            # simulated time of an episode: the route at the limit, plus signal waits
 step_length_s: 0.1
 seed: 0
-events: []                 # see highway.yaml etc. for scripted events
+events:                    # scripted hazards; a [lo, hi] value is drawn per episode seed
+  - {kind: stopped_vehicle, at_s: [2, 8], ahead_of_ego_m: [40, 120], type: van, hold_s: [2, 4], release_gap_m: 30}
+  - {kind: lead_brake, at_s: [20, 40], decel_mps2: [5, 8], to_speed_mps: 0.0, hold_s: [1, 3], search_m: 50}

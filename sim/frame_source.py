@@ -10,11 +10,14 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from bevcar.contract import REF_CAMERA_INDEX, BEVTarget, SensorFrame
-from scenarios import load_scenario
+from bevcar.contract.errors import UsageError
+from scenarios import Scenario, load_scenario
+from scenarios.spec import validate_scenario
 from sim.sensors.camera import Lighting, RigJitter
 from sim.sensors.gt import rasterize_target
 from sim.sensors.rig import SensorRig, SensorRigConfig
@@ -134,6 +137,27 @@ def sim_frames(spec: SimStreamSpec) -> Iterator[tuple[SensorFrame, BEVTarget]]:
                 f"scenarios {spec.scenarios} end before {spec.warmup_steps} warm-up steps; "
                 "lower warmup_steps or lengthen the scenarios"
             )
+
+
+#: File endings of a SUMO network that ``--net`` accepts.
+NET_SUFFIXES = (".net.xml", ".net.xml.gz")
+
+
+def checked_scenario(text: str) -> Scenario:
+    """A scenario name, YAML path or ``.net.xml`` path, loaded and validated (network built and
+    read, routes checked), so a bad one fails before a CLI writes anything."""
+    scn = load_scenario(text)
+    if text.endswith(NET_SUFFIXES):  # load_scenario wraps a bare network without reading it
+        validate_scenario(scn)
+    return scn
+
+
+def net_scenario(path: str | Path, option: str = "--net") -> Scenario:
+    """Random traffic and a random ego route on any SUMO network (``--net FILE.net.xml``), checked."""
+    text = str(Path(path).expanduser())
+    if not text.endswith(NET_SUFFIXES):
+        raise UsageError(f"{option} {str(path)!r}: expected a SUMO network file ending in .net.xml or .net.xml.gz")
+    return checked_scenario(text)
 
 
 def episode_condition(conditions: tuple[tuple[str, float], ...], ep_seed: int) -> str:

@@ -110,3 +110,69 @@ def test_ray_executor_runs_episodes_in_worker_processes(tmp_path: Path) -> None:
     recs = read_episodes(out / "episodes.jsonl")
     assert sorted(r["seed"] for r in recs) == [0, 1]
     assert all(r["status"] == "ok" for r in recs)
+
+
+# --- sweeps, bad input, exit codes -----------------------------------------------------------------
+
+
+def _write(tmp_path: Path, name: str, text: str) -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize(
+    ("text", "extra", "needle"),
+    [
+        ("name: s\nscenarios: [stopped_vehicle]\nseeds: []\n", [], "no seeds"),
+        ("name: s\nscenarios: [no_such_scenario]\nseeds: [0]\n", [], "no_such_scenario"),
+        ("name: s\nscenarios: [stopped_vehicle]\nseeds: [0]\n", ["--perception", "surrogate", "--profile", "paper:nope"], "paper:nope"),
+        ("name: s\nscenarios: [stopped_vehicle]\nseeds: [0]\ncells:\n  - {name: a, perception: surrogate, profile: measured:x:y}\n", [], "measured:x:y"),
+        ("name: s\nscenarios: [stopped_vehicle]\nseeds: [0]\ncells:\n  - {name: a, perception: oracle, vehicle_eror: 2}\n", [], "vehicle_eror"),
+        ("name: s\nscenarios: [stopped_vehicle]\nseeds: [0]\ncells:\n  - {name: a}\n  - {name: a}\n", [], "unique"),
+        ("name: s\nscenarios: [stopped_vehicle]\nseeds: [0]\ncells:\n  - {name: a}\n", ["--cells", "b"], "'b'"),
+        ("name: s\nscenarios: [stopped_vehicle]\nseeds: [0]\n", ["--perception", "surrogate", "--degrade", "vehicle=x"], "degradation"),
+    ],
+)
+def test_bad_suite_input_is_one_line_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str, extra: list[str], needle: str) -> None:
+    suite = _write(tmp_path, "s.yaml", text)
+    assert main([str(suite), *extra, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"{PROG}: error:") and "\n" not in err and needle in err, err
+    assert not (tmp_path / "o" / "episodes.jsonl").exists()  # refused before any episode ran
+
+
+def test_failed_episodes_exit_1_and_are_named(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    broken = _write(tmp_path, "broken.yaml", "name: broken\nnetwork: {file: missing.net.xml}\nduration_s: 5\n")
+    # load_suite(validate=False) accepts the file; the episode itself fails when SUMO starts
+    suite = _write(tmp_path, "s.yaml", f"name: s\nscenarios: [{broken}]\nseeds: [0, 1]\n")
+    assert main([str(suite), "--out", str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err
+    assert "2 episode(s) failed" in err and "seed 0" in err and "seed 1" in err
+
+
+def test_sweep_runs_every_cell_shares_the_oracle_and_resumes(tmp_path: Path) -> None:
+    suite = _write(
+        tmp_path, "sweep.yaml",
+        "name: s\nscenarios: [stopped_vehicle]\nseeds: [0, 1]\nduration_s: 3\niou_every: 5\ncells:\n"
+        "  - {name: oracle, perception: oracle}\n"
+        "  - {name: good, perception: surrogate, profile: 'paper:bevcar', vehicle_error: 0.25}\n"
+        "  - {name: poor, perception: surrogate, profile: 'paper:bevcar', vehicle_error: 3}\n",
+    )
+    out = tmp_path / "o"
+    assert main([str(suite), "--out", str(out), "--cells", "oracle,good"]) == 0
+    recs = read_episodes(out / "episodes.jsonl")
+    assert [(r["cell"], r["seed"]) for r in recs] == [("oracle", 0), ("oracle", 1), ("good", 0), ("good", 1)]
+    assert main([str(suite), "--out", str(out), "--resume"]) == 0
+    recs = read_episodes(out / "episodes.jsonl")
+    # the oracle runs once per (scenario, seed) for all cells: resume added only the 'poor' cell
+    assert [(r["cell"], r["seed"]) for r in recs[4:]] == [("poor", 0), ("poor", 1)]
+    assert all(r["status"] == "ok" and r["horizon_s"] == 3.0 for r in recs)
+    assert recs[4]["model"] == "surrogate:paper:bevcar:day:veh3"
+    assert all(0 < r["iou_frames"] <= 7 for r in recs)  # 30 steps, IoU on every 5th frame
+    rows = {r["cell"]: r for r in json.loads((out / "summary.json").read_text())}
+    assert set(rows) == {"oracle", "good", "poor"}
+    assert rows["good"]["iou_vehicle"] > rows["poor"]["iou_vehicle"]
+    for k in ("driving_score_ci", "collisions_per_1000km_ci", "missed_per_km_ci", "iou_vehicle_dataset"):
+        assert k in rows["good"], k
+    assert "bootstrap" in (out / "summary.md").read_text() and "Poisson" in (out / "summary.md").read_text()

@@ -1,21 +1,34 @@
-"""The surrogate perception error model: contract, determinism, fitted parameters, speed."""
+"""The surrogate perception error model: contract, determinism, the fit as code, profiles, bad input."""
 
 from __future__ import annotations
 
 import json
-import time
-from importlib import resources
+import shlex
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from bevcar.contract import BEVTarget
+from bevcar.contract import MAP_CLASSES, BEVTarget, records
+from bevcar.contract.errors import ConfigError
 from metrics.iou import IoUAccumulator
 from sim.closedloop.perception import SurrogateProvider, make_provider
-from sim.closedloop.surrogate import PAPER_TARGETS, PROFILES, SurrogatePEM, dataset_iou, load_params
+from sim.closedloop.surrogate import FIXED_ASSUMPTIONS, SurrogatePEM, all_profiles, known_profiles, load_params
+from sim.closedloop.surrogate.cli import fixed_fingerprint, main
+from sim.closedloop.surrogate.fit import MIN_FIT_FRAMES, FrameSet, evaluate, fingerprint, gt_frames
+
+DATA = Path(__file__).parent / "data"
+SMALL_FIT = DATA / "surrogate_fit_small.json"
+#: A small frame set of one scenario (shared by the record-fit tests; cached per session).
+SMALL_FS = FrameSet(("highway",), seed=2000, episodes=1, frames_per_episode=8)
 
 
-def _targets(n: int = 30, seed: int = 0) -> list[BEVTarget]:
+@pytest.fixture(scope="module")
+def small_frames() -> list[BEVTarget]:
+    return gt_frames(SMALL_FS)
+
+
+def _synthetic(n: int = 4, seed: int = 0) -> list[BEVTarget]:
     """Synthetic GT: a road band, dividers, and car blobs at all ranges."""
     rng = np.random.default_rng(seed)
     out = []
@@ -32,24 +45,11 @@ def _targets(n: int = 30, seed: int = 0) -> list[BEVTarget]:
     return out
 
 
-def test_params_json_has_every_profile_condition_and_a_fit_report() -> None:
-    data = json.loads(resources.files("sim.closedloop").joinpath("surrogate_params.json").read_text())
-    for prof in PROFILES:
-        for cond in ("day", "rain", "night"):
-            p = load_params(prof, cond)
-            assert len(p["miss"]) == 3 and p["map_range_m"] > 0
-    cells = {(r["profile"], r["cell"]) for r in data["report"]}
-    for prof in PROFILES:
-        for ring in PAPER_TARGETS[prof]["rings"]:
-            assert (prof, f"vehicle {ring}") in cells
-        for cond in ("day", "rain", "night"):
-            assert (prof, f"{cond} vehicle") in cells and (prof, f"{cond} map") in cells
-    for r in data["report"]:
-        assert abs(r["achieved"] - r["target"]) < 8.0, r
+# --- the model -------------------------------------------------------------------------------------
 
 
 def test_output_contract_and_determinism() -> None:
-    t = _targets(1)[0]
+    t = _synthetic(1)[0]
     a, b = SurrogatePEM(load_params()), SurrogatePEM(load_params())
     a.reset(np.random.default_rng(7))
     b.reset(np.random.default_rng(7))
@@ -60,49 +60,168 @@ def test_output_contract_and_determinism() -> None:
     assert not np.shares_memory(pa, a.apply(t))
 
 
-def test_error_ordering_camera_only_worse_and_night_map_worse() -> None:
-    ts = _targets()
+def test_vehicle_parameters_never_move_the_map_draws() -> None:
+    """The fit bisects vehicle and map parameters together: their random streams must not mix."""
+    t = _synthetic(1)[0]
+    base = load_params("paper:bevcar", "day")
+    outs = []
+    for miss in ([0.0, 0.0, 0.0], [0.9, 0.9, 0.9]):
+        pem = SurrogatePEM({**base, "miss": miss, "fp_rate": 3.0})
+        pem.reset(np.random.default_rng(1))
+        outs.append(pem.apply(t))
+    np.testing.assert_array_equal(outs[0][:7], outs[1][:7])
+    assert outs[0][7].sum() > outs[1][7].sum()
 
+
+def test_error_ordering_camera_only_worse_and_night_map_worse(small_frames: list[BEVTarget]) -> None:
     def iou(profile: str, cond: str) -> dict[str, float]:
-        pem = SurrogatePEM(load_params(profile, cond))
-        pem.reset(np.random.default_rng(0))
-        return dataset_iou([pem.apply(t) for t in ts], ts)
+        return evaluate(load_params(profile, cond), small_frames, seed=5, repeats=2)
 
-    fus, cam = iou("bevcar", "day"), iou("camera-only", "day")
+    fus, cam = iou("paper:bevcar", "day"), iou("paper:camera-only", "day")
     assert cam["vehicle_35-50m"] < fus["vehicle_35-50m"]
     assert fus["vehicle_0-20m"] > fus["vehicle_35-50m"]
-    assert iou("bevcar", "night")["map"] < fus["map"]
+    assert iou("paper:bevcar", "night")["map"] < fus["map"]
+    assert iou("paper:camera-only", "night")["vehicle"] < cam["vehicle"]
 
 
-def test_fast_enough_for_closed_loop() -> None:
-    t = _targets(1)[0]
-    prov = make_provider("surrogate", condition="rain")
-    assert isinstance(prov, SurrogateProvider) and not prov.needs_sensors
-    prov.reset(0)
-    prov.perceive(None, t, None)  # type: ignore[arg-type]
-    t0 = time.perf_counter()
-    for _ in range(50):
-        prov.perceive(None, t, None)  # type: ignore[arg-type]
-    assert (time.perf_counter() - t0) / 50 < 0.02
-
-
-def test_unknown_profile_or_condition() -> None:
-    with pytest.raises(ValueError, match="profile"):
-        load_params("lidar")
-    with pytest.raises(ValueError, match="condition"):
-        load_params("bevcar", "snow")
-
-
-def test_calibration_scores_with_the_official_dataset_iou() -> None:
-    ts = _targets(8)
-    pem = SurrogatePEM(load_params())
-    pem.reset(np.random.default_rng(3))
-    preds = [pem.apply(t) for t in ts]
+def test_evaluation_is_the_official_dataset_iou() -> None:
+    ts = _synthetic(3)
+    params = load_params("paper:bevcar", "rain")
+    got = evaluate(params, ts, seed=3, repeats=1)
+    pem = SurrogatePEM(params)
+    pem.reset(np.random.default_rng([3, 0]))
     acc = IoUAccumulator()
-    for p, t in zip(preds, ts):
-        acc.update(p, t, "day")
+    for t in ts:
+        acc.update(pem.apply(t), t, "day")
     res = acc.result()
-    got = dataset_iou(preds, ts)
     assert got["vehicle"] == pytest.approx(res["vehicle_iou"])
     assert got["vehicle_35-50m"] == pytest.approx(res["vehicle_iou_rings"]["35-50m"])
     assert got["map"] == pytest.approx(res["map_miou_official"])
+
+
+# --- the fit is code that reproduces its output ---------------------------------------------------
+
+
+def test_small_refit_reproduces_the_stored_fit_exactly(tmp_path: Path) -> None:
+    """The stored file records its own command; running it again must give the same numbers."""
+    stored = json.loads(SMALL_FIT.read_text())["profiles"]
+    commands = {p["fit"]["command"] for p in stored.values()}
+    assert len(commands) == 1
+    cmd = shlex.split(commands.pop())
+    assert cmd[:4] == ["python", "-m", "sim.closedloop.surrogate", "fit"]
+    out = tmp_path / "refit.json"
+    assert main([*cmd[3:], "--out", str(out)]) == 0
+    fresh = json.loads(out.read_text())["profiles"]
+    for name, prof in stored.items():
+        got = fresh[name]
+        assert got["fit"]["fit_frames"]["fingerprint"] == prof["fit"]["fit_frames"]["fingerprint"], (
+            f"the fit frames changed (scenario edited?); regenerate {SMALL_FIT} with: "
+            f"{' '.join(cmd)} --out {SMALL_FIT.relative_to(Path.cwd()) if SMALL_FIT.is_relative_to(Path.cwd()) else SMALL_FIT}"
+        )
+        assert got == prof
+
+
+def test_shipped_profiles_record_their_fit_and_its_frames_regenerate() -> None:
+    """Every shipped profile says how it was made; its fit frames are what the code makes today."""
+    profs = all_profiles()
+    assert {"paper:bevcar", "paper:camera-only", "measured:tiny:clean", "measured:tiny:night@3"} <= set(profs)
+    seen: dict[str, str] = {}
+    for name, p in profs.items():
+        fit = p["fit"]
+        assert fit["command"].startswith("python -m sim.closedloop.surrogate fit "), name
+        assert fit["fixed_assumptions"] == fixed_fingerprint(), f"{name} was fitted under other fixed assumptions: refit"
+        meta = fit["fit_frames"]
+        assert meta["n_frames"] >= MIN_FIT_FRAMES
+        assert fit["validation_frames"] and not set(fit["validation_frames"]["scenarios"]) & set(meta["scenarios"])
+        key = json.dumps([meta[k] for k in ("scenarios", "seed", "episodes", "frames_per_episode", "stride", "warmup_steps")])
+        if key not in seen:
+            fs = FrameSet(tuple(meta["scenarios"]), meta["seed"], meta["episodes"], meta["frames_per_episode"], meta["stride"], meta["warmup_steps"])
+            ts = gt_frames(fs)
+            assert len(ts) == meta["n_frames"]
+            seen[key] = fingerprint(ts)
+        assert seen[key] == meta["fingerprint"], f"{name}: fit frames changed since the fit; rerun {fit['command']}"
+        cells = {r["cell"] for r in p["report"]}
+        assert {"vehicle 0-20m", "vehicle 20-35m", "vehicle 35-50m"} <= cells
+        if p["kind"] == "measured":
+            assert fit["source"]["frames"] >= MIN_FIT_FRAMES
+
+
+def _write_records(run_dir: Path, params: dict, frames: list[BEVTarget], model: str, run: str) -> None:
+    """Robustness-job records (per-frame raw IoU counts) of a 'network' that is a known PEM."""
+    pem = SurrogatePEM(params)
+    pem.reset(np.random.default_rng(99))
+    recs = []
+    for i, t in enumerate(frames):
+        acc = IoUAccumulator()
+        acc.update(pem.apply(t), t, "day", scene="s")
+        recs.append({"model": model, "run": run, "frame_index": i, "frame_id": f"f{i}", "condition": "day", "scene": "s", "sums": acc.sums()})
+    records.append(run_dir / "records.jsonl", recs)
+
+
+def test_fit_from_records_recovers_a_known_model_and_the_loop_loads_it(tmp_path: Path, small_frames: list[BEVTarget]) -> None:
+    truth = {"miss": [0.05, 0.35, 0.75], "reach_m": {c: 22.0 for c in MAP_CLASSES}}
+    truth["reach_m"]["drivable_area"] = 40.0
+    _write_records(tmp_path, truth, small_frames, "toy", "clean")
+    args = ["fit", "--from", str(tmp_path), "--scenarios", "highway", "--seed", "2000", "--episodes", "1",
+            "--frames-per-episode", "8", "--validate-scenarios", "none", "--repeats", "2", "--iters", "8", "--passes", "2"]  # fmt: skip
+    assert main(args) == 0
+    file = tmp_path / "surrogate_profiles.json"
+    prof = all_profiles(file)["measured:toy:clean"]
+    miss = prof["params"]["miss"]
+    assert miss[0] < miss[1] < miss[2]
+    assert abs(miss[2] - 0.75) < 0.2 and abs(miss[0] - 0.05) < 0.2
+    assert abs(prof["params"]["reach_m"]["drivable_area"] - 40.0) < 5.0
+    for row in prof["report"]:
+        if row["fit_goal"] is not None and row["cell"].startswith("vehicle"):
+            assert abs(row["fit"] - row["target"]) < 8.0, row
+    prov = make_provider("surrogate", profile="measured:toy:clean", profiles=str(file))
+    assert isinstance(prov, SurrogateProvider) and not prov.needs_sensors
+    with pytest.raises(ConfigError, match="measured:toy:clean"):
+        make_provider("surrogate", profile="measured:toy:night@3", profiles=str(file))
+
+
+def test_list_shows_every_profile_and_every_fixed_assumption(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["list"]) == 0
+    out = capsys.readouterr().out
+    for name in known_profiles():
+        assert f"| {name} |" in out
+    for key in FIXED_ASSUMPTIONS:
+        assert f"- {key} = " in out
+    assert "stale" not in out
+
+
+# --- bad input: one line, exit 2 ------------------------------------------------------------------
+
+
+def _few_records(d: Path) -> Path:
+    _write_records(d, load_params(), _synthetic(3), "toy", "clean")
+    return d
+
+
+@pytest.mark.parametrize(
+    ("case", "argv", "needle"),
+    [
+        ("unknown-profile", lambda d: ["validate", "--profile", "lidar"], "known: measured:"),
+        ("no-records", lambda d: ["fit", "--from", str(d)], "no records"),
+        ("not-a-folder", lambda d: ["fit", "--from", str(d / "nope")], "not a folder"),
+        ("too-few-record-frames", lambda d: ["fit", "--from", str(_few_records(d))], f"at least {MIN_FIT_FRAMES}"),
+        ("too-few-fit-frames", lambda d: ["fit", "--scenarios", "highway", "--episodes", "1", "--frames-per-episode", "2"], f"at least {MIN_FIT_FRAMES}"),
+        ("unknown-paper-profile", lambda d: ["fit", "--paper", "paper:lidar"], "paper:bevcar"),
+        ("name-without-from", lambda d: ["fit", "--name", "x"], "--from"),
+        ("validate-overlaps-fit", lambda d: ["fit", "--scenarios", "highway", "--validate-scenarios", "highway", "--out", str(d / "p.json")], "never sees"),
+        ("no-command", lambda d: [], "fit, list or validate"),
+        ("bad-profile-file", lambda d: ["list", "--profiles", str(d / "missing.json")], "not found"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(case: str, argv, needle: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(argv(tmp_path)) == 2, case
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "error:" in err and needle in err, err
+
+
+def test_unknown_profile_or_condition_through_the_provider() -> None:
+    with pytest.raises(ConfigError, match="paper:camera-only"):
+        make_provider("surrogate", profile="lidar")
+    with pytest.raises(ConfigError, match="condition"):
+        load_params("paper:bevcar", "snow")
+    assert load_params("bevcar", "night") == load_params("paper:bevcar", "night")

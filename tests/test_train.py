@@ -59,3 +59,28 @@ def test_existing_run_needs_resume_and_export_ships_float16_weights(tmp_path: Pa
     frame = demo_frame(seed=3)
     # float16 storage rounds weights to ~1e-3 relative: probabilities stay within a few 1e-3.
     assert np.abs(predict(full, [frame]) - predict(half, [frame])).max() < 2e-2
+
+
+def test_resume_skips_whole_blocks_to_the_same_samples() -> None:
+    from argparse import Namespace
+
+    from bevcar.train import block_scenarios, training_samples
+
+    args = Namespace(data="sim", scenarios="highway,procedural", seed=125, conditions="day:1", procedural_networks=60)
+    def first_of(skip: int):  # noqa: ANN202
+        stream = training_samples(args, (56, 112), 0, 1, skip=skip)
+        try:
+            return next(stream)[0]
+        finally:
+            stream.close()  # one libsumo world per process: close the episode before the next stream
+
+    replay = training_samples(args, (56, 112), 0, 1)
+    first, second = next(replay)[0], next(replay)[0]
+    replay.close()
+    jumped = first_of(1)
+    assert jumped.frame_id == second.frame_id != first.frame_id
+    assert np.array_equal(jumped.images, second.images)
+    # sample 64 opens block 1: its first episode, seeded 16 above block 0's
+    block1 = first_of(64).frame_id
+    name = block_scenarios(("highway", "procedural"), 1, 8, 60)[0]
+    assert block1.startswith(f"sim:{name}:seed{125 * 100 + 16}:")

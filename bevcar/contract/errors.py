@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Callable
+from pathlib import Path
 
 #: Exit status of a run stopped by bad input (argparse's own usage errors exit 2 as well).
 EXIT_USAGE = 2
@@ -45,10 +46,33 @@ class ScenarioError(BoundaryError):
     """A scenario, suite or SUMO network that is malformed or missing."""
 
 
+def one_line(message: str) -> str:
+    """``message`` on one line: multi-line texts (YAML parser errors, tool output) are joined
+    with ``; `` and caret-only pointer lines are dropped, so a CLI error stays one line."""
+    parts = [p.strip() for p in str(message).splitlines()]
+    return "; ".join(p for p in parts if p and set(p) != {"^"})
+
+
+def check_out_folder(path: Path | str, option: str = "--out") -> Path:
+    """Refuse an output path that cannot become a folder, before anything is written.
+
+    Nothing is created here: the caller creates the folder once every other argument passed.
+    """
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise UsageError(f"{option} {str(p)!r} is a file; pass a folder path (new or existing)")
+    for parent in p.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise UsageError(f"{option} {str(p)!r} lies under {str(parent)!r}, which is a file")
+            break
+    return p
+
+
 def run_cli(prog: str, body: Callable[[], int]) -> int:
     """Run a CLI body; a :class:`BoundaryError` becomes ``prog: error: message`` and exit 2."""
     try:
         return body()
     except BoundaryError as err:
-        print(f"{prog}: error: {err}", file=sys.stderr)
+        print(f"{prog}: error: {one_line(str(err))}", file=sys.stderr)
         return EXIT_USAGE

@@ -33,7 +33,9 @@ Constructor options: ``perception`` ("oracle" | "surrogate" | a provider such as
 through it before perception, and ``reset`` resets it), ``duration_s`` (cap the scenario
 duration), ``perception_every`` (perceive every k-th step and hold, e.g. 5 = the 2 Hz keyframe
 rate; with a temporal corruption the frames in between are still rendered and pushed into the
-stream so its history is that of a 10 Hz camera), ``image_size`` (sensor rendering size, "tiny"
+stream so its history is that of a 10 Hz camera), ``iou_every`` (score the IoU of every k-th
+frame only; the GT visibility, which only the IoU's valid mask reads, is rasterised on those
+steps alone, which makes long sweeps cheaper), ``image_size`` (sensor rendering size, "tiny"
 by default). Cameras and radar are rendered only when the provider or the observation needs
 them; ``env.frame`` is the clean rendered frame, ``env.perceived_frame`` the one perception got
 (and the ``"sensors"`` observation shows). ``info`` holds scenario, seed, time_s, speed_mps,
@@ -63,7 +65,6 @@ from bevcar.contract import DEFAULT_GRID, OUTPUT_CHANNELS, RADAR_FIELDS, RADAR_M
 from bevcar.contract.errors import UsageError
 from corruptions.stream import CorruptionStream
 from scenarios import load_scenario
-from scenarios.build import read_net
 from sim.closedloop import rules
 from sim.closedloop.perception import make_provider
 from sim.closedloop.planner import PlanOutput, default_ego_T_ref
@@ -71,7 +72,7 @@ from sim.closedloop.recorder import StepRecord
 from sim.sensors.gt import rasterize_target
 from sim.sensors.rig import IMAGE_SIZES, SensorRig, SensorRigConfig
 from sim.world.highway import HighwayWorld
-from sim.world.route import RoutePath, RouteView, sumo_route_path
+from sim.world.route import RoutePath, RouteView
 from sim.world.state import EGO_LENGTH_M, EGO_REAR_AXLE_TO_CENTRE_M, EGO_WHEELBASE_M, WorldState
 from sim.world.sumo import SumoWorld
 
@@ -141,6 +142,7 @@ class SumoDriveEnv(gym.Env):
         perception_every: int = 1,
         render_mode: str | None = None,
         corruption: CorruptionStream | None = None,
+        iou_every: int = 1,
     ) -> None:
         super().__init__()
         if observation not in ("bev", "sensors"):
@@ -159,6 +161,9 @@ class SumoDriveEnv(gym.Env):
         if int(perception_every) < 1:
             raise UsageError(f"perception_every must be >= 1, got {perception_every!r}")
         self.perception_every = int(perception_every)
+        if int(iou_every) < 1:
+            raise UsageError(f"iou_every must be >= 1, got {iou_every!r}")
+        self.iou_every = int(iou_every)
         self._needs_frame = self.provider.needs_sensors or observation == "sensors"
         if corruption is not None and not isinstance(corruption, CorruptionStream):
             raise UsageError(
@@ -228,6 +233,11 @@ class SumoDriveEnv(gym.Env):
         if self.duration_s is not None:
             scn = scn.with_(duration_s=float(self.duration_s))
         return SumoWorld(scn)
+
+    @property
+    def scores_iou(self) -> bool:
+        """Whether this step's frame enters the episode's IoU (every ``iou_every``-th step)."""
+        return self._step_i % self.iou_every == 0
 
     @property
     def is_sumo(self) -> bool:
@@ -311,7 +321,9 @@ class SumoDriveEnv(gym.Env):
 
     def _observe(self, state: WorldState) -> None:
         """GT target every step; sensors, corruption and perception on perception steps."""
-        self.target = rasterize_target(state, self.ego_T_ref, self.grid, with_visibility=self.gt_visibility)
+        # visibility (the IoU's valid mask) only on scored steps: nothing else reads it
+        vis = self.gt_visibility and self.scores_iou
+        self.target = rasterize_target(state, self.ego_T_ref, self.grid, with_visibility=vis)
         if self.probs is not None and self._step_i % self.perception_every != 0:
             # hold the last perception (e.g. 2 Hz keyframes: perception_every=5); a temporal
             # corruption still sees this step's frame as its history (a camera runs between keyframes)
@@ -395,12 +407,8 @@ class SumoDriveEnv(gym.Env):
         return self._obs(), self._info()
 
     def _build_route(self, state: WorldState) -> RoutePath:
-        if not self.is_sumo:
-            return self.world.route_path()
-        net = read_net(self.world.net_file)
-        lane = state.ego.lane_id
-        idx = int(lane.rsplit("_", 1)[1]) if lane and "_" in lane and not lane.startswith(":") else 1
-        return sumo_route_path(net, state.ego.route_edges, idx)
+        """The episode's reference path; each backend knows its own route (and where it ends)."""
+        return self.world.route_path()
 
     def step(self, action: NDArray[np.floating]) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         """Apply the action for one step (0.1 s); see the module docstring for reward and ends."""
@@ -488,7 +496,7 @@ class SumoDriveEnv(gym.Env):
         return StepRecord(
             world=self.state, target=self.target, probs=self.probs, plan_sys=plan_sys, plan_orc=plan_orc,
             s_m=self.s_ego_m, lat_m=self.lat_m, lane_width_m=self.route.lane_width_m,
-            speed_limit_mps=view.speed_limit_mps,
+            speed_limit_mps=view.speed_limit_mps, score_iou=self.scores_iou,
         )
 
     def render(self) -> NDArray[np.uint8] | None:

@@ -90,9 +90,12 @@ class SurrogateProvider(PerceptionProvider):
 
     name = "surrogate"
 
-    def __init__(self, condition: str = "day", profile: str = "bevcar", params: dict[str, Any] | None = None) -> None:
+    def __init__(
+        self, condition: str = "day", profile: str = "bevcar", params: dict[str, Any] | None = None, profiles: str | None = None
+    ) -> None:
         super().__init__(condition)
-        p = params if params is not None else load_params(profile, condition)
+        # one resolver for every profile name (paper:*, measured:*, aliases; ``profiles``: a user file)
+        p = params if params is not None else load_params(profile, condition, profiles)
         self.pem = SurrogatePEM(p)
         self.model = f"surrogate:{profile}:{condition}"
         self._seed = 0
@@ -118,7 +121,7 @@ def make_provider(spec: Any = "oracle", **kwargs: Any) -> PerceptionProvider:
     if spec == "oracle":
         return OracleProvider(**{k: v for k, v in kwargs.items() if k == "condition"})
     if spec == "surrogate":
-        allowed = {"condition", "profile", "params"}
+        allowed = {"condition", "profile", "params", "profiles"}
         return SurrogateProvider(**{k: v for k, v in kwargs.items() if k in allowed})
     if spec == "network":
         raise ValueError(

@@ -36,6 +36,7 @@ perception failures and stay attributable.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -47,6 +48,10 @@ from sim.world.state import EGO_LENGTH_M, EGO_REAR_AXLE_TO_CENTRE_M, EGO_WIDTH_M
 
 #: BEV channels the planner reads.
 DRIVABLE_CH, CROSSING_CH, STOP_LINE_CH, VEHICLE_CH = 0, 2, 4, 7
+#: Braking for a curve starts once reaching its speed needs this much deceleration (m/s^2).
+CURVE_BRAKE_ONSET_MPS2 = 1.0
+#: A waiting ego gives way to vehicles that moved within this many frames (1 s at 10 Hz).
+YIELD_MOTION_FRAMES = 10
 
 
 @dataclass(frozen=True)
@@ -171,6 +176,7 @@ class Planner:
         self._gap_rate = 0.0
         self._age = 0
         self._seen = 0
+        self._zone_hist: deque[NDArray[np.bool_]] = deque(maxlen=YIELD_MOTION_FRAMES)
 
     def _cells(self, pts_xy: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]]:
         rc = pts_xy @ self.rowcol_A[:, :2].T + self.rowcol_A[:, 2]
@@ -183,6 +189,8 @@ class Planner:
         """Accel and curvature for BEV probabilities ``probs`` (8, Z, X) and the route."""
         cfg = self.cfg
         v = max(float(speed_mps), 0.0)
+        if v >= 0.5 or route.yield_at_m is None:
+            self._zone_hist.clear()  # motion in the give-way zone is judged only while waiting
         path = np.asarray(route.path_ego_xy_m, dtype=np.float64)
         if len(path) < 2:
             return PlanOutput(cfg.accel_min_mps2 / 3, 0.0, math.inf, 0.0, math.inf, False, 0.0, "no path")
@@ -273,7 +281,7 @@ class Planner:
         # give way at minor links: wait at the entry while the conflict zone holds perceived vehicles
         if route.yield_at_m is not None and route.conflict_ego_xy_m is not None:
             entry = route.yield_at_m - cfg.stop_margin_m - self.front_offset_m
-            if entry > -0.5 and self._zone_busy(probs, route.conflict_ego_xy_m, rows, cols):
+            if entry > -0.5 and self._zone_busy(probs, route.conflict_ego_xy_m, rows, cols, v):
                 if entry > v * v / (2 * 5.0) or v < 3.0:
                     a_y = idm_accel(v, v0, max(entry, 0.05) + cfg.s0_m, 0.0, cfg)
                     if a_y < accel:
@@ -306,8 +314,15 @@ class Planner:
             rows, cols, sl, self.front_offset_m,
         )
 
-    def _zone_busy(self, probs: NDArray[np.floating], centre_xy: tuple[float, float], rows: NDArray[np.int64], cols: NDArray[np.int64]) -> bool:
-        """Perceived vehicle cells near the conflict point, the ego's own corridor excluded."""
+    def _zone_busy(
+        self, probs: NDArray[np.floating], centre_xy: tuple[float, float], rows: NDArray[np.int64], cols: NDArray[np.int64], v: float
+    ) -> bool:
+        """Perceived vehicle cells near the conflict point, the ego's own corridor excluded.
+
+        While the ego waits (v < 0.5 m/s) only *moving* traffic counts: cells whose occupancy
+        changed within the last YIELD_MOTION_FRAMES frames. Vehicles queued or parked in the
+        zone would otherwise hold the ego forever, often while they wait for the ego.
+        """
         if self._cell_xy is None:
             inv = np.linalg.inv(np.vstack([self.rowcol_A, [0.0, 0.0, 1.0]]))
             rr, cc = np.meshgrid(np.arange(self.grid.Z), np.arange(self.grid.X), indexing="ij")
@@ -318,7 +333,14 @@ class Planner:
         disc = (x - centre_xy[0]) ** 2 + (y - centre_xy[1]) ** 2 < self.cfg.yield_radius_m**2
         occ = (probs[VEHICLE_CH] >= self.cfg.tau) & disc
         occ[rows, cols] = False
-        return int(occ.sum()) >= self.cfg.yield_min_cells
+        if v >= 0.5:
+            self._zone_hist.clear()
+            return int(occ.sum()) >= self.cfg.yield_min_cells
+        self._zone_hist.append(occ)
+        if len(self._zone_hist) < self._zone_hist.maxlen:
+            return True  # just stopped: wait until motion can be judged
+        moved = np.logical_xor(self._zone_hist[0], occ)  # (Z, X)
+        return int(moved.sum()) >= self.cfg.yield_min_cells
 
     def _curve_accel(self, path: NDArray[np.float64], s: NDArray[np.float64], v: float) -> float:
         """Constant deceleration that reaches every curve ahead at its comfortable speed (inf if none needed)."""
@@ -334,8 +356,9 @@ class Planner:
         dist = s[: len(v_c)] + step * SLICE_M / 2
         need = (v_c**2 - v * v) / (2.0 * np.maximum(dist - self.front_offset_m, 1.0))
         a = float(need.min())
-        if a >= 0.0:
-            # in the curve at its speed: hold speed (no acceleration beyond it)
+        if a > -CURVE_BRAKE_ONSET_MPS2:
+            # no curve needs braking yet (a far one must not hold the speed down all the way
+            # to it); in a curve at its speed: hold speed (no acceleration beyond it)
             return math.inf if float(v_c[:8].min()) > v + 0.5 else 0.0
         return max(a, -self.cfg.b_comf_mps2 * 1.5)
 

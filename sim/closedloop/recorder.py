@@ -23,10 +23,14 @@ Per-episode keys (all JSON-serialisable floats / ints / bools; NaN is written as
 * ``missed_events``, ``perception_collisions``, ``near_misses``, ``reaction_latency_s`` (mean,
   null if none), ``corridor_recall``;
 * ``iou_vehicle``, ``iou_vehicle_0-20m``, ``iou_vehicle_20-35m``, ``iou_vehicle_35-50m``,
-  ``iou_corridor``, ``iou_map``: **per-episode means of per-frame IoU** in % (NaN-skipping), with
+  ``iou_corridor``, ``iou_drivable``, ``iou_map``: **per-episode means of per-frame IoU** in %
+  (NaN-skipping) over the scored frames (``iou_frames`` of them), with
   the official thresholds of :func:`metrics.iou.frame_iou` (vehicle ``p > 0.5`` inside the valid
   mask, also inside the corridor; map ``p >= 0.4``, mean over the classes present in the frame).
-  They are not the dataset-level IoU of :class:`metrics.iou.IoUAccumulator`;
+  They are not the dataset-level IoU of :class:`metrics.iou.IoUAccumulator`; for that,
+  ``iou_vehicle_i`` / ``iou_vehicle_u`` and ``iou_corridor_i`` / ``iou_corridor_u`` are the summed
+  intersection and union cells (valid mask applied), which :mod:`metrics.driving` sums over the
+  episodes of a condition (perfect-perception episodes score no counts);
 * ``mean_abs_accel_divergence``.
 
 Aggregation over episodes (means, CIs, per-km rates) is :mod:`metrics.driving`.
@@ -60,7 +64,9 @@ class StepRecord:
     """What the recorder needs of one step, taken after perception and planning of that step.
 
     ``s_m`` / ``lat_m``: the ego's arc length and signed lateral offset on its route;
-    ``plan_orc``: the shadow planner's decision on the GT BEV (the oracle reference).
+    ``plan_orc``: the shadow planner's decision on the GT BEV (the oracle reference);
+    ``score_iou``: whether this step's frame enters the per-episode IoU means (an environment
+    with ``iou_every=k`` scores every k-th frame, the only frames whose GT carries visibility).
     """
 
     world: WorldState
@@ -72,6 +78,7 @@ class StepRecord:
     lat_m: float
     lane_width_m: float
     speed_limit_mps: float
+    score_iou: bool = True
 
 
 def _runs(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
@@ -134,22 +141,30 @@ class EpisodeRecorder:
             "t", "s", "v", "yaw", "lat", "a_sys", "a_orc", "k_sys", "k_orc", "emerg_sys", "emerg_orc", "a_fp",
             "missed", "relevant", "covered", "ttc", "ttc_rear", "v_lim", "dac_ok", "off_route",
         )}
-        self.iou: dict[str, list[float]] = {k: [] for k in ("vehicle", *[f"vehicle_{r}" for r in _RING_NAMES], "corridor", "map")}
+        self.iou: dict[str, list[float]] = {k: [] for k in ("vehicle", *[f"vehicle_{r}" for r in _RING_NAMES], "corridor", "drivable", "map")}
+        # summed intersection / union cells of the scored frames: dataset-level IoU over episodes
+        self.iou_counts: dict[str, int] = {"vehicle_i": 0, "vehicle_u": 0, "corridor_i": 0, "corridor_u": 0}
         self.collisions: list[tuple[float, Any]] = []
 
-    def _perception_evidence(self, target: BEVTarget, probs: NDArray[np.floating], plan_orc: PlanOutput, v: float) -> tuple[float, bool, int, int]:
+    def _perception_evidence(
+        self, target: BEVTarget, probs: NDArray[np.floating], plan_orc: PlanOutput, v: float, score_iou: bool = True
+    ) -> tuple[float, bool, int, int]:
         pv = (probs[VEHICLE_CHANNEL] > VEHICLE_THRESHOLD).astype(np.uint8)
         gv = target.vehicle
         rows, cols, sl = plan_orc.corridor_rows, plan_orc.corridor_cols, plan_orc.corridor_slice
         corr = np.zeros(gv.shape, bool)
         corr[rows, cols] = True
-        # IoU of this frame (%), the official rules (metrics.iou); NaN where the union is empty
-        f = frame_iou(probs, target, corridor=corr, rings=self._rings)
-        self.iou["vehicle"].append(f["vehicle_iou"])
-        for r in _RING_NAMES:
-            self.iou[f"vehicle_{r}"].append(f[f"vehicle_iou_{r}"])
-        self.iou["corridor"].append(f["corridor_iou"])
-        self.iou["map"].append(f["map_miou"])
+        if score_iou:
+            # IoU of this frame (%), the official rules (metrics.iou); NaN where the union is empty
+            f = frame_iou(probs, target, corridor=corr, rings=self._rings)
+            self.iou["vehicle"].append(f["vehicle_iou"])
+            for r in _RING_NAMES:
+                self.iou[f"vehicle_{r}"].append(f[f"vehicle_iou_{r}"])
+            self.iou["corridor"].append(f["corridor_iou"])
+            self.iou["drivable"].append(f["map_iou_drivable_area"])
+            self.iou["map"].append(f["map_miou"])
+            for k in ("vehicle_i", "vehicle_u", "corridor_i", "corridor_u"):
+                self.iou_counts[k] += int(f[k])
         # phantom evidence: FP area in the corridor
         gdil = cv2.dilate(gv, self._k)
         a_fp = float(((pv > 0) & (gdil == 0) & corr).sum()) * 0.25
@@ -211,11 +226,12 @@ class EpisodeRecorder:
         cc = np.clip(np.floor(rc[:, 1] + 0.5).astype(int), 0, 199)
         r["dac_ok"].append(float(drv[rr, cc].all()))
         if self.perfect:
-            for k in self.iou:
-                self.iou[k].append(100.0)
+            if step.score_iou:
+                for k in self.iou:
+                    self.iou[k].append(100.0)
             a_fp, missed, relevant, covered = 0.0, False, 0, 0
         else:
-            a_fp, missed, relevant, covered = self._perception_evidence(target, probs, plan_orc, v)
+            a_fp, missed, relevant, covered = self._perception_evidence(target, probs, plan_orc, v, step.score_iou)
         r["a_fp"].append(a_fp)
         r["missed"].append(float(missed))
         r["relevant"].append(float(relevant))
@@ -304,6 +320,8 @@ class EpisodeRecorder:
         for k, vals in self.iou.items():
             a = np.asarray(vals, dtype=np.float64)
             out[f"iou_{k}"] = float(np.nanmean(a)) if np.isfinite(a).any() else math.nan
+        out.update({f"iou_{k}": v for k, v in self.iou_counts.items()})
+        out["iou_frames"] = len(self.iou["vehicle"])
         out["mean_abs_accel_divergence"] = float(np.mean(np.abs(r["a_sys"] - r["a_orc"]))) if n else 0.0
         return out
 

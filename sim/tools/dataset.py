@@ -52,8 +52,9 @@ from bevcar.contract import (
     frame_from_fields,
     json_default,
 )
-from bevcar.contract.errors import FileFormatError, UsageError, run_cli
-from scenarios import list_scenarios, load_scenario
+from bevcar.contract.errors import FileFormatError, UsageError, check_out_folder, run_cli
+from scenarios import Scenario
+from sim.frame_source import checked_scenario
 from sim.sensors.camera import RigJitter
 from sim.sensors.demo import advance_world, demo_world
 from sim.sensors.gt import rasterize_target
@@ -274,18 +275,14 @@ class FrameDataset:
 # --- CLI ------------------------------------------------------------------------------------------
 
 
-def _parse_scenarios(text: str, known: list[str]) -> list[str]:
-    names = [s.strip() for s in text.split(",") if s.strip()]
+def _parse_scenarios(text: str) -> list[tuple[str, Scenario]]:
+    """``--scenarios A,B``: each name, YAML or .net.xml loaded and checked (before any write)."""
+    names = [n.strip() for n in text.split(",") if n.strip()]
     if not names:
         raise UsageError(
             "--scenarios is empty; give comma-separated names, e.g. --scenarios urban_grid,highway"
         )
-    unknown = [n for n in names if n not in known and not Path(n).exists()]
-    if unknown:
-        raise UsageError(
-            f"--scenarios: unknown scenario(s) {', '.join(unknown)}; available: {', '.join(known)}"
-        )
-    return names
+    return [(n, checked_scenario(n)) for n in names]
 
 
 def _run(argv: Sequence[str] | None) -> int:
@@ -319,37 +316,49 @@ def _run(argv: Sequence[str] | None) -> int:
     ap.add_argument("--jitter", action="store_true", help="per-episode calibration jitter (seeded)")
     ap.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
     args = ap.parse_args(argv)
+    # every check before anything is written to --out
     if args.frames < 1:
-        ap.error("--frames must be >= 1")
-    if args.stride < 1 or args.warmup < 0:
-        ap.error("--stride must be >= 1 and --warmup >= 0")
+        raise UsageError(f"--frames must be >= 1, got {args.frames}")
+    if args.stride < 1:
+        raise UsageError(f"--stride must be >= 1, got {args.stride}")
+    if args.warmup < 0:
+        raise UsageError(f"--warmup must be >= 0, got {args.warmup}")
+    if args.seed < 0:
+        raise UsageError(f"--seed must be >= 0, got {args.seed}")
+    if not 1 <= args.jpeg_quality <= 100:
+        raise UsageError(f"--jpeg-quality must be in 1..100, got {args.jpeg_quality}")
+    if args.demo and args.scenarios:
+        raise UsageError("give --scenarios or --demo, not both")
     if not args.demo and not args.scenarios:
-        ap.error("give --scenarios A,B (or --demo)")
-    # resolve the scenarios before anything is written
-    jobs = ["demo"] if args.demo else _parse_scenarios(args.scenarios, list_scenarios())
-    cfg = SensorRigConfig.named(args.size, jitter=RigJitter() if args.jitter else None)
-    try:
-        writer = DatasetWriter(
-            args.out,
-            args.image_codec,
-            args.jpeg_quality,
-            args.overwrite,
-            args={k: str(v) for k, v in vars(args).items()},
+        raise UsageError("give --scenarios A,B (or --demo for the hand-built world)")
+    check_out_folder(args.out)
+    if (args.out / "index.json").exists() and not args.overwrite:
+        raise UsageError(
+            f"{args.out} already holds a dataset (index.json); pick a new --out or pass --overwrite"
         )
-    except FileExistsError as e:
-        raise UsageError(str(e)) from None
+    jobs: list[tuple[str, Scenario | None]] = (
+        [("demo", None)] if args.demo else list(_parse_scenarios(args.scenarios))
+    )
+    cfg = SensorRigConfig.named(args.size, jitter=RigJitter() if args.jitter else None)
+    writer = DatasetWriter(
+        args.out,
+        args.image_codec,
+        args.jpeg_quality,
+        args.overwrite,
+        args={k: str(v) for k, v in vars(args).items()},
+    )
     rig = SensorRig(cfg, episode_seed=args.seed)
     with writer:
-        for j, name in enumerate(jobs):
+        for j, (name, scn) in enumerate(jobs):
             episode_seed = args.seed + j
             rig.new_episode(episode_seed)
-            if name == "demo" and args.demo:
+            if scn is None:
                 worlds: Iterator[WorldState] = (
                     advance_world(demo_world(), 0.5 * k) for k in range(args.frames)
                 )
                 sim = None
             else:
-                sim = SumoWorld(load_scenario(name))
+                sim = SumoWorld(scn)
                 worlds = _sumo_worlds(sim, episode_seed, args.frames, args.stride, args.warmup)
             try:
                 for k, world in enumerate(worlds):

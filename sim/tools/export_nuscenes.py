@@ -48,6 +48,8 @@ import argparse
 import hashlib
 import itertools
 import json
+import math
+import re
 import shutil
 import struct
 import sys
@@ -74,8 +76,9 @@ from bevcar.contract import (
     make_rigid,
     quaternion_wxyz_to_matrix,
 )
-from bevcar.contract.errors import UsageError, run_cli
+from bevcar.contract.errors import UsageError, check_out_folder, run_cli
 from scenarios import load_scenario
+from sim.frame_source import checked_scenario
 from sim.sensors.gt import vehicle_visibility
 from sim.sensors.rig import IMAGE_SIZES, SensorRig, SensorRigConfig
 from sim.world.state import StaticMap, VehicleBox, WorldState
@@ -334,8 +337,38 @@ def _attribute(box: VehicleBox) -> str:
     return "vehicle.moving" if float(np.hypot(*box.velocity_xy_mps)) > 0.5 else "vehicle.stopped"
 
 
+#: A nuScenes version folder name: ``v1.0-trainval``, ``v1.0-mini``, ``v1.0-sim`` (no path parts).
+VERSION_PATTERN = re.compile(r"v\d+\.\d+-[A-Za-z0-9_]+")
+
+
+def check_version(version: str) -> str:
+    """Refuse a version that is not a plain nuScenes version folder name (the devkit joins it to
+    the dataroot, so ``..`` or ``/`` would write elsewhere)."""
+    if not VERSION_PATTERN.fullmatch(version):
+        raise ExportError(
+            f"--version {version!r} is not a nuScenes version name; use the form v1.0-NAME, e.g. {DEFAULT_VERSION}"
+        )
+    return version
+
+
+def check_out(out_dir: Path, version: str, overwrite: bool) -> None:
+    """Refuse an ``out_dir`` that cannot take this export (read-only: nothing is written here)."""
+    check_out_folder(out_dir)
+    if (out_dir / version).exists():
+        if not overwrite:
+            raise ExportError(
+                f"{str(out_dir / version)!r} exists: pass overwrite=True (--overwrite) or another --out"
+            )
+        if not (out_dir / _MARKER).exists():
+            raise ExportError(
+                f"{str(out_dir)!r} holds a {version} folder that this exporter did not write: "
+                "refusing to delete it; choose another --out"
+            )
+
+
 def _prepare_out(out_dir: Path, version: str, overwrite: bool) -> None:
     """Create ``out_dir``; refuse to write over an existing export unless ``overwrite``."""
+    check_out(out_dir, version, overwrite)
     if (out_dir / version).exists():
         if not overwrite:
             raise ExportError(
@@ -620,8 +653,7 @@ def export_scene(
             f"location {location!r} is not a nuScenes map name; the devkit accepts only "
             f"{list(NUSCENES_LOCATIONS)}"
         )
-    if not version.startswith("v"):
-        raise ExportError(f"version {version!r} must look like a nuScenes version, e.g. v1.0-sim")
+    check_version(version)
     conditions = sorted({f.condition for _, f in steps})
     if any(c not in CONDITIONS for c in conditions):
         raise ExportError(f"frame conditions must be among {CONDITIONS}, got {conditions}")
@@ -791,8 +823,20 @@ def _run(argv: Sequence[str] | None) -> int:
     ap.add_argument("--jpeg-quality", type=int, default=95, help="JPEG quality")
     ap.add_argument("--overwrite", action="store_true", help="replace an earlier export in --out")
     args = ap.parse_args(argv)
+    # every check before anything is simulated or written
     if args.frames < 1:
-        ap.error("--frames must be >= 1")
+        raise UsageError(f"--frames must be >= 1, got {args.frames}")
+    if args.seed < 0:
+        raise UsageError(f"--seed must be >= 0, got {args.seed}")
+    if not (math.isfinite(args.keyframe_interval_s) and args.keyframe_interval_s > 0):
+        raise UsageError(f"--keyframe-interval-s must be > 0, got {args.keyframe_interval_s}")
+    if not (math.isfinite(args.warmup_s) and args.warmup_s >= 0):
+        raise UsageError(f"--warmup-s must be >= 0, got {args.warmup_s}")
+    if not 1 <= args.jpeg_quality <= 100:
+        raise UsageError(f"--jpeg-quality must be in 1..100, got {args.jpeg_quality}")
+    check_version(args.version)
+    check_out(args.out, args.version, args.overwrite)
+    checked_scenario(args.scenario)
     steps = simulate_scene(
         args.scenario,
         args.frames,

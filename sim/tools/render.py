@@ -8,6 +8,7 @@ footprints outlined. BEV panels are drawn forward-up (grid row 199 at the top), 
 Usage::
 
     python -m sim.tools.render --scenario urban_grid --steps 20 --out /tmp/render
+    python -m sim.tools.render --net my_city.net.xml --steps 20 --out /tmp/render  # any SUMO map
     python -m sim.tools.render --demo --steps 1 --out /tmp/render      # hand-built world, no SUMO
 """
 
@@ -33,8 +34,9 @@ from bevcar.contract import (
     invert_rigid,
     transform_points,
 )
-from bevcar.contract.errors import UsageError, run_cli
-from scenarios import list_scenarios, load_scenario
+from bevcar.contract.errors import UsageError, check_out_folder, run_cli
+from scenarios import Scenario
+from sim.frame_source import checked_scenario, net_scenario
 from sim.sensors.camera import RigJitter
 from sim.sensors.demo import advance_world, demo_world
 from sim.sensors.gt import rasterize_target
@@ -208,14 +210,14 @@ def save_png(path: Path, rgb: NDArray[np.uint8]) -> None:
 # --- CLI ------------------------------------------------------------------------------------------
 
 
-def _worlds(args: argparse.Namespace) -> Iterator[WorldState]:
-    """World states for the requested steps (demo world or SUMO)."""
-    if args.demo:
+def _worlds(args: argparse.Namespace, scn: Scenario | None) -> Iterator[WorldState]:
+    """World states for the requested steps (demo world without a scenario, else SUMO)."""
+    if scn is None:
         w0 = demo_world()
         for k in range(args.steps):
             yield advance_world(w0, 0.5 * k)  # 2 Hz, like nuScenes keyframes
         return
-    sim = SumoWorld(load_scenario(args.scenario))
+    sim = SumoWorld(scn)
     try:
         world = sim.reset(args.seed)
         for k in range(args.steps):
@@ -239,6 +241,11 @@ def _run(argv: Sequence[str] | None) -> int:
         "--scenario", help="scenario name (see scenarios.list_scenarios()) or YAML path"
     )
     ap.add_argument(
+        "--net",
+        metavar="NET.net.xml",
+        help="any SUMO network: random background traffic and a random ego route on it",
+    )
+    ap.add_argument(
         "--demo", action="store_true", help="render the hand-built demo world instead (no SUMO)"
     )
     ap.add_argument("--steps", type=int, default=10, help="number of simulation steps to render")
@@ -252,24 +259,32 @@ def _run(argv: Sequence[str] | None) -> int:
     )
     ap.add_argument("--jitter", action="store_true", help="apply per-episode calibration jitter")
     args = ap.parse_args(argv)
-    if not args.demo and not args.scenario:
-        ap.error("give --scenario NAME (or --demo for the hand-built world)")
-    if args.steps < 1 or args.every < 1:
-        ap.error("--steps and --every must be >= 1")
+    # every check before anything is written to --out
+    chosen = [o for o, v in (("--demo", args.demo), ("--scenario", args.scenario), ("--net", args.net)) if v]
+    if len(chosen) > 1:
+        raise UsageError(f"give one of --scenario, --net and --demo, not both {' and '.join(chosen)}")
+    if not chosen:
+        raise UsageError("give --scenario NAME, --net FILE.net.xml or --demo (the hand-built world)")
+    if args.steps < 1:
+        raise UsageError(f"--steps must be >= 1, got {args.steps}")
+    if args.every < 1:
+        raise UsageError(f"--every must be >= 1, got {args.every}")
+    if args.seed < 0:
+        raise UsageError(f"--seed must be >= 0, got {args.seed}")
+    check_out_folder(args.out)
+    scn: Scenario | None = None
+    if args.net:
+        scn = net_scenario(args.net)
+    elif args.scenario:
+        scn = checked_scenario(args.scenario)
+    cfg = SensorRigConfig.named(args.size, jitter=RigJitter() if args.jitter else None)
+    rig = SensorRig(cfg, episode_seed=args.seed)
+    name = "demo" if scn is None else scn.name
     try:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        ap.error(f"cannot create --out {args.out}: {e}")
-    if not args.demo:
-        names = list_scenarios()
-        if args.scenario not in names and not Path(args.scenario).exists():
-            raise UsageError(
-                f"--scenario {args.scenario!r} is unknown; choose one of {', '.join(names)} or a YAML path"
-            )
-    cfg = SensorRigConfig.named(args.size, jitter=RigJitter() if args.jitter else None)
-    rig = SensorRig(cfg, episode_seed=args.seed)
-    name = "demo" if args.demo else args.scenario
-    for k, world in enumerate(_worlds(args)):
+        raise UsageError(f"cannot create --out {args.out}: {e.strerror}") from None
+    for k, world in enumerate(_worlds(args, scn)):
         if k % args.every:
             continue
         frame = rig.render(

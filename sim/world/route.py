@@ -8,6 +8,7 @@ path ahead in the ego frame, sampled every :data:`SLICE_M`).
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -113,6 +114,18 @@ class RoutePath:
         lat = float(t[0] * rel[1] - t[1] * rel[0])
         return float(self.s_m[j1] + u), lat
 
+    def cut_at(self, end_s_m: float) -> RoutePath:
+        """This path with the route ending at arc length ``end_s_m`` (never past its own end).
+
+        Why: a scenario's route (``ego.route_length_m``) may stop short of where its edges do, so
+        that one long network holds a route a driver can finish within the episode. The geometry
+        past the end stays, so lookahead and perception work up to the last metre.
+        """
+        out = copy.copy(self)
+        out.length_m = float(min(self.length_m, max(0.0, end_s_m)))
+        out._hint = 0
+        return out
+
     def reset_hint(self) -> None:
         """Forget the last projection (a new episode starts anywhere on the path)."""
         self._hint = 0
@@ -142,6 +155,32 @@ class RoutePath:
         )
 
 
+def _lanes_keeping_lane(
+    net: Any, route_edges: tuple[str, ...], start_lane_index: int, car_lanes: Any
+) -> tuple[list[Any], list[Any]] | None:
+    """Lanes (and connections) that stay in the ego's start lane wherever a connection allows.
+
+    Why: the planner makes no lane changes, so a path that starts in another lane than the ego
+    (on a motorway: the right lane under an ego departing in the middle one) puts it off route
+    from its first metre. None when some lane on the way has no connection to the next edge
+    (a turn lane is needed); the caller then plans the lanes backwards from the route end.
+    """
+    lanes = car_lanes(route_edges[0])
+    if not lanes:
+        return None
+    cur = min(lanes, key=lambda ln: abs(ln.getIndex() - start_lane_index))
+    chosen, conns = [cur], []
+    for nxt in route_edges[1:]:
+        cands = [c for c in cur.getOutgoing() if c.getTo().getID() == nxt and c.getToLane().allows("passenger")]
+        if not cands:
+            return None
+        c = min(cands, key=lambda c: abs(c.getToLane().getIndex() - cur.getIndex()))
+        conns.append(c)
+        cur = c.getToLane()
+        chosen.append(cur)
+    return chosen, [*conns, None]
+
+
 def sumo_route_path(net: Any, route_edges: tuple[str, ...], start_lane_index: int) -> RoutePath:
     """RoutePath along SUMO lanes of ``route_edges`` (internal junction lanes included).
 
@@ -154,6 +193,7 @@ def sumo_route_path(net: Any, route_edges: tuple[str, ...], start_lane_index: in
         return [ln for ln in net.getEdge(eid).getLanes() if ln.allows("passenger")]
 
     n = len(route_edges)
+    straight = _lanes_keeping_lane(net, route_edges, start_lane_index, car_lanes)
     chosen: list[Any] = [None] * n
     lanes_last = car_lanes(route_edges[-1])
     chosen[-1] = (
@@ -183,6 +223,8 @@ def sumo_route_path(net: Any, route_edges: tuple[str, ...], start_lane_index: in
         chosen[k], conn_to_next[k] = ln, c
         if not pref:
             chosen[k + 1] = c.getToLane()
+    if straight is not None:
+        chosen, conn_to_next = straight
     xy: list[tuple[float, float]] = []
     speed: list[float] = []
     junctions: list[RouteJunction] = []

@@ -67,6 +67,7 @@ from scenarios.events import (
 )
 from scenarios.spec import Scenario, load_scenario
 from sim.world.netmap import static_map
+from sim.world.route import RoutePath, sumo_route_path
 from sim.world.state import (
     EGO_HEIGHT_M,
     EGO_ID,
@@ -345,6 +346,24 @@ class SumoWorld:
         """SUMO's signal state string (one of ``rRyYgGuos`` per link index) per traffic light id."""
         self._check_live("traffic_light_states()")
         return {t: libsumo.trafficlight.getRedYellowGreenState(t) for t in dict.fromkeys(tls_ids)}
+
+    def route_path(self) -> RoutePath:
+        """The ego's reference path of this episode (the planner's privileged route input).
+
+        It follows the lanes of the ego's route from the lane the ego departed on. With
+        ``ego.route_length_m`` the route ends that far (m, along the path) past the ego's rear
+        axle at the start, so success means driving that distance.
+        """
+        self._check_live("route_path()")
+        lane = self._ego_lane
+        idx = int(lane.rsplit("_", 1)[1]) if lane and "_" in lane and not lane.startswith(":") else 1
+        path = sumo_route_path(read_net(self.net_file), self._ego_route, idx)
+        limit = self.scenario.ego.route_length_m
+        if limit is None:
+            return path
+        s0_m, _ = path.project(np.asarray(self._ego_pose[:2]))
+        path.reset_hint()
+        return path.cut_at(s0_m + float(limit))
 
     def fault_text(self) -> str:
         """``"teleport: ego"`` when SUMO teleported the ego in the last step (the episode is
@@ -711,10 +730,10 @@ class SumoWorld:
     ) -> list[Collision]:
         """Footprint overlaps of the ego, classified with nuPlan's at-fault rule.
 
-        Not at fault when the ego stands still (< 0.05 m/s); at fault when the other vehicle
-        stands still; otherwise by the contact point (centroid of the overlap) in the ego box:
-        front -> at fault, rear -> not at fault, lateral -> at fault iff the ego is not fully
-        inside one lane.
+        Not at fault when the ego stands still (< 0.05 m/s) or is hit at its rear (it never
+        reverses, so the follower closed the gap); at fault when the other vehicle stands still;
+        otherwise by the contact point (centroid of the overlap) in the ego box: front -> at
+        fault, lateral -> at fault iff the ego is not fully inside one lane.
         """
         if not vehicles:
             return []
@@ -737,7 +756,8 @@ class SumoWorld:
             w = float((contact - ego_c) @ left) / (box.width_m / 2.0)
             kind = "front" if u >= abs(w) else "rear" if -u >= abs(w) else "lateral"
             other_speed = float(np.hypot(*v.velocity_xy_mps))
-            if ego.speed_mps < 0.05:
+            if ego.speed_mps < 0.05 or kind == "rear":
+                # standing, or hit from behind (the ego only drives forward): the other's fault
                 at_fault = False
             elif other_speed < 0.05:
                 at_fault = True
@@ -959,8 +979,7 @@ class SumoWorld:
             if vid not in libsumo.vehicle.getIDList():
                 return True
             if not since:
-                leader = libsumo.vehicle.getLeader(EGO_ID, gap_m) if self._ego_active else None
-                if leader and leader[0] == vid:
+                if self._ego_active and self._ego_waits_behind(vid, gap_m):
                     since.append(self._time_s)
                 return False
             if self._time_s - since[0] < hold_s - 1e-6:
@@ -971,6 +990,18 @@ class SumoWorld:
             return True
 
         return poll
+
+    def _ego_waits_behind(self, vid: str, gap_m: float) -> bool:
+        """The ego stands (< 1 m/s) right behind ``vid`` (its leader within ``gap_m``) or within
+        ``gap_m`` of it (queued behind other vehicles that wait for it too)."""
+        if self._ego_speed_mps > 1.0:
+            return False
+        leader = libsumo.vehicle.getLeader(EGO_ID, gap_m)
+        if leader and leader[0] == vid:
+            return True
+        x, y = libsumo.vehicle.getPosition(vid)
+        ex, ey = self._front_from_rear(*self._ego_pose)
+        return math.hypot(x - ex, y - ey) < gap_m
 
     def _cut_out(self, ev: CutOut) -> None:
         """The ego's leader holds its speed and swerves out once close to the vehicle ahead of it."""

@@ -1,0 +1,358 @@
+"""Fitting the surrogate to IoU tables: the paper's, or a real network's robustness records.
+
+Why: the surrogate's closed-loop effects are only as credible as its calibration, so the fit is
+code that runs, deterministically: fixed GT frame sets (SUMO scenarios and episode seeds), common
+random numbers (every evaluation reseeds the model identically, so the IoU is a deterministic,
+monotone function of each parameter), and a fixed bisection schedule. Every IoU comes from
+:class:`metrics.iou.IoUAccumulator` (dataset-level sums, official rules). Validation reuses the
+code path of the closed loop (:func:`profiles.params_of`) on scenarios the fit never saw.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bevcar.contract import DEFAULT_GRID, MAP_CLASSES, BEVTarget, records
+from bevcar.contract.errors import FileFormatError, UsageError
+from metrics.iou import IoUAccumulator
+from scenarios import load_scenario
+from sim.closedloop.planner import default_ego_T_ref
+from sim.closedloop.surrogate.model import RING_NAMES, SurrogatePEM, fixed
+from sim.closedloop.surrogate.profiles import PAPER_TARGETS, params_of, paper_reach_m
+from sim.sensors.gt import rasterize_target
+from sim.world.sumo import SumoWorld
+
+#: Fewest GT frames a fit accepts, and fewest evaluated frames per (model, run) of a records fit.
+MIN_FIT_FRAMES = 8
+#: Fit frames: the robustness job's default scenarios (what a measured profile was measured on).
+FIT_SCENARIOS: tuple[str, ...] = ("urban_grid", "highway", "unprotected_turn")
+#: Validation frames: scenarios the fit never sees (one on a real SUMO-shipped network).
+VALIDATION_SCENARIOS: tuple[str, ...] = ("stop_and_go", "onramp_merge", "stopped_vehicle", "braunschweig_fokr")
+FIT_SEED = 2000
+VALIDATION_SEED = 3000
+#: Bisection brackets: ring miss rate, condition miss scale, reach (m), condition map scale.
+MISS_RANGE = (0.0, 1.0)
+MISS_SCALE_RANGE = (0.2, 3.0)
+REACH_RANGE_M = (0.0, 90.0)
+PAPER_SCALE_RANGE_M = (5.0, 60.0)
+MAP_SCALE_RANGE = (0.2, 2.0)
+
+
+@dataclass(frozen=True)
+class FrameSet:
+    """A deterministic set of GT frames: ``episodes`` per scenario, one keyframe every ``stride``
+    steps after ``warmup_steps``, at most ``frames_per_episode`` per episode; episode e of
+    scenario i uses seed ``seed + 100 * i + e``."""
+
+    scenarios: tuple[str, ...]
+    seed: int
+    episodes: int = 4
+    frames_per_episode: int = 8
+    stride: int = 5
+    warmup_steps: int = 20
+
+
+def gt_frames(fs: FrameSet) -> list[BEVTarget]:
+    """The frames of ``fs`` (GT with visibility, in the closed loop's reference-camera grid)."""
+    ego_T_ref = default_ego_T_ref()
+    out: list[BEVTarget] = []
+    for i, name in enumerate(fs.scenarios):
+        for e in range(fs.episodes):
+            with SumoWorld(load_scenario(name)) as world:
+                state = world.reset(fs.seed + 100 * i + e)
+                for _ in range(fs.warmup_steps):
+                    if world.done:
+                        break
+                    state = world.step()
+                taken = 0
+                while taken < fs.frames_per_episode and not world.done:
+                    out.append(rasterize_target(state, ego_T_ref))
+                    taken += 1
+                    for _ in range(fs.stride):
+                        if world.done:
+                            break
+                        state = world.step()
+    return out
+
+
+def fingerprint(targets: Sequence[BEVTarget]) -> str:
+    """First 16 hex digits of a sha256 over every target's rasters (detects changed frames)."""
+    h = hashlib.sha256()
+    for t in targets:
+        for a in (t.vehicle, t.map, t.valid):
+            h.update(np.ascontiguousarray(a, dtype=np.uint8).tobytes())
+    return h.hexdigest()[:16]
+
+
+def check_frames(targets: Sequence[BEVTarget], what: str) -> None:
+    """A fit needs MIN_FIT_FRAMES frames and GT vehicles in every ring (UsageError otherwise)."""
+    if len(targets) < MIN_FIT_FRAMES:
+        raise UsageError(
+            f"{what}: {len(targets)} GT frames, a fit needs at least {MIN_FIT_FRAMES}; "
+            "raise --episodes or --frames-per-episode, or add --scenarios"
+        )
+    acc = IoUAccumulator(DEFAULT_GRID)
+    for t in targets:
+        acc.update(np.zeros((8, *t.vehicle.shape), np.float32), t, "day")
+    unions = acc.sums()["all"]["vehicle_unions"][1:]
+    empty = [r for r, u in zip(RING_NAMES, unions, strict=True) if u == 0]
+    if empty:
+        raise UsageError(
+            f"{what}: no GT vehicle in ring(s) {', '.join(empty)} over {len(targets)} frames; "
+            "raise --episodes or --frames-per-episode, or add --scenarios"
+        )
+
+
+# --- evaluation ----------------------------------------------------------------------------------
+
+
+def iou_table(acc: IoUAccumulator) -> dict[str, float]:
+    """The cells a fit matches, from an accumulator's result (percent): ``vehicle``,
+    ``vehicle_<ring>``, ``map`` (official mean over non-zero classes, as the paper's map
+    figures) and ``map_<class>``."""
+    res = acc.result()
+    out = {"vehicle": float(res["vehicle_iou"] or 0.0)}
+    for name in RING_NAMES:
+        out[f"vehicle_{name}"] = float(res["vehicle_iou_rings"][name] or 0.0)
+    out["map"] = float(res["map_miou_official"] or 0.0)
+    for c in MAP_CLASSES:
+        out[f"map_{c}"] = float(res["map_iou"][c] or 0.0)
+    return out
+
+
+def evaluate(params: dict[str, Any], targets: Sequence[BEVTarget], seed: int = 0, repeats: int = 2) -> dict[str, float]:
+    """Dataset-level IoU (%) of the model with ``params`` on ``targets`` over ``repeats`` draws.
+
+    Deterministic per ``seed``: draw r uses ``default_rng([seed, r])`` (common random numbers).
+    """
+    pem = SurrogatePEM(params)
+    acc = IoUAccumulator(DEFAULT_GRID)
+    for r in range(repeats):
+        pem.reset(np.random.default_rng([seed, r]))
+        for t in targets:
+            acc.update(pem.apply(t), t, "day")
+    return iou_table(acc)
+
+
+def bisect_many(
+    fn: Callable[[list[float]], list[float]],
+    brackets: Sequence[tuple[float, float]],
+    goals: Sequence[float],
+    decreasing: Sequence[bool],
+    iters: int,
+) -> list[float]:
+    """Solve fn(x)[k] = goals[k] for every k at once (each value monotone mainly in its own x[k]).
+
+    One evaluation of ``fn`` per iteration moves every bracket; the result is the mid-points,
+    rounded to 4 decimals so the stored numbers are exactly the ones evaluated.
+    """
+    lo = [float(b[0]) for b in brackets]
+    hi = [float(b[1]) for b in brackets]
+    for _ in range(iters):
+        mid = [0.5 * (a + b) for a, b in zip(lo, hi, strict=True)]
+        vals = fn(mid)
+        for k, (v, g, dec) in enumerate(zip(vals, goals, decreasing, strict=True)):
+            if (v > g) == dec:
+                lo[k] = mid[k]
+            else:
+                hi[k] = mid[k]
+    return [round(0.5 * (a + b), 4) for a, b in zip(lo, hi, strict=True)]
+
+
+@dataclass(frozen=True)
+class FitSettings:
+    """The optimiser: noise draws per evaluation, bisection iterations, coordinate passes, seed."""
+
+    repeats: int = 2
+    iters: int = 12
+    passes: int = 2
+    seed: int = 0
+
+
+def _fit_rings_and_reach(
+    targets: Sequence[BEVTarget],
+    ring_goals: Sequence[float],
+    reach_goal: Callable[[list[float]], dict[str, float]],
+    reach_names: Sequence[str],
+    reach_goals: Sequence[float],
+    reach_range: tuple[float, float],
+    fs: FitSettings,
+    start_reach: list[float],
+) -> tuple[list[float], list[float]]:
+    """Ring miss rates and map reach parameters together (vehicles and map draw separately)."""
+    miss = [0.3, 0.4, 0.5]
+    reach = list(start_reach)
+    for _ in range(fs.passes):
+        def fn(x: list[float]) -> list[float]:
+            ev = evaluate({"miss": x[:3], "reach_m": reach_goal(x[3:])}, targets, fs.seed, fs.repeats)
+            return [ev[f"vehicle_{r}"] for r in RING_NAMES] + [ev[n] for n in reach_names]
+
+        x = bisect_many(
+            fn,
+            [MISS_RANGE] * 3 + [reach_range] * len(reach_names),
+            [*ring_goals, *reach_goals],
+            [True] * 3 + [False] * len(reach_names),
+            fs.iters,
+        )
+        miss, reach = x[:3], x[3:]
+    return miss, reach
+
+
+def fit_paper(name: str, targets: Sequence[BEVTarget], fs: FitSettings) -> dict[str, Any]:
+    """A paper profile: ring misses and the day reach scale at day (the reference), then per
+    rain / night the miss scale (vehicle IoU, relative to day) and map scale (map IoU)."""
+    goal = PAPER_TARGETS[name]
+    day_veh, day_map = goal["cond"]["day"]
+    miss, (scale_m,) = _fit_rings_and_reach(
+        targets, [goal["rings"][r] for r in RING_NAMES], lambda x: paper_reach_m(x[0]),
+        ["map"], [day_map], PAPER_SCALE_RANGE_M, fs, [30.0],
+    )
+    params = {"miss": miss, "reach_m": paper_reach_m(scale_m)}
+    day_achieved = evaluate(params, targets, fs.seed, fs.repeats)["vehicle"]
+    conditions: dict[str, dict[str, float]] = {"day": dict(fixed("day_reference"))}
+    fit_goals: dict[str, dict[str, float]] = {}
+    for cond in ("rain", "night"):
+        veh, mp = goal["cond"][cond]
+        veh_goal = round(veh / day_veh * day_achieved, 4)
+
+        def fn(x: list[float]) -> list[float]:
+            ev = evaluate({**params, "miss_scale": x[0], "map_scale": x[1]}, targets, fs.seed, fs.repeats)
+            return [ev["vehicle"], ev["map"]]
+
+        s_veh, s_map = bisect_many(fn, [MISS_SCALE_RANGE, MAP_SCALE_RANGE], [veh_goal, mp], [True, False], fs.iters)
+        conditions[cond] = {"miss_scale": s_veh, "map_scale": s_map}
+        fit_goals[cond] = {"vehicle": veh_goal, "map": mp}
+    return {
+        "kind": "paper",
+        "params": {**params, "reach_scale_m": scale_m},
+        "conditions": conditions,
+        "fit_goals": fit_goals,
+    }
+
+
+def fit_measured(table: dict[str, float], targets: Sequence[BEVTarget], fs: FitSettings) -> dict[str, Any]:
+    """A measured profile: ring misses to the network's ring IoUs and one reach per map class to
+    the network's class IoUs (a class absent from the fit frames keeps the start reach)."""
+    present = _present_classes(targets)
+    names = [f"map_{c}" for c in present]
+    start = [30.0] * len(present)
+
+    def reach_of(x: list[float]) -> dict[str, float]:
+        r = {c: 30.0 for c in MAP_CLASSES}
+        r.update({c: float(v) for c, v in zip(present, x, strict=True)})
+        return r
+
+    miss, reach = _fit_rings_and_reach(
+        targets, [table[f"vehicle_{r}"] for r in RING_NAMES], reach_of, names,
+        [table[n] for n in names], REACH_RANGE_M, fs, start,
+    )
+    return {"kind": "measured", "params": {"miss": miss, "reach_m": reach_of(reach)}, "conditions": {}, "fitted_cells": names}
+
+
+def _present_classes(targets: Sequence[BEVTarget]) -> list[str]:
+    """Map classes with GT cells in ``targets`` (only those can be fitted)."""
+    return [c for k, c in enumerate(MAP_CLASSES) if any(t.map[k].any() for t in targets)]
+
+
+# --- validation ----------------------------------------------------------------------------------
+
+
+def report_rows(profile: dict[str, Any], fit_t: Sequence[BEVTarget], val_t: Sequence[BEVTarget], fs: FitSettings) -> list[dict[str, Any]]:
+    """Per cell: the target, what the fit aimed for, and the IoU achieved on the fit frames (the
+    fit's own draws) and on held-out frames (other scenarios, fresh draws), at exactly the
+    parameters the closed loop loads (:func:`profiles.params_of`)."""
+    rows: list[dict[str, Any]] = []
+
+    def ev(cond: str, t: Sequence[BEVTarget], seed: int) -> dict[str, float] | None:
+        return evaluate(params_of(profile, cond), t, seed, fs.repeats) if t else None
+
+    def both(cond: str) -> tuple[Any, Any]:
+        """(fit frames with the fit's own draws, held-out frames with fresh draws)."""
+        return ev(cond, fit_t, fs.seed), ev(cond, val_t, fs.seed + 1)
+
+    def add(cell: str, target: float | None, fit_goal: float | None, key: str, cond: str, a: Any, b: Any) -> None:
+        rows.append({
+            "cell": cell, "condition": cond,
+            "target": None if target is None else round(float(target), 1),
+            "fit_goal": None if fit_goal is None else round(float(fit_goal), 1),
+            "fit": round(a[key], 1), "held_out": None if b is None else round(b[key], 1),
+        })  # fmt: skip
+
+    a_day, b_day = both("day")
+    if profile["kind"] == "paper":
+        goal = profile["targets"]
+        for r in RING_NAMES:
+            add(f"vehicle {r}", goal["rings"][r], goal["rings"][r], f"vehicle_{r}", "day", a_day, b_day)
+        add("vehicle 0-50m", goal["overall_vehicle"], None, "vehicle", "day", a_day, b_day)
+        for c, v in goal["classes"].items():
+            add(f"{c} (all conditions)", v, None, f"map_{c}", "day", a_day, b_day)
+        for cond in ("day", "rain", "night"):
+            a, b = (a_day, b_day) if cond == "day" else both(cond)
+            veh, mp = goal["cond"][cond]
+            fg = profile.get("fit_goals", {}).get(cond, {})
+            add(f"{cond} vehicle", veh, fg.get("vehicle"), "vehicle", cond, a, b)
+            add(f"{cond} map", mp, mp, "map", cond, a, b)
+    else:
+        goal = profile["targets"]
+        for r in RING_NAMES:
+            add(f"vehicle {r}", goal[f"vehicle_{r}"], goal[f"vehicle_{r}"], f"vehicle_{r}", "any", a_day, b_day)
+        add("vehicle 0-50m", goal["vehicle"], None, "vehicle", "any", a_day, b_day)
+        fitted = {c for c in MAP_CLASSES if f"map_{c}" in profile.get("fitted_cells", [])}
+        for c in MAP_CLASSES:
+            add(f"map {c}", goal[f"map_{c}"], goal[f"map_{c}"] if c in fitted else None, f"map_{c}", "any", a_day, b_day)
+        add("map (official mean)", goal["map"], None, "map", "any", a_day, b_day)
+    return rows
+
+
+# --- measured targets from robustness records ------------------------------------------------------
+
+
+def records_tables(run_dir: Path) -> tuple[dict[tuple[str, str], dict[str, Any]], list[Path]]:
+    """Per (model, run) of a robustness run folder: its IoU table, frame count and fingerprint.
+
+    Reads every ``records*.jsonl`` (torn last lines do not count, as in the job itself) and sums
+    each frame's raw counts with :meth:`IoUAccumulator.from_result` / ``merge``.
+    """
+    if not run_dir.is_dir():
+        raise FileFormatError(f"--from {run_dir}: not a folder; pass the --out folder of 'python -m bevcar.robustness'")
+    files = sorted(run_dir.glob("records*.jsonl"))
+    if not files:
+        raise FileFormatError(
+            f"--from {run_dir}: no records*.jsonl in this folder; pass the --out folder of a "
+            "'python -m bevcar.robustness' run"
+        )
+    groups: dict[tuple[str, str], dict[int, dict[str, Any]]] = {}
+    for f in records.read_all(files):
+        for r in f.records:
+            if not all(k in r for k in ("model", "run", "frame_index", "sums")):
+                raise FileFormatError(
+                    f"--from {run_dir}: a record lacks model / run / frame_index / sums; this is "
+                    "not a 'python -m bevcar.robustness' run folder"
+                )
+            groups.setdefault((str(r["model"]), str(r["run"])), {})[int(r["frame_index"])] = r
+    if not groups:
+        raise FileFormatError(f"--from {run_dir}: the records files hold no complete record; run the robustness job first")
+    out: dict[tuple[str, str], dict[str, Any]] = {}
+    for key, frames in sorted(groups.items()):
+        acc = IoUAccumulator(DEFAULT_GRID)
+        h = hashlib.sha256()
+        for idx in sorted(frames):
+            try:
+                acc.merge(IoUAccumulator.from_result({"sums": frames[idx]["sums"]}))
+            except ValueError as exc:
+                raise FileFormatError(f"--from {run_dir}: record {key} frame {idx}: {exc}") from None
+            h.update(json.dumps([idx, frames[idx]["sums"]], sort_keys=True).encode())
+        out[key] = {"table": iou_table(acc), "frames": len(frames), "fingerprint": h.hexdigest()[:16]}
+    return out, files
+
+
+def frameset_meta(fs: FrameSet, targets: Sequence[BEVTarget]) -> dict[str, Any]:
+    """How a frame set was made and what it holds (stored with every fitted profile)."""
+    return {**asdict(fs), "scenarios": list(fs.scenarios), "n_frames": len(targets), "fingerprint": fingerprint(targets)}

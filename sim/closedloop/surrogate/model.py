@@ -1,0 +1,210 @@
+"""The perception error model itself: how a fitted parameter set perturbs one GT BEV raster.
+
+Why: the closed loop needs thousands of perception calls per second; the network runs at a few
+Hz on CPU. The model perturbs the GT the way a BEV segmentation network errs, per frame, seeded
+per episode:
+
+* range-dependent misses: each GT vehicle blob is dropped with probability ``miss[ring]`` of the
+  distance ring of its centre, times the condition's ``miss_scale``;
+* boundary noise: each kept blob is shifted by a Gaussian offset of ``shift_cells[ring]`` cells;
+* false positives: Poisson(``fp_rate``) car-sized blobs on the GT drivable area;
+* map reach: map class c is kept only within ``reach_m[c] * map_scale`` metres (jittered per
+  frame), area classes are eroded by ``erode_cells[c]`` and dividers get a random one-cell offset.
+
+Which of these numbers are fitted and which are set by hand is stated in one place,
+:data:`FIXED_ASSUMPTIONS` (shown by ``python -m sim.closedloop.surrogate list``).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from bevcar.contract import DEFAULT_GRID, MAP_CLASSES, BEVTarget, ring_masks
+
+RING_NAMES: tuple[str, ...] = ("0-20m", "20-35m", "35-50m")
+#: Map classes that are areas (eroded); the others are lines (shifted).
+AREA_CLASSES: tuple[str, ...] = ("drivable_area", "carpark_area", "ped_crossing", "walkway")
+LINE_CLASSES: tuple[str, ...] = ("road_divider", "lane_divider")
+
+#: Every parameter of the model that no fit sets, with its value and why it is set by hand.
+#: The fitted ones are ``miss`` (per ring), ``miss_scale`` (per condition), ``reach_m`` (per map
+#: class; paper profiles: one scale times ``class_weight``) and ``map_scale`` (per condition).
+FIXED_ASSUMPTIONS: dict[str, dict[str, Any]] = {
+    "shift_cells": {
+        "value": [0.35, 0.6, 0.9],
+        "reason": "boundary error (cells, per ring): an IoU table cannot tell shape error from "
+        "misses, both lower the IoU; the shift is set and the ring miss rates absorb the rest",
+    },
+    "fp_rate": {
+        "value": 0.25,
+        "reason": "false-positive blobs per frame: the paper reports IoU only and the robustness "
+        "records hold intersections and unions, not the predicted area, so precision is not "
+        "identifiable; one value for every profile, the ring miss rates absorb the difference",
+    },
+    "fp_blob_cells": {
+        "value": [9, 4],
+        "reason": "size (rows, cols) of a false-positive blob: a 4.5 m x 2 m car footprint",
+    },
+    "class_weight": {
+        "value": {
+            "drivable_area": 1.5, "carpark_area": 0.8, "ped_crossing": 0.8, "walkway": 0.9,
+            "stop_line": 0.6, "road_divider": 0.8, "lane_divider": 0.8,
+        },
+        "reason": "paper profiles: relative reach per map class (drivable area furthest, thin "
+        "lines least); the paper gives only the mean map IoU per condition, so one reach scale is "
+        "fitted and the split between classes is set (measured profiles fit each class's reach)",
+    },
+    "erode_cells": {
+        "value": {"drivable_area": 0, "carpark_area": 1, "ped_crossing": 1, "walkway": 1},
+        "reason": "area classes lose one boundary cell (networks shrink small areas); not "
+        "separable from the reach in an IoU table",
+    },
+    "line_shift_prob": {
+        "value": 0.5,
+        "reason": "probability that a divider raster is offset by one cell per frame (lines are "
+        "localised to about a cell); not separable from the reach in an IoU table",
+    },
+    "map_jitter_sd": {
+        "value": 0.1,
+        "reason": "relative per-frame jitter of the map reach (clipped to 0.7..1.3) so the map "
+        "edge is not a fixed circle; its mean effect is absorbed by the fitted reach",
+    },
+    "p_on_off": {
+        "value": [0.9, 0.05],
+        "reason": "probabilities written for perceived / empty cells: above the vehicle (0.5) "
+        "and map (0.4) thresholds of metrics.iou and the planner, below 1 so nothing reads as "
+        "certain",
+    },
+    "day_reference": {
+        "value": {"miss_scale": 1.0, "map_scale": 1.0},
+        "reason": "paper profiles: day is the reference condition (74 % of the paper's val "
+        "frames, and its day vehicle IoU 58.3 is the all-frame 58.4), so the ring miss rates are "
+        "fitted at day and rain / night scale them",
+    },
+    "condition_vehicle_relative": {
+        "value": True,
+        "reason": "paper profiles: rain / night vehicle IoU is fitted as the paper's ratio to day "
+        "times the day IoU achieved on simulated frames, because the simulated frames' range "
+        "mix differs from nuScenes' (the absolute paper value is shown next to it)",
+    },
+}
+
+
+def fixed(name: str) -> Any:
+    """The value of one fixed assumption."""
+    return FIXED_ASSUMPTIONS[name]["value"]
+
+
+def fixed_params() -> dict[str, Any]:
+    """The hand-set part of every parameter set (values of :data:`FIXED_ASSUMPTIONS`)."""
+    return {
+        "shift_cells": list(fixed("shift_cells")),
+        "fp_rate": float(fixed("fp_rate")),
+        "erode_cells": dict(fixed("erode_cells")),
+        "line_shift_prob": float(fixed("line_shift_prob")),
+        "miss_scale": 1.0,
+        "map_scale": 1.0,
+    }
+
+
+@lru_cache(maxsize=1)
+def _grid_geometry() -> tuple[NDArray[np.int8], NDArray[np.float32]]:
+    """(ring index per cell (Z, X) int8, Euclidean distance (m) from the grid centre (Z, X))."""
+    rings = ring_masks(DEFAULT_GRID)
+    idx = np.zeros((DEFAULT_GRID.Z, DEFAULT_GRID.X), np.int8)
+    for k, name in enumerate(RING_NAMES):
+        idx[rings[name]] = k
+    cell_m = float(DEFAULT_GRID.voxel_size_m[0])
+    r_m = (np.arange(DEFAULT_GRID.Z) - (DEFAULT_GRID.Z - 1) / 2) * cell_m
+    dist_m = np.hypot(r_m[:, None], r_m[None, :]).astype(np.float32)
+    return idx, dist_m
+
+
+class SurrogatePEM:
+    """Apply the error model to BEV targets; ``reset`` reseeds it (per episode).
+
+    Vehicles and map draw from two separate streams, so a change of a vehicle parameter never
+    moves the map's random draws (the fit relies on that).
+    """
+
+    def __init__(self, params: dict[str, Any]) -> None:
+        missing = {"miss", "reach_m"} - set(params)
+        if missing:
+            raise ValueError(f"surrogate parameters lack {sorted(missing)}")
+        self.p = {**fixed_params(), **params}
+        self._ring, self._dist_m = _grid_geometry()
+        self.reset(np.random.default_rng(0))
+
+    def reset(self, rng: np.random.Generator) -> None:
+        """Reseed from ``rng`` (one vehicle and one map stream)."""
+        seeds = rng.integers(0, 2**62, size=2)
+        self._rng_veh = np.random.default_rng(int(seeds[0]))
+        self._rng_map = np.random.default_rng(int(seeds[1]))
+
+    def apply(self, target: BEVTarget) -> NDArray[np.float32]:
+        """(8, Z, X) float32 perceived probabilities for one GT frame (a new array)."""
+        p_on, p_off = fixed("p_on_off")
+        Z, X = target.vehicle.shape
+        out = np.full((8, Z, X), p_off, dtype=np.float32)
+        out[7][self._vehicles(target) > 0] = p_on
+        for ch, m in enumerate(self._map(target)):
+            if m is not None:
+                out[ch][m > 0] = p_on
+        return out
+
+    def _vehicles(self, target: BEVTarget) -> NDArray[np.uint8]:
+        """(Z, X) uint8 perceived vehicle raster: misses, shifts and false positives."""
+        p, rng = self.p, self._rng_veh
+        Z, X = target.vehicle.shape
+        veh = np.zeros((Z, X), np.uint8)
+        n, labels, _, cent = cv2.connectedComponentsWithStats(target.vehicle, connectivity=8)
+        if n > 1:
+            c = np.clip(np.round(cent[1:]).astype(int), 0, [X - 1, Z - 1])  # (n-1, 2) x, z
+            ring = self._ring[c[:, 1], c[:, 0]]
+            miss = np.clip(np.asarray(p["miss"])[ring] * p["miss_scale"], 0.0, 1.0)
+            keep = rng.random(n - 1) >= miss
+            sig = np.asarray(p["shift_cells"])[ring]
+            off = np.round(rng.normal(size=(n - 1, 2)) * sig[:, None]).astype(np.int64)
+            rr, cc = np.nonzero(target.vehicle)
+            lab = labels[rr, cc] - 1
+            k = keep[lab]
+            r2 = rr[k] + off[lab[k], 0]
+            c2 = cc[k] + off[lab[k], 1]
+            ok = (r2 >= 0) & (r2 < Z) & (c2 >= 0) & (c2 < X)
+            veh[r2[ok], c2[ok]] = 1
+        n_fp = int(rng.poisson(p["fp_rate"]))
+        if n_fp:
+            dr, dc = np.nonzero(target.map[0])
+            if len(dr):
+                h, w = fixed("fp_blob_cells")
+                pick = rng.integers(len(dr), size=n_fp)
+                for r0, c0 in zip(dr[pick], dc[pick]):
+                    veh[max(0, r0 - h // 2) : r0 + h - h // 2, max(0, c0 - w // 2) : c0 + w - w // 2] = 1
+        return veh
+
+    def _map(self, target: BEVTarget) -> list[NDArray[np.uint8] | None]:
+        """Per map class the perceived (Z, X) uint8 raster (None where the GT class is empty)."""
+        p, rng = self.p, self._rng_map
+        jitter = float(np.clip(1.0 + fixed("map_jitter_sd") * rng.normal(), 0.7, 1.3))
+        out: list[NDArray[np.uint8] | None] = []
+        for ch, name in enumerate(MAP_CLASSES):
+            m = target.map[ch]
+            shift = rng.integers(-1, 2, size=2) if name in LINE_CLASSES else None  # drawn always
+            line_go = rng.random() < p["line_shift_prob"] if name in LINE_CLASSES else False
+            if not m.any():
+                out.append(None)
+                continue
+            reach_m = float(p["reach_m"][name]) * float(p["map_scale"]) * jitter
+            m = m & (self._dist_m < reach_m)
+            e = int(p["erode_cells"].get(name, 0))
+            if e:
+                m = cv2.erode(m, np.ones((3, 3), np.uint8), iterations=e)
+            if shift is not None and line_go:
+                m = np.roll(m, (int(shift[0]), int(shift[1])), axis=(0, 1))
+            out.append(m)
+        return out
