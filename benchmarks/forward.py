@@ -5,7 +5,10 @@ Each (config, path) runs in its own subprocess so its peak RSS (CPU) or peak all
 (CUDA) is its own and ``BEVCAR_MSDA`` is set before the first attention. Prints cold (first
 call: builds the per-rig geometry cache) and the median of warm calls, the reference / kernel
 ratio, and the 1-minute load average before and after each run (the timings on a shared
-machine are only comparable at similar load).
+machine are only comparable at similar load). It also prints the median process CPU seconds per
+call: with ``--threads 1`` that is close to the wall time the same call takes on an idle core,
+and it is far less sensitive to other processes than the wall time (a loaded 2-core machine
+stretches the wall time several-fold but the CPU time only by cache and frequency effects).
 
     .venv/bin/python benchmarks/forward.py [--configs tiny,bevcar-resnet101] [--repeats 3]
         [--paths kernel,reference] [--train-configs tiny] [--threads 2] [--device cpu]
@@ -83,20 +86,21 @@ def worker(name: str, repeats: int, device: str, threads: int, train: bool) -> d
             with torch.no_grad():
                 model(rgb, pix, cam0, radar)
 
-    times = []
+    times, cpu = [], []
     for _ in range(repeats + 1):
         sync()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         step()
         sync()
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     if device.startswith("cuda"):
         peak_gb = torch.cuda.max_memory_allocated() / 2**30
     else:
         peak_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     per_sample = 1.0 / rgb.shape[0]
     return {"config": name, "cold_s": times[0] * per_sample, "warm_median_s": statistics.median(times[1:]) * per_sample,
-            "peak_gb": peak_gb}  # fmt: skip
+            "cpu_median_s": statistics.median(cpu[1:]) * per_sample, "peak_gb": peak_gb}  # fmt: skip
 
 
 def _run_worker(name: str, path: str, args: argparse.Namespace, train: bool) -> tuple[dict | None, str, float, float]:
@@ -128,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     paths = [p for p in args.paths.split(",") if p]
     print(f"threads {args.threads}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', '(unset)')}, "
           f"repeats {args.repeats}, device {args.device}")  # fmt: skip
-    print(f"{'config':18s} {'mode':7s} {'path':9s} {'cold s':>8s} {'median s':>9s} {'ratio':>6s} {'peak GB':>8s} "
+    print(f"{'config':18s} {'mode':7s} {'path':9s} {'cold s':>8s} {'median s':>9s} {'ratio':>6s} {'cpu s':>7s} {'peak GB':>8s} "
           f"{'target s':>9s} {'official s':>10s} {'load':>10s}")  # fmt: skip
     jobs = [(n, False) for n in args.configs.split(",") if n]
     jobs += [(n, True) for n in args.train_configs.split(",") if n]
@@ -146,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
             flag = "  PEAK>4GB" if r["peak_gb"] >= PEAK_LIMIT_GB else ""
             print(
                 f"{name:18s} {mode:7s} {path:9s} {r['cold_s']:8.2f} {r['warm_median_s']:9.3f} {ratio:6.2f} "
-                f"{r['peak_gb']:8.2f} {target:9.2f} {OFFICIAL_S.get(name, float('nan')) if not train else float('nan'):10.1f} "
+                f"{r['cpu_median_s']:7.3f} {r['peak_gb']:8.2f} {target:9.2f} {OFFICIAL_S.get(name, float('nan')) if not train else float('nan'):10.1f} "
                 f"{load0:4.1f}->{load1:4.1f}{flag}"
             )
     return 0

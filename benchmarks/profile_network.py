@@ -6,6 +6,10 @@ cross-attention / FFN, fusion, BEV decoder). Shares are of the whole forward; th
 of one forward under torch.profiler are printed as well.
 
     .venv/bin/python benchmarks/profile_network.py [--config tiny] [--repeats 3] [--msda kernel|reference]
+        [--threads 1 --clock cpu]
+
+``--clock cpu`` accumulates process CPU seconds instead of wall seconds: with one thread on a
+loaded machine it still shows what each stage costs on an idle core.
 """
 
 from __future__ import annotations
@@ -55,8 +59,8 @@ STAGES = (
 )
 
 
-def attach_timers(model: BEVCar, acc: dict[str, float]) -> None:
-    """Forward pre/post hooks that add each stage module's wall time into ``acc``."""
+def attach_timers(model: BEVCar, acc: dict[str, float], clock=time.perf_counter) -> None:  # noqa: ANN001
+    """Forward pre/post hooks that add each stage module's time (by ``clock``) into ``acc``."""
     for attr, stage in STAGES:
         mod = getattr(model, attr, None)
         if mod is None:
@@ -64,9 +68,9 @@ def attach_timers(model: BEVCar, acc: dict[str, float]) -> None:
         mods = list(mod) if isinstance(mod, torch.nn.ModuleList) else [mod]
         for m in mods:
             start: list[float] = []
-            m.register_forward_pre_hook(lambda _m, _i, s=start: s.append(time.perf_counter()))
+            m.register_forward_pre_hook(lambda _m, _i, s=start: s.append(clock()))
             m.register_forward_hook(
-                lambda _m, _i, _o, s=start, k=stage: acc.__setitem__(k, acc[k] + time.perf_counter() - s.pop())
+                lambda _m, _i, _o, s=start, k=stage: acc.__setitem__(k, acc[k] + clock() - s.pop())
             )
 
 
@@ -76,6 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--msda", choices=("kernel", "reference"), default=None)
+    ap.add_argument("--clock", choices=("wall", "cpu"), default="wall", help="wall seconds or process CPU seconds")
     ap.add_argument("--ops", type=int, default=15, help="top operators to list (0: skip torch.profiler)")
     args = ap.parse_args(argv)
     if args.msda:
@@ -87,17 +92,18 @@ def main(argv: list[str] | None = None) -> int:
     batch = collate([bench_frame()], cfg.image_hw, model.grid, radar=cfg.use_radar)
     rgb, pix, cam0, radar = batch_to_tensors(batch)
     acc: dict[str, float] = defaultdict(float)
+    clock = time.process_time if args.clock == "cpu" else time.perf_counter
     totals = []
     with torch.no_grad():
         model(rgb, pix, cam0, radar)  # warm-up: geometry cache, kernel build
-        attach_timers(model, acc)
+        attach_timers(model, acc, clock)
         for _ in range(args.repeats):
-            t0 = time.perf_counter()
+            t0 = clock()
             model(rgb, pix, cam0, radar)
-            totals.append(time.perf_counter() - t0)
+            totals.append(clock() - t0)
     total = sum(totals)
-    print(f"{args.config}: forward median {statistics.median(totals):.3f} s over {args.repeats}, "
-          f"loadavg {os.getloadavg()[0]:.2f}")  # fmt: skip
+    print(f"{args.config}: forward median {statistics.median(totals):.3f} {args.clock} s over {args.repeats}, "
+          f"{args.threads} threads, loadavg {os.getloadavg()[0]:.2f}")  # fmt: skip
     named = sum(acc.values())
     rows = sorted(acc.items(), key=lambda kv: -kv[1]) + [("(glue: lifting, gathers, reshapes)", total - named)]
     for stage, t in rows:

@@ -69,8 +69,10 @@ from bevcar.contract import records
 from bevcar.contract.errors import BoundaryError, UsageError, run_cli
 from corruptions import get_corruption
 from corruptions.stream import CorruptionStream
-from metrics.driving import IOU_AGGREGATION, IOU_DATASET_AGGREGATION, aggregate
+from metrics.driving import IOU_AGGREGATION, IOU_DATASET_AGGREGATION, aggregate, cell_correlations
+from reports.figures import driving_vs_iou_cells
 from reports.format import Column, Table, to_csv, to_latex, to_markdown
+from reports.tables import cell_correlation_table, dose_response_table, write_table
 from scenarios import SCENARIO_DIR, SUITE_DIR, ScenarioError, load_suite, suite_seeds
 from sim.closedloop.env import HIGHWAY_PREFIX, SumoDriveEnv
 from sim.closedloop.perception import PerceptionProvider, make_provider
@@ -364,22 +366,43 @@ def _ray_map(
         return
     actor_cls = ray.remote(num_cpus=1)(_EpisodeWorker)
     actors = [actor_cls.remote() for _ in range(max(1, min(workers, len(specs))))]
+    refs_m = refs_m if refs_m is not None else {}
     queue = list(specs)
+    waiting_oracle = {_ref_key(s.scenario, s.seed, s.duration_s) for s in specs if s.perception == "oracle"}
     running: dict[Any, tuple[EpisodeSpec, Any]] = {}
-    for a in actors:
-        if queue:
-            s = queue.pop(0)
+
+    def take() -> EpisodeSpec | None:
+        # the first queued spec that needs no oracle still pending or running: an oracle, a spec
+        # whose reference is known, or one whose oracle is not part of this run (run_pair drives it)
+        for i, s in enumerate(queue):
+            key = _ref_key(s.scenario, s.seed, s.duration_s)
+            if s.perception == "oracle" or key in refs_m or key not in waiting_oracle:
+                return queue.pop(i)
+        return queue.pop(0) if queue and not running else None
+
+    def submit(a: Any) -> None:
+        s = take()
+        if s is not None:
             running[a.run.remote(asdict(s), _ref(refs_m, s))] = (s, a)
+        else:
+            idle.append(a)
+
+    idle: list[Any] = []
+    for a in actors:
+        submit(a)
     while running:
         ready, _ = ray.wait(list(running), num_returns=1)
         for ref in ready:
             s, a = running.pop(ref)
             recs = _ray_result(ref, s)
+            if s.perception == "oracle":
+                waiting_oracle.discard(_ref_key(s.scenario, s.seed, s.duration_s))
+                refs_m.update(_oracle_refs(recs))
             if recs[-1]["reason"].startswith("worker crashed"):
                 a = actor_cls.remote()  # the process died (e.g. a SUMO segfault): replace it
-            if queue:
-                nxt = queue.pop(0)
-                running[a.run.remote(asdict(nxt), _ref(refs_m, nxt))] = (nxt, a)
+            for b in [a, *idle]:
+                idle[:] = [x for x in idle if x is not b]
+                submit(b)
             yield s, recs
 
 
@@ -423,14 +446,14 @@ def latest_records(recs: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def summarize(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One row per cell (perception, model, corruption, severity), oracle first; deterministic."""
+    """One row per cell, oracle first, then cells in the order they first appear; deterministic."""
     groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
     for r in latest_records(records):
         key = (r["perception"], str(r.get("model", "")), r["corruption"], r["severity"], episode_key(r)[0])
         groups.setdefault(key, []).append(r)
-    order = {"oracle": 0, "surrogate": 1, "network": 2}
+    first = {k: i for i, k in enumerate(groups)}
     rows = []
-    for key in sorted(groups, key=lambda k: (order.get(k[0], 9), str(k[1]), str(k[2]), k[3], k[4])):
+    for key in sorted(groups, key=lambda k: (k[0] != "oracle", first[k])):
         eps = sorted(groups[key], key=lambda r: (r["scenario"], r["seed"]))
         row = {"cell": key[4], "perception": key[0], "model": key[1], "corruption": key[2], "severity": key[3]}
         row.update(aggregate(eps))
@@ -469,6 +492,13 @@ def write_summary(rows: list[dict[str, Any]], out_dir: Path) -> str:
     (out_dir / "summary.csv").write_text(to_csv(table))
     (out_dir / "summary.tex").write_text(to_latex(table) + "\n")
     (out_dir / "summary.json").write_text(json.dumps(rows, indent=1, sort_keys=True) + "\n")
+    if sum(r["perception"] != "oracle" for r in rows) >= 3:  # a sweep: dose-response and correlations
+        write_table(dose_response_table(rows), out_dir, "dose_response")
+        corrs = _jsonable(cell_correlations(rows))
+        (out_dir / "cell_correlations.json").write_text(json.dumps(corrs, indent=1, sort_keys=True) + "\n")
+        write_table(cell_correlation_table(corrs), out_dir, "cell_correlations")
+        driving_vs_iou_cells(rows, out_dir / "driving_vs_iou.png")
+        driving_vs_iou_cells(rows, out_dir / "driving_vs_corridor_iou.png", x_key="iou_corridor")
     return md
 
 
@@ -500,12 +530,18 @@ def run_suite(
     workers: int = 2,
     isolate: bool = False,
     log: Any = print,
+    references_m: dict[tuple[Any, ...], float] | None = None,
 ) -> list[dict[str, Any]]:
     """Run every spec (skipping done ones with ``resume``), append records, write the summary.
 
-    Oracle specs run first (phase 1), so every later cell of the same (scenario, seed) reuses its
-    progress as the EP reference instead of driving the oracle again; a non-oracle spec without
-    a reference runs its own oracle episode first (:func:`run_pair`).
+    ``references_m``: known oracle progress per (scenario, seed, horizon) (benchmarks time the
+    non-oracle episodes alone with it); the run's own oracle records add to it.
+
+    Every cell of a (scenario, seed) reuses the progress of its oracle episode as the EP reference
+    instead of driving the oracle again: specs run in order (a sweep lists each seed's oracle
+    episodes before its other cells), and the Ray pool holds back a spec whose oracle is still
+    queued or running. A non-oracle spec whose oracle is not in the run drives its own first
+    (:func:`run_pair`).
     """
     out_dir.mkdir(parents=True, exist_ok=True)
     with records.RunLock(out_dir):
@@ -515,27 +551,24 @@ def run_suite(
         records.repair(path)  # a torn last line from a kill: its episode is redone
         existing = records.read(path).records
         done = {episode_key(r) for r in existing}
-        refs = _oracle_refs(existing)
+        refs = {**(references_m or {}), **_oracle_refs(existing)}
         pending = [s for s in specs if _spec_key(s) not in done]
         log(f"{len(specs) - len(pending)} episodes done, {len(pending)} to run ({executor})")
-        phases = [[s for s in pending if s.perception == "oracle"], [s for s in pending if s.perception != "oracle"]]
         if executor == "ray":
             ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False, logging_level="warning", ignore_reinit_error=True)
             try:
-                for phase in phases:
-                    for spec, recs in _ray_map(phase, workers, isolate, refs):
-                        records.append(path, recs)
-                        refs.update(_oracle_refs(recs))
-                        _log_episode(log, spec, recs[-1])
-            finally:
-                ray.shutdown()
-        else:
-            for phase in phases:
-                for spec in phase:
-                    recs = run_pair(spec, _ref(refs, spec))
+                for spec, recs in _ray_map(pending, workers, isolate, refs):
                     records.append(path, recs)
                     refs.update(_oracle_refs(recs))
                     _log_episode(log, spec, recs[-1])
+            finally:
+                ray.shutdown()
+        else:
+            for spec in pending:
+                recs = run_pair(spec, _ref(refs, spec))
+                records.append(path, recs)
+                refs.update(_oracle_refs(recs))
+                _log_episode(log, spec, recs[-1])
         rows = summarize(records.read(path).records)
         md = write_summary(rows, out_dir)
     log(md)

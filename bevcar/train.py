@@ -29,6 +29,7 @@ import random
 import sys
 import time
 from collections.abc import Iterator, Sequence
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +37,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from bevcar.contract import BEVTarget, SensorFrame, records
+from bevcar.contract import OUTPUT_CHANNELS, VEHICLE_CHANNEL, BEVTarget, SensorFrame, records
 from bevcar.contract.errors import CheckpointError, UsageError, check_out_folder, run_cli
 from bevcar.data.nuscenes import NuScenesFrames, check_dataroot
 from bevcar.data.pipeline import collate, collate_targets
@@ -45,7 +46,8 @@ from bevcar.network.checkpoint import load_checkpoint, save_checkpoint, shipped_
 from bevcar.network.config import PRESETS, get_config
 from bevcar.network.losses import FOCAL_ALPHA, POS_WEIGHT, SIM_MAP_ALPHA, bevcar_loss
 from bevcar.network.model import BEVCar
-from bevcar.predictor import batch_to_tensors
+from bevcar.predictor import batch_to_tensors, predict
+from metrics.iou import MAP_THRESHOLD, VEHICLE_THRESHOLD
 from scenarios import load_scenario
 from scenarios.build import sumo_home
 from scenarios.procedural import HELD_OUT_SEED_OFFSET, KINDS, procedural_name
@@ -63,6 +65,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--data", default="sim", choices=["sim", "nuscenes"])
     p.add_argument("--dataroot")
     p.add_argument("--version", default="v1.0-trainval")
+    p.add_argument("--split", default="train", help="nuScenes split to train on (train; 'all' for a simulated export)")
     p.add_argument(
         "--scenarios", default=",".join(TRAIN_SCENARIOS),
         help="sim training scenarios, visited one episode each in turn; the token 'procedural' is the next "
@@ -89,6 +92,10 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=0, help="CPU threads (0: torch default)")
     p.add_argument("--export", metavar="DST", help="write --out's latest weights as a float16 shipped checkpoint and exit")
+    p.add_argument(
+        "--calibrate", type=int, default=0, metavar="N",
+        help="with --export: fit per-class logit offsets to the official thresholds on the next N training-stream frames",
+    )
     return p.parse_args(argv)
 
 
@@ -104,7 +111,7 @@ def check_args(args: argparse.Namespace) -> None:
     for opt, value, low in (
         ("--steps", args.steps, 1), ("--batch-size", args.batch_size, 1), ("--grad-acc", args.grad_acc, 1),
         ("--save-every", args.save_every, 1), ("--stop-at", args.stop_at, 0), ("--threads", args.threads, 0),
-        ("--seed", args.seed, 0),
+        ("--seed", args.seed, 0), ("--calibrate", args.calibrate, 0),
     ):  # fmt: skip
         if value < low:
             raise UsageError(f"{opt} must be >= {low}, got {value}")
@@ -129,6 +136,7 @@ def check_args(args: argparse.Namespace) -> None:
         if not args.dataroot:
             raise UsageError("--data nuscenes needs --dataroot (the folder holding the version folder)")
         check_dataroot(args.dataroot, args.version)
+        nuscenes_split(args.dataroot, args.version, args.split)  # names a split with no samples
         return
     tokens = [t.strip() for t in args.scenarios.split(",") if t.strip()]
     if not tokens:
@@ -250,7 +258,7 @@ def training_samples(
                         continue
                     yield sample
     else:
-        ds = NuScenesFrames(args.dataroot, args.version, "train")
+        ds = nuscenes_split(args.dataroot, args.version, getattr(args, "split", "train"))
         rng = np.random.default_rng(args.seed)
         for _epoch in itertools.count():
             for i in rng.permutation(len(ds)):
@@ -259,6 +267,12 @@ def training_samples(
                         skip -= 1
                         continue
                     yield ds[int(i)]
+
+
+@lru_cache(maxsize=2)
+def nuscenes_split(dataroot: str, version: str, split: str) -> NuScenesFrames:
+    """The training split, opened once per process (checked by check_args, then trained on)."""
+    return NuScenesFrames(dataroot, version, split)
 
 
 def init_path(ref: str) -> Path:
@@ -392,12 +406,90 @@ def export_shipped(run_dir: Path, dst: Path) -> dict[str, Any]:
     return meta
 
 
+#: Logit offsets tried by :func:`fit_logit_offsets` (0.25 apart).
+OFFSET_GRID: tuple[float, ...] = tuple(round(-4.0 + 0.25 * i, 2) for i in range(33))
+
+
+def fit_logit_offsets(probs: np.ndarray, targets: Sequence[BEVTarget]) -> tuple[list[float], list[float], list[float]]:
+    """Per output channel, the logit offset that maximises the dataset IoU at the official threshold.
+
+    Why: the focal loss's minimiser sits below p = 0.4 on uncertain thin-class cells, so a network
+    that ranks them well still scores IoU 0; shifting a channel's output bias moves its operating
+    point onto the official threshold (map p >= 0.4, vehicle p > 0.5 inside the valid mask) without
+    touching the ranking. ``probs``: (N, 8, Z, X) probabilities of training-stream frames.
+    Returns (offsets, IoU before, IoU after), one entry per OUTPUT_CHANNELS channel, IoU in [0, 1].
+    """
+    eps = 1e-6
+    logit = np.log(np.clip(probs, eps, 1 - eps)) - np.log(np.clip(1 - probs, eps, 1 - eps))  # (N, 8, Z, X)
+    tmap = np.stack([t.map for t in targets]).astype(bool)  # (N, 7, Z, X)
+    tveh = np.stack([t.vehicle for t in targets]).astype(bool).reshape(len(targets), *probs.shape[2:])
+    valid = np.stack([t.valid for t in targets]).astype(bool).reshape(tveh.shape)
+    offsets, before, after = [], [], []
+    for c in range(probs.shape[1]):
+        if c == VEHICLE_CHANNEL:
+            x, t, cut, strict = logit[:, c][valid], tveh[valid], VEHICLE_THRESHOLD, True
+        else:
+            x, t, cut, strict = logit[:, c].ravel(), tmap[:, c].ravel(), MAP_THRESHOLD, False
+        thr = float(np.log(cut / (1 - cut)))
+
+        def iou(d: float, x: np.ndarray = x, t: np.ndarray = t, thr: float = thr, strict: bool = strict) -> float:
+            pos = x + d > thr if strict else x + d >= thr
+            union = int((pos | t).sum())
+            return int((pos & t).sum()) / union if union else 0.0
+
+        scores = [iou(d) for d in OFFSET_GRID]
+        best = int(np.argmax(scores))
+        keep = bool(t.any()) and scores[best] > iou(0.0)
+        offsets.append(float(OFFSET_GRID[best]) if keep else 0.0)
+        before.append(iou(0.0))
+        after.append(scores[best] if keep else before[-1])
+    return offsets, before, after
+
+
+def calibrate_export(dst: Path, frames: int, threads: int) -> dict[str, Any]:
+    """Fit per-channel logit offsets on the next ``frames`` samples of the run's own training
+    stream (training seeds and networks only, never an evaluation scene), fold them into the
+    output bias of the shipped checkpoint ``dst`` and record them in its metadata."""
+    if threads:
+        torch.set_num_threads(threads)
+    model, meta = load_checkpoint(dst)
+    args = argparse.Namespace(**meta["train_args"])
+    stream = training_samples(args, model.config.image_hw, 0, 1, skip=int(meta["samples_consumed"]))
+    try:
+        pairs = [next(stream) for _ in range(frames)]
+    finally:
+        stream.close()  # closes the open simulator episode
+    with torch.no_grad():
+        probs = np.concatenate([predict(model, [f]) for f, _ in pairs])  # (N, 8, Z, X)
+    offsets, before, after = fit_logit_offsets(probs, [t for _, t in pairs])
+    bias = model.shared_decoder.segmentation_head[-1].bias  # (8,) output bias, one per channel
+    with torch.no_grad():
+        bias += torch.tensor(offsets, dtype=bias.dtype)
+    meta = {
+        **meta,
+        "logit_offsets": dict(zip(OUTPUT_CHANNELS, offsets, strict=True)),
+        "calibration": {
+            "frames": frames,
+            "iou_before": dict(zip(OUTPUT_CHANNELS, before, strict=True)),
+            "iou_after": dict(zip(OUTPUT_CHANNELS, after, strict=True)),
+        },
+    }
+    save_checkpoint(dst, model, meta=meta, step=meta["step"], half=True)
+    return meta
+
+
 def _run(argv: Sequence[str] | None) -> int:
     args = parse_args(argv)
     check_args(args)
     if args.export:
         meta = export_shipped(Path(args.out), Path(args.export))
         print(f"wrote {args.export}: {meta['note']}")
+        if args.calibrate:
+            meta = calibrate_export(Path(args.export), args.calibrate, args.threads)
+            cal = meta["calibration"]
+            for c in OUTPUT_CHANNELS:
+                print(f"  {c}: logit offset {meta['logit_offsets'][c]:+.2f}, training-stream IoU "
+                      f"{100 * cal['iou_before'][c]:.1f} -> {100 * cal['iou_after'][c]:.1f}")
         return 0
     if args.data == "nuscenes" and not args.dataroot:
         raise UsageError("--data nuscenes needs --dataroot (the folder holding the version folder)")

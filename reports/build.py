@@ -18,7 +18,8 @@ from reports import ReportError
 from reports.episode import render_demo_episode, write_gif, write_strip
 from reports.figures import driving_vs_iou, iou_vs_severity
 from reports.html import Figure, Section, to_index_html, to_index_markdown
-from reports.loaders import Inputs, add_model_mce, load_inputs
+from reports.format import Table
+from reports.loaders import Inputs, add_model_mce, load_inputs, run_weights_text
 from reports.tables import (
     closed_loop_table,
     conditions_table,
@@ -40,17 +41,26 @@ def _source_of(args: dict[str, Any]) -> str:
     return f"{data} {where}"
 
 
+def _with_weights(table: Table, weights: str) -> Table:
+    """The table with the weights that made its numbers appended to its caption."""
+    table.caption = f"{table.caption or ''} Weights: {weights}.".strip()
+    return table
+
+
 def _robustness_sections(inputs: Inputs, out: Path, qualitative: bool) -> list[Section]:
     runs = inputs.robustness
     tdir, fdir = out / "tables", out / "figures"
+    weights = " | ".join(run_weights_text(r) for r in runs)
     notes = [
         f"{r.path.name}: models {', '.join(r.models)}; {r.args.get('frames', '?')} frames of "
         f"{_source_of(r.args)}; "
         f"results from {r.source}" + ("" if r.complete else " (INCOMPLETE: some frames missing)")
+        + f". Weights: {run_weights_text(r).split(': ', 1)[1]}"
         for r in runs
     ]
     iou = Section("Open-loop IoU per corruption and severity", notes=notes)
     for name, table in (("iou", iou_table(runs)),):
+        _with_weights(table, weights)
         write_table(table, tdir, name)
         iou.tables.append((name, table))
     fig = iou_vs_severity(runs, fdir / "iou_vs_severity.png")
@@ -61,7 +71,7 @@ def _robustness_sections(inputs: Inputs, out: Path, qualitative: bool) -> list[S
             )
         )
     rob = Section("Robustness: mRR and mCE")
-    rt = robustness_table(runs)
+    rt = _with_weights(robustness_table(runs), weights)
     if rt.rows:
         write_table(rt, tdir, "robustness")
         rob.tables.append(("robustness", rt))
@@ -79,11 +89,13 @@ def _robustness_sections(inputs: Inputs, out: Path, qualitative: bool) -> list[S
             "bevcar.robustness with --baseline SUMMARY.json."
         )
     rings = Section("Distance rings")
-    write_table(rings_table(runs), tdir, "rings")
-    rings.tables.append(("rings", rings_table(runs)))
+    rt_rings = _with_weights(rings_table(runs), weights)
+    write_table(rt_rings, tdir, "rings")
+    rings.tables.append(("rings", rt_rings))
     cond = Section("Day / rain / night")
-    write_table(conditions_table(runs), tdir, "conditions")
-    cond.tables.append(("conditions", conditions_table(runs)))
+    ct = _with_weights(conditions_table(runs), weights)
+    write_table(ct, tdir, "conditions")
+    cond.tables.append(("conditions", ct))
     sections = [iou, rob, rings, cond]
     qual = Section("Qualitative BEV panels")
     if qualitative:

@@ -18,7 +18,7 @@ import numpy as np
 
 from reports.loaders import CLEAN, RobustnessRun, Suite, run_key_order, split_run_key
 from metrics.stats import linear_fit, rank_correlation
-from reports.tables import PERCEPTION_METRICS, episode_outcomes, labelled_models
+from reports.tables import CELL_DRIVING, CELL_OPEN_LOOP, PERCEPTION_METRICS, episode_outcomes, labelled_models
 
 PNG_META: dict[str, Any] = {"Software": None}
 METRICS: tuple[tuple[str, str], ...] = (
@@ -124,6 +124,48 @@ def driving_vs_iou(suites: Sequence[Suite], path: Path) -> Path | None:
         ax.set_title(f"{title} (Spearman ρ = {rho}, n = {sp.n})", fontsize=9)
         ax.set_xlabel(f"{title} (%)")
         ax.set_ylabel("driving score")
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def driving_vs_iou_cells(
+    rows: Sequence[Any],
+    path: Path,
+    x_key: str = "iou_vehicle",
+    y_keys: Sequence[str] = ("driving_score", "collisions_per_1000km", "missed_per_km", "phantom_per_km"),
+) -> Path | None:
+    """Per sweep cell: each driving metric against its mean IoU, with 95 % CI bars and a fit line.
+
+    The oracle cell is drawn (star, IoU 100 by construction) but kept out of the fit and of
+    Spearman rho. None when fewer than two non-oracle cells have the IoU.
+    """
+    titles = dict(CELL_OPEN_LOOP) | dict(CELL_DRIVING)
+    cells = [r for r in rows if r.get(x_key) is not None and np.isfinite(float(r[x_key]))]
+    measured = [r for r in cells if r.get("perception") != "oracle"]
+    if len(measured) < 2:
+        return None
+    fig, axes = plt.subplots(1, len(y_keys), figsize=(4.2 * len(y_keys), 3.8), squeeze=False)
+    for ax, yk in zip(axes[0], y_keys, strict=True):
+        pts = [(float(r[x_key]), float(r[yk]), r.get(f"{yk}_ci"), r) for r in cells if r.get(yk) is not None and np.isfinite(float(r[yk]))]
+        for x, y, ci, r in pts:
+            lo, hi = (ci if ci and all(c is not None for c in ci) else (y, y))
+            oracle = r.get("perception") == "oracle"
+            ax.errorbar([x], [y], yerr=[[max(0.0, y - lo)], [max(0.0, hi - y)]], fmt="*" if oracle else "o",
+                        ms=9 if oracle else 5, capsize=3, color="black" if oracle else None)
+            ax.annotate(str(r.get("cell", "")), (x, y), fontsize=6, xytext=(3, 3), textcoords="offset points")
+        fx = [p[0] for p in pts if p[3].get("perception") != "oracle"]
+        fy = [p[1] for p in pts if p[3].get("perception") != "oracle"]
+        fit = linear_fit(fx, fy)
+        sp = rank_correlation(fx, fy, "spearman")
+        if fit is not None:
+            xs = np.linspace(min(fx), max(fx), 20)
+            ax.plot(xs, fit[0] * xs + fit[1], color="black", linewidth=1.0, label=f"fit: {fit[0]:.3g}x + {fit[1]:.3g}")
+            ax.legend(loc="best", fontsize=7)
+        rho = "n/a" if sp.rho is None else f"{sp.rho:.2f}"
+        ax.set_title(f"{titles.get(yk, yk)} (Spearman ρ = {rho}, {sp.n} cells)", fontsize=9)
+        ax.set_xlabel(f"{titles.get(x_key, x_key)} (%, mean of per-episode means)")
+        ax.set_ylabel(titles.get(yk, yk))
         ax.grid(alpha=0.3)
     fig.tight_layout()
     return _save(fig, path)

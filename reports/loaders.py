@@ -93,6 +93,9 @@ class RobustnessRun:
     complete: bool
     source: str  # "records" or "summary"
     warnings: list[str] = field(default_factory=list)  #: e.g. a torn last record line
+    #: model -> provenance of its weights (file, sha256, preset, training or UNTRAINED), as the
+    #: job recorded it in run.json / summary.json; empty for runs written before it did.
+    weights: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     @property
     def models(self) -> list[str]:
@@ -252,7 +255,30 @@ def load_robustness(path: Path) -> RobustnessRun:
                 robustness[m][metric]["mCE"] = b["mCE"]
     if not results:
         raise ReportError(f"{path}: the run holds no results")
-    return RobustnessRun(path, dict(run_args), results, robustness, complete, source, warnings)
+    weights = run_args.get("provenance") or (summary or {}).get("weights") or {}
+    if not isinstance(weights, dict):
+        raise ReportError(f"{path}: the run's weights provenance is not a JSON object")
+    return RobustnessRun(
+        path, dict(run_args), results, robustness, complete, source, warnings, dict(weights)
+    )
+
+
+def weights_caption(prov: Mapping[str, Any]) -> str:
+    """One caption phrase for a model's weights: ``tiny = tiny.pt (sha256 1a2b3c4d5e6f, note)``
+    or ``tiny = UNTRAINED random weights (seed 0)`` (the job's own captions read the same)."""
+    if not prov.get("trained"):
+        return f"{prov.get('preset')} = {prov.get('training') or 'UNTRAINED random weights'}"
+    training = prov.get("training") or {}
+    note = training.get("note", training.get("source", "")) if isinstance(training, Mapping) else ""
+    sha = str(prov.get("sha256") or "")[:12]
+    return f"{prov.get('preset')} = {prov.get('weights')} (sha256 {sha}{', ' + note if note else ''})"
+
+
+def run_weights_text(run: RobustnessRun) -> str:
+    """Which weights made a run's numbers, for table captions and the report's notes."""
+    if not run.weights:
+        return f"{run.path.name}: weights not recorded (a run written before weights provenance)"
+    return f"{run.path.name}: " + "; ".join(weights_caption(p) for p in run.weights.values())
 
 
 # ----------------------------------------------------------------------------- suites

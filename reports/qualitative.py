@@ -24,6 +24,7 @@ from bevcar.frames import EvalFrames, eval_frames
 from bevcar.network.checkpoint import load_model
 from bevcar.network.config import PRESETS
 from bevcar.predictor import predict
+from bevcar.provenance import same_weights
 from corruptions import get_corruption
 from metrics.iou import MAP_THRESHOLD, VEHICLE_THRESHOLD
 from reports.bev import bev_rgb, error_map
@@ -63,6 +64,10 @@ def qualitative_panels(
     model_name, base_name = pair
     source = EvalFrames.from_run_args(args, frames=frame_index + 1)
     seed = int(args.get("seed", 0))
+    for name in (model_name, base_name):  # never re-run other weights than the run's own
+        why = same_weights(run.weights.get(name), name, None, seed)
+        if why is not None:
+            return None, f"qualitative panels skipped: {why}"
     corruptions = list(args.get("corruptions", []))
     torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
     try:

@@ -347,6 +347,122 @@ def correlation_table(suites: Sequence[Suite]) -> Table:
     )
 
 
+# ----------------------------------------------------------------------------- sweeps (per cell)
+
+#: Open-loop metrics of a sweep cell (x of the cross-cell correlations), with their titles.
+CELL_OPEN_LOOP: tuple[tuple[str, str], ...] = (
+    ("iou_vehicle", "vehicle IoU"),
+    ("iou_vehicle_0-20m", "vehicle IoU 0-20 m"),
+    ("iou_vehicle_20-35m", "vehicle IoU 20-35 m"),
+    ("iou_vehicle_35-50m", "vehicle IoU 35-50 m"),
+    ("iou_corridor", "corridor IoU"),
+    ("iou_drivable", "drivable IoU"),
+    ("iou_map", "map mIoU"),
+)
+#: Driving metrics of a sweep cell (y), with their titles.
+CELL_DRIVING: tuple[tuple[str, str], ...] = (
+    ("driving_score", "DS"),
+    ("route_completion", "RC"),
+    ("success", "success"),
+    ("collisions_per_1000km", "collisions / 1000 km"),
+    ("at_fault_per_1000km", "at-fault collisions / 1000 km"),
+    ("phantom_per_km", "phantom braking / km"),
+    ("missed_per_km", "missed obstacles / km"),
+)
+_CELL_IOU_CAPTION = (
+    "IoU columns: mean over episodes of per-episode means of per-frame IoU (official thresholds, "
+    "metrics.iou.frame_iou); 'veh (dataset)': dataset-level vehicle IoU over the cell's scored frames "
+    "(summed intersections / unions, metrics.iou rules)."
+)
+
+
+def _ci_cell(row: Any, key: str, decimals: int, scale: float = 1.0) -> str:
+    v = row.get(key)
+    if v is None or not np.isfinite(float(v)):
+        return ""
+    ci = row.get(f"{key}_ci")
+    txt = f"{float(v) * scale:.{decimals}f}"
+    if not ci or any(c is None or not np.isfinite(float(c)) for c in ci):
+        return txt
+    return f"{txt} [{float(ci[0]) * scale:.{decimals}f}, {float(ci[1]) * scale:.{decimals}f}]"
+
+
+def dose_response_table(rows: Sequence[Any]) -> Table:
+    """One row per sweep cell (``metrics.driving.aggregate`` rows): driving with CIs next to IoU."""
+    out = []
+    for r in rows:
+        out.append(
+            {
+                "cell": r.get("cell") or r.get("model"),
+                "episodes": r.get("ok"),
+                "km": r.get("distance_km"),
+                "ds": _ci_cell(r, "driving_score", 1),
+                "rc": _ci_cell(r, "route_completion", 1),
+                "sr": _ci_cell(r, "success", 1, 100.0),
+                "coll": _ci_cell(r, "collisions_per_1000km", 0),
+                "fault": _ci_cell(r, "at_fault_per_1000km", 0),
+                "phantom": _ci_cell(r, "phantom_per_km", 2),
+                "missed": _ci_cell(r, "missed_per_km", 2),
+                **{k: r.get(k) for k, _ in CELL_OPEN_LOOP},
+                "iou_vehicle_dataset": r.get("iou_vehicle_dataset"),
+            }
+        )
+    cols = [
+        Column("cell"), Column("episodes"), Column("km", decimals=1),
+        Column("ds", "DS [95% CI]"), Column("rc", "RC [95% CI]"), Column("sr", "success % [95% CI]"),
+        Column("coll", "coll./1000 km [95% CI]"), Column("fault", "at-fault/1000 km [95% CI]"),
+        Column("phantom", "phantom/km [95% CI]"), Column("missed", "missed/km [95% CI]"),
+        *[Column(k, t.replace("vehicle IoU", "veh").replace(" IoU", ""), decimals=1) for k, t in CELL_OPEN_LOOP],
+        Column("iou_vehicle_dataset", "veh (dataset)", decimals=1),
+    ]
+    return Table(
+        cols,
+        out,
+        caption="Dose-response per sweep cell over ok episodes. DS, RC and success: per-episode means with 95 % "
+        "percentile bootstrap CIs (1000 resamples, seed 0). Collisions, at-fault collisions, phantom braking and "
+        "missed obstacles: dataset-level rates (summed events over summed km) with exact Poisson (Garwood) 95 % "
+        "CIs. " + _CELL_IOU_CAPTION,
+        label="tab:dose_response",
+    )
+
+
+def cell_correlation_table(corrs: Sequence[Any]) -> Table:
+    """Spearman and Kendall across cells (``metrics.driving.cell_correlations`` rows)."""
+    titles = dict(CELL_OPEN_LOOP) | dict(CELL_DRIVING)
+
+    def ci(c: Any) -> str:
+        lo, hi = c if c else (None, None)
+        return "" if lo is None or hi is None else f"[{lo:.2f}, {hi:.2f}]"
+
+    out = [
+        {
+            "open_loop": titles.get(c["open_loop"], c["open_loop"]),
+            "driving": titles.get(c["driving"], c["driving"]),
+            "cells": c["cells"],
+            "spearman": c["spearman"],
+            "sp_ci": ci(c.get("spearman_ci")),
+            "kendall": c["kendall"],
+            "kt_ci": ci(c.get("kendall_ci")),
+            "kt_p": c.get("kendall_p"),
+        }
+        for c in corrs
+    ]
+    cols = [
+        Column("open_loop", "open-loop metric"), Column("driving", "driving metric"), Column("cells"),
+        Column("spearman", "Spearman rho", decimals=2), Column("sp_ci", "rho 95% CI"),
+        Column("kendall", "Kendall tau-b", decimals=2), Column("kt_ci", "tau 95% CI"), Column("kt_p", "tau p", decimals=3),
+    ]
+    return Table(
+        cols,
+        out,
+        caption="Which open-loop metric predicts driving: rank correlations across sweep cells (one point per "
+        "non-oracle cell: its mean IoU against its driving metric; the oracle is left out, its IoU is 100 by "
+        "construction). 95 % percentile bootstrap over cells (1000 resamples, seed 0); '-': undefined. "
+        + _CELL_IOU_CAPTION,
+        label="tab:cell_correlation",
+    )
+
+
 # ----------------------------------------------------------------------------- writing
 
 

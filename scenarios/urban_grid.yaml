@@ -13,14 +13,15 @@ network:
     default.lanenumber: 2
     default.lanewidth: 3.5
     default-junction-type: traffic_light
+    tls.cycle.time: 40     # short signal cycles: a red wait fits the episode's timeout
     sidewalks.guess: true
     crossings.guess: true
     no-turnarounds: true
     seed: 1
   additional: [nets/grid_parking.add.xml]   # SUMO additional files (parking polygons, parkingAreas)
 demand:
-  period_s: 0.8            # mean gap between random trips (null = none)
-  initial_vehicles: 60     # trips inserted at t=0 anywhere on the network
+  period_s: 2.0            # mean gap between random trips (null = none)
+  initial_vehicles: 30     # trips inserted at t=0 anywhere on the network
   fringe_factor: 5         # weight of fringe edges as trip ends
   sigma: 0.5               # driver imperfection of background traffic
   vehicle_mix: {car: 0.8, van: 0.06, truck: 0.04, bus: 0.03, motorcycle: 0.04, bicycle: 0.03}
@@ -30,7 +31,7 @@ ego:
   random_route_dirs: [s, r]  # turns a random route may take (SUMO dir): no permissive left turns
   depart_pos_m: 5
   depart_speed_mps: 0
-  route_length_m: 350      # the route ends this far past the start (m); default: its last edge
+  route_length_m: 280      # the route ends this far past the start (m); default: its last edge
 duration_s: 120            # simulated time of an episode: the route at the limit, plus signal waits
 step_length_s: 0.1
 seed: 0

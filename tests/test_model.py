@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from bevcar.network.config import PRESETS, BEVCarConfig, get_config
-from bevcar.contract import DEFAULT_GRID, BEVTarget
+from bevcar.contract import DEFAULT_GRID, BEVTarget, RadarPoints, make_rigid, quaternion_wxyz_to_matrix
 from bevcar.network.deform_attn import MSDeformAttn, bev_reference_points, ms_deform_attn_core
 from bevcar.predictor import batch_to_tensors, predict
 from bevcar.network.losses import bevcar_loss
@@ -28,14 +28,70 @@ def test_tiny_forward_shape_and_range(tiny: BEVCar) -> None:
     assert np.isfinite(probs).all() and probs.min() >= 0 and probs.max() <= 1
 
 
-def test_reuse_image_features_equals_full_forward(tiny: BEVCar) -> None:
-    batch = collate([synthetic_frame()], tiny.config.image_hw, tiny.grid)
-    rgb, pix, cam0, radar = batch_to_tensors(batch)
+def _tensors(model: BEVCar, frames: list) -> tuple:
+    return batch_to_tensors(collate(frames, model.config.image_hw, model.grid))
+
+
+def test_non_reference_cameras_can_be_listed_in_any_order(tiny: BEVCar) -> None:
+    """The BEV is a masked mean over cameras: reordering cameras 1-5 together with their
+    calibration must not move the logits beyond float32 summation order, while pairing the
+    images with the wrong calibration must (so the check has teeth)."""
+    rgb, pix, cam0, radar = _tensors(tiny, [synthetic_frame()])
+    perm = [0, 3, 1, 5, 2, 4]  # the reference camera stays in slot 0: it defines the BEV frame
     with torch.no_grad():
-        full = tiny(rgb, pix, cam0, radar)
-        feats = tiny.encode_images(rgb)
-        again = tiny.forward_from_features(feats, pix, cam0, radar)
-    torch.testing.assert_close(full, again, rtol=0, atol=0)
+        base = tiny(rgb, pix, cam0, radar)
+        reordered = tiny(rgb[:, perm], pix[:, perm], cam0[:, perm], radar)
+        mismatched = tiny(rgb[:, perm], pix, cam0, radar)
+    assert (reordered - base).abs().max() < 1e-4
+    assert (mismatched - base).abs().max() > 1e-2
+
+
+def test_batch_elements_do_not_mix(tiny: BEVCar) -> None:
+    """Two frames in one batch give each frame's own logits (eval mode, same rig)."""
+    frames = [synthetic_frame(seed=1), synthetic_frame(seed=2)]
+    with torch.no_grad():
+        pair = tiny(*_tensors(tiny, frames))
+        alone = [tiny(*_tensors(tiny, [f])) for f in frames]
+    for i in range(2):
+        assert (pair[i] - alone[i][0]).abs().max() < 1e-4
+    assert (alone[0] - alone[1]).abs().max() > 1e-2
+
+
+def test_geometry_cache_follows_a_new_calibration(tiny: BEVCar) -> None:
+    """The lifting geometry is cached per rig: after a forward with one rig, a turned camera must
+    give the logits a model that never saw the first rig computes, not the stale ones."""
+    frame = synthetic_frame()
+    turned = frame.ego_T_cam.copy()
+    turned[3] = turned[3] @ make_rigid(quaternion_wxyz_to_matrix(np.array([np.cos(0.1), 0.0, np.sin(0.1), 0.0])), np.zeros(3))
+    other = frame.replace(ego_T_cam=turned)
+    fresh = BEVCar(tiny.config).eval()
+    fresh.load_state_dict(tiny.state_dict())
+    with torch.no_grad():
+        first = tiny(*_tensors(tiny, [frame]))
+        after = tiny(*_tensors(tiny, [other]))
+        expected = fresh(*_tensors(fresh, [other]))
+    torch.testing.assert_close(after, expected, rtol=0, atol=1e-5)
+    assert (after - first).abs().max() > 1e-3
+
+
+def test_radar_outside_the_grid_changes_nothing(tiny: BEVCar) -> None:
+    """Points beyond the 50 m grid are masked in voxelisation: adding them must not change the
+    logits, while the same points moved inside the grid must."""
+    frame = synthetic_frame(n_radar=100)
+    extra = frame.radar.points[:50].copy()
+    extra[:, 0] += np.where(extra[:, 0] >= 0, 80.0, -80.0)  # |x| > 80 m
+    far = frame.replace(radar=RadarPoints(np.concatenate([frame.radar.points, extra]),
+                                          np.zeros(150, np.int8), np.zeros(150, np.int8)))  # fmt: skip
+    near_pts = extra.copy()
+    near_pts[:, 0] = np.sign(near_pts[:, 0]) * 20.0
+    near = frame.replace(radar=RadarPoints(np.concatenate([frame.radar.points, near_pts]),
+                                           np.zeros(150, np.int8), np.zeros(150, np.int8)))  # fmt: skip
+    with torch.no_grad():
+        base = tiny(*_tensors(tiny, [frame]))
+        with_far = tiny(*_tensors(tiny, [far]))
+        with_near = tiny(*_tensors(tiny, [near]))
+    torch.testing.assert_close(with_far, base, rtol=0, atol=0)
+    assert (with_near - base).abs().max() > 1e-3
 
 
 def test_radar_changes_output_of_fusion_model(tiny: BEVCar) -> None:

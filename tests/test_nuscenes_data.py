@@ -19,6 +19,7 @@ import pytest
 from numpy.typing import NDArray
 from nuscenes.utils.data_classes import RadarPointCloud
 from nuscenes.utils.splits import create_splits_scenes
+import torch
 from shapely.geometry import LineString, MultiLineString
 
 from bevcar import robustness
@@ -42,6 +43,15 @@ from bevcar.data.nuscenes import (
     load_drn_split,
     split_scene_names,
 )
+from bevcar.data.pipeline import collate, collate_targets
+from bevcar.network.config import get_config
+from bevcar.network.losses import FOCAL_ALPHA, POS_WEIGHT, bevcar_loss
+from bevcar.network.model import BEVCar
+from bevcar.predictor import batch_to_tensors
+from bevcar.provenance import load_with_provenance
+from bevcar.train import main as train_main
+from bevcar.train import seed_everything
+from metrics.iou import IoUAccumulator
 from sim.tools.export_nuscenes import (
     TIMESTAMP_BASE_US,
     ExportError,
@@ -311,18 +321,88 @@ def test_multiline_mask_matches_devkit_drawing() -> None:
     assert single.sum() > 0
 
 
-def test_robustness_job_runs_on_nuscenes_data(tmp_path: Path, exported: dict[str, Any]) -> None:
-    """``--data nuscenes`` end to end on the exported scene (it once crashed on a bad import)."""
+def _direct_scores(steps: list[tuple[Any, Any]]) -> dict[str, Any]:
+    """The shipped tiny model on the simulator's own frames and targets (no export, no loader)."""
+    model, _ = load_with_provenance("tiny", None, "cpu")
+    acc = IoUAccumulator(model.output_grid)
+    for world, frame in steps:
+        target = rasterize_target(world, frame.ego_T_ref())
+        batch = collate([frame], model.config.image_hw, model.grid, radar=model.config.use_radar)
+        with torch.no_grad():
+            probs = torch.sigmoid(model(*batch_to_tensors(batch, "cpu")))[0].numpy()  # (8, 200, 200)
+        acc.update(probs, target, frame.condition)
+    return acc.result()
+
+
+@pytest.fixture(scope="module")
+def cli_export(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The same scene as ``exported``, written through ``python -m sim.tools.export_nuscenes``."""
+    root = tmp_path_factory.mktemp("cli_export")
+    assert main(["--scenario", "urban_grid", "--frames", str(N_FRAMES), "--size", "tiny", "--out", str(root)]) == 0
+    return root
+
+
+def test_robustness_cli_on_nuscenes_matches_the_simulator(
+    tmp_path: Path, exported: dict[str, Any], cli_export: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--data nuscenes`` end to end on an exported scene (it once crashed on a bad import), with
+    the clean IoU equal, up to JPEG loss and map edge pixels, to the same frames evaluated from
+    the simulator directly."""
     out = tmp_path / "run"
     argv = [
-        "--data", "nuscenes", "--dataroot", str(exported["root"]), "--version", "v1.0-sim",
-        "--split", "all", "--frames", "1", "--corruption", "radar_dropout", "--severity", "1",
+        "--data", "nuscenes", "--dataroot", str(cli_export), "--version", "v1.0-sim",
+        "--split", "all", "--frames", "all", "--corruption", "radar_dropout", "--severity", "1",
         "--out", str(out),
     ]  # fmt: skip
     assert robustness.main(argv) == 0
+    capsys.readouterr()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["complete"]
-    assert {k: r["n_frames"] for k, r in summary["results"]["tiny"].items()} == {
-        "clean": 1,
-        "radar_dropout@1": 1,
-    }
+    res = summary["results"]["tiny"]
+    assert {k: r["n_frames"] for k, r in res.items()} == {"clean": N_FRAMES, "radar_dropout@1": N_FRAMES}
+    assert summary["evaluated"]["frames"] == N_FRAMES and list(summary["evaluated"]["scenes"]) == ["sim-urban_grid-seed0"]
+    direct = _direct_scores(exported["steps"])
+    clean = res["clean"]
+    print(f"vehicle IoU nuScenes {clean['vehicle_iou']:.2f} vs simulator {direct['vehicle_iou']:.2f}; "
+          f"map mIoU {clean['map_miou']:.2f} vs {direct['map_miou']:.2f}")  # fmt: skip
+    assert direct["vehicle_iou"] > 5.0  # a real signal, so the comparison means something
+    # measured: 11.87 vs 11.89 and 11.49 vs 11.50 (JPEG loss, map edge pixels)
+    assert abs(clean["vehicle_iou"] - direct["vehicle_iou"]) < 0.5
+    assert abs(clean["map_miou"] - direct["map_miou"]) < 0.5
+    for cls, v in direct["map_iou"].items():
+        assert abs(clean["map_iou"][cls] - v) < 2.0, cls
+
+
+def test_train_cli_on_nuscenes_matches_the_simulator(
+    tmp_path: Path, exported: dict[str, Any], cli_export: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``python -m bevcar.train --data nuscenes`` trains two steps on the export; the first step's
+    loss (before any update) equals the loss of the same seeded model on the simulator's frame."""
+    out = tmp_path / "train"
+    argv = [
+        "--data", "nuscenes", "--dataroot", str(cli_export), "--version", "v1.0-sim", "--split", "all",
+        "--config", "tiny", "--steps", "2", "--grad-acc", "1", "--batch-size", "1", "--threads", "2",
+        "--out", str(out),
+    ]  # fmt: skip
+    assert train_main(argv) == 0
+    capsys.readouterr()
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [1, 2] and all(np.isfinite(r["loss"]) for r in log)
+    assert (out / "latest.pt").is_file()
+    # the same first sample (rng(seed).permutation), model init and dropout draws, on the sim frame
+    seed = 125
+    first = int(np.random.default_rng(seed).permutation(N_FRAMES)[0])
+    world, frame = exported["steps"][first]
+    target = rasterize_target(world, frame.ego_T_ref())
+    seed_everything(seed)
+    cfg = get_config("tiny")
+    model = BEVCar(cfg)
+    model.train()
+    batch = collate([frame], cfg.image_hw, model.grid, radar=cfg.use_radar)
+    tgt = {k: torch.from_numpy(v) for k, v in collate_targets([target]).items()}
+    with torch.no_grad():
+        loss, _ = bevcar_loss(
+            model(*batch_to_tensors(batch, "cpu")), tgt, model.ce_weight, model.fc_map_weight, POS_WEIGHT, FOCAL_ALPHA
+        )
+    print(f"first-step loss nuScenes {log[0]['loss']:.4f} vs simulator {float(loss):.4f}")
+    assert abs(log[0]["loss"] - float(loss)) < 0.005 * float(loss)  # measured 3.3153 vs 3.3144

@@ -143,8 +143,13 @@ def test_bad_suite_input_is_one_line_exit_2(tmp_path: Path, capsys: pytest.Captu
 
 
 def test_failed_episodes_exit_1_and_are_named(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    broken = _write(tmp_path, "broken.yaml", "name: broken\nnetwork: {file: missing.net.xml}\nduration_s: 5\n")
-    # load_suite(validate=False) accepts the file; the episode itself fails when SUMO starts
+    nets = ROOT / "scenarios" / "nets"
+    broken = _write(
+        tmp_path, "broken.yaml",
+        f"name: broken\nnetwork:\n  plain: {{nodes: {nets / 'highway.nod.xml'}, edges: {nets / 'highway.edg.xml'}}}\n"
+        "ego: {route: [AB, BC]}\ndemand:\n  flows:\n    - {from: AB, to: NO_SUCH_EDGE, vehs_per_hour: 100}\nduration_s: 5\n",
+    )
+    # the suite loads scenarios unvalidated; the episode fails when it builds its world
     suite = _write(tmp_path, "s.yaml", f"name: s\nscenarios: [{broken}]\nseeds: [0, 1]\n")
     assert main([str(suite), "--out", str(tmp_path / "o")]) == 1
     err = capsys.readouterr().err
@@ -162,7 +167,8 @@ def test_sweep_runs_every_cell_shares_the_oracle_and_resumes(tmp_path: Path) -> 
     out = tmp_path / "o"
     assert main([str(suite), "--out", str(out), "--cells", "oracle,good"]) == 0
     recs = read_episodes(out / "episodes.jsonl")
-    assert [(r["cell"], r["seed"]) for r in recs] == [("oracle", 0), ("oracle", 1), ("good", 0), ("good", 1)]
+    # seed-major (a sweep stopped early holds about as many episodes per cell), each seed's oracle first
+    assert [(r["cell"], r["seed"]) for r in recs] == [("oracle", 0), ("good", 0), ("oracle", 1), ("good", 1)]
     assert main([str(suite), "--out", str(out), "--resume"]) == 0
     recs = read_episodes(out / "episodes.jsonl")
     # the oracle runs once per (scenario, seed) for all cells: resume added only the 'poor' cell

@@ -84,3 +84,30 @@ def test_resume_skips_whole_blocks_to_the_same_samples() -> None:
     block1 = first_of(64).frame_id
     name = block_scenarios(("highway", "procedural"), 1, 8, 60)[0]
     assert block1.startswith(f"sim:{name}:seed{125 * 100 + 16}:")
+
+
+def test_logit_offsets_move_a_well_ranked_thin_class_onto_the_threshold() -> None:
+    from bevcar.contract import BEVTarget
+    from bevcar.train import fit_logit_offsets
+
+    rng = np.random.default_rng(0)
+    z = x = 20
+    targets, probs = [], []
+    for _ in range(3):
+        m = np.zeros((7, z, x), np.uint8)
+        m[4, 5:7, :] = 1  # a 2-cell stop line, ranked right but below p = 0.4
+        veh = np.zeros((z, x), np.uint8)
+        veh[10:13, 10:14] = 1
+        p = np.full((8, z, x), 0.05, np.float32)
+        p[0] = rng.uniform(0.5, 0.9, (z, x))  # drivable everywhere: nothing to gain
+        m[0] = 1
+        p[4][m[4] == 1] = 0.25
+        p[4][m[4] == 0] = rng.uniform(0.02, 0.12, (z, x))[m[4] == 0]
+        p[7][veh == 1] = 0.45  # vehicles just under p > 0.5
+        targets.append(BEVTarget(vehicle=veh, map=m, valid=np.ones((z, x), np.uint8)))
+        probs.append(p)
+    offsets, before, after = fit_logit_offsets(np.stack(probs), targets)
+    assert before[4] == 0.0 and after[4] == 1.0 and offsets[4] > 0
+    assert before[7] == 0.0 and after[7] == 1.0 and 0 < offsets[7] <= 1.0
+    assert offsets[0] == 0.0 and before[0] == after[0] == 1.0
+    assert offsets[1] == 0.0 and after[1] == 0.0  # a class absent from the targets is left alone

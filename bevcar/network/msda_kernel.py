@@ -4,7 +4,10 @@ The plain-PyTorch path in ``bevcar.network.deform_attn`` spends most of a CPU fo
 each level into a (N*M, D, H, W) layout for ``grid_sample`` and reducing the samples; the kernel
 in ``csrc/msda.cpp`` reads the (N, S, M, D) values in place. It is compiled lazily by
 ``torch.utils.cpp_extension`` into the torch extensions cache (``$TORCH_EXTENSIONS_DIR``, default
-``~/.cache/torch_extensions``), never at install time, and rebuilt when the source changes.
+``~/.cache/torch_extensions/<python>_<cuda>/``), never at install time. The build folder is named
+after a hash of the source and flags, so checkouts with different sources that share the cache
+never rebuild over each other, and an unchanged source is compiled once per machine (about
+40 s of g++ on an idle 2-core machine; a few minutes under load).
 
 ``BEVCAR_MSDA`` selects the path: ``auto`` (default: the kernel, or the reference with one
 warning when it cannot be built), ``kernel`` (the kernel or an error), ``reference`` (always the
@@ -13,6 +16,7 @@ plain-PyTorch path, announced once).
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import warnings
@@ -62,6 +66,17 @@ def _announce(key: str, message: str) -> None:
         warnings.warn(message, MSDAFallbackWarning, stacklevel=4)
 
 
+def build_name(isa: str, cflags: list[str]) -> str:
+    """Extension (and cache folder) name: ISA plus a hash of the source text and the flags.
+
+    Why: ``cpp_extension`` keys its cache folder by name only and rebuilds when another source
+    path or text was built there last; two checkouts sharing one cache would recompile on every
+    process start. With the hash each source text gets its own folder.
+    """
+    digest = hashlib.sha1(SOURCE.read_bytes() + " ".join(cflags).encode()).hexdigest()[:10]
+    return f"{_EXT_NAME}_{isa.lower()}_{digest}"
+
+
 def _build() -> ModuleType | None:
     if "ext" in _ext:
         return _ext["ext"]
@@ -72,11 +87,12 @@ def _build() -> ModuleType | None:
 
         isa = torch.backends.cpu.get_cpu_capability()
         isa_flags = _ISA_FLAGS.get(isa, [])
+        cflags = ["-O3", "-fopenmp", *isa_flags]
         _log.info("compiling the multi-scale deformable attention CPU kernel (first use only)")
         ext = cpp_extension.load(
-            name=f"{_EXT_NAME}_{isa.lower()}" if isa_flags else _EXT_NAME,
+            name=build_name(isa if isa_flags else "generic", cflags),
             sources=[str(SOURCE)],
-            extra_cflags=["-O3", "-fopenmp", *isa_flags],
+            extra_cflags=cflags,
             extra_ldflags=["-fopenmp"],
             verbose=False,
         )

@@ -68,7 +68,24 @@ class Conv3dBN(nn.Module):
         self.bn = nn.BatchNorm3d(cout)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.relu(self.bn(self.conv(x)))
+        return torch.relu(self.bn(conv3d_fast(self.conv, x)))
+
+
+def conv3d_fast(conv: nn.Conv3d, x: torch.Tensor) -> torch.Tensor:
+    """``conv(x)``, on the CPU through oneDNN whatever the shape.
+
+    Why: PyTorch picks oneDNN for a batch-1, 3x3x3, ungrouped conv only when N*C*D*H exceeds
+    20480 (a rule written for 2-D maps), so the 16-channel, 4-deep radar maps of ``tiny`` fell to
+    the im2col ``slow_conv3d`` path: ~45 ms instead of ~4 ms per conv on one core, with the
+    same result to float rounding. Other devices and dtypes take the module's own path.
+    """
+    if x.device.type != "cpu" or x.dtype != torch.float32 or not torch.backends.mkldnn.is_available():
+        return conv(x)
+    # (B, C, D, H, W) channels-last-3d in and out: the layout oneDNN computes in.
+    x = x.contiguous(memory_format=torch.channels_last_3d)
+    return torch.mkldnn_convolution(
+        x, conv.weight, conv.bias, list(conv.padding), list(conv.stride), list(conv.dilation), conv.groups
+    )
 
 
 class CML(nn.Module):

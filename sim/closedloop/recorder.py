@@ -217,14 +217,16 @@ class EpisodeRecorder:
         r["ttc"].append(front)
         r["ttc_rear"].append(rear)
         # drivable-area compliance: every footprint corner within 0.3 m of GT drivable area
-        drv = cv2.dilate(target.map[0], np.ones((3, 3), np.uint8))
+        drv = target.map[0]
         L, W = ego.length_m, ego.width_m
         off = EGO_REAR_AXLE_TO_CENTRE_M
         corners = np.array([[off + L / 2, W / 2], [off + L / 2, -W / 2], [off - L / 2, W / 2], [off - L / 2, -W / 2]])
         rc = corners @ self.rowcol_A[:, :2].T + self.rowcol_A[:, 2]
         rr = np.clip(np.floor(rc[:, 0] + 0.5).astype(int), 0, 199)
         cc = np.clip(np.floor(rc[:, 1] + 0.5).astype(int), 0, 199)
-        r["dac_ok"].append(float(drv[rr, cc].all()))
+        # on the drivable area dilated by one cell (3 x 3), read at the four corners only
+        near = [drv[max(0, a - 1) : a + 2, max(0, b - 1) : b + 2].any() for a, b in zip(rr.tolist(), cc.tolist())]
+        r["dac_ok"].append(float(all(near)))
         if self.perfect:
             if step.score_iou:
                 for k in self.iou:

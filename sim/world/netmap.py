@@ -340,8 +340,8 @@ def _static_map_memo(key: str, net_file: str, additional: tuple[str, ...]) -> St
                 cached = pickle.load(fh)
             if isinstance(cached, StaticMap):
                 return cached
-        except (pickle.UnpicklingError, EOFError, AttributeError, TypeError):
-            pass  # a stale or truncated cache entry: rebuild below
+        except (pickle.UnpicklingError, EOFError, AttributeError, TypeError, ImportError):
+            pass  # a stale (written by another version's classes) or truncated cache entry: rebuild below
     smap = build_static_map(Path(net_file), tuple(Path(a) for a in additional))
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".tmp{os.getpid()}")

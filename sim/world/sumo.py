@@ -156,6 +156,9 @@ _SUMO_OPTIONS: tuple[str, ...] = (
     "true",
     "--time-to-teleport",
     "-1",
+    # a background vehicle whose route SUMO found disconnected would block its lane for good
+    "--time-to-teleport.disconnected",
+    "1",
     "--ignore-route-errors",
     "true",
     "--no-step-log",
@@ -887,9 +890,12 @@ class SumoWorld:
                 libsumo.vehicle.setSpeed(vid, to_speed)
 
         def release() -> None:
+            # back to normal driving, lane changes included (a leader that must change lanes
+            # for its route would otherwise block its lane for good)
             if vid in libsumo.vehicle.getIDList():
                 libsumo.vehicle.setSpeed(vid, -1.0)
                 libsumo.vehicle.setSpeedMode(vid, SPEED_MODE_DEFAULT)
+                libsumo.vehicle.setLaneChangeMode(vid, LANE_CHANGE_MODE_DEFAULT)
 
         self._after(duration, hold_speed)
         if ev.hold_s is not None:
@@ -986,6 +992,7 @@ class SumoWorld:
                 return False
             libsumo.vehicle.setSpeed(vid, -1.0)
             libsumo.vehicle.setSpeedMode(vid, SPEED_MODE_DEFAULT)
+            libsumo.vehicle.setLaneChangeMode(vid, LANE_CHANGE_MODE_DEFAULT)
             self._log(f"stopped_vehicle: {vid} drives off after the ego waited {hold_s:.1f} s")
             return True
 

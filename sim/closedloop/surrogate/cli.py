@@ -28,7 +28,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from bevcar.contract.errors import BoundaryError, ConfigError, FileFormatError, UsageError, run_cli
+from bevcar.contract.errors import BoundaryError, ConfigError, UsageError, run_cli
 from sim.closedloop.surrogate.fit import (
     FIT_SCENARIOS,
     FIT_SEED,
@@ -190,7 +190,10 @@ def _fit(args: argparse.Namespace) -> int:
                     f"least {MIN_FIT_FRAMES}; rerun the robustness job with --frames {MIN_FIT_FRAMES} or more"
                 )
             label = args.name or model
-            src = {"records": [f.name for f in files], "model": model, "run": run, "frames": t["frames"], "fingerprint": t["fingerprint"]}
+            src = {
+                "records": [f.name for f in files], "model": model, "run": run, "frames": t["frames"],
+                "fingerprint": t["fingerprint"], "weights": _weights(run_dir, model),
+            }  # fmt: skip
             jobs.append((f"measured:{label}:{run}", t["table"], src))
         out = Path(args.out) if args.out else run_dir / USER_FILE
     else:
@@ -226,6 +229,15 @@ def _fit(args: argparse.Namespace) -> int:
     _write_profiles(out, existing)
     print(f"wrote {len(jobs)} profile(s) to {out}")
     return 0
+
+
+def _weights(run_dir: Path, model: str) -> dict[str, Any] | None:
+    """The weights the run evaluated for ``model`` (file name and sha256, from its run.json)."""
+    try:
+        prov = json.loads((run_dir / "run.json").read_text())["provenance"][model]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return {"weights": prov.get("weights"), "sha256": prov.get("sha256"), "trained": prov.get("trained")}
 
 
 def _write_profiles(out: Path, profiles: dict[str, Any]) -> None:

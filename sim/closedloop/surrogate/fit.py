@@ -37,11 +37,11 @@ FIT_SCENARIOS: tuple[str, ...] = ("urban_grid", "highway", "unprotected_turn")
 VALIDATION_SCENARIOS: tuple[str, ...] = ("stop_and_go", "onramp_merge", "stopped_vehicle", "braunschweig_fokr")
 FIT_SEED = 2000
 VALIDATION_SEED = 3000
-#: Bisection brackets: ring miss rate, condition miss scale, reach (m), condition map scale.
+#: Bisection brackets: ring miss rate, condition miss scale, reach (m) and reach scale (m),
+#: condition map scale.
 MISS_RANGE = (0.0, 1.0)
 MISS_SCALE_RANGE = (0.2, 3.0)
 REACH_RANGE_M = (0.0, 90.0)
-PAPER_SCALE_RANGE_M = (5.0, 60.0)
 MAP_SCALE_RANGE = (0.2, 2.0)
 
 
@@ -196,7 +196,7 @@ def _fit_rings_and_reach(
 
         x = bisect_many(
             fn,
-            [MISS_RANGE] * 3 + [reach_range] * len(reach_names),
+            [MISS_RANGE] * 3 + [reach_range] * len(reach_names),  # every reach in the same bracket
             [*ring_goals, *reach_goals],
             [True] * 3 + [False] * len(reach_names),
             fs.iters,
@@ -206,15 +206,24 @@ def _fit_rings_and_reach(
 
 
 def fit_paper(name: str, targets: Sequence[BEVTarget], fs: FitSettings) -> dict[str, Any]:
-    """A paper profile: ring misses and the day reach scale at day (the reference), then per
-    rain / night the miss scale (vehicle IoU, relative to day) and map scale (map IoU)."""
+    """A paper profile. At day (the reference): the ring miss rates (ring table), the reach of
+    drivable area and lane divider (baseline table) and one reach scale for the other classes
+    (day map IoU). Then per rain / night: the miss scale (vehicle IoU, relative to day) and the
+    map scale (map IoU)."""
     goal = PAPER_TARGETS[name]
     day_veh, day_map = goal["cond"]["day"]
-    miss, (scale_m,) = _fit_rings_and_reach(
-        targets, [goal["rings"][r] for r in RING_NAMES], lambda x: paper_reach_m(x[0]),
-        ["map"], [day_map], PAPER_SCALE_RANGE_M, fs, [30.0],
+    own = list(goal["classes"])  # classes with their own IoU in the paper: their own reach
+
+    def reach_of(x: list[float]) -> dict[str, float]:
+        return paper_reach_m(x[0], dict(zip(own, x[1:], strict=True)))
+
+    miss, x = _fit_rings_and_reach(
+        targets, [goal["rings"][r] for r in RING_NAMES], reach_of,
+        ["map", *(f"map_{c}" for c in own)], [day_map, *goal["classes"].values()],
+        REACH_RANGE_M, fs, [30.0] * (1 + len(own)),
     )
-    params = {"miss": miss, "reach_m": paper_reach_m(scale_m)}
+    scale_m = x[0]
+    params = {"miss": miss, "reach_m": reach_of(x)}
     day_achieved = evaluate(params, targets, fs.seed, fs.repeats)["vehicle"]
     conditions: dict[str, dict[str, float]] = {"day": dict(fixed("day_reference"))}
     fit_goals: dict[str, dict[str, float]] = {}
@@ -292,7 +301,7 @@ def report_rows(profile: dict[str, Any], fit_t: Sequence[BEVTarget], val_t: Sequ
             add(f"vehicle {r}", goal["rings"][r], goal["rings"][r], f"vehicle_{r}", "day", a_day, b_day)
         add("vehicle 0-50m", goal["overall_vehicle"], None, "vehicle", "day", a_day, b_day)
         for c, v in goal["classes"].items():
-            add(f"{c} (all conditions)", v, None, f"map_{c}", "day", a_day, b_day)
+            add(f"{c} (all conditions)", v, v, f"map_{c}", "day", a_day, b_day)
         for cond in ("day", "rain", "night"):
             a, b = (a_day, b_day) if cond == "day" else both(cond)
             veh, mp = goal["cond"][cond]

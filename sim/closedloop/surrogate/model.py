@@ -51,13 +51,11 @@ FIXED_ASSUMPTIONS: dict[str, dict[str, Any]] = {
         "reason": "size (rows, cols) of a false-positive blob: a 4.5 m x 2 m car footprint",
     },
     "class_weight": {
-        "value": {
-            "drivable_area": 1.5, "carpark_area": 0.8, "ped_crossing": 0.8, "walkway": 0.9,
-            "stop_line": 0.6, "road_divider": 0.8, "lane_divider": 0.8,
-        },
-        "reason": "paper profiles: relative reach per map class (drivable area furthest, thin "
-        "lines least); the paper gives only the mean map IoU per condition, so one reach scale is "
-        "fitted and the split between classes is set (measured profiles fit each class's reach)",
+        "value": {"carpark_area": 0.8, "ped_crossing": 0.8, "walkway": 0.9, "stop_line": 0.6, "road_divider": 0.8},
+        "reason": "paper profiles: relative reach of the map classes the paper gives no IoU of its "
+        "own (thin lines least); one reach scale is fitted to the mean map IoU, the split between "
+        "these classes is set (drivable area and lane divider are fitted to the baseline table; "
+        "measured profiles fit every class's reach)",
     },
     "erode_cells": {
         "value": {"drivable_area": 0, "carpark_area": 1, "ped_crossing": 1, "walkway": 1},

@@ -125,6 +125,9 @@ def load_params(profile: str = "paper:bevcar", condition: str = "day", profiles_
     return params_of(all_profiles(profiles_file)[name], condition)
 
 
-def paper_reach_m(scale_m: float) -> dict[str, float]:
-    """Per-class reach of a paper profile: one fitted scale times the fixed class weights."""
-    return {c: round(float(scale_m) * float(w), 4) for c, w in fixed("class_weight").items()}
+def paper_reach_m(scale_m: float, own_m: dict[str, float] | None = None) -> dict[str, float]:
+    """Per-class reach of a paper profile: classes with a paper IoU of their own (``own_m``) get
+    their fitted reach, the others one fitted scale times their fixed class weight."""
+    out = {c: round(float(scale_m) * float(w), 4) for c, w in fixed("class_weight").items()}
+    out.update({c: round(float(v), 4) for c, v in (own_m or {}).items()})
+    return out
