@@ -15,7 +15,7 @@ shares a seed with training. Each (weights, model, set member) is one resumable
 (``metrics.iou.IoUAccumulator``) so a set's IoU is dataset-level over all its frames.
 
 ``python benchmarks/heldout_eval.py --weights old=runs/weights-v1,new=bevcar/weights \\
-    --frames-per-net 24 --out runs/heldout`` prints the Markdown tables and writes
+    --frames-per-net 12 --out runs/heldout`` prints the Markdown tables and writes
 ``heldout.json`` and ``heldout.md``; a folder of weights holds ``tiny.pt`` and
 ``tiny-camera-only.pt``.
 """
@@ -139,6 +139,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--frames-per-net", type=int, default=24, help="frames per SUMO network and for the procedural set")
     p.add_argument("--seed", type=int, default=7, help="robustness --seed (episode seeds EVAL_SEED_OFFSET + seed + e)")
     p.add_argument("--sets", default="sumo,procedural")
+    p.add_argument("--models", default=",".join(MODELS), help="evaluate only these presets (parallel invocations share --out)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default="runs/heldout")
     args = p.parse_args(argv)
@@ -146,6 +147,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if any(len(w) != 2 for w in weights):
         p.error("--weights: write LABEL=FOLDER[,LABEL=FOLDER...], e.g. old=runs/weights-v1,new=bevcar/weights")
     sets = args.sets.split(",")
+    models = args.models.split(",")
+    if not set(models) <= set(MODELS):
+        p.error(f"--models takes {', '.join(MODELS)}")
     if not set(sets) <= {"sumo", "procedural"} or args.frames_per_net < 1:
         p.error("--sets takes sumo and/or procedural, --frames-per-net a positive count")
     out = Path(args.out)
@@ -153,13 +157,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     md = []
     for which in sets:
         rows = []
-        for model in MODELS:
+        for model in models:
             for label, folder in weights:
                 parts = [run_one(Path(folder), model, extra, args.frames_per_net, args.seed, out / which / label / model / name, args.threads)
                          for name, extra in members(which)]  # fmt: skip
                 for run in RUNS:
                     rows.append({"model": model, "weights": label, "run": run, "result": merged([r[run] for r in parts])})
-        checks = {label: target_checks(rows, label) for label, _ in weights}
+        checks = {label: target_checks(rows, label) for label, _ in weights} if len(models) == len(MODELS) else {}
         report["sets"][which] = {"rows": rows, "targets": checks}
         where = ", ".join(SUMO_NETS) if which == "sumo" else ", ".join(PROCEDURAL_HELD_OUT)
         md.append(f"### {which}: {where}\n\n{table(rows)}\n")

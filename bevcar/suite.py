@@ -4,6 +4,16 @@ Usage::
 
     python -m bevcar.suite scenarios/suites/default.yaml --perception surrogate --corruption night \\
         --severity 3 --seeds 20 --out runs/sur_night [--resume] [--executor ray [--address ADDR]]
+    python -m bevcar.suite sweep --out runs/sweep --executor ray --workers 2 --resume [--cells a,b]
+
+A **sweep** suite (one with ``cells``, e.g. ``scenarios/suites/sweep.yaml``) runs every cell
+(a perception setting: oracle, a surrogate profile with a ``vehicle_error`` / ``map_error`` dose,
+a ``measured:*`` profile, the network) on every (scenario, seed), seed-major, so a sweep stopped
+early holds about as many episodes in every cell. Each (scenario, seed) drives its oracle once,
+the EP reference of all cells. Besides ``summary.*`` it writes ``dose_response.{md,csv,tex}``,
+``cell_correlations.{md,csv,tex,json}`` and ``driving_vs_iou.png`` (docs/metrics.md). With
+``--executor ray --address ADDR`` (``auto``, or ``ray://HEAD:10001``) the episodes go to an
+existing Ray cluster instead of a local one.
 
 Each (scenario, seed) episode runs the BEV planner (:mod:`sim.closedloop.planner`, see
 docs/planner.md) on the chosen perception, with the shadow planner on the GT BEV at every step,
@@ -46,7 +56,9 @@ Output directory:
 ``--resume`` skips episodes already in ``episodes.jsonl`` (a torn last line is cut and its episode
 redone), so a killed suite continues and ends with the same summary. The run folder is locked
 (:class:`bevcar.contract.records.RunLock`). A SUMO fault in one episode marks it failed with its
-reason and the suite goes on. Bad arguments: one line on stderr, exit code 2.
+reason and the suite goes on; at the end the job names the failed episodes on stderr and exits 1.
+Bad arguments (no seeds, an unknown scenario, profile, cell key or corruption): one line on
+stderr, exit code 2, before any episode runs.
 """
 
 from __future__ import annotations
@@ -647,7 +659,8 @@ def _check_specs(specs: list[EpisodeSpec]) -> None:
         if s.perception not in ("oracle", "surrogate", "network"):
             raise UsageError(f"cell {s.label!r}: unknown perception {s.perception!r}; use oracle, surrogate or network")
         if s.perception == "surrogate":
-            if s.corruption != "none" and s.corruption not in SURROGATE_CONDITIONS and s.condition == "day":
+            measured = s.profile.startswith("measured:")  # fitted at its own corruption: any name goes
+            if s.corruption != "none" and s.corruption not in SURROGATE_CONDITIONS and not measured:
                 raise UsageError(
                     f"the surrogate models day/rain/night only; --corruption {s.corruption!r} needs --perception network "
                     "(or a measured:* profile fitted at that corruption)"
@@ -742,6 +755,7 @@ def _parser() -> _Parser:
     ap.add_argument("--seeds", type=int, default=None, help="run seeds 0..N-1 (default: the suite's seeds)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--report-only", action="store_true", help="rewrite the summary, tables and figure of --out from its episodes.jsonl; runs nothing (safe while the run goes on)")
     ap.add_argument("--executor", default="inproc")
     ap.add_argument("--address", default=None, help="ray: attach to a running cluster (e.g. ray://HEAD:10001 or auto)")
     ap.add_argument("--workers", type=int, default=2)
@@ -789,8 +803,14 @@ def main(argv: list[str] | None = None) -> int:
         except SystemExit as exc:  # --help
             return int(exc.code or 0)
         _check(args)
-        specs = build_specs(args)
         out = Path(args.out)
+        if args.report_only:
+            if not (out / "episodes.jsonl").is_file():
+                raise UsageError(f"--report-only: {out / 'episodes.jsonl'} not found; run the suite into --out first")
+            rows = summarize(records.read(out / "episodes.jsonl").records)
+            print(write_summary(rows, out))
+            return 0
+        specs = build_specs(args)
         run_suite(specs, out, resume=args.resume, executor=args.executor, address=args.address, workers=args.workers, isolate=args.isolate)
         failed = failed_episodes(records.read(out / "episodes.jsonl").records)
         if failed:

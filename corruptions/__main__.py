@@ -1,4 +1,5 @@
-"""Command line: ``python -m corruptions list`` and ``python -m corruptions gallery --out DIR``.
+"""Command line: ``python -m corruptions list``, ``gallery --out DIR`` and ``export`` (a corrupted
+copy of a nuScenes-format dataset, :mod:`corruptions.export`).
 
 The gallery's default input is the simulator's demo drive (``--source sim``); this entry point,
 not the library, imports the simulator, because the corruptions package sits below it.
@@ -8,12 +9,14 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from bevcar.contract import CAMERA_NAMES, RADAR_NAMES, SensorFrame
 from bevcar.contract.errors import UsageError, check_out_folder, run_cli
 from sim.frame_source import EVAL_SEED_OFFSET, SimStreamSpec, checked_scenario, sim_frames
 from sim.sensors.demo import demo_sequence as sim_demo_sequence
 
+from .export import export_corrupted
 from .gallery import GALLERY_HW, HISTORY_FRAMES, default_frame_and_history, write_gallery
 from .io import load_frame
 from .registry import ALIASES, all_corruptions, get_corruption
@@ -88,6 +91,22 @@ def cmd_gallery(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    """Write a corrupted copy of a nuScenes-format dataset (corruptions.export)."""
+    if args.seed < 0:
+        raise UsageError(f"--seed must be >= 0, got {args.seed}")
+    try:
+        severity = int(args.severity)
+    except ValueError:
+        raise UsageError(f"--severity {args.severity!r}: give one level, 1-5") from None
+    rec = export_corrupted(Path(args.dataroot), args.version, Path(args.out), args.corruption, severity, args.seed)
+    print(
+        f"wrote {args.out}: {rec['corruption']}@{rec['severity']} on {rec['samples']} samples "
+        f"({rec['images']} images, {rec['radar_files']} radar files changed)"
+    )
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog=PROG, description="Corruption registry tools."
@@ -118,6 +137,14 @@ def main(argv: list[str] | None = None) -> int:
     p_gal.add_argument("--seed", type=int, default=0)
     p_gal.add_argument("--only", default="", help="comma-separated corruption names")
     p_gal.set_defaults(func=cmd_gallery)
+    p_exp = sub.add_parser("export", help="write a corrupted copy of a nuScenes-format dataset")
+    p_exp.add_argument("--dataroot", required=True, help="the dataset's folder (holds VERSION/, samples/, sweeps/)")
+    p_exp.add_argument("--version", required=True, help="version folder, e.g. v1.0-mini")
+    p_exp.add_argument("--out", required=True, help="new (or empty) folder for the corrupted copy")
+    p_exp.add_argument("--corruption", required=True, help="corruption name (python -m corruptions list)")
+    p_exp.add_argument("--severity", required=True, help="severity 1-5 (binary corruptions: 1)")
+    p_exp.add_argument("--seed", type=int, default=0, help="corruption seed")
+    p_exp.set_defaults(func=cmd_export)
     args = ap.parse_args(argv)
     return run_cli(PROG, lambda: int(args.func(args)))
 

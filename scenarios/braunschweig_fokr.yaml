@@ -10,9 +10,9 @@ demand:
 ego:
   random_route_m: 450
   random_route_dirs: [s, r, R]
-  route_length_m: 340
-duration_s: 90
+  route_length_m: 300
+duration_s: 120
 seed: 0
 events:
   - {kind: stopped_vehicle, at_s: [2, 10], ahead_of_ego_m: [40, 100], type: [car, van], hold_s: [2, 4], release_gap_m: 30}
-  - {kind: lead_brake, at_s: [15, 35], decel_mps2: [5, 8], to_speed_mps: 0.0, hold_s: [1, 3], search_m: 50}
+

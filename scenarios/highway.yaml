@@ -15,7 +15,7 @@ ego:
   depart_pos_m: 20
   depart_speed_mps: 21
   route_length_m: 700
-duration_s: 60
+duration_s: 70
 seed: 0
 # Per seed: the gap, the braking time, its strength and how long the lead stands are drawn.
 events:

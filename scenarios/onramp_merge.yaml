@@ -15,7 +15,7 @@ ego:
   route: [R0M1, M1M2, M2M3]
   depart_pos_m: 30
   depart_speed_mps: 18
-  route_length_m: 900
+  route_length_m: 800
 duration_s: 75
 seed: 0
 events:

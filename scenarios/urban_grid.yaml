@@ -31,10 +31,10 @@ ego:
   random_route_dirs: [s, r]  # turns a random route may take (SUMO dir): no permissive left turns
   depart_pos_m: 5
   depart_speed_mps: 0
-  route_length_m: 280      # the route ends this far past the start (m); default: its last edge
+  route_length_m: 300      # the route ends this far past the start (m); default: its last edge
 duration_s: 120            # simulated time of an episode: the route at the limit, plus signal waits
 step_length_s: 0.1
 seed: 0
 events:                    # scripted hazards; a [lo, hi] value is drawn per episode seed
   - {kind: stopped_vehicle, at_s: [2, 8], ahead_of_ego_m: [40, 120], type: van, hold_s: [2, 4], release_gap_m: 30}
-  - {kind: lead_brake, at_s: [20, 40], decel_mps2: [5, 8], to_speed_mps: 0.0, hold_s: [1, 3], search_m: 50}
+

@@ -349,3 +349,114 @@ def test_bit_identical_for_any_opencv_thread_count() -> None:
             assert frames_equal(a, b), name
     finally:
         cv2.setNumThreads(before)
+
+
+# --- benchmark preset and the corrupted dataset copy ----------------------------------------------
+
+
+def robobev_markdown() -> str:
+    """The preset's mapping table as docs/corruptions.md shows it (regenerated from the registry)."""
+    from corruptions.registry import ROBOBEV_LEVELS, ROBOBEV_PRESET
+
+    head = "| RoboBEV / nuScenes-C | ours | " + " | ".join(ROBOBEV_LEVELS) + " |"
+    rows = [head, "|---|---|" + "---|" * len(ROBOBEV_LEVELS)]
+    for bench, (name, sevs) in ROBOBEV_PRESET.items():
+        rows.append(f"| {bench} | `{name}` | " + " | ".join(str(s) for s in sevs) + " |")
+    return "\n".join(rows)
+
+
+def test_robobev_preset_maps_every_name_to_the_catalog() -> None:
+    from corruptions.registry import PRESETS, ROBOBEV_LEVELS, ROBOBEV_PRESET
+
+    assert PRESETS["robobev"] is ROBOBEV_PRESET and len(ROBOBEV_LEVELS) == 3
+    assert len(ROBOBEV_PRESET) == 8  # the nuScenes-C camera set
+    for bench, (name, sevs) in ROBOBEV_PRESET.items():
+        c = get_corruption(name)
+        assert c.name == name and len(sevs) == 3 and list(sevs) == sorted(set(sevs)), bench
+        assert all(s in c.severities for s in sevs), bench
+    doc = (REPO / "docs" / "corruptions.md").read_text()
+    assert robobev_markdown() in doc, "docs/corruptions.md's RoboBEV table differs from the registry"
+
+
+@pytest.fixture(scope="module")
+def sim_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Two keyframes of urban_grid written as a nuScenes-format tree."""
+    from sim.tools.export_nuscenes import export_scene, simulate_scene
+
+    root = tmp_path_factory.mktemp("sim_nusc_src")
+    export_scene(simulate_scene("urban_grid", 2, 0, size="tiny"), root, scenario_name="urban_grid", seed=0)
+    return root
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_export_writes_a_corrupted_copy_the_devkit_reads(sim_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Same layout and tables; sample images corrupted as the catalog corrupts the loaded frame
+    (up to JPEG loss); the source is untouched; nuscenes-devkit and our loader read the copy."""
+    from nuscenes.nuscenes import NuScenes
+
+    from bevcar.data.nuscenes import NuScenesFrames
+    from corruptions.export import JPEG_QUALITY
+
+    before = _files(sim_dataset)
+    out = tmp_path / "low_light3"
+    argv = ["export", "--dataroot", str(sim_dataset), "--version", "v1.0-sim", "--out", str(out),
+            "--corruption", "low_light", "--severity", "3"]  # fmt: skip
+    assert main(argv) == 0
+    assert "12 images" in capsys.readouterr().out  # 2 samples x 6 cameras
+    assert _files(sim_dataset) == before  # the source is never written through a hard link
+    after = _files(out)
+    assert set(after) == set(before) | {"corruption.json"}
+    changed = sorted(k for k in before if before[k] != after[k])
+    assert len(changed) == 12 and all(k.startswith("samples/CAM_") and k.endswith(".jpg") for k in changed)
+    assert all(after[k] == before[k] for k in before if k.startswith("v1.0-sim/"))  # same tables
+    nusc = NuScenes(version="v1.0-sim", dataroot=str(out), verbose=False)
+    assert len(nusc.sample) == 2
+    src = NuScenesFrames(sim_dataset, "v1.0-sim", "all")
+    got = NuScenesFrames(out, "v1.0-sim", "all", nusc=nusc)
+    c = get_corruption("low_light")
+    for i in range(len(src)):
+        frame = src.frame(i)
+        for cam, img in enumerate(c(frame, 3, seed=0).images):
+            ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+            want = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+            assert ok and np.array_equal(got.frame(i).images[cam], want)  # the corruption, then JPEG
+        assert np.abs(got.frame(i).images.astype(np.float64) - frame.images).mean() > 10.0  # darker
+    meta = __import__("json").loads((out / "corruption.json").read_text())
+    assert (meta["corruption"], meta["severity"], meta["samples"]) == ("low_light", 3, 2)
+
+
+def test_export_radar_round_trip_keeps_geometry(sim_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """radar_dropout@5 through the .pcd files: the copy's returns (ego frame, as BEVCar loads
+    them) are a subset of the source's at the same positions, with about the dropped share gone."""
+    from bevcar.data.nuscenes import NuScenesFrames
+
+    out = tmp_path / "dropout5"
+    argv = ["export", "--dataroot", str(sim_dataset), "--version", "v1.0-sim", "--out", str(out),
+            "--corruption", "radar_dropout", "--severity", "5"]  # fmt: skip
+    assert main(argv) == 0
+    capsys.readouterr()
+    src = NuScenesFrames(sim_dataset, "v1.0-sim", "all")
+    got = NuScenesFrames(out, "v1.0-sim", "all")
+    for i in range(len(src)):
+        a, b = src.frame(i).radar, got.frame(i).radar
+        assert 0 < len(b) < 0.8 * len(a)
+        d = np.linalg.norm(b.points[:, None, :3] - a.points[None, :, :3], axis=2).min(axis=1)
+        assert d.max() < 1e-3  # every kept return sits where it was
+        assert np.array_equal(src.frame(i).images, got.frame(i).images)  # cameras untouched
+
+
+def test_export_refuses_bad_arguments_before_writing(sim_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    base = ["export", "--dataroot", str(sim_dataset), "--version", "v1.0-sim", "--severity", "3"]
+    cases = [
+        (["--corruption", "camera_extrinsic"], "nuScenes tables share"),
+        (["--corruption", "nope"], "unknown corruption 'nope'"),
+    ]
+    for extra, fragment in cases:
+        out = tmp_path / "x"
+        assert main([*base, "--out", str(out), *extra]) == 2
+        err = capsys.readouterr().err
+        assert fragment in err and err.count("\n") == 1
+        assert not out.exists()

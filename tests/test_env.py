@@ -159,3 +159,32 @@ def test_reward_terms_are_named_and_sum_to_the_reward() -> None:
 def test_network_perception_is_built_by_the_job() -> None:
     with pytest.raises(ValueError, match="bevcar.perception.NetworkProvider"):
         SumoDriveEnv("highway-env:highway", perception="network")
+
+
+def test_iou_every_scores_every_kth_frame_and_skips_visibility_in_between() -> None:
+    from sim.closedloop.planner import Planner
+    from sim.closedloop.recorder import EpisodeRecorder
+
+    env = SumoDriveEnv("stopped_vehicle", perception="surrogate", action="curvature", duration_s=2.0, iou_every=4)
+    try:
+        env.reset(seed=1)
+        planner = Planner(ego_T_ref=env.ego_T_ref)
+        rec = EpisodeRecorder(env.route_len_m, env.dt_s, perfect_perception=False, ego_T_ref=env.ego_T_ref)
+        scored, n = [], 0
+        while n < 10:
+            rv = env.route_view()
+            plan = planner.plan(env.probs, rv, env.state.ego.speed_mps, env.dt_s)
+            step = env.step_record(plan, plan, rv)
+            scored.append(step.score_iou)
+            if not step.score_iou:  # no visibility raster: every cell valid, every vehicle level 4
+                assert env.target.valid.all()
+            rec.record(step)
+            env.step(env.action_from(plan.accel_mps2, plan.curvature_1pm))
+            n += 1
+        out = rec.finish("duration")
+    finally:
+        env.close()
+    assert scored == [k % 4 == 0 for k in range(10)]
+    assert out["iou_frames"] == 3 and out["iou_vehicle_u"] >= out["iou_vehicle_i"] >= 0
+    with pytest.raises(Exception, match="iou_every"):
+        SumoDriveEnv("stopped_vehicle", iou_every=0)

@@ -253,7 +253,6 @@ def test_image_hw_resizes_and_scales_intrinsics(exported: dict[str, Any]) -> Non
 
 
 def test_cli_writes_a_loadable_dataset(tmp_path: Path) -> None:
-    pytest.importorskip("libsumo")
     out = tmp_path / "cli"
     args = ["--scenario", "highway", "--frames", "1", "--out", str(out), "--size", "tiny"]
     assert main(args) == 0

@@ -45,7 +45,10 @@ ROB = FIX / "robustness"
 SUITE = FIX / "suite"
 SUITE_SIM = FIX / "suite_sim"
 GOLDEN = FIX / "golden"
-CHROMIUM = Path("/usr/bin/chromium")
+#: Headless browser names, looked up on PATH in this order (as a user's shell would find them).
+BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable", "chrome")
+#: CI sets this to 1 (.ci/run): there a missing browser fails the screenshot test instead of skipping it.
+REQUIRE_BROWSER = os.environ.get("BEVCAR_REQUIRE_BROWSER") == "1"
 UPDATE = os.environ.get("REPORTS_UPDATE_GOLDEN") == "1"
 
 
@@ -259,13 +262,25 @@ def test_report_layout_and_self_contained_html(report):
     assert str(FIX.parent) not in md
 
 
-@pytest.mark.skipif(
-    not CHROMIUM.is_file(), reason="headless Chromium (/usr/bin/chromium) is not installed"
-)
+def find_browser() -> str | None:
+    """The first of BROWSERS on PATH, or None."""
+    for name in BROWSERS:
+        path = shutil.which(name)
+        if path:
+            return path
+    return None
+
+
 def test_html_renders_in_headless_chromium(report, tmp_path):
+    browser = find_browser()
+    if browser is None:
+        msg = f"no headless browser on PATH (looked for {', '.join(BROWSERS)}); install chromium"
+        if REQUIRE_BROWSER:
+            pytest.fail(msg + " (BEVCAR_REQUIRE_BROWSER=1: CI must run this test)")
+        pytest.skip(msg)
     shot = tmp_path / "shot.png"
     cmd = [
-        str(CHROMIUM),
+        browser,
         "--headless",
         "--no-sandbox",
         "--disable-gpu",
@@ -339,3 +354,44 @@ def test_damaged_record_line_is_one_error_line(tmp_path, capsys):
     assert main(["build", str(run), "--out", str(tmp_path / "rep"), "--no-qualitative"]) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and f"{run / 'records.jsonl'}:2" in err
+
+
+# --- sweep (per-cell) tables and figure ---------------------------------------------------------
+
+
+def _sweep_rows():
+    from metrics.driving import aggregate
+
+    rows = []
+    for cell, iou, coll in (("oracle", 100.0, 0), ("good", 85.0, 0), ("mid", 50.0, 1), ("poor", 20.0, 3)):
+        eps = [
+            {"status": "ok", "perception": "oracle" if cell == "oracle" else "surrogate", "driving_score": 100.0 - (100 - iou) / 2 + k,
+             "route_completion": 100.0, "success": int(k > 0), "collision": int(k < coll), "collision_at_fault": int(k < coll),
+             "phantom_events": 0, "missed_events": coll, "distance_km": 0.6, "iou_vehicle": iou + k, "iou_corridor": iou,
+             "iou_vehicle_i": int(iou), "iou_vehicle_u": 100}
+            for k in range(4)
+        ]
+        rows.append({"cell": cell, "perception": eps[0]["perception"], **aggregate(eps)})
+    return rows
+
+
+def test_dose_response_and_cell_correlation_tables_name_their_aggregation(tmp_path):
+    from metrics.driving import cell_correlations
+    from reports.figures import driving_vs_iou_cells
+    from reports.tables import cell_correlation_table, dose_response_table
+
+    rows = _sweep_rows()
+    md = to_markdown(dose_response_table(rows))
+    assert "per-episode means" in md and "dataset-level" in md and "Poisson" in md and "metrics.iou" in md
+    poor = next(line for line in md.splitlines() if line.startswith("| poor"))
+    # 3 collisions over 2.4 km = 1250 / 1000 km with its exact interval
+    lo, hi = poisson_rate_ci(3, 2.4, per=1000.0)[1:]
+    assert f"1250 [{lo:.0f}, {hi:.0f}]" in poor
+    corr = cell_correlations(rows, ("iou_vehicle",), ("driving_score", "collisions_per_1000km"))
+    cmd = to_markdown(cell_correlation_table(corr))
+    assert "oracle is left out" in cmd
+    ds = next(c for c in corr if c["driving"] == "driving_score")
+    assert ds["cells"] == 3 and ds["spearman"] == pytest.approx(1.0)
+    png = driving_vs_iou_cells(rows, tmp_path / "f.png")
+    assert png is not None and Image.open(png).size[0] > 400
+    assert driving_vs_iou_cells(rows[:2], tmp_path / "none.png") is None  # one measured cell: nothing to fit

@@ -15,7 +15,15 @@ from pathlib import Path
 
 import pytest
 
+from bevcar.contract import records
+from bevcar.frames import DEFAULT_SCENARIOS
+from bevcar.network.checkpoint import shipped_weights
+from bevcar.provenance import sha256_file
 from bevcar.robustness import main
+from reports.build import build_report
+from reports.loaders import RobustnessRun, load_robustness
+from reports.qualitative import qualitative_panels
+from sim.frame_source import EVAL_SEED_OFFSET
 
 ARGS = ["--corruption", "night,radar_dropout", "--severity", "3", "--frames", "2", "--scenarios", "highway"]
 
@@ -136,3 +144,51 @@ def test_bad_input_is_one_line_and_exit_2(extra: list[str], message: str, capsys
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("python -m bevcar.robustness: error:") and message in err and "\n" not in err
+
+
+def test_default_scenarios_are_spread_and_recorded(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The default job takes frames from every scenario and several episodes, and the summary,
+    run.json and the table caption say exactly what was evaluated and with which weights."""
+    out = tmp_path / "run"
+    assert main(["--corruption", "radar_dropout", "--severity", "1", "--frames", "5", "--out", str(out)]) == 0
+    capsys.readouterr()
+    summary = json.loads((out / "summary.json").read_text())
+    ev = summary["evaluated"]
+    assert ev["frames"] == 5 and ev["conditions"] == {"day": 5}
+    per = {name: (g["frames"], g["episode_seeds"]) for name, g in ev["scenarios"].items()}
+    offset = EVAL_SEED_OFFSET
+    assert per == {"urban_grid": (2, [offset]), "highway": (2, [offset + 1]), "unprotected_turn": (1, [offset + 2])}
+    assert summary["args"]["scenarios"] == list(DEFAULT_SCENARIOS)
+    sha = sha256_file(shipped_weights("tiny"))
+    for prov in (summary["weights"]["tiny"], json.loads((out / "run.json").read_text())["provenance"]["tiny"]):
+        assert prov["sha256"] == sha and prov["weights"] == "tiny.pt" and prov["trained"] and prov["preset"] == "tiny"
+        assert prov["training"]["note"]  # training provenance from the checkpoint
+    caption = (out / "summary.md").read_text()
+    assert f"sha256 {sha[:12]}" in caption and "urban_grid 2 (episode seeds 100000)" in caption
+
+
+def test_second_process_on_the_same_out_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "locked"
+    with records.RunLock(out):  # another process computing into --out
+        assert main([*ARGS, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "is in use by pid" in err and "--out" in err and "\n" not in err
+    assert not list(out.glob("records*.jsonl"))
+
+
+def test_report_names_the_weights_and_never_reruns_other_weights(reference_run: Path, tmp_path: Path) -> None:
+    run = load_robustness(reference_run)
+    sha = sha256_file(shipped_weights("tiny"))
+    assert run.weights["tiny"]["sha256"] == sha
+    index = build_report([reference_run], tmp_path / "report", qualitative=False, episode=False)
+    captions = [(tmp_path / "report" / "tables" / f"{t}.md").read_text() for t in ("iou", "rings", "conditions")]
+    assert all(f"sha256 {sha[:12]}" in c for c in captions)
+    assert f"sha256 {sha[:12]}" in index.with_suffix(".md").read_text()
+    # a run whose recorded weights are not the ones installed here is not re-run
+    other = dict(run.weights["tiny"], sha256="0" * 64)
+    pair = RobustnessRun(
+        reference_run, run.args, {"tiny": {}, "tiny-camera-only": {}}, {}, True, "records",
+        weights={"tiny": other, "tiny-camera-only": other},
+    )  # fmt: skip
+    path, note = qualitative_panels(pair, tmp_path / "q.png")
+    assert path is None and "sha256" in note and not (tmp_path / "q.png").exists()

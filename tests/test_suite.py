@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from bevcar.contract import records
@@ -103,7 +104,6 @@ def test_resume_after_kill_gives_the_same_summary(tmp_path: Path) -> None:
 
 
 def test_ray_executor_runs_episodes_in_worker_processes(tmp_path: Path) -> None:
-    pytest.importorskip("ray")
     suite = _suite_file(tmp_path, ["stopped_vehicle"], [0, 1])
     out = tmp_path / "ray"
     assert main([str(suite), "--perception", "oracle", "--duration-s", "2", "--executor", "ray", "--workers", "2", "--out", str(out)]) == 0
@@ -182,3 +182,87 @@ def test_sweep_runs_every_cell_shares_the_oracle_and_resumes(tmp_path: Path) -> 
     for k in ("driving_score_ci", "collisions_per_1000km_ci", "missed_per_km_ci", "iou_vehicle_dataset"):
         assert k in rows["good"], k
     assert "bootstrap" in (out / "summary.md").read_text() and "Poisson" in (out / "summary.md").read_text()
+
+
+# --- cell aggregates, intervals, correlations, the dose --------------------------------------------
+
+
+def _ep(**kw: float) -> dict:
+    base = {"status": "ok", "perception": "surrogate", "driving_score": 50.0, "route_completion": 60.0, "success": 0,
+            "collision": 0, "collision_at_fault": 0, "phantom_events": 0, "missed_events": 0, "distance_km": 0.5}
+    return {**base, **kw}
+
+
+def test_cell_rates_have_exact_poisson_intervals() -> None:
+    from metrics.driving import aggregate
+
+    zero = aggregate([_ep(), _ep(), _ep(), _ep()])  # 0 collisions over 2 km
+    assert zero["collisions_per_1000km"] == 0.0
+    lo, hi = zero["collisions_per_1000km_ci"]
+    # Garwood at k = 0: upper bound -ln(0.025) = 3.689 events, over 2 km -> 1844 per 1000 km
+    assert lo == 0.0 and hi == pytest.approx(1000 * 3.6889 / 2.0, rel=1e-3)
+    three = aggregate([_ep(collision=1, collision_at_fault=1, distance_km=0.5)] * 3)  # 3 over 1.5 km
+    assert three["collisions_per_1000km"] == pytest.approx(2000.0)
+    lo, hi = three["at_fault_per_1000km_ci"]
+    # textbook exact 95 % limits for k = 3 events: 0.619 and 8.767
+    assert lo == pytest.approx(1000 * 0.6187 / 1.5, rel=1e-3) and hi == pytest.approx(1000 * 8.7673 / 1.5, rel=1e-3)
+    ds_lo, ds_hi = aggregate([_ep(driving_score=v) for v in (10.0, 90.0, 50.0, 30.0, 70.0)])["driving_score_ci"]
+    assert 10.0 < ds_lo < 50.0 < ds_hi < 90.0
+
+
+def test_cell_dataset_iou_sums_counts_before_the_ratio() -> None:
+    from metrics.driving import aggregate
+
+    row = aggregate([_ep(iou_vehicle_i=30, iou_vehicle_u=60, iou_vehicle=50.0), _ep(iou_vehicle_i=10, iou_vehicle_u=40, iou_vehicle=25.0)])
+    assert row["iou_vehicle_dataset"] == pytest.approx(40.0, abs=1e-3)  # 40 / 100, not the mean 37.5
+    assert row["iou_vehicle"] == pytest.approx(37.5)
+    assert "iou_vehicle_dataset" not in aggregate([_ep(perception="oracle")])
+
+
+def test_cell_correlations_rank_cells_and_leave_the_oracle_out() -> None:
+    from metrics.driving import cell_correlations
+
+    rows = [{"perception": "surrogate", "ok": 10, "iou_vehicle": x, "driving_score": 20 + x / 2, "missed_per_km": 5 - x / 30}
+            for x in (20.0, 35.0, 50.0, 65.0, 90.0)]
+    rows.append({"perception": "oracle", "ok": 10, "iou_vehicle": 100.0, "driving_score": 0.0, "missed_per_km": 9.0})
+    out = {(c["open_loop"], c["driving"]): c for c in cell_correlations(rows, ("iou_vehicle",), ("driving_score", "missed_per_km"))}
+    ds = out[("iou_vehicle", "driving_score")]
+    assert ds["cells"] == 5 and ds["spearman"] == pytest.approx(1.0) and ds["kendall"] == pytest.approx(1.0)
+    assert out[("iou_vehicle", "missed_per_km")]["spearman"] == pytest.approx(-1.0)
+
+
+def _synthetic_target() -> "BEVTarget":
+    from bevcar.contract import BEVTarget
+
+    veh = np.zeros((200, 200), np.uint8)
+    for r, c in ((110, 100), (130, 96), (150, 104), (170, 100), (60, 100), (40, 110), (125, 60), (85, 140)):
+        veh[r - 4 : r + 5, c - 2 : c + 2] = 1
+    m = np.zeros((7, 200, 200), np.uint8)
+    m[0, :, 85:115] = 1  # a straight road: drivable area
+    m[6, :, 99:101] = 1  # and its lane divider
+    return BEVTarget(vehicle=veh, map=m, valid=np.ones_like(veh), visibility=veh * 4)
+
+
+def test_degrade_grades_vehicle_iou_and_map_iou_separately() -> None:
+    from bevcar.suite import degrade_params
+    from metrics.iou import IoUAccumulator
+    from sim.closedloop.surrogate import SurrogatePEM, load_params
+
+    target = _synthetic_target()
+    base = load_params("paper:bevcar", "day")
+
+    def iou(vehicle_error: float, map_error: float) -> tuple[float, float]:
+        pem = SurrogatePEM(degrade_params(base, vehicle_error, map_error))
+        pem.reset(np.random.default_rng(7))
+        acc = IoUAccumulator()
+        for _ in range(60):
+            acc.update(pem.apply(target), target, "day")
+        res = acc.result()
+        return float(res["vehicle_iou"]), float(res["map_miou"])
+
+    veh = [iou(e, 1.0)[0] for e in (0.0, 0.25, 1.0, 2.0, 3.0)]
+    assert veh[0] == pytest.approx(100.0, abs=1e-3)  # no vehicle error at all
+    assert all(a > b for a, b in zip(veh, veh[1:])), veh
+    maps = [iou(1.0, e) for e in (1.0, 2.0, 4.0)]
+    assert all(a[1] > b[1] for a, b in zip(maps, maps[1:])), maps
+    assert len({m[0] for m in maps}) == 1  # map dose leaves the vehicles untouched (separate streams)

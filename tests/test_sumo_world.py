@@ -183,12 +183,12 @@ def test_longitudinal_and_lateral_control(world_factory: list[SumoWorld]) -> Non
 
 
 def test_ego_rear_ends_stopped_vehicle_at_fault(world_factory: list[SumoWorld]) -> None:
-    # The stopped car stands 150 m ahead in the ego's lane (far enough for SUMO's insertion checks).
+    # The stopped car stands 120-220 m ahead in the ego's lane (far enough for SUMO's insertion checks).
     scn = load_scenario("stopped_vehicle").with_(demand=DemandSpec(period_s=None))
     w = _world(world_factory, scn)
     s = w.reset(0)
     hits = []
-    for _ in range(100):
+    for _ in range(200):
         s = w.step(accel_mps2=0.0)  # keep speed, no lane change: must hit it
         if s.collisions:
             hits = list(s.collisions)
@@ -202,7 +202,9 @@ def test_lead_brake_event_slows_the_leader(world_factory: list[SumoWorld]) -> No
     scn = load_scenario("highway")
     scn = scn.with_(
         events=tuple(
-            dataclasses.replace(e, at_s=3.0) if isinstance(e, LeadBrake) else e
+            dataclasses.replace(e, at_s=3.0, vary=tuple(v for v in e.vary if v[0] != "at_s"))
+            if isinstance(e, LeadBrake)
+            else e
             for e in scn.events
         )
     )
@@ -256,7 +258,10 @@ def test_at_fault_rule_follows_nuplan_classes() -> None:
 
     assert classify(front_x + 1.5, 0.0, 3.0) == ("front", True)  # ego drives into a slower car
     assert classify(1.0 - ego.length_m / 2 - 1.5, 0.0, 8.0) == ("rear", False)  # rear-ended
-    assert classify(1.0 - ego.length_m / 2 - 1.5, 0.0, 0.0) == ("rear", True)  # other stopped
+    # hit at its rear by a car that reads as standing (it braked to 0 on contact): the ego
+    # never reverses, so it is not the ego's fault; nor when the ego stands (rear-ended at a red)
+    assert classify(1.0 - ego.length_m / 2 - 1.5, 0.0, 0.0) == ("rear", False)
+    assert classify(1.0 - ego.length_m / 2 - 1.5, 0.0, 6.0, ego_v=0.0) == ("rear", False)
     assert classify(1.0, 1.6, 5.0, in_lane=True) == ("lateral", False)
     assert classify(1.0, 1.6, 5.0, in_lane=False) == ("lateral", True)
     assert classify(front_x + 1.5, 0.0, 3.0, ego_v=0.0) == ("front", False)  # ego stopped
@@ -266,9 +271,36 @@ def test_cut_in_and_repeated_braking_in_stop_and_go(world_factory: list[SumoWorl
     w = _world(world_factory, "stop_and_go")
     s = w.reset(0)
     speeds = []
-    while s.time_s < 12.5:
+    while s.time_s < 14.5:
         s = w.step()
         speeds.append(s.ego.speed_mps)
     cut = [e for e in w.event_log if "cut_in:" in e]
-    assert cut and cut[0].startswith("t=12.00s") and "skipped" not in cut[0]
+    assert cut and "skipped" not in cut[0]
+    assert 11.0 <= float(cut[0].split("s ", 1)[0][2:]) <= 14.0  # drawn from at_s: [11, 14]
     assert min(speeds) < 1.0 < max(speeds) - 5.0  # the ego came (almost) to a stop and moved again
+
+
+def _hazard_log(made: list[SumoWorld], seed: int, until_s: float = 17.0) -> list[str]:
+    """The event log of highway.yaml up to ``until_s`` with SUMO driving the ego."""
+    w = _world(made, "highway")
+    s = w.reset(seed)
+    while s.time_s < until_s:
+        s = w.step()
+    log = list(w.event_log)
+    w.close()
+    return log
+
+
+def test_hazard_events_fire_and_vary_with_the_seed(world_factory: list[SumoWorld]) -> None:
+    # highway.yaml: spawn_lead gap [35, 50] m, lead_brake at [8, 16] s with decel [6, 9] m/s^2
+    a, b, a2 = (_hazard_log(world_factory, seed) for seed in (0, 1, 0))
+    assert a == a2  # same seed, same hazard
+    for log in (a, b):
+        brake = [e for e in log if "lead_brake:" in e]
+        assert brake and "skipped" not in brake[0], log
+        t_brake = float(brake[0].split("s ", 1)[0][2:])
+        assert 8.0 <= t_brake <= 16.1
+        spawn = next(e for e in log if "spawn_lead:" in e)
+        assert "skipped" not in spawn
+    key = lambda log: [e for e in log if "lead_brake:" in e or "spawn_lead:" in e]  # noqa: E731
+    assert key(a) != key(b)  # another seed draws another gap, time and deceleration

@@ -142,10 +142,9 @@ class MSDeformAttn(nn.Module):
         """Return (locations (N, Lq, M, L, P, 2), weights (N, Lq, M, L, P)) for ``query``."""
         N, Lq, _ = query.shape
         M, L, P = self.n_heads, self.n_levels, self.n_points
-        off = self.sampling_offsets(query).view(N, Lq, M, L, P, 2)
-        aw = self.attention_weights(query).view(N, Lq, M, L * P).softmax(-1).view(N, Lq, M, L, P)
-        wh = torch.tensor([[w, h] for h, w in spatial_shapes], dtype=query.dtype, device=query.device)
-        loc = reference_points[:, :, None, :, None, :] + off / wh[None, None, None, :, None, :]
+        off = divide_by_level_size(self.sampling_offsets(query), spatial_shapes, P).view(N, Lq, M, L, P, 2)
+        aw = softmax_last(self.attention_weights(query).view(N, Lq, M, L * P)).view(N, Lq, M, L, P)
+        loc = reference_points[:, :, None, :, None, :] + off
         return loc, aw
 
     def forward(
@@ -198,13 +197,37 @@ class MSDeformAttn3D(nn.Module):
         M, L, P = self.n_heads, self.n_levels, self.n_points
         Z = reference_points.shape[2]
         v = self.value_proj(value).view(N, S, M, self.d_model // M)
-        off = self.sampling_offsets(query).view(N, Lq, M, L, P, 2)
-        aw = self.attention_weights(query).view(N, Lq, M, L * P).softmax(-1).view(N, Lq, M, L, P)
-        wh = torch.tensor([[w, h] for h, w in spatial_shapes], dtype=query.dtype, device=query.device)
-        off = off / wh[None, None, None, :, None, :]
+        off = divide_by_level_size(self.sampling_offsets(query), spatial_shapes, P)
+        aw = softmax_last(self.attention_weights(query).view(N, Lq, M, L * P)).view(N, Lq, M, L, P)
         off = off.view(N, Lq, M, L, P // Z, Z, 2)
         loc = reference_points[:, :, None, None, None, :, :] + off
         return ms_deform_attn_core(v, spatial_shapes, loc.view(N, Lq, M, L, P, 2), aw)
+
+
+def divide_by_level_size(off: torch.Tensor, spatial_shapes: list[tuple[int, int]], n_points: int) -> torch.Tensor:
+    """Raw offsets (..., M * L * P * 2) divided by each level's (W, H): (..., M, L * P * 2).
+
+    Same quotients, bit for bit, as broadcasting a (L, 1, 2) divisor over (..., M, L, P, 2); the
+    divisor is repeated over the points so the inner loop runs over L * P * 2 contiguous values
+    instead of 2 (about 2x faster on the CPU).
+    """
+    L = len(spatial_shapes)
+    wh = torch.tensor([[w, h] for h, w in spatial_shapes], dtype=off.dtype, device=off.device)  # (L, 2)
+    div = wh[:, None, :].expand(L, n_points, 2).reshape(L * n_points * 2)
+    return off.view(*off.shape[:-1], -1, L * n_points * 2) / div
+
+
+def softmax_last(x: torch.Tensor) -> torch.Tensor:
+    """Softmax over the last dim; spelled out for short rows (the L * P weights of one head).
+
+    Why: ``Tensor.softmax`` over a last dim of 4 to 16 runs a scalar loop per row on the CPU
+    (3-4x slower than max / exp / sum / divide here); for longer rows it is the faster one. Both
+    compute exp(x - max) / sum, equal to float rounding.
+    """
+    if x.shape[-1] > 16 or x.device.type != "cpu":
+        return x.softmax(-1)
+    e = (x - x.amax(-1, keepdim=True)).exp()
+    return e / e.sum(-1, keepdim=True)
 
 
 def reset_deform_offsets(lin: nn.Linear, n_heads: int, n_levels: int, n_points: int) -> None:

@@ -239,12 +239,17 @@ class BEVCar(nn.Module):
             camXs_T_cam0 = safe_inverse(cam0_T_camXs.flatten(0, 1))
             featpix_T_cam0 = torch.matmul(featpix_T_cams, camXs_T_cam0)
             xyz = voxel_centres_ref(self.grid, init_map.device)
-            return [lifting_samples(featpix_T_cam0[i], camXs_T_cam0[i], xyz, (Hf, Wf)) for i in range(B * S)]
+            samples = [lifting_samples(featpix_T_cam0[i], camXs_T_cam0[i], xyz, (Hf, Wf)) for i in range(B * S)]
+            # Voxel z*Y*X + y*X + x -> slot y*Z*X + z*X + x: accumulating straight into the
+            # (C, Y, Z, X) order of the output saves a permuting copy per forward.
+            zyx = torch.arange(Z * Y * X, device=init_map.device)
+            slot = (zyx // X % Y) * (Z * X) + (zyx // (Y * X)) * X + zyx % X
+            return [(slot[idx], g) for idx, g in samples]
 
-        samples = self._cached("lift", (pix_T_cams, cam0_T_camXs), (Hf, Wf, H, W), build)
+        samples = self._cached("lift-yzx", (pix_T_cams, cam0_T_camXs), (Hf, Wf, H, W), build)
         feats = init_map.view(B, S, C, Hf, Wf)
-        numer = init_map.new_zeros(B, C, Z * Y * X)
-        denom = init_map.new_zeros(B, C, Z * Y * X)
+        numer = init_map.new_zeros(B, C, Y * Z * X)
+        denom = init_map.new_zeros(B, C, Y * Z * X)
         for b in range(B):
             for s in range(S):
                 idx, g = samples[b * S + s]
@@ -253,8 +258,8 @@ class BEVCar(nn.Module):
                 v = F.grid_sample(feats[b, s][None], g.view(1, 1, -1, 2), align_corners=False)[0, :, 0]
                 numer[b].index_add_(1, idx, v)
                 denom[b].index_add_(1, idx, (v != 0).to(v.dtype))
-        out = (numer / (1e-6 + denom)).view(B, C, Z, Y, X)
-        return out.permute(0, 1, 3, 2, 4).reshape(B, C * Y, Z, X)
+        # numer / (1e-6 + denom), in place: the same quotients without two more full-grid tensors.
+        return numer.div_(denom.add_(1e-6)).view(B, C * Y, Z, X)
 
     def image_bev_tokens(self, img_bev_hc: torch.Tensor) -> torch.Tensor:
         """3x3 height compression of the lifted image BEV -> tokens (B, Z*X, C)."""

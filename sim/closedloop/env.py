@@ -24,7 +24,8 @@ Reward (per step, the named terms are in ``info["rewards"]``): ``progress`` =
 ``PROGRESS_REWARD_PER_M * progress_m`` along the route (0.1 / m), ``collision`` =
 ``COLLISION_REWARD`` (-10) on an ego collision, ``offroad`` = ``OFFROAD_REWARD`` (-5) on leaving
 the road, ``red_light`` = ``RED_LIGHT_REWARD`` (-1) per red-light violation. Termination: success
-(route end), collision, off-road. Truncation: timeout ``L / (0.4 v_limit) + 20 s`` or the
+(route end), collision, off-road. Truncation: timeout ``L / (0.4 v_limit) + 20 s`` (time
+that a red signal or a stop sign requires the ego to wait is not counted, as for blocked) or the
 scenario duration, blocked. The rules and their thresholds are :mod:`sim.closedloop.rules`.
 
 Constructor options: ``perception`` ("oracle" | "surrogate" | a provider such as
@@ -392,6 +393,7 @@ class SumoDriveEnv(gym.Env):
         self.route_len_m = max(1.0, self.route.length_m - self.s_start_m)
         v_lim = float(np.mean(self.route.speed_mps))
         self.t_max_s = self.route_len_m / (TIMEOUT_SPEED_FRACTION * max(v_lim, 1.0)) + TIMEOUT_SLACK_S
+        self.required_wait_s = 0.0  # time at red signals / stop signs: not counted by the timeout
         self.t0_s = float(state.time_s)
         self.collided = False
         self.red_violations = 0
@@ -450,6 +452,8 @@ class SumoDriveEnv(gym.Env):
         collision = bool(state.collisions)
         self.collided = self.collided or collision
         waiting = self.stop_required_at(self.s_ego_m) is not None
+        if waiting:
+            self.required_wait_s += self.dt_s
         return StepEvents(
             progress_m=self.s_ego_m - prev_s_m,
             red_lights=red,
@@ -475,7 +479,7 @@ class SumoDriveEnv(gym.Env):
             return False, reason
         if events.blocked:
             return True, "blocked"
-        if float(state.time_s) - self.t0_s >= self.t_max_s:
+        if float(state.time_s) - self.t0_s - self.required_wait_s >= self.t_max_s:
             return True, "timeout"
         if self.world.done:
             return True, "duration"

@@ -52,6 +52,8 @@ DRIVABLE_CH, CROSSING_CH, STOP_LINE_CH, VEHICLE_CH = 0, 2, 4, 7
 CURVE_BRAKE_ONSET_MPS2 = 1.0
 #: A waiting ego gives way to vehicles that moved within this many frames (1 s at 10 Hz).
 YIELD_MOTION_FRAMES = 10
+#: Closer than this (m) to a stopping target the ego stands still instead of creeping on.
+STOP_HOLD_M = 0.3
 
 
 @dataclass(frozen=True)
@@ -273,7 +275,7 @@ class Planner:
                 stop_target = found - cfg.stop_margin_m - self.front_offset_m
                 # only stop if physically possible without exceeding the emergency decel
                 if stop_target > -0.5 and (stop_target > v * v / (2 * 5.0) or v < 3.0):
-                    a_stop = idm_accel(v, v0, max(stop_target, 0.05) + cfg.s0_m, 0.0, cfg)
+                    a_stop = self._stop_accel(v, v0, stop_target, dt_s)
                     if a_stop < accel:
                         accel, reason = a_stop, "stop"
                 else:
@@ -283,7 +285,7 @@ class Planner:
             entry = route.yield_at_m - cfg.stop_margin_m - self.front_offset_m
             if entry > -0.5 and self._zone_busy(probs, route.conflict_ego_xy_m, rows, cols, v):
                 if entry > v * v / (2 * 5.0) or v < 3.0:
-                    a_y = idm_accel(v, v0, max(entry, 0.05) + cfg.s0_m, 0.0, cfg)
+                    a_y = self._stop_accel(v, v0, entry, dt_s)
                     if a_y < accel:
                         accel, reason, stop_target = a_y, "yield", min(stop_target, entry)
         # end of perceived drivable area
@@ -313,6 +315,16 @@ class Planner:
             accel, curv, lead_gap, v_lead, ttc, emergency, stop_target, reason,
             rows, cols, sl, self.front_offset_m,
         )
+
+    def _stop_accel(self, v: float, v0: float, target_m: float, dt_s: float) -> float:
+        """IDM towards a standing obstacle at the stopping target; at the target: stand still.
+
+        Why the second part: IDM's equilibrium gap is s0, so at the target it creeps on at a
+        few cm/s and would pass a red signal's stop line after some seconds of waiting.
+        """
+        if target_m <= STOP_HOLD_M:
+            return -min(v / max(dt_s, 1e-3), -self.cfg.accel_min_mps2)
+        return idm_accel(v, v0, max(target_m, 0.05) + self.cfg.s0_m, 0.0, self.cfg)
 
     def _zone_busy(
         self, probs: NDArray[np.floating], centre_xy: tuple[float, float], rows: NDArray[np.int64], cols: NDArray[np.int64], v: float
@@ -349,8 +361,12 @@ class Planner:
         step = 4  # 2 m baseline for the heading difference
         d = path[step:] - path[:-step]
         head = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
-        kappa = np.abs(np.diff(head)) / SLICE_M
-        kappa = np.convolve(kappa, np.ones(5) / 5.0, mode="same")
+        kappa = np.diff(head) / SLICE_M  # signed
+        # mean signed curvature over the pure-pursuit lookahead: the ego cuts a polyline's kinks
+        # (the corners of a lane shape) and lateral jogs (lane offsets at a lane drop) over that
+        # distance, so they are no sharp curves to brake for
+        n_win = max(5, int(round(max(self.cfg.lookahead_min_m, self.cfg.lookahead_s * v) / SLICE_M)))
+        kappa = np.abs(np.convolve(kappa, np.ones(n_win) / n_win, mode="same"))
         v_c = np.sqrt(self.cfg.lat_accel_max_mps2 / np.maximum(kappa, 1e-4))
         v_c = np.maximum(v_c, 3.0)
         dist = s[: len(v_c)] + step * SLICE_M / 2

@@ -832,6 +832,7 @@ class SumoWorld:
     ) -> str:
         self._spawn_count += 1
         vid = f"{tag}{self._spawn_count}"
+        speed = min(speed, libsumo.vehicletype.getMaxSpeed(vtype))  # SUMO refuses faster departures
         rid = f"r_{vid}"
         libsumo.route.add(rid, route)
         libsumo.vehicle.add(
@@ -950,7 +951,21 @@ class SumoWorld:
             self._log(f"cut_in: skipped ({exc})")
             return
         vid = self._spawn(route, lane, pos, speed, ev.vtype, "cutin")
-        self._on_insert[vid] = lambda: cut(vid)
+
+        def cut_if_ahead() -> None:
+            # SUMO may insert it a little later, when the ego has closed up: a vehicle that is
+            # no longer ahead would swerve into the ego's side, which is no cut-in
+            x, y, yaw = self._ego_pose
+            fx, fy = self._front_from_rear(x, y, yaw)
+            vx, vy = veh.getPosition(vid)  # its front bumper
+            gap = (vx - fx) * math.cos(yaw) + (vy - fy) * math.sin(yaw)
+            gap -= libsumo.vehicletype.getLength(ev.vtype)
+            if gap < 0.5 * ev.gap_m:
+                self._log(f"cut_in: {vid} only {gap:.1f} m ahead at insertion, no cut")
+                return
+            cut(vid)
+
+        self._on_insert[vid] = cut_if_ahead
         self._log(
             f"cut_in: spawned {vid} in lane {lane} at {pos:.1f} m to cut into lane {ego_lane}"
         )
