@@ -35,7 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from bevcar.suite import _parser, _ref_key, build_specs, run_episode, run_suite  # noqa: E402  (after the path set-up)
+from bevcar.suite import EpisodeSpec, _parser, _ref_key, build_specs, run_episode, run_suite  # noqa: E402  (after the path set-up)
 
 #: Stages of one closed-loop step: (label, profiled function file suffix, function name).
 STAGES: tuple[tuple[str, str, str], ...] = (
@@ -53,7 +53,7 @@ def load() -> str:
     return f"load {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores"
 
 
-def profile_stages(spec, n: int) -> None:  # noqa: ANN001
+def profile_stages(spec: EpisodeSpec, n: int) -> None:
     """Per-stage ms per step over ``n`` profiled episodes (consecutive seeds)."""
     prof = cProfile.Profile()
     steps = 0
@@ -79,7 +79,7 @@ def profile_stages(spec, n: int) -> None:  # noqa: ANN001
     print(f"  {'other (env bookkeeping, TTC, rules)':36s} {1000 * rest / max(steps, 1):6.2f} ms/step  {100 * rest / total:5.1f} %")
 
 
-def timed_run(specs, executor: str, workers: int) -> tuple[float, int]:  # noqa: ANN001
+def timed_run(specs: list[EpisodeSpec], executor: str, workers: int) -> tuple[float, int]:
     """(wall s, ok episodes) of one suite run into a fresh folder (ray.init included)."""
     with tempfile.TemporaryDirectory() as tmp:
         before = load()

@@ -359,8 +359,11 @@ def load_baseline(args: EvalArgs) -> dict[str, Any] | None:
     return bres
 
 
-def check_run_folder(args: EvalArgs) -> None:
-    """Refuse to mix this run into another one in ``--out`` (read-only; repeated under the lock)."""
+def check_run_folder(args: EvalArgs, *, compare: bool = True) -> None:
+    """Refuse to mix this run into another one in ``--out`` (read-only; repeated under the lock).
+
+    ``compare=False`` skips the comparison with the run's identity, which needs the loaded
+    models' provenance: the folder checks then run before any model is loaded."""
     out = args.out
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {str(out)!r} is a file; pass a folder")
@@ -384,6 +387,8 @@ def check_run_folder(args: EvalArgs) -> None:
         if recs:
             raise UsageError(f"--out {str(out)!r} already holds a run; pass --resume or choose another --out")
         return  # a run stopped before its first frame: start it again
+    if not compare:
+        return
     mine = args.identity()
     old_identity = {k: v for k, v in old.items() if k != "provenance"}
     if old_identity != mine:
@@ -403,8 +408,13 @@ def check_out_writable(out: Path) -> None:
 
 
 def prepare(args: EvalArgs, log: Callable[[str], None] = print) -> None:
-    """Load the models and the baseline and check the run folder: every check before a write."""
+    """Load the models and the baseline and check the run folder: every check before a write.
+
+    The cheap file checks come first, so a bad --baseline or --out is refused before a model is
+    loaded; the weights' provenance lines are printed once everything passed."""
     args.device = _device(args)
+    args.baseline_results = load_baseline(args)
+    check_run_folder(args, compare=False)
     for name in args.models:
         try:
             model, prov = load_with_provenance(name, args.checkpoint, args.device, seed=args.seed)
@@ -413,10 +423,10 @@ def prepare(args: EvalArgs, log: Callable[[str], None] = print) -> None:
             raise CheckpointError(first if first.startswith("--checkpoint") else f"--checkpoint: {first}") from None
         args.loaded[name] = model
         args.provenance[name] = prov
-        log(prov["line"])
-    args.baseline_results = load_baseline(args)
     check_run_folder(args)
     check_out_writable(args.out)
+    for prov in args.provenance.values():
+        log(prov["line"])
 
 
 # ----------------------------------------------------------------------------- records

@@ -504,7 +504,7 @@ def write_summary(rows: list[dict[str, Any]], out_dir: Path) -> str:
     (out_dir / "summary.csv").write_text(to_csv(table))
     (out_dir / "summary.tex").write_text(to_latex(table) + "\n")
     (out_dir / "summary.json").write_text(json.dumps(rows, indent=1, sort_keys=True) + "\n")
-    if sum(r["perception"] != "oracle" for r in rows) >= 3:  # a sweep: dose-response and correlations
+    if sum(r["perception"] != "oracle" for r in rows) >= 2:  # several cells: dose-response and correlations
         write_table(dose_response_table(rows), out_dir, "dose_response")
         corrs = _jsonable(cell_correlations(rows))
         (out_dir / "cell_correlations.json").write_text(json.dumps(corrs, indent=1, sort_keys=True) + "\n")

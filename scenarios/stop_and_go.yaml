@@ -18,12 +18,13 @@ ego:
   route: [M0M1, M1M2, M2M3]
   depart_pos_m: 100
   depart_speed_mps: 10
+  depart_lane: "1"
   route_length_m: 480
 duration_s: 80
 seed: 0
 events:
   - {kind: spawn_lead, at_s: 0.5, gap_m: [15, 25]}
   - {kind: lead_brake, at_s: [4, 7], decel_mps2: [3, 5], to_speed_mps: 0.0, hold_s: [2, 4]}
-  - {kind: cut_in, at_s: [11, 14], gap_m: [8, 12], side: left, speed_delta_mps: [-3, -1], duration_s: 2.0}
+  - {kind: cut_in, at_s: [11, 14], gap_m: [8, 12], side: right, speed_delta_mps: [-3, -1], duration_s: 2.0}
   - {kind: lead_brake, at_s: [18, 22], decel_mps2: [3, 5], to_speed_mps: [0, 3], hold_s: [2, 4]}
   - {kind: lead_brake, at_s: [30, 34], decel_mps2: [4, 6], to_speed_mps: 0.0, hold_s: [2, 4]}

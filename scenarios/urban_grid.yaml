@@ -28,7 +28,7 @@ demand:
   pedestrian_period_s: 4.0 # mean gap between random pedestrian walks (null = none)
 ego:
   random_route_m: 450      # or: route: [edge ids]
-  random_route_dirs: [s, r]  # turns a random route may take (SUMO dir): no permissive left turns
+  random_route_dirs: [s]     # turns a random route may take (SUMO dir): straight through the signals
   depart_pos_m: 5
   depart_speed_mps: 0
   route_length_m: 300      # the route ends this far past the start (m); default: its last edge

@@ -27,6 +27,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 
 from bevcar.contract.errors import run_cli
 from bevcar.robustness import main as robustness_main
@@ -98,6 +99,8 @@ def C(id: str, entry: str, argv: Any, fragment: str, pending: str | None = None)
 
 
 NAN = float("nan")
+#: Rows that need a machine without a GPU (on a GPU machine ``--device cuda`` is valid).
+NO_GPU = pytest.mark.skipif(torch.cuda.is_available(), reason="a CUDA GPU is visible here")
 SUITE = ["smoke", "--out", "{out}"]
 ROB = ["--scenarios", "highway", "--frames", "1", "--out", "{out}"]
 SPACE = "Box(-1.0, 1.0, (2,), float32)"
@@ -244,6 +247,61 @@ CASES: list[Case] = [
     C("robustness-scenarios-bad-yaml", "robustness", ["--frames", "1", "--scenarios", "{in}/syntax.yaml", "--out", "{out}"], "not valid YAML"),
     C("robustness-shard-bad", "robustness", ["--shard", "x", *ROB], "--shard"),
     C("robustness-shard-out-of-range", "robustness", ["--shard", "2/2", *ROB], "0 <= K < N"),
+    C("robustness-corruption-empty", "robustness", ["--corruption", ",", *ROB], "names no corruption"),
+    C("robustness-corruption-alias-twice", "robustness", ["--corruption", "night,low_light", *ROB], "twice"),
+    C("robustness-scenarios-empty", "robustness", ["--scenarios", ",", "--frames", "1", "--out", "{out}"], "names no scenario"),
+    C("robustness-scenarios-net-file", "robustness", ["--scenarios", "{in}/garbage.net.xml", "--frames", "1", "--out", "{out}"], "pass it with --net"),
+    C("robustness-model-empty", "robustness", ["--model", ",", *ROB], "names no model"),
+    C("robustness-model-twice", "robustness", ["--model", "tiny,tiny", *ROB], "more than once"),
+    C("robustness-severity-reversed", "robustness", ["--severity", "3-1", *ROB], "is empty"),
+    C("robustness-seed-negative", "robustness", ["--seed", "-87500", *ROB], "use 0..999999"),
+    C("robustness-seed-huge", "robustness", ["--seed", "4294967296", *ROB], "use 0..999999"),
+    C("robustness-device-unknown", "robustness", ["--device", "foo", *ROB], "--device 'foo'"),
+    C("robustness-device-missing-gpu", "robustness", ["--device", "cuda:99", *ROB], "--device 'cuda:99'"),
+    C("robustness-baseline-missing", "robustness", ["--baseline", "{in}/missing.json", *ROB], "does not exist"),
+    C("robustness-baseline-not-json", "robustness", ["--baseline", "{in}/a_file.txt", *ROB], "is not JSON"),
+    C("robustness-baseline-no-results", "robustness", ["--baseline", "{in}/run_json_only/run.json", *ROB], "has no results"),
+    C("robustness-baseline-lacks-corruption", "robustness", ["--corruption", "snow", "--severity", "2", "--baseline", "{in}/baseline.json", *ROB], "lacks ['snow@2']"),
+    C("robustness-checkpoint-text", "robustness", ["--checkpoint", "{in}/a_file.txt", *ROB], "not a PyTorch checkpoint"),
+    C("robustness-checkpoint-folder", "robustness", ["--checkpoint", "{in}/empty_dir", *ROB], "is a folder"),
+    C("robustness-net-missing", "robustness", ["--net", "{in}/missing.net.xml", "--frames", "1", "--out", "{out}"], "network file not found"),
+    C("robustness-net-garbage", "robustness", ["--net", "{in}/garbage.net.xml", "--frames", "1", "--out", "{out}"], "not a readable SUMO network"),
+    C("robustness-net-not-a-net", "robustness", ["--net", "{in}/routes.net.xml", "--frames", "1", "--out", "{out}"], "no road edges"),
+    C("robustness-net-wrong-suffix", "robustness", ["--net", "{in}/a_file.txt", "--frames", "1", "--out", "{out}"], ".net.xml"),
+    C("robustness-preset-and-corruption", "robustness", ["--preset", "robobev", "--corruption", "night", *ROB], "drop --corruption"),
+    C("robustness-preset-unknown", "robustness", ["--preset", "nuscenes-c", *ROB], "invalid choice"),
+    C("robustness-conditions-unknown", "robustness", ["--conditions", "fog", *ROB], "--conditions ['fog']"),
+    C("robustness-frames-all-on-sim", "robustness", ["--scenarios", "highway", "--frames", "all", "--out", "{out}"], "'all' only with --data nuscenes"),
+    C("robustness-nuscenes-bad-dataroot", "robustness", ["--data", "nuscenes", "--dataroot", "{in}/missing", "--frames", "1", "--out", "{out}"], "does not exist"),
+    C("robustness-nuscenes-no-version", "robustness", ["--data", "nuscenes", "--dataroot", "{in}/empty_dir", "--frames", "1", "--out", "{out}"], "version 'v1.0-trainval' not found"),
+    C("robustness-out-is-file", "robustness", ["--scenarios", "highway", "--frames", "1", "--out", "{in}/a_file.txt"], "is a file"),
+    C("robustness-resume-foreign-records", "robustness", ["--resume", *ROB[:-1], "{in}/foreign_run"], "not python -m bevcar.robustness records"),
+    C("robustness-out-holds-run", "robustness", [*ROB[:-1], "{in}/robustness_run"], "pass --resume"),
+    C("robustness-resume-differs", "robustness", ["--resume", "--scenarios", "highway", "--frames", "2", "--out", "{in}/robustness_run"], "differs from the run"),
+    C("robustness-resume-other-job", "robustness", ["--resume", *ROB[:-1], "{in}/other_job_run"], "did not write"),
+    Case("robustness-device-cuda-without-gpu", "robustness", ["--device", "cuda", *ROB], "no CUDA GPU is visible", marks=(NO_GPU,)),
+    Case("train-device-cuda-without-gpu", "train", ["--device", "cuda", "--out", "{out}"], "no CUDA GPU is visible", marks=(NO_GPU,)),
+    # --- python -m corruptions export ------------------------------------------------------------
+    C("export-c-no-args", "corruptions", ["export"], "required"),
+    C("export-c-dataroot-missing", "corruptions", ["export", "--dataroot", "{in}/missing", "--version", "v1.0-sim", "--out", "{out}", "--corruption", "snow", "--severity", "1"], "is not a folder"),
+    C("export-c-version-missing", "corruptions", ["export", "--dataroot", "{in}/empty_dir", "--version", "v1.0-sim", "--out", "{out}", "--corruption", "snow", "--severity", "1"], "lacks the tables"),
+    C("export-c-corruption-unknown", "corruptions", ["export", "--dataroot", "{in}/empty_dir", "--version", "v1.0-sim", "--out", "{out}", "--corruption", "nope", "--severity", "1"], "unknown corruption 'nope'"),
+    C("export-c-severity-6", "corruptions", ["export", "--dataroot", "{in}/empty_dir", "--version", "v1.0-sim", "--out", "{out}", "--corruption", "snow", "--severity", "6"], "severity 6 out of range"),
+    C("export-c-severity-x", "corruptions", ["export", "--dataroot", "{in}/empty_dir", "--version", "v1.0-sim", "--out", "{out}", "--corruption", "snow", "--severity", "x"], "--severity 'x'"),
+    C("export-c-seed-negative", "corruptions", ["export", "--dataroot", "{in}/empty_dir", "--version", "v1.0-sim", "--out", "{out}", "--corruption", "snow", "--severity", "1", "--seed", "-1"], "--seed"),
+    C("export-c-out-inside-dataroot", "corruptions", ["export", "--dataroot", "{in}/nusc_tables", "--version", "v1.0-sim", "--out", "{in}/nusc_tables/copy", "--corruption", "snow", "--severity", "1"], "overlaps --dataroot"),
+    C("export-c-out-not-empty", "corruptions", ["export", "--dataroot", "{in}/nusc_tables", "--version", "v1.0-sim", "--out", "{in}/dataset", "--corruption", "snow", "--severity", "1"], "is not empty"),
+    C("export-c-out-is-file", "corruptions", ["export", "--dataroot", "{in}/nusc_tables", "--version", "v1.0-sim", "--out", "{in}/a_file.txt", "--corruption", "snow", "--severity", "1"], "is a file"),
+    # --- seeds of the other tools ----------------------------------------------------------------
+    C("render-seed-negative", "render", ["--demo", "--seed", "-1", "--out", "{out}"], "--seed"),
+    C("dataset-seed-negative", "dataset", ["--demo", "--frames", "1", "--seed", "-3", "--out", "{out}"], "--seed"),
+    C("dataset-demo-and-scenarios", "dataset", ["--demo", "--scenarios", "highway", "--frames", "1", "--out", "{out}"], "not both"),
+    C("export-seed-negative", "export_nuscenes", ["--scenario", "highway", "--frames", "1", "--seed", "-1", "--out", "{out}"], "--seed"),
+    C("gallery-seed-negative", "corruptions", ["gallery", "--seed", "-1", "--out", "{out}"], "--seed"),
+    C("reports-demo-seeds-0", "reports", ["demo", "--seeds", "0", "--out", "{out}"], "--seeds"),
+    C("train-lr-string", "train", ["--lr", "fast", "--out", "{out}"], "invalid float value"),
+    C("train-weight-decay-nan", "train", ["--weight-decay", "nan", "--out", "{out}"], "--weight-decay"),
+    C("train-init-folder", "train", ["--init", "{in}/empty_dir", "--out", "{out}"], "--init"),
     # --- python -m bevcar.suite ------------------------------------------------------------------
     C("suite-no-args", "suite", [], "required"),
     C("suite-unknown", "suite", ["nope", "--out", "{out}"], "'nope' not found"),
@@ -324,6 +382,20 @@ def inputs(tmp_path_factory: pytest.TempPathFactory) -> Path:
     (d / "suite_run").mkdir()
     episode = {"scenario": "highway", "seed": 0, "perception": "oracle", "status": "ok"}
     (d / "suite_run" / "episodes.jsonl").write_text(json.dumps(episode) + "\n")
+    # robustness inputs: a baseline summary, run folders of this job, another job and foreign records
+    (d / "baseline.json").write_text(json.dumps({"results": {"tiny": {"clean": {}, "night@3": {}}}}))
+    (d / "foreign_run").mkdir()
+    (d / "foreign_run" / "records.jsonl").write_text(json.dumps({"step": 1, "loss": 0.5}) + "\n")
+    (d / "other_job_run").mkdir()
+    (d / "other_job_run" / "run.json").write_text(json.dumps({"job": "bevcar.suite"}))
+    (d / "robustness_run").mkdir()
+    (d / "robustness_run" / "run.json").write_text(json.dumps({"job": "bevcar.robustness", "format": 2, "frames": 1}))
+    rec = {"model": "tiny", "run": "clean", "frame_index": 0, "sums": {}}
+    (d / "robustness_run" / "records.jsonl").write_text(json.dumps(rec) + "\n")
+    # a nuScenes-shaped version folder (tables only) for the export's output checks
+    (d / "nusc_tables" / "v1.0-sim").mkdir(parents=True)
+    for table in ("scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor"):
+        (d / "nusc_tables" / "v1.0-sim" / f"{table}.json").write_text("[]")
     return d
 
 

@@ -109,3 +109,57 @@ def test_recorder_iou_uses_the_official_thresholds() -> None:
     assert rec["status"] == "ok", rec["reason"]
     assert rec["iou_map"] == 100.0
     assert rec["iou_vehicle"] == 0.0 and rec["iou_corridor"] in (0.0, None)
+
+
+def _drive_to_stop(probs: np.ndarray, stop_s_m: float, v_mps: float = 3.0, steps: int = 400) -> tuple[float, float]:
+    """Integrate the planner on a straight road towards a required stop; (rear-axle s, speed) at the end."""
+    pl, x, v = Planner(), 0.0, v_mps
+    for _ in range(steps):
+        out = pl.plan(probs, RouteView(_straight_route().path_ego_xy_m, 14.0, stop_at_m=stop_s_m - x), v)
+        v = max(0.0, v + out.accel_mps2 * 0.1)
+        x += v * 0.1
+    return x, v
+
+
+def test_waiting_at_a_red_signal_does_not_creep_over_the_line() -> None:
+    # 40 s at a red signal: the ego stands still before the line (IDM alone creeps on at s0)
+    probs = np.zeros((8, 200, 200), np.float32)
+    probs[0] = 1.0
+    x, v = _drive_to_stop(probs, 20.0)
+    front = x + Planner().front_offset_m
+    assert v == 0.0 and 20.0 - PlannerConfig().stop_margin_m - 0.5 <= front <= 20.0 - 0.5
+
+
+def test_waiting_ego_gives_way_to_moving_traffic_only() -> None:
+    route = RouteView(_straight_route().path_ego_xy_m, 14.0, yield_at_m=4.5, conflict_ego_xy_m=(12.0, 0.0))
+    parked = _blob_ahead(10.0, lateral_m=8.0)  # in the 30 m zone, beside the road, not moving
+
+    def reasons(frames: list[np.ndarray]) -> list[str]:
+        pl = Planner()
+        return [pl.plan(p, route, 0.0).reason for p in frames]
+
+    assert reasons([parked] * 15)[-1] != "yield"  # a parked car does not hold the ego for ever
+    moving = [_blob_ahead(10.0 + 0.5 * k, lateral_m=8.0) for k in range(15)]
+    assert reasons(moving)[-1] == "yield"
+
+
+def test_curve_speed_cuts_polyline_kinks() -> None:
+    # a 5 degree kink 40 m ahead is cut by pure pursuit; a 90 degree bend of radius 20 m is not
+    s = np.arange(0.0, 80.0, SLICE_M)
+    kink = np.stack([s, np.where(s > 40.0, (s - 40.0) * math.tan(math.radians(5.0)), 0.0)], 1)
+    empty = np.zeros((8, 200, 200), np.float32)
+    empty[0] = 1.0
+    assert Planner().plan(empty, RouteView(kink, 20.0), 18.0).reason != "curve"
+    th = np.arange(0.0, math.pi / 2, SLICE_M / 20.0)
+    bend = np.vstack([np.stack([s[s < 20.0], np.zeros((s < 20.0).sum())], 1),
+                      np.stack([20.0 + 20.0 * np.sin(th), 20.0 - 20.0 * np.cos(th)], 1)])
+    out = Planner().plan(empty, RouteView(bend, 20.0), 18.0)
+    assert out.reason == "curve" and out.accel_mps2 < -1.0
+
+
+def test_oracle_completes_a_short_scenario() -> None:
+    # highway.yaml in full: the lead spawned 35-50 m ahead brakes hard to a stop, then drives on
+    rec = run_episode(EpisodeSpec("highway", 0, "oracle"))
+    assert rec["status"] == "ok", rec["reason"]
+    assert rec["end_reason"] == "success" and rec["success"] == 1
+    assert rec["collision"] == 0 and rec["route_completion"] == 100.0 and rec["driving_score"] >= 90.0

@@ -21,12 +21,16 @@ FLOORS = {  # preset -> (vehicle IoU by day, drivable-area IoU by day); measured
     "tiny": (8.0, 50.0),
     "tiny-camera-only": (5.0, 50.0),
 }
+HELD_OUT_SCENARIOS = ("urban_grid", "highway", "unprotected_turn")
 
 
 @pytest.fixture(scope="module")
 def held_out() -> list:
-    spec = SimStreamSpec(("urban_grid", "highway", "unprotected_turn"), 6, EVAL_SEED_OFFSET + 901, (112, 224))
-    return list(sim_frames(spec))
+    """Two frames from each of three scenarios (one held-out episode each), not six of one drive."""
+    spec = SimStreamSpec(HELD_OUT_SCENARIOS, 6, EVAL_SEED_OFFSET + 901, (112, 224), frames_per_episode=2)
+    pairs = list(sim_frames(spec))
+    assert {f.meta["scenario"] for f, _ in pairs} == set(HELD_OUT_SCENARIOS)
+    return pairs
 
 
 def _scores(model, pairs, corruption: str | None = None) -> dict:  # noqa: ANN001

@@ -182,6 +182,12 @@ def test_sweep_runs_every_cell_shares_the_oracle_and_resumes(tmp_path: Path) -> 
     for k in ("driving_score_ci", "collisions_per_1000km_ci", "missed_per_km_ci", "iou_vehicle_dataset"):
         assert k in rows["good"], k
     assert "bootstrap" in (out / "summary.md").read_text() and "Poisson" in (out / "summary.md").read_text()
+    for name in ("dose_response.md", "cell_correlations.json", "driving_vs_iou.png"):
+        assert (out / name).is_file(), name
+    before = (out / "summary.json").read_text()
+    (out / "summary.json").unlink()
+    assert main([str(suite), "--out", str(out), "--report-only"]) == 0  # rebuilt from the records alone
+    assert (out / "summary.json").read_text() == before
 
 
 # --- cell aggregates, intervals, correlations, the dose --------------------------------------------

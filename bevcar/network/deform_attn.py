@@ -209,12 +209,14 @@ def divide_by_level_size(off: torch.Tensor, spatial_shapes: list[tuple[int, int]
 
     Same quotients, bit for bit, as broadcasting a (L, 1, 2) divisor over (..., M, L, P, 2); the
     divisor is repeated over the points so the inner loop runs over L * P * 2 contiguous values
-    instead of 2 (about 2x faster on the CPU).
+    instead of 2, and the division is done in place on ``off`` (the fresh output of the offset
+    projection; autograd allows it). Out of place and broadcast over pairs it cost ~18 ms per
+    lifting layer of ``tiny`` on one core, in place ~1 ms.
     """
     L = len(spatial_shapes)
     wh = torch.tensor([[w, h] for h, w in spatial_shapes], dtype=off.dtype, device=off.device)  # (L, 2)
     div = wh[:, None, :].expand(L, n_points, 2).reshape(L * n_points * 2)
-    return off.view(*off.shape[:-1], -1, L * n_points * 2) / div
+    return off.view(*off.shape[:-1], -1, L * n_points * 2).div_(div)
 
 
 def softmax_last(x: torch.Tensor) -> torch.Tensor:

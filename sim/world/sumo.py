@@ -627,9 +627,10 @@ class SumoWorld:
         for vid, r in sorted(libsumo.vehicle.getAllSubscriptionResults().items()):
             tid = r[TYP]
             length, width, height, cat = types[tid] if tid in types else self._type(tid)
-            fx, fy, z = r[P3]
-            if fx < -1e6:  # SUMO's "not on the network" sentinel
+            p3 = r[P3]
+            if len(p3) < 3 or p3[0] < -1e6:  # not on the network (e.g. teleporting): no 3-D position
                 continue
+            fx, fy, z = p3
             colour = colours.get(vid)
             if colour is None:
                 colour = colours[vid] = vehicle_colour(vid, cat)

@@ -77,12 +77,46 @@ void check_inputs(const torch::Tensor& value, const torch::Tensor& shapes, const
 
 }  // namespace
 
+// One (n, q, m) output row: sum over levels and points of the weighted corner reads, kept in a
+// local accumulator (no aliasing with the value reads, one store at the end). kD > 0 fixes the
+// head width at compile time so the d loops unroll into whole vector registers; kD == 0 is the
+// generic width D.
+template <typename scalar_t, int kD>
+inline void sample_row(const scalar_t* vh, const int64_t* hw, const int64_t* st, const scalar_t* lc,
+                       const scalar_t* aw, int64_t L, int64_t P, int64_t D, scalar_t* __restrict__ op) {
+  constexpr int kMax = kD > 0 ? kD : 256;
+  scalar_t local[kMax];
+  const int64_t dd = kD > 0 ? kD : D;
+  // Wider heads than the local buffer accumulate in the output row itself.
+  scalar_t* __restrict__ acc = dd <= kMax ? local : op;
+  for (int64_t d = 0; d < dd; ++d) acc[d] = 0;
+  Corners<scalar_t> c;
+  for (int64_t l = 0; l < L; ++l) {
+    const int64_t H = hw[2 * l], W = hw[2 * l + 1];
+    const scalar_t* vl = vh + st[l] * dd;
+    for (int64_t p = 0; p < P; ++p) {
+      const int64_t i = l * P + p;
+      if (!corners(lc[2 * i], lc[2 * i + 1], H, W, dd, c)) continue;
+      const scalar_t a = aw[i];
+      for (int k = 0; k < 4; ++k) {
+        if (!c.valid[k]) continue;
+        const scalar_t wk = a * c.w[k];
+        const scalar_t* __restrict__ vp = vl + c.off[k];
+        for (int64_t d = 0; d < dd; ++d) acc[d] += wk * vp[d];
+      }
+    }
+  }
+  if (acc != op) {
+    for (int64_t d = 0; d < dd; ++d) op[d] = acc[d];
+  }
+}
+
 torch::Tensor msda_forward(const torch::Tensor& value, const torch::Tensor& shapes, const torch::Tensor& starts,
                            const torch::Tensor& loc, const torch::Tensor& attn) {
   check_inputs(value, shapes, starts, loc, attn);
   const int64_t N = value.size(0), M = value.size(1), S = value.size(2), D = value.size(3);
   const int64_t Q = loc.size(1), L = loc.size(3), P = loc.size(4);
-  auto out = torch::zeros({N, Q, M, D}, value.options());
+  auto out = torch::empty({N, Q, M, D}, value.options());
   const int64_t* hw = shapes.data_ptr<int64_t>();
   const int64_t* st = starts.data_ptr<int64_t>();
   constexpr int64_t kQueryBlock = 512;
@@ -92,9 +126,13 @@ torch::Tensor msda_forward(const torch::Tensor& value, const torch::Tensor& shap
     const scalar_t* lc = loc.data_ptr<scalar_t>();
     const scalar_t* aw = attn.data_ptr<scalar_t>();
     scalar_t* o = out.data_ptr<scalar_t>();
+    auto row = D == 8 ? &sample_row<scalar_t, 8>
+             : D == 16 ? &sample_row<scalar_t, 16>
+             : D == 32 ? &sample_row<scalar_t, 32>
+             : D == 128 ? &sample_row<scalar_t, 128>
+                        : &sample_row<scalar_t, 0>;
     // Consecutive chunks share a head, so the threads of one step read the same slab.
     at::parallel_for(0, N * M * n_qb, 1, [&](int64_t begin, int64_t end) {
-      Corners<scalar_t> c;
       for (int64_t chunk = begin; chunk < end; ++chunk) {
         const int64_t nm = chunk / n_qb, qb = chunk % n_qb;
         const int64_t n = nm / M, m = nm % M;
@@ -102,22 +140,7 @@ torch::Tensor msda_forward(const torch::Tensor& value, const torch::Tensor& shap
         const int64_t q_end = std::min(Q, (qb + 1) * kQueryBlock);
         for (int64_t q = qb * kQueryBlock; q < q_end; ++q) {
           const int64_t nqm = (n * Q + q) * M + m;
-          scalar_t* op = o + nqm * D;
-          for (int64_t l = 0; l < L; ++l) {
-            const int64_t H = hw[2 * l], W = hw[2 * l + 1];
-            const scalar_t* vl = vh + st[l] * D;
-            for (int64_t p = 0; p < P; ++p) {
-              const int64_t i = (nqm * L + l) * P + p;
-              if (!corners(lc[2 * i], lc[2 * i + 1], H, W, D, c)) continue;
-              const scalar_t a = aw[i];
-              for (int k = 0; k < 4; ++k) {
-                if (!c.valid[k]) continue;
-                const scalar_t wk = a * c.w[k];
-                const scalar_t* vp = vl + c.off[k];
-                for (int64_t d = 0; d < D; ++d) op[d] += wk * vp[d];
-              }
-            }
-          }
+          row(vh, hw, st, lc + nqm * L * P * 2, aw + nqm * L * P, L, P, D, o + nqm * D);
         }
       }
     });

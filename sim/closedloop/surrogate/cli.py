@@ -192,7 +192,7 @@ def _fit(args: argparse.Namespace) -> int:
             label = args.name or model
             src = {
                 "records": [f.name for f in files], "model": model, "run": run, "frames": t["frames"],
-                "fingerprint": t["fingerprint"], "weights": _weights(run_dir, model),
+                "fingerprint": t["fingerprint"], "weights": _weights(run_dir, model), "run_args": _run_args(run_dir),
             }  # fmt: skip
             jobs.append((f"measured:{label}:{run}", t["table"], src))
         out = Path(args.out) if args.out else run_dir / USER_FILE
@@ -238,6 +238,16 @@ def _weights(run_dir: Path, model: str) -> dict[str, Any] | None:
     except (OSError, ValueError, KeyError, TypeError):
         return None
     return {"weights": prov.get("weights"), "sha256": prov.get("sha256"), "trained": prov.get("trained")}
+
+
+def _run_args(run_dir: Path) -> dict[str, Any] | None:
+    """What the robustness run evaluated (from its run.json): enough to rerun it."""
+    try:
+        run = json.loads((run_dir / "run.json").read_text())
+    except (OSError, ValueError):
+        return None
+    keys = ("data", "models", "corruptions", "severities", "frames", "seed", "scenarios", "conditions")
+    return {k: run.get(k) for k in keys} if isinstance(run, dict) else None
 
 
 def _write_profiles(out: Path, profiles: dict[str, Any]) -> None:
