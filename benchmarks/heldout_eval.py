@@ -140,6 +140,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=7, help="robustness --seed (episode seeds EVAL_SEED_OFFSET + seed + e)")
     p.add_argument("--sets", default="sumo,procedural")
     p.add_argument("--models", default=",".join(MODELS), help="evaluate only these presets (parallel invocations share --out)")
+    p.add_argument("--only", help="run only this set member (e.g. osm-DRT, procedural) and skip the tables: for parallel invocations")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default="runs/heldout")
     args = p.parse_args(argv)
@@ -160,9 +161,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         for model in models:
             for label, folder in weights:
                 parts = [run_one(Path(folder), model, extra, args.frames_per_net, args.seed, out / which / label / model / name, args.threads)
-                         for name, extra in members(which)]  # fmt: skip
+                         for name, extra in members(which) if args.only in (None, name)]  # fmt: skip
+                if args.only:
+                    continue
                 for run in RUNS:
                     rows.append({"model": model, "weights": label, "run": run, "result": merged([r[run] for r in parts])})
+        if args.only:
+            continue
         checks = {label: target_checks(rows, label) for label, _ in weights} if len(models) == len(MODELS) else {}
         report["sets"][which] = {"rows": rows, "targets": checks}
         where = ", ".join(SUMO_NETS) if which == "sumo" else ", ".join(PROCEDURAL_HELD_OUT)

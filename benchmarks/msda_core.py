@@ -3,6 +3,7 @@ and forward+backward, at the shapes of the 448 x 896 configs and of ``tiny`` (in
 process so both see the same machine load).
 
     .venv/bin/python benchmarks/msda_core.py [--repeats 3] [--threads 2] [--cases cross448,bev200]
+        [--clock cpu]   (process CPU seconds: with --threads 1, robust to other load)
 """
 
 from __future__ import annotations
@@ -31,7 +32,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--cases", default=",".join(CASES))
     ap.add_argument("--backward", action="store_true", help="also time forward+backward")
+    ap.add_argument("--clock", choices=("wall", "cpu"), default="wall")
     args = ap.parse_args(argv)
+    clock = time.process_time if args.clock == "cpu" else time.perf_counter
     torch.set_num_threads(args.threads)
     os.environ.setdefault("BEVCAR_MSDA", "kernel")
     g = torch.Generator().manual_seed(0)
@@ -47,14 +50,14 @@ def main(argv: list[str] | None = None) -> int:
             for _ in range(args.repeats):
                 for path, fn in (("kernel", ms_deform_attn_core), ("reference", ms_deform_attn_reference)):
                     ins = [t.clone().requires_grad_(bwd) for t in (value, loc, aw)]
-                    t0 = time.perf_counter()
+                    t0 = clock()
                     with torch.set_grad_enabled(bwd):
                         out = fn(ins[0], shapes, ins[1], ins[2])
                         if bwd:
                             out.sum().backward()
-                    times[path].append(time.perf_counter() - t0)
+                    times[path].append(clock() - t0)
             k, r = (statistics.median(times[p]) for p in ("kernel", "reference"))
-            print(f"{name:11s} {label:8s} kernel {k:8.3f} s  reference {r:8.3f} s  x{r / k:5.1f}  "
+            print(f"{name:11s} {label:8s} {args.clock} kernel {k:8.3f} s  reference {r:8.3f} s  x{r / k:5.1f}  "
                   f"loadavg {os.getloadavg()[0]:.1f}")  # fmt: skip
     return 0
 

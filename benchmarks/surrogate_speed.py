@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
             surrogate_main([
                 "fit", "--paper", "paper:bevcar", "--scenarios", "highway", "--episodes", "1",
                 "--frames-per-episode", "8", "--validate-scenarios", "none", "--repeats", "1",
-                "--iters", "6", "--passes", "1", "--out", str(Path(tmp) / "p.json"),
+                "--iters", "6", "--out", str(Path(tmp) / "p.json"),
             ])  # fmt: skip
             print(f"small fit (8 frames, 6 iterations): {time.perf_counter() - t0:.1f} s")
     print(f"load average {os.getloadavg()[0]:.2f}")

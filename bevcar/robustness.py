@@ -19,6 +19,9 @@ Scale-out: ``--shard K/N`` evaluates frames K, K+N, ... into its own records fil
 shard); under torchrun (``torchrun --nproc-per-node G -m bevcar.robustness ...``) the shard is
 taken from RANK and WORLD_SIZE and each rank uses its own GPU. When all shards are done, run the
 same command once more with ``--resume`` (no shard) to merge them into the summary.
+
+Exit status: 0 with a complete summary (or a finished shard), 1 when an unsharded run or a merge
+ends with frames missing (``summary.json`` says ``complete: false``), 2 for bad input.
 """
 
 from __future__ import annotations
@@ -68,6 +71,8 @@ CLEAN = "clean"
 DEFAULT_CORRUPTION = "night"
 #: Fields every record of this job holds (a folder whose records lack them is someone else's).
 RECORD_FIELDS = ("model", "run", "frame_index", "sums")
+#: Exit status of an unsharded run (or a merge) whose summary misses frames.
+EXIT_INCOMPLETE = 1
 #: How summaries and tables name a corruption preset's benchmark.
 PRESET_TITLES = {"robobev": "RoboBEV"}
 
@@ -748,9 +753,17 @@ def _run(argv: Sequence[str] | None) -> int:
             if "mCE" in b:
                 line += f", mCE {b['mCE']:.1f}"
             print(line)
-    if not summary["complete"]:
-        print("note: some frames are missing (other shards?); run again with --resume to complete the summary")
     print(f"wrote {args.out}/summary.{{json,md,csv,tex}} and per-frame records in {time.perf_counter() - t0:.0f} s")
+    if not summary["complete"]:
+        if args.shard is not None:  # a shard holds its share only; the merge completes the summary
+            print("note: this shard's summary covers its frames; merge the shards with --resume (no --shard)")
+            return 0
+        print(
+            f"{PROG}: incomplete: the summary misses frames (shards still running, or scenes that end "
+            "early); run again with --resume once the shards are done",
+            file=sys.stderr,
+        )
+        return EXIT_INCOMPLETE
     return 0
 
 

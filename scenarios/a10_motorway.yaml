@@ -1,5 +1,5 @@
 name: a10_motorway
-description: Real motorway interchange shipped with SUMO (A10 near Berlin, from OpenStreetMap); a leader 35-50 m ahead at motorway speed brakes hard.
+description: Real motorway interchange shipped with SUMO (A10 near Berlin, from OpenStreetMap); a leader 35-50 m ahead at motorway speed brakes hard to a stop.
 network:
   file: "sumo:tools/game/A10KW/osm.net.xml"
 demand:
@@ -7,12 +7,11 @@ demand:
   initial_vehicles: 60
   vehicle_mix: {car: 0.8, van: 0.05, truck: 0.15}
 ego:
-  random_route_m: 900
-  random_route_dirs: [s, r, R, L]
+  route: ["264308383", "4054057", "264308376"]   # along the carriageway through the interchange
   depart_pos_m: 20
   depart_speed_mps: 15
-  route_length_m: 700
-duration_s: 70
+  route_length_m: 800
+duration_s: 80
 seed: 0
 events:
   - {kind: spawn_lead, at_s: 1.0, gap_m: [35, 50]}

@@ -10,8 +10,8 @@ demand:
 ego:
   random_route_m: 450
   random_route_dirs: [s, r, R]
-  route_length_m: 300
-duration_s: 120
+  route_length_m: 200
+duration_s: 150
 seed: 0
 events:
   - {kind: stopped_vehicle, at_s: [2, 10], ahead_of_ego_m: [40, 100], type: [car, van], hold_s: [2, 4], release_gap_m: 30}

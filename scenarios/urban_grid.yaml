@@ -32,7 +32,7 @@ ego:
   depart_pos_m: 5
   depart_speed_mps: 0
   route_length_m: 300      # the route ends this far past the start (m); default: its last edge
-duration_s: 120            # simulated time of an episode: the route at the limit, plus signal waits
+duration_s: 150            # simulated time of an episode: the route at the limit, plus signal waits
 step_length_s: 0.1
 seed: 0
 events:                    # scripted hazards; a [lo, hi] value is drawn per episode seed

@@ -14,14 +14,12 @@ from bevcar.network.model import BEVCar
 from bevcar.predictor import predict
 from conftest import synthetic_frame
 
-REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference"
-needs_manifests = pytest.mark.skipif(
-    not REFERENCE.is_dir(), reason=f"checkpoint manifests not found in {REFERENCE} (../shared/reference)"
-)
+#: The released checkpoints' key lists (shape, dtype) travel in the shipped golden sidecars.
+MANIFESTS = Path(__file__).resolve().parent / "fixtures" / "golden"
 
 
 def manifest_state_dict(name: str) -> dict[str, torch.Tensor]:
-    man = json.loads((REFERENCE / f"bevcar-checkpoint-manifest-{name}.json").read_text())["state_dict"]
+    man = json.loads((MANIFESTS / f"{name}.json").read_text())["state_dict"]
     out = {}
     for k, v in man.items():
         dtype = torch.int64 if v["dtype"] == "int64" else torch.float32
@@ -29,14 +27,12 @@ def manifest_state_dict(name: str) -> dict[str, torch.Tensor]:
     return out
 
 
-@needs_manifests
 @pytest.mark.parametrize("name", RELEASED)
 def test_manifest_state_dict_fits_exactly(name: str) -> None:
     missing, unexpected, bad = diff_state_dict(manifest_state_dict(name), get_config(name))
     assert (missing, unexpected, bad) == ([], [], [])
 
 
-@needs_manifests
 @pytest.mark.parametrize("name", ["bevcar-resnet101"])
 def test_released_file_loads_strictly_and_detects_config(tmp_path: Path, name: str) -> None:
     path = tmp_path / "model-000050000.pth"
@@ -45,7 +41,6 @@ def test_released_file_loads_strictly_and_detects_config(tmp_path: Path, name: s
     assert model.config.name == name and "released" in meta["source"]
 
 
-@needs_manifests
 def test_wrong_config_names_the_fitting_one(tmp_path: Path) -> None:
     path = tmp_path / "model.pth"
     torch.save({"model_state_dict": manifest_state_dict("bevcar-resnet101")}, path)
@@ -53,7 +48,6 @@ def test_wrong_config_names_the_fitting_one(tmp_path: Path) -> None:
         load_checkpoint(path, "tiny")
 
 
-@needs_manifests
 def test_missing_and_misshaped_keys_are_listed(tmp_path: Path) -> None:
     sd = manifest_state_dict("bevcar-resnet101")
     del sd["ce_weight"]
@@ -64,7 +58,6 @@ def test_missing_and_misshaped_keys_are_listed(tmp_path: Path) -> None:
         load_checkpoint(path, "bevcar-resnet101")
 
 
-@needs_manifests
 def test_aliased_keys_must_agree(tmp_path: Path) -> None:
     sd = manifest_state_dict("bevcar-resnet101")
     sd["shared_decoder.skip_conv1_1.0.weight"] = torch.ones_like(sd["shared_decoder.skip_conv1_1.0.weight"])

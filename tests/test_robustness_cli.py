@@ -23,7 +23,9 @@ from bevcar.robustness import main
 from reports.build import build_report
 from reports.loaders import RobustnessRun, load_robustness
 from reports.qualitative import qualitative_panels
+from scenarios import load_scenario
 from sim.frame_source import EVAL_SEED_OFFSET
+from sim.tools.render import main as render_main
 
 ARGS = ["--corruption", "night,radar_dropout", "--severity", "3", "--frames", "2", "--scenarios", "highway"]
 
@@ -192,3 +194,19 @@ def test_report_names_the_weights_and_never_reruns_other_weights(reference_run: 
     )  # fmt: skip
     path, note = qualitative_panels(pair, tmp_path / "q.png")
     assert path is None and "sha256" in note and not (tmp_path / "q.png").exists()
+
+
+def test_any_sumo_network_with_net(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``--net FILE.net.xml``: random traffic and a random ego route on a network no scenario names,
+    for the main job and for sim.tools.render."""
+    net = tmp_path / "my_map.net.xml"
+    shutil.copy(load_scenario("highway").net_file(), net)
+    out = tmp_path / "run"
+    argv = ["--net", str(net), "--frames", "1", "--corruption", "radar_dropout", "--severity", "1", "--out", str(out)]
+    assert main(argv) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] and summary["args"]["scenarios"] == [str(net.resolve())]
+    assert [Path(k).name for k in summary["evaluated"]["scenarios"]] == ["my_map"]
+    assert render_main(["--net", str(net), "--steps", "1", "--out", str(tmp_path / "png")]) == 0
+    assert (tmp_path / "png" / "step_0000.png").stat().st_size > 0
+    capsys.readouterr()

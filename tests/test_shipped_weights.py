@@ -17,7 +17,10 @@ from metrics.iou import IoUAccumulator
 from corruptions import get_corruption
 from sim.frame_source import EVAL_SEED_OFFSET, SimStreamSpec, sim_frames
 
-FLOORS = {  # preset -> (vehicle IoU by day, drivable-area IoU by day); measured 16.7 / 67.1, 11.7 / 69.2
+# preset -> (vehicle IoU by day, drivable-area IoU by day). Measured on the six held-out frames below
+# (2 per scenario): tiny 25.2 / 71.8, tiny-camera-only 12.2 / 75.2; night@3 costs them 0.1 and 12.2
+# vehicle IoU points.
+FLOORS = {
     "tiny": (8.0, 50.0),
     "tiny-camera-only": (5.0, 50.0),
 }

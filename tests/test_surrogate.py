@@ -163,7 +163,7 @@ def test_fit_from_records_recovers_a_known_model_and_the_loop_loads_it(tmp_path:
     truth["reach_m"]["drivable_area"] = 40.0
     _write_records(tmp_path, truth, small_frames, "toy", "clean")
     args = ["fit", "--from", str(tmp_path), "--scenarios", "highway", "--seed", "2000", "--episodes", "1",
-            "--frames-per-episode", "8", "--validate-scenarios", "none", "--repeats", "2", "--iters", "8", "--passes", "2"]  # fmt: skip
+            "--frames-per-episode", "8", "--validate-scenarios", "none", "--repeats", "2", "--iters", "8"]  # fmt: skip
     assert main(args) == 0
     file = tmp_path / "surrogate_profiles.json"
     prof = all_profiles(file)["measured:toy:clean"]

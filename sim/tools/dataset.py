@@ -318,7 +318,7 @@ def _run(argv: Sequence[str] | None) -> int:
     args = ap.parse_args(argv)
     # every check before anything is written to --out
     if args.frames < 1:
-        raise UsageError(f"--frames must be >= 1, got {args.frames}")
+        ap.error(f"--frames must be >= 1, got {args.frames}")
     if args.stride < 1:
         raise UsageError(f"--stride must be >= 1, got {args.stride}")
     if args.warmup < 0:

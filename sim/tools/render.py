@@ -264,7 +264,7 @@ def _run(argv: Sequence[str] | None) -> int:
     if len(chosen) > 1:
         raise UsageError(f"give one of --scenario, --net and --demo, not both {' and '.join(chosen)}")
     if not chosen:
-        raise UsageError("give --scenario NAME, --net FILE.net.xml or --demo (the hand-built world)")
+        ap.error("give --scenario NAME, --net FILE.net.xml or --demo (the hand-built world)")
     if args.steps < 1:
         raise UsageError(f"--steps must be >= 1, got {args.steps}")
     if args.every < 1:

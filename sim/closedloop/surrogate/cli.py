@@ -96,7 +96,6 @@ def _parser() -> _Parser:
     f.add_argument("--validate-episodes", type=int, default=3)
     f.add_argument("--repeats", type=int, default=2, help="noise draws per evaluation")
     f.add_argument("--iters", type=int, default=12, help="bisection iterations")
-    f.add_argument("--passes", type=int, default=2, help="coordinate passes over rings and reach")
     for name in ("list", "validate"):
         p = sub.add_parser(name)
         p.add_argument("--profiles", default=None, help="a profile file of your own (from fit --from)")
@@ -121,13 +120,13 @@ def _command(args: argparse.Namespace) -> str:
         "--frames-per-episode", str(args.frames_per_episode),
         "--validate-scenarios", args.validate_scenarios or "none", "--validate-seed", str(args.validate_seed),
         "--validate-episodes", str(args.validate_episodes),
-        "--repeats", str(args.repeats), "--iters", str(args.iters), "--passes", str(args.passes),
+        "--repeats", str(args.repeats), "--iters", str(args.iters),
     ]  # fmt: skip
     return shlex.join(parts)
 
 
 def _check_fit_args(args: argparse.Namespace) -> None:
-    for opt in ("episodes", "frames_per_episode", "repeats", "iters", "passes"):
+    for opt in ("episodes", "frames_per_episode", "repeats", "iters"):
         if getattr(args, opt) < 1:
             raise UsageError(f"--{opt.replace('_', '-')} must be >= 1")
     if args.validate_episodes < 0:
@@ -170,7 +169,7 @@ def _load_frames(fs: FrameSet | None, what: str) -> list[Any]:
 
 def _fit(args: argparse.Namespace) -> int:
     _check_fit_args(args)
-    settings = FitSettings(repeats=args.repeats, iters=args.iters, passes=args.passes)
+    settings = FitSettings(repeats=args.repeats, iters=args.iters)
     jobs: list[tuple[str, dict[str, Any], dict[str, Any]]] = []  # (name, targets, source)
     if args.from_dir is not None:
         run_dir = Path(args.from_dir)
@@ -211,7 +210,7 @@ def _fit(args: argparse.Namespace) -> int:
         "command": _command(args),
         "fit_frames": frameset_meta(fit_fs, fit_t),
         "validation_frames": frameset_meta(val_fs, val_t) if val_fs else None,
-        "settings": {"repeats": settings.repeats, "iters": settings.iters, "passes": settings.passes, "seed": settings.seed},
+        "settings": {"repeats": settings.repeats, "iters": settings.iters, "seed": settings.seed},
         "fixed_assumptions": fixed_fingerprint(),
     }
     for name, targets, src in jobs:
@@ -314,7 +313,7 @@ def _validate(args: argparse.Namespace) -> int:
                 print(f"note: {name}: the {key.replace('_', ' ')} changed since the fit (scenarios edited?); refit with: {fit['command']}")
             sets.append(t)
         st = fit["settings"]
-        rows = report_rows(prof, sets[0], sets[1], FitSettings(st["repeats"], st["iters"], st["passes"], st["seed"]))
+        rows = report_rows(prof, sets[0], sets[1], FitSettings(st["repeats"], st["iters"], st["seed"]))
         print(f"## {name}\n\nfit: {fit['command']}\n\n{rows_markdown(rows)}\n")
     return 0
 

@@ -43,6 +43,8 @@ MISS_RANGE = (0.0, 1.0)
 MISS_SCALE_RANGE = (0.2, 3.0)
 REACH_RANGE_M = (0.0, 90.0)
 MAP_SCALE_RANGE = (0.2, 2.0)
+#: Measured profiles: reach of a map class the fit frames do not hold (nothing to fit it to).
+ABSENT_REACH_M = 30.0
 
 
 @dataclass(frozen=True)
@@ -168,41 +170,39 @@ def bisect_many(
 
 @dataclass(frozen=True)
 class FitSettings:
-    """The optimiser: noise draws per evaluation, bisection iterations, coordinate passes, seed."""
+    """The optimiser: noise draws per evaluation, bisection iterations, seed."""
 
     repeats: int = 2
     iters: int = 12
-    passes: int = 2
     seed: int = 0
 
 
 def _fit_rings_and_reach(
     targets: Sequence[BEVTarget],
     ring_goals: Sequence[float],
-    reach_goal: Callable[[list[float]], dict[str, float]],
-    reach_names: Sequence[str],
+    reach_of: Callable[[list[float]], dict[str, float]],
+    reach_cells: Sequence[str],
     reach_goals: Sequence[float],
-    reach_range: tuple[float, float],
     fs: FitSettings,
-    start_reach: list[float],
 ) -> tuple[list[float], list[float]]:
-    """Ring miss rates and map reach parameters together (vehicles and map draw separately)."""
-    miss = [0.3, 0.4, 0.5]
-    reach = list(start_reach)
-    for _ in range(fs.passes):
-        def fn(x: list[float]) -> list[float]:
-            ev = evaluate({"miss": x[:3], "reach_m": reach_goal(x[3:])}, targets, fs.seed, fs.repeats)
-            return [ev[f"vehicle_{r}"] for r in RING_NAMES] + [ev[n] for n in reach_names]
+    """Ring miss rates and map reach parameters in one simultaneous bisection.
 
-        x = bisect_many(
-            fn,
-            [MISS_RANGE] * 3 + [reach_range] * len(reach_names),  # every reach in the same bracket
-            [*ring_goals, *reach_goals],
-            [True] * 3 + [False] * len(reach_names),
-            fs.iters,
-        )
-        miss, reach = x[:3], x[3:]
-    return miss, reach
+    ``reach_of`` turns the reach unknowns into the per-class ``reach_m``; ``reach_cells`` are the
+    IoU cells they are fitted to. Vehicles and map draw separately, so the two groups do not
+    disturb each other; between rings the cross-talk (blobs straddling a ring edge) is small.
+    """
+    def fn(x: list[float]) -> list[float]:
+        ev = evaluate({"miss": x[:3], "reach_m": reach_of(x[3:])}, targets, fs.seed, fs.repeats)
+        return [ev[f"vehicle_{r}"] for r in RING_NAMES] + [ev[n] for n in reach_cells]
+
+    x = bisect_many(
+        fn,
+        [MISS_RANGE] * 3 + [REACH_RANGE_M] * len(reach_cells),
+        [*ring_goals, *reach_goals],
+        [True] * 3 + [False] * len(reach_cells),
+        fs.iters,
+    )
+    return x[:3], x[3:]
 
 
 def fit_paper(name: str, targets: Sequence[BEVTarget], fs: FitSettings) -> dict[str, Any]:
@@ -219,8 +219,7 @@ def fit_paper(name: str, targets: Sequence[BEVTarget], fs: FitSettings) -> dict[
 
     miss, x = _fit_rings_and_reach(
         targets, [goal["rings"][r] for r in RING_NAMES], reach_of,
-        ["map", *(f"map_{c}" for c in own)], [day_map, *goal["classes"].values()],
-        REACH_RANGE_M, fs, [30.0] * (1 + len(own)),
+        ["map", *(f"map_{c}" for c in own)], [day_map, *goal["classes"].values()], fs,
     )
     scale_m = x[0]
     params = {"miss": miss, "reach_m": reach_of(x)}
@@ -248,19 +247,17 @@ def fit_paper(name: str, targets: Sequence[BEVTarget], fs: FitSettings) -> dict[
 
 def fit_measured(table: dict[str, float], targets: Sequence[BEVTarget], fs: FitSettings) -> dict[str, Any]:
     """A measured profile: ring misses to the network's ring IoUs and one reach per map class to
-    the network's class IoUs (a class absent from the fit frames keeps the start reach)."""
+    the network's class IoUs (a class absent from the fit frames gets ``ABSENT_REACH_M``)."""
     present = _present_classes(targets)
     names = [f"map_{c}" for c in present]
-    start = [30.0] * len(present)
 
     def reach_of(x: list[float]) -> dict[str, float]:
-        r = {c: 30.0 for c in MAP_CLASSES}
+        r = {c: ABSENT_REACH_M for c in MAP_CLASSES}
         r.update({c: float(v) for c, v in zip(present, x, strict=True)})
         return r
 
     miss, reach = _fit_rings_and_reach(
-        targets, [table[f"vehicle_{r}"] for r in RING_NAMES], reach_of, names,
-        [table[n] for n in names], REACH_RANGE_M, fs, start,
+        targets, [table[f"vehicle_{r}"] for r in RING_NAMES], reach_of, names, [table[n] for n in names], fs,
     )
     return {"kind": "measured", "params": {"miss": miss, "reach_m": reach_of(reach)}, "conditions": {}, "fitted_cells": names}
 
