@@ -58,9 +58,8 @@ from corruptions.registry import ROBOBEV_LEVELS
 from metrics.iou import IoUAccumulator
 from metrics.robustness import mce, mean_relative_drop, mrr, relative_drop
 from reports.format import Column, Table, to_csv, to_latex, to_markdown, to_text
-from scenarios import ScenarioError, load_scenario
-from scenarios.spec import validate_scenario
-from sim.frame_source import EVAL_SEED_OFFSET
+from scenarios import ScenarioError
+from sim.frame_source import EVAL_SEED_OFFSET, NET_SUFFIXES, checked_scenario, net_scenario
 
 PROG = "python -m bevcar.robustness"
 #: ``run.json["job"]``: how a resumed run recognises a folder this job wrote.
@@ -233,21 +232,18 @@ def _scenarios(ns: argparse.Namespace) -> list[str]:
         return []
     names = [] if ns.scenarios is None and ns.net else _names(ns.scenarios or ",".join(DEFAULT_SCENARIOS), "--scenarios", "scenario")
     for s in names:
-        if s.endswith((".net.xml", ".net.xml.gz")):
+        if s.endswith(NET_SUFFIXES):
             raise UsageError(f"--scenarios {s!r} is a SUMO network; pass it with --net")
         try:
-            load_scenario(s)
+            checked_scenario(s)
         except ScenarioError as err:
             raise UsageError(f"--scenarios: {err}") from None
     if ns.net:
-        net = Path(ns.net).expanduser()
-        if not str(net).endswith((".net.xml", ".net.xml.gz")):
-            raise UsageError(f"--net {ns.net!r}: expected a SUMO network file ending in .net.xml or .net.xml.gz")
         try:
-            validate_scenario(load_scenario(str(net)))
+            net_scenario(ns.net)
         except ScenarioError as err:
             raise UsageError(f"--net: {err}") from None
-        names.append(str(net.resolve()))
+        names.append(str(Path(ns.net).expanduser().resolve()))
     return names
 
 

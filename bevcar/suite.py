@@ -511,6 +511,7 @@ def write_summary(rows: list[dict[str, Any]], out_dir: Path) -> str:
         write_table(cell_correlation_table(corrs), out_dir, "cell_correlations")
         driving_vs_iou_cells(rows, out_dir / "driving_vs_iou.png")
         driving_vs_iou_cells(rows, out_dir / "driving_vs_corridor_iou.png", x_key="iou_corridor")
+        driving_vs_iou_cells(rows, out_dir / "driving_vs_drivable_iou.png", x_key="iou_drivable")
     return md
 
 

@@ -136,7 +136,9 @@ def check_inputs(z: dict[str, np.ndarray], meta: dict[str, Any]) -> tuple[np.nda
     return images, reports
 
 
-def check_pipeline(frame: SensorFrame, z: dict[str, np.ndarray], meta: dict[str, Any], use_radar: bool) -> tuple[dict[str, dict], dict[str, np.ndarray]]:
+def check_pipeline(
+    frame: SensorFrame, z: dict[str, np.ndarray], meta: dict[str, Any], use_radar: bool
+) -> tuple[dict[str, dict], dict[str, np.ndarray]]:
     """Our data pipeline from the raw inputs against every stored ``pipe_*`` and ``fwd_*`` array."""
     reports: dict[str, dict] = {}
     K = network_intrinsics(frame.pix_T_cam)
@@ -242,12 +244,14 @@ def run(npz_path: Path) -> dict[str, dict]:
     # ---- forward: our rgb (digest-checked above), the stored forward arguments (RULE.md 4)
     radar = None
     if model.config.use_radar:
-        radar = tuple(torch.from_numpy(a)[None] for a in (z["fwd_rad_voxel_features"][0], z["fwd_rad_voxel_coords"][0], z["fwd_rad_num_voxels"]))
+        stored = (z["fwd_rad_voxel_features"][0], z["fwd_rad_voxel_coords"][0], z["fwd_rad_num_voxels"])
+        radar = tuple(torch.from_numpy(a)[None] for a in stored)
     captured: dict[str, Any] = {}
     hooks = _hooks(model, captured)
     with torch.no_grad():
         rgb = torch.from_numpy(ours["rgb"])[None].contiguous()
-        logits = model(rgb, torch.from_numpy(z["fwd_pix_T_cams"]), torch.from_numpy(z["fwd_cam0_T_camXs"]), radar)  # type: ignore[arg-type]
+        pix_T, cam0_T = torch.from_numpy(z["fwd_pix_T_cams"]), torch.from_numpy(z["fwd_cam0_T_camXs"])
+        logits = model(rgb, pix_T, cam0_T, radar)  # type: ignore[arg-type]
     for hk in hooks:
         hk.remove()
     reports["out_logits"] = _cmp(logits.numpy(), z["out_logits"], meta["arrays"]["out_logits"]["stats"]["std"])

@@ -158,7 +158,9 @@ def _write_records(run_dir: Path, params: dict, frames: list[BEVTarget], model: 
     records.append(run_dir / "records.jsonl", recs)
 
 
-def test_fit_from_records_recovers_a_known_model_and_the_loop_loads_it(tmp_path: Path, small_frames: list[BEVTarget]) -> None:
+def test_fit_from_records_recovers_a_known_model_and_the_loop_loads_it(
+    tmp_path: Path, small_frames: list[BEVTarget], capsys: pytest.CaptureFixture[str]
+) -> None:
     truth = {"miss": [0.05, 0.35, 0.75], "reach_m": {c: 22.0 for c in MAP_CLASSES}}
     truth["reach_m"]["drivable_area"] = 40.0
     _write_records(tmp_path, truth, small_frames, "toy", "clean")
@@ -172,6 +174,12 @@ def test_fit_from_records_recovers_a_known_model_and_the_loop_loads_it(tmp_path:
     assert abs(miss[2] - 0.75) < 0.2 and abs(miss[0] - 0.05) < 0.2
     assert abs(prof["params"]["reach_m"]["drivable_area"] - 40.0) < 5.0
     assert [r["fit_goal"] for r in prof["report"][:3]] == [r["target"] for r in prof["report"][:3]]
+    capsys.readouterr()
+    assert main(["validate", "--profiles", str(file), "--profile", "measured:toy:clean"]) == 0
+    out = capsys.readouterr().out
+    assert "changed since the fit" not in out  # the same frames regenerate
+    fit_col = {r["cell"]: r["fit"] for r in prof["report"]}
+    assert f"| vehicle 35-50m | any | {prof['report'][2]['target']:.1f} | " in out and f"{fit_col['vehicle 35-50m']:.1f} |" in out
     prov = make_provider("surrogate", profile="measured:toy:clean", profiles=str(file))
     assert isinstance(prov, SurrogateProvider) and not prov.needs_sensors
     with pytest.raises(ConfigError, match="measured:toy:clean"):
