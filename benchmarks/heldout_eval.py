@@ -33,7 +33,7 @@ from typing import Any
 
 import sumo
 
-from bevcar.contract import MAP_CLASSES
+from bevcar.contract import MAP_CLASSES, records
 from metrics.iou import RING_NAMES, IoUAccumulator
 from scenarios.procedural import HELD_OUT_SEED_OFFSET, procedural_names
 
@@ -53,8 +53,9 @@ def members(which: str) -> list[tuple[str, list[str]]]:
     return [("procedural", ["--scenarios", ",".join(PROCEDURAL_HELD_OUT)])]
 
 
-def run_one(weights_dir: Path, model: str, extra: list[str], frames: int, seed: int, out: Path, threads: int) -> dict[str, Any]:
-    """One resumable robustness run (clean + night@3) of ``model`` with ``weights_dir``'s file."""
+def run_one(weights_dir: Path, model: str, extra: list[str], frames: int, seed: int, out: Path, threads: int) -> dict[str, list[dict[str, Any]]]:
+    """One resumable robustness run (clean + night@3) of ``model`` with ``weights_dir``'s file;
+    returns its per-frame IoU counts by run name."""
     ckpt = weights_dir / f"{model}.pt"
     if not ckpt.is_file():
         raise SystemExit(f"heldout_eval: {ckpt} does not exist; --weights folders must hold {', '.join(m + '.pt' for m in MODELS)}")
@@ -68,14 +69,18 @@ def run_one(weights_dir: Path, model: str, extra: list[str], frames: int, seed: 
         env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
         print("+", " ".join(cmd), flush=True)
         subprocess.run(cmd, check=True, env=env, stdout=subprocess.DEVNULL)
-    return json.loads(summary.read_text())["results"][model]
+    by_run: dict[str, list[dict[str, Any]]] = {}
+    for rec in records.read(out / "records.jsonl").records:  # per-frame integer counts
+        if rec.get("model") == model:
+            by_run.setdefault(rec["run"], []).append(rec["sums"])
+    return by_run
 
 
-def merged(results: list[dict[str, Any]]) -> dict[str, Any]:
-    """One IoU result from several runs' results: their integer counts added."""
-    acc = IoUAccumulator.from_result(results[0])
-    for r in results[1:]:
-        acc.merge(IoUAccumulator.from_result(r))
+def merged(sums: list[dict[str, Any]]) -> dict[str, Any]:
+    """One IoU result (dataset-level) from per-frame integer counts of several runs, added."""
+    acc = IoUAccumulator.from_result(sums[0])
+    for s in sums[1:]:
+        acc.merge(IoUAccumulator.from_result(s))
     return acc.result()
 
 
@@ -165,7 +170,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 if args.only:
                     continue
                 for run in RUNS:
-                    rows.append({"model": model, "weights": label, "run": run, "result": merged([r[run] for r in parts])})
+                    rows.append({"model": model, "weights": label, "run": run, "result": merged([s for r in parts for s in r[run]])})
         if args.only:
             continue
         checks = {label: target_checks(rows, label) for label, _ in weights} if len(models) == len(MODELS) else {}

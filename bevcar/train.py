@@ -446,19 +446,35 @@ def fit_logit_offsets(probs: np.ndarray, targets: Sequence[BEVTarget]) -> tuple[
     return offsets, before, after
 
 
+def calibration_spec(args: argparse.Namespace, consumed: int, frames: int, image_hw: tuple[int, int]) -> SimStreamSpec:
+    """``frames`` training-stream frames the run has not trained on: the 8 episodes of the block
+    after the last one it consumed (training seeds and networks), a few keyframes of each, so
+    the calibration sees 8 networks and their conditions rather than one episode."""
+    block = consumed // 64 + 1
+    tokens = tuple(args.scenarios.split(","))
+    names = block_scenarios(tokens, block, 8, getattr(args, "procedural_networks", 60))
+    conditions = parse_conditions(args.conditions) if getattr(args, "conditions", None) else TRAIN_CONDITIONS
+    seed = args.seed * 100 + block * 16
+    if seed + 16 >= EVAL_SEED_OFFSET:
+        raise UsageError("--calibrate: the next training block would reach the evaluation seeds")
+    return SimStreamSpec(
+        names, frames, seed, image_hw, stride=3, randomise=True, conditions=conditions,
+        frames_per_episode=max(1, -(-frames // 8)),
+    )  # fmt: skip
+
+
 def calibrate_export(dst: Path, frames: int, threads: int) -> dict[str, Any]:
-    """Fit per-channel logit offsets on the next ``frames`` samples of the run's own training
-    stream (training seeds and networks only, never an evaluation scene), fold them into the
-    output bias of the shipped checkpoint ``dst`` and record them in its metadata."""
+    """Fit per-channel logit offsets on ``frames`` unseen training-stream frames
+    (:func:`calibration_spec`; never an evaluation scene), fold them into the output bias of the
+    shipped checkpoint ``dst`` and record them in its metadata."""
     if threads:
         torch.set_num_threads(threads)
     model, meta = load_checkpoint(dst)
     args = argparse.Namespace(**meta["train_args"])
-    stream = training_samples(args, model.config.image_hw, 0, 1, skip=int(meta["samples_consumed"]))
-    try:
-        pairs = [next(stream) for _ in range(frames)]
-    finally:
-        stream.close()  # closes the open simulator episode
+    if args.data != "sim":
+        raise UsageError("--calibrate needs a run trained on --data sim (it renders training-stream frames)")
+    spec = calibration_spec(args, int(meta["samples_consumed"]), frames, model.config.image_hw)
+    pairs = list(sim_frames(spec))
     with torch.no_grad():
         probs = np.concatenate([predict(model, [f]) for f, _ in pairs])  # (N, 8, Z, X)
     offsets, before, after = fit_logit_offsets(probs, [t for _, t in pairs])
@@ -470,6 +486,8 @@ def calibrate_export(dst: Path, frames: int, threads: int) -> dict[str, Any]:
         "logit_offsets": dict(zip(OUTPUT_CHANNELS, offsets, strict=True)),
         "calibration": {
             "frames": frames,
+            "scenarios": list(spec.scenarios),
+            "seed": spec.seed,
             "iou_before": dict(zip(OUTPUT_CHANNELS, before, strict=True)),
             "iou_after": dict(zip(OUTPUT_CHANNELS, after, strict=True)),
         },

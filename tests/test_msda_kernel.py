@@ -45,10 +45,10 @@ def test_forward_matches_reference_including_out_of_range_points(kernel) -> None
     assert ms_deform_attn_core(value, SHAPES, far, aw).abs().max() == 0
 
 
-@pytest.mark.parametrize("D", [8, 16, 32, 128, 300])
-def test_forward_matches_reference_at_every_specialised_head_width(kernel, D: int) -> None:
-    """The kernel has compile-time paths for D = 8, 16, 32, 128, a generic one, and accumulates
-    heads wider than 256 in the output row: each must agree with the reference."""
+@pytest.mark.parametrize("D", [8, 16, 128])
+def test_forward_matches_reference_at_fixed_and_generic_head_widths(kernel, D: int) -> None:
+    """The kernel has a compile-time path for D = 8 (tiny) and a generic one (the 448 x 896
+    configs' 16, the adapter's 128): both must agree with the reference."""
     value, loc, aw = _inputs(torch.float32, N=1, Lq=5, M=2, D=D, P=3, seed=D)
     out = ms_deform_attn_core(value, SHAPES, loc, aw)
     torch.testing.assert_close(out, ms_deform_attn_reference(value, SHAPES, loc, aw), rtol=1e-5, atol=1e-5)

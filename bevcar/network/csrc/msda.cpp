@@ -77,18 +77,19 @@ void check_inputs(const torch::Tensor& value, const torch::Tensor& shapes, const
 
 }  // namespace
 
-// One (n, q, m) output row: sum over levels and points of the weighted corner reads, kept in a
-// local accumulator (no aliasing with the value reads, one store at the end). kD > 0 fixes the
-// head width at compile time so the d loops unroll into whole vector registers; kD == 0 is the
-// generic width D.
+// One (n, q, m) output row: sum over levels and points of the weighted corner reads. kD > 0
+// fixes the head width at compile time and accumulates in a local buffer (no aliasing with the
+// value reads, one store at the end); kD == 0 accumulates in the output row for any width D.
+// Measured on one core (benchmarks/msda_core.py --threads 1 --clock cpu): D = 8 (tiny) 0.063 ->
+// 0.047 s with the fixed width, but D = 16 (448 x 896 configs) 1.07 -> 1.26 s, so only D = 8
+// takes the fixed-width path.
 template <typename scalar_t, int kD>
 inline void sample_row(const scalar_t* vh, const int64_t* hw, const int64_t* st, const scalar_t* lc,
                        const scalar_t* aw, int64_t L, int64_t P, int64_t D, scalar_t* __restrict__ op) {
-  constexpr int kMax = kD > 0 ? kD : 256;
+  constexpr int kMax = kD > 0 ? kD : 1;
   scalar_t local[kMax];
   const int64_t dd = kD > 0 ? kD : D;
-  // Wider heads than the local buffer accumulate in the output row itself.
-  scalar_t* __restrict__ acc = dd <= kMax ? local : op;
+  scalar_t* acc = kD > 0 ? local : op;
   for (int64_t d = 0; d < dd; ++d) acc[d] = 0;
   Corners<scalar_t> c;
   for (int64_t l = 0; l < L; ++l) {
@@ -101,7 +102,7 @@ inline void sample_row(const scalar_t* vh, const int64_t* hw, const int64_t* st,
       for (int k = 0; k < 4; ++k) {
         if (!c.valid[k]) continue;
         const scalar_t wk = a * c.w[k];
-        const scalar_t* __restrict__ vp = vl + c.off[k];
+        const scalar_t* vp = vl + c.off[k];
         for (int64_t d = 0; d < dd; ++d) acc[d] += wk * vp[d];
       }
     }
@@ -126,11 +127,7 @@ torch::Tensor msda_forward(const torch::Tensor& value, const torch::Tensor& shap
     const scalar_t* lc = loc.data_ptr<scalar_t>();
     const scalar_t* aw = attn.data_ptr<scalar_t>();
     scalar_t* o = out.data_ptr<scalar_t>();
-    auto row = D == 8 ? &sample_row<scalar_t, 8>
-             : D == 16 ? &sample_row<scalar_t, 16>
-             : D == 32 ? &sample_row<scalar_t, 32>
-             : D == 128 ? &sample_row<scalar_t, 128>
-                        : &sample_row<scalar_t, 0>;
+    auto row = D == 8 ? &sample_row<scalar_t, 8> : &sample_row<scalar_t, 0>;
     // Consecutive chunks share a head, so the threads of one step read the same slab.
     at::parallel_for(0, N * M * n_qb, 1, [&](int64_t begin, int64_t end) {
       for (int64_t chunk = begin; chunk < end; ++chunk) {
