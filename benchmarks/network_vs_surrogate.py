@@ -5,7 +5,7 @@ stands in for the network in the closed loop if driving with it scores the same.
 runs the network and its measured surrogate on the same scenarios and seeds (the sweep suite
 ``scenarios/suites/netcheck.yaml``: cells ``net-<name>`` and ``sur-<name>``, common random
 numbers through the episode seed) and prints, per pair, DS, collision rate, at-fault collision
-rate and missed obstacles per km, each with its 95 % CI, and whether the two intervals overlap.
+rate, missed obstacles and phantom braking per km, each with its 95 % CI, and whether the two intervals overlap.
 
 Usage::
 
@@ -19,8 +19,8 @@ killed run stopped. ``--report-only`` runs nothing and compares what the folder 
 while the suite runs). The table goes to stdout and to ``OUT/network_vs_surrogate.{md,json}``.
 
 Intervals: DS is a per-episode mean with a 95 % percentile bootstrap (:func:`metrics.driving.
-bootstrap_ci`, 1000 resamples, seed 0); collisions and at-fault collisions per 100 episodes and
-missed obstacles per km are counts over an exposure with exact Poisson (Garwood) intervals
+bootstrap_ci`, 1000 resamples, seed 0); collisions and at-fault collisions per 100 episodes,
+missed obstacles and phantom braking per km are counts over an exposure with exact Poisson (Garwood) intervals
 (:func:`metrics.stats.poisson_rate_ci`), honest at zero events. Each pair is compared on the
 (scenario, seed) episodes that are ok in both cells only. "agree" means the two 95 % intervals
 overlap, which is a lenient test (two intervals can overlap while the difference is significant),
@@ -60,6 +60,7 @@ METRICS: tuple[tuple[str, str, int], ...] = (
     ("collisions_per_100ep", "coll./100 ep", 1),
     ("at_fault_per_100ep", "at-fault/100 ep", 1),
     ("missed_per_km", "missed/km", 2),
+    ("phantom_per_km", "phantom/km", 2),
 )
 
 
@@ -94,6 +95,7 @@ def cell_stats(eps: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         "iou_vehicle_dataset": agg.get("iou_vehicle_dataset", math.nan),
         "driving_score": (agg.get("driving_score", math.nan), *agg.get("driving_score_ci", (math.nan, math.nan))),
         "missed_per_km": (agg.get("missed_per_km", math.nan), *agg.get("missed_per_km_ci", (math.nan, math.nan))),
+        "phantom_per_km": (agg.get("phantom_per_km", math.nan), *agg.get("phantom_per_km_ci", (math.nan, math.nan))),
     }
     for key, name in (("collision", "collisions_per_100ep"), ("collision_at_fault", "at_fault_per_100ep")):
         k = float(sum(bool(r.get(key)) for r in eps))
@@ -127,6 +129,10 @@ def compare(recs: Sequence[Mapping[str, Any]], pairs: Sequence[str]) -> list[dic
                     if net[k].get("driving_score") is not None and sur[k].get("driving_score") is not None]
             lo, hi = bootstrap_ci(diff)
             row["ds_diff"] = (float(sum(diff) / len(diff)) if diff else math.nan, lo, hi)
+            row["per_scenario"] = {
+                scn: {side: cell_stats([eps[k] for k in common if k[0] == scn]) for side, eps in (("network", net), ("surrogate", sur))}
+                for scn in row["scenarios"]
+            }
         rows.append(row)
     return rows
 
@@ -159,13 +165,30 @@ def to_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
     for r in rows:
         if r["episodes"]:
             bad = [h for key, h, _ in METRICS if r["agree"][key] is False]
-            verdict.append(f"{r['pair']}: " + ("95 % CIs overlap on every metric" if not bad else "CIs do not overlap on " + ", ".join(bad)))
+            text = "95 % CIs overlap on every metric" if not bad else "CIs do not overlap on " + ", ".join(bad)
+            lo, hi = r["ds_diff"][1], r["ds_diff"][2]
+            if math.isfinite(lo) and math.isfinite(hi) and (lo > 0 or hi < 0):
+                text += f"; the paired DS difference {_ci(r['ds_diff'], 1)} excludes 0"
+            verdict.append(f"{r['pair']} ({r['episodes']} episodes per cell): {text}")
     caption = (
         "Network vs measured surrogate on the same (scenario, seed) episodes (ok in both cells). DS: mean, 95 % "
         "percentile bootstrap CI (1000 resamples, seed 0); collisions / at-fault collisions per 100 episodes and "
-        "missed obstacles per km: exact Poisson 95 % CIs. ** = the two 95 % CIs do not overlap."
+        "missed obstacles and phantom braking per km: exact Poisson 95 % CIs. ** = the two 95 % CIs do not overlap."
     )
-    return "\n".join(lines) + "\n\n" + caption + "\n\n" + "\n".join(f"- {v}" for v in verdict)
+    return "\n".join(lines) + "\n\n" + caption + "\n\n" + "\n".join(f"- {v}" for v in verdict) + "\n\n" + scenario_markdown(rows)
+
+
+def scenario_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
+    """Per-scenario means (network / surrogate) of each pair: where the cells differ."""
+    head = ["pair", "scenario", "episodes", "IoU veh net / sur"] + [f"{h} net / sur" for _, h, _ in METRICS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        for scn, sides in r.get("per_scenario", {}).items():
+            n, s = sides["network"], sides["surrogate"]
+            cells = [r["pair"], scn, str(n["episodes"]), f"{n['iou_vehicle_dataset']:.1f} / {s['iou_vehicle_dataset']:.1f}"]
+            cells += [f"{n[key][0]:.{dec}f} / {s[key][0]:.{dec}f}" for key, _, dec in METRICS]
+            lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def _jsonable(v: Any) -> Any:

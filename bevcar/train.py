@@ -408,6 +408,9 @@ def export_shipped(run_dir: Path, dst: Path) -> dict[str, Any]:
 
 #: Logit offsets tried by :func:`fit_logit_offsets` (0.25 apart).
 OFFSET_GRID: tuple[float, ...] = tuple(round(-4.0 + 0.25 * i, 2) for i in range(33))
+#: An offset is kept only if it beats both no offset and the all-positive prediction by this much
+#: IoU (0..1): a class the network does not rank (IoU 0 -> 0.001 by flooding the grid) keeps its bias.
+MIN_OFFSET_GAIN: float = 0.01
 
 
 def fit_logit_offsets(probs: np.ndarray, targets: Sequence[BEVTarget]) -> tuple[list[float], list[float], list[float]]:
@@ -439,7 +442,8 @@ def fit_logit_offsets(probs: np.ndarray, targets: Sequence[BEVTarget]) -> tuple[
 
         scores = [iou(d) for d in OFFSET_GRID]
         best = int(np.argmax(scores))
-        keep = bool(t.any()) and scores[best] > iou(0.0)
+        flood = float(t.mean())  # IoU of calling every cell positive: an offset must beat it
+        keep = bool(t.any()) and scores[best] >= max(iou(0.0), flood) + MIN_OFFSET_GAIN
         offsets.append(float(OFFSET_GRID[best]) if keep else 0.0)
         before.append(iou(0.0))
         after.append(scores[best] if keep else before[-1])

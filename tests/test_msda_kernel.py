@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from bevcar.network import msda_kernel
+from bevcar.network.radar_encoder import conv3d_fast
 from bevcar.network.deform_attn import MSDeformAttn, ms_deform_attn_core, ms_deform_attn_reference
 
 SHAPES = [(5, 7), (3, 4), (1, 2)]
@@ -122,3 +123,21 @@ def test_unknown_mode_is_an_error(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv(msda_kernel.ENV_VAR, "fast")
     with pytest.raises(ValueError, match="not one of auto, kernel, reference"):
         msda_kernel.mode()
+
+
+def test_radar_conv3d_on_onednn_matches_the_module_forward_and_backward() -> None:
+    """The radar 3-D convolutions are forced onto oneDNN on the CPU (PyTorch's size rule sends
+    the thin tiny maps to slow_conv3d): values and gradients must equal the module's own path."""
+    torch.manual_seed(0)
+    conv = torch.nn.Conv3d(6, 5, 3, stride=(2, 1, 1), padding=(0, 1, 1))
+    x = torch.randn(1, 6, 4, 9, 7)
+    grads = []
+    for fn in (conv, lambda t: conv3d_fast(conv, t)):
+        conv.zero_grad()
+        xi = x.clone().requires_grad_(True)
+        out = fn(xi)
+        (out * torch.linspace(-1, 1, out.numel()).view(out.shape)).sum().backward()
+        grads.append((out.detach().contiguous(), xi.grad.contiguous(), conv.weight.grad.clone(), conv.bias.grad.clone()))
+    assert grads[0][0].shape == (1, 5, 1, 9, 7)
+    for got, want in zip(grads[1], grads[0]):
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)

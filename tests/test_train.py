@@ -111,3 +111,8 @@ def test_logit_offsets_move_a_well_ranked_thin_class_onto_the_threshold() -> Non
     assert before[7] == 0.0 and after[7] == 1.0 and 0 < offsets[7] <= 1.0
     assert offsets[0] == 0.0 and before[0] == after[0] == 1.0
     assert offsets[1] == 0.0 and after[1] == 0.0  # a class absent from the targets is left alone
+    # a class the network does not rank: flooding the grid buys no more than calling every cell positive
+    probs2 = np.stack(probs).copy()
+    probs2[:, 4] = rng.uniform(0.02, 0.12, probs2[:, 4].shape)
+    offsets2, before2, after2 = fit_logit_offsets(probs2, targets)
+    assert offsets2[4] == 0.0 and after2[4] == before2[4] == 0.0

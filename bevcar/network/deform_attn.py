@@ -228,6 +228,8 @@ def softmax_last(x: torch.Tensor) -> torch.Tensor:
     """
     if x.shape[-1] > 16 or x.device.type != "cpu":
         return x.softmax(-1)
+    if x.dtype in (torch.bfloat16, torch.float16):
+        x = x.float()  # as autocast runs softmax: in float32
     e = (x - x.amax(-1, keepdim=True)).exp()
     return e / e.sum(-1, keepdim=True)
 

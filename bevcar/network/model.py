@@ -248,16 +248,19 @@ class BEVCar(nn.Module):
 
         samples = self._cached("lift-yzx", (pix_T_cams, cam0_T_camXs), (Hf, Wf, H, W), build)
         feats = init_map.view(B, S, C, Hf, Wf)
-        numer = init_map.new_zeros(B, C, Y * Z * X)
-        denom = init_map.new_zeros(B, C, Y * Z * X)
+        # Accumulate in at least float32: under autocast the map is bf16 but grid_sample runs fp32.
+        acc_dtype = torch.promote_types(init_map.dtype, torch.float32)
+        numer = init_map.new_zeros(B, C, Y * Z * X, dtype=acc_dtype)
+        denom = init_map.new_zeros(B, C, Y * Z * X, dtype=acc_dtype)
         for b in range(B):
             for s in range(S):
                 idx, g = samples[b * S + s]
                 if idx.numel() == 0:
                     continue
                 v = F.grid_sample(feats[b, s][None], g.view(1, 1, -1, 2), align_corners=False)[0, :, 0]
+                v = v.to(acc_dtype)
                 numer[b].index_add_(1, idx, v)
-                denom[b].index_add_(1, idx, (v != 0).to(v.dtype))
+                denom[b].index_add_(1, idx, (v != 0).to(acc_dtype))
         # numer / (1e-6 + denom), in place: the same quotients without two more full-grid tensors.
         return numer.div_(denom.add_(1e-6)).view(B, C * Y, Z, X)
 
