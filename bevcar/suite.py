@@ -91,6 +91,7 @@ from sim.closedloop.perception import PerceptionProvider, make_provider
 from sim.closedloop.planner import Planner, PlannerConfig
 from sim.closedloop.recorder import EpisodeRecorder
 from sim.closedloop.surrogate import SurrogatePEM
+from sim.closedloop.surrogate.profiles import resolve_profile
 
 PROG = "python -m bevcar.suite"
 
@@ -684,6 +685,8 @@ def build_specs(args: argparse.Namespace) -> list[EpisodeSpec]:
     some by name. A plain suite runs the command line's perception; its oracle reference episodes
     are listed first.
     """
+    # the command line's profile is checked even where no cell uses it: a typo must not run a suite
+    resolve_profile(args.profile, args.profiles)
     try:
         scns = load_suite(args.suite)
         seeds = list(range(args.seeds)) if args.seeds is not None else suite_seeds(args.suite)

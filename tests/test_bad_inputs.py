@@ -316,32 +316,32 @@ CASES: list[Case] = [
     C("suite-seeds-0", "suite", [*SUITE, "--seeds", "0"], "--seeds"),
     C("suite-executor-unknown", "suite", [*SUITE, "--executor", "mpi"], "unknown executor"),
     C("suite-perception-every-0", "suite", [*SUITE, "--perception-every", "0"], "--perception-every"),
-    C("suite-profile-unknown", "suite", [*SUITE, "--profile", "lidar"], "profile", pending="bevcar/suite.py: --profile is not validated when the suite's cells take no surrogate profile (runs the suite)"),
+    C("suite-profile-unknown", "suite", [*SUITE, "--profile", "lidar"], "profile"),
     C("suite-checkpoint-missing", "suite", [*SUITE, "--checkpoint", "{in}/missing.pt"], "checkpoint not found"),
     C("suite-corruption-unknown", "suite", [*SUITE, "--perception", "network", "--corruption", "nope"], "nope"),
     C("suite-corruption-surrogate", "suite", [*SUITE, "--perception", "surrogate", "--corruption", "snow"], "surrogate"),
     C("suite-corruption-seed-negative", "suite", [*SUITE, "--corruption-seed", "-1"], "--corruption-seed"),
     # --- the gym environment (sim.closedloop.env) ------------------------------------------------
-    C("env-perception-unknown", "env", [{"perception": "lidar"}, CONSTRUCT], "unknown perception 'lidar'", pending="sim/closedloop/perception.make_provider raises a bare ValueError, not a BoundaryError"),
-    C("env-perception-network-by-name", "env", [{"perception": "network"}, CONSTRUCT], "NetworkProvider", pending="sim/closedloop/perception.make_provider raises a bare ValueError, not a BoundaryError"),
+    C("env-perception-unknown", "env", [{"perception": "lidar"}, CONSTRUCT], "unknown perception 'lidar'"),
+    C("env-perception-network-by-name", "env", [{"perception": "network"}, CONSTRUCT], "NetworkProvider"),
     C("env-observation-unknown", "env", [{"observation": "pixels"}, CONSTRUCT], "observation"),
     C("env-action-mode-unknown", "env", [{"action": "throttle"}, CONSTRUCT], "'steer' or 'curvature'"),
     C("env-perception-every-0", "env", [{"perception_every": 0}, CONSTRUCT], "perception_every"),
     C("env-render-mode-unknown", "env", [{"render_mode": "human"}, CONSTRUCT], "render_mode"),
     C("env-corruption-not-stream", "env", [{"corruption": "rain"}, CONSTRUCT], "CorruptionStream"),
-    C("env-image-size-unknown", "env", [{"observation": "sensors", "image_size": "huge"}, CONSTRUCT], "image_size", pending="sim/closedloop/env.py: an unknown image_size is a KeyError, not a BoundaryError naming the sizes"),
+    C("env-image-size-unknown", "env", [{"observation": "sensors", "image_size": "huge"}, CONSTRUCT], "image_size"),
     C("env-scenario-unknown", "env", [{"scenario": "nope"}, RESET], "'nope' not found"),
     C("env-scenario-bad-yaml", "env", [{"scenario": "{in}/syntax.yaml"}, RESET], "not valid YAML"),
     C("env-scenario-missing-net", "env", [{"scenario": "{in}/missing_net.yaml"}, RESET], "not found"),
     C("env-highway-env-unknown", "env", [{"scenario": "highway-env:nope"}, RESET], "nope"),
-    C("env-action-nan", "env", [{}, [NAN, 0.0]], SPACE, pending="sim/closedloop/env.py: step() must check the action against action_space before the reset check"),
-    C("env-action-inf", "env", [{}, np.array([0.0, np.inf], np.float32)], "finite", pending="sim/closedloop/env.py: step() must check the action against action_space before the reset check"),
-    C("env-action-shape-3", "env", [{}, [0.1, 0.0, 0.0]], SPACE, pending="sim/closedloop/env.py: step() must check the action against action_space before the reset check"),
-    C("env-action-shape-1x2", "env", [{}, [[0.1, 0.0]]], "shape (1, 2)", pending="sim/closedloop/env.py: step() must check the action against action_space before the reset check"),
-    C("env-action-scalar", "env", [{}, 0.5], SPACE, pending="sim/closedloop/env.py: step() must check the action against action_space before the reset check"),
-    C("env-action-string", "env", [{}, "accelerate"], SPACE, pending="sim/closedloop/env.py: step() must check the action against action_space before the reset check"),
-    C("env-action-none", "env", [{}, None], SPACE, pending="sim/closedloop/env.py: step() must check the action against action_space before the reset check"),
-    C("env-action-dict", "env", [{}, {"accel": 1.0}], SPACE, pending="sim/closedloop/env.py: step() must check the action against action_space before the reset check"),
+    C("env-action-nan", "env", [{}, [NAN, 0.0]], SPACE),
+    C("env-action-inf", "env", [{}, np.array([0.0, np.inf], np.float32)], "finite"),
+    C("env-action-shape-3", "env", [{}, [0.1, 0.0, 0.0]], SPACE),
+    C("env-action-shape-1x2", "env", [{}, [[0.1, 0.0]]], "shape (1, 2)"),
+    C("env-action-scalar", "env", [{}, 0.5], SPACE),
+    C("env-action-string", "env", [{}, "accelerate"], SPACE),
+    C("env-action-none", "env", [{}, None], SPACE),
+    C("env-action-dict", "env", [{}, {"accel": 1.0}], SPACE),
 ]
 
 
@@ -444,7 +444,6 @@ def test_bad_input(case: Case, inputs: Path, tmp_path: Path, capsys: pytest.Capt
     assert not out.exists(), f"{out} was created although the input was refused"
 
 
-@pytest.mark.xfail(strict=True, reason="sim/closedloop/env.py does not validate actions yet")
 def test_nan_action_leaves_the_ego_as_it_was() -> None:
     """Through gym.make, after a real reset: a NaN action raises and the world does not step."""
     env = gym.make("sim.closedloop.env:bevcar/SumoDrive-v0", scenario="highway", duration_s=5.0)

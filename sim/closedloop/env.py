@@ -185,6 +185,8 @@ class SumoDriveEnv(gym.Env):
         if observation == "bev":
             self.observation_space = spaces.Box(0.0, 1.0, (len(OUTPUT_CHANNELS), self.grid.Z, self.grid.X), np.float32)
         else:
+            if image_size not in IMAGE_SIZES:
+                raise UsageError(f"image_size {image_size!r} is unknown; use one of {sorted(IMAGE_SIZES)}")
             h, w = IMAGE_SIZES[image_size]
             self.observation_space = spaces.Dict(
                 {
@@ -414,6 +416,7 @@ class SumoDriveEnv(gym.Env):
 
     def step(self, action: NDArray[np.floating]) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         """Apply the action for one step (0.1 s); see the module docstring for reward and ends."""
+        action = self._checked_action(action)
         self._check_steppable()
         prev_s_m, signals_before = self.s_ego_m, self._signal_chars_cache
         state = self._simulate(action)
@@ -424,6 +427,20 @@ class SumoDriveEnv(gym.Env):
         self._observe(state)
         info = self._info(end_reason=reason, rewards=rewards)
         return self._obs(), float(sum(rewards.values())), terminated, truncated, info
+
+    def _checked_action(self, action: Any) -> NDArray[np.float32]:
+        """The action as a finite float32 (2,) array; anything else is refused before the world
+        moves (a NaN would otherwise take the ego from motorway speed to 0 in one step)."""
+        space = self.action_space
+        try:
+            a = np.asarray(action, dtype=np.float32)
+        except (TypeError, ValueError):
+            raise UsageError(f"action {action!r} is not numeric; the action space {space} takes two finite values") from None
+        if a.shape != space.shape:
+            raise UsageError(f"action has shape {a.shape}; the action space {space} takes shape {space.shape}")
+        if not np.isfinite(a).all():
+            raise UsageError(f"action {a.tolist()} is not finite; the action space {space} takes finite values (clipped to [-1, 1])")
+        return a
 
     def _check_steppable(self) -> None:
         if self.world is None or self.state is None:

@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bevcar.contract import CONDITIONS, BEVTarget, SensorFrame
+from bevcar.contract.errors import UsageError
 from sim.closedloop.surrogate import SurrogatePEM, load_params
 from sim.world.state import WorldState
 
@@ -124,8 +125,8 @@ def make_provider(spec: Any = "oracle", **kwargs: Any) -> PerceptionProvider:
         allowed = {"condition", "profile", "params", "profiles"}
         return SurrogateProvider(**{k: v for k, v in kwargs.items() if k in allowed})
     if spec == "network":
-        raise ValueError(
+        raise UsageError(
             "perception='network' needs torch: build bevcar.perception.NetworkProvider(config, "
             "checkpoint) and pass the instance as perception="
         )
-    raise ValueError(f"unknown perception {spec!r}; use one of {PERCEPTION_MODES}")
+    raise UsageError(f"unknown perception {spec!r}; use one of {PERCEPTION_MODES}")
