@@ -14,7 +14,7 @@ with no usable history is returned unchanged and the fallback is logged in ``met
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import cv2
 import numpy as np
@@ -265,11 +265,19 @@ def lens_dirt_images(
 
 def lens_dirt(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
     """Dirt / mud on every lens with independent masks (F4)."""
-    name = "lens_dirt"
-    rngs = [
-        make_rng(ctx.seed, name, frame.frame_id, c) for c in CAMERA_NAMES[: frame.images.shape[0]]
-    ]
-    imgs = lens_dirt_images(frame.images, severity, rngs)
+    return _per_lens(frame, severity, ctx, "lens_dirt", lens_dirt_images)
+
+
+def _per_lens(
+    frame: SensorFrame,
+    severity: int,
+    ctx: Context,
+    name: str,
+    images_fn: Callable[[NDArray[np.uint8], int, list[np.random.Generator]], NDArray[np.uint8]],
+) -> SensorFrame:
+    """Apply a lens corruption with one generator per camera (independent masks per lens)."""
+    rngs = [make_rng(ctx.seed, name, frame.frame_id, c) for c in CAMERA_NAMES[: frame.images.shape[0]]]
+    imgs = images_fn(frame.images, severity, rngs)
     return frame.replace(images=imgs, meta=record(frame, name, severity, ctx.seed))
 
 
@@ -313,12 +321,7 @@ def lens_water_images(
 
 def lens_water(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
     """Water drops on every lens (F4)."""
-    name = "lens_water"
-    rngs = [
-        make_rng(ctx.seed, name, frame.frame_id, c) for c in CAMERA_NAMES[: frame.images.shape[0]]
-    ]
-    imgs = lens_water_images(frame.images, severity, rngs)
-    return frame.replace(images=imgs, meta=record(frame, name, severity, ctx.seed))
+    return _per_lens(frame, severity, ctx, "lens_water", lens_water_images)
 
 
 # --- F5 extrinsic miscalibration ----------------------------------------------------------------
