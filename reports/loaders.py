@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from bevcar.contract import records
+from bevcar.contract import CONDITIONS, records
 from metrics.iou import IoUAccumulator
 from metrics.robustness import mce, mean_relative_drop, mrr, relative_drop
 from reports import ReportError
@@ -394,9 +394,12 @@ class Episode:
             return self.perception
         if model.startswith(f"{self.perception}:"):
             parts = model.split(":")
-            return (
-                ":".join(parts[:2]) if self.perception == "surrogate" and len(parts) > 2 else model
-            )
+            if self.perception == "surrogate" and len(parts) > 2:
+                # the profile name may hold colons (paper:bevcar, measured:tiny:night@3): cut at
+                # the condition, the first part after the profile that names one
+                cut = next((i for i in range(2, len(parts)) if parts[i] in CONDITIONS), len(parts))
+                return ":".join(parts[:cut])
+            return model
         return f"{self.perception} ({model})"
 
     @property
