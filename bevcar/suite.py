@@ -458,20 +458,29 @@ def latest_records(recs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return list(latest.values())
 
 
-def summarize(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One row per cell, oracle first, then cells in the order they first appear; deterministic."""
+def summarize(records: list[dict[str, Any]], by_scenario: bool = False) -> list[dict[str, Any]]:
+    """One row per cell (per (cell, scenario) with ``by_scenario``), oracle first, then cells in the
+    order they first appear, scenarios sorted; deterministic."""
     groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
     for r in latest_records(records):
         key = (r["perception"], str(r.get("model", "")), r["corruption"], r["severity"], episode_key(r)[0])
+        key += (str(r["scenario"]),) if by_scenario else ()
         groups.setdefault(key, []).append(r)
-    first = {k: i for i, k in enumerate(groups)}
+    first = {k[:5]: i for i, k in reversed(list(enumerate(groups)))}
     rows = []
-    for key in sorted(groups, key=lambda k: (k[0] != "oracle", first[k])):
+    for key in sorted(groups, key=lambda k: (k[0] != "oracle", first[k[:5]], k[5:])):
         eps = sorted(groups[key], key=lambda r: (r["scenario"], r["seed"]))
         row = {"cell": key[4], "perception": key[0], "model": key[1], "corruption": key[2], "severity": key[3]}
+        if by_scenario:
+            row["scenario"] = key[5]
         row.update(aggregate(eps))
         rows.append(_jsonable(row))
     return rows
+
+
+def write_by_scenario(records: list[dict[str, Any]], out_dir: Path) -> None:
+    """by_scenario.{md,csv,tex}: the summary split per scenario (which scenario a cell fails on)."""
+    write_table(dose_response_table(summarize(records, by_scenario=True)), out_dir, "by_scenario")
 
 
 def ci_text(value: Any, ci: Any, decimals: int, scale: float = 1.0) -> str:
@@ -583,8 +592,10 @@ def run_suite(
                 records.append(path, recs)
                 refs.update(_oracle_refs(recs))
                 _log_episode(log, spec, recs[-1])
-        rows = summarize(records.read(path).records)
+        recs = records.read(path).records
+        rows = summarize(recs)
         md = write_summary(rows, out_dir)
+        write_by_scenario(recs, out_dir)
     log(md)
     return rows
 
@@ -811,8 +822,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.report_only:
             if not (out / "episodes.jsonl").is_file():
                 raise UsageError(f"--report-only: {out / 'episodes.jsonl'} not found; run the suite into --out first")
-            rows = summarize(records.read(out / "episodes.jsonl").records)
-            print(write_summary(rows, out))
+            recs = records.read(out / "episodes.jsonl").records
+            print(write_summary(summarize(recs), out))
+            write_by_scenario(recs, out)
             return 0
         specs = build_specs(args)
         run_suite(specs, out, resume=args.resume, executor=args.executor, address=args.address, workers=args.workers, isolate=args.isolate)

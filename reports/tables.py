@@ -394,6 +394,7 @@ def dose_response_table(rows: Sequence[Any]) -> Table:
         out.append(
             {
                 "cell": r.get("cell") or r.get("model"),
+                "scenario": r.get("scenario"),
                 "episodes": r.get("ok"),
                 "km": r.get("distance_km"),
                 "ds": _ci_cell(r, "driving_score", 1),
@@ -407,8 +408,9 @@ def dose_response_table(rows: Sequence[Any]) -> Table:
                 "iou_vehicle_dataset": r.get("iou_vehicle_dataset"),
             }
         )
+    per_scenario = any(r.get("scenario") is not None for r in rows)
     cols = [
-        Column("cell"), Column("episodes"), Column("km", decimals=1),
+        Column("cell"), *([Column("scenario")] if per_scenario else []), Column("episodes"), Column("km", decimals=1),
         Column("ds", "DS [95% CI]"), Column("rc", "RC [95% CI]"), Column("sr", "success % [95% CI]"),
         Column("coll", "coll./1000 km [95% CI]"), Column("fault", "at-fault/1000 km [95% CI]"),
         Column("phantom", "phantom/km [95% CI]"), Column("missed", "missed/km [95% CI]"),
@@ -418,11 +420,12 @@ def dose_response_table(rows: Sequence[Any]) -> Table:
     return Table(
         cols,
         out,
-        caption="Dose-response per sweep cell over ok episodes. DS, RC and success: per-episode means with 95 % "
+        caption=("Per cell and scenario" if per_scenario else "Dose-response per sweep cell")
+        + " over ok episodes. DS, RC and success: per-episode means with 95 % "
         "percentile bootstrap CIs (1000 resamples, seed 0). Collisions, at-fault collisions, phantom braking and "
         "missed obstacles: dataset-level rates (summed events over summed km) with exact Poisson (Garwood) 95 % "
         "CIs. " + _CELL_IOU_CAPTION,
-        label="tab:dose_response",
+        label="tab:by_scenario" if per_scenario else "tab:dose_response",
     )
 
 

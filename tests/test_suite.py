@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from bevcar.contract import records
-from bevcar.suite import PROG, EpisodeSpec, main, run_suite
+from bevcar.suite import PROG, EpisodeSpec, main, run_suite, summarize, write_by_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SCHEMA = (
@@ -272,3 +272,23 @@ def test_degrade_grades_vehicle_iou_and_map_iou_separately() -> None:
     maps = [iou(1.0, e) for e in (1.0, 2.0, 4.0)]
     assert all(a[1] > b[1] for a, b in zip(maps, maps[1:])), maps
     assert len({m[0] for m in maps}) == 1  # map dose leaves the vehicles untouched (separate streams)
+
+
+def test_by_scenario_table_splits_each_cell_without_losing_episodes(tmp_path: Path) -> None:
+    """The per-scenario rows of a cell hold its episodes exactly once, each with its own scenario's
+    numbers (the per-scenario oracle table is the suite's own output, not a side script)."""
+    recs = records.read(Path(__file__).parent / "fixtures" / "reports" / "suite" / "episodes.jsonl").records
+    pooled = {r["cell"]: r for r in summarize(recs)}
+    split = summarize(recs, by_scenario=True)
+    assert {r["scenario"] for r in split} == {r["scenario"] for r in recs}
+    for cell, row in pooled.items():
+        assert sum(r["ok"] for r in split if r["cell"] == cell) == row["ok"]
+    one = split[0]
+    mine = [r for r in recs if r["scenario"] == one["scenario"] and r["perception"] == one["perception"]
+            and r["status"] == "ok" and str(r.get("model", "")) == one["model"] and r["corruption"] == one["corruption"]]
+    assert one["ok"] == len(mine)
+    assert one["driving_score"] == pytest.approx(float(np.mean([r["driving_score"] for r in mine])))
+    write_by_scenario(recs, tmp_path)
+    md = (tmp_path / "by_scenario.md").read_text()
+    assert "Per cell and scenario" in md and all(s in md for s in {r["scenario"] for r in recs})
+    assert (tmp_path / "by_scenario.csv").is_file() and (tmp_path / "by_scenario.tex").is_file()
