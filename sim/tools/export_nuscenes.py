@@ -369,16 +369,7 @@ def check_out(out_dir: Path, version: str, overwrite: bool) -> None:
 def _prepare_out(out_dir: Path, version: str, overwrite: bool) -> None:
     """Create ``out_dir``; refuse to write over an existing export unless ``overwrite``."""
     check_out(out_dir, version, overwrite)
-    if (out_dir / version).exists():
-        if not overwrite:
-            raise ExportError(
-                f"{str(out_dir / version)!r} exists: pass overwrite=True (--overwrite) or another --out"
-            )
-        if not (out_dir / _MARKER).exists():
-            raise ExportError(
-                f"{str(out_dir)!r} holds a {version} folder that this exporter did not write: "
-                "refusing to delete it; choose another --out"
-            )
+    if (out_dir / version).exists():  # check_out passed: overwrite is set and the folder is ours
         for sub in (version, "samples", "sweeps", "maps"):
             if (out_dir / sub).exists():
                 shutil.rmtree(out_dir / sub)
