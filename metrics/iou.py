@@ -144,19 +144,23 @@ def _vehicle_counts(
     gt: NDArray[np.bool_],
     valid: NDArray[np.bool_],
     regions: Iterable[NDArray[np.bool_] | None],
-) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """Intersections and unions (one per region, None = whole grid) of the masked vehicle."""
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+    """Intersections, unions and predicted cells (one per region, None = whole grid) of the
+    masked vehicle. The predicted count is what IoU alone hides: precision = I / P."""
     inter = pred & gt & valid
     union = (pred | gt) & valid
-    i_list, u_list = [], []
+    predv = pred & valid
+    i_list, u_list, p_list = [], [], []
     for region in regions:
         if region is None:
             i_list.append(np.count_nonzero(inter))
             u_list.append(np.count_nonzero(union))
+            p_list.append(np.count_nonzero(predv))
         else:
             i_list.append(np.count_nonzero(inter & region))
             u_list.append(np.count_nonzero(union & region))
-    return np.asarray(i_list, dtype=np.int64), np.asarray(u_list, dtype=np.int64)
+            p_list.append(np.count_nonzero(predv & region))
+    return tuple(np.asarray(v, dtype=np.int64) for v in (i_list, u_list, p_list))  # type: ignore[return-value]
 
 
 def _map_counts(
@@ -181,6 +185,10 @@ class _Sums:
         default_factory=lambda: np.zeros(1 + len(RING_NAMES), np.int64)
     )
     veh_u: NDArray[np.int64] = field(
+        default_factory=lambda: np.zeros(1 + len(RING_NAMES), np.int64)
+    )
+    #: predicted vehicle cells inside valid; None for counts stored before it was recorded
+    veh_p: NDArray[np.int64] | None = field(
         default_factory=lambda: np.zeros(1 + len(RING_NAMES), np.int64)
     )
     map_tp: NDArray[np.int64] = field(default_factory=lambda: np.zeros(_N_MAP, np.int64))
@@ -209,6 +217,10 @@ class _Sums:
         self.n_frames += other.n_frames
         self.veh_i += other.veh_i
         self.veh_u += other.veh_u
+        if self.veh_p is None or other.veh_p is None:
+            self.veh_p = None  # older counts without it: precision unknown for the merged group
+        else:
+            self.veh_p += other.veh_p
         self.map_tp += other.map_tp
         self.map_fp += other.map_fp
         self.map_fn += other.map_fn
@@ -222,6 +234,7 @@ class _Sums:
             "n_frames": self.n_frames,
             "vehicle_intersections": self.veh_i.tolist(),
             "vehicle_unions": self.veh_u.tolist(),
+            **({} if self.veh_p is None else {"vehicle_predicted": self.veh_p.tolist()}),
             "map_tp": self.map_tp.tolist(),
             "map_fp": self.map_fp.tolist(),
             "map_fn": self.map_fn.tolist(),
@@ -251,6 +264,7 @@ class _Sums:
             n_frames=int(d["n_frames"]),
             veh_i=arr("vehicle_intersections", (n_v,)),
             veh_u=arr("vehicle_unions", (n_v,)),
+            veh_p=arr("vehicle_predicted", (n_v,)) if "vehicle_predicted" in d else None,
             map_tp=arr("map_tp", (_N_MAP,)),
             map_fp=arr("map_fp", (_N_MAP,)),
             map_fn=arr("map_fn", (_N_MAP,)),
@@ -296,6 +310,8 @@ def _summary(s: _Sums) -> dict[str, Any]:
             "n_frames": 0,
             "vehicle_iou": None,
             "vehicle_iou_rings": {r: None for r in RING_NAMES},
+            "vehicle_precision": None,
+            "vehicle_precision_rings": {r: None for r in RING_NAMES},
             "map_iou": {c: None for c in MAP_CLASSES},
             "map_miou": None,
             "map_miou_official": None,
@@ -305,6 +321,10 @@ def _summary(s: _Sums) -> dict[str, Any]:
             out["oracle"] = None
         return out
     veh = [vehicle_iou_from_sums(i, u) for i, u in zip(s.veh_i, s.veh_u, strict=True)]
+    prec: list[float | None] = (
+        [None] * len(veh) if s.veh_p is None
+        else [100.0 * float(i) / float(p) if p > 0 else None for i, p in zip(s.veh_i, s.veh_p, strict=True)]
+    )
     per_class = [
         map_iou_from_sums(tp, fp, fn, s.n_frames)
         for tp, fp, fn in zip(s.map_tp, s.map_fp, s.map_fn, strict=True)
@@ -313,6 +333,8 @@ def _summary(s: _Sums) -> dict[str, Any]:
         "n_frames": s.n_frames,
         "vehicle_iou": veh[0],
         "vehicle_iou_rings": dict(zip(RING_NAMES, veh[1:], strict=True)),
+        "vehicle_precision": prec[0],
+        "vehicle_precision_rings": dict(zip(RING_NAMES, prec[1:], strict=True)),
         "map_iou": dict(zip(MAP_CLASSES, per_class, strict=True)),
         "map_miou": mean_map_iou(per_class),
         "map_miou_official": mean_map_iou(per_class, official=True),
@@ -388,7 +410,7 @@ class IoUAccumulator:
         s = _Sums.new(self.oracle)
         s.n_frames = 1
         pred_veh = _threshold(p[VEHICLE_CHANNEL], VEHICLE_THRESHOLD, strict=True)
-        s.veh_i, s.veh_u = _vehicle_counts(pred_veh, gt_veh, valid, [None, *self._rings])
+        s.veh_i, s.veh_u, s.veh_p = _vehicle_counts(pred_veh, gt_veh, valid, [None, *self._rings])
         p_map = p[:_N_MAP]
         s.map_tp, s.map_fp, s.map_fn = _map_counts(
             _threshold(p_map, MAP_THRESHOLD, strict=False), gt_map
@@ -450,7 +472,9 @@ class IoUAccumulator:
     def result(self) -> dict[str, Any]:
         """All figures in percent plus the raw sums (JSON-serialisable).
 
-        Top-level keys describe "all" frames: ``vehicle_iou``, ``vehicle_iou_rings``, ``map_iou``
+        Top-level keys describe "all" frames: ``vehicle_iou``, ``vehicle_iou_rings``,
+        ``vehicle_precision`` / ``vehicle_precision_rings`` (100 * I / predicted cells; None with
+        no predicted cell or for counts stored before predicted cells were), ``map_iou``
         (per class), ``map_miou`` (ours: mean over all 7), ``map_miou_official`` (mean over
         non-zero classes), ``map_n_nonzero`` and, with ``oracle=True``, ``oracle``. The same
         block is repeated per condition under ``conditions``. Groups without frames give None.
@@ -618,7 +642,7 @@ def frame_iou(
         if corr.shape != zx:
             raise ValueError(f"corridor mask must have shape {zx}, got {corr.shape}")
         regions.append(corr)
-    vi, vu = _vehicle_counts(pred_veh, gt_veh, valid, regions)
+    vi, vu, _ = _vehicle_counts(pred_veh, gt_veh, valid, regions)
     out: dict[str, float] = {"vehicle_iou": _frame_ratio(int(vi[0]), int(vu[0]))}
     for k, r in enumerate(RING_NAMES, start=1):
         out[f"vehicle_iou_{r}"] = _frame_ratio(int(vi[k]), int(vu[k]))

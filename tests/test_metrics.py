@@ -482,3 +482,28 @@ def test_rows_feed_the_table_writer():
     assert rrows[-1]["drop"] == pytest.approx(100 - summary["mrr"])
     with pytest.raises(ValueError, match=r"IoUAccumulator\.result"):
         M.iou_rows({"vehicle": 1})
+
+
+def test_precision_counts_predicted_cells_per_ring_and_tolerates_older_sums():
+    z = x = 10
+    gt = np.zeros((z, x))
+    pred = np.zeros((z, x))
+    gt[5, 5] = pred[5, 5] = 1  # 0-20 m: hit
+    pred[5, 6] = 1  # 0-20 m: false positive next to it
+    gt[1, 1] = 1  # 20-35 m: miss, nothing predicted there
+    pred[0, 0] = 1  # 35-50 m (corner): false positive
+    valid = np.ones((z, x))
+    valid[0, 0] = 0  # ... but outside the valid mask: not counted
+    acc = M.IoUAccumulator(SMALL)
+    acc.update(make_probs((z, x), vehicle=pred), make_target((z, x), vehicle=gt, valid=valid), "day")
+    r = acc.result()
+    assert r["sums"]["all"]["vehicle_predicted"] == [2, 2, 0, 0]
+    assert r["vehicle_precision"] == pytest.approx(50.0)
+    assert r["vehicle_precision_rings"] == {"0-20m": pytest.approx(50.0), "20-35m": None, "35-50m": None}
+    # counts stored before predicted cells were recorded: IoU as before, precision unknown,
+    # and merging them into new counts keeps it unknown rather than silently wrong
+    old = {g: {k: v for k, v in d.items() if k != "vehicle_predicted"} for g, d in r["sums"].items()}
+    back = M.IoUAccumulator.from_result({"sums": old, "settings": r["settings"]})
+    assert back.result()["vehicle_iou"] == pytest.approx(r["vehicle_iou"])
+    assert back.result()["vehicle_precision"] is None
+    assert acc.merge(back).result()["vehicle_precision"] is None

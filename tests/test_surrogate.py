@@ -146,26 +146,29 @@ def test_shipped_profiles_record_their_fit_and_its_frames_regenerate() -> None:
             assert fit["source"]["frames"] >= MIN_FIT_FRAMES
 
 
-def _write_records(run_dir: Path, params: dict, frames: list[BEVTarget], model: str, run: str) -> None:
-    """Robustness-job records (per-frame raw IoU counts) of a 'network' that is a known PEM."""
-    pem = SurrogatePEM(params)
-    pem.reset(np.random.default_rng(99))
+def _write_records(run_dir: Path, params: dict, frames: list[BEVTarget], model: str, run: str, draws: int = 1) -> None:
+    """Robustness-job records (per-frame raw IoU counts) of a 'network' that is a known PEM,
+    ``draws`` independent passes over ``frames`` (more passes: less noise in the targets)."""
     recs = []
-    for i, t in enumerate(frames):
-        acc = IoUAccumulator()
-        acc.update(pem.apply(t), t, "day", scene="s")
-        recs.append({"model": model, "run": run, "frame_index": i, "frame_id": f"f{i}", "condition": "day", "scene": "s", "sums": acc.sums()})
+    for d in range(draws):
+        pem = SurrogatePEM(params)
+        pem.reset(np.random.default_rng(99 + d))
+        for i, t in enumerate(frames):
+            acc = IoUAccumulator()
+            acc.update(pem.apply(t), t, "day", scene="s")
+            k = d * len(frames) + i
+            recs.append({"model": model, "run": run, "frame_index": k, "frame_id": f"f{k}", "condition": "day", "scene": "s", "sums": acc.sums()})
     records.append(run_dir / "records.jsonl", recs)
 
 
 def test_fit_from_records_recovers_a_known_model_and_the_loop_loads_it(
     tmp_path: Path, small_frames: list[BEVTarget], capsys: pytest.CaptureFixture[str]
 ) -> None:
-    truth = {"miss": [0.05, 0.35, 0.75], "reach_m": {c: 22.0 for c in MAP_CLASSES}}
+    truth = {"miss": [0.05, 0.35, 0.75], "reach_m": {c: 22.0 for c in MAP_CLASSES}, "fp_rate": 3.0}
     truth["reach_m"]["drivable_area"] = 40.0
-    _write_records(tmp_path, truth, small_frames, "toy", "clean")
+    _write_records(tmp_path, truth, small_frames, "toy", "clean", draws=4)
     args = ["fit", "--from", str(tmp_path), "--scenarios", "highway", "--seed", "2000", "--episodes", "1",
-            "--frames-per-episode", "8", "--validate-scenarios", "none", "--repeats", "2", "--iters", "8"]  # fmt: skip
+            "--frames-per-episode", "8", "--validate-scenarios", "none", "--repeats", "4", "--iters", "8"]  # fmt: skip
     assert main(args) == 0
     file = tmp_path / "surrogate_profiles.json"
     prof = all_profiles(file)["measured:toy:clean"]
@@ -173,6 +176,10 @@ def test_fit_from_records_recovers_a_known_model_and_the_loop_loads_it(
     assert miss[0] < miss[1] < miss[2]
     assert abs(miss[2] - 0.75) < 0.2 and abs(miss[0] - 0.05) < 0.2
     assert abs(prof["params"]["reach_m"]["drivable_area"] - 40.0) < 5.0
+    # the records hold predicted cells, so the false-positive rate is fitted (not the fixed 0.25)
+    assert "vehicle_fp_cells" in prof["fitted_cells"] and abs(prof["params"]["fp_rate"] - 3.0) < 1.0
+    fp_row = next(r for r in prof["report"] if r["cell"] == "vehicle FP cells / frame")
+    assert abs(fp_row["fit"] - fp_row["target"]) < 0.1 * fp_row["target"]
     assert [r["fit_goal"] for r in prof["report"][:3]] == [r["target"] for r in prof["report"][:3]]
     capsys.readouterr()
     assert main(["validate", "--profiles", str(file), "--profile", "measured:toy:clean"]) == 0

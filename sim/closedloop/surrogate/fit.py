@@ -43,6 +43,11 @@ MISS_RANGE = (0.0, 1.0)
 MISS_SCALE_RANGE = (0.2, 3.0)
 REACH_RANGE_M = (0.0, 90.0)
 MAP_SCALE_RANGE = (0.2, 2.0)
+#: False-positive blobs per frame (measured profiles; the network may over-predict a lot).
+FP_RATE_RANGE = (0.0, 256.0)
+#: Rounds of (false positives given misses, then misses given false positives): the false-positive
+#: cell count depends on the misses only through the shifted blobs, so a few rounds settle both.
+FP_ROUNDS = 3
 #: Measured profiles: reach of a map class the fit frames do not hold (nothing to fit it to).
 ABSENT_REACH_M = 30.0
 
@@ -118,11 +123,17 @@ def check_frames(targets: Sequence[BEVTarget], what: str) -> None:
 def iou_table(acc: IoUAccumulator) -> dict[str, float]:
     """The cells a fit matches, from an accumulator's result (percent): ``vehicle``,
     ``vehicle_<ring>``, ``map`` (official mean over non-zero classes, as the paper's map
-    figures) and ``map_<class>``."""
+    figures), ``map_<class>`` and, where the counts hold predicted cells, ``vehicle_fp_cells``
+    (predicted vehicle cells outside the GT, inside valid, per frame: what precision hides
+    behind an IoU) and ``vehicle_precision``."""
     res = acc.result()
     out = {"vehicle": float(res["vehicle_iou"] or 0.0)}
     for name in RING_NAMES:
         out[f"vehicle_{name}"] = float(res["vehicle_iou_rings"][name] or 0.0)
+    s = acc.sums()["all"]
+    if "vehicle_predicted" in s and s["n_frames"]:
+        out["vehicle_fp_cells"] = (s["vehicle_predicted"][0] - s["vehicle_intersections"][0]) / s["n_frames"]
+        out["vehicle_precision"] = float(res["vehicle_precision"] or 0.0)
     out["map"] = float(res["map_miou_official"] or 0.0)
     for c in MAP_CLASSES:
         out[f"map_{c}"] = float(res["map_iou"][c] or 0.0)
@@ -184,15 +195,17 @@ def _fit_rings_and_reach(
     reach_cells: Sequence[str],
     reach_goals: Sequence[float],
     fs: FitSettings,
+    base: dict[str, Any] | None = None,
 ) -> tuple[list[float], list[float]]:
     """Ring miss rates and map reach parameters in one simultaneous bisection.
 
     ``reach_of`` turns the reach unknowns into the per-class ``reach_m``; ``reach_cells`` are the
-    IoU cells they are fitted to. Vehicles and map draw separately, so the two groups do not
-    disturb each other; between rings the cross-talk (blobs straddling a ring edge) is small.
+    IoU cells they are fitted to; ``base``: other parameters held fixed (e.g. ``fp_rate``).
+    Vehicles and map draw separately, so the two groups do not disturb each other; between
+    rings the cross-talk (blobs straddling a ring edge) is small.
     """
     def fn(x: list[float]) -> list[float]:
-        ev = evaluate({"miss": x[:3], "reach_m": reach_of(x[3:])}, targets, fs.seed, fs.repeats)
+        ev = evaluate({**(base or {}), "miss": x[:3], "reach_m": reach_of(x[3:])}, targets, fs.seed, fs.repeats)
         return [ev[f"vehicle_{r}"] for r in RING_NAMES] + [ev[n] for n in reach_cells]
 
     x = bisect_many(
@@ -246,8 +259,14 @@ def fit_paper(name: str, targets: Sequence[BEVTarget], fs: FitSettings) -> dict[
 
 
 def fit_measured(table: dict[str, float], targets: Sequence[BEVTarget], fs: FitSettings) -> dict[str, Any]:
-    """A measured profile: ring misses to the network's ring IoUs and one reach per map class to
-    the network's class IoUs (a class absent from the fit frames gets ``ABSENT_REACH_M``)."""
+    """A measured profile: ring misses to the network's ring IoUs, one reach per map class to
+    the network's class IoUs (a class absent from the fit frames gets ``ABSENT_REACH_M``) and,
+    when the records hold predicted cells, ``fp_rate`` to the network's false-positive vehicle
+    cells per frame (else ``fp_rate`` stays the fixed assumption and the profile says so).
+
+    Why the false positives matter: two networks with the same IoU can miss vehicles or
+    hallucinate them, and the planner brakes for phantoms but drives into misses.
+    """
     present = _present_classes(targets)
     names = [f"map_{c}" for c in present]
 
@@ -256,10 +275,29 @@ def fit_measured(table: dict[str, float], targets: Sequence[BEVTarget], fs: FitS
         r.update({c: float(v) for c, v in zip(present, x, strict=True)})
         return r
 
-    miss, reach = _fit_rings_and_reach(
-        targets, [table[f"vehicle_{r}"] for r in RING_NAMES], reach_of, names, [table[n] for n in names], fs,
-    )
-    return {"kind": "measured", "params": {"miss": miss, "reach_m": reach_of(reach)}, "conditions": {}, "fitted_cells": names}
+    ring_goals = [table[f"vehicle_{r}"] for r in RING_NAMES]
+    fitted = list(names)
+    params: dict[str, Any] = {}
+    miss = [0.5, 0.5, 0.5]
+    if "vehicle_fp_cells" in table:
+        fitted.append("vehicle_fp_cells")
+        for _ in range(FP_ROUNDS):
+            params["fp_rate"] = _fit_fp_rate(table["vehicle_fp_cells"], miss, targets, fs)
+            miss, reach = _fit_rings_and_reach(targets, ring_goals, reach_of, names, [table[n] for n in names], fs, params)
+    else:
+        miss, reach = _fit_rings_and_reach(targets, ring_goals, reach_of, names, [table[n] for n in names], fs)
+    params.update({"miss": miss, "reach_m": reach_of(reach)})
+    return {"kind": "measured", "params": params, "conditions": {}, "fitted_cells": fitted}
+
+
+def _fit_fp_rate(goal_cells: float, miss: list[float], targets: Sequence[BEVTarget], fs: FitSettings) -> float:
+    """``fp_rate`` whose false-positive vehicle cells per frame match ``goal_cells`` (misses held)."""
+
+    def fn(x: list[float]) -> list[float]:
+        ev = evaluate({"miss": miss, "reach_m": {c: 0.0 for c in MAP_CLASSES}, "fp_rate": x[0]}, targets, fs.seed, fs.repeats)
+        return [ev["vehicle_fp_cells"]]
+
+    return bisect_many(fn, [FP_RATE_RANGE], [goal_cells], [False], fs.iters + 4)[0]
 
 
 def _present_classes(targets: Sequence[BEVTarget]) -> list[str]:
@@ -314,6 +352,9 @@ def report_rows(profile: dict[str, Any], fit_t: Sequence[BEVTarget], val_t: Sequ
         for c in MAP_CLASSES:
             add(f"map {c}", goal[f"map_{c}"], goal[f"map_{c}"] if c in fitted else None, f"map_{c}", "any", a_day, b_day)
         add("map (official mean)", goal["map"], None, "map", "any", a_day, b_day)
+        if "vehicle_fp_cells" in goal:
+            add("vehicle FP cells / frame", goal["vehicle_fp_cells"], goal["vehicle_fp_cells"], "vehicle_fp_cells", "any", a_day, b_day)
+            add("vehicle precision", goal["vehicle_precision"], None, "vehicle_precision", "any", a_day, b_day)
     return rows
 
 

@@ -33,7 +33,8 @@ LINE_CLASSES: tuple[str, ...] = ("road_divider", "lane_divider")
 
 #: Every parameter of the model that no fit sets, with its value and why it is set by hand.
 #: The fitted ones are ``miss`` (per ring), ``miss_scale`` (per condition), ``reach_m`` (per map
-#: class; paper profiles: one scale times ``class_weight``) and ``map_scale`` (per condition).
+#: class; paper profiles: one scale times ``class_weight``), ``map_scale`` (per condition) and,
+#: for measured profiles, ``fp_rate``.
 FIXED_ASSUMPTIONS: dict[str, dict[str, Any]] = {
     "shift_cells": {
         "value": [0.35, 0.6, 0.9],
@@ -42,9 +43,10 @@ FIXED_ASSUMPTIONS: dict[str, dict[str, Any]] = {
     },
     "fp_rate": {
         "value": 0.25,
-        "reason": "false-positive blobs per frame: the paper reports IoU only and the robustness "
-        "records hold intersections and unions, not the predicted area, so precision is not "
-        "identifiable; one value for every profile, the ring miss rates absorb the difference",
+        "reason": "false-positive blobs per frame, paper profiles only: the paper reports IoU "
+        "only, so precision is not identifiable and the ring miss rates absorb the difference. "
+        "Measured profiles fit it to the network's false-positive cells per frame when their "
+        "robustness records hold predicted cells (records written before that keep this value)",
     },
     "fp_blob_cells": {
         "value": [9, 4],
