@@ -38,6 +38,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -151,6 +152,10 @@ def idm_accel(
     return cfg.a_max_mps2 * (free - (s_star / max(gap_m, 0.1)) ** 2)
 
 
+#: Planner._route_terms: the last (key, value); holding the key's path keeps its identity unique.
+_ROUTE_TERMS_CACHE: dict[str, Any] = {}
+
+
 class Planner:
     """The planner of docs/planner.md; stateful only through its lead tracker (reset per episode)."""
 
@@ -196,11 +201,7 @@ class Planner:
         path = np.asarray(route.path_ego_xy_m, dtype=np.float64)
         if len(path) < 2:
             return PlanOutput(cfg.accel_min_mps2 / 3, 0.0, math.inf, 0.0, math.inf, False, 0.0, "no path")
-        s = np.arange(len(path)) * SLICE_M
-        seg = np.diff(path, axis=0)
-        tang = np.vstack([seg, seg[-1:]])
-        tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-9)
-        normal = np.stack([-tang[:, 1], tang[:, 0]], axis=1)
+        s, normal, a_curve, curv = self._route_terms(route, path, v)
 
         horizon = min(cfg.horizon_max_m, 4.0 * v + 10.0) + self.front_offset_m
         start = self.front_offset_m + 0.5
@@ -252,7 +253,6 @@ class Planner:
         v0 = min(float(route.speed_limit_mps), math.sqrt(2.0 * cfg.sight_decel_mps2 * cfg.sight_distance_m))
         a_lead = idm_accel(v, v0, lead_gap, v_lead, cfg)
         accel, reason = a_lead, ("lead" if math.isfinite(lead_gap) else "free")
-        a_curve = self._curve_accel(path, s, v)
         if a_curve < accel:
             accel, reason = a_curve, "curve"
 
@@ -309,12 +309,33 @@ class Planner:
             accel, reason = cfg.accel_min_mps2, "emergency"
         if v < 0.05 and accel < 0:
             accel = 0.0 if reason == "free" else accel
-        # near the route end: come to a stop gently at the end
-        curv = self._pure_pursuit(path, s, v)
         return PlanOutput(
             accel, curv, lead_gap, v_lead, ttc, emergency, stop_target, reason,
             rows, cols, sl, self.front_offset_m,
         )
+
+    def _route_terms(
+        self, route: RouteView, path: NDArray[np.float64], v: float
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], float, float]:
+        """(s, normals, curve accel, pure-pursuit curvature): the parts of a plan that depend on
+        the route and the speed only, not on perception.
+
+        Why the one-entry cache: the suite plans every step twice on the same route view, once
+        on the perceived BEV and once on the GT (the shadow planner that scores phantom braking
+        and misses); these terms are the same for both, and a fifth of the planning time.
+        """
+        key = (route.path_ego_xy_m, float(v), self.cfg, self.front_offset_m)
+        hit = _ROUTE_TERMS_CACHE.get("key")
+        if hit is not None and hit[0] is key[0] and hit[1:] == key[1:]:
+            return _ROUTE_TERMS_CACHE["value"]
+        s = np.arange(len(path)) * SLICE_M
+        seg = np.diff(path, axis=0)
+        tang = np.vstack([seg, seg[-1:]])
+        tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-9)
+        normal = np.stack([-tang[:, 1], tang[:, 0]], axis=1)
+        value = (s, normal, self._curve_accel(path, s, v), self._pure_pursuit(path, s, v))
+        _ROUTE_TERMS_CACHE["key"], _ROUTE_TERMS_CACHE["value"] = key, value
+        return value
 
     def _stop_accel(self, v: float, v0: float, target_m: float, dt_s: float) -> float:
         """IDM towards a standing obstacle at the stopping target; at the target: stand still.
