@@ -183,8 +183,12 @@ class SurrogatePEM:
             if len(dr):
                 h, w = fixed("fp_blob_cells")
                 pick = rng.integers(len(dr), size=n_fp)
-                for r0, c0 in zip(dr[pick], dc[pick]):
-                    veh[max(0, r0 - h // 2) : r0 + h - h // 2, max(0, c0 - w // 2) : c0 + w - w // 2] = 1
+                # (n_fp, h, w) cells of the blobs centred on the picked drivable cells, clipped
+                rr = dr[pick][:, None, None] - h // 2 + np.arange(h)[None, :, None]
+                cc = dc[pick][:, None, None] - w // 2 + np.arange(w)[None, None, :]
+                rr, cc = np.broadcast_arrays(rr, cc)
+                ok = (rr >= 0) & (rr < Z) & (cc >= 0) & (cc < X)
+                veh[rr[ok], cc[ok]] = 1
         return veh
 
     def _map(self, target: BEVTarget) -> list[NDArray[np.uint8] | None]:
