@@ -3,11 +3,12 @@ description: >
   The corruption x severity grid of a real network in closed loop, through measured:* surrogate
   profiles fitted from a robustness run's per-frame records. Fit them first, then run with that
   file, e.g.
-    python -m bevcar.robustness --model tiny --corruption low_light,fog,radar_dropout --severity 1,3,5 --out runs/rob-grid
+    python -m bevcar.robustness --model tiny,tiny-camera-only --corruption night,fog,radar_dropout --severity 1,3,5 --frames 16 --out runs/rob-grid
     python -m sim.closedloop.surrogate fit --from runs/rob-grid
     python -m bevcar.suite sweep_measured --profiles runs/rob-grid/surrogate_profiles.json --out runs/sweep_measured --executor ray --resume
-  Same scenarios and seeds as sweep.yaml (200 episodes per cell), so the cells line up with its
-  dose-response. A profile missing from the file is refused before any episode runs (exit 2).
+  The four hazard scenarios of sweep.yaml plus the SUMO-shipped a10_motorway, 40 seeds each
+  (200 episodes per cell). Camera-only cells at the end set the paper's claim against the
+  measured profiles of the shipped camera-only network. A profile missing from the file is refused before any episode runs (exit 2).
 scenarios:
   - highway
   - stopped_vehicle
@@ -20,12 +21,14 @@ iou_every: 5
 cells:
   - {name: oracle, perception: oracle}
   - {name: tiny-clean, perception: surrogate, profile: "measured:tiny:clean"}
-  - {name: tiny-low_light@1, perception: surrogate, profile: "measured:tiny:low_light@1", corruption: low_light, severity: 1}
-  - {name: tiny-low_light@3, perception: surrogate, profile: "measured:tiny:low_light@3", corruption: low_light, severity: 3}
-  - {name: tiny-low_light@5, perception: surrogate, profile: "measured:tiny:low_light@5", corruption: low_light, severity: 5}
+  - {name: tiny-night@1, perception: surrogate, profile: "measured:tiny:night@1", corruption: night, severity: 1}
+  - {name: tiny-night@3, perception: surrogate, profile: "measured:tiny:night@3", corruption: night, severity: 3}
+  - {name: tiny-night@5, perception: surrogate, profile: "measured:tiny:night@5", corruption: night, severity: 5}
   - {name: tiny-fog@1, perception: surrogate, profile: "measured:tiny:fog@1", corruption: fog, severity: 1}
   - {name: tiny-fog@3, perception: surrogate, profile: "measured:tiny:fog@3", corruption: fog, severity: 3}
   - {name: tiny-fog@5, perception: surrogate, profile: "measured:tiny:fog@5", corruption: fog, severity: 5}
   - {name: tiny-radar_dropout@1, perception: surrogate, profile: "measured:tiny:radar_dropout@1", corruption: radar_dropout, severity: 1}
   - {name: tiny-radar_dropout@3, perception: surrogate, profile: "measured:tiny:radar_dropout@3", corruption: radar_dropout, severity: 3}
   - {name: tiny-radar_dropout@5, perception: surrogate, profile: "measured:tiny:radar_dropout@5", corruption: radar_dropout, severity: 5}
+  - {name: tiny-camera-only-clean, perception: surrogate, profile: "measured:tiny-camera-only:clean"}
+  - {name: tiny-camera-only-night@3, perception: surrogate, profile: "measured:tiny-camera-only:night@3", corruption: night, severity: 3}
