@@ -11,9 +11,9 @@ Usage::
         [--workers 2] [--no-ray] [--profile-episodes 2]
 
 Prints (1) the per-stage time of a profiled episode (SUMO step, GT raster, surrogate, planner x 2,
-recorder) as ms per step and share; (2) episodes/s in-process (1 worker) and with ``--executor
-ray --workers N`` on the same episode list (each through :func:`bevcar.suite.run_suite`, which
-writes ``episodes.jsonl`` as it goes), their ratio, the projected time for 2000 episodes, and the
+recorder) as ms per step and share; (2) episodes/s in-process (1 worker), with ``--executor ray``
+on 1 worker and on N workers, on the same episode list (each through :func:`bevcar.suite.run_suite`, which
+writes ``episodes.jsonl`` as it goes), the ratios, the projected time for 2000 episodes, and the
 load average before and after each run. The episode list is the sweep's own scenarios and
 horizon, one cell, consecutive seeds.
 """
@@ -116,10 +116,16 @@ def main(argv: list[str] | None = None) -> int:
     t1 = statistics.median(one)
     print(f"inproc (1 worker): median {t1:.1f} s -> 2000 episodes in {2000 * t1 / len(specs) / 60:.1f} min")
     if not args.no_ray:
+        # the same executor with one worker: what "one worker" means for the Ray speed-up (a Ray
+        # worker keeps to one core; in process, OpenCV may use the idle second core)
+        one_ray = [timed_run(specs, "ray", 1)[0] for _ in range(args.repeats)]
+        t1r = statistics.median(one_ray)
+        print(f"ray (1 worker): median {t1r:.1f} s -> 2000 episodes in {2000 * t1r / len(specs) / 60:.1f} min")
         two = [timed_run(specs, "ray", args.workers)[0] for _ in range(args.repeats)]
         t2 = statistics.median(two)
         print(f"ray ({args.workers} workers): median {t2:.1f} s -> 2000 episodes in {2000 * t2 / len(specs) / 60:.1f} min")
-        print(f"speed-up ray x{args.workers} / inproc x1: {t1 / t2:.2f}x (target >= 1.7x); {load()}")
+        print(f"speed-up ray x{args.workers} / ray x1: {t1r / t2:.2f}x (target >= 1.7x)")
+        print(f"speed-up ray x{args.workers} / inproc x1: {t1 / t2:.2f}x; {load()}")
     return 0
 
 

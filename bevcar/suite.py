@@ -73,6 +73,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import ray
 import yaml
@@ -348,12 +349,26 @@ def run_pair(spec: EpisodeSpec, oracle_progress_m: float | None = None) -> list[
     return out
 
 
+def _one_core() -> None:
+    """Pin a Ray worker's OpenCV thread pool to its one CPU.
+
+    Why: OpenCV starts one thread per core in every process, so N workers on N cores run N x N
+    threads that steal each other's cores (raster dilations, connected components, polygon
+    fills). Ray already sets OMP_NUM_THREADS to the worker's CPUs, which covers torch and BLAS.
+    """
+    cv2.setNumThreads(1)
+
+
 def _ray_pair(spec_dict: dict[str, Any], oracle_progress_m: float | None = None) -> list[dict[str, Any]]:
+    _one_core()
     return run_pair(EpisodeSpec(**spec_dict), oracle_progress_m)
 
 
 class _EpisodeWorker:
     """A Ray actor: one process owning (at most) one libsumo simulation at a time."""
+
+    def __init__(self) -> None:
+        _one_core()
 
     def run(self, spec_dict: dict[str, Any], oracle_progress_m: float | None = None) -> list[dict[str, Any]]:
         return run_pair(EpisodeSpec(**spec_dict), oracle_progress_m)
