@@ -1,11 +1,12 @@
 name: sweep_measured
 description: >
   The corruption x severity grid of a real network in closed loop, through measured:* surrogate
-  profiles fitted from a robustness run's per-frame records. Fit them first, then run with that
-  file, e.g.
-    python -m bevcar.robustness --model tiny,tiny-camera-only --corruption night,fog,radar_dropout --severity 1,3,5 --frames 16 --out runs/rob-grid
-    python -m sim.closedloop.surrogate fit --from runs/rob-grid
-    python -m bevcar.suite sweep_measured --profiles runs/rob-grid/surrogate_profiles.json --out runs/sweep_measured --executor ray --resume
+  profiles fitted from a robustness run's per-frame records. The shipped profile file holds them
+  for the shipped networks (docs/perception.md gives the robustness run and the fit that made
+  them), so it runs as is:
+    python -m bevcar.suite sweep_measured --out runs/sweep_measured --executor ray --resume
+  For a network of your own, fit its profiles from your robustness run and pass that file with
+  --profiles RUN/surrogate_profiles.json.
   The four hazard scenarios of sweep.yaml plus the SUMO-shipped a10_motorway, 40 seeds each
   (200 episodes per cell). Camera-only cells at the end set the paper's claim against the
   measured profiles of the shipped camera-only network. A profile missing from the file is refused before any episode runs (exit 2).
