@@ -46,7 +46,7 @@ from sim.closedloop.surrogate.fit import (
     records_tables,
     report_rows,
 )
-from sim.closedloop.surrogate.model import FIXED_ASSUMPTIONS
+from sim.closedloop.surrogate.model import FIXED_ASSUMPTIONS, fixed
 from sim.closedloop.surrogate.profiles import (
     PAPER_PROFILES,
     PAPER_TARGETS,
@@ -275,8 +275,8 @@ def rows_markdown(rows: Sequence[dict[str, Any]]) -> str:
 
 def _list(args: argparse.Namespace) -> int:
     profs = all_profiles(args.profiles)
-    print("| profile | kind | source | fit frames | miss 0-20 / 20-35 / 35-50 m | status |")
-    print("|---|---|---|---|---|---|")
+    print("| profile | kind | source | fit frames | miss 0-20 / 20-35 / 35-50 m | FP blobs / frame | status |")
+    print("|---|---|---|---|---|---|---|")
     for name in sorted(profs):
         p = profs[name]
         fit = p.get("fit", {})
@@ -284,7 +284,9 @@ def _list(args: argparse.Namespace) -> int:
         where = f"{src.get('model')} {src.get('run')} ({src.get('frames')} frames)" if "model" in src else "paper tables"
         status = "ok" if fit.get("fixed_assumptions") == fixed_fingerprint() else "stale: fixed assumptions changed, refit"
         miss = " / ".join(f"{m:.3f}" for m in p["params"]["miss"])
-        print(f"| {name} | {p['kind']} | {where} | {fit.get('fit_frames', {}).get('n_frames')} | {miss} | {status} |")
+        fp = p["params"].get("fp_rate")
+        fp_txt = f"{fp:.2f} (fitted)" if fp is not None else f"{fixed('fp_rate'):.2f} (fixed)"
+        print(f"| {name} | {p['kind']} | {where} | {fit.get('fit_frames', {}).get('n_frames')} | {miss} | {fp_txt} | {status} |")
     print("\naliases: bevcar = paper:bevcar, camera-only = paper:camera-only\n\nfixed assumptions (not fitted):\n")
     for k, v in FIXED_ASSUMPTIONS.items():
         print(f"- {k} = {json.dumps(v['value'])}: {v['reason']}")
