@@ -35,7 +35,8 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from bevcar.suite import EpisodeSpec, _parser, _ref_key, build_specs, run_episode, run_suite  # noqa: E402  (after the path set-up)
+from bevcar.contract import records  # noqa: E402  (after the path set-up)
+from bevcar.suite import EpisodeSpec, _parser, _ref_key, build_specs, run_episode, run_suite  # noqa: E402
 
 #: Stages of one closed-loop step: (label, profiled function file suffix, function name).
 STAGES: tuple[tuple[str, str, str], ...] = (
@@ -79,18 +80,32 @@ def profile_stages(spec: EpisodeSpec, n: int) -> None:
     print(f"  {'other (env bookkeeping, TTC, rules)':36s} {1000 * rest / max(steps, 1):6.2f} ms/step  {100 * rest / total:5.1f} %")
 
 
-def timed_run(specs: list[EpisodeSpec], executor: str, workers: int) -> tuple[float, int]:
-    """(wall s, ok episodes) of one suite run into a fresh folder (ray.init included)."""
+def timed_run(specs: list[EpisodeSpec], executor: str, workers: int) -> tuple[float, float]:
+    """(wall s, fixed s) of one suite run into a fresh folder (ray.init included).
+
+    ``fixed s``: the part of the wall time no episode ran in, ``wall - sum(episode wall) /
+    workers`` (Ray's start-up and worker imports, the summary, the idle tail): paid once per
+    suite run, so a 2000-episode sweep pays it once, not once per benchmark-sized batch.
+    """
     with tempfile.TemporaryDirectory() as tmp:
         before = load()
         t0 = time.perf_counter()
         # the EP reference does not change the cost: a known one keeps the oracle episodes out
         refs = {_ref_key(s.scenario, s.seed, s.duration_s): 1.0 for s in specs}
-        rows = run_suite(specs, Path(tmp), executor=executor, workers=workers, log=lambda *_: None, references_m=refs)
+        run_suite(specs, Path(tmp), executor=executor, workers=workers, log=lambda *_: None, references_m=refs)
         wall = time.perf_counter() - t0
-        ok = sum(int(r.get("ok") or 0) for r in rows)
-        print(f"  {executor:6s} x{workers}: {len(specs)} episodes in {wall:7.1f} s = {len(specs) / wall:.3f} episodes/s ({before} -> {load()})")
-        return wall, ok
+        busy = sum(float(r.get("wall_s") or 0.0) for r in records.read(Path(tmp) / "episodes.jsonl").records)
+        fixed = max(0.0, wall - busy / workers)
+        print(f"  {executor:6s} x{workers}: {len(specs)} episodes in {wall:7.1f} s = {len(specs) / wall:.3f} episodes/s, "
+              f"of which {fixed:.1f} s fixed ({before} -> {load()})")
+        return wall, fixed
+
+
+def projection(wall: float, fixed: float, n: int, total: int = 2000) -> str:
+    """Minutes for ``total`` episodes: linear in this run, and with the fixed part paid once."""
+    linear = total * wall / n / 60
+    once = (fixed + total * (wall - fixed) / n) / 60
+    return f"2000 episodes in {linear:.1f} min (linear) / {once:.1f} min (fixed part once)"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -112,19 +127,23 @@ def main(argv: list[str] | None = None) -> int:
           "each without its oracle reference (a sweep runs that once per (scenario, seed))")
     if args.profile_episodes:
         profile_stages(specs[0], args.profile_episodes)
-    one = [timed_run(specs, "inproc", 1)[0] for _ in range(args.repeats)]
-    t1 = statistics.median(one)
-    print(f"inproc (1 worker): median {t1:.1f} s -> 2000 episodes in {2000 * t1 / len(specs) / 60:.1f} min")
+    n = len(specs)
+
+    def median_run(executor: str, workers: int) -> tuple[float, float]:
+        runs = [timed_run(specs, executor, workers) for _ in range(args.repeats)]
+        wall = statistics.median(r[0] for r in runs)
+        fixed = statistics.median(r[1] for r in runs)
+        print(f"{executor} ({workers} worker{'s' if workers > 1 else ''}): median {wall:.1f} s -> {projection(wall, fixed, n)}")
+        return wall, fixed
+
+    t1, _ = median_run("inproc", 1)
     if not args.no_ray:
         # the same executor with one worker: what "one worker" means for the Ray speed-up (a Ray
         # worker keeps to one core; in process, OpenCV may use the idle second core)
-        one_ray = [timed_run(specs, "ray", 1)[0] for _ in range(args.repeats)]
-        t1r = statistics.median(one_ray)
-        print(f"ray (1 worker): median {t1r:.1f} s -> 2000 episodes in {2000 * t1r / len(specs) / 60:.1f} min")
-        two = [timed_run(specs, "ray", args.workers)[0] for _ in range(args.repeats)]
-        t2 = statistics.median(two)
-        print(f"ray ({args.workers} workers): median {t2:.1f} s -> 2000 episodes in {2000 * t2 / len(specs) / 60:.1f} min")
-        print(f"speed-up ray x{args.workers} / ray x1: {t1r / t2:.2f}x (target >= 1.7x)")
+        t1r, f1r = median_run("ray", 1)
+        t2, f2 = median_run("ray", args.workers)
+        print(f"speed-up ray x{args.workers} / ray x1: {t1r / t2:.2f}x as run, "
+              f"{(t1r - f1r) / (t2 - f2):.2f}x with the fixed part paid once (target >= 1.7x)")
         print(f"speed-up ray x{args.workers} / inproc x1: {t1 / t2:.2f}x; {load()}")
     return 0
 
