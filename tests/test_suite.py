@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from bevcar.contract import records
-from bevcar.suite import PROG, EpisodeSpec, main, run_suite, summarize, write_by_scenario
+from bevcar.suite import PROG, EpisodeSpec, _check_specs, _parser, build_specs, main, run_suite, summarize, write_by_scenario
+from scenarios import SUITE_DIR
 
 ROOT = Path(__file__).resolve().parents[1]
 SCHEMA = (
@@ -292,3 +293,11 @@ def test_by_scenario_table_splits_each_cell_without_losing_episodes(tmp_path: Pa
     md = (tmp_path / "by_scenario.md").read_text()
     assert "Per cell and scenario" in md and all(s in md for s in {r["scenario"] for r in recs})
     assert (tmp_path / "by_scenario.csv").is_file() and (tmp_path / "by_scenario.tex").is_file()
+
+
+@pytest.mark.parametrize("suite", sorted(p.stem for p in SUITE_DIR.glob("*.yaml")))
+def test_every_shipped_suite_builds_with_the_shipped_profiles(suite: str, tmp_path: Path) -> None:
+    """A shipped suite must run as is: its scenarios, cells and profiles resolve before any episode."""
+    specs = build_specs(_parser().parse_args([suite, "--out", str(tmp_path)]))
+    assert specs and len({s.label for s in specs}) >= 1
+    _check_specs(specs)
