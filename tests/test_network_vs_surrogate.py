@@ -50,7 +50,7 @@ def test_a_clear_difference_is_flagged_and_only_common_ok_episodes_count() -> No
     assert row["surrogate"]["collisions_per_100ep_events"] == 29
     assert row["agree"]["driving_score"] is False and row["agree"]["collisions_per_100ep"] is False
     assert row["agree"]["missed_per_km"] is False
-    assert row["agree"]["phantom_per_km"] is None or row["agree"]["phantom_per_km"] is True  # 0 vs 0
+    assert row["agree"]["phantom_per_km"] is True  # 0 vs 0 events: both intervals start at 0
     lo, hi = row["ds_diff"][1:]
     assert lo > 0 and row["ds_diff"][0] == pytest.approx((95.0 - 50.0 + 29 * 75.0) / 30)
     md = nvs.to_markdown([row])
