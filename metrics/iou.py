@@ -1,4 +1,4 @@
-"""BEV IoU, the one definition every part of the testbed uses (numpy only; importable without torch).
+"""BEV IoU, the one definition every part of the testbed uses (numpy and SciPy; importable without torch).
 
 Computed exactly like BEVCar's ``eval.py`` so that our numbers can be put next to the paper's
 (rules in ``docs/metrics.md``):
@@ -24,7 +24,7 @@ Robustness over a corruption suite (mCE, mRR, ...) lives in :mod:`metrics.robust
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -163,6 +163,57 @@ def _vehicle_counts(
     return tuple(np.asarray(v, dtype=np.int64) for v in (i_list, u_list, p_list))  # type: ignore[return-value]
 
 
+#: Rows of the phantom-object counts (:func:`_phantom_counts`), per region.
+PHANTOM_ROWS: tuple[str, ...] = ("blobs", "on_drivable", "cells")
+_DRIVABLE_INDEX = MAP_CLASSES.index("drivable_area")
+#: A phantom keeps this many cells (1 m on the 0.5 m grid) from every GT vehicle: closer, a blob
+#: is a vehicle's boundary error, and whether it merged with that vehicle's own (kept or missed)
+#: blob must not decide whether it counts.
+PHANTOM_CLEARANCE_CELLS = 2
+_EIGHT_NEIGHBOURS = np.ones((3, 3), dtype=bool)
+
+
+def _phantom_counts(
+    pred: NDArray[np.bool_],
+    gt: NDArray[np.bool_],
+    valid: NDArray[np.bool_],
+    drivable: NDArray[np.bool_],
+    rings: Sequence[NDArray[np.bool_]],
+) -> NDArray[np.int64]:
+    """(3, 1 + rings) phantom objects: 8-connected blobs of predicted vehicle cells (inside
+    valid) with no cell within PHANTOM_CLEARANCE_CELLS of a GT vehicle cell, counted in the
+    region (all, then each ring) of the blob's centroid cell. Rows (:data:`PHANTOM_ROWS`): blobs, blobs whose centroid lies on the GT
+    drivable area, and their cells.
+
+    Why: false-positive cells alone cannot tell one large hallucinated car from many small
+    specks, nor near from far, and a planner brakes per phantom object in its corridor.
+    """
+    from scipy import ndimage  # labelling: SciPy does it in C; not worth a hand-written pass
+
+    out = np.zeros((len(PHANTOM_ROWS), 1 + len(rings)), np.int64)
+    pv = pred & valid
+    lab, n = ndimage.label(pv, structure=_EIGHT_NEIGHBOURS)
+    if n == 0:
+        return out
+    near_gt = ndimage.binary_dilation(gt, structure=_EIGHT_NEIGHBOURS, iterations=PHANTOM_CLEARANCE_CELLS)
+    touched = np.zeros(n + 1, bool)
+    touched[lab[pv & near_gt]] = True
+    flat = lab.ravel()
+    size = np.bincount(flat, minlength=n + 1)
+    rows, cols = np.divmod(np.arange(flat.size), lab.shape[1])
+    ids = np.nonzero(~touched[1:])[0] + 1
+    if len(ids) == 0:
+        return out
+    r0 = np.rint(np.bincount(flat, weights=rows, minlength=n + 1)[ids] / size[ids]).astype(np.int64)
+    c0 = np.rint(np.bincount(flat, weights=cols, minlength=n + 1)[ids] / size[ids]).astype(np.int64)
+    road = drivable[r0, c0]
+    for k, member in enumerate([np.ones(len(ids), bool), *[ring[r0, c0] for ring in rings]]):
+        out[0, k] = np.count_nonzero(member)
+        out[1, k] = np.count_nonzero(member & road)
+        out[2, k] = int(size[ids][member].sum())
+    return out
+
+
 def _map_counts(
     pred: NDArray[np.bool_], gt: NDArray[np.bool_]
 ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
@@ -190,6 +241,10 @@ class _Sums:
     #: predicted vehicle cells inside valid; None for counts stored before it was recorded
     veh_p: NDArray[np.int64] | None = field(
         default_factory=lambda: np.zeros(1 + len(RING_NAMES), np.int64)
+    )
+    #: (3, 1 + rings) phantom objects (:func:`_phantom_counts`); None for counts stored before
+    phantoms: NDArray[np.int64] | None = field(
+        default_factory=lambda: np.zeros((len(PHANTOM_ROWS), 1 + len(RING_NAMES)), np.int64)
     )
     map_tp: NDArray[np.int64] = field(default_factory=lambda: np.zeros(_N_MAP, np.int64))
     map_fp: NDArray[np.int64] = field(default_factory=lambda: np.zeros(_N_MAP, np.int64))
@@ -221,6 +276,10 @@ class _Sums:
             self.veh_p = None  # older counts without it: precision unknown for the merged group
         else:
             self.veh_p += other.veh_p
+        if self.phantoms is None or other.phantoms is None:
+            self.phantoms = None  # likewise for phantom objects
+        else:
+            self.phantoms += other.phantoms
         self.map_tp += other.map_tp
         self.map_fp += other.map_fp
         self.map_fn += other.map_fn
@@ -235,6 +294,7 @@ class _Sums:
             "vehicle_intersections": self.veh_i.tolist(),
             "vehicle_unions": self.veh_u.tolist(),
             **({} if self.veh_p is None else {"vehicle_predicted": self.veh_p.tolist()}),
+            **({} if self.phantoms is None else {"vehicle_phantoms": self.phantoms.tolist()}),
             "map_tp": self.map_tp.tolist(),
             "map_fp": self.map_fp.tolist(),
             "map_fn": self.map_fn.tolist(),
@@ -265,6 +325,7 @@ class _Sums:
             veh_i=arr("vehicle_intersections", (n_v,)),
             veh_u=arr("vehicle_unions", (n_v,)),
             veh_p=arr("vehicle_predicted", (n_v,)) if "vehicle_predicted" in d else None,
+            phantoms=arr("vehicle_phantoms", (len(PHANTOM_ROWS), n_v)) if "vehicle_phantoms" in d else None,
             map_tp=arr("map_tp", (_N_MAP,)),
             map_fp=arr("map_fp", (_N_MAP,)),
             map_fn=arr("map_fn", (_N_MAP,)),
@@ -303,6 +364,22 @@ def mean_map_iou(per_class_iou: Iterable[float], *, official: bool = False) -> f
     return sum(vals) / len(vals)
 
 
+def _phantom_summary(s: _Sums) -> dict[str, Any] | None:
+    """Phantom objects per frame (all and per ring), their share on the drivable area and their
+    mean size in cells; None for counts stored before phantoms were recorded."""
+    if s.phantoms is None:
+        return None
+    blobs, road, cells = (s.phantoms[k].astype(float) for k in range(len(PHANTOM_ROWS)))
+    share = [float(r / b) if b > 0 else None for r, b in zip(road, blobs, strict=True)]
+    return {
+        "per_frame": float(blobs[0] / s.n_frames),
+        "per_frame_rings": {r: float(b / s.n_frames) for r, b in zip(RING_NAMES, blobs[1:], strict=True)},
+        "on_drivable": share[0],
+        "on_drivable_rings": dict(zip(RING_NAMES, share[1:], strict=True)),
+        "cells_per_blob": float(cells[0] / blobs[0]) if blobs[0] > 0 else None,
+    }
+
+
 def _summary(s: _Sums) -> dict[str, Any]:
     """IoUs (percent) of one group; None everywhere when the group saw no frame."""
     if s.n_frames == 0:
@@ -312,6 +389,7 @@ def _summary(s: _Sums) -> dict[str, Any]:
             "vehicle_iou_rings": {r: None for r in RING_NAMES},
             "vehicle_precision": None,
             "vehicle_precision_rings": {r: None for r in RING_NAMES},
+            "vehicle_phantoms": None,
             "map_iou": {c: None for c in MAP_CLASSES},
             "map_miou": None,
             "map_miou_official": None,
@@ -335,6 +413,7 @@ def _summary(s: _Sums) -> dict[str, Any]:
         "vehicle_iou_rings": dict(zip(RING_NAMES, veh[1:], strict=True)),
         "vehicle_precision": prec[0],
         "vehicle_precision_rings": dict(zip(RING_NAMES, prec[1:], strict=True)),
+        "vehicle_phantoms": _phantom_summary(s),
         "map_iou": dict(zip(MAP_CLASSES, per_class, strict=True)),
         "map_miou": mean_map_iou(per_class),
         "map_miou_official": mean_map_iou(per_class, official=True),
@@ -411,6 +490,7 @@ class IoUAccumulator:
         s.n_frames = 1
         pred_veh = _threshold(p[VEHICLE_CHANNEL], VEHICLE_THRESHOLD, strict=True)
         s.veh_i, s.veh_u, s.veh_p = _vehicle_counts(pred_veh, gt_veh, valid, [None, *self._rings])
+        s.phantoms = _phantom_counts(pred_veh, gt_veh, valid, gt_map[_DRIVABLE_INDEX], self._rings)
         p_map = p[:_N_MAP]
         s.map_tp, s.map_fp, s.map_fn = _map_counts(
             _threshold(p_map, MAP_THRESHOLD, strict=False), gt_map

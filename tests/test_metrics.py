@@ -507,3 +507,29 @@ def test_precision_counts_predicted_cells_per_ring_and_tolerates_older_sums():
     assert back.result()["vehicle_iou"] == pytest.approx(r["vehicle_iou"])
     assert back.result()["vehicle_precision"] is None
     assert acc.merge(back).result()["vehicle_precision"] is None
+
+
+def test_phantoms_are_blobs_clear_of_every_true_vehicle_counted_by_ring_road_and_size():
+    zx = (DEFAULT_GRID.Z, DEFAULT_GRID.X)
+    gt = np.zeros(zx)
+    pred = np.zeros(zx)
+    gt[100:109, 98:102] = 1
+    pred[101:110, 98:102] = 1  # the true car, shifted by a cell: not a phantom
+    pred[100:103, 103:105] = 1  # one cell beside it (within the 2-cell clearance): boundary error
+    pred[90:92, 90:92] = 1  # 0-20 m, on the road: a 4-cell phantom
+    pred[10:13, 10:13] = 1  # 35-50 m (corner), off the road: a 9-cell phantom
+    mp = np.zeros((len(MAP_CLASSES), *zx))
+    mp[0, 80:120, :] = 1  # drivable band through the centre
+    acc = M.IoUAccumulator()
+    acc.update(make_probs(zx, vehicle=pred), make_target(zx, vehicle=gt, map_=mp), "day")
+    acc.update(make_probs(zx), make_target(zx, map_=mp), "day")  # an empty second frame
+    r = acc.result()
+    assert r["sums"]["all"]["vehicle_phantoms"] == [[2, 1, 0, 1], [1, 1, 0, 0], [13, 4, 0, 9]]
+    ph = r["vehicle_phantoms"]
+    assert ph["per_frame"] == 1.0 and ph["per_frame_rings"] == {"0-20m": 0.5, "20-35m": 0.0, "35-50m": 0.5}
+    assert ph["on_drivable"] == 0.5 and ph["on_drivable_rings"]["20-35m"] is None
+    assert ph["cells_per_blob"] == 6.5
+    # older counts without phantoms: None, also after merging with new ones
+    old = {g: {k: v for k, v in d.items() if k != "vehicle_phantoms"} for g, d in r["sums"].items()}
+    back = M.IoUAccumulator.from_result({"sums": old, "settings": r["settings"]})
+    assert back.result()["vehicle_phantoms"] is None and acc.merge(back).result()["vehicle_phantoms"] is None

@@ -146,9 +146,12 @@ def test_shipped_profiles_record_their_fit_and_its_frames_regenerate() -> None:
             assert fit["source"]["frames"] >= MIN_FIT_FRAMES
 
 
-def _write_records(run_dir: Path, params: dict, frames: list[BEVTarget], model: str, run: str, draws: int = 1) -> None:
+def _write_records(
+    run_dir: Path, params: dict, frames: list[BEVTarget], model: str, run: str, draws: int = 1, drop: tuple[str, ...] = ()
+) -> None:
     """Robustness-job records (per-frame raw IoU counts) of a 'network' that is a known PEM,
-    ``draws`` independent passes over ``frames`` (more passes: less noise in the targets)."""
+    ``draws`` independent passes over ``frames`` (more passes: less noise in the targets);
+    ``drop``: count keys removed from every group (records of an older job version)."""
     recs = []
     for d in range(draws):
         pem = SurrogatePEM(params)
@@ -156,30 +159,54 @@ def _write_records(run_dir: Path, params: dict, frames: list[BEVTarget], model: 
         for i, t in enumerate(frames):
             acc = IoUAccumulator()
             acc.update(pem.apply(t), t, "day", scene="s")
+            sums = acc.sums()
+            for group in [*(sums[g] for g in ("all", "day", "rain", "night")), *sums["scenes"].values()]:
+                for key in drop:
+                    group.pop(key, None)
             k = d * len(frames) + i
-            recs.append({"model": model, "run": run, "frame_index": k, "frame_id": f"f{k}", "condition": "day", "scene": "s", "sums": acc.sums()})
+            recs.append({"model": model, "run": run, "frame_index": k, "frame_id": f"f{k}", "condition": "day", "scene": "s", "sums": sums})
     records.append(run_dir / "records.jsonl", recs)
+
+
+_FIT_ARGS = ["--scenarios", "highway", "--seed", "2000", "--episodes", "1", "--frames-per-episode", "8",
+             "--validate-scenarios", "none", "--repeats", "4", "--iters", "8"]  # fmt: skip
+
+
+def test_fit_from_older_records_fits_the_false_positive_rate(tmp_path: Path, small_frames: list[BEVTarget]) -> None:
+    """Records without phantom counts (an older job) still fit one uniform false-positive rate."""
+    truth = {"miss": [0.05, 0.35, 0.75], "reach_m": {c: 22.0 for c in MAP_CLASSES}, "fp_rate": 3.0}
+    _write_records(tmp_path, truth, small_frames, "toy", "clean", draws=4, drop=("vehicle_phantoms",))
+    assert main(["fit", "--from", str(tmp_path), *_FIT_ARGS]) == 0
+    prof = all_profiles(tmp_path / "surrogate_profiles.json")["measured:toy:clean"]
+    assert "phantoms" not in prof["params"]
+    assert "vehicle_fp_cells" in prof["fitted_cells"] and abs(prof["params"]["fp_rate"] - 3.0) < 1.0
+    fp_row = next(r for r in prof["report"] if r["cell"] == "vehicle FP cells / frame")
+    assert abs(fp_row["fit"] - fp_row["target"]) < 0.1 * fp_row["target"]
 
 
 def test_fit_from_records_recovers_a_known_model_and_the_loop_loads_it(
     tmp_path: Path, small_frames: list[BEVTarget], capsys: pytest.CaptureFixture[str]
 ) -> None:
-    truth = {"miss": [0.05, 0.35, 0.75], "reach_m": {c: 22.0 for c in MAP_CLASSES}, "fp_rate": 3.0}
+    phantoms = {"per_frame_rings": [0.5, 1.0, 2.0], "on_drivable_rings": [1.0, 0.8, 0.5], "blob_cells": 60.0}
+    truth = {"miss": [0.05, 0.35, 0.75], "reach_m": {c: 22.0 for c in MAP_CLASSES}, "phantoms": phantoms}
     truth["reach_m"]["drivable_area"] = 40.0
     _write_records(tmp_path, truth, small_frames, "toy", "clean", draws=4)
-    args = ["fit", "--from", str(tmp_path), "--scenarios", "highway", "--seed", "2000", "--episodes", "1",
-            "--frames-per-episode", "8", "--validate-scenarios", "none", "--repeats", "4", "--iters", "8"]  # fmt: skip
-    assert main(args) == 0
+    assert main(["fit", "--from", str(tmp_path), *_FIT_ARGS]) == 0
     file = tmp_path / "surrogate_profiles.json"
     prof = all_profiles(file)["measured:toy:clean"]
     miss = prof["params"]["miss"]
     assert miss[0] < miss[1] < miss[2]
     assert abs(miss[2] - 0.75) < 0.2 and abs(miss[0] - 0.05) < 0.2
     assert abs(prof["params"]["reach_m"]["drivable_area"] - 40.0) < 5.0
-    # the records hold predicted cells, so the false-positive rate is fitted (not the fixed 0.25)
-    assert "vehicle_fp_cells" in prof["fitted_cells"] and abs(prof["params"]["fp_rate"] - 3.0) < 1.0
+    # the records count phantom objects, so their rate per ring and their size are fitted
+    got = prof["params"]["phantoms"]
+    assert "phantoms_0-20m" in prof["fitted_cells"] and "fp_rate" not in prof["params"]
+    assert np.allclose(got["per_frame_rings"], phantoms["per_frame_rings"], atol=0.4)  # targets: 128 noisy frames
+    assert np.allclose(got["on_drivable_rings"], phantoms["on_drivable_rings"], atol=0.25)
+    assert abs(got["blob_cells"] - 60.0) < 12.0
+    # false-positive cells are not fitted: they follow from count x size, an independent check
     fp_row = next(r for r in prof["report"] if r["cell"] == "vehicle FP cells / frame")
-    assert abs(fp_row["fit"] - fp_row["target"]) < 0.1 * fp_row["target"]
+    assert fp_row["fit_goal"] is None and abs(fp_row["fit"] - fp_row["target"]) < 0.15 * fp_row["target"]
     assert [r["fit_goal"] for r in prof["report"][:3]] == [r["target"] for r in prof["report"][:3]]
     capsys.readouterr()
     assert main(["validate", "--profiles", str(file), "--profile", "measured:toy:clean"]) == 0
@@ -238,3 +265,28 @@ def test_unknown_profile_or_condition_through_the_provider() -> None:
     with pytest.raises(ConfigError, match="condition"):
         load_params("paper:bevcar", "snow")
     assert load_params("bevcar", "night") == load_params("paper:bevcar", "night")
+
+
+def test_phantom_draws_grow_with_their_rate_and_keep_to_their_ring_and_road(small_frames: list[BEVTarget]) -> None:
+    """Common random numbers: at a higher rate every frame holds at least the blobs it held
+    (same places), and the blobs sit in their ring, on the road at share 1, off it at share 0."""
+    from sim.closedloop.surrogate.model import _grid_geometry
+
+    ring, _ = _grid_geometry()
+    no_vehicle = {"miss": [1.0, 1.0, 1.0], "reach_m": {c: 0.0 for c in MAP_CLASSES}}
+
+    def draws(rates: list[float], share: list[float]) -> list[np.ndarray]:
+        pem = SurrogatePEM({**no_vehicle, "phantoms": {"per_frame_rings": rates, "on_drivable_rings": share, "blob_cells": 4.0}})
+        pem.reset(np.random.default_rng(5))
+        return [pem.apply(t)[7] > 0.5 for t in small_frames]
+
+    low, high = draws([0.0, 1.0, 0.0], [1.0] * 3), draws([0.0, 3.0, 0.0], [1.0] * 3)
+    assert sum(int(m.sum()) for m in low) > 0
+    for lo, hi in zip(low, high, strict=True):
+        assert not (lo & ~hi).any()  # every low-rate blob is still there
+    cells = np.concatenate([ring[hi] for hi in high])
+    assert (cells == 1).mean() > 0.85  # small blobs centred in 20-35 m (a few spill over its edge)
+    on_road = np.concatenate([t.map[0][hi] > 0 for hi, t in zip(high, small_frames, strict=True)])
+    assert on_road.mean() > 0.8  # share 1: on the drivable area
+    off = draws([0.0, 3.0, 0.0], [0.0] * 3)
+    assert np.mean([(t.map[0][m] > 0).mean() for m, t in zip(off, small_frames, strict=True) if m.any()]) < 0.2

@@ -25,8 +25,9 @@ Reward (per step, the named terms are in ``info["rewards"]``): ``progress`` =
 ``COLLISION_REWARD`` (-10) on an ego collision, ``offroad`` = ``OFFROAD_REWARD`` (-5) on leaving
 the road, ``red_light`` = ``RED_LIGHT_REWARD`` (-1) per red-light violation. Termination: success
 (route end), collision, off-road. Truncation: timeout ``L / (0.4 v_limit) + 20 s`` (time
-that a red signal or a stop sign requires the ego to wait is not counted, as for blocked) or the
-scenario duration, blocked. The rules and their thresholds are :mod:`sim.closedloop.rules`.
+that the world requires the ego to wait, judged on ground truth, is not counted, as for blocked:
+a red signal or a stop sign, a queue behind a real vehicle, real traffic at a give-way line) or
+the scenario duration, blocked. The rules and their thresholds are :mod:`sim.closedloop.rules`.
 
 Constructor options: ``perception`` ("oracle" | "surrogate" | a provider such as
 ``bevcar.perception.NetworkProvider`` | a callable, with ``perception_kwargs``), ``corruption``
@@ -395,7 +396,7 @@ class SumoDriveEnv(gym.Env):
         self.route_len_m = max(1.0, self.route.length_m - self.s_start_m)
         v_lim = float(np.mean(self.route.speed_mps))
         self.t_max_s = self.route_len_m / (TIMEOUT_SPEED_FRACTION * max(v_lim, 1.0)) + TIMEOUT_SLACK_S
-        self.required_wait_s = 0.0  # time at red signals / stop signs: not counted by the timeout
+        self.required_wait_s = 0.0  # time the world makes the ego wait: not counted by the timeout
         self.t0_s = float(state.time_s)
         self.collided = False
         self.red_violations = 0
@@ -468,7 +469,7 @@ class SumoDriveEnv(gym.Env):
         self._stopped_at.update(rules.stop_sign_halts(junctions, self.s_ego_m + front_m, state.ego.speed_mps))
         collision = bool(state.collisions)
         self.collided = self.collided or collision
-        waiting = self.stop_required_at(self.s_ego_m) is not None
+        waiting = self._wait_required(state, front_m)
         if waiting:
             self.required_wait_s += self.dt_s
         return StepEvents(
@@ -479,6 +480,29 @@ class SumoDriveEnv(gym.Env):
             offroad=rules.is_offroad(self.lat_m, state.ego.width_m, self.route.lane_width_m, self.s_ego_m, junctions),
             blocked=self._blocked.update(float(state.time_s), self.s_ego_m, waiting),
         )
+
+    def _wait_required(self, state: WorldState, front_m: float) -> bool:
+        """Whether the world makes the ego wait this step; the timeout and the blocked rule skip it.
+
+        Why: a perfect driver waits at red signals and stop signs, in a queue behind real vehicles
+        and at a give-way line while real traffic crosses. Judged on the simulator's ground truth
+        (never on perception), so a perception-made stop (phantom braking, a frozen ego) still
+        runs into the timeout.
+        """
+        if self.stop_required_at(self.s_ego_m) is not None:
+            return True
+        if state.ego.speed_mps >= rules.WAIT_SPEED_MPS or not state.vehicles:
+            return False
+        centres = np.array([v.centre_xy_m for v in state.vehicles])
+        s_front = self.s_ego_m + front_m
+        ahead = (self.route.s_m >= s_front) & (self.route.s_m <= s_front + rules.QUEUE_GAP_M)
+        if rules.queued(self.route.xy_m[ahead], centres, self.route.lane_width_m / 2.0):
+            return True
+        y = self.yield_required_at(self.s_ego_m)
+        if y is None or y[0] - front_m > rules.GIVE_WAY_RADIUS_M:
+            return False
+        speeds = np.array([math.hypot(*v.velocity_xy_mps) for v in state.vehicles])
+        return rules.give_way_busy(np.asarray(y[1]), centres, speeds)
 
     def _is_terminated(self, events: StepEvents) -> tuple[bool, str]:
         """(terminated, reason): collision before success before off-road."""

@@ -1,4 +1,4 @@
-"""Traffic rules of a closed-loop episode: collision, off-road, red light, stop signs, blocked.
+"""Traffic rules of a closed-loop episode: collision, off-road, red light, stop signs, blocked, waits.
 
 Why a module of its own: the environment (:mod:`sim.closedloop.env`) turns these verdicts into
 rewards and episode ends, and the thresholds are part of the benchmark's definition, so they are
@@ -11,6 +11,9 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Mapping, Sequence
 from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
 
 #: Signal characters (SUMO's ``getRedYellowGreenState``) that forbid entering the junction.
 RED_SIGNALS: frozenset[str] = frozenset("rR")
@@ -29,6 +32,14 @@ STOP_SPEED_MPS = 0.1
 #: waits that a red signal or a stop sign requires.
 BLOCKED_WINDOW_S = 30.0
 BLOCKED_MIN_PROGRESS_M = 1.0
+#: Below this speed (m/s) the ego counts as waiting when real traffic holds it (queue, give way).
+WAIT_SPEED_MPS = 0.5
+#: A real vehicle on the path within this distance (m) of the ego's front bumper queues it.
+QUEUE_GAP_M = 12.0
+#: At a give-way line: within this distance (m) of it, while a real vehicle moves faster than
+#: WAIT_SPEED_MPS within YIELD_ZONE_RADIUS_M (m) of the conflict point.
+GIVE_WAY_RADIUS_M = 6.0
+YIELD_ZONE_RADIUS_M = 30.0
 
 
 class Junction(Protocol):
@@ -99,3 +110,27 @@ class BlockedMonitor:
             self._hist.popleft()
         t_first, s_first = self._hist[0]
         return t_s - t_first >= BLOCKED_WINDOW_S - 1e-6 and s_m - s_first < BLOCKED_MIN_PROGRESS_M
+
+
+def queued(
+    path_ahead_xy_m: NDArray[np.floating], centres_xy_m: NDArray[np.floating], half_lane_m: float
+) -> bool:
+    """Whether a real vehicle stands on the ego's path ahead (a queue the ego must wait in).
+
+    ``path_ahead_xy_m`` (K, 2): the reference path from the ego's front bumper to QUEUE_GAP_M
+    ahead; ``centres_xy_m`` (N, 2): the other vehicles' box centres (world metres).
+    """
+    if len(path_ahead_xy_m) == 0 or len(centres_xy_m) == 0:
+        return False
+    d2 = np.sum((centres_xy_m[:, None, :] - path_ahead_xy_m[None, :, :]) ** 2, axis=2)  # (N, K)
+    return bool(np.any(d2.min(axis=1) < half_lane_m**2))
+
+
+def give_way_busy(
+    conflict_xy_m: NDArray[np.floating], centres_xy_m: NDArray[np.floating], speeds_mps: NDArray[np.floating]
+) -> bool:
+    """Whether real traffic moves through the conflict zone of a give-way junction."""
+    if len(centres_xy_m) == 0:
+        return False
+    near = np.sum((centres_xy_m - conflict_xy_m) ** 2, axis=1) < YIELD_ZONE_RADIUS_M**2
+    return bool(np.any(near & (speeds_mps > WAIT_SPEED_MPS)))

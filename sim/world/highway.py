@@ -65,6 +65,19 @@ DURATION_S: dict[str, float] = {
 #: Traffic of the intersection scenario (see HighwayWorld.__init__).
 INTERSECTION_TRAFFIC: dict[str, float] = {"initial_vehicle_count": 5, "spawn_probability": 0.25}
 _STEP_S = 0.1
+#: The ego's give-way line sits this far (m) before the intersection interior. highway-env's IDM
+#: vehicles cut the corner when they turn into the exit lane beside the ego's approach (seed 8 of
+#: intersection-v1 drove into an ego waiting 1 m before the interior); real stop lines are set
+#: back from the conflict area for the same reason.
+_GIVE_WAY_SETBACK_M = 3.0
+#: intersection-v1's junction box: |x|, |y| below its outer distance (right-turn radius 9 m +
+#: half a 4 m lane) plus a car length (a car stuck mid-turn pokes out of the interior). Another
+#: vehicle standing with its centre inside it for GRIDLOCK_S is gridlocked and removed. Measured
+#: over seeds 0-19 with the oracle ego: 20 / 20 successes at (16 m, 3 s); 19 / 20 at (13.5 m,
+#: 3 s) and at (16 m, 8 s), each one NPC gridlock. highway-env's vehicles do not wait inside the
+#: box otherwise (they queue before it), so the crossing traffic that is the hazard is untouched.
+_INTERSECTION_INTERIOR_M = 16.0
+GRIDLOCK_S = 3.0
 _ROUTE_MAX_M = 500.0
 
 
@@ -138,6 +151,8 @@ class HighwayWorld:
         self._time = 0.0
         self._route: Any = None
         self._collided = False
+        self._standing_s = {}
+        self.removed_gridlocked = 0
 
     @property
     def done(self) -> bool:
@@ -154,6 +169,8 @@ class HighwayWorld:
         self.env.reset(seed=int(seed or 0))
         self._time = 0.0
         self._collided = False
+        self._standing_s: dict[int, float] = {}
+        self.removed_gridlocked = 0
         self._static = self._build_static_map()
         self._route = None
         return self._state()
@@ -168,12 +185,46 @@ class HighwayWorld:
         delta = math.atan(2.0 * math.tan(beta))
         # highway-env's heading is clockwise in our frame: flip the steering sign
         delta = -delta
+        # highway-env lets a vehicle reverse (Vehicle.MIN_SPEED is -40 m/s); the ego only drives
+        # forward, so braking is capped at what stops it exactly within this step.
+        a = max(a, -max(float(ego.speed), 0.0) / _STEP_S)
         acc_n = float(np.clip((a - (-6.0)) / 9.0 * 2.0 - 1.0, -1.0, 1.0))
         steer_n = float(np.clip(delta / (math.pi / 4), -1.0, 1.0))
         self.env.time += 1.0 / self.env.config["policy_frequency"]
         self.env._simulate(np.array([acc_n, steer_n]))
+        ego.speed = max(float(ego.speed), 0.0)  # the action's rounding must not leave it reversing
         self._time += _STEP_S
+        if self.scenario.name == "intersection":
+            self._clear_gridlock()
         return self._state()
+
+    def _clear_gridlock(self) -> None:
+        """Remove other vehicles that have stood inside the junction interior for GRIDLOCK_S.
+
+        Why: highway-env's IDM vehicles deadlock each other inside intersection-v1 when several
+        turn into one exit at once (seeds 8 and 11 of 0-19 froze the junction for good, with the
+        oracle ego waiting outside). highway-env has no teleport; SUMO's time-to-teleport solves
+        the same problem by removing the stuck vehicle, and so does this.
+        """
+        road = self.env.road
+        ego = self.env.vehicle
+        keep = []
+        for v in road.vehicles:
+            if v is ego:
+                keep.append(v)
+                continue
+            inside = bool(np.all(np.abs(np.asarray(v.position)) < _INTERSECTION_INTERIOR_M))
+            key = id(v)
+            if inside and abs(float(v.speed)) < 0.1:
+                self._standing_s[key] = self._standing_s.get(key, 0.0) + _STEP_S
+            else:
+                self._standing_s.pop(key, None)
+            if self._standing_s.get(key, 0.0) >= GRIDLOCK_S:
+                self._standing_s.pop(key, None)
+                self.removed_gridlocked += 1
+                continue
+            keep.append(v)
+        road.vehicles = keep
 
     # --- geometry -------------------------------------------------------------------------------
 
@@ -257,7 +308,7 @@ class HighwayWorld:
         keep = s <= end + 1e-6
         width = float(net.get_lane(ego.lane_index).width_at(0.0))
         junctions = [
-            RouteJunction(float(s[k]), "", -1, False, minor=True, length_m=length)
+            RouteJunction(float(s[k]) - _GIVE_WAY_SETBACK_M, "", -1, False, minor=True, length_m=length + _GIVE_WAY_SETBACK_M)
             for k, length in give_way
             if k < len(s) and s[k] <= end
         ]

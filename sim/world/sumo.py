@@ -319,6 +319,7 @@ class SumoWorld:
         self._ego_accel_mps2 = 0.0
         self._ego_z_m = 0.0
         self._ego_lane = ""
+        self._junction_cache: dict[str, frozenset[str]] = {}
         self._ego_route: tuple[str, ...] = ()
         self._ego_active = False
         self._ego_dims = (EGO_LENGTH_M, EGO_WIDTH_M, EGO_HEIGHT_M)
@@ -450,6 +451,7 @@ class SumoWorld:
         route_m = sum(net.getEdge(e).getLength() for e in route)
         args = self._sumo_args(seed, routes)
         _claim(self)  # only now: a failure above leaves libsumo and its ownership untouched
+        self._junction_cache.clear()  # a reset may load another network
         try:
             if self._running:
                 libsumo.load(args[1:])
@@ -748,9 +750,12 @@ class SumoWorld:
         left = np.array([-fwd[1], fwd[0]])
         centres = np.array([v.centre_xy_m for v in vehicles])
         near = np.nonzero(np.sum((centres - ego_c) ** 2, axis=1) < _COLLISION_RADIUS_M**2)[0]
+        ego_nodes = self._road_junctions(libsumo.lane.getEdgeID(ego.lane_id)) if ego.lane_id else None
         out = []
         for i in near:
             v = vehicles[i]
+            if ego_nodes is not None and not self._can_meet(ego_nodes, v.vid):
+                continue  # a grade-separated crossing (bridge / underpass): the 2D boxes overlap
             other = v.corners_xy()
             if not _obb_overlap(ego_corners, other):
                 continue
@@ -773,6 +778,24 @@ class SumoWorld:
                 Collision(v.vid, at_fault, "geometry", ego.speed_mps, other_speed, v.category, kind)
             )
         return out
+
+    def _road_junctions(self, road_id: str) -> frozenset[str]:
+        """The junctions a road touches: both ends of an edge, or its own junction when internal.
+
+        SUMO networks carry no elevation for most OSM imports (the A10 interchange has none), so
+        the footprints of a bridge and the road under it overlap in 2D. Two roads that share no
+        junction never meet physically; contact between them is a grade separation, not a crash.
+        """
+        nodes = self._junction_cache.get(road_id)
+        if nodes is None:
+            nodes = frozenset((libsumo.edge.getFromJunction(road_id), libsumo.edge.getToJunction(road_id)))
+            self._junction_cache[road_id] = nodes
+        return nodes
+
+    def _can_meet(self, ego_nodes: frozenset[str], vid: str) -> bool:
+        """Whether vehicle ``vid``'s road touches one of the ego road's junctions (or is unknown)."""
+        road = libsumo.vehicle.getRoadID(vid)
+        return not road or bool(ego_nodes & self._road_junctions(road))
 
     # --- scripted events -----------------------------------------------------------------------------
 

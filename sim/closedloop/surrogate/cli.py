@@ -285,7 +285,12 @@ def _list(args: argparse.Namespace) -> int:
         status = "ok" if fit.get("fixed_assumptions") == fixed_fingerprint() else "stale: fixed assumptions changed, refit"
         miss = " / ".join(f"{m:.3f}" for m in p["params"]["miss"])
         fp = p["params"].get("fp_rate")
-        fp_txt = f"{fp:.2f} (fitted)" if fp is not None else f"{fixed('fp_rate'):.2f} (fixed)"
+        ph = p["params"].get("phantoms")
+        if ph is not None:
+            rings = " / ".join(f"{v:.2f}" for v in ph["per_frame_rings"])
+            fp_txt = f"{rings} per ring, {ph['blob_cells']:.0f} cells (fitted)"
+        else:
+            fp_txt = f"{fp:.2f} (fitted)" if fp is not None else f"{fixed('fp_rate'):.2f} (fixed)"
         print(f"| {name} | {p['kind']} | {where} | {fit.get('fit_frames', {}).get('n_frames')} | {miss} | {fp_txt} | {status} |")
     print("\naliases: bevcar = paper:bevcar, camera-only = paper:camera-only\n\nfixed assumptions (not fitted):\n")
     for k, v in FIXED_ASSUMPTIONS.items():

@@ -45,6 +45,11 @@ REACH_RANGE_M = (0.0, 90.0)
 MAP_SCALE_RANGE = (0.2, 2.0)
 #: False-positive blobs per frame (measured profiles; the network may over-predict a lot).
 FP_RATE_RANGE = (0.0, 256.0)
+#: Phantom objects per frame and ring, and cells per phantom (measured profiles); rounds of (blob
+#: size given rates, rates given size, then misses and reach given both).
+PHANTOM_RATE_RANGE = (0.0, 64.0)
+PHANTOM_ROUNDS = 2
+PHANTOM_CELLS_RANGE = (4.0, 160.0)
 #: Rounds of (false positives given misses, then misses given false positives): the false-positive
 #: cell count depends on the misses only through the shifted blobs, so a few rounds settle both.
 FP_ROUNDS = 3
@@ -125,7 +130,9 @@ def iou_table(acc: IoUAccumulator) -> dict[str, float]:
     ``vehicle_<ring>``, ``map`` (official mean over non-zero classes, as the paper's map
     figures), ``map_<class>`` and, where the counts hold predicted cells, ``vehicle_fp_cells``
     (predicted vehicle cells outside the GT, inside valid, per frame: what precision hides
-    behind an IoU) and ``vehicle_precision``."""
+    behind an IoU) and ``vehicle_precision``; where they hold phantom objects, ``phantoms`` and
+    ``phantoms_<ring>`` (per frame), ``phantom_on_drivable_<ring>`` (share; 0.5 for a ring
+    without any) and ``phantom_cells`` (mean cells per phantom)."""
     res = acc.result()
     out = {"vehicle": float(res["vehicle_iou"] or 0.0)}
     for name in RING_NAMES:
@@ -134,6 +141,14 @@ def iou_table(acc: IoUAccumulator) -> dict[str, float]:
     if "vehicle_predicted" in s and s["n_frames"]:
         out["vehicle_fp_cells"] = (s["vehicle_predicted"][0] - s["vehicle_intersections"][0]) / s["n_frames"]
         out["vehicle_precision"] = float(res["vehicle_precision"] or 0.0)
+    ph = res.get("vehicle_phantoms")
+    if ph is not None:
+        out["phantoms"] = ph["per_frame"]
+        for name in RING_NAMES:
+            out[f"phantoms_{name}"] = ph["per_frame_rings"][name]
+            share = ph["on_drivable_rings"][name]
+            out[f"phantom_on_drivable_{name}"] = 0.5 if share is None else float(share)
+        out["phantom_cells"] = float(ph["cells_per_blob"] or 0.0)
     out["map"] = float(res["map_miou_official"] or 0.0)
     for c in MAP_CLASSES:
         out[f"map_{c}"] = float(res["map_iou"][c] or 0.0)
@@ -279,7 +294,15 @@ def fit_measured(table: dict[str, float], targets: Sequence[BEVTarget], fs: FitS
     fitted = list(names)
     params: dict[str, Any] = {}
     miss = [0.5, 0.5, 0.5]
-    if "vehicle_fp_cells" in table:
+    if "phantoms_0-20m" in table:
+        fitted += [f"phantoms_{r}" for r in RING_NAMES] + ["phantom_cells"]
+        phantoms = _phantom_start(table)
+        for _ in range(PHANTOM_ROUNDS):
+            phantoms["blob_cells"] = _fit_phantom_size(table, miss, phantoms, targets, fs)
+            phantoms["per_frame_rings"] = _fit_phantom_rates(table, miss, phantoms, targets, fs)
+            params["phantoms"] = phantoms
+            miss, reach = _fit_rings_and_reach(targets, ring_goals, reach_of, names, [table[n] for n in names], fs, params)
+    elif "vehicle_fp_cells" in table:
         fitted.append("vehicle_fp_cells")
         for _ in range(FP_ROUNDS):
             params["fp_rate"] = _fit_fp_rate(table["vehicle_fp_cells"], miss, targets, fs)
@@ -298,6 +321,48 @@ def _fit_fp_rate(goal_cells: float, miss: list[float], targets: Sequence[BEVTarg
         return [ev["vehicle_fp_cells"]]
 
     return bisect_many(fn, [FP_RATE_RANGE], [goal_cells], [False], fs.iters + 4)[0]
+
+
+def _phantom_start(goal: dict[str, float]) -> dict[str, Any]:
+    """Phantom parameters before the fit: rates at the goal counts, the car-sized blob, and the
+    network's own share on the drivable area per ring (where blobs are placed, not a rate)."""
+    h, w = fixed("fp_blob_cells")
+    return {
+        "per_frame_rings": [goal[f"phantoms_{r}"] for r in RING_NAMES],
+        "on_drivable_rings": [round(goal[f"phantom_on_drivable_{r}"], 4) for r in RING_NAMES],
+        "blob_cells": float(h * w),
+    }
+
+
+def _fit_phantom_size(
+    goal: dict[str, float], miss: list[float], phantoms: dict[str, Any], targets: Sequence[BEVTarget], fs: FitSettings
+) -> float:
+    """Blob size (cells) whose phantoms have the network's mean size, rates and misses held."""
+
+    def fn(x: list[float]) -> list[float]:
+        ph = {**phantoms, "blob_cells": x[0]}
+        return [evaluate({"miss": miss, "reach_m": {c: 0.0 for c in MAP_CLASSES}, "phantoms": ph}, targets, fs.seed, fs.repeats)["phantom_cells"]]
+
+    return bisect_many(fn, [PHANTOM_CELLS_RANGE], [goal["phantom_cells"]], [False], fs.iters + 4)[0]
+
+
+def _fit_phantom_rates(
+    goal: dict[str, float], miss: list[float], phantoms: dict[str, Any], targets: Sequence[BEVTarget], fs: FitSettings
+) -> list[float]:
+    """Phantom rates per ring whose counted phantoms match the network's, size and misses held.
+
+    Counted phantoms hardly depend on the misses (a phantom is a blob more than
+    ``metrics.iou.PHANTOM_CLEARANCE_CELLS`` from every GT vehicle, kept or missed), so this and
+    the ring misses can be fitted in turn.
+    """
+
+    def fn(x: list[float]) -> list[float]:
+        ph = {**phantoms, "per_frame_rings": x}
+        ev = evaluate({"miss": miss, "reach_m": {c: 0.0 for c in MAP_CLASSES}, "phantoms": ph}, targets, fs.seed, fs.repeats)
+        return [ev[f"phantoms_{r}"] for r in RING_NAMES]
+
+    goals = [goal[f"phantoms_{r}"] for r in RING_NAMES]
+    return bisect_many(fn, [PHANTOM_RATE_RANGE] * 3, goals, [False] * 3, fs.iters + 4)
 
 
 def _present_classes(targets: Sequence[BEVTarget]) -> list[str]:
@@ -353,8 +418,13 @@ def report_rows(profile: dict[str, Any], fit_t: Sequence[BEVTarget], val_t: Sequ
             add(f"map {c}", goal[f"map_{c}"], goal[f"map_{c}"] if c in fitted else None, f"map_{c}", "any", a_day, b_day)
         add("map (official mean)", goal["map"], None, "map", "any", a_day, b_day)
         if "vehicle_fp_cells" in goal:
-            add("vehicle FP cells / frame", goal["vehicle_fp_cells"], goal["vehicle_fp_cells"], "vehicle_fp_cells", "any", a_day, b_day)
+            fp_fitted = "vehicle_fp_cells" in profile.get("fitted_cells", [])
+            add("vehicle FP cells / frame", goal["vehicle_fp_cells"], goal["vehicle_fp_cells"] if fp_fitted else None, "vehicle_fp_cells", "any", a_day, b_day)
             add("vehicle precision", goal["vehicle_precision"], None, "vehicle_precision", "any", a_day, b_day)
+        if "phantoms_0-20m" in goal:
+            for r in RING_NAMES:
+                add(f"phantoms / frame {r}", goal[f"phantoms_{r}"], goal[f"phantoms_{r}"], f"phantoms_{r}", "any", a_day, b_day)
+            add("phantom size (cells)", goal["phantom_cells"], goal["phantom_cells"], "phantom_cells", "any", a_day, b_day)
     return rows
 
 

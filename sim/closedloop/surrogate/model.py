@@ -7,7 +7,10 @@ per episode:
 * range-dependent misses: each GT vehicle blob is dropped with probability ``miss[ring]`` of the
   distance ring of its centre, times the condition's ``miss_scale``;
 * boundary noise: each kept blob is shifted by a Gaussian offset of ``shift_cells[ring]`` cells;
-* false positives: Poisson(``fp_rate``) car-sized blobs on the GT drivable area;
+* false positives: Poisson(``fp_rate``) car-sized blobs on the GT drivable area; measured
+  profiles whose records count phantom objects instead draw, per ring, Poisson(``phantoms.
+  per_frame_rings[r]``) blobs of ``phantoms.blob_cells`` cells, centred on the GT drivable area
+  with probability ``phantoms.on_drivable_rings[r]`` and off it otherwise;
 * map reach: map class c is kept only within ``reach_m[c] * map_scale`` metres (jittered per
   frame), area classes are eroded by ``erode_cells[c]`` and dividers get a random one-cell offset.
 
@@ -17,6 +20,7 @@ Which of these numbers are fitted and which are set by hand is stated in one pla
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 from typing import Any
 
@@ -34,7 +38,7 @@ LINE_CLASSES: tuple[str, ...] = ("road_divider", "lane_divider")
 #: Every parameter of the model that no fit sets, with its value and why it is set by hand.
 #: The fitted ones are ``miss`` (per ring), ``miss_scale`` (per condition), ``reach_m`` (per map
 #: class; paper profiles: one scale times ``class_weight``), ``map_scale`` (per condition) and,
-#: for measured profiles, ``fp_rate``.
+#: for measured profiles, ``fp_rate`` or (records with phantom counts) ``phantoms``.
 FIXED_ASSUMPTIONS: dict[str, dict[str, Any]] = {
     "shift_cells": {
         "value": [0.35, 0.6, 0.9],
@@ -50,7 +54,8 @@ FIXED_ASSUMPTIONS: dict[str, dict[str, Any]] = {
     },
     "fp_blob_cells": {
         "value": [9, 4],
-        "reason": "size (rows, cols) of a false-positive blob: a 4.5 m x 2 m car footprint",
+        "reason": "size (rows, cols) of a false-positive blob: a 4.5 m x 2 m car footprint "
+        "(measured profiles with phantom counts scale it to the fitted blob size, same aspect)",
     },
     "class_weight": {
         "value": {"carpark_area": 0.8, "ped_crossing": 0.8, "walkway": 0.9, "stop_line": 0.6, "road_divider": 0.8},
@@ -125,6 +130,39 @@ def _grid_geometry() -> tuple[NDArray[np.int8], NDArray[np.float32]]:
     return idx, dist_m
 
 
+def blob_shape(cells: float) -> tuple[int, int]:
+    """(rows, cols) of a false-positive blob of about ``cells`` cells, in the car's 9 : 4 aspect."""
+    h0, w0 = fixed("fp_blob_cells")
+    k = float(np.sqrt(max(cells, 1.0) / (h0 * w0)))
+    return max(1, int(round(h0 * k))), max(1, int(round(w0 * k)))
+
+
+def _poisson_inverse(u: float, lam: float) -> int:
+    """The Poisson(``lam``) count at quantile ``u`` (inverse CDF): monotone in ``lam`` for a
+    fixed ``u``, which a sampler that consumes a variable number of uniforms is not."""
+    if lam <= 0.0:
+        return 0
+    k, pmf = 0, math.exp(-lam)
+    cdf = pmf
+    while u > cdf and pmf > 0.0:
+        k += 1
+        pmf *= lam / k
+        cdf += pmf
+    return k
+
+
+def _stamp(veh: NDArray[np.uint8], r0: NDArray[np.int64], c0: NDArray[np.int64], shape: tuple[int, int]) -> None:
+    """Set (h, w) blobs centred on cells (r0, c0) of ``veh`` to 1, clipped at the grid edge."""
+    h, w = shape
+    Z, X = veh.shape
+    # (n, h, w) cells of the blobs
+    rr = r0[:, None, None] - h // 2 + np.arange(h)[None, :, None]
+    cc = c0[:, None, None] - w // 2 + np.arange(w)[None, None, :]
+    rr, cc = np.broadcast_arrays(rr, cc)
+    ok = (rr >= 0) & (rr < Z) & (cc >= 0) & (cc < X)
+    veh[rr[ok], cc[ok]] = 1
+
+
 class SurrogatePEM:
     """Apply the error model to BEV targets; ``reset`` reseeds it (per episode).
 
@@ -177,19 +215,43 @@ class SurrogatePEM:
             c2 = cc[k] + off[lab[k], 1]
             ok = (r2 >= 0) & (r2 < Z) & (c2 >= 0) & (c2 < X)
             veh[r2[ok], c2[ok]] = 1
+        if "phantoms" in p:
+            self._phantoms(target, veh)
+            return veh
         n_fp = int(rng.poisson(p["fp_rate"]))
         if n_fp:
             dr, dc = np.nonzero(target.map[0])
             if len(dr):
-                h, w = fixed("fp_blob_cells")
                 pick = rng.integers(len(dr), size=n_fp)
-                # (n_fp, h, w) cells of the blobs centred on the picked drivable cells, clipped
-                rr = dr[pick][:, None, None] - h // 2 + np.arange(h)[None, :, None]
-                cc = dc[pick][:, None, None] - w // 2 + np.arange(w)[None, None, :]
-                rr, cc = np.broadcast_arrays(rr, cc)
-                ok = (rr >= 0) & (rr < Z) & (cc >= 0) & (cc < X)
-                veh[rr[ok], cc[ok]] = 1
+                _stamp(veh, dr[pick], dc[pick], tuple(fixed("fp_blob_cells")))
         return veh
+
+    def _phantoms(self, target: BEVTarget, veh: NDArray[np.uint8]) -> None:
+        """Draw the per-ring phantom objects of a measured profile into ``veh`` (in place)."""
+        ph = self.p["phantoms"]
+        shape = blob_shape(float(ph["blob_cells"]))
+        road = target.map[0] > 0
+        # Common random numbers for the fit: per ring one uniform sets the count by inversion (so
+        # the count never falls as the rate rises) and a separate stream places the blobs (blob i
+        # lands where it would with any larger count).
+        seeds = self._rng_veh.integers(0, 2**62, size=(len(RING_NAMES), 2))
+        for k in range(len(RING_NAMES)):
+            u = np.random.default_rng(int(seeds[k, 0])).random()
+            n = _poisson_inverse(u, float(ph["per_frame_rings"][k]))
+            if n == 0:
+                continue
+            draws = np.random.default_rng(int(seeds[k, 1])).random((n, 2))  # (road?, which cell)
+            on_road = draws[:, 0] < float(ph["on_drivable_rings"][k])
+            in_ring = self._ring == k
+            for flag in (True, False):
+                sel = on_road == flag
+                if not sel.any():
+                    continue
+                rr, cc = np.nonzero(in_ring & (road if flag else ~road))
+                if len(rr) == 0:  # no such cell in this frame's ring: the other kind
+                    rr, cc = np.nonzero(in_ring)
+                pick = np.minimum((draws[sel, 1] * len(rr)).astype(np.int64), len(rr) - 1)
+                _stamp(veh, rr[pick], cc[pick], shape)
 
     def _map(self, target: BEVTarget) -> list[NDArray[np.uint8] | None]:
         """Per map class the perceived (Z, X) uint8 raster (None where the GT class is empty)."""
