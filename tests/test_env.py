@@ -132,6 +132,24 @@ def test_highway_env_scenarios_reset_with_continuous_actions(name: str) -> None:
         env.close()
 
 
+def test_highway_env_ego_brakes_to_a_standstill_and_never_reverses() -> None:
+    """highway-env lets vehicles reverse (MIN_SPEED -40 m/s); the ego only drives forward."""
+    env = SumoDriveEnv("highway-env:intersection", duration_s=5.0)
+    try:
+        env.reset(seed=0)
+        speeds = []
+        for _ in range(30):
+            env.step(env.action_from(-6.0, 0.0))
+            speeds.append(env.state.ego.speed_mps)
+        assert min(speeds) >= 0.0 and speeds[-1] == 0.0
+        s_stop = env.s_ego_m
+        for _ in range(5):
+            env.step(env.action_from(-6.0, 0.0))
+        assert env.s_ego_m == pytest.approx(s_stop, abs=1e-6)  # stands still, no creeping back
+    finally:
+        env.close()
+
+
 def test_sensor_observation_mode() -> None:
     env = SumoDriveEnv("stopped_vehicle", observation="sensors", duration_s=2.0)
     try:

@@ -130,6 +130,33 @@ def test_waiting_at_a_red_signal_does_not_creep_over_the_line() -> None:
     assert v == 0.0 and 20.0 - PlannerConfig().stop_margin_m - 0.5 <= front <= 20.0 - 0.5
 
 
+def test_pedestrian_on_the_crossing_stops_the_ego_short_of_them() -> None:
+    """The privileged pedestrian input: the ego stands pedestrian_gap_m before the pedestrian."""
+    probs = np.zeros((8, 200, 200), np.float32)
+    probs[0] = 1.0
+    pl, x, v = Planner(), 0.0, 8.0
+    for _ in range(300):
+        out = pl.plan(probs, RouteView(_straight_route().path_ego_xy_m, 14.0, pedestrian_at_m=30.0 - x), v)
+        v = max(0.0, v + out.accel_mps2 * 0.1)
+        x += v * 0.1
+    front = x + pl.front_offset_m
+    assert v == 0.0 and out.reason == "pedestrian"
+    assert 30.0 - PlannerConfig().pedestrian_gap_m - 0.5 <= front <= 30.0 - PlannerConfig().pedestrian_gap_m + 0.3
+
+
+def test_world_made_waits_queue_and_give_way_use_ground_truth() -> None:
+    from sim.closedloop import rules
+
+    path = np.stack([np.arange(0.0, 12.0, 0.5), np.zeros(24)], 1)  # 12 m of path ahead of the bumper
+    assert rules.queued(path, np.array([[6.0, 0.5]]), 1.6)  # a car in the lane ahead
+    assert not rules.queued(path, np.array([[6.0, 3.5]]), 1.6)  # in the next lane
+    assert not rules.queued(path, np.zeros((0, 2)), 1.6)
+    conflict = np.array([0.0, 0.0])
+    assert rules.give_way_busy(conflict, np.array([[20.0, 0.0]]), np.array([8.0]))  # crossing traffic
+    assert not rules.give_way_busy(conflict, np.array([[20.0, 0.0]]), np.array([0.0]))  # parked
+    assert not rules.give_way_busy(conflict, np.array([[40.0, 0.0]]), np.array([8.0]))  # far away
+
+
 def test_waiting_ego_gives_way_to_moving_traffic_only() -> None:
     route = RouteView(_straight_route().path_ego_xy_m, 14.0, yield_at_m=4.5, conflict_ego_xy_m=(12.0, 0.0))
     parked = _blob_ahead(10.0, lateral_m=8.0)  # in the 30 m zone, beside the road, not moving

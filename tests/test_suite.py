@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from bevcar.contract import records
-from bevcar.suite import PROG, EpisodeSpec, _check_specs, _parser, build_specs, main, run_suite, summarize, write_by_scenario
+from bevcar.suite import PROG, EpisodeSpec, _check_specs, _parser, build_specs, main, run_episode, run_suite, summarize, write_by_scenario
 from scenarios import SUITE_DIR
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -301,3 +301,20 @@ def test_every_shipped_suite_builds_with_the_shipped_profiles(suite: str, tmp_pa
     specs = build_specs(_parser().parse_args([suite, "--out", str(tmp_path)]))
     assert specs and len({s.label for s in specs}) >= 1
     _check_specs(specs)
+
+
+@pytest.mark.parametrize(
+    ("scenario", "seed"),
+    [
+        ("a10_motorway", 1),  # a car on the overpass at 310 m read as a lateral crash
+        ("highway-env:intersection", 8),  # highway-env's own vehicles gridlocked the junction
+        ("braunschweig_fokr", 0),  # queued behind the released car and gave way: timed out
+        ("unprotected_turn", 11),  # a pedestrian on the crossing, which BEVCar does not segment
+    ],
+)
+def test_oracle_finishes_the_episodes_that_used_to_fail(scenario: str, seed: int) -> None:
+    """Regressions of the oracle table: each of these ended in failure although the driver made
+    no mistake (analysis in docs/scenarios.md, "Oracle failures and their causes")."""
+    rec = run_episode(EpisodeSpec(scenario=scenario, seed=seed, perception="oracle"))
+    assert rec["status"] == "ok" and rec["end_reason"] == "success", rec["end_reason"]
+    assert rec["collision"] == 0

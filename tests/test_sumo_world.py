@@ -267,6 +267,20 @@ def test_at_fault_rule_follows_nuplan_classes() -> None:
     assert classify(front_x + 1.5, 0.0, 3.0, ego_v=0.0) == ("front", False)  # ego stopped
 
 
+def test_pedestrians_on_crossings_are_reported_apart(world_factory: list[SumoWorld]) -> None:
+    """The privileged pedestrian input: persons on crossing edges, a subset of all persons."""
+    w = _world(world_factory, load_scenario("unprotected_turn"))
+    w.reset(11)
+    seen = 0
+    for _ in range(300):
+        st = w.step()
+        assert len(st.pedestrians_on_crossings) <= len(st.pedestrians)
+        for p in st.pedestrians_on_crossings:
+            assert np.min(np.hypot(*(st.pedestrians - p).T)) == 0.0
+        seen += len(st.pedestrians_on_crossings)
+    assert seen > 0 and len(st.pedestrians) > 0
+
+
 def test_cut_in_and_repeated_braking_in_stop_and_go(world_factory: list[SumoWorld]) -> None:
     w = _world(world_factory, "stop_and_go")
     s = w.reset(0)
@@ -304,3 +318,15 @@ def test_hazard_events_fire_and_vary_with_the_seed(world_factory: list[SumoWorld
         assert "skipped" not in spawn
     key = lambda log: [e for e in log if "lead_brake:" in e or "spawn_lead:" in e]  # noqa: E731
     assert key(a) != key(b)  # another seed draws another gap, time and deceleration
+
+
+def test_roads_that_share_no_junction_never_collide(world_factory: list[SumoWorld]) -> None:
+    """SUMO-shipped A10 interchange (OSM, no elevation): a primary road crosses over the motorway
+    at about 320 m of the ego's route. Their boxes overlap in 2D, but they share no junction, so
+    that is a bridge, not a crash (it used to end oracle episodes as collisions there)."""
+    w = _world(world_factory, load_scenario("a10_motorway"))
+    w.reset(0)
+    assert w._road_junctions("4054057") & w._road_junctions("264308383")  # one carriageway, consecutive
+    assert not (w._road_junctions("4054057") & w._road_junctions("308396219"))  # the overpass
+    internal = next(e for e in libsumo.edge.getIDList() if e.startswith(":"))
+    assert len(w._road_junctions(internal)) == 1  # a junction's internal edge: that junction only

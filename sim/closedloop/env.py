@@ -95,6 +95,10 @@ TIMEOUT_SPEED_FRACTION = 0.4
 TIMEOUT_SLACK_S = 20.0
 #: How far ahead (m, along the path) the planner is told about stops and give-way junctions.
 STOP_LOOKAHEAD_M = 60.0
+#: Pedestrians on crossings reach the planner (privileged) within this distance (m) ahead of the
+#: front bumper and within half a lane plus PEDESTRIAN_MARGIN_M (m) of the path.
+PEDESTRIAN_LOOKAHEAD_M = 30.0
+PEDESTRIAN_MARGIN_M = 1.5
 YIELD_LOOKAHEAD_M = 50.0
 
 
@@ -303,6 +307,9 @@ class SumoDriveEnv(gym.Env):
         )
         if zones:
             view = replace(view, junction_zones_m=zones)
+        ped = self._pedestrian_ahead_m(self.state)
+        if ped is not None:
+            view = replace(view, pedestrian_at_m=ped)
         y = self.yield_required_at(self.s_ego_m)
         if y is None:
             return view
@@ -481,17 +488,45 @@ class SumoDriveEnv(gym.Env):
             blocked=self._blocked.update(float(state.time_s), self.s_ego_m, waiting),
         )
 
+    def _pedestrian_ahead_m(self, state: WorldState) -> float | None:
+        """Path distance (rear axle) of the nearest pedestrian on a crossing in the ego's path.
+
+        "In the path": within half a lane plus PEDESTRIAN_MARGIN_M of the reference path, up to
+        PEDESTRIAN_LOOKAHEAD_M ahead of the front bumper (a pedestrian about to step in front of
+        the ego counts, one on the far half of the crossing does not).
+        """
+        peds = state.pedestrians_on_crossings
+        if len(peds) == 0 or self.route is None:
+            return None
+        front_m = EGO_REAR_AXLE_TO_CENTRE_M + state.ego.length_m / 2.0
+        lo, hi = self.s_ego_m + front_m - 1.0, self.s_ego_m + front_m + PEDESTRIAN_LOOKAHEAD_M
+        ahead = np.nonzero((self.route.s_m >= lo) & (self.route.s_m <= hi))[0]
+        if len(ahead) == 0:
+            return None
+        d2 = np.sum((peds[:, None, :] - self.route.xy_m[ahead][None, :, :]) ** 2, axis=2)  # (Q, K)
+        j = np.argmin(d2, axis=1)
+        reach = self.route.lane_width_m / 2.0 + PEDESTRIAN_MARGIN_M
+        close = d2[np.arange(len(peds)), j] < reach**2
+        if not close.any():
+            return None
+        return float(self.route.s_m[ahead[j[close]]].min() - self.s_ego_m)
+
     def _wait_required(self, state: WorldState, front_m: float) -> bool:
         """Whether the world makes the ego wait this step; the timeout and the blocked rule skip it.
 
-        Why: a perfect driver waits at red signals and stop signs, in a queue behind real vehicles
-        and at a give-way line while real traffic crosses. Judged on the simulator's ground truth
+        Why: a perfect driver waits at red signals and stop signs, in a queue behind real vehicles,
+        at a give-way line while real traffic crosses and for pedestrians on a crossing. Judged on the simulator's ground truth
         (never on perception), so a perception-made stop (phantom braking, a frozen ego) still
         runs into the timeout.
         """
         if self.stop_required_at(self.s_ego_m) is not None:
             return True
-        if state.ego.speed_mps >= rules.WAIT_SPEED_MPS or not state.vehicles:
+        if state.ego.speed_mps >= rules.WAIT_SPEED_MPS:
+            return False
+        ped = self._pedestrian_ahead_m(state)
+        if ped is not None and ped - front_m < rules.GIVE_WAY_RADIUS_M:
+            return True
+        if not state.vehicles:
             return False
         centres = np.array([v.centre_xy_m for v in state.vehicles])
         s_front = self.s_ego_m + front_m

@@ -26,6 +26,8 @@ Additions needed for a < 2 % oracle collision rate in the SUMO suites (all confi
 * curve speed: a constant deceleration that reaches each curve ahead at ``a_lat <= 2.5 m/s^2``;
 * give way at minor links and permissive greens (``RouteView.yield_at_m``): wait at the entry
   while perceived vehicles occupy 30 m around the conflict point (ego corridor excluded);
+* pedestrians on a crossing in the path (``RouteView.pedestrian_at_m``, privileged because
+  BEVCar does not segment pedestrians): a stopping target 2 m before them;
 * junction caution: inside junction interiors (and 12 m after) the first 8 m of the corridor are
   widened by 1.5 m per side, so crossing or corner-cutting vehicles are braked for.
 
@@ -81,6 +83,7 @@ class PlannerConfig:
     curvature_max_1pm: float = 0.5
     lat_accel_max_mps2: float = 2.5
     stop_margin_m: float = 1.0
+    pedestrian_gap_m: float = 2.0
     stop_search_before_m: float = 15.0
     stop_search_after_m: float = 3.0
     stop_fallback: bool = True
@@ -280,6 +283,13 @@ class Planner:
                         accel, reason = a_stop, "stop"
                 else:
                     stop_target = math.inf
+        # pedestrians on a crossing in the path (privileged: BEVCar does not segment them)
+        if route.pedestrian_at_m is not None:
+            target = route.pedestrian_at_m - cfg.pedestrian_gap_m - self.front_offset_m
+            if target > -0.5:
+                a_p = self._stop_accel(v, v0, max(target, 0.0), dt_s)
+                if a_p < accel:
+                    accel, reason, stop_target = a_p, "pedestrian", min(stop_target, target)
         # give way at minor links: wait at the entry while the conflict zone holds perceived vehicles
         if route.yield_at_m is not None and route.conflict_ego_xy_m is not None:
             entry = route.yield_at_m - cfg.stop_margin_m - self.front_offset_m

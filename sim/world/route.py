@@ -35,6 +35,9 @@ class RouteView:
         stop_at_m: path distance (from the rear axle) of the junction entry where the ego must
             stop (red / yellow signal or stop sign), None when no stop is required.
         remaining_m: remaining route length.
+        pedestrian_at_m: path distance (from the rear axle) of the nearest pedestrian on a
+            crossing in the ego's path ahead, None when there is none. Privileged: BEVCar does
+            not segment pedestrians, so they reach the planner only this way.
     """
 
     path_ego_xy_m: NDArray[np.float64]
@@ -44,6 +47,7 @@ class RouteView:
     yield_at_m: float | None = None
     conflict_ego_xy_m: tuple[float, float] | None = None
     junction_zones_m: tuple[tuple[float, float], ...] = ()
+    pedestrian_at_m: float | None = None
 
 
 @dataclass

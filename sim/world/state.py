@@ -184,6 +184,9 @@ class WorldState:
         collisions: ego collisions registered in this step (empty when none).
         ego_active: False once the ego has left the simulation (route finished); the ego pose
             then stays at its last value.
+        pedestrians_on_crossings: (Q, 2) world positions of the pedestrians walking on a
+            crossing (a subset of ``pedestrians``): the planner's privileged pedestrian input,
+            since BEVCar does not segment pedestrians.
     """
 
     time_s: float
@@ -193,3 +196,4 @@ class WorldState:
     pedestrians: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 2)))
     collisions: tuple[Collision, ...] = ()
     ego_active: bool = True
+    pedestrians_on_crossings: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 2)))

@@ -173,6 +173,14 @@ _INSERT_TIMEOUT_S = 3.0
 #: Radius (m) around the ego within which footprints are tested for overlap.
 _COLLISION_RADIUS_M = 12.0
 
+def _is_crossing(road_id: str) -> bool:
+    """Whether a person's road is a pedestrian crossing (internal edge ``:<junction>_c<k>``)."""
+    if not road_id.startswith(":"):
+        return False
+    tail = road_id.rsplit("_", 1)[-1]
+    return len(tail) > 1 and tail[0] == "c" and tail[1:].isdigit()
+
+
 # --- one libsumo simulation per process (see the module docstring) ----------------------------
 
 # The live SumoWorld that owns this process's libsumo simulation, held weakly so that a world
@@ -655,11 +663,17 @@ class SumoWorld:
             )
         return tuple(out)
 
-    def _pedestrians(self) -> NDArray[np.float64]:
-        ids = libsumo.person.getIDList()
+    def _pedestrians(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(every pedestrian, those on a crossing) as (P, 2) / (Q, 2) world positions.
+
+        A crossing is an internal edge ``:<junction>_c<k>`` (SUMO's naming; walking areas are
+        ``_w<k>``, sidewalks are normal edges)."""
+        ids = sorted(libsumo.person.getIDList())
         if not ids:
-            return np.zeros((0, 2))
-        return np.array([libsumo.person.getPosition(p) for p in sorted(ids)], dtype=np.float64)
+            return np.zeros((0, 2)), np.zeros((0, 2))
+        xy = np.array([libsumo.person.getPosition(p) for p in ids], dtype=np.float64)
+        on = np.array([_is_crossing(libsumo.person.getRoadID(p)) for p in ids], dtype=bool)
+        return xy, xy[on]
 
     def _ego_state(self) -> EgoState:
         x, y, yaw = self._ego_pose
@@ -682,6 +696,7 @@ class SumoWorld:
     def _state(self, sumo_collisions: list[Collision]) -> WorldState:
         ego = self._ego_state()
         vehicles = self._vehicles()
+        pedestrians, crossing = self._pedestrians()
         collisions: list[Collision] = []
         if self._ego_active:
             geometric = {c.other_id: c for c in self._geometric_collisions(ego, vehicles)}
@@ -695,9 +710,10 @@ class SumoWorld:
             ego,
             vehicles,
             self.static_map,
-            self._pedestrians(),
+            pedestrians,
             tuple(collisions),
             self._ego_active,
+            crossing,
         )
 
     def _sumo_collisions(self) -> list[Collision]:
