@@ -188,7 +188,7 @@ def test_fit_from_records_recovers_a_known_model_and_the_loop_loads_it(
     tmp_path: Path, small_frames: list[BEVTarget], capsys: pytest.CaptureFixture[str]
 ) -> None:
     phantoms = {"per_frame_rings": [0.5, 1.0, 2.0], "on_drivable_rings": [1.0, 0.8, 0.5], "blob_cells": 60.0}
-    truth = {"miss": [0.05, 0.35, 0.75], "reach_m": {c: 22.0 for c in MAP_CLASSES}, "phantoms": phantoms}
+    truth = {"miss": [0.05, 0.35, 0.75], "reach_m": {c: 22.0 for c in MAP_CLASSES}, "phantoms": phantoms, "grow_cells": 1.4}
     truth["reach_m"]["drivable_area"] = 40.0
     _write_records(tmp_path, truth, small_frames, "toy", "clean", draws=4)
     assert main(["fit", "--from", str(tmp_path), *_FIT_ARGS]) == 0
@@ -204,9 +204,14 @@ def test_fit_from_records_recovers_a_known_model_and_the_loop_loads_it(
     assert np.allclose(got["per_frame_rings"], phantoms["per_frame_rings"], atol=0.4)  # targets: 128 noisy frames
     assert np.allclose(got["on_drivable_rings"], phantoms["on_drivable_rings"], atol=0.25)
     assert abs(got["blob_cells"] - 60.0) < 12.0
-    # false-positive cells are not fitted: they follow from count x size, an independent check
-    fp_row = next(r for r in prof["report"] if r["cell"] == "vehicle FP cells / frame")
-    assert fp_row["fit_goal"] is None and abs(fp_row["fit"] - fp_row["target"]) < 0.15 * fp_row["target"]
+    # the false-positive cells that are not phantoms fit the growth of the kept blobs
+    assert abs(prof["params"]["grow_cells"] - 1.4) < 0.4
+    rows = {r["cell"]: r for r in prof["report"]}
+    fp_row = rows["vehicle FP cells / frame"]
+    assert fp_row["fit_goal"] == fp_row["target"] and abs(fp_row["fit"] - fp_row["target"]) < 0.1 * fp_row["target"]
+    # precision is fitted by nothing: it follows from the rest, an independent check
+    assert rows["vehicle precision"]["fit_goal"] is None
+    assert abs(rows["vehicle precision"]["fit"] - rows["vehicle precision"]["target"]) < 5.0
     assert [r["fit_goal"] for r in prof["report"][:3]] == [r["target"] for r in prof["report"][:3]]
     capsys.readouterr()
     assert main(["validate", "--profiles", str(file), "--profile", "measured:toy:clean"]) == 0

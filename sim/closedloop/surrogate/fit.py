@@ -49,6 +49,8 @@ FP_RATE_RANGE = (0.0, 256.0)
 #: size given rates, rates given size, then misses and reach given both).
 PHANTOM_RATE_RANGE = (0.0, 64.0)
 PHANTOM_ROUNDS = 2
+#: Growth of kept vehicle blobs (cells).
+GROW_RANGE_CELLS = (0.0, 6.0)
 PHANTOM_CELLS_RANGE = (4.0, 160.0)
 #: Rounds of (false positives given misses, then misses given false positives): the false-positive
 #: cell count depends on the misses only through the shifted blobs, so a few rounds settle both.
@@ -295,12 +297,13 @@ def fit_measured(table: dict[str, float], targets: Sequence[BEVTarget], fs: FitS
     params: dict[str, Any] = {}
     miss = [0.5, 0.5, 0.5]
     if "phantoms_0-20m" in table:
-        fitted += [f"phantoms_{r}" for r in RING_NAMES] + ["phantom_cells"]
+        fitted += [f"phantoms_{r}" for r in RING_NAMES] + ["phantom_cells", "vehicle_fp_cells"]
         phantoms = _phantom_start(table)
         for _ in range(PHANTOM_ROUNDS):
             phantoms["blob_cells"] = _fit_phantom_size(table, miss, phantoms, targets, fs)
             phantoms["per_frame_rings"] = _fit_phantom_rates(table, miss, phantoms, targets, fs)
             params["phantoms"] = phantoms
+            params["grow_cells"] = _fit_grow(table, miss, phantoms, targets, fs)
             miss, reach = _fit_rings_and_reach(targets, ring_goals, reach_of, names, [table[n] for n in names], fs, params)
     elif "vehicle_fp_cells" in table:
         fitted.append("vehicle_fp_cells")
@@ -363,6 +366,19 @@ def _fit_phantom_rates(
 
     goals = [goal[f"phantoms_{r}"] for r in RING_NAMES]
     return bisect_many(fn, [PHANTOM_RATE_RANGE] * 3, goals, [False] * 3, fs.iters + 4)
+
+
+def _fit_grow(
+    goal: dict[str, float], miss: list[float], phantoms: dict[str, Any], targets: Sequence[BEVTarget], fs: FitSettings
+) -> float:
+    """Blob growth (cells) whose false-positive cells per frame match the network's, misses and
+    phantoms held: the false positives that are not phantoms spill over true vehicles."""
+
+    def fn(x: list[float]) -> list[float]:
+        ev = evaluate({"miss": miss, "reach_m": {c: 0.0 for c in MAP_CLASSES}, "phantoms": phantoms, "grow_cells": x[0]}, targets, fs.seed, fs.repeats)
+        return [ev["vehicle_fp_cells"]]
+
+    return bisect_many(fn, [GROW_RANGE_CELLS], [goal["vehicle_fp_cells"]], [False], fs.iters + 4)[0]
 
 
 def _present_classes(targets: Sequence[BEVTarget]) -> list[str]:

@@ -7,6 +7,8 @@ per episode:
 * range-dependent misses: each GT vehicle blob is dropped with probability ``miss[ring]`` of the
   distance ring of its centre, times the condition's ``miss_scale``;
 * boundary noise: each kept blob is shifted by a Gaussian offset of ``shift_cells[ring]`` cells;
+* spill (measured profiles with phantom counts): kept blobs grow by ``grow_cells`` cells, the
+  fraction as a per-blob chance of one more ring, fitted to the network's false-positive cells;
 * false positives: Poisson(``fp_rate``) car-sized blobs on the GT drivable area; measured
   profiles whose records count phantom objects instead draw, per ring, Poisson(``phantoms.
   per_frame_rings[r]``) blobs of ``phantoms.blob_cells`` cells, centred on the GT drivable area
@@ -38,7 +40,8 @@ LINE_CLASSES: tuple[str, ...] = ("road_divider", "lane_divider")
 #: Every parameter of the model that no fit sets, with its value and why it is set by hand.
 #: The fitted ones are ``miss`` (per ring), ``miss_scale`` (per condition), ``reach_m`` (per map
 #: class; paper profiles: one scale times ``class_weight``), ``map_scale`` (per condition) and,
-#: for measured profiles, ``fp_rate`` or (records with phantom counts) ``phantoms``.
+#: for measured profiles, ``fp_rate`` or (records with phantom counts) ``phantoms`` and
+#: ``grow_cells``.
 FIXED_ASSUMPTIONS: dict[str, dict[str, Any]] = {
     "shift_cells": {
         "value": [0.35, 0.6, 0.9],
@@ -137,6 +140,27 @@ def blob_shape(cells: float) -> tuple[int, int]:
     return max(1, int(round(h0 * k))), max(1, int(round(w0 * k)))
 
 
+_KERNEL_3X3 = np.ones((3, 3), np.uint8)
+
+
+def _grow(veh: NDArray[np.uint8], blob_id: NDArray[np.float32], cells: float, u: NDArray[np.float64]) -> NDArray[np.uint8]:
+    """Kept vehicle blobs grown by ``cells`` cells (8-neighbour rings): every blob by the whole
+    part, blob i by one ring more where ``u[i]`` falls below the fraction (a network's blobs
+    spill over the true outline: its false-positive cells sit mostly next to true vehicles)."""
+    whole = int(cells)
+    if whole:
+        veh = cv2.dilate(veh, _KERNEL_3X3, iterations=whole)
+        blob_id = cv2.dilate(blob_id, _KERNEL_3X3, iterations=whole)
+    frac = cells - whole
+    if frac > 0.0 and len(u):
+        ring = (cv2.dilate(veh, _KERNEL_3X3) > 0) & (veh == 0)
+        owner = cv2.dilate(blob_id, _KERNEL_3X3).astype(np.int64)  # a neighbouring blob's 1 + index
+        extra = np.concatenate([[False], u < frac])
+        veh = veh.copy()
+        veh[ring & extra[owner]] = 1
+    return veh
+
+
 def _poisson_inverse(u: float, lam: float) -> int:
     """The Poisson(``lam``) count at quantile ``u`` (inverse CDF): monotone in ``lam`` for a
     fixed ``u``, which a sampler that consumes a variable number of uniforms is not."""
@@ -215,6 +239,10 @@ class SurrogatePEM:
             c2 = cc[k] + off[lab[k], 1]
             ok = (r2 >= 0) & (r2 < Z) & (c2 >= 0) & (c2 < X)
             veh[r2[ok], c2[ok]] = 1
+            if "grow_cells" in p:
+                blob_id = np.zeros((Z, X), np.float32)  # 1 + GT blob index of each kept cell
+                blob_id[r2[ok], c2[ok]] = (lab[k][ok] + 1).astype(np.float32)
+                veh = _grow(veh, blob_id, float(p["grow_cells"]), rng.random(n - 1))
         if "phantoms" in p:
             self._phantoms(target, veh)
             return veh
