@@ -133,6 +133,13 @@ def _grid_geometry() -> tuple[NDArray[np.int8], NDArray[np.float32]]:
     return idx, dist_m
 
 
+@lru_cache(maxsize=1)
+def _ring_cells() -> tuple[NDArray[np.int64], ...]:
+    """Per ring the flat (row-major) indices of its cells (phantom placement picks among them)."""
+    idx, _ = _grid_geometry()
+    return tuple(np.flatnonzero(idx == k) for k in range(len(RING_NAMES)))
+
+
 def blob_shape(cells: float) -> tuple[int, int]:
     """(rows, cols) of a false-positive blob of about ``cells`` cells, in the car's 9 : 4 aspect."""
     h0, w0 = fixed("fp_blob_cells")
@@ -258,28 +265,30 @@ class SurrogatePEM:
         """Draw the per-ring phantom objects of a measured profile into ``veh`` (in place)."""
         ph = self.p["phantoms"]
         shape = blob_shape(float(ph["blob_cells"]))
-        road = target.map[0] > 0
+        road = target.map[0].ravel() > 0  # (Z * X,) flat, as _ring_cells
         # Common random numbers for the fit: per ring one uniform sets the count by inversion (so
         # the count never falls as the rate rises) and a separate stream places the blobs (blob i
         # lands where it would with any larger count).
         seeds = self._rng_veh.integers(0, 2**62, size=(len(RING_NAMES), 2))
-        for k in range(len(RING_NAMES)):
+        X = veh.shape[1]
+        for k, ring_cells in enumerate(_ring_cells()):
             u = np.random.default_rng(int(seeds[k, 0])).random()
             n = _poisson_inverse(u, float(ph["per_frame_rings"][k]))
             if n == 0:
                 continue
             draws = np.random.default_rng(int(seeds[k, 1])).random((n, 2))  # (road?, which cell)
             on_road = draws[:, 0] < float(ph["on_drivable_rings"][k])
-            in_ring = self._ring == k
+            cell_on_road = road[ring_cells]
             for flag in (True, False):
                 sel = on_road == flag
                 if not sel.any():
                     continue
-                rr, cc = np.nonzero(in_ring & (road if flag else ~road))
-                if len(rr) == 0:  # no such cell in this frame's ring: the other kind
-                    rr, cc = np.nonzero(in_ring)
-                pick = np.minimum((draws[sel, 1] * len(rr)).astype(np.int64), len(rr) - 1)
-                _stamp(veh, rr[pick], cc[pick], shape)
+                cand = ring_cells[cell_on_road == flag]  # flat indices, row-major as np.nonzero
+                if len(cand) == 0:  # no such cell in this frame's ring: the other kind
+                    cand = ring_cells
+                pick = np.minimum((draws[sel, 1] * len(cand)).astype(np.int64), len(cand) - 1)
+                rr, cc = np.divmod(cand[pick], X)
+                _stamp(veh, rr, cc, shape)
 
     def _map(self, target: BEVTarget) -> list[NDArray[np.uint8] | None]:
         """Per map class the perceived (Z, X) uint8 raster (None where the GT class is empty)."""
