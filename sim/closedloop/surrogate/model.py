@@ -154,17 +154,18 @@ def _grow(veh: NDArray[np.uint8], blob_id: NDArray[np.float32], cells: float, u:
     """Kept vehicle blobs grown by ``cells`` cells (8-neighbour rings): every blob by the whole
     part, blob i by one ring more where ``u[i]`` falls below the fraction (a network's blobs
     spill over the true outline: its false-positive cells sit mostly next to true vehicles)."""
+    # veh > 0 exactly where blob_id > 0, so one dilation of blob_id (a max filter) grows both
     whole = int(cells)
     if whole:
-        veh = cv2.dilate(veh, _KERNEL_3X3, iterations=whole)
         blob_id = cv2.dilate(blob_id, _KERNEL_3X3, iterations=whole)
+        veh = (blob_id > 0).astype(np.uint8)
     frac = cells - whole
     if frac > 0.0 and len(u):
-        ring = (cv2.dilate(veh, _KERNEL_3X3) > 0) & (veh == 0)
-        owner = cv2.dilate(blob_id, _KERNEL_3X3).astype(np.int64)  # a neighbouring blob's 1 + index
+        owner_f = cv2.dilate(blob_id, _KERNEL_3X3)  # a neighbouring blob's 1 + index
+        ring = (owner_f > 0) & (veh == 0)
         extra = np.concatenate([[False], u < frac])
         veh = veh.copy()
-        veh[ring & extra[owner]] = 1
+        veh[ring & extra[owner_f.astype(np.int64)]] = 1
     return veh
 
 
