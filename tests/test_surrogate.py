@@ -209,10 +209,15 @@ def test_fit_from_records_recovers_a_known_model_and_the_loop_loads_it(
     rows = {r["cell"]: r for r in prof["report"]}
     fp_row = rows["vehicle FP cells / frame"]
     assert fp_row["fit_goal"] == fp_row["target"] and abs(fp_row["fit"] - fp_row["target"]) < 0.1 * fp_row["target"]
-    # precision is fitted by nothing: it follows from the rest, an independent check
+    # the misses are fitted to the recall per ring; precision and the ring IoUs follow from the
+    # rest: independent checks
+    for r in ("0-20m", "20-35m", "35-50m"):
+        rec = rows[f"vehicle recall {r}"]
+        assert rec["fit_goal"] == rec["target"] and abs(rec["fit"] - rec["target"]) < 3.0, rec
+        iou = rows[f"vehicle {r}"]
+        assert iou["fit_goal"] is None and abs(iou["fit"] - iou["target"]) < 4.0, iou
     assert rows["vehicle precision"]["fit_goal"] is None
     assert abs(rows["vehicle precision"]["fit"] - rows["vehicle precision"]["target"]) < 5.0
-    assert [r["fit_goal"] for r in prof["report"][:3]] == [r["target"] for r in prof["report"][:3]]
     capsys.readouterr()
     assert main(["validate", "--profiles", str(file), "--profile", "measured:toy:clean"]) == 0
     out = capsys.readouterr().out

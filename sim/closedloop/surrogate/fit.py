@@ -45,10 +45,10 @@ REACH_RANGE_M = (0.0, 90.0)
 MAP_SCALE_RANGE = (0.2, 2.0)
 #: False-positive blobs per frame (measured profiles; the network may over-predict a lot).
 FP_RATE_RANGE = (0.0, 256.0)
-#: Phantom objects per frame and ring, and cells per phantom (measured profiles); rounds of (blob
-#: size given rates, rates given size, then misses and reach given both).
+#: Phantom objects per frame and ring, and cells per phantom (measured profiles).
 PHANTOM_RATE_RANGE = (0.0, 64.0)
-PHANTOM_ROUNDS = 2
+#: Ring misses held while the phantoms are fitted (phantom counts hardly depend on them).
+PHANTOM_FIT_MISS = 0.2
 #: Growth of kept vehicle blobs (cells).
 GROW_RANGE_CELLS = (0.0, 6.0)
 PHANTOM_CELLS_RANGE = (4.0, 160.0)
@@ -132,7 +132,8 @@ def iou_table(acc: IoUAccumulator) -> dict[str, float]:
     ``vehicle_<ring>``, ``map`` (official mean over non-zero classes, as the paper's map
     figures), ``map_<class>`` and, where the counts hold predicted cells, ``vehicle_fp_cells``
     (predicted vehicle cells outside the GT, inside valid, per frame: what precision hides
-    behind an IoU) and ``vehicle_precision``; where they hold phantom objects, ``phantoms`` and
+    behind an IoU), ``vehicle_precision`` and ``vehicle_recall`` / ``vehicle_recall_<ring>``
+    (share of the GT vehicle cells predicted); where they hold phantom objects, ``phantoms`` and
     ``phantoms_<ring>`` (per frame), ``phantom_on_drivable_<ring>`` (share; 0.5 for a ring
     without any) and ``phantom_cells`` (mean cells per phantom)."""
     res = acc.result()
@@ -143,6 +144,10 @@ def iou_table(acc: IoUAccumulator) -> dict[str, float]:
     if "vehicle_predicted" in s and s["n_frames"]:
         out["vehicle_fp_cells"] = (s["vehicle_predicted"][0] - s["vehicle_intersections"][0]) / s["n_frames"]
         out["vehicle_precision"] = float(res["vehicle_precision"] or 0.0)
+        # recall: intersections over GT cells (union - predicted + intersection), all and per ring
+        for k, key in enumerate(["vehicle_recall", *(f"vehicle_recall_{r}" for r in RING_NAMES)]):
+            i, u, p = (int(s[c][k]) for c in ("vehicle_intersections", "vehicle_unions", "vehicle_predicted"))
+            out[key] = 100.0 * i / (u - p + i) if u - p + i > 0 else 0.0
     ph = res.get("vehicle_phantoms")
     if ph is not None:
         out["phantoms"] = ph["per_frame"]
@@ -276,10 +281,15 @@ def fit_paper(name: str, targets: Sequence[BEVTarget], fs: FitSettings) -> dict[
 
 
 def fit_measured(table: dict[str, float], targets: Sequence[BEVTarget], fs: FitSettings) -> dict[str, Any]:
-    """A measured profile: ring misses to the network's ring IoUs, one reach per map class to
-    the network's class IoUs (a class absent from the fit frames gets ``ABSENT_REACH_M``) and,
-    when the records hold predicted cells, ``fp_rate`` to the network's false-positive vehicle
-    cells per frame (else ``fp_rate`` stays the fixed assumption and the profile says so).
+    """A measured profile: one reach per map class to the network's class IoUs (a class absent
+    from the fit frames gets ``ABSENT_REACH_M``) and the vehicle errors, by what the records hold:
+
+    * phantom counts (and predicted cells): phantom rate per ring and size to the network's
+      phantoms, then ring misses to its per-ring recall and blob growth to its false-positive
+      cells per frame (ring IoU and precision are the checks);
+    * predicted cells only (older records): ``fp_rate`` to the false-positive cells and ring
+      misses to the ring IoUs, in turn;
+    * neither: ring misses to the ring IoUs (``fp_rate`` stays the fixed assumption).
 
     Why the false positives matter: two networks with the same IoU can miss vehicles or
     hallucinate them, and the planner brakes for phantoms but drives into misses.
@@ -296,15 +306,16 @@ def fit_measured(table: dict[str, float], targets: Sequence[BEVTarget], fs: FitS
     fitted = list(names)
     params: dict[str, Any] = {}
     miss = [0.5, 0.5, 0.5]
-    if "phantoms_0-20m" in table:
-        fitted += [f"phantoms_{r}" for r in RING_NAMES] + ["phantom_cells", "vehicle_fp_cells"]
+    if "phantoms_0-20m" in table and "vehicle_recall_0-20m" in table:
+        fitted += [f"phantoms_{r}" for r in RING_NAMES] + ["phantom_cells"]
+        fitted += [f"vehicle_recall_{r}" for r in RING_NAMES] + ["vehicle_fp_cells"]
         phantoms = _phantom_start(table)
-        for _ in range(PHANTOM_ROUNDS):
-            phantoms["blob_cells"] = _fit_phantom_size(table, miss, phantoms, targets, fs)
-            phantoms["per_frame_rings"] = _fit_phantom_rates(table, miss, phantoms, targets, fs)
-            params["phantoms"] = phantoms
-            params["grow_cells"] = _fit_grow(table, miss, phantoms, targets, fs)
-            miss, reach = _fit_rings_and_reach(targets, ring_goals, reach_of, names, [table[n] for n in names], fs, params)
+        hold = [PHANTOM_FIT_MISS] * 3
+        phantoms["blob_cells"] = _fit_phantom_size(table, hold, phantoms, targets, fs)
+        phantoms["per_frame_rings"] = _fit_phantom_rates(table, hold, phantoms, targets, fs)
+        params["phantoms"] = phantoms
+        miss, params["grow_cells"] = _fit_recall_and_growth(table, phantoms, targets, fs)
+        reach = _fit_reach(targets, reach_of, names, [table[n] for n in names], fs)
     elif "vehicle_fp_cells" in table:
         fitted.append("vehicle_fp_cells")
         for _ in range(FP_ROUNDS):
@@ -368,17 +379,43 @@ def _fit_phantom_rates(
     return bisect_many(fn, [PHANTOM_RATE_RANGE] * 3, goals, [False] * 3, fs.iters + 4)
 
 
-def _fit_grow(
-    goal: dict[str, float], miss: list[float], phantoms: dict[str, Any], targets: Sequence[BEVTarget], fs: FitSettings
-) -> float:
-    """Blob growth (cells) whose false-positive cells per frame match the network's, misses and
-    phantoms held: the false positives that are not phantoms spill over true vehicles."""
+def _fit_recall_and_growth(
+    goal: dict[str, float], phantoms: dict[str, Any], targets: Sequence[BEVTarget], fs: FitSettings
+) -> tuple[list[float], float]:
+    """Ring misses to the network's per-ring recall and blob growth (cells) to its false-positive
+    cells per frame, in one simultaneous bisection, phantoms held.
+
+    Why recall and not IoU: an IoU cannot tell a missed car from a smeared one, and the planner
+    drives into the first. Recall depends on the misses alone (growth only adds cells around kept
+    blobs), so the two groups hardly disturb each other; the ring IoUs follow and are the check.
+    """
 
     def fn(x: list[float]) -> list[float]:
-        ev = evaluate({"miss": miss, "reach_m": {c: 0.0 for c in MAP_CLASSES}, "phantoms": phantoms, "grow_cells": x[0]}, targets, fs.seed, fs.repeats)
-        return [ev["vehicle_fp_cells"]]
+        ev = evaluate({"miss": x[:3], "reach_m": {c: 0.0 for c in MAP_CLASSES}, "phantoms": phantoms, "grow_cells": x[3]}, targets, fs.seed, fs.repeats)
+        return [ev[f"vehicle_recall_{r}"] for r in RING_NAMES] + [ev["vehicle_fp_cells"]]
 
-    return bisect_many(fn, [GROW_RANGE_CELLS], [goal["vehicle_fp_cells"]], [False], fs.iters + 4)[0]
+    goals = [goal[f"vehicle_recall_{r}"] for r in RING_NAMES] + [goal["vehicle_fp_cells"]]
+    x = bisect_many(fn, [MISS_RANGE] * 3 + [GROW_RANGE_CELLS], goals, [True] * 3 + [False], fs.iters + 4)
+    return x[:3], x[3]
+
+
+def _fit_reach(
+    targets: Sequence[BEVTarget],
+    reach_of: Callable[[list[float]], dict[str, float]],
+    reach_cells: Sequence[str],
+    reach_goals: Sequence[float],
+    fs: FitSettings,
+) -> list[float]:
+    """Map reach per class to the class IoUs (the map draws from its own stream, so the vehicle
+    parameters, held at zero here, do not move it)."""
+    if not reach_cells:
+        return []
+
+    def fn(x: list[float]) -> list[float]:
+        ev = evaluate({"miss": [1.0] * 3, "reach_m": reach_of(x)}, targets, fs.seed, fs.repeats)
+        return [ev[n] for n in reach_cells]
+
+    return bisect_many(fn, [REACH_RANGE_M] * len(reach_cells), list(reach_goals), [False] * len(reach_cells), fs.iters)
 
 
 def _present_classes(targets: Sequence[BEVTarget]) -> list[str]:
@@ -426,15 +463,20 @@ def report_rows(profile: dict[str, Any], fit_t: Sequence[BEVTarget], val_t: Sequ
             add(f"{cond} map", mp, mp, "map", cond, a, b)
     else:
         goal = profile["targets"]
+        fitted_cells = profile.get("fitted_cells", [])
+        recall_fitted = f"vehicle_recall_{RING_NAMES[0]}" in fitted_cells  # then the ring IoUs are checks
         for r in RING_NAMES:
-            add(f"vehicle {r}", goal[f"vehicle_{r}"], goal[f"vehicle_{r}"], f"vehicle_{r}", "any", a_day, b_day)
+            add(f"vehicle {r}", goal[f"vehicle_{r}"], None if recall_fitted else goal[f"vehicle_{r}"], f"vehicle_{r}", "any", a_day, b_day)
         add("vehicle 0-50m", goal["vehicle"], None, "vehicle", "any", a_day, b_day)
-        fitted = {c for c in MAP_CLASSES if f"map_{c}" in profile.get("fitted_cells", [])}
+        if recall_fitted:
+            for r in RING_NAMES:
+                add(f"vehicle recall {r}", goal[f"vehicle_recall_{r}"], goal[f"vehicle_recall_{r}"], f"vehicle_recall_{r}", "any", a_day, b_day)
+        fitted = {c for c in MAP_CLASSES if f"map_{c}" in fitted_cells}
         for c in MAP_CLASSES:
             add(f"map {c}", goal[f"map_{c}"], goal[f"map_{c}"] if c in fitted else None, f"map_{c}", "any", a_day, b_day)
         add("map (official mean)", goal["map"], None, "map", "any", a_day, b_day)
         if "vehicle_fp_cells" in goal:
-            fp_fitted = "vehicle_fp_cells" in profile.get("fitted_cells", [])
+            fp_fitted = "vehicle_fp_cells" in fitted_cells
             add("vehicle FP cells / frame", goal["vehicle_fp_cells"], goal["vehicle_fp_cells"] if fp_fitted else None, "vehicle_fp_cells", "any", a_day, b_day)
             add("vehicle precision", goal["vehicle_precision"], None, "vehicle_precision", "any", a_day, b_day)
         if "phantoms_0-20m" in goal:
