@@ -49,8 +49,11 @@ FP_RATE_RANGE = (0.0, 256.0)
 PHANTOM_RATE_RANGE = (0.0, 64.0)
 #: Ring misses held while the phantoms are fitted (phantom counts hardly depend on them).
 PHANTOM_FIT_MISS = 0.2
-#: Growth of kept vehicle blobs (cells).
+#: Growth of kept vehicle blobs (cells), its value before the fit, and rounds of (ring misses to
+#: recall, then growth to FP cells).
 GROW_RANGE_CELLS = (0.0, 6.0)
+GROW_START_CELLS = 1.5
+RECALL_GROW_ROUNDS = 2
 PHANTOM_CELLS_RANGE = (4.0, 160.0)
 #: Rounds of (false positives given misses, then misses given false positives): the false-positive
 #: cell count depends on the misses only through the shifted blobs, so a few rounds settle both.
@@ -383,20 +386,31 @@ def _fit_recall_and_growth(
     goal: dict[str, float], phantoms: dict[str, Any], targets: Sequence[BEVTarget], fs: FitSettings
 ) -> tuple[list[float], float]:
     """Ring misses to the network's per-ring recall and blob growth (cells) to its false-positive
-    cells per frame, in one simultaneous bisection, phantoms held.
+    cells per frame, phantoms held: ``RECALL_GROW_ROUNDS`` rounds of (misses with the growth
+    held, then growth with the misses held).
 
     Why recall and not IoU: an IoU cannot tell a missed car from a smeared one, and the planner
-    drives into the first. Recall depends on the misses alone (growth only adds cells around kept
-    blobs), so the two groups hardly disturb each other; the ring IoUs follow and are the check.
+    drives into the first. Recall depends on the misses (growth only adds cells around kept
+    blobs, and wins back a little of a shifted blob), so the rounds settle fast; the ring IoUs
+    follow and are the check. Why in turn and not in one simultaneous bisection: the FP cells
+    depend on the misses too, and a simultaneous bisection's first growth decisions, taken at
+    misses far from their solution, cannot be undone.
     """
+    base = {"reach_m": {c: 0.0 for c in MAP_CLASSES}, "phantoms": phantoms}
+    miss, grow = [PHANTOM_FIT_MISS] * 3, GROW_START_CELLS
+    for _ in range(RECALL_GROW_ROUNDS):
 
-    def fn(x: list[float]) -> list[float]:
-        ev = evaluate({"miss": x[:3], "reach_m": {c: 0.0 for c in MAP_CLASSES}, "phantoms": phantoms, "grow_cells": x[3]}, targets, fs.seed, fs.repeats)
-        return [ev[f"vehicle_recall_{r}"] for r in RING_NAMES] + [ev["vehicle_fp_cells"]]
+        def fn_miss(x: list[float], grow: float = grow) -> list[float]:
+            ev = evaluate({**base, "miss": x, "grow_cells": grow}, targets, fs.seed, fs.repeats)
+            return [ev[f"vehicle_recall_{r}"] for r in RING_NAMES]
 
-    goals = [goal[f"vehicle_recall_{r}"] for r in RING_NAMES] + [goal["vehicle_fp_cells"]]
-    x = bisect_many(fn, [MISS_RANGE] * 3 + [GROW_RANGE_CELLS], goals, [True] * 3 + [False], fs.iters + 4)
-    return x[:3], x[3]
+        miss = bisect_many(fn_miss, [MISS_RANGE] * 3, [goal[f"vehicle_recall_{r}"] for r in RING_NAMES], [True] * 3, fs.iters)
+
+        def fn_grow(x: list[float], miss: list[float] = miss) -> list[float]:
+            return [evaluate({**base, "miss": miss, "grow_cells": x[0]}, targets, fs.seed, fs.repeats)["vehicle_fp_cells"]]
+
+        grow = bisect_many(fn_grow, [GROW_RANGE_CELLS], [goal["vehicle_fp_cells"]], [False], fs.iters + 4)[0]
+    return miss, grow
 
 
 def _fit_reach(
