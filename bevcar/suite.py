@@ -200,8 +200,8 @@ def degrade_params(params: dict[str, Any], vehicle_error: float = 1.0, map_error
     Why on top of a fitted profile: the dose-response needs perception quality graded from near
     perfect to poor while keeping the error *kind* the fit found. ``vehicle_error`` multiplies
     every vehicle error process (blob miss rates via ``miss_scale``, boundary shift
-    ``shift_cells``, false-positive rate ``fp_rate``): 0 is perfect vehicles, 1 the fitted
-    profile. ``map_error`` divides the map reach (``map_scale``) and multiplies the divider
+    ``shift_cells``, false-positive rate ``fp_rate``, and in measured profiles the phantom rates
+    and the blob growth): 0 is perfect vehicles, 1 the fitted profile. ``map_error`` divides the map reach (``map_scale``) and multiplies the divider
     offset probability: 1 is the fitted profile; at 3 the perceived drivable area ends about
     15 m ahead, inside the planner's 20 m drivable check.
     """
@@ -212,6 +212,12 @@ def degrade_params(params: dict[str, Any], vehicle_error: float = 1.0, map_error
         p["miss_scale"] = float(p.get("miss_scale", 1.0)) * vehicle_error
         p["shift_cells"] = [float(x) * vehicle_error for x in p["shift_cells"]]
         p["fp_rate"] = float(p["fp_rate"]) * vehicle_error
+        if "phantoms" in p:  # measured profiles: phantom rates and the spill of kept blobs
+            ph = dict(p["phantoms"])
+            ph["per_frame_rings"] = [float(x) * vehicle_error for x in ph["per_frame_rings"]]
+            p["phantoms"] = ph
+        if "grow_cells" in p:
+            p["grow_cells"] = float(p["grow_cells"]) * vehicle_error
     if map_error != 1.0:
         p["map_scale"] = float(p.get("map_scale", 1.0)) / map_error
         p["line_shift_prob"] = min(1.0, float(p["line_shift_prob"]) * map_error)

@@ -275,6 +275,30 @@ def test_degrade_grades_vehicle_iou_and_map_iou_separately() -> None:
     assert len({m[0] for m in maps}) == 1  # map dose leaves the vehicles untouched (separate streams)
 
 
+def test_degrade_scales_the_false_positives_of_measured_profiles() -> None:
+    """A measured profile's phantoms and blob growth are vehicle errors too: the dose scales them."""
+    from bevcar.suite import degrade_params
+    from metrics.iou import IoUAccumulator
+    from sim.closedloop.surrogate import SurrogatePEM, load_params
+
+    target = _synthetic_target()
+    base = load_params("measured:tiny:clean")
+    assert "phantoms" in base and base["grow_cells"] > 0
+
+    def fp_cells(vehicle_error: float) -> float:
+        pem = SurrogatePEM(degrade_params(base, vehicle_error))
+        pem.reset(np.random.default_rng(3))
+        acc = IoUAccumulator()
+        for _ in range(30):
+            acc.update(pem.apply(target), target, "day")
+        s = acc.sums()["all"]
+        return (s["vehicle_predicted"][0] - s["vehicle_intersections"][0]) / s["n_frames"]
+
+    fp = [fp_cells(e) for e in (0.0, 0.5, 1.0, 2.0)]
+    assert fp[0] == 0.0  # perfect vehicles: no phantom, no spill
+    assert all(a < b for a, b in zip(fp, fp[1:])), fp
+
+
 def test_by_scenario_table_splits_each_cell_without_losing_episodes(tmp_path: Path) -> None:
     """The per-scenario rows of a cell hold its episodes exactly once, each with its own scenario's
     numbers (the per-scenario oracle table is the suite's own output, not a side script)."""
