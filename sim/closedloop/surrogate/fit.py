@@ -421,7 +421,7 @@ def _fit_reach(
     fs: FitSettings,
 ) -> list[float]:
     """Map reach per class to the class IoUs (the map draws from its own stream, so the vehicle
-    parameters, held at zero here, do not move it)."""
+    parameters do not move it; every vehicle is dropped here, the cheapest evaluation)."""
     if not reach_cells:
         return []
 
