@@ -18,7 +18,8 @@ caption name the weights (file, sha256, training provenance or UNTRAINED) and wh
 Scale-out: ``--shard K/N`` evaluates frames K, K+N, ... into its own records file (one lock per
 shard); under torchrun (``torchrun --nproc-per-node G -m bevcar.robustness ...``) the shard is
 taken from RANK and WORLD_SIZE and each rank uses its own GPU. When all shards are done, run the
-same command once more with ``--resume`` (no shard) to merge them into the summary.
+same command once more with ``--resume`` (no shard) to merge them into the summary. ``--jobs N``
+does all of that on one machine: N shard processes with ``cores // N`` threads each, then the merge.
 
 Exit status: 0 with a complete summary (or a finished shard), 1 when an unsharded run or a merge
 ends with frames missing (``summary.json`` says ``complete: false``), 2 for bad input.
@@ -30,6 +31,7 @@ import argparse
 import contextlib
 import json
 import os
+import subprocess
 import sys
 import time
 from collections import Counter, defaultdict
@@ -111,6 +113,7 @@ class EvalArgs:
     baseline: Path | None
     conditions: list[str] = field(default_factory=lambda: ["day"])
     preset: str | None = None
+    jobs: int = 1
     runs: list[RunKey] = field(default_factory=list)
     loaded: dict[str, BEVCar] = field(default_factory=dict)
     provenance: dict[str, dict[str, Any]] = field(default_factory=dict)
@@ -159,6 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue a killed run in --out")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
     p.add_argument("--shard", help="K/N: evaluate only frames K, K+N, ... (merge with --resume)")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes on this machine, each a shard with its share of the CPU threads; merged at the end (default 1)")
     p.add_argument("--scenarios", help=f"sim scenario names or YAML paths (default {','.join(DEFAULT_SCENARIOS)})")
     p.add_argument("--net", metavar="NET.net.xml", help="evaluate on this SUMO network: random traffic and a random ego route")
     p.add_argument("--conditions", default="day", help="sim: rendered conditions, each scenario in each in turn (day,rain,night)")
@@ -315,6 +319,10 @@ def parse_args(argv: Sequence[str] | None) -> EvalArgs:
     scenarios = _scenarios(ns)
     frames = _frames(ns)
     shard = _shard(ns)
+    if ns.jobs < 1:
+        raise UsageError(f"--jobs {ns.jobs}: use 1 or more worker processes")
+    if ns.jobs > 1 and shard is not None:
+        raise UsageError("--jobs shards the run itself; drop --shard (or RANK/WORLD_SIZE), or use --jobs 1")
     baseline = Path(ns.baseline) if ns.baseline else None
     if baseline is not None and not baseline.is_file():
         raise UsageError(f"--baseline {ns.baseline!r} does not exist (pass a run's summary.json)")
@@ -323,7 +331,7 @@ def parse_args(argv: Sequence[str] | None) -> EvalArgs:
         corruptions=names, severities=sev, data=ns.data, dataroot=ns.dataroot, version=ns.version,
         split=ns.split, models=models, checkpoint=ns.checkpoint, frames=frames, seed=ns.seed,
         out=Path(ns.out), resume=ns.resume, device=ns.device, shard=shard, scenarios=scenarios,
-        baseline=baseline, conditions=conditions, preset=ns.preset,
+        baseline=baseline, conditions=conditions, preset=ns.preset, jobs=ns.jobs,
     )  # fmt: skip
     args.runs = [RunKey(CLEAN, 0)] + runs
     return args
@@ -483,6 +491,64 @@ def evaluate(args: EvalArgs, log: Callable[[str], None] = print) -> dict[str, An
     return summarise(args)
 
 
+def run_shard_processes(args: EvalArgs, argv: Sequence[str], log: Callable[[str], None] = print) -> str | None:
+    """Evaluate ``--jobs N`` as N shard processes of this same command; None when all succeeded
+    (the caller then merges), else one line naming the failed shard and its log.
+
+    Why processes and not threads: most of a frame outside the network (corruptions, collation,
+    IoU counting, the simulator) runs in single-threaded NumPy/OpenCV, so one process leaves a
+    core idle there; N shards with ``cores // N`` intra-op threads each keep every core busy.
+    Shards are the documented ``--shard K/N`` runs (same records, tested equal to one process),
+    each logging to ``--out/shard-K-of-N.log``. A failed shard stops the others and is an error
+    naming its log; finished frames stay recorded, so ``--resume`` continues.
+    """
+    n = args.jobs
+    threads = max(1, (os.cpu_count() or 1) // n)
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+    log(f"{n} shard processes, {threads} thread(s) each; logs in {args.out}/shard-K-of-{n}.log")
+    procs: list[tuple[int, subprocess.Popen[bytes], Path]] = []
+    try:
+        for k in range(n):
+            log_path = args.out / f"shard-{k}-of-{n}.log"
+            cmd = [sys.executable, "-m", JOB, *argv, "--jobs", "1", "--shard", f"{k}/{n}", "--resume"]
+            with log_path.open("wb") as fh:
+                procs.append((k, subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env), log_path))
+        # Poll, so a shard that fails early stops its siblings at once; the bar counts record
+        # lines (one per model and run of a frame) as the shards append them.
+        per_frame = len(args.models) * len(args.runs)
+        seen: dict[Path, tuple[int, int]] = {}  # records file -> (bytes read, newlines)
+        bar = tqdm(total=args.frames, desc=f"frames ({n} shards)", unit="frame", file=sys.stderr, dynamic_ncols=True)
+        failed: tuple[int, int, Path] | None = None
+        while failed is None and any(proc.poll() is None for _, proc, _ in procs):
+            time.sleep(0.5)
+            failed = next(((k, proc.returncode, lp) for k, proc, lp in procs if proc.poll() not in (None, 0)), None)
+            for path in args.out.glob("records-*-of-*.jsonl"):
+                pos, lines = seen.get(path, (0, 0))
+                with path.open("rb") as fh:
+                    fh.seek(pos)
+                    chunk = fh.read()
+                seen[path] = (pos + len(chunk), lines + chunk.count(b"\n"))
+            done = min(args.frames, sum(v[1] for v in seen.values()) // per_frame)
+            if done > bar.n:
+                bar.update(done - bar.n)
+        bar.close()
+        failed = failed or next(((k, proc.returncode, lp) for k, proc, lp in procs if proc.returncode != 0), None)
+        if failed is not None:
+            k, code, log_path = failed
+            lines = log_path.read_text(errors="replace").strip().splitlines()
+            return (
+                f"shard {k}/{n} exited with status {code} ({lines[-1] if lines else 'no output'}); see {log_path}, "
+                "then rerun the same command with --resume"
+            )
+    finally:
+        for _, proc, _ in procs:
+            if proc.poll() is None:
+                proc.terminate()
+                proc.wait()
+    args.resume = True  # the merge joins the run the shards wrote
+    return None
+
+
 def _provenance(args: EvalArgs) -> dict[str, Any]:
     return {m: {k: v for k, v in p.items() if k != "line"} for m, p in args.provenance.items()}
 
@@ -497,6 +563,8 @@ def _evaluate_locked(args: EvalArgs, log: Callable[[str], None]) -> None:
     if cut:
         log(f"{rec_path.name}: cut a torn last line ({cut} bytes) left by a kill; its frame is computed again")
     done = {(r["model"], r["run"], r["frame_index"]) for r in read_records(args.out)}
+    if len(done) >= args.frames * len(args.models) * len(args.runs):
+        return  # e.g. the merge after --jobs or shards: nothing to compute, no frame to render
     corr = {r.key: get_corruption(r.corruption) for r in args.runs if r.corruption != CLEAN}
     run_sev = {r.key: r.severity for r in args.runs if r.corruption != CLEAN}
     # One corruption stream per run: each sees every clean frame in order (the history temporal
@@ -565,7 +633,9 @@ def _evaluate_locked(args: EvalArgs, log: Callable[[str], None]) -> None:
                 stream.push(frame)  # not evaluated here: still part of the history
         bar.update(1)
     bar.close()
-    (args.out / "speed.json").write_text(json.dumps(stats))
+    if stats["forwards"] or not args.shard:  # counts of this process (a merge that computes nothing keeps the shards')
+        name = f"speed-{args.shard[0]}-of-{args.shard[1]}.json" if args.shard else "speed.json"
+        (args.out / name).write_text(json.dumps(stats))
 
 
 def _where(frame: SensorFrame) -> dict[str, Any]:
@@ -739,6 +809,11 @@ def _run(argv: Sequence[str] | None) -> int:
     t0 = time.perf_counter()
     args = parse_args(argv)
     prepare(args)
+    if args.jobs > 1:
+        failure = run_shard_processes(args, list(sys.argv[1:] if argv is None else argv))
+        if failure:
+            print(f"{PROG}: {failure}", file=sys.stderr)
+            return 1
     summary = evaluate(args)
     table = write_outputs(summary, args.out)
     print(to_text(table))

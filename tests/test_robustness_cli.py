@@ -128,6 +128,15 @@ def test_two_shards_merge_to_the_same_summary(reference_run: Path, tmp_path: Pat
     assert _results(tmp_path) == _results(reference_run)
 
 
+def test_jobs_runs_shard_processes_and_merges_to_the_same_numbers(reference_run: Path, tmp_path: Path) -> None:
+    p = subprocess.run(_cli(tmp_path, "--jobs", "2"), capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert sorted(f.name for f in tmp_path.glob("records*.jsonl")) == ["records-0-of-2.jsonl", "records-1-of-2.jsonl"]
+    assert _record_sums(tmp_path) == _record_sums(reference_run)
+    assert _results(tmp_path) == _results(reference_run)
+    assert (tmp_path / "summary.md").is_file()
+
+
 @pytest.mark.parametrize(
     ("extra", "message"),
     [
@@ -139,6 +148,8 @@ def test_two_shards_merge_to_the_same_summary(reference_run: Path, tmp_path: Pat
         (["--scenarios", "no_such_scenario"], "no_such_scenario"),
         (["--checkpoint", "missing.pt"], "does not exist"),
         (["--out", "/proc/forbidden-out"], "not writable"),
+        (["--jobs", "0"], "--jobs 0"),
+        (["--jobs", "2", "--shard", "0/2"], "drop --shard"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(extra: list[str], message: str, capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:

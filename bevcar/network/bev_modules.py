@@ -76,24 +76,18 @@ class SpatialCrossAttention(nn.Module):
         bev_mask: (S, B, Nq, Zanchors) anchor strictly inside camera s.
         cam_index: per camera, the query indices it sees (from batch element 0).
         """
-        B, Nq, C = query.shape
-        S = value.shape[0]
-        D = reference_points_cam.shape[3]
-        max_len = max(1, max(int(idx.numel()) for idx in cam_index))
-        q_re = query.new_zeros(B, S, max_len, C)
-        r_re = reference_points_cam.new_zeros(B, S, max_len, D, 2)
-        for s, idx in enumerate(cam_index):
-            n = idx.numel()
-            q_re[:, s, :n] = query[:, idx]
-            r_re[:, s, :n] = reference_points_cam[s][:, idx]
-        L = value.shape[1]
-        v = value.permute(2, 0, 1, 3).reshape(B * S, L, C)
-        out = self.deformable_attention(
-            q_re.view(B * S, max_len, C), r_re.view(B * S, max_len, D, 2), v, spatial_shapes
-        ).view(B, S, max_len, C)
+        # One attention per camera over exactly the queries it sees. The official code pads every
+        # camera's list to the longest one and runs all cameras as one batch; the padded slots
+        # never reach the output, and they are ~20 % of the work (tiny: 13848 slots for 11227
+        # seen (camera, query) pairs), so they are skipped here. Sums stay in model camera order.
+        v = value.permute(0, 2, 1, 3)  # (S, B, L, C)
         slots = torch.zeros_like(query)
         for s, idx in enumerate(cam_index):
-            slots[:, idx] += out[:, s, : idx.numel()]
+            if idx.numel() == 0:
+                continue
+            slots[:, idx] += self.deformable_attention(
+                query[:, idx], reference_points_cam[s][:, idx], v[s], spatial_shapes
+            )  # (B, n_s, C)
         count = (bev_mask.sum(-1) > 0).permute(1, 2, 0).sum(-1).clamp(min=1.0)  # (B, Nq)
         slots = slots / count[..., None]
         return self.dropout(self.output_proj(slots)) + query
