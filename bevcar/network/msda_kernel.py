@@ -71,9 +71,10 @@ def build_name(isa: str, cflags: list[str]) -> str:
 
     Why: ``cpp_extension`` keys its cache folder by name only and rebuilds when another source
     path or text was built there last; two checkouts sharing one cache would recompile on every
-    process start. With the hash each source text gets its own folder.
+    process start. With the hash of the text and of the path each checkout gets its own folder
+    (the path counts: two checkouts of the same text rebuilt each other's folder, ~35 s each).
     """
-    digest = hashlib.sha1(SOURCE.read_bytes() + " ".join(cflags).encode()).hexdigest()[:10]
+    digest = hashlib.sha1(SOURCE.read_bytes() + f"{SOURCE}|{' '.join(cflags)}".encode()).hexdigest()[:10]
     return f"{_EXT_NAME}_{isa.lower()}_{digest}"
 
 
