@@ -51,7 +51,7 @@ from bevcar.data.pipeline import collate
 from bevcar.device import resolve_device
 from bevcar.frames import DATA_SOURCES, DEFAULT_SCENARIOS, MAX_SEED, EvalFrames, eval_stream, nuscenes_split
 from bevcar.network.config import PRESETS
-from bevcar.network.model import BEVCar
+from bevcar.network.model import BEVCar, ImageFeatures
 from bevcar.predictor import batch_to_tensors
 from bevcar.provenance import caption_text, load_with_provenance
 from corruptions import CorruptionError, CorruptionStream, get_corruption, list_corruptions
@@ -570,7 +570,7 @@ def _evaluate_locked(args: EvalArgs, log: Callable[[str], None]) -> None:
     # One corruption stream per run: each sees every clean frame in order (the history temporal
     # corruptions read), whether or not this shard evaluates it. Frames are shared, not copied.
     streams = {key: CorruptionStream(c, run_sev[key], seed=args.seed) for key, c in corr.items()}
-    stats = {"forwards": 0, "image_encodes": 0}
+    stats = {"forwards": 0, "image_encodes": 0, "reused_outputs": 0}
     bar = tqdm(total=args.frames, desc="frames", unit="frame", file=sys.stderr, dynamic_ncols=True)
     history = any(c.needs_history for c in corr.values())
     index = -1
@@ -590,7 +590,10 @@ def _evaluate_locked(args: EvalArgs, log: Callable[[str], None]) -> None:
             runs = [r for (m, r) in todo if m == mname]
             if not runs:
                 continue
-            clean_feats = None
+            feats_cache: dict[str, ImageFeatures] = {}  # the frame's clean image features, once
+            # A camera-only model's output under a radar-only corruption is its clean output for
+            # this frame, exactly: computed once, reused (65 of 206 forwards of `all x all`).
+            clean_probs = None
             for run in runs:
                 if run.corruption == CLEAN:
                     f = frame
@@ -605,22 +608,15 @@ def _evaluate_locked(args: EvalArgs, log: Callable[[str], None]) -> None:
                     and f.images is frame.images
                     and np.array_equal(f.ego_T_cam, frame.ego_T_cam)
                 )
-                batch = collate([f], model.config.image_hw, model.grid, radar=model.config.use_radar)
-                rgb, pix, cam0, radar = batch_to_tensors(batch, device)
-                with torch.no_grad():
-                    if radar_only or run.corruption == CLEAN:
-                        # The image branch depends only on the (clean) images: compute it once
-                        # per frame and reuse it for every radar-only corruption.
-                        if clean_feats is None:
-                            clean_feats = model.encode_images(rgb)
-                            stats["image_encodes"] += 1
-                        model.check_inputs(rgb, pix, cam0, radar)
-                        logits = model.forward_from_features(clean_feats, pix, cam0, radar)
-                    else:
-                        logits = model(rgb, pix, cam0, radar)
-                        stats["image_encodes"] += 1
-                stats["forwards"] += 1
-                probs = torch.sigmoid(logits)[0].cpu().numpy()
+                same_as_clean = not model.config.use_radar and (radar_only or run.corruption == CLEAN)
+                if same_as_clean and clean_probs is not None:
+                    probs = clean_probs
+                    stats["reused_outputs"] += 1
+                else:
+                    clean_images = radar_only or run.corruption == CLEAN
+                    probs = _forward_probs(model, f, clean_images, device, stats, feats_cache)
+                    if same_as_clean:
+                        clean_probs = probs
                 acc = IoUAccumulator(model.output_grid)
                 acc.update(probs, target, frame.condition, scene=where["scene"])
                 recs.append({
@@ -636,6 +632,35 @@ def _evaluate_locked(args: EvalArgs, log: Callable[[str], None]) -> None:
     if stats["forwards"] or not args.shard:  # counts of this process (a merge that computes nothing keeps the shards')
         name = f"speed-{args.shard[0]}-of-{args.shard[1]}.json" if args.shard else "speed.json"
         (args.out / name).write_text(json.dumps(stats))
+
+
+def _forward_probs(
+    model: BEVCar,
+    frame: SensorFrame,
+    clean_images: bool,
+    device: str,
+    stats: dict[str, int],
+    feats_cache: dict[str, ImageFeatures],
+) -> np.ndarray:
+    """Probabilities (8, Z, X) of ``model`` on ``frame``.
+
+    ``clean_images``: the frame holds the clean images and calibration (clean, or a radar-only
+    corruption), so the image branch computed once per frame (``feats_cache``) is reused.
+    """
+    batch = collate([frame], model.config.image_hw, model.grid, radar=model.config.use_radar)
+    rgb, pix, cam0, radar = batch_to_tensors(batch, device)
+    with torch.no_grad():
+        if clean_images:
+            if "clean" not in feats_cache:
+                feats_cache["clean"] = model.encode_images(rgb)
+                stats["image_encodes"] += 1
+            model.check_inputs(rgb, pix, cam0, radar)
+            logits = model.forward_from_features(feats_cache["clean"], pix, cam0, radar)
+        else:
+            logits = model(rgb, pix, cam0, radar)
+            stats["image_encodes"] += 1
+    stats["forwards"] += 1
+    return torch.sigmoid(logits)[0].cpu().numpy()
 
 
 def _where(frame: SensorFrame) -> dict[str, Any]:

@@ -68,7 +68,7 @@ def test_outputs_and_records(reference_run: Path) -> None:
     assert set(res) == {"clean", "night@3", "radar_dropout@3"}
     assert all(r["n_frames"] == 2 for r in res.values())
     # Radar-only corruptions reuse the clean image features: 2 encodes for clean+radar, 2 for night.
-    assert json.loads((reference_run / "speed.json").read_text())["image_encodes"] == 4
+    assert json.loads((reference_run / "speed.json").read_text()) == {"forwards": 6, "image_encodes": 4, "reused_outputs": 0}
     assert "\\toprule" in (reference_run / "summary.tex").read_text()
 
 
@@ -178,6 +178,22 @@ def test_default_scenarios_are_spread_and_recorded(tmp_path: Path, capsys: pytes
         assert prov["training"]["note"]  # training provenance from the checkpoint
     caption = (out / "summary.md").read_text()
     assert f"sha256 {sha[:12]}" in caption and "urban_grid 2 (episode seeds 100000)" in caption
+
+
+def test_camera_only_model_reuses_its_clean_output_under_radar_corruptions(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A model without radar cannot see a radar corruption: one forward per frame serves both runs,
+    and the radar runs' records equal the clean ones (a camera corruption still runs its own)."""
+    out = tmp_path / "run"
+    argv = ["--model", "tiny-camera-only", "--corruption", "radar_dropout,radar_ghosts,night", "--severity", "3",
+            "--frames", "2", "--scenarios", "highway", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    capsys.readouterr()
+    speed = json.loads((out / "speed.json").read_text())
+    assert speed == {"forwards": 4, "image_encodes": 4, "reused_outputs": 4}  # 2 frames x (clean, night)
+    sums = _record_sums(out)
+    for i in (0, 1):
+        assert sums[("radar_dropout@3", i)] == sums[("clean", i)] == sums[("radar_ghosts@3", i)]
+        assert sums[("night@3", i)] != sums[("clean", i)]
 
 
 def test_second_process_on_the_same_out_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
