@@ -125,12 +125,20 @@ def test_unknown_mode_is_an_error(monkeypatch: pytest.MonkeyPatch) -> None:
         msda_kernel.mode()
 
 
-def test_radar_conv3d_on_onednn_matches_the_module_forward_and_backward() -> None:
+@pytest.mark.parametrize(
+    ("batch", "depth", "stride", "padding"),
+    [(1, 4, (2, 1, 1), (0, 1, 1)), (2, 8, (2, 1, 1), (1, 1, 1)), (1, 4, (1, 1, 1), (0, 1, 1)), (2, 2, (1, 1, 1), (1, 1, 1))],
+)
+def test_radar_conv3d_on_onednn_matches_the_module_forward_and_backward(
+    batch: int, depth: int, stride: tuple[int, int, int], padding: tuple[int, int, int]
+) -> None:
     """The radar 3-D convolutions are forced onto oneDNN on the CPU (PyTorch's size rule sends
-    the thin tiny maps to slow_conv3d): values and gradients must equal the module's own path."""
+    the thin tiny maps to slow_conv3d), their backward through the depth-stacked 2-D form:
+    values and gradients must equal the module's own path, for the strides and paddings of the
+    radar encoder's three convolutions (depth padding included)."""
     torch.manual_seed(0)
-    conv = torch.nn.Conv3d(6, 5, 3, stride=(2, 1, 1), padding=(0, 1, 1))
-    x = torch.randn(1, 6, 4, 9, 7)
+    conv = torch.nn.Conv3d(6, 5, 3, stride=stride, padding=padding)
+    x = torch.randn(batch, 6, depth, 9, 7)
     grads = []
     for fn in (conv, lambda t: conv3d_fast(conv, t)):
         conv.zero_grad()
@@ -138,6 +146,7 @@ def test_radar_conv3d_on_onednn_matches_the_module_forward_and_backward() -> Non
         out = fn(xi)
         (out * torch.linspace(-1, 1, out.numel()).view(out.shape)).sum().backward()
         grads.append((out.detach().contiguous(), xi.grad.contiguous(), conv.weight.grad.clone(), conv.bias.grad.clone()))
-    assert grads[0][0].shape == (1, 5, 1, 9, 7)
+    assert grads[0][0].shape == (batch, 5, (depth + 2 * padding[0] - 3) // stride[0] + 1, 9, 7)
     for got, want in zip(grads[1], grads[0]):
-        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+        # atol: the bias gradient sums ~1000 terms of either sign to near 0 (float rounding ~3e-5)
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-4)

@@ -8,7 +8,9 @@ map with channel index 2 * c + y.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
+from torch.autograd.function import once_differentiable
 
 
 class FCN(nn.Module):
@@ -83,9 +85,58 @@ def conv3d_fast(conv: nn.Conv3d, x: torch.Tensor) -> torch.Tensor:
         return conv(x)
     # (B, C, D, H, W) channels-last-3d in and out: the layout oneDNN computes in.
     x = x.contiguous(memory_format=torch.channels_last_3d)
-    return torch.mkldnn_convolution(
-        x, conv.weight, conv.bias, list(conv.padding), list(conv.stride), list(conv.dilation), conv.groups
-    )
+    args = (list(conv.padding), list(conv.stride), list(conv.dilation), conv.groups)
+    plain = conv.groups == 1 and tuple(conv.dilation) == (1, 1, 1) and tuple(conv.stride[1:]) == (1, 1)
+    if torch.is_grad_enabled() and plain and conv.bias is not None:
+        return _Conv3dDepthStacked.apply(x, conv.weight, conv.bias, *args[:2])
+    return torch.mkldnn_convolution(x, conv.weight, conv.bias, *args)
+
+
+class _Conv3dDepthStacked(torch.autograd.Function):
+    """oneDNN 3-D convolution forward, with the backward as one 2-D convolution backward.
+
+    Why: the backward of ``torch.mkldnn_convolution`` goes through ``convolution_backward``,
+    which applies the same size rule and runs the thin radar maps on the slow 3-D path: ~16x the
+    forward's time instead of ~2x (e.g. 130 ms against 8 ms for a 16 -> 16 channel, 2 x 100 x 100
+    map on one core). The kernel's few depth taps over a shallow map are stacked into channels:
+    output depth d of the 3-D convolution is a 2-D convolution over the KD input slices
+    d * stride + k (k < KD) laid side by side as KD * C channels, with the weight (O, C, KD, KH,
+    KW) read as (O, KD * C, KH, KW); the B * D_out output slices go in the batch. That 2-D
+    backward runs on oneDNN. The forward is the oneDNN 3-D one, so outputs keep their bits.
+    Needs groups 1, dilation 1 and stride 1 in height and width (the radar encoder's convs).
+    """
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, padding, stride):  # noqa: ANN001, ANN205, D102
+        ctx.save_for_backward(x, weight)
+        ctx.padding, ctx.stride = padding, stride
+        return torch.mkldnn_convolution(x, weight, bias, padding, stride, [1, 1, 1], 1)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):  # noqa: ANN001, ANN205, D102
+        x, weight = ctx.saved_tensors
+        (pd, ph, pw), sd = ctx.padding, ctx.stride[0]
+        B, C, D, H, W = x.shape
+        O, _, KD, KH, KW = weight.shape
+        D_out = grad_out.shape[2]
+        xp = F.pad(x, (0, 0, 0, 0, pd, pd))  # depth padding here, height / width in the 2-D conv
+        taps = (torch.arange(D_out)[:, None] * sd + torch.arange(KD)[None]).reshape(-1)  # (D_out * KD,)
+        # stacked[b * D_out + d, k * C + c] = xp[b, c, d * sd + k]
+        stacked = xp[:, :, taps].view(B, C, D_out, KD, H, W).permute(0, 2, 3, 1, 4, 5).reshape(B * D_out, KD * C, H, W)
+        w2 = weight.permute(0, 2, 1, 3, 4).reshape(O, KD * C, KH, KW)
+        g2 = grad_out.permute(0, 2, 1, 3, 4).reshape(B * D_out, O, H, W)
+        g_stacked, g_w2, g_bias = torch.ops.aten.convolution_backward(
+            g2, stacked, w2, [O], [1, 1], [ph, pw], [1, 1], False, [0, 0], 1,
+            [ctx.needs_input_grad[0], ctx.needs_input_grad[1], ctx.needs_input_grad[2]],
+        )  # fmt: skip
+        g_x = None
+        if g_stacked is not None:
+            g_taps = g_stacked.view(B, D_out, KD, C, H, W).permute(0, 3, 1, 2, 4, 5).reshape(B, C, D_out * KD, H, W)
+            g_xp = xp.new_zeros(xp.shape).index_add_(2, taps, g_taps)
+            g_x = g_xp[:, :, pd : pd + D]
+        g_w = g_w2.view(O, KD, C, KH, KW).permute(0, 2, 1, 3, 4) if g_w2 is not None else None
+        return g_x, g_w, g_bias, None, None
 
 
 class CML(nn.Module):
