@@ -11,7 +11,7 @@ and it is far less sensitive to other processes than the wall time (a loaded 2-c
 stretches the wall time several-fold but the CPU time only by cache and frequency effects).
 
     .venv/bin/python benchmarks/forward.py [--configs tiny,bevcar-resnet101] [--repeats 3]
-        [--paths kernel,reference] [--train-configs tiny] [--threads 2] [--device cpu]
+        [--paths kernel,reference] [--train-configs tiny] [--threads 2] [--device cpu] [--batch 1]
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ def bench_frame():  # noqa: ANN201
     )  # fmt: skip
 
 
-def worker(name: str, repeats: int, device: str, threads: int, train: bool) -> dict:
+def worker(name: str, repeats: int, device: str, threads: int, train: bool, batch_size: int = 1) -> dict:
     import numpy as np
     import torch
 
@@ -69,12 +69,12 @@ def worker(name: str, repeats: int, device: str, threads: int, train: bool) -> d
     model = BEVCar(cfg).to(device)
     model.train(train)
     frame = bench_frame()
-    batch = collate([frame], cfg.image_hw, model.grid, radar=cfg.use_radar)
+    batch = collate([frame] * batch_size, cfg.image_hw, model.grid, radar=cfg.use_radar)
     rgb, pix, cam0, radar = batch_to_tensors(batch, device)
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     veh = np.zeros((200, 200), np.uint8)
     veh[110:118, 95:100] = 1
-    target = collate_targets([BEVTarget(veh, np.zeros((7, 200, 200), np.uint8), np.ones_like(veh))])
+    target = collate_targets([BEVTarget(veh, np.zeros((7, 200, 200), np.uint8), np.ones_like(veh))] * batch_size)
     tgt = {k: torch.from_numpy(v).to(device) for k, v in target.items()}
 
     def step() -> None:
@@ -105,7 +105,7 @@ def worker(name: str, repeats: int, device: str, threads: int, train: bool) -> d
 
 def _run_worker(name: str, path: str, args: argparse.Namespace, train: bool) -> tuple[dict | None, str, float, float]:
     cmd = [sys.executable, __file__, "--worker", name, "--repeats", str(args.repeats),
-           "--device", args.device, "--threads", str(args.threads)] + (["--train"] if train else [])  # fmt: skip
+           "--device", args.device, "--threads", str(args.threads), "--batch", str(args.batch)] + (["--train"] if train else [])  # fmt: skip
     env = {**os.environ, "BEVCAR_MSDA": path}
     load0 = os.getloadavg()[0]
     out = subprocess.run(cmd, capture_output=True, text=True, env=env)
@@ -123,11 +123,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--batch", type=int, default=1, help="copies of the frame per call; times are per sample")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     ap.add_argument("--train", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
-        print(json.dumps(worker(args.worker, args.repeats, args.device, args.threads, args.train)))
+        print(json.dumps(worker(args.worker, args.repeats, args.device, args.threads, args.train, args.batch)))
         return 0
     paths = [p for p in args.paths.split(",") if p]
     print(f"threads {args.threads}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', '(unset)')}, "
