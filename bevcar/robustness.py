@@ -608,12 +608,12 @@ def _evaluate_locked(args: EvalArgs, log: Callable[[str], None]) -> None:
                     and f.images is frame.images
                     and np.array_equal(f.ego_T_cam, frame.ego_T_cam)
                 )
-                same_as_clean = not model.config.use_radar and (radar_only or run.corruption == CLEAN)
+                clean_images = radar_only or run.corruption == CLEAN
+                same_as_clean = clean_images and not model.config.use_radar
                 if same_as_clean and clean_probs is not None:
                     probs = clean_probs
                     stats["reused_outputs"] += 1
                 else:
-                    clean_images = radar_only or run.corruption == CLEAN
                     probs = _forward_probs(model, f, clean_images, device, stats, feats_cache)
                     if same_as_clean:
                         clean_probs = probs

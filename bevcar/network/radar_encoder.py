@@ -85,11 +85,11 @@ def conv3d_fast(conv: nn.Conv3d, x: torch.Tensor) -> torch.Tensor:
         return conv(x)
     # (B, C, D, H, W) channels-last-3d in and out: the layout oneDNN computes in.
     x = x.contiguous(memory_format=torch.channels_last_3d)
-    args = (list(conv.padding), list(conv.stride), list(conv.dilation), conv.groups)
-    plain = conv.groups == 1 and tuple(conv.dilation) == (1, 1, 1) and tuple(conv.stride[1:]) == (1, 1)
+    padding, stride = list(conv.padding), list(conv.stride)
+    plain = conv.groups == 1 and tuple(conv.dilation) == (1, 1, 1) and tuple(stride[1:]) == (1, 1)
     if torch.is_grad_enabled() and plain and conv.bias is not None:
-        return _Conv3dDepthStacked.apply(x, conv.weight, conv.bias, *args[:2])
-    return torch.mkldnn_convolution(x, conv.weight, conv.bias, *args)
+        return _Conv3dDepthStacked.apply(x, conv.weight, conv.bias, padding, stride)
+    return torch.mkldnn_convolution(x, conv.weight, conv.bias, padding, stride, list(conv.dilation), conv.groups)
 
 
 class _Conv3dDepthStacked(torch.autograd.Function):
