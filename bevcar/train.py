@@ -44,7 +44,7 @@ from bevcar.data.pipeline import collate, collate_targets
 from bevcar.device import resolve_device
 from bevcar.network.checkpoint import load_checkpoint, save_checkpoint, shipped_weights
 from bevcar.network.config import PRESETS, get_config
-from bevcar.network.losses import FOCAL_ALPHA, POS_WEIGHT, SIM_MAP_ALPHA, bevcar_loss
+from bevcar.network.losses import FOCAL_ALPHA, FOCAL_GAMMA, POS_WEIGHT, SIM_MAP_ALPHA, SIM_MAP_GAMMA, bevcar_loss
 from bevcar.network.model import BEVCar
 from bevcar.predictor import batch_to_tensors, predict
 from metrics.iou import MAP_THRESHOLD, VEHICLE_THRESHOLD
@@ -76,6 +76,10 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--map-focal-alpha", default=str(FOCAL_ALPHA),
         help=f"focal alpha of the map classes: one value (official {FOCAL_ALPHA}), 7 comma-separated, or 'sim' {SIM_MAP_ALPHA}",
+    )
+    p.add_argument(
+        "--map-focal-gamma", default=str(FOCAL_GAMMA),
+        help=f"focal gamma of the map classes: one value (official {FOCAL_GAMMA}), 7 comma-separated, or 'sim' {SIM_MAP_GAMMA}",
     )
     p.add_argument("--init", metavar="CKPT", help="start from these weights (a .pt file, or a preset name for its shipped weights) instead of the random init")
     p.add_argument("--steps", type=int, default=2000, help="optimizer steps")
@@ -124,6 +128,7 @@ def check_args(args: argparse.Namespace) -> None:
     if not args.resume and ((out / "latest.pt").exists() or (out / "log.jsonl").exists()):
         raise UsageError(f"{out} already holds a training run; pass --resume to continue it or choose a new --out")
     parse_map_alpha(args.map_focal_alpha)
+    parse_map_gamma(args.map_focal_gamma)
     if args.init:
         path = init_path(args.init)
         if not path.is_file():
@@ -193,6 +198,19 @@ def parse_map_alpha(text: str) -> float | tuple[float, ...]:
         raise UsageError(f"--map-focal-alpha: {text!r} is not 'sim', a number or 7 numbers") from None
     if len(vals) not in (1, 7) or not all(0.0 < v < 1.0 for v in vals):
         raise UsageError(f"--map-focal-alpha: give 1 or 7 values in (0, 1), got {text!r}")
+    return vals[0] if len(vals) == 1 else vals
+
+
+def parse_map_gamma(text: str) -> float | tuple[float, ...]:
+    """``--map-focal-gamma``: 'sim' (SIM_MAP_GAMMA), one float, or seven comma-separated floats."""
+    if text == "sim":
+        return SIM_MAP_GAMMA
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise UsageError(f"--map-focal-gamma: {text!r} is not 'sim', a number or 7 numbers") from None
+    if len(vals) not in (1, 7) or not all(0.0 <= v <= 10.0 for v in vals):
+        raise UsageError(f"--map-focal-gamma: give 1 or 7 values in [0, 10], got {text!r}")
     return vals[0] if len(vals) == 1 else vals
 
 
@@ -334,6 +352,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         net = torch.nn.parallel.DistributedDataParallel(torch.nn.SyncBatchNorm.convert_sync_batchnorm(model))
     model.train()
     map_alpha = parse_map_alpha(getattr(args, "map_focal_alpha", str(FOCAL_ALPHA)))
+    map_gamma = parse_map_gamma(getattr(args, "map_focal_gamma", str(FOCAL_GAMMA)))
     samples = training_samples(args, cfg.image_hw, rank, world, skip=consumed)  # resume where the run stopped
     bar = tqdm(total=args.steps, initial=step, desc="train", unit="step", disable=rank != 0, file=sys.stderr)
     last: dict[str, Any] = {}
@@ -349,7 +368,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             tgt = {k: torch.from_numpy(v).to(device) for k, v in collate_targets([t for _, t in pairs]).items()}
             logits = net(rgb, pix, cam0, radar)
             loss, parts = bevcar_loss(
-                logits, tgt, model.ce_weight, model.fc_map_weight, args.vehicle_pos_weight, map_alpha
+                logits, tgt, model.ce_weight, model.fc_map_weight, args.vehicle_pos_weight, map_alpha, map_gamma
             )
             (loss / args.grad_acc).backward()
             for k, v in parts.items():

@@ -207,6 +207,7 @@ CASES: list[Case] = [
     C("train-conditions-unknown", "train", ["--conditions", "fog:1", "--out", "{out}"], "--conditions"),
     C("train-conditions-all-zero", "train", ["--conditions", "day:0,rain:0", "--out", "{out}"], "--conditions"),
     C("train-focal-alpha-out-of-range", "train", ["--map-focal-alpha", "2", "--out", "{out}"], "--map-focal-alpha"),
+    C("train-focal-gamma-not-a-number", "train", ["--map-focal-gamma", "x", "--out", "{out}"], "--map-focal-gamma"),
     C("train-init-missing", "train", ["--init", "{in}/missing.pt", "--out", "{out}"], "--init"),
     C("train-init-garbage", "train", ["--init", "{in}/a_file.txt", "--out", "{out}"], "--init"),
     C("train-out-is-file", "train", ["--out", "{in}/a_file.txt"], "is a file"),

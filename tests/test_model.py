@@ -199,6 +199,28 @@ def test_vehicle_bce_known_answer_and_pos_weight() -> None:
     assert float(total) == pytest.approx(20 * parts["map_focal"] + 10 * parts["vehicle_bce"], rel=1e-5)
 
 
+def test_focal_loss_per_class_alpha_and_gamma_known_answers() -> None:
+    """Per-class alpha and gamma (the sim recipe) against the closed form, class by class."""
+    from bevcar.network.losses import SIM_MAP_ALPHA, SIM_MAP_GAMMA, sigmoid_focal_loss
+
+    logit = float(np.log(0.35 / 0.65))  # p = 0.35 everywhere
+    logits = torch.full((2, 7, 3, 3), logit)
+    target = torch.zeros(2, 7, 3, 3)
+    target[:, :, 0] = 1.0  # a third of the cells positive
+    got = sigmoid_focal_loss(logits, target, SIM_MAP_ALPHA, SIM_MAP_GAMMA).numpy()
+    for k, (a, g) in enumerate(zip(SIM_MAP_ALPHA, SIM_MAP_GAMMA)):
+        pos = a * 0.65**g * -np.log(0.35)
+        neg = (1 - a) * 0.35**g * -np.log(0.65)
+        assert got[k] == pytest.approx((pos + 2 * neg) / 3, rel=1e-5), k
+    # The drivable head's grey haze: a negative cell at p = 0.35 costs 10x more under the sim
+    # recipe than under the official alpha 0.25, gamma 3.
+    neg_sim = sigmoid_focal_loss(logits[:, :1, 1:], target[:, :1, 1:], 0.5, 1.0)
+    neg_official = sigmoid_focal_loss(logits[:, :1, 1:], target[:, :1, 1:], 0.25, 3.0)
+    assert float(neg_sim / neg_official) == pytest.approx(0.5 / (0.75 * 0.35**2), rel=1e-4)
+    with pytest.raises(ValueError, match="gamma needs one value per class"):
+        sigmoid_focal_loss(logits, target, 0.25, (1.0, 3.0))
+
+
 def test_tiny_runs_on_a_coarse_grid_but_outputs_the_contract_grid(tiny: BEVCar) -> None:
     assert (tiny.grid.Z, tiny.grid.X) == (100, 100) and (tiny.output_grid.Z, tiny.output_grid.X) == (200, 200)
     probs = predict(tiny, [synthetic_frame()])

@@ -25,23 +25,36 @@ FOCAL_GAMMA = 3.0
 #: p* = 0.42 at q = 0.5 under alpha 0.25; an under-trained network is never that sure of a
 #: 1-2 cell wide class, so its class cells sat at mean p 0.1-0.27 (< the 0.4 threshold, IoU 0)
 #: while being 2x higher than elsewhere. alpha 0.6 moves p* = 0.4 down to q ~ 0.15.
-SIM_MAP_ALPHA: tuple[float, ...] = (0.25, 0.6, 0.6, 0.6, 0.6, 0.6, 0.6)
+SIM_MAP_ALPHA: tuple[float, ...] = (0.5, 0.6, 0.6, 0.6, 0.6, 0.6, 0.6)
+#: Per-class focal gamma of the simulator recipe: 1 for the drivable area, the official 3 for the
+#: thin classes. Why (v3 fine-tune, held-out SUMO networks): under gamma 3 a negative cell at
+#: p = 0.35 costs 0.75 * 0.35**3 * ln(1/0.65) = 0.007, so the drivable head kept a grey haze of
+#: p 0.3-0.45 over grass, which the 0.4 threshold turns into false positives (0-10 m: 63 % of the
+#: cells predicted against 33 % true, IoU 52). Gamma 1 with alpha 0.5 costs that cell 0.075
+#: (10x) and has its minimiser at p = 0.5 for a cell positive half the time, near the threshold.
+SIM_MAP_GAMMA: tuple[float, ...] = (1.0, 3.0, 3.0, 3.0, 3.0, 3.0, 3.0)
+
+
+def _per_class(value: float | tuple[float, ...], name: str, logits: torch.Tensor) -> float | torch.Tensor:
+    """A scalar, or K per-class values as a (1, K, 1, 1) tensor that broadcasts over (B, K, Z, X)."""
+    if isinstance(value, (int, float)):
+        return value
+    if len(value) != logits.shape[1]:
+        raise ValueError(f"{name} needs one value per class ({logits.shape[1]}), got {len(value)}")
+    return torch.tensor(value, device=logits.device, dtype=logits.dtype).view(1, -1, 1, 1)
 
 
 def sigmoid_focal_loss(
-    logits: torch.Tensor, target: torch.Tensor, alpha: float | tuple[float, ...], gamma: float
+    logits: torch.Tensor, target: torch.Tensor, alpha: float | tuple[float, ...], gamma: float | tuple[float, ...]
 ) -> torch.Tensor:
     """Per-class focal loss, (B, K, Z, X) -> (K,): mean over batch and cells of each class.
 
-    ``alpha``: one value for all classes (official) or one per class (K values)."""
+    ``alpha``, ``gamma``: one value for all classes (official) or one per class (K values)."""
     p = torch.sigmoid(logits)
     ce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
     p_t = p * target + (1 - p) * (1 - target)
-    loss = ce * (1 - p_t) ** gamma
-    if not isinstance(alpha, (int, float)):
-        if len(alpha) != logits.shape[1]:
-            raise ValueError(f"alpha needs one value per class ({logits.shape[1]}), got {len(alpha)}")
-        alpha = torch.tensor(alpha, device=logits.device, dtype=logits.dtype).view(1, -1, 1, 1)
+    loss = ce * (1 - p_t) ** _per_class(gamma, "gamma", logits)
+    alpha = _per_class(alpha, "alpha", logits)
     alpha_t = alpha * target + (1 - alpha) * (1 - target)
     return (alpha_t * loss).mean(dim=(0, 2, 3))
 
@@ -53,6 +66,7 @@ def bevcar_loss(
     fc_map_weight: torch.Tensor,
     pos_weight: float = POS_WEIGHT,
     map_alpha: float | tuple[float, ...] = FOCAL_ALPHA,
+    map_gamma: float | tuple[float, ...] = FOCAL_GAMMA,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Total loss and its parts.
 
@@ -65,13 +79,14 @@ def bevcar_loss(
             tiny net did not fit vehicles on a fixed 4-frame batch in 40 steps (p on vehicle
             cells 0.10), with 10 it reached IoU 0.62, so the sim recipe trains with 10.
         map_alpha: focal alpha, official 0.25 for every class; the sim recipe uses SIM_MAP_ALPHA.
+        map_gamma: focal gamma, official 3 for every class; the sim recipe uses SIM_MAP_GAMMA.
     """
     veh_logit = logits[:, VEHICLE_CHANNEL : VEHICLE_CHANNEL + 1]
     pw = torch.tensor(pos_weight, device=logits.device, dtype=logits.dtype)
     bce = F.binary_cross_entropy_with_logits(veh_logit, targets["vehicle"], pos_weight=pw, reduction="none")
     valid = targets["valid"]
     veh = (bce * valid).sum() / (1e-6 + valid.sum())
-    focal = sigmoid_focal_loss(logits[:, :VEHICLE_CHANNEL], targets["map"], map_alpha, FOCAL_GAMMA).sum()
+    focal = sigmoid_focal_loss(logits[:, :VEHICLE_CHANNEL], targets["map"], map_alpha, map_gamma).sum()
     veh_term = 10.0 * torch.exp(-ce_weight) * veh
     map_term = 20.0 * torch.exp(-fc_map_weight) * focal
     total = map_term + veh_term
