@@ -146,6 +146,23 @@ def test_shipped_profiles_record_their_fit_and_its_frames_regenerate() -> None:
             assert fit["source"]["frames"] >= MIN_FIT_FRAMES
 
 
+def test_measured_profiles_were_fitted_on_the_weights_that_ship() -> None:
+    """A measured profile stands in for the shipped network in the closed loop: new weights in
+    bevcar/weights without a refit would leave the surrogate imitating a model that is gone."""
+    from bevcar.network.checkpoint import shipped_weights
+    from bevcar.provenance import sha256_file
+
+    measured = {n: p for n, p in all_profiles().items() if p["kind"] == "measured"}
+    assert measured
+    for name, p in measured.items():
+        src = p["fit"]["source"]
+        path = shipped_weights(src["model"])
+        assert path is not None, name
+        assert src["weights"]["sha256"] == sha256_file(path), (
+            f"{name} was fitted on other {src['model']} weights than bevcar/weights ships; refit: {p['fit']['command']}"
+        )
+
+
 def _write_records(
     run_dir: Path, params: dict, frames: list[BEVTarget], model: str, run: str, draws: int = 1, drop: tuple[str, ...] = ()
 ) -> None:
