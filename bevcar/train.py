@@ -188,30 +188,30 @@ def parse_conditions(text: str) -> tuple[tuple[str, float], ...]:
     return tuple(out)
 
 
-def parse_map_alpha(text: str) -> float | tuple[float, ...]:
-    """``--map-focal-alpha``: 'sim' (SIM_MAP_ALPHA), one float, or seven comma-separated floats."""
+def _parse_per_class(text: str, option: str, sim: tuple[float, ...], low: float, high: float, open_range: bool) -> float | tuple[float, ...]:
+    """A per-class loss option: 'sim' (the simulator recipe), one float, or seven comma-separated
+    floats inside [low, high] (or (low, high) when ``open_range``)."""
     if text == "sim":
-        return SIM_MAP_ALPHA
+        return sim
     try:
         vals = tuple(float(v) for v in text.split(","))
     except ValueError:
-        raise UsageError(f"--map-focal-alpha: {text!r} is not 'sim', a number or 7 numbers") from None
-    if len(vals) not in (1, 7) or not all(0.0 < v < 1.0 for v in vals):
-        raise UsageError(f"--map-focal-alpha: give 1 or 7 values in (0, 1), got {text!r}")
+        raise UsageError(f"{option}: {text!r} is not 'sim', a number or 7 numbers") from None
+    inside = (lambda v: low < v < high) if open_range else (lambda v: low <= v <= high)
+    if len(vals) not in (1, 7) or not all(inside(v) for v in vals):
+        span = f"({low:g}, {high:g})" if open_range else f"[{low:g}, {high:g}]"
+        raise UsageError(f"{option}: give 1 or 7 values in {span}, got {text!r}")
     return vals[0] if len(vals) == 1 else vals
+
+
+def parse_map_alpha(text: str) -> float | tuple[float, ...]:
+    """``--map-focal-alpha``: 'sim' (SIM_MAP_ALPHA), one float, or seven comma-separated floats."""
+    return _parse_per_class(text, "--map-focal-alpha", SIM_MAP_ALPHA, 0.0, 1.0, open_range=True)
 
 
 def parse_map_gamma(text: str) -> float | tuple[float, ...]:
     """``--map-focal-gamma``: 'sim' (SIM_MAP_GAMMA), one float, or seven comma-separated floats."""
-    if text == "sim":
-        return SIM_MAP_GAMMA
-    try:
-        vals = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        raise UsageError(f"--map-focal-gamma: {text!r} is not 'sim', a number or 7 numbers") from None
-    if len(vals) not in (1, 7) or not all(0.0 <= v <= 10.0 for v in vals):
-        raise UsageError(f"--map-focal-gamma: give 1 or 7 values in [0, 10], got {text!r}")
-    return vals[0] if len(vals) == 1 else vals
+    return _parse_per_class(text, "--map-focal-gamma", SIM_MAP_GAMMA, 0.0, 10.0, open_range=False)
 
 
 def check_trainable(name: str) -> None:
