@@ -19,8 +19,8 @@ from bevcar.contract import VEHICLE_CHANNEL
 POS_WEIGHT = 2.13
 FOCAL_ALPHA = 0.25
 FOCAL_GAMMA = 3.0
-#: Per-class focal alpha of the simulator recipe (MAP_CLASSES order): the official 0.25 for the
-#: drivable area, 0.6 for the six thin classes. Why (benchmarks/thin_classes.py): with gamma 3 the
+#: Per-class focal alpha of the simulator recipe (MAP_CLASSES order): 0.5 for the drivable area
+#: (with gamma 1, SIM_MAP_GAMMA; v3 used the official 0.25), 0.6 for the six thin classes. Why (benchmarks/thin_classes.py): with gamma 3 the
 #: focal loss is so flat that its minimiser for a cell that is positive with probability q is
 #: p* = 0.42 at q = 0.5 under alpha 0.25; an under-trained network is never that sure of a
 #: 1-2 cell wide class, so its class cells sat at mean p 0.1-0.27 (< the 0.4 threshold, IoU 0)
