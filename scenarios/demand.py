@@ -46,6 +46,20 @@ def _trip_edges(
     return edges, w_from / w_from.sum(), w_to / w_to.sum()
 
 
+def _car_lanes(edge: Any) -> int:
+    return sum(1 for lane in edge.getLanes() if lane.allows("passenger"))
+
+
+def car_lane_km(net: Any) -> float:
+    """Total length of the lanes open to passenger cars, in km (internal junction lanes excluded)."""
+    return sum(e.getLength() * _car_lanes(e) for e in net.getEdges(withInternal=False)) / 1000.0
+
+
+def initial_by_density(net: Any, per_lane_km: float) -> int:
+    """The number of t = 0 trips that ``per_lane_km`` vehicles per km of car lane put on ``net``."""
+    return int(round(per_lane_km * car_lane_km(net))) if per_lane_km > 0 else 0
+
+
 def write_demand(scn: Scenario, net_file: Path, seed: int, ego_route: tuple[str, ...]) -> Path:
     """Write the routes file (vTypes, ego, random trips, flows) for one episode; returns its path.
 
@@ -76,12 +90,16 @@ def write_demand(scn: Scenario, net_file: Path, seed: int, ego_route: tuple[str,
     cands = {t: _trip_edges(net, VTYPES[t][0], d.fringe_factor) for t in types}
     trips: list[tuple[float, str]] = []
 
-    def add_trip(k: int, depart: float, initial: bool) -> None:
+    def add_trip(k: int, depart: float, initial: bool, by_length: bool = False) -> None:
         vt = types[int(rng.choice(len(types), p=probs))]
         edges, w_from, w_to = cands[vt]
         if len(edges) < 2:
             return
-        a = int(rng.choice(len(edges), p=w_from if not initial else None))
+        if by_length:  # a density per lane-km: edges drawn by their car-lane length
+            lane_m = np.array([max(e.getLength(), 1.0) * max(_car_lanes(e), 1) for e in edges])
+            a = int(rng.choice(len(edges), p=lane_m / lane_m.sum()))
+        else:
+            a = int(rng.choice(len(edges), p=w_from if not initial else None))
         b = int(rng.choice(len(edges), p=w_to))
         if a == b:
             b = (b + 1) % len(edges)
@@ -99,6 +117,9 @@ def write_demand(scn: Scenario, net_file: Path, seed: int, ego_route: tuple[str,
     k = 0
     for _ in range(d.initial_vehicles):
         add_trip(k, 0.0, True)
+        k += 1
+    for _ in range(initial_by_density(net, d.initial_per_lane_km)):
+        add_trip(k, 0.0, True, by_length=True)
         k += 1
     if d.period_s is not None:
         t = float(rng.exponential(d.period_s))

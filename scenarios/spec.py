@@ -63,6 +63,7 @@ _PLAIN_KEYS = ("nodes", "edges", "connections", "types")
 _DEMAND_KEYS = (
     "period_s",
     "initial_vehicles",
+    "initial_per_lane_km",
     "fringe_factor",
     "vehicle_mix",
     "flows",
@@ -122,6 +123,8 @@ class DemandSpec:
         period_s: mean time between random trips (exponential gaps); None = no random trips.
         initial_vehicles: random trips inserted at t = 0 anywhere on the network, so the scene is
             populated from the first frame instead of filling up from the fringe.
+        initial_per_lane_km: more such trips, this many per km of lane open to cars (edges drawn
+            by length), so the traffic around the ego does not thin out as the network grows.
         fringe_factor: weight multiplier of fringe edges (no incoming / outgoing) as trip ends.
         vehicle_mix: (type, probability) pairs over VEHICLE_TYPES.
         flows: explicit flows.
@@ -131,6 +134,7 @@ class DemandSpec:
 
     period_s: float | None = 2.0
     initial_vehicles: int = 0
+    initial_per_lane_km: float = 0.0
     fringe_factor: float = 5.0
     vehicle_mix: tuple[tuple[str, float], ...] = (("car", 1.0),)
     flows: tuple[FlowSpec, ...] = ()
@@ -344,6 +348,7 @@ def _parse_demand(data: Any, src: str) -> DemandSpec:
     return DemandSpec(
         period_s=period,
         initial_vehicles=initial,
+        initial_per_lane_km=_num(data.get("initial_per_lane_km", 0.0), src, "demand.initial_per_lane_km", lo=0.0),
         fringe_factor=_num(data.get("fringe_factor", 5.0), src, "demand.fringe_factor", lo=1.0),
         vehicle_mix=tuple(mix),
         flows=tuple(flows),
@@ -501,18 +506,30 @@ def validate_scenario(scn: Scenario) -> None:
                 raise ScenarioError(f"{src}: events[{i}].{key} names unknown edge {edge!r}")
 
 
+#: Vehicles per km of car lane at t = 0 on a bare ``--net`` network (moderate urban traffic, one
+#: vehicle per 50 m of lane). Measured over 5 evaluation seeds, keyframes 2-4.5 s: 1-11 vehicles
+#: (median 5) inside the ego's 100 m grid on the DRT city (48 lane-km) and 5-12 (median 9) on
+#: the Ingolstadt centre (2.6 lane-km), where the generated training networks show about 7.
+#: The fixed count of 20 it replaces left the DRT ego alone: 5 vehicle cells per frame.
+RANDOM_TRAFFIC_PER_LANE_KM: float = 20.0
+
+
 def scenario_from_net(
     path: str | Path,
     *,
     period_s: float = 2.0,
-    initial_vehicles: int = 20,
+    initial_per_lane_km: float = RANDOM_TRAFFIC_PER_LANE_KM,
     random_route_m: float = 500.0,
     duration_s: float = 60.0,
     step_length_s: float = 0.1,
     seed: int = 0,
     name: str | None = None,
 ) -> Scenario:
-    """A scenario for any SUMO network: random background trips and a random ego route."""
+    """A scenario for any SUMO network: random background trips and a random ego route.
+
+    The traffic present at t = 0 is a density (``initial_per_lane_km``), not a count: a fixed
+    count spread over a city-sized network leaves the ego alone in its 100 m view.
+    """
     p = Path(path).expanduser()
     if not p.is_file():
         raise ScenarioError(
@@ -525,7 +542,7 @@ def scenario_from_net(
         network=NetworkSpec("file", (p.resolve(),)),
         demand=DemandSpec(
             period_s=period_s,
-            initial_vehicles=initial_vehicles,
+            initial_per_lane_km=initial_per_lane_km,
             vehicle_mix=(
                 ("car", 0.85),
                 ("van", 0.05),

@@ -285,3 +285,29 @@ def test_scenario_modules_import_without_cycles() -> None:
     for first in ("scenarios.build", "scenarios.spec", "scenarios.demand"):
         code = f"import {first}, scenarios; import sys; assert 'sim' not in sys.modules"
         subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+def test_bare_network_traffic_is_a_density_not_a_count(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`--net` traffic at t = 0 scales with the network: a fixed count left a city-sized
+    network (the DRT city, 48 lane-km) with no vehicle near the ego."""
+    from scenarios.demand import write_demand
+    from scenarios.spec import RANDOM_TRAFFIC_PER_LANE_KM
+
+    monkeypatch.setenv("BEVCAR_CACHE_DIR", str(tmp_path / "cache"))
+    per_km = {}
+    for rel in ("tools/game/fkk_in/ingolstadt.net.xml.gz", "tools/game/DRT/osm.net.xml"):
+        path = Path(sumo.SUMO_HOME) / rel
+        net = read_net(path)
+        # lane-km counted here straight from sumolib, not through the product's helper
+        km = sum(lane.getLength() for e in net.getEdges(withInternal=False) for lane in e.getLanes() if lane.allows("passenger")) / 1000
+        ego = next(e.getID() for e in net.getEdges(withInternal=False) if e.allows("passenger"))
+        text = write_demand(scenario_from_net(path, seed=3), path, 3, (ego,)).read_text()
+        at_zero = text.count('depart="0.00"')
+        assert abs(at_zero - RANDOM_TRAFFIC_PER_LANE_KM * km) <= 1, (rel, at_zero, km)
+        per_km[rel] = at_zero / km
+    a, b = per_km.values()
+    assert abs(a - b) / max(a, b) < 0.25  # the same density on networks of different size
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("network: {file: sumo:tools/game/cross/cross.net.xml}\ndemand: {initial_per_lane_km: -1}\n")
+    with pytest.raises(ScenarioError, match=r"'demand.initial_per_lane_km' must be >= 0"):
+        load_scenario(str(bad))
