@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from bevcar.contract import OUTPUT_CHANNELS, VEHICLE_CHANNEL, BEVTarget, SensorFrame, records
+from bevcar.contract import MAP_CLASSES, OUTPUT_CHANNELS, VEHICLE_CHANNEL, BEVTarget, SensorFrame, records
 from bevcar.contract.errors import CheckpointError, UsageError, check_out_folder, run_cli
 from bevcar.data.nuscenes import NuScenesFrames, check_dataroot
 from bevcar.data.pipeline import collate, collate_targets
@@ -311,6 +311,34 @@ def make_optimizer(model: BEVCar, args: argparse.Namespace):  # noqa: ANN201
     return opt, sched
 
 
+def resolved_focal(alpha: float | tuple[float, ...], gamma: float | tuple[float, ...]) -> dict[str, list[float]]:
+    """The map focal loss's alpha and gamma, one value per map class, as a checkpoint records them."""
+    n = len(MAP_CLASSES)
+    return {
+        "alpha": [float(a) for a in (alpha if isinstance(alpha, tuple) else (alpha,) * n)],
+        "gamma": [float(g) for g in (gamma if isinstance(gamma, tuple) else (gamma,) * n)],
+    }
+
+
+def check_same_focal(latest: Path, saved: dict[str, list[float]] | None, now: dict[str, list[float]]) -> None:
+    """Refuse to resume a run with other focal values than it was trained with.
+
+    Why: ``sim`` names a recipe that can change between versions; a resume that silently picked
+    up the new values would no longer be the run its first half was. Checkpoints written before
+    the values were recorded (no ``map_focal``) cannot be checked and resume as before.
+    """
+    if saved is None or saved == now:
+        return
+    for key in ("alpha", "gamma"):
+        if saved.get(key) != now[key]:
+            values = ",".join(f"{v:g}" for v in saved[key])
+            raise UsageError(
+                f"--resume: {latest} was trained with map focal {key} {values}, but "
+                f"--map-focal-{key} now gives {','.join(f'{v:g}' for v in now[key])}; "
+                f"pass --map-focal-{key} {values} to continue the run as it was"
+            )
+
+
 def train(args: argparse.Namespace) -> dict[str, Any]:
     """Run (or resume) training; returns the final log line as a dict."""
     rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
@@ -331,6 +359,9 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         init_model, _ = load_checkpoint(init_path(args.init), cfg)
         model.load_state_dict(init_model.state_dict())
     opt, sched = make_optimizer(model, args)
+    map_alpha = parse_map_alpha(getattr(args, "map_focal_alpha", str(FOCAL_ALPHA)))
+    map_gamma = parse_map_gamma(getattr(args, "map_focal_gamma", str(FOCAL_GAMMA)))
+    focal = resolved_focal(map_alpha, map_gamma)
     step, consumed = 0, 0
     log_path = out / "log.jsonl"
     if not args.resume and (latest.exists() or log_path.exists()):
@@ -342,6 +373,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         model.load_state_dict(ck["model_state_dict"])
         opt.load_state_dict(ck["optimizer_state_dict"])
         sched.load_state_dict(ck["scheduler_state_dict"])
+        check_same_focal(latest, ck["meta"].get("map_focal"), focal)
         step = int(ck["step"])
         consumed = int(ck["meta"]["samples_consumed"])
         torch.set_rng_state(ck["torch_rng_state"])  # dropout masks continue as if never stopped
@@ -351,8 +383,6 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(torch.nn.SyncBatchNorm.convert_sync_batchnorm(model))
     model.train()
-    map_alpha = parse_map_alpha(getattr(args, "map_focal_alpha", str(FOCAL_ALPHA)))
-    map_gamma = parse_map_gamma(getattr(args, "map_focal_gamma", str(FOCAL_GAMMA)))
     samples = training_samples(args, cfg.image_hw, rank, world, skip=consumed)  # resume where the run stopped
     bar = tqdm(total=args.steps, initial=step, desc="train", unit="step", disable=rank != 0, file=sys.stderr)
     last: dict[str, Any] = {}
@@ -383,7 +413,10 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         if rank == 0:
             records.append(log_path, [last])
             if step % args.save_every == 0 or step == stop:
-                meta = {"samples_consumed": consumed, "train_args": vars(args), "note": f"trained {step} steps on {args.data}"}
+                meta = {
+                    "samples_consumed": consumed, "train_args": vars(args), "map_focal": focal,
+                    "note": f"trained {step} steps on {args.data}",
+                }  # fmt: skip
                 save_checkpoint(
                     latest, model, meta=meta, optimizer=opt, scheduler=sched, step=step,
                     extra={"torch_rng_state": torch.get_rng_state()},

@@ -18,7 +18,7 @@ def _state(path: Path) -> dict:
     return torch.load(path, map_location="cpu", weights_only=True)
 
 
-def test_resume_continues_at_the_same_step_with_the_same_optimizer_state(tmp_path: Path) -> None:
+def test_resume_continues_at_the_same_step_with_the_same_optimizer_state(tmp_path: Path, capsys) -> None:  # noqa: ANN001
     common = ["--config", "tiny", "--scenarios", "highway", "--grad-acc", "1", "--save-every", "1", "--threads", "2"]
     full = tmp_path / "full"
     assert main([*common, "--steps", "2", "--out", str(full)]) == 0
@@ -26,6 +26,10 @@ def test_resume_continues_at_the_same_step_with_the_same_optimizer_state(tmp_pat
     assert main([*common, "--steps", "2", "--stop-at", "1", "--out", str(part)]) == 0
     ck2 = _state(part / "latest.pt")
     assert ck2["step"] == 1 and ck2["meta"]["samples_consumed"] == 1
+    assert ck2["meta"]["map_focal"] == {"alpha": [0.25] * 7, "gamma": [3.0] * 7}
+    # Other focal values than the run was trained with (a recipe that changed under `sim`): refused.
+    assert main([*common, "--steps", "2", "--out", str(part), "--resume", "--map-focal-gamma", "sim"]) == 2
+    assert "--map-focal-gamma 3,3,3,3,3,3,3" in capsys.readouterr().err
     # Resume the stopped run: it must continue at step 1 and land on the
     # same weights and optimizer state as the uninterrupted run.
     assert main([*common, "--steps", "2", "--out", str(part), "--resume"]) == 0
