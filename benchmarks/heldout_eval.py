@@ -5,7 +5,8 @@ scores both presets, for one or more sets of weights side by side (e.g. the prev
 current shipped weights), on
 
 * **sumo**: networks that ship inside the SUMO package (never trained on: ``bevcar.train``
-  refuses them) with random traffic and a random ego route, and
+  refuses them) with random traffic (20 vehicles per km of car lane at t = 0, so a city-sized
+  network is as busy around the ego as a small one) and a random ego route, and
 * **procedural**: generated networks with seeds >= ``scenarios.procedural.HELD_OUT_SEED_OFFSET``
   (training draws seeds below it),
 

@@ -164,7 +164,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shard", help="K/N: evaluate only frames K, K+N, ... (merge with --resume)")
     p.add_argument("--jobs", type=int, default=1, help="worker processes on this machine, each a shard with its share of the CPU threads; merged at the end (default 1)")
     p.add_argument("--scenarios", help=f"sim scenario names or YAML paths (default {','.join(DEFAULT_SCENARIOS)})")
-    p.add_argument("--net", metavar="NET.net.xml", help="evaluate on this SUMO network: random traffic and a random ego route")
+    p.add_argument("--net", metavar="NET.net.xml", help="evaluate on this SUMO network: random traffic (20 vehicles per car-lane km) and a random ego route")
     p.add_argument("--conditions", default="day", help="sim: rendered conditions, each scenario in each in turn (day,rain,night)")
     p.add_argument("--baseline", help="summary.json of a baseline run with the same corruptions, for mCE")
     return p
