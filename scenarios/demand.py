@@ -50,6 +50,12 @@ def _car_lanes(edge: Any) -> int:
     return sum(1 for lane in edge.getLanes() if lane.allows("passenger"))
 
 
+def _lane_length_weights(edges: list[Any]) -> np.ndarray:
+    """Each edge's share of the edges' total car-lane length (empty for no edges)."""
+    lane_m = np.array([max(e.getLength(), 1.0) * max(_car_lanes(e), 1) for e in edges])
+    return lane_m / lane_m.sum() if len(edges) else lane_m
+
+
 def car_lane_km(net: Any) -> float:
     """Total length of the lanes open to passenger cars, in km (internal junction lanes excluded)."""
     return sum(e.getLength() * _car_lanes(e) for e in net.getEdges(withInternal=False)) / 1000.0
@@ -88,6 +94,8 @@ def write_demand(scn: Scenario, net_file: Path, seed: int, ego_route: tuple[str,
     probs = np.array([w for _, w in d.vehicle_mix])
     probs = probs / probs.sum()
     cands = {t: _trip_edges(net, VTYPES[t][0], d.fringe_factor) for t in types}
+    # density trips start on an edge drawn by its car-lane length (vehicles per lane-km)
+    lane_w = {t: _lane_length_weights(edges) for t, (edges, _, _) in cands.items()}
     trips: list[tuple[float, str]] = []
 
     def add_trip(k: int, depart: float, initial: bool, by_length: bool = False) -> None:
@@ -95,9 +103,8 @@ def write_demand(scn: Scenario, net_file: Path, seed: int, ego_route: tuple[str,
         edges, w_from, w_to = cands[vt]
         if len(edges) < 2:
             return
-        if by_length:  # a density per lane-km: edges drawn by their car-lane length
-            lane_m = np.array([max(e.getLength(), 1.0) * max(_car_lanes(e), 1) for e in edges])
-            a = int(rng.choice(len(edges), p=lane_m / lane_m.sum()))
+        if by_length:
+            a = int(rng.choice(len(edges), p=lane_w[vt]))
         else:
             a = int(rng.choice(len(edges), p=w_from if not initial else None))
         b = int(rng.choice(len(edges), p=w_to))
