@@ -88,3 +88,31 @@ def test_radar_keeps_vehicles_at_night(scores: dict) -> None:
     lost = {n: 1.0 - k for n, k in kept.items()}
     assert kept["tiny"] >= 0.6, kept
     assert lost["tiny-camera-only"] >= 2.0 * lost["tiny"] and lost["tiny-camera-only"] >= 0.5, lost
+
+
+def test_drivable_ring_breakdown_counts_every_target_cell_and_falls_with_distance() -> None:
+    """benchmarks/drivable_rings.py (the model card's "where drivable area is lost"): its rings
+    cover the grid once, and the shipped `tiny` finds the road near the ego better than far out."""
+    import importlib.util
+    from pathlib import Path
+
+    from bevcar.contract import MAP_CLASSES
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "drivable_rings.py"
+    spec = importlib.util.spec_from_file_location("drivable_rings", path)
+    assert spec is not None and spec.loader is not None
+    rings = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(rings)
+    shipped = shipped_weights("tiny")
+    assert shipped is not None
+    net = rings.NETS[1]  # Ingolstadt: small, fast to load
+    counts = rings.ring_counts(str(shipped), net, 2, EVAL_SEED_OFFSET + 7)  # (3 rings, tp/fp/fn)
+    import os
+
+    import sumo
+
+    frames = list(sim_frames(SimStreamSpec((os.path.join(sumo.SUMO_HOME, net),), 2, EVAL_SEED_OFFSET + 7, (112, 224), stride=3, frames_per_episode=2)))
+    true_cells = sum(int(t.map[MAP_CLASSES.index("drivable_area")].sum()) for _, t in frames)
+    assert int(counts[:, 0].sum() + counts[:, 2].sum()) == true_cells  # every target cell in one ring
+    iou = counts[:, 0] / counts.sum(axis=1)
+    assert iou[0] > iou[2], iou
