@@ -116,3 +116,24 @@ def test_drivable_ring_breakdown_counts_every_target_cell_and_falls_with_distanc
     assert int(counts[:, 0].sum() + counts[:, 2].sum()) == true_cells  # every target cell in one ring
     iou = counts[:, 0] / counts.sum(axis=1)
     assert iou[0] > iou[2], iou
+
+
+def test_vehicle_grid_ceiling_on_known_boxes() -> None:
+    """benchmarks/vehicle_grid_ceiling.py (the model card's 91.0): a car-sized box survives the
+    1 m grid almost whole, a lone 0.5 m cell cannot be represented at all."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "vehicle_grid_ceiling.py"
+    spec = importlib.util.spec_from_file_location("vehicle_grid_ceiling", path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    valid = np.ones((40, 40), dtype=bool)
+    car = np.zeros((40, 40), dtype=bool)
+    car[10:19, 20:24] = True  # 4.5 m x 2 m at 0.5 m, starting on an odd row (not 1 m aligned)
+    i, u = mod.ceiling_counts(car, valid)
+    assert u >= car.sum() and 0.7 <= i / u < 1.0, (i, u)
+    dot = np.zeros((40, 40), dtype=bool)
+    dot[5, 5] = True
+    assert mod.ceiling_counts(dot, valid) == (0, 1)
