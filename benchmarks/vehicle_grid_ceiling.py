@@ -21,6 +21,7 @@ import torch
 
 from sim.frame_source import EVAL_SEED_OFFSET, SimStreamSpec, sim_frames
 
+#: The held-out SUMO-shipped networks of benchmarks/heldout_eval.py.
 NETS: tuple[str, ...] = ("tools/game/DRT/osm.net.xml", "tools/game/fkk_in/ingolstadt.net.xml.gz")
 
 
