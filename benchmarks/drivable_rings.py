@@ -32,9 +32,9 @@ NETS: tuple[str, ...] = ("tools/game/DRT/osm.net.xml", "tools/game/fkk_in/ingols
 DRIVABLE = MAP_CLASSES.index("drivable_area")
 
 
-def ring_counts(checkpoint: str, net: str, frames: int, seed: int) -> np.ndarray:
-    """(rings, 3) summed true-positive, false-positive and false-negative drivable cells."""
-    model, _ = load_checkpoint(checkpoint)
+def ring_counts(model: torch.nn.Module, net: str, frames: int, seed: int) -> np.ndarray:
+    """(rings, 3) summed true-positive, false-positive and false-negative drivable cells of
+    ``model`` on ``frames`` evaluation frames of ``net`` (a path inside the SUMO package)."""
     spec = SimStreamSpec((os.path.join(sumo.SUMO_HOME, net),), frames, seed, model.config.image_hw, stride=3, frames_per_episode=2)
     rings = ring_masks()
     out = np.zeros((len(RING_NAMES), 3), dtype=np.int64)
@@ -55,9 +55,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
+    model, _ = load_checkpoint(args.checkpoint)
     print("| network | " + " | ".join(RING_NAMES) + " |\n|---|" + "---|" * len(RING_NAMES))
     for net in NETS:
-        c = ring_counts(args.checkpoint, net, args.frames, args.seed)
+        c = ring_counts(model, net, args.frames, args.seed)
         cells = [
             f"{100 * tp / max(tp + fp + fn, 1):.0f} / {100 * tp / max(tp + fp, 1):.0f} / {100 * tp / max(tp + fn, 1):.0f} ({tp + fn})"
             for tp, fp, fn in c

@@ -313,11 +313,10 @@ def make_optimizer(model: BEVCar, args: argparse.Namespace):  # noqa: ANN201
 
 def resolved_focal(alpha: float | tuple[float, ...], gamma: float | tuple[float, ...]) -> dict[str, list[float]]:
     """The map focal loss's alpha and gamma, one value per map class, as a checkpoint records them."""
-    n = len(MAP_CLASSES)
-    return {
-        "alpha": [float(a) for a in (alpha if isinstance(alpha, tuple) else (alpha,) * n)],
-        "gamma": [float(g) for g in (gamma if isinstance(gamma, tuple) else (gamma,) * n)],
-    }
+    def per_class(v: float | tuple[float, ...]) -> list[float]:
+        return [float(x) for x in (v if isinstance(v, tuple) else (v,) * len(MAP_CLASSES))]
+
+    return {"alpha": per_class(alpha), "gamma": per_class(gamma)}
 
 
 def check_same_focal(latest: Path, saved: dict[str, list[float]] | None, now: dict[str, list[float]]) -> None:

@@ -95,7 +95,7 @@ def write_demand(scn: Scenario, net_file: Path, seed: int, ego_route: tuple[str,
     probs = probs / probs.sum()
     cands = {t: _trip_edges(net, VTYPES[t][0], d.fringe_factor) for t in types}
     # density trips start on an edge drawn by its car-lane length (vehicles per lane-km)
-    lane_w = {t: _lane_length_weights(edges) for t, (edges, _, _) in cands.items()}
+    lane_w = {t: _lane_length_weights(e) for t, (e, _, _) in cands.items()} if d.initial_per_lane_km > 0 else {}
     trips: list[tuple[float, str]] = []
 
     def add_trip(k: int, depart: float, initial: bool, by_length: bool = False) -> None:

@@ -103,10 +103,9 @@ def test_drivable_ring_breakdown_counts_every_target_cell_and_falls_with_distanc
     assert spec is not None and spec.loader is not None
     rings = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(rings)
-    shipped = shipped_weights("tiny")
-    assert shipped is not None
+    model, _ = load_model("tiny")
     net = rings.NETS[1]  # Ingolstadt: small, fast to load
-    counts = rings.ring_counts(str(shipped), net, 2, EVAL_SEED_OFFSET + 7)  # (3 rings, tp/fp/fn)
+    counts = rings.ring_counts(model, net, 2, EVAL_SEED_OFFSET + 7)  # (3 rings, tp/fp/fn)
     import os
 
     import sumo
