@@ -124,7 +124,7 @@ class DemandSpec:
         initial_vehicles: random trips inserted at t = 0 anywhere on the network, so the scene is
             populated from the first frame instead of filling up from the fringe.
         initial_per_lane_km: more such trips, this many per km of lane open to cars (edges drawn
-            by length), so the traffic around the ego does not thin out as the network grows.
+            by car-lane length), so the traffic around the ego does not thin out as the network grows.
         fringe_factor: weight multiplier of fringe edges (no incoming / outgoing) as trip ends.
         vehicle_mix: (type, probability) pairs over VEHICLE_TYPES.
         flows: explicit flows.
