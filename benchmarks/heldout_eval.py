@@ -43,7 +43,9 @@ MODELS: tuple[str, ...] = ("tiny", "tiny-camera-only")
 #: an OSM city with sidewalks and crossings, and a small OSM town centre.
 SUMO_NETS: tuple[str, ...] = ("tools/game/DRT/osm.net.xml", "tools/game/fkk_in/ingolstadt.net.xml.gz")
 #: Held-out generated networks: one of each kind, seeds from the held-out offset on.
-PROCEDURAL_HELD_OUT: tuple[str, ...] = tuple(procedural_names(range(HELD_OUT_SEED_OFFSET + 1, HELD_OUT_SEED_OFFSET + 2)))
+#: The three suburban kinds only, so the set stays the one earlier weights were measured on (the
+#: town kind came later; the SUMO-shipped cities measure what it was added for).
+PROCEDURAL_HELD_OUT: tuple[str, ...] = tuple(procedural_names(range(HELD_OUT_SEED_OFFSET + 1, HELD_OUT_SEED_OFFSET + 2), kinds=("grid", "spider", "rand")))
 RUNS: tuple[str, ...] = ("clean", "night@3")
 
 

@@ -21,6 +21,7 @@ DistributedDataParallel, BatchNorms are synchronised, and rank 0 writes the chec
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import json
 import math
@@ -43,7 +44,7 @@ from bevcar.data.nuscenes import NuScenesFrames, check_dataroot
 from bevcar.data.pipeline import collate, collate_targets
 from bevcar.device import resolve_device
 from bevcar.network.checkpoint import load_checkpoint, save_checkpoint, shipped_weights
-from bevcar.network.config import PRESETS, get_config
+from bevcar.network.config import PRESETS, BEVCarConfig, get_config
 from bevcar.network.losses import FOCAL_ALPHA, FOCAL_GAMMA, POS_WEIGHT, SIM_MAP_ALPHA, SIM_MAP_GAMMA, bevcar_loss
 from bevcar.network.model import BEVCar
 from bevcar.predictor import batch_to_tensors, predict
@@ -80,6 +81,10 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--map-focal-gamma", default=str(FOCAL_GAMMA),
         help=f"focal gamma of the map classes: one value (official {FOCAL_GAMMA}), 7 comma-separated, or 'sim' {SIM_MAP_GAMMA}",
+    )
+    p.add_argument(
+        "--image-hw", metavar="H,W",
+        help="network input size, e.g. 160,320 (default: the preset's); no weight depends on it, so --init may come from another size",
     )
     p.add_argument("--init", metavar="CKPT", help="start from these weights (a .pt file, or a preset name for its shipped weights) instead of the random init")
     p.add_argument("--steps", type=int, default=2000, help="optimizer steps")
@@ -128,6 +133,8 @@ def check_args(args: argparse.Namespace) -> None:
     if not args.resume and ((out / "latest.pt").exists() or (out / "log.jsonl").exists()):
         raise UsageError(f"{out} already holds a training run; pass --resume to continue it or choose a new --out")
     parse_map_alpha(args.map_focal_alpha)
+    if args.image_hw:
+        parse_image_hw(args.image_hw)
     parse_map_gamma(args.map_focal_gamma)
     if args.init:
         path = init_path(args.init)
@@ -165,6 +172,37 @@ def check_args(args: argparse.Namespace) -> None:
         )
     for tok in sorted(set(tokens)):
         check_trainable(tok)  # loads each scenario file (names the bad one)
+
+
+def parse_image_hw(text: str) -> tuple[int, int]:
+    """``--image-hw H,W``: two positive multiples of 16 (the image encoder's deepest stride)."""
+    parts = text.split(",")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
+        raise UsageError(f"--image-hw takes H,W in pixels, e.g. 160,320; got {text!r}")
+    h, w = (int(p) for p in parts)
+    if h < 16 or w < 16 or h % 16 or w % 16:
+        raise UsageError(f"--image-hw: height and width must be multiples of 16 and >= 16, got {h},{w}")
+    return h, w
+
+
+def run_config(args: argparse.Namespace) -> BEVCarConfig:
+    """The preset ``--config`` with ``--image-hw`` applied."""
+    cfg = get_config(args.config)
+    if getattr(args, "image_hw", None):
+        cfg = dataclasses.replace(cfg, image_hw=parse_image_hw(args.image_hw))
+    return cfg
+
+
+def load_init(path: Path, cfg: BEVCarConfig) -> BEVCar:
+    """``--init`` weights for ``cfg``. A project checkpoint may have been trained at another input
+    size: its weights fit any size, so only the rest of its config must match."""
+    try:
+        return load_checkpoint(path, cfg)[0]
+    except CheckpointError:
+        model, _ = load_checkpoint(path)  # a project file (its own config) or a genuine mismatch
+        if dataclasses.replace(model.config, image_hw=cfg.image_hw) != cfg:
+            raise CheckpointError(f"--init {path} was saved for config {model.config.name!r}, not {cfg.name!r}") from None
+        return model
 
 
 def seed_everything(seed: int) -> None:
@@ -351,12 +389,11 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     seed_everything(args.seed + rank)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = get_config(args.config)
+    cfg = run_config(args)
     model = BEVCar(cfg).to(device)
     latest = out / "latest.pt"
     if getattr(args, "init", None) and not (args.resume and latest.is_file()):
-        init_model, _ = load_checkpoint(init_path(args.init), cfg)
-        model.load_state_dict(init_model.state_dict())
+        model.load_state_dict(load_init(init_path(args.init), cfg).state_dict())
     opt, sched = make_optimizer(model, args)
     map_alpha = parse_map_alpha(getattr(args, "map_focal_alpha", str(FOCAL_ALPHA)))
     map_gamma = parse_map_gamma(getattr(args, "map_focal_gamma", str(FOCAL_GAMMA)))
@@ -368,7 +405,11 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     if args.resume and latest.is_file():
         ck = torch.load(latest, map_location=device, weights_only=True)
         if ck.get("config") != cfg.to_dict():
-            raise CheckpointError(f"{latest} was saved for another config; train it with --config {ck['config']['name']}")
+            was = ck["config"]
+            raise CheckpointError(
+                f"{latest} was saved for another config; train it with --config {was['name']} "
+                f"--image-hw {was['image_hw'][0]},{was['image_hw'][1]}"
+            )
         model.load_state_dict(ck["model_state_dict"])
         opt.load_state_dict(ck["optimizer_state_dict"])
         sched.load_state_dict(ck["scheduler_state_dict"])

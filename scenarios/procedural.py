@@ -1,10 +1,14 @@
-"""Procedurally generated road networks, named ``procedural:KIND:SEED`` (KIND: grid, spider, rand).
+"""Procedurally generated road networks, named ``procedural:KIND:SEED`` (KIND: grid, spider, rand, town).
 
 Why: a network learned from six hand-written scenarios does not transfer to unseen towns. Every
 seed draws a different netgenerate network (layout, lane counts and widths, junction control,
 sidewalks, crossings, speeds), car parks placed in free space beside the roads, and traffic
 (density, vehicle mix, pedestrians), so training sees many layouts of all seven map classes.
-Everything is a pure function of (kind, seed): the same name gives the same network, car parks and
+The ``town`` kind is an old town centre: short blocks (25-80 m), mostly one lane per direction, narrow lanes (2.6-3.4 m), some
+one-way streets and an irregular (perturbed) grid or random layout. The other kinds are suburban
+(2-3 lanes of 2.9-3.8 m, 50-220 m blocks); OSM cities such as SUMO's DRT map are 85 % single-lane
+edges with a median length of 35 m, which a model trained only on the suburban kinds misses beyond
+20 m. Everything is a pure function of (kind, seed): the same name gives the same network, car parks and
 demand in any process (the network is built once and cached like any netgenerate scenario).
 
 Seeds below :data:`HELD_OUT_SEED_OFFSET` are for training; seeds from it on are held out for
@@ -26,7 +30,7 @@ from scenarios.build import NetworkSpec, build_network, cache_dir, is_drivable, 
 from scenarios.spec import DemandSpec, EgoSpec, Scenario, register_scenario_prefix
 
 #: Generator kinds (netgenerate modes).
-KINDS: tuple[str, ...] = ("grid", "spider", "rand")
+KINDS: tuple[str, ...] = ("grid", "spider", "rand", "town")
 #: Junction controls drawn per network (all four give different stop-line / right-of-way layouts).
 JUNCTION_TYPES: tuple[str, ...] = ("traffic_light", "priority", "right_before_left", "allway_stop")
 #: Network seeds from here on are evaluation only; training draws seeds below it.
@@ -72,6 +76,30 @@ def _netgenerate_options(kind: str, rng: np.random.Generator, seed: int) -> tupl
         ]
         if rng.random() < 0.3:
             opts.append(("spider.omit-center", "true"))
+    elif kind == "town":
+        if rng.random() < 0.5:  # a perturbed grid: junctions moved a few metres, streets not parallel
+            dev = round(float(rng.uniform(2.0, 6.0)), 1)
+            opts += [
+                ("grid", "true"),
+                ("grid.x-number", int(rng.integers(5, 9))),
+                ("grid.y-number", int(rng.integers(5, 9))),
+                ("grid.x-length", round(float(rng.uniform(30, 80)), 1)),
+                ("grid.y-length", round(float(rng.uniform(25, 70)), 1)),
+                ("grid.attach-length", round(float(rng.uniform(20, 60)), 1)),
+                ("perturb-x", f"norm(0,{dev})"),
+                ("perturb-y", f"norm(0,{dev})"),
+            ]
+        else:
+            opts += [
+                ("rand", "true"),
+                ("rand.iterations", int(rng.integers(80, 160))),
+                ("rand.min-distance", round(float(rng.uniform(20, 35)), 1)),
+                ("rand.max-distance", round(float(rng.uniform(50, 110)), 1)),
+                ("rand.min-angle", round(float(rng.uniform(55, 85)), 1)),
+                ("rand.connectivity", round(float(rng.uniform(0.9, 0.98)), 2)),
+            ]
+        if rng.random() < 0.6:  # some one-way streets
+            opts.append(("bidi-probability", round(float(rng.uniform(0.7, 0.95)), 2)))
     else:
         opts += [
             ("rand", "true"),
@@ -83,12 +111,18 @@ def _netgenerate_options(kind: str, rng: np.random.Generator, seed: int) -> tupl
         ]
         if rng.random() < 0.4:
             opts.append(("rand.grid", "true"))
-    lanes = int(rng.choice([1, 2, 2, 3]))
-    # sidewalks are guessed on roads up to 13.89 m/s: most networks are urban, some are faster
-    speed = float(rng.uniform(11.0, 13.8)) if rng.random() < 0.85 else float(rng.uniform(16.0, 22.0))
+    if kind == "town":
+        lanes = 1 if rng.random() < 0.75 else 2
+        width = float(rng.uniform(2.6, 3.4))
+        speed = float(rng.uniform(8.3, 13.8))
+    else:
+        lanes = int(rng.choice([1, 2, 2, 3]))
+        width = float(rng.uniform(2.9, 3.8))
+        # sidewalks are guessed on roads up to 13.89 m/s: most networks are urban, some are faster
+        speed = float(rng.uniform(11.0, 13.8)) if rng.random() < 0.85 else float(rng.uniform(16.0, 22.0))
     opts += [
         ("default.lanenumber", lanes),
-        ("default.lanewidth", round(float(rng.uniform(2.9, 3.8)), 2)),
+        ("default.lanewidth", round(width, 2)),
         ("default.speed", round(speed, 2)),
         ("default-junction-type", JUNCTION_TYPES[int(rng.integers(len(JUNCTION_TYPES)))]),
         ("sidewalks.guess", "true"),

@@ -102,3 +102,18 @@ def test_appearance_randomisation_is_seeded_and_changes_the_ground() -> None:
     rig.new_episode(6)
     assert rig.appearance != first
     assert len(street_lights(demo_world().static_map)) > 0
+
+
+def test_town_networks_are_narrow_short_block_streets() -> None:
+    """The town kind exists for OSM-like old towns: mostly single lanes, short edges, narrow lanes."""
+    from scenarios.build import build_network, is_drivable, read_net
+
+    edges = []
+    for seed in (0, 2, 4):
+        net = read_net(build_network(procedural_scenario("town", seed).network))
+        edges += [e for e in net.getEdges(withInternal=False) if is_drivable(e)]
+    car_lanes = [sum(lane.allows("passenger") for lane in e.getLanes()) for e in edges]
+    assert np.mean(np.array(car_lanes) == 1) > 0.6
+    assert np.median([e.getLength() for e in edges]) < 60.0
+    assert max(lane.getWidth() for e in edges for lane in e.getLanes() if lane.allows("passenger")) <= 3.4
+    assert "procedural:town:0" in procedural_names(range(1))

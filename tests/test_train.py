@@ -120,3 +120,25 @@ def test_logit_offsets_move_a_well_ranked_thin_class_onto_the_threshold() -> Non
     probs2[:, 4] = rng.uniform(0.02, 0.12, probs2[:, 4].shape)
     offsets2, before2, after2 = fit_logit_offsets(probs2, targets)
     assert offsets2[4] == 0.0 and after2[4] == before2[4] == 0.0
+
+
+def test_image_hw_trains_at_another_size_from_weights_of_the_preset_size(tmp_path: Path, capsys) -> None:  # noqa: ANN001
+    base = ["--config", "tiny", "--scenarios", "highway", "--grad-acc", "1", "--steps", "1", "--threads", "2"]
+    small = tmp_path / "small"
+    assert main([*base, "--out", str(small)]) == 0  # the preset's 112 x 224
+    big = tmp_path / "big"
+    # Another seed: a fresh init would differ from the small run's weights everywhere.
+    assert main([*base, "--seed", "7", "--image-hw", "64,128", "--init", str(small / "latest.pt"), "--out", str(big)]) == 0
+    model, _ = load_checkpoint(big / "latest.pt")
+    assert model.config.image_hw == (64, 128) and model.config.name == "tiny"
+    # The init weights were loaded: one step from the small run's weights stays within a few lr.
+    a, b = _state(small / "latest.pt")["model_state_dict"], _state(big / "latest.pt")["model_state_dict"]
+    params = [k for k in a if a[k].is_floating_point() and "running_" not in k]  # BN statistics follow the images
+    assert max((a[k] - b[k]).abs().max().item() for k in params) < 0.01
+    assert predict(model, [demo_frame(seed=3)]).shape == (1, 8, 200, 200)
+    # Resuming with another size is refused, naming the size the run was trained at.
+    assert main([*base, "--seed", "7", "--steps", "2", "--out", str(big), "--resume"]) == 2
+    assert "--image-hw 64,128" in capsys.readouterr().err
+    for bad in ("160", "100,200", "a,b"):
+        assert main([*base, "--image-hw", bad, "--out", str(tmp_path / bad.replace(",", "_"))]) == 2
+        assert "--image-hw" in capsys.readouterr().err
