@@ -1,15 +1,16 @@
 """Procedurally generated road networks, named ``procedural:KIND:SEED`` (KIND: grid, spider, rand, town).
 
-Why: a network learned from six hand-written scenarios does not transfer to unseen towns. Every
-seed draws a different netgenerate network (layout, lane counts and widths, junction control,
-sidewalks, crossings, speeds), car parks placed in free space beside the roads, and traffic
-(density, vehicle mix, pedestrians), so training sees many layouts of all seven map classes.
-The ``town`` kind is an old town centre: short blocks (25-80 m), mostly one lane per direction, narrow lanes (2.6-3.4 m), some
-one-way streets and an irregular (perturbed) grid or random layout. The other kinds are suburban
-(2-3 lanes of 2.9-3.8 m, 50-220 m blocks); OSM cities such as SUMO's DRT map are 85 % single-lane
-edges with a median length of 35 m, which a model trained only on the suburban kinds misses beyond
-20 m. Everything is a pure function of (kind, seed): the same name gives the same network, car parks and
-demand in any process (the network is built once and cached like any netgenerate scenario).
+Why: a network learned from six hand-written scenarios does not transfer to unseen towns. Every seed
+draws a different netgenerate network (layout, lane counts and widths, junction control, sidewalks,
+crossings, speeds), car parks placed in free space beside the roads, and traffic (density, vehicle
+mix, pedestrians), so training sees many layouts of all seven map classes. The ``town`` kind is an
+old town centre: short blocks (25-80 m), mostly one lane per direction, narrow lanes (2.6-3.4 m),
+some one-way streets and an irregular (perturbed) grid or random layout. The other kinds are
+suburban (2-3 lanes of 2.9-3.8 m, 50-220 m blocks); OSM cities such as SUMO's DRT map are 85 %
+single-lane edges with a median length of 35 m, which a model trained only on the suburban kinds
+misses beyond 20 m. Everything is a pure function of (kind, seed): the same name gives the same
+network, car parks and demand in any process (the network is built once and cached like any
+netgenerate scenario).
 
 Seeds below :data:`HELD_OUT_SEED_OFFSET` are for training; seeds from it on are held out for
 evaluation, so a held-out procedural network was never trained on.
