@@ -45,6 +45,7 @@ class NetworkProvider(PerceptionProvider):
         path = Path(checkpoint) if checkpoint else shipped_weights(config)
         self.net, self.weights_line = load_model(config, path, device, seed=seed)
         self.model = f"{config}:{path.name if path else f'untrained-seed{seed}'}"
+        self.image_hw = (int(self.net.config.image_hw[0]), int(self.net.config.image_hw[1]))
         self.device = device
 
     def perceive(self, world: WorldState, target: BEVTarget, frame: SensorFrame | None) -> NDArray[np.float32]:

@@ -12,7 +12,9 @@ from gymnasium.utils.env_checker import check_env
 from gymnasium.utils.passive_env_checker import env_render_passive_checker
 
 import sim.closedloop.env
+from bevcar.contract import OUTPUT_CHANNELS
 from sim.closedloop.env import ENV_ID, SumoDriveEnv
+from sim.closedloop.perception import PerceptionProvider
 
 
 def test_check_env_passes_through_make() -> None:
@@ -160,6 +162,34 @@ def test_sensor_observation_mode() -> None:
         assert obs["radar"].dtype == np.float32 and obs["radar_count"].dtype == np.int32
     finally:
         env.close()
+
+
+class _SizedProvider(PerceptionProvider):
+    """A sensor-based provider built for 64 x 128 cameras (a network config's ``image_hw``)."""
+
+    name = "sized"
+    needs_sensors = True
+    image_hw = (64, 128)
+
+    def perceive(self, world, target, frame):  # noqa: ANN001, ANN201
+        assert frame is not None
+        self.seen_hw = frame.image_hw
+        return np.zeros((len(OUTPUT_CHANNELS), *target.vehicle.shape), np.float32)
+
+
+def test_sensors_render_at_the_perception_input_size_unless_told() -> None:
+    """A network is fed images rendered at its own input size, not resized from the 112 x 224
+    default; an explicit image_size still wins."""
+    for image_size, want in ((None, (64, 128)), ("tiny", (112, 224))):
+        provider = _SizedProvider()
+        env = SumoDriveEnv("stopped_vehicle", observation="sensors", perception=provider, image_size=image_size, duration_s=1.0)
+        try:
+            obs, _ = env.reset(seed=0)
+            assert obs["images"].shape[1:3] == want
+            assert env.observation_space["images"].shape[1:3] == want
+            assert provider.seen_hw == want
+        finally:
+            env.close()
 
 
 def test_reward_terms_are_named_and_sum_to_the_reward() -> None:

@@ -37,8 +37,8 @@ duration), ``perception_every`` (perceive every k-th step and hold, e.g. 5 = the
 rate; with a temporal corruption the frames in between are still rendered and pushed into the
 stream so its history is that of a 10 Hz camera), ``iou_every`` (score the IoU of every k-th
 frame only; the GT visibility, which only the IoU's valid mask reads, is rasterised on those
-steps alone, which makes long sweeps cheaper), ``image_size`` (sensor rendering size, "tiny"
-by default). Cameras and radar are rendered only when the provider or the observation needs
+steps alone, which makes long sweeps cheaper), ``image_size`` (sensor rendering size by name; by default the
+provider's own input size, e.g. the network's ``config.image_hw``, else "tiny"). Cameras and radar are rendered only when the provider or the observation needs
 them; ``env.frame`` is the clean rendered frame, ``env.perceived_frame`` the one perception got
 (and the ``"sensors"`` observation shows). ``info`` holds scenario, seed, time_s, speed_mps,
 progress_m, route_length_m, lateral_offset_m, red_light_violations, collided (and end_reason
@@ -142,7 +142,7 @@ class SumoDriveEnv(gym.Env):
         action: str = "steer",
         perception: Any = "oracle",
         perception_kwargs: dict[str, Any] | None = None,
-        image_size: str = "tiny",
+        image_size: str | None = None,
         gt_visibility: bool | None = None,
         duration_s: float | None = None,
         perception_every: int = 1,
@@ -162,7 +162,12 @@ class SumoDriveEnv(gym.Env):
         self.observation_mode = observation
         self.action_mode = action
         self.provider = make_provider(perception, **(perception_kwargs or {}))
-        self.image_size = image_size
+        if image_size is not None and image_size not in IMAGE_SIZES:
+            raise UsageError(f"image_size {image_size!r} is unknown; use one of {sorted(IMAGE_SIZES)} or None (the perception's own size)")
+        #: rendered camera size (H, W)
+        self.image_hw: tuple[int, int] = (
+            IMAGE_SIZES[image_size] if image_size is not None else (self.provider.image_hw or IMAGE_SIZES["tiny"])
+        )
         self.duration_s = duration_s
         if int(perception_every) < 1:
             raise UsageError(f"perception_every must be >= 1, got {perception_every!r}")
@@ -190,9 +195,7 @@ class SumoDriveEnv(gym.Env):
         if observation == "bev":
             self.observation_space = spaces.Box(0.0, 1.0, (len(OUTPUT_CHANNELS), self.grid.Z, self.grid.X), np.float32)
         else:
-            if image_size not in IMAGE_SIZES:
-                raise UsageError(f"image_size {image_size!r} is unknown; use one of {sorted(IMAGE_SIZES)}")
-            h, w = IMAGE_SIZES[image_size]
+            h, w = self.image_hw
             self.observation_space = spaces.Dict(
                 {
                     "images": spaces.Box(0, 255, (6, h, w, 3), np.uint8),
@@ -323,7 +326,8 @@ class SumoDriveEnv(gym.Env):
     def _render(self, state: WorldState) -> SensorFrame:
         """The clean sensor frame of this step (seeded by episode and step)."""
         if self._rig is None:
-            self._rig = SensorRig(SensorRigConfig.named(self.image_size, condition=self.provider.condition))
+            h, w = self.image_hw
+            self._rig = SensorRig(SensorRigConfig(width=w, height=h, condition=self.provider.condition))
         fid = f"closed:{self.scenario_name}:seed{self.episode_seed}:t{state.time_s:.2f}"
         # One scene per episode: per-scene corruption draws (a frozen camera) hold for the drive.
         scene = f"closed:{self.scenario_name}:seed{self.episode_seed}"

@@ -42,10 +42,13 @@ class PerceptionProvider:
             and radar rendering otherwise).
         condition: scene condition the sensors should render ("day", "rain", "night").
         model: a short model description for records.
+        image_hw: the camera size (H, W) the provider was built for, or None; the env renders
+            at it unless told otherwise, so a network never sees images resized from another size.
     """
 
     name = "base"
     needs_sensors = False
+    image_hw: tuple[int, int] | None = None
 
     def __init__(self, condition: str = "day") -> None:
         if condition not in CONDITIONS:
