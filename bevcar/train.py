@@ -193,18 +193,6 @@ def run_config(args: argparse.Namespace) -> BEVCarConfig:
     return cfg
 
 
-def load_init(path: Path, cfg: BEVCarConfig) -> BEVCar:
-    """``--init`` weights for ``cfg``. A project checkpoint may have been trained at another input
-    size: its weights fit any size, so only the rest of its config must match."""
-    try:
-        return load_checkpoint(path, cfg)[0]
-    except CheckpointError:
-        model, _ = load_checkpoint(path)  # a project file (its own config) or a genuine mismatch
-        if dataclasses.replace(model.config, image_hw=cfg.image_hw) != cfg:
-            raise CheckpointError(f"--init {path} was saved for config {model.config.name!r}, not {cfg.name!r}") from None
-        return model
-
-
 def seed_everything(seed: int) -> None:
     """Seed Python, NumPy and torch (the official scripts seed with 125)."""
     random.seed(seed)
@@ -393,7 +381,8 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     model = BEVCar(cfg).to(device)
     latest = out / "latest.pt"
     if getattr(args, "init", None) and not (args.resume and latest.is_file()):
-        model.load_state_dict(load_init(init_path(args.init), cfg).state_dict())
+        # a project checkpoint of another --image-hw fits: no weight depends on the input size
+        model.load_state_dict(load_checkpoint(init_path(args.init), cfg)[0].state_dict())
     opt, sched = make_optimizer(model, args)
     map_alpha = parse_map_alpha(getattr(args, "map_focal_alpha", str(FOCAL_ALPHA)))
     map_gamma = parse_map_gamma(getattr(args, "map_focal_gamma", str(FOCAL_GAMMA)))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -87,6 +88,21 @@ def test_own_checkpoint_round_trip_gives_identical_outputs(tmp_path: Path) -> No
     assert (predict(model, [frame]) == predict(loaded, [frame])).all()
     with pytest.raises(CheckpointError, match="saved for config 'tiny'"):
         load_checkpoint(path, "bevcar-resnet101")
+
+
+def test_own_checkpoint_of_another_input_size_loads_under_its_preset(tmp_path: Path) -> None:
+    """``bevcar.train --image-hw`` checkpoints: the preset name loads them at the size they were
+    trained at (no weight depends on it); any other difference is refused, naming the field."""
+    torch.manual_seed(4)
+    model = BEVCar(dataclasses.replace(get_config("tiny"), image_hw=(64, 128))).eval()
+    path = tmp_path / "tiny-64.pt"
+    save_checkpoint(path, model)
+    loaded, _ = load_checkpoint(path, "tiny")
+    assert loaded.config.image_hw == (64, 128) and loaded.config == model.config
+    frame = synthetic_frame()
+    assert (predict(model, [frame]) == predict(loaded, [frame])).all()
+    with pytest.raises(CheckpointError, match="differ in .*use_radar"):
+        load_checkpoint(path, "tiny-camera-only")
 
 
 def test_dinov2_pretrained_file_loads_into_the_vit(tmp_path: Path) -> None:

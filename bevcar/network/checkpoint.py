@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
@@ -100,15 +101,21 @@ def load_checkpoint(
     Args:
         path: a released BEVCar ``model-*.pth`` or a checkpoint saved by :func:`save_checkpoint`.
         config: preset name or config; required for released files unless exactly one preset fits,
-            ignored (but checked) for the project's own files.
+            checked for the project's own files, whose saved config is used: it may differ from
+            ``config`` in the camera input size alone (``bevcar.train --image-hw``), since no
+            weight depends on it, and the model then runs at the size it was trained at.
     """
     obj = _read(path)
     if obj.get("format") == FORMAT:
         cfg = BEVCarConfig.from_dict(obj["config"])
         if config is not None:
             want = get_config(config) if isinstance(config, str) else config
-            if want != cfg:
-                raise CheckpointError(f"{path} was saved for config {cfg.name!r}, not {want.name!r}")
+            if dataclasses.replace(want, image_hw=cfg.image_hw) != cfg:
+                differ = [f.name for f in dataclasses.fields(cfg) if getattr(cfg, f.name) != getattr(want, f.name)]
+                raise CheckpointError(
+                    f"{path} was saved for config {cfg.name!r}, not {want.name!r} (they differ in "
+                    f"{', '.join(differ)}); use it with the {cfg.name!r} preset"
+                )
         meta = dict(obj.get("meta", {}))
     elif "model_state_dict" in obj:
         sd = obj["model_state_dict"]
