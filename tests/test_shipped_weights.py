@@ -18,9 +18,9 @@ from corruptions import get_corruption
 from sim.frame_source import EVAL_SEED_OFFSET, SimStreamSpec, sim_frames
 
 # preset -> (vehicle IoU by day, drivable-area IoU by day). Measured with the shipped weights (tiny
-# v4, tiny-camera-only v5) on the six held-out frames below (2 per scenario): tiny 30.1 / 77.2,
-# tiny-camera-only 11.2 / 69.4; night@3 leaves them 24.0 and 0.0 vehicle IoU (camera-only v4:
-# 6.0 / 71.9; v1: tiny 25.2 / 71.8, camera-only 12.2 / 75.2).
+# v6, tiny-camera-only v5) on the six held-out frames below (2 per scenario): tiny 41.5 / 81.3,
+# tiny-camera-only 11.2 / 69.4; night@3 leaves them 27.2 and 0.0 vehicle IoU (tiny v4: 30.1 /
+# 77.2, night 24.0; camera-only v4: 6.0 / 71.9; v1: tiny 25.2 / 71.8, camera-only 12.2 / 75.2).
 FLOORS = {
     "tiny": (15.0, 60.0),
     "tiny-camera-only": (3.0, 55.0),
