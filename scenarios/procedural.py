@@ -56,18 +56,41 @@ def parse_name(name: str) -> tuple[str, int]:
     return parts[1], int(parts[2])
 
 
+def _grid_layout(
+    rng: np.random.Generator, number: tuple[int, int], x_length_m: tuple[float, float],
+    y_length_m: tuple[float, float], attach_m: tuple[float, float],
+) -> list[tuple[str, object]]:
+    """netgenerate grid options drawn from the given ranges (junction counts half-open)."""
+    return [
+        ("grid", "true"),
+        ("grid.x-number", int(rng.integers(*number))),
+        ("grid.y-number", int(rng.integers(*number))),
+        ("grid.x-length", round(float(rng.uniform(*x_length_m)), 1)),
+        ("grid.y-length", round(float(rng.uniform(*y_length_m)), 1)),
+        ("grid.attach-length", round(float(rng.uniform(*attach_m)), 1)),
+    ]
+
+
+def _rand_layout(
+    rng: np.random.Generator, iterations: tuple[int, int], min_distance_m: tuple[float, float],
+    max_distance_m: tuple[float, float], min_angle_deg: tuple[float, float], connectivity: tuple[float, float],
+) -> list[tuple[str, object]]:
+    """netgenerate random-network options drawn from the given ranges."""
+    return [
+        ("rand", "true"),
+        ("rand.iterations", int(rng.integers(*iterations))),
+        ("rand.min-distance", round(float(rng.uniform(*min_distance_m)), 1)),
+        ("rand.max-distance", round(float(rng.uniform(*max_distance_m)), 1)),
+        ("rand.min-angle", round(float(rng.uniform(*min_angle_deg)), 1)),
+        ("rand.connectivity", round(float(rng.uniform(*connectivity)), 2)),
+    ]
+
+
 def _netgenerate_options(kind: str, rng: np.random.Generator, seed: int) -> tuple[tuple[str, str], ...]:
     """netgenerate options of one network: layout by kind, then shared road parameters."""
     opts: list[tuple[str, object]] = []
     if kind == "grid":
-        opts += [
-            ("grid", "true"),
-            ("grid.x-number", int(rng.integers(3, 6))),
-            ("grid.y-number", int(rng.integers(3, 6))),
-            ("grid.x-length", round(float(rng.uniform(70, 170)), 1)),
-            ("grid.y-length", round(float(rng.uniform(70, 170)), 1)),
-            ("grid.attach-length", round(float(rng.uniform(40, 100)), 1)),
-        ]
+        opts += _grid_layout(rng, (3, 6), (70, 170), (70, 170), (40, 100))
     elif kind == "spider":
         opts += [
             ("spider", "true"),
@@ -80,38 +103,18 @@ def _netgenerate_options(kind: str, rng: np.random.Generator, seed: int) -> tupl
     elif kind == "town":
         if rng.random() < 0.5:  # a perturbed grid: junctions moved a few metres, streets not parallel
             dev = round(float(rng.uniform(2.0, 6.0)), 1)
-            opts += [
-                ("grid", "true"),
-                ("grid.x-number", int(rng.integers(5, 9))),
-                ("grid.y-number", int(rng.integers(5, 9))),
-                ("grid.x-length", round(float(rng.uniform(30, 80)), 1)),
-                ("grid.y-length", round(float(rng.uniform(25, 70)), 1)),
-                ("grid.attach-length", round(float(rng.uniform(20, 60)), 1)),
-                ("perturb-x", f"norm(0,{dev})"),
-                ("perturb-y", f"norm(0,{dev})"),
-            ]
+            opts += _grid_layout(rng, (5, 9), (30, 80), (25, 70), (20, 60))
+            opts += [("perturb-x", f"norm(0,{dev})"), ("perturb-y", f"norm(0,{dev})")]
         else:
-            opts += [
-                ("rand", "true"),
-                ("rand.iterations", int(rng.integers(80, 160))),
-                ("rand.min-distance", round(float(rng.uniform(20, 35)), 1)),
-                ("rand.max-distance", round(float(rng.uniform(50, 110)), 1)),
-                ("rand.min-angle", round(float(rng.uniform(55, 85)), 1)),
-                ("rand.connectivity", round(float(rng.uniform(0.9, 0.98)), 2)),
-            ]
+            opts += _rand_layout(rng, (80, 160), (20, 35), (50, 110), (55, 85), (0.9, 0.98))
         if rng.random() < 0.6:  # some one-way streets
             opts.append(("bidi-probability", round(float(rng.uniform(0.7, 0.95)), 2)))
     else:
-        opts += [
-            ("rand", "true"),
-            ("rand.iterations", int(rng.integers(25, 70))),
-            ("rand.min-distance", round(float(rng.uniform(50, 80)), 1)),
-            ("rand.max-distance", round(float(rng.uniform(120, 220)), 1)),
-            ("rand.min-angle", round(float(rng.uniform(45, 80)), 1)),
-            ("rand.connectivity", round(float(rng.uniform(0.8, 0.98)), 2)),
-        ]
+        opts += _rand_layout(rng, (25, 70), (50, 80), (120, 220), (45, 80), (0.8, 0.98))
         if rng.random() < 0.4:
             opts.append(("rand.grid", "true"))
+    # The order of the draws is part of every network's identity: reordering them changes every
+    # generated network (the commit that added `town` did, once; the model card says so).
     if kind == "town":
         lanes = 1 if rng.random() < 0.75 else 2
         width = float(rng.uniform(2.6, 3.4))
