@@ -117,3 +117,16 @@ def test_town_networks_are_narrow_short_block_streets() -> None:
     assert np.median([e.getLength() for e in edges]) < 60.0
     assert max(lane.getWidth() for e in edges for lane in e.getLanes() if lane.allows("passenger")) <= 3.4
     assert "procedural:town:0" in procedural_names(range(1))
+
+
+def test_generated_networks_are_pinned_to_their_draws() -> None:
+    """A name is a network for good: the shipped weights' training stream (model card, v6) is
+    rebuilt from these draws, so reordering them must fail here, not silently change the data."""
+    grid = dict(procedural_scenario("grid", 0).network.options)
+    assert {k: grid[k] for k in ("grid.x-number", "grid.x-length", "default.lanenumber", "default.lanewidth", "default.speed")} == {
+        "grid.x-number": "5", "grid.x-length": "132.6", "default.lanenumber": "2", "default.lanewidth": "3.76", "default.speed": "18.71",
+    }  # fmt: skip
+    town = dict(procedural_scenario("town", 0).network.options)
+    assert {k: town[k] for k in ("rand.iterations", "bidi-probability", "default.lanenumber", "default.lanewidth", "default.speed")} == {
+        "rand.iterations": "136", "bidi-probability": "0.77", "default.lanenumber": "1", "default.lanewidth": "2.88", "default.speed": "10.16",
+    }  # fmt: skip
