@@ -104,7 +104,9 @@ def test_drivable_ring_breakdown_counts_every_target_cell_and_falls_with_distanc
     rings = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(rings)
     model, _ = load_model("tiny")
-    net = rings.NETS[1]  # Ingolstadt: small, fast to load
+    # the DRT city, where the far rings are lost (model card: v6 69 / 53 / 32 on 6 frames); on the
+    # Ingolstadt centre v6 finds the far road nearly as well as the near one (2 frames: 72 / 82 / 73)
+    net = rings.NETS[0]
     counts = rings.ring_counts(model, net, 2, EVAL_SEED_OFFSET + 7)  # (3 rings, tp/fp/fn)
     import os
 
