@@ -21,7 +21,7 @@ import numpy as np
 import sumo
 import torch
 
-from bevcar.contract import MAP_CLASSES, ring_masks
+from bevcar.contract import MAP_CLASSES, BEVTarget, SensorFrame, ring_masks
 from bevcar.network.checkpoint import load_checkpoint
 from bevcar.predictor import predict
 from metrics.iou import MAP_THRESHOLD, RING_NAMES
@@ -32,13 +32,18 @@ NETS: tuple[str, ...] = ("tools/game/DRT/osm.net.xml", "tools/game/fkk_in/ingols
 DRIVABLE = MAP_CLASSES.index("drivable_area")
 
 
-def ring_counts(model: torch.nn.Module, net: str, frames: int, seed: int) -> np.ndarray:
+def net_frames(net: str, frames: int, seed: int, image_hw: tuple[int, int]) -> list[tuple[SensorFrame, BEVTarget]]:
+    """``frames`` evaluation frames (2 per episode) of ``net``, a path inside the SUMO package."""
+    spec = SimStreamSpec((os.path.join(sumo.SUMO_HOME, net),), frames, seed, image_hw, stride=3, frames_per_episode=2)
+    return list(sim_frames(spec))
+
+
+def ring_counts(model: torch.nn.Module, pairs: Sequence[tuple[SensorFrame, BEVTarget]]) -> np.ndarray:
     """(rings, 3) summed true-positive, false-positive and false-negative drivable cells of
-    ``model`` on ``frames`` evaluation frames of ``net`` (a path inside the SUMO package)."""
-    spec = SimStreamSpec((os.path.join(sumo.SUMO_HOME, net),), frames, seed, model.config.image_hw, stride=3, frames_per_episode=2)
+    ``model`` on the (frame, target) pairs."""
     rings = ring_masks()
     out = np.zeros((len(RING_NAMES), 3), dtype=np.int64)
-    for frame, target in sim_frames(spec):
+    for frame, target in pairs:
         pred = predict(model, [frame])[0, DRIVABLE] >= MAP_THRESHOLD  # (Z, X) at 0.5 m
         true = target.map[DRIVABLE].astype(bool)
         for r, name in enumerate(RING_NAMES):
@@ -58,7 +63,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     model, _ = load_checkpoint(args.checkpoint)
     print("| network | " + " | ".join(RING_NAMES) + " |\n|---|" + "---|" * len(RING_NAMES))
     for net in NETS:
-        c = ring_counts(model, net, args.frames, args.seed)
+        c = ring_counts(model, net_frames(net, args.frames, args.seed, model.config.image_hw))
         cells = [
             f"{100 * tp / max(tp + fp + fn, 1):.0f} / {100 * tp / max(tp + fp, 1):.0f} / {100 * tp / max(tp + fn, 1):.0f} ({tp + fn})"
             for tp, fp, fn in c

@@ -106,14 +106,9 @@ def test_drivable_ring_breakdown_counts_every_target_cell_and_falls_with_distanc
     model, _ = load_model("tiny")
     # the DRT city, where the far rings are lost (model card: v6 69 / 53 / 32 on 6 frames); on the
     # Ingolstadt centre v6 finds the far road nearly as well as the near one (2 frames: 72 / 82 / 73)
-    net = rings.NETS[0]
-    counts = rings.ring_counts(model, net, 2, EVAL_SEED_OFFSET + 7)  # (3 rings, tp/fp/fn)
-    import os
-
-    import sumo
-
-    frames = list(sim_frames(SimStreamSpec((os.path.join(sumo.SUMO_HOME, net),), 2, EVAL_SEED_OFFSET + 7, (112, 224), stride=3, frames_per_episode=2)))
-    true_cells = sum(int(t.map[MAP_CLASSES.index("drivable_area")].sum()) for _, t in frames)
+    pairs = rings.net_frames(rings.NETS[0], 2, EVAL_SEED_OFFSET + 7, model.config.image_hw)
+    counts = rings.ring_counts(model, pairs)  # (3 rings, tp/fp/fn)
+    true_cells = sum(int(t.map[MAP_CLASSES.index("drivable_area")].sum()) for _, t in pairs)
     assert int(counts[:, 0].sum() + counts[:, 2].sum()) == true_cells  # every target cell in one ring
     iou = counts[:, 0] / counts.sum(axis=1)
     assert iou[0] > iou[2], iou

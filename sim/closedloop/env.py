@@ -37,9 +37,9 @@ duration), ``perception_every`` (perceive every k-th step and hold, e.g. 5 = the
 rate; with a temporal corruption the frames in between are still rendered and pushed into the
 stream so its history is that of a 10 Hz camera), ``iou_every`` (score the IoU of every k-th
 frame only; the GT visibility, which only the IoU's valid mask reads, is rasterised on those
-steps alone, which makes long sweeps cheaper), ``image_size`` (sensor rendering size by name; by default the
-provider's own input size, e.g. the network's ``config.image_hw``, else "tiny"). Cameras and radar are rendered only when the provider or the observation needs
-them; ``env.frame`` is the clean rendered frame, ``env.perceived_frame`` the one perception got
+steps alone, which makes long sweeps cheaper), ``image_size`` (sensor rendering size by name;
+by default the provider's own input size, e.g. the network's ``config.image_hw``, else "tiny").
+Cameras and radar are rendered only when the provider or the observation needs them; ``env.frame`` is the clean rendered frame, ``env.perceived_frame`` the one perception got
 (and the ``"sensors"`` observation shows). ``info`` holds scenario, seed, time_s, speed_mps,
 progress_m, route_length_m, lateral_offset_m, red_light_violations, collided (and end_reason
 and rewards after a step). The privileged route input of the planner is
@@ -163,7 +163,10 @@ class SumoDriveEnv(gym.Env):
         self.action_mode = action
         self.provider = make_provider(perception, **(perception_kwargs or {}))
         if image_size is not None and image_size not in IMAGE_SIZES:
-            raise UsageError(f"image_size {image_size!r} is unknown; use one of {sorted(IMAGE_SIZES)} or None (the perception's own size)")
+            raise UsageError(
+                f"image_size {image_size!r} is unknown; use one of {sorted(IMAGE_SIZES)} "
+                "or None (the perception's own size)"
+            )
         #: rendered camera size (H, W)
         self.image_hw: tuple[int, int] = (
             IMAGE_SIZES[image_size] if image_size is not None else (self.provider.image_hw or IMAGE_SIZES["tiny"])
