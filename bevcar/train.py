@@ -70,7 +70,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--scenarios", default=",".join(TRAIN_SCENARIOS),
         help="sim training scenarios, visited one episode each in turn; the token 'procedural' is the next "
-        "generated network (e.g. procedural,procedural,procedural,urban_grid: 3 generated episodes per hand-written one)",
+        "generated network (kinds interleaved) and 'procedural:KIND' the next one of one kind (e.g. "
+        "procedural,procedural:town,urban_grid: a generated, a town and a hand-written episode in turn)",
     )
     p.add_argument("--procedural-networks", type=int, default=60, help="size of the generated training-network pool (seeds 0..N-1 per kind)")
     p.add_argument("--conditions", default="day:0.7,rain:0.15,night:0.15", help="rendered conditions and shares, drawn per episode")
@@ -242,8 +243,10 @@ def parse_map_gamma(text: str) -> float | tuple[float, ...]:
 
 def check_trainable(name: str) -> None:
     """Refuse scenarios on networks shipped inside the SUMO package: they are the held-out set."""
-    if name == PROCEDURAL:
+    if name == PROCEDURAL or _procedural_kind(name):
         return
+    if name.startswith(PROCEDURAL + ":") and name.count(":") == 1:
+        raise UsageError(f"--scenarios: {name!r}: the kind must be one of {list(KINDS)}, e.g. procedural:town")
     scn = load_scenario(name, validate=False)
     home = Path(sumo_home()).resolve()
     for f in scn.network.files:
@@ -259,17 +262,26 @@ def block_scenarios(tokens: Sequence[str], block: int, episodes: int, pool: int)
     'procedural' token the next generated network (kinds interleaved, seeds cycling below ``pool``)."""
     if pool < 1 or pool > HELD_OUT_SEED_OFFSET:
         raise UsageError(f"--procedural-networks must be in 1..{HELD_OUT_SEED_OFFSET}, got {pool}")
-    per_round = sum(t == PROCEDURAL for t in tokens)
     out = []
     for e in range(episodes):
         k = block * episodes + e
         tok = tokens[k % len(tokens)]
-        if tok == PROCEDURAL:
-            j = (k // len(tokens)) * per_round + tokens[: k % len(tokens)].count(PROCEDURAL)
-            out.append(procedural_name(KINDS[j % len(KINDS)], (j // len(KINDS)) % pool))
+        if tok == PROCEDURAL or _procedural_kind(tok):
+            # j: how many times this token came before, over all rounds of the token list
+            j = (k // len(tokens)) * tokens.count(tok) + tokens[: k % len(tokens)].count(tok)
+            if tok == PROCEDURAL:
+                out.append(procedural_name(KINDS[j % len(KINDS)], (j // len(KINDS)) % pool))
+            else:
+                out.append(procedural_name(_procedural_kind(tok), j % pool))
         else:
             out.append(tok)
     return tuple(out)
+
+
+def _procedural_kind(token: str) -> str:
+    """KIND of a ``procedural:KIND`` token (the next generated network of one kind), else ''."""
+    parts = token.split(":")
+    return parts[1] if len(parts) == 2 and parts[0] == PROCEDURAL and parts[1] in KINDS else ""
 
 
 def training_samples(

@@ -67,11 +67,22 @@ def test_training_selection_interleaves_generated_networks_and_refuses_sumo_nets
     assert set(b0).isdisjoint(generated)  # the next block moves on to the next networks
     assert all(int(n.split(":")[2]) < 5 for n in block_scenarios(tokens, 9, 8, 5) if n.startswith("proc"))
     check_trainable("urban_grid")
+    check_trainable("procedural:town")
+    with pytest.raises(UsageError, match="kind must be one of"):
+        check_trainable("procedural:village")
     with pytest.raises(UsageError, match="held out"):
         check_trainable("braunschweig_fokr")
     assert parse_conditions("day:0.7,night:0.3") == (("day", 0.7), ("night", 0.3))
     with pytest.raises(UsageError):
         parse_conditions("fog:1")
+
+
+def test_kind_tokens_step_through_their_own_kind() -> None:
+    # 'procedural:town' walks town seeds 0, 1, 2, ... on its own; 'procedural' still interleaves kinds
+    tokens = ("procedural", "procedural:town")
+    names = block_scenarios(tokens, 0, 8, 3) + block_scenarios(tokens, 1, 8, 3)
+    assert names[1::2] == tuple(f"procedural:town:{s % 3}" for s in range(8))
+    assert names[0:8:2] == ("procedural:grid:0", "procedural:spider:0", "procedural:rand:0", "procedural:town:0")
 
 
 def test_episode_conditions_follow_the_shares() -> None:
