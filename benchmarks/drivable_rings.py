@@ -25,10 +25,11 @@ from bevcar.contract import MAP_CLASSES, BEVTarget, SensorFrame, ring_masks
 from bevcar.network.checkpoint import load_checkpoint
 from bevcar.predictor import predict
 from metrics.iou import MAP_THRESHOLD, RING_NAMES
+from scenarios import HELD_OUT_SUMO_NETS
 from sim.frame_source import EVAL_SEED_OFFSET, SimStreamSpec, sim_frames
 
-#: The held-out SUMO-shipped networks of benchmarks/heldout_eval.py.
-NETS: tuple[str, ...] = ("tools/game/DRT/osm.net.xml", "tools/game/fkk_in/ingolstadt.net.xml.gz")
+#: The held-out SUMO-shipped networks (as in benchmarks/heldout_eval.py).
+NETS: tuple[str, ...] = HELD_OUT_SUMO_NETS
 DRIVABLE = MAP_CLASSES.index("drivable_area")
 
 

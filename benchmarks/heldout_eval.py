@@ -36,12 +36,10 @@ import sumo
 
 from bevcar.contract import MAP_CLASSES, records
 from metrics.iou import RING_NAMES, IoUAccumulator
+from scenarios import HELD_OUT_SUMO_NETS as SUMO_NETS
 from scenarios.procedural import HELD_OUT_SEED_OFFSET, procedural_names
 
 MODELS: tuple[str, ...] = ("tiny", "tiny-camera-only")
-#: SUMO-shipped networks (paths inside the SUMO package) used by no scenario and no training run:
-#: an OSM city with sidewalks and crossings, and a small OSM town centre.
-SUMO_NETS: tuple[str, ...] = ("tools/game/DRT/osm.net.xml", "tools/game/fkk_in/ingolstadt.net.xml.gz")
 #: Held-out generated networks: one of each kind, seeds from the held-out offset on.
 #: The three suburban kinds only, so the set stays the one earlier weights were measured on (the
 #: town kind came later; the SUMO-shipped cities measure what it was added for).

@@ -19,10 +19,11 @@ import numpy as np
 import sumo
 import torch
 
+from scenarios import HELD_OUT_SUMO_NETS
 from sim.frame_source import EVAL_SEED_OFFSET, SimStreamSpec, sim_frames
 
-#: The held-out SUMO-shipped networks of benchmarks/heldout_eval.py.
-NETS: tuple[str, ...] = ("tools/game/DRT/osm.net.xml", "tools/game/fkk_in/ingolstadt.net.xml.gz")
+#: The held-out SUMO-shipped networks (as in benchmarks/heldout_eval.py).
+NETS: tuple[str, ...] = HELD_OUT_SUMO_NETS
 
 
 def ceiling_counts(target_vehicle: np.ndarray, valid: np.ndarray) -> tuple[int, int]:

@@ -31,6 +31,7 @@ from scenarios.events import (
     StoppedVehicle,
 )
 from scenarios.spec import (
+    HELD_OUT_SUMO_NETS,
     SCENARIO_DIR,
     SUITE_DIR,
     DemandSpec,
@@ -52,6 +53,7 @@ from scenarios import procedural  # noqa: E402,F401  registers the procedural:KI
 
 __all__ = [
     "EVENT_TYPES",
+    "HELD_OUT_SUMO_NETS",
     "SCENARIO_DIR",
     "SUITE_DIR",
     "CutIn",

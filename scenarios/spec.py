@@ -513,6 +513,11 @@ def validate_scenario(scn: Scenario) -> None:
 #: The fixed count of 20 it replaces left the DRT ego alone: 5 vehicle cells per frame.
 RANDOM_TRAFFIC_PER_LANE_KM: float = 20.0
 
+#: The held-out evaluation cities: SUMO-shipped networks (paths inside the SUMO package) used by
+#: no scenario, an OSM city with sidewalks and crossings (DRT) and a small OSM town centre
+#: (Ingolstadt). ``bevcar.train`` refuses every network under SUMO_HOME, these included.
+HELD_OUT_SUMO_NETS: tuple[str, ...] = ("tools/game/DRT/osm.net.xml", "tools/game/fkk_in/ingolstadt.net.xml.gz")
+
 
 def scenario_from_net(
     path: str | Path,
