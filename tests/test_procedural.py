@@ -131,7 +131,7 @@ def test_town_networks_are_narrow_short_block_streets() -> None:
 
 
 def test_generated_networks_are_pinned_to_their_draws() -> None:
-    """A name is a network for good: the shipped weights' training stream (model card, v6) is
+    """A name is a network for good: the shipped weights' training stream (model card, v6 and v7) is
     rebuilt from these draws, so reordering them must fail here, not silently change the data."""
     grid = dict(procedural_scenario("grid", 0).network.options)
     assert {k: grid[k] for k in ("grid.x-number", "grid.x-length", "default.lanenumber", "default.lanewidth", "default.speed")} == {
