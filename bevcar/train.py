@@ -392,9 +392,14 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     cfg = run_config(args)
     model = BEVCar(cfg).to(device)
     latest = out / "latest.pt"
+    # samples the weights had seen before this run (its --init's own total), so a staged model's
+    # shipped note counts every stage, not the last one only
+    samples_before = 0
     if getattr(args, "init", None) and not (args.resume and latest.is_file()):
         # a project checkpoint of another --image-hw fits: no weight depends on the input size
-        model.load_state_dict(load_checkpoint(init_path(args.init), cfg)[0].state_dict())
+        init_model, init_meta = load_checkpoint(init_path(args.init), cfg)
+        model.load_state_dict(init_model.state_dict())
+        samples_before = int(init_meta.get("samples_total", init_meta.get("samples_consumed", 0)))
     opt, sched = make_optimizer(model, args)
     map_alpha = parse_map_alpha(getattr(args, "map_focal_alpha", str(FOCAL_ALPHA)))
     map_gamma = parse_map_gamma(getattr(args, "map_focal_gamma", str(FOCAL_GAMMA)))
@@ -417,6 +422,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         check_same_focal(latest, ck["meta"].get("map_focal"), focal)
         step = int(ck["step"])
         consumed = int(ck["meta"]["samples_consumed"])
+        samples_before = int(ck["meta"].get("samples_total", consumed)) - consumed
         torch.set_rng_state(ck["torch_rng_state"])  # dropout masks continue as if never stopped
     if args.resume and log_path.exists():
         trim_log(log_path, step)
@@ -455,7 +461,8 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             records.append(log_path, [last])
             if step % args.save_every == 0 or step == stop:
                 meta = {
-                    "samples_consumed": consumed, "train_args": vars(args), "map_focal": focal,
+                    "samples_consumed": consumed, "samples_total": samples_before + consumed,
+                    "train_args": vars(args), "map_focal": focal,
                     "note": f"trained {step} steps on {args.data}",
                 }  # fmt: skip
                 save_checkpoint(
@@ -489,9 +496,13 @@ def export_shipped(run_dir: Path, dst: Path) -> dict[str, Any]:
         raise CheckpointError(f"{src} does not exist; train first (python -m bevcar.train --out {run_dir})")
     model, meta = load_checkpoint(src)
     log = records.read(run_dir / "log.jsonl").records
+    note = f"trained {meta['step']} steps ({meta['samples_consumed']} samples) on {meta['train_args']['data']}"
+    total = int(meta.get("samples_total", meta["samples_consumed"]))
+    if total > meta["samples_consumed"]:
+        note += f", {total} samples in all with its --init's stages"
     meta = {
         **meta,
-        "note": f"trained {meta['step']} steps ({meta['samples_consumed']} samples) on {meta['train_args']['data']}",
+        "note": note,
         "train_seconds": round(log[-1]["time"] - log[0]["time"], 1) if len(log) > 1 else None,
         "final_loss": log[-1]["loss"] if log else None,
     }

@@ -129,8 +129,12 @@ def test_image_hw_trains_at_another_size_from_weights_of_the_preset_size(tmp_pat
     big = tmp_path / "big"
     # Another seed: a fresh init would differ from the small run's weights everywhere.
     assert main([*base, "--seed", "7", "--image-hw", "64,128", "--init", str(small / "latest.pt"), "--out", str(big)]) == 0
-    model, _ = load_checkpoint(big / "latest.pt")
+    model, big_meta = load_checkpoint(big / "latest.pt")
     assert model.config.image_hw == (64, 128) and model.config.name == "tiny"
+    # The run counts the samples its --init had seen, and the shipped note says so.
+    assert (big_meta["samples_consumed"], big_meta["samples_total"]) == (1, 2)
+    assert main(["--out", str(big), "--export", str(tmp_path / "big.pt")]) == 0
+    assert load_checkpoint(tmp_path / "big.pt")[1]["note"].endswith("2 samples in all with its --init's stages")
     # The init weights were loaded: one step from the small run's weights stays within a few lr.
     a, b = _state(small / "latest.pt")["model_state_dict"], _state(big / "latest.pt")["model_state_dict"]
     params = [k for k in a if a[k].is_floating_point() and "running_" not in k]  # BN statistics follow the images
