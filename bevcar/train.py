@@ -245,8 +245,6 @@ def check_trainable(name: str) -> None:
     """Refuse scenarios on networks shipped inside the SUMO package: they are the held-out set."""
     if name == PROCEDURAL or _procedural_kind(name):
         return
-    if name.startswith(PROCEDURAL + ":") and name.count(":") == 1:
-        raise UsageError(f"--scenarios: {name!r}: the kind must be one of {list(KINDS)}, e.g. procedural:town")
     scn = load_scenario(name, validate=False)
     home = Path(sumo_home()).resolve()
     for f in scn.network.files:
@@ -266,22 +264,28 @@ def block_scenarios(tokens: Sequence[str], block: int, episodes: int, pool: int)
     for e in range(episodes):
         k = block * episodes + e
         tok = tokens[k % len(tokens)]
-        if tok == PROCEDURAL or _procedural_kind(tok):
-            # j: how many times this token came before, over all rounds of the token list
-            j = (k // len(tokens)) * tokens.count(tok) + tokens[: k % len(tokens)].count(tok)
-            if tok == PROCEDURAL:
-                out.append(procedural_name(KINDS[j % len(KINDS)], (j // len(KINDS)) % pool))
-            else:
-                out.append(procedural_name(_procedural_kind(tok), j % pool))
-        else:
+        kind = _procedural_kind(tok)
+        if tok != PROCEDURAL and not kind:
             out.append(tok)
+            continue
+        # j: how many times this token came before, over all rounds of the token list
+        j = (k // len(tokens)) * tokens.count(tok) + tokens[: k % len(tokens)].count(tok)
+        if kind:
+            out.append(procedural_name(kind, j % pool))
+        else:  # 'procedural': the kinds in turn
+            out.append(procedural_name(KINDS[j % len(KINDS)], (j // len(KINDS)) % pool))
     return tuple(out)
 
 
 def _procedural_kind(token: str) -> str:
-    """KIND of a ``procedural:KIND`` token (the next generated network of one kind), else ''."""
+    """KIND of a ``procedural:KIND`` token (the next generated network of one kind), '' for any
+    other token; a ``procedural:KIND`` with an unknown KIND is refused, naming the kinds."""
     parts = token.split(":")
-    return parts[1] if len(parts) == 2 and parts[0] == PROCEDURAL and parts[1] in KINDS else ""
+    if len(parts) != 2 or parts[0] != PROCEDURAL:
+        return ""
+    if parts[1] not in KINDS:
+        raise UsageError(f"--scenarios: {token!r}: the kind must be one of {list(KINDS)}, e.g. procedural:town")
+    return parts[1]
 
 
 def training_samples(
