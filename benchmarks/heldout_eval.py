@@ -8,7 +8,8 @@ current shipped weights), on
   refuses them) with random traffic (20 vehicles per km of car lane at t = 0, so a city-sized
   network is as busy around the ego as a small one) and a random ego route, and
 * **procedural**: generated networks with seeds >= ``scenarios.procedural.HELD_OUT_SEED_OFFSET``
-  (training draws seeds below it),
+  (training draws seeds below it), and
+* **suburb**: two held-out networks of the ``suburb`` kind (streets with and without sidewalks),
 
 clean and at ``night@3``, with evaluation episode seeds (>= ``EVAL_SEED_OFFSET``), so no frame
 shares a seed with training. Each (weights, model, set member) is one resumable
@@ -44,6 +45,10 @@ MODELS: tuple[str, ...] = ("tiny", "tiny-camera-only")
 #: The three suburban kinds only, so the set stays the one earlier weights were measured on (the
 #: town kind came later; the SUMO-shipped cities measure what it was added for).
 PROCEDURAL_HELD_OUT: tuple[str, ...] = tuple(procedural_names(range(HELD_OUT_SEED_OFFSET + 1, HELD_OUT_SEED_OFFSET + 2), kinds=("grid", "spider", "rand")))
+#: Held-out suburbs (streets with and without sidewalks in one network), a set of their own so the
+#: procedural set above keeps its history.
+SUBURB_HELD_OUT: tuple[str, ...] = tuple(procedural_names(range(HELD_OUT_SEED_OFFSET + 1, HELD_OUT_SEED_OFFSET + 3), kinds=("suburb",)))
+SETS: dict[str, tuple[str, ...]] = {"procedural": PROCEDURAL_HELD_OUT, "suburb": SUBURB_HELD_OUT}
 RUNS: tuple[str, ...] = ("clean", "night@3")
 
 
@@ -51,7 +56,7 @@ def members(which: str) -> list[tuple[str, list[str]]]:
     """(member name, robustness arguments) of one evaluation set."""
     if which == "sumo":
         return [(Path(rel).name.split(".")[0] + "-" + Path(rel).parent.name, ["--net", os.path.join(sumo.SUMO_HOME, rel)]) for rel in SUMO_NETS]
-    return [("procedural", ["--scenarios", ",".join(PROCEDURAL_HELD_OUT)])]
+    return [(which, ["--scenarios", ",".join(SETS[which])])]
 
 
 def run_one(weights_dir: Path, model: str, extra: list[str], frames: int, seed: int, out: Path, threads: int) -> dict[str, list[dict[str, Any]]]:
@@ -144,7 +149,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--weights", default="shipped=bevcar/weights", help="LABEL=FOLDER[,LABEL=FOLDER...] of weights to compare")
     p.add_argument("--frames-per-net", type=int, default=24, help="frames per SUMO network and for the procedural set")
     p.add_argument("--seed", type=int, default=7, help="robustness --seed (episode seeds EVAL_SEED_OFFSET + seed + e)")
-    p.add_argument("--sets", default="sumo,procedural")
+    p.add_argument("--sets", default="sumo,procedural,suburb")
     p.add_argument("--models", default=",".join(MODELS), help="evaluate only these presets (parallel invocations share --out)")
     p.add_argument("--only", help="run only this set member (e.g. osm-DRT, procedural) and skip the tables: for parallel invocations")
     p.add_argument("--threads", type=int, default=1)
@@ -157,10 +162,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     models = args.models.split(",")
     if not set(models) <= set(MODELS):
         p.error(f"--models takes {', '.join(MODELS)}")
-    if not set(sets) <= {"sumo", "procedural"} or args.frames_per_net < 1:
-        p.error("--sets takes sumo and/or procedural, --frames-per-net a positive count")
+    if not set(sets) <= {"sumo", *SETS} or args.frames_per_net < 1:
+        p.error(f"--sets takes any of sumo, {', '.join(SETS)}; --frames-per-net a positive count")
     out = Path(args.out)
-    report: dict[str, Any] = {"args": vars(args), "sumo_nets": list(SUMO_NETS), "procedural": list(PROCEDURAL_HELD_OUT), "sets": {}}
+    report: dict[str, Any] = {"args": vars(args), "sumo_nets": list(SUMO_NETS), **{k: list(v) for k, v in SETS.items()}, "sets": {}}
     md = []
     for which in sets:
         rows = []
@@ -176,7 +181,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             continue
         checks = {label: target_checks(rows, label) for label, _ in weights} if len(models) == len(MODELS) else {}
         report["sets"][which] = {"rows": rows, "targets": checks}
-        where = ", ".join(SUMO_NETS) if which == "sumo" else ", ".join(PROCEDURAL_HELD_OUT)
+        where = ", ".join(SUMO_NETS if which == "sumo" else SETS[which])
         md.append(f"### {which}: {where}\n\n{table(rows)}\n")
         for label, lines in checks.items():
             md.append(f"Targets, {label} weights:\n" + "\n".join(f"- {line}" for line in lines) + "\n")

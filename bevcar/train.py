@@ -51,7 +51,7 @@ from bevcar.predictor import batch_to_tensors, predict
 from metrics.iou import MAP_THRESHOLD, VEHICLE_THRESHOLD
 from scenarios import load_scenario
 from scenarios.build import sumo_home
-from scenarios.procedural import HELD_OUT_SEED_OFFSET, KINDS, procedural_name
+from scenarios.procedural import HELD_OUT_SEED_OFFSET, KINDS, TOKEN_KINDS, procedural_name
 from sim.frame_source import EVAL_SEED_OFFSET, TRAIN_CONDITIONS, SimStreamSpec, sim_frames
 
 PROG = "python -m bevcar.train"
@@ -257,7 +257,8 @@ def check_trainable(name: str) -> None:
 
 def block_scenarios(tokens: Sequence[str], block: int, episodes: int, pool: int) -> tuple[str, ...]:
     """The ``episodes`` scenario names of training block ``block``: tokens in turn, each
-    'procedural' token the next generated network (kinds interleaved, seeds cycling below ``pool``)."""
+    'procedural' token the next generated network (``TOKEN_KINDS`` interleaved, seeds cycling below
+    ``pool``), each 'procedural:KIND' token the next network of that kind."""
     if pool < 1 or pool > HELD_OUT_SEED_OFFSET:
         raise UsageError(f"--procedural-networks must be in 1..{HELD_OUT_SEED_OFFSET}, got {pool}")
     out = []
@@ -273,7 +274,7 @@ def block_scenarios(tokens: Sequence[str], block: int, episodes: int, pool: int)
         if kind:
             out.append(procedural_name(kind, j % pool))
         else:  # 'procedural': the kinds in turn
-            out.append(procedural_name(KINDS[j % len(KINDS)], (j // len(KINDS)) % pool))
+            out.append(procedural_name(TOKEN_KINDS[j % len(TOKEN_KINDS)], (j // len(TOKEN_KINDS)) % pool))
     return tuple(out)
 
 

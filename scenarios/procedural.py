@@ -1,4 +1,4 @@
-"""Procedurally generated road networks, named ``procedural:KIND:SEED`` (KIND: grid, spider, rand, town).
+"""Procedurally generated road networks, named ``procedural:KIND:SEED`` (KIND: grid, spider, rand, town, suburb).
 
 Why: a network learned from six hand-written scenarios does not transfer to unseen towns. Every seed
 draws a different netgenerate network (layout, lane counts and widths, junction control, sidewalks,
@@ -8,7 +8,11 @@ old town centre: short blocks (25-80 m), mostly one lane per direction, narrow l
 some one-way streets and an irregular (perturbed) grid or random layout. The other kinds are
 suburban (2-3 lanes of 2.9-3.8 m, 50-220 m blocks); OSM cities such as SUMO's DRT map are 85 %
 single-lane edges with a median length of 35 m, which a model trained only on the suburban kinds
-misses beyond 20 m. Everything is a pure function of (kind, seed): the same name gives the same
+misses beyond 20 m. The ``suburb`` kind mixes street types within one network: each edge draws one
+of a few types, streets with sidewalks and streets without (slow service / living streets, or
+faster rural roads). In SUMO's DRT city the model trained on the other kinds found roads by
+their sidewalks: the same held-out networks with sidewalks removed fell from 85 to 43 drivable
+IoU (``benchmarks/sidewalk_reliance.py``). Everything is a pure function of (kind, seed): the same name gives the same
 network, car parks and demand in any process (the network is built once and cached like any
 netgenerate scenario).
 
@@ -31,7 +35,13 @@ from scenarios.build import NetworkSpec, build_network, cache_dir, is_drivable, 
 from scenarios.spec import DemandSpec, EgoSpec, Scenario, register_scenario_prefix
 
 #: Generator kinds (netgenerate modes).
-KINDS: tuple[str, ...] = ("grid", "spider", "rand", "town")
+KINDS: tuple[str, ...] = ("grid", "spider", "rand", "town", "suburb")
+#: The kinds a bare ``procedural`` training token cycles through. Kinds added later join a training
+#: stream only through ``procedural:KIND`` tokens, so an old recipe's stream stays what it was.
+TOKEN_KINDS: tuple[str, ...] = ("grid", "spider", "rand", "town")
+#: sidewalks.guess adds sidewalks to edges whose speed lies in this band (m/s); suburb street
+#: types without sidewalks draw their speed outside it.
+SIDEWALK_SPEED_BAND_MPS: tuple[float, float] = (9.0, 13.9)
 #: Junction controls drawn per network (all four give different stop-line / right-of-way layouts).
 JUNCTION_TYPES: tuple[str, ...] = ("traffic_light", "priority", "right_before_left", "allway_stop")
 #: Network seeds from here on are evaluation only; training draws seeds below it.
@@ -88,6 +98,8 @@ def _rand_layout(
 
 def _netgenerate_options(kind: str, rng: np.random.Generator, seed: int) -> tuple[tuple[str, str], ...]:
     """netgenerate options of one network: layout by kind, then shared road parameters."""
+    if kind == "suburb":  # street types per edge: its own option set
+        return _suburb_options(rng, seed)
     opts: list[tuple[str, object]] = []
     if kind == "grid":
         opts += _grid_layout(rng, (3, 6), (70, 170), (70, 170), (40, 100))
@@ -139,6 +151,60 @@ def _netgenerate_options(kind: str, rng: np.random.Generator, seed: int) -> tupl
     if lanes > 1 and rng.random() < 0.5:
         opts.append(("random-lanenumber", "true"))  # lane counts drawn per edge in [1, lanes]
     return tuple((k, str(v)) for k, v in opts)
+
+
+def _suburb_options(rng: np.random.Generator, seed: int) -> tuple[tuple[str, str], ...]:
+    """netgenerate options of a suburb: a perturbed grid or a sparse random layout (dead ends),
+    and 1-3 street types with sidewalks beside 1-2 without, drawn per edge (``--random-type``).
+
+    Why types: netgenerate has one lane count, width and speed per network; a type file gives
+    each edge one of several. Sidewalks follow the speed (``sidewalks.guess`` within
+    :data:`SIDEWALK_SPEED_BAND_MPS`), so the types without one are slow service streets or
+    faster rural roads, as in OSM towns."""
+    opts: list[tuple[str, object]] = []
+    if rng.random() < 0.5:
+        dev = round(float(rng.uniform(2.0, 8.0)), 1)
+        opts += _grid_layout(rng, (4, 8), (40, 120), (35, 110), (20, 80))
+        opts += [("perturb-x", f"norm(0,{dev})"), ("perturb-y", f"norm(0,{dev})")]
+    else:
+        opts += _rand_layout(rng, (60, 140), (30, 55), (70, 150), (50, 85), (0.75, 0.95))
+    lo, hi = SIDEWALK_SPEED_BAND_MPS
+    types = []
+    for i in range(int(rng.integers(1, 4))):  # streets with sidewalks
+        types.append((f"street{i}", int(rng.choice([1, 1, 2])), float(rng.uniform(2.8, 3.6)), float(rng.uniform(lo + 0.3, hi - 0.2))))
+    for i in range(int(rng.integers(1, 3))):  # streets without
+        if rng.random() < 0.6:  # service / living street
+            types.append((f"service{i}", 1, float(rng.uniform(2.5, 3.2)), float(rng.uniform(4.0, lo - 0.3))))
+        else:  # rural road
+            types.append((f"rural{i}", int(rng.choice([1, 1, 2])), float(rng.uniform(3.0, 3.7)), float(rng.uniform(hi + 0.3, 22.0))))
+    rows = [f'    <type id="{t}" numLanes="{n}" width="{w:.2f}" speed="{v:.2f}" priority="{2 if n > 1 else 1}"/>' for t, n, w, v in types]
+    opts += [
+        ("type-files", str(_write_types(rows))),
+        ("random-type", "true"),
+        ("default-junction-type", JUNCTION_TYPES[int(rng.integers(len(JUNCTION_TYPES)))]),
+        ("sidewalks.guess", "true"),
+        ("sidewalks.guess.min-speed", lo),
+        ("sidewalks.guess.max-speed", hi),
+        ("default.sidewalk-width", round(float(rng.uniform(1.5, 3.0)), 2)),
+        ("crossings.guess", "true"),
+        ("default.crossing-width", round(float(rng.uniform(3.0, 5.0)), 2)),
+        ("no-turnarounds", "true"),
+        ("seed", seed),
+    ]
+    return tuple((k, str(v)) for k, v in opts)
+
+
+def _write_types(rows: list[str]) -> Path:
+    """The edge-type file holding ``rows``, named by its content so the option (and with it the
+    network's cache key) changes whenever a type does."""
+    text = "\n".join(["<types>", *rows, "</types>"]) + "\n"
+    path = cache_dir() / "types" / f"{hashlib.sha256(text.encode()).hexdigest()[:16]}.typ.xml"
+    if not path.is_file():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        tmp.write_text(text)
+        tmp.replace(path)  # atomic: concurrent builders never read a half file
+    return path
 
 
 def _carpark_polygons(net_file: Path, rng: np.random.Generator, n: int) -> list[Polygon]:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -83,6 +85,31 @@ def test_kind_tokens_step_through_their_own_kind() -> None:
     names = block_scenarios(tokens, 0, 8, 3) + block_scenarios(tokens, 1, 8, 3)
     assert names[1::2] == tuple(f"procedural:town:{s % 3}" for s in range(8))
     assert names[0:8:2] == ("procedural:grid:0", "procedural:spider:0", "procedural:rand:0", "procedural:town:0")
+    # a bare 'procedural' never draws a kind added after the first four: old recipes keep their stream
+    plain = block_scenarios(("procedural",), 0, 8, 3) + block_scenarios(("procedural",), 1, 8, 3)
+    assert {n.split(":")[1] for n in plain} == {"grid", "spider", "rand", "town"}
+    assert block_scenarios(("procedural:suburb",), 0, 2, 3) == ("procedural:suburb:0", "procedural:suburb:1")
+
+
+def test_suburb_networks_mix_streets_with_and_without_sidewalks() -> None:
+    """The suburb kind exists because a model trained on sidewalk-lined streets only missed roads
+    without them: each network must hold both, and the ones without lie outside the sidewalk band."""
+    from scenarios.build import build_network, is_drivable, read_net
+    from scenarios.procedural import SIDEWALK_SPEED_BAND_MPS
+
+    lo, hi = SIDEWALK_SPEED_BAND_MPS
+    for seed in (0, 3):
+        scn = procedural_scenario("suburb", seed)
+        assert scn == procedural_scenario("suburb", seed)  # the type file is named by its content
+        net = read_net(build_network(scn.network))
+        edges = [e for e in net.getEdges(withInternal=False) if is_drivable(e)]
+        walk = {e.getID(): any(ln.allows("pedestrian") and not ln.allows("passenger") for ln in e.getLanes()) for e in edges}
+        length = {e.getID(): e.getLength() for e in edges}
+        share = sum(length[i] for i, w in walk.items() if w) / sum(length.values())
+        assert 0.2 < share < 0.8, share
+        assert len({e.getType() for e in edges}) >= 2
+        for e in edges:
+            assert walk[e.getID()] == (lo <= e.getSpeed() <= hi), (e.getID(), e.getSpeed())
 
 
 def test_episode_conditions_follow_the_shares() -> None:
@@ -137,6 +164,11 @@ def test_generated_networks_are_pinned_to_their_draws() -> None:
     assert {k: grid[k] for k in ("grid.x-number", "grid.x-length", "default.lanenumber", "default.lanewidth", "default.speed")} == {
         "grid.x-number": "5", "grid.x-length": "132.6", "default.lanenumber": "2", "default.lanewidth": "3.76", "default.speed": "18.71",
     }  # fmt: skip
+    suburb = dict(procedural_scenario("suburb", 0).network.options)
+    assert {k: suburb[k] for k in ("grid.x-number", "grid.x-length", "default-junction-type", "default.sidewalk-width")} == {
+        "grid.x-number": "6", "grid.x-length": "93.2", "default-junction-type": "traffic_light", "default.sidewalk-width": "2.62",
+    }  # fmt: skip
+    assert Path(suburb["type-files"]).name == "2a3f4a85bb801227.typ.xml"  # the street types, by content
     town = dict(procedural_scenario("town", 0).network.options)
     assert {k: town[k] for k in ("rand.iterations", "bidi-probability", "default.lanenumber", "default.lanewidth", "default.speed")} == {
         "rand.iterations": "136", "bidi-probability": "0.77", "default.lanenumber": "1", "default.lanewidth": "2.88", "default.speed": "10.16",
