@@ -200,8 +200,8 @@ def degrade_params(params: dict[str, Any], vehicle_error: float = 1.0, map_error
     Why on top of a fitted profile: the dose-response needs perception quality graded from near
     perfect to poor while keeping the error *kind* the fit found. ``vehicle_error`` multiplies
     every vehicle error process (blob miss rates via ``miss_scale``, boundary shift
-    ``shift_cells``, false-positive rate ``fp_rate``, and in measured profiles the phantom rates
-    and the blob growth): 0 is perfect vehicles, 1 the fitted profile. ``map_error`` divides the
+    ``shift_cells``, false-positive rate ``fp_rate``, and in measured profiles the phantom rates,
+    the blob growth and the uncovered share of found cars): 0 is perfect vehicles, 1 the fitted profile. ``map_error`` divides the
     map reach (``map_scale``) and multiplies the divider offset probability: 1 is the fitted
     profile; at 3 the perceived drivable area ends about 15 m ahead, inside the planner's 20 m
     drivable check.
@@ -219,6 +219,8 @@ def degrade_params(params: dict[str, Any], vehicle_error: float = 1.0, map_error
             p["phantoms"] = ph
         if "grow_cells" in p:
             p["grow_cells"] = float(p["grow_cells"]) * vehicle_error
+        if "cover" in p:  # the uncovered share of found cars scales like the other errors
+            p["cover"] = [min(1.0, 1.0 - (1.0 - float(c)) * vehicle_error) for c in p["cover"]]
     if map_error != 1.0:
         p["map_scale"] = float(p.get("map_scale", 1.0)) / map_error
         p["line_shift_prob"] = min(1.0, float(p["line_shift_prob"]) * map_error)

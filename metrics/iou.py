@@ -214,6 +214,42 @@ def _phantom_counts(
     return out
 
 
+#: Rows of the true-object counts (:func:`_object_counts`), per region.
+OBJECT_ROWS: tuple[str, ...] = ("objects", "found")
+
+
+def _object_counts(
+    pred: NDArray[np.bool_], gt: NDArray[np.bool_], valid: NDArray[np.bool_], rings: Sequence[NDArray[np.bool_]]
+) -> NDArray[np.int64]:
+    """(2, 1 + rings) true vehicles: 8-connected blobs of GT vehicle cells inside valid, and
+    how many of them hold at least one predicted cell, counted in the region (all, then each
+    ring) of the blob's centroid cell.
+
+    Why: cell recall cannot tell a car predicted a little too small or a cell off from a car not
+    seen at all, and a planner brakes for the first and drives into the second. A network whose
+    blobs are tight (a calibration that favours precision) has a low cell recall but finds
+    nearly every car; the closed-loop surrogate must drop cars at the object rate.
+    """
+    from scipy import ndimage  # labelling, as in _phantom_counts
+
+    out = np.zeros((len(OBJECT_ROWS), 1 + len(rings)), np.int64)
+    gv = gt & valid
+    lab, n = ndimage.label(gv, structure=_EIGHT_NEIGHBOURS)
+    if n == 0:
+        return out
+    found = np.zeros(n + 1, bool)
+    found[lab[gv & pred]] = True
+    flat = lab.ravel()
+    size = np.bincount(flat, minlength=n + 1)[1:]
+    rows, cols = np.divmod(np.arange(flat.size), lab.shape[1])
+    r0 = np.rint(np.bincount(flat, weights=rows, minlength=n + 1)[1:] / size).astype(np.int64)
+    c0 = np.rint(np.bincount(flat, weights=cols, minlength=n + 1)[1:] / size).astype(np.int64)
+    for k, member in enumerate([np.ones(n, bool), *[ring[r0, c0] for ring in rings]]):
+        out[0, k] = np.count_nonzero(member)
+        out[1, k] = np.count_nonzero(member & found[1:])
+    return out
+
+
 def _map_counts(
     pred: NDArray[np.bool_], gt: NDArray[np.bool_]
 ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
@@ -245,6 +281,10 @@ class _Sums:
     #: (3, 1 + rings) phantom objects (:func:`_phantom_counts`); None for counts stored before
     phantoms: NDArray[np.int64] | None = field(
         default_factory=lambda: np.zeros((len(PHANTOM_ROWS), 1 + len(RING_NAMES)), np.int64)
+    )
+    #: (2, 1 + rings) true vehicles and those found (:func:`_object_counts`); None for counts stored before
+    objects: NDArray[np.int64] | None = field(
+        default_factory=lambda: np.zeros((len(OBJECT_ROWS), 1 + len(RING_NAMES)), np.int64)
     )
     map_tp: NDArray[np.int64] = field(default_factory=lambda: np.zeros(_N_MAP, np.int64))
     map_fp: NDArray[np.int64] = field(default_factory=lambda: np.zeros(_N_MAP, np.int64))
@@ -280,6 +320,10 @@ class _Sums:
             self.phantoms = None  # likewise for phantom objects
         else:
             self.phantoms += other.phantoms
+        if self.objects is None or other.objects is None:
+            self.objects = None  # likewise for true-object counts
+        else:
+            self.objects += other.objects
         self.map_tp += other.map_tp
         self.map_fp += other.map_fp
         self.map_fn += other.map_fn
@@ -295,6 +339,7 @@ class _Sums:
             "vehicle_unions": self.veh_u.tolist(),
             **({} if self.veh_p is None else {"vehicle_predicted": self.veh_p.tolist()}),
             **({} if self.phantoms is None else {"vehicle_phantoms": self.phantoms.tolist()}),
+            **({} if self.objects is None else {"vehicle_objects": self.objects.tolist()}),
             "map_tp": self.map_tp.tolist(),
             "map_fp": self.map_fp.tolist(),
             "map_fn": self.map_fn.tolist(),
@@ -326,6 +371,7 @@ class _Sums:
             veh_u=arr("vehicle_unions", (n_v,)),
             veh_p=arr("vehicle_predicted", (n_v,)) if "vehicle_predicted" in d else None,
             phantoms=arr("vehicle_phantoms", (len(PHANTOM_ROWS), n_v)) if "vehicle_phantoms" in d else None,
+            objects=arr("vehicle_objects", (len(OBJECT_ROWS), n_v)) if "vehicle_objects" in d else None,
             map_tp=arr("map_tp", (_N_MAP,)),
             map_fp=arr("map_fp", (_N_MAP,)),
             map_fn=arr("map_fn", (_N_MAP,)),
@@ -390,6 +436,8 @@ def _summary(s: _Sums) -> dict[str, Any]:
             "vehicle_precision": None,
             "vehicle_precision_rings": {r: None for r in RING_NAMES},
             "vehicle_phantoms": None,
+            "vehicle_object_recall": None,
+            "vehicle_object_recall_rings": {r: None for r in RING_NAMES},
             "map_iou": {c: None for c in MAP_CLASSES},
             "map_miou": None,
             "map_miou_official": None,
@@ -403,6 +451,10 @@ def _summary(s: _Sums) -> dict[str, Any]:
         [None] * len(veh) if s.veh_p is None
         else [100.0 * float(i) / float(p) if p > 0 else None for i, p in zip(s.veh_i, s.veh_p, strict=True)]
     )
+    found: list[float | None] = (
+        [None] * len(veh) if s.objects is None
+        else [100.0 * float(f) / float(o) if o > 0 else None for o, f in zip(s.objects[0], s.objects[1], strict=True)]
+    )
     per_class = [
         map_iou_from_sums(tp, fp, fn, s.n_frames)
         for tp, fp, fn in zip(s.map_tp, s.map_fp, s.map_fn, strict=True)
@@ -414,6 +466,8 @@ def _summary(s: _Sums) -> dict[str, Any]:
         "vehicle_precision": prec[0],
         "vehicle_precision_rings": dict(zip(RING_NAMES, prec[1:], strict=True)),
         "vehicle_phantoms": _phantom_summary(s),
+        "vehicle_object_recall": found[0],
+        "vehicle_object_recall_rings": dict(zip(RING_NAMES, found[1:], strict=True)),
         "map_iou": dict(zip(MAP_CLASSES, per_class, strict=True)),
         "map_miou": mean_map_iou(per_class),
         "map_miou_official": mean_map_iou(per_class, official=True),
@@ -491,6 +545,7 @@ class IoUAccumulator:
         pred_veh = _threshold(p[VEHICLE_CHANNEL], VEHICLE_THRESHOLD, strict=True)
         s.veh_i, s.veh_u, s.veh_p = _vehicle_counts(pred_veh, gt_veh, valid, [None, *self._rings])
         s.phantoms = _phantom_counts(pred_veh, gt_veh, valid, gt_map[_DRIVABLE_INDEX], self._rings)
+        s.objects = _object_counts(pred_veh, gt_veh, valid, self._rings)
         p_map = p[:_N_MAP]
         s.map_tp, s.map_fp, s.map_fn = _map_counts(
             _threshold(p_map, MAP_THRESHOLD, strict=False), gt_map

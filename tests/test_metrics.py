@@ -533,3 +533,29 @@ def test_phantoms_are_blobs_clear_of_every_true_vehicle_counted_by_ring_road_and
     old = {g: {k: v for k, v in d.items() if k != "vehicle_phantoms"} for g, d in r["sums"].items()}
     back = M.IoUAccumulator.from_result({"sums": old, "settings": r["settings"]})
     assert back.result()["vehicle_phantoms"] is None and acc.merge(back).result()["vehicle_phantoms"] is None
+
+
+def test_true_vehicles_count_as_found_when_any_cell_is_predicted_by_centroid_ring():
+    zx = (DEFAULT_GRID.Z, DEFAULT_GRID.X)
+    gt = np.zeros(zx)
+    pred = np.zeros(zx)
+    gt[100:109, 98:102] = 1  # 0-20 m: found by one predicted cell (cell recall 1/36)
+    pred[104, 99] = 1
+    gt[40:49, 98:102] = 1  # 20-35 m ahead (~28 m): missed, a prediction 2 cells beside it does not count
+    pred[40:49, 104:106] = 1
+    gt[5:14, 5:9] = 1  # 35-50 m (corner, as the phantom test's): missed
+    valid = np.ones(zx)
+    gt[150:159, 98:102] = 1  # behind, 0-20 m, but not visible (outside valid): not a true object
+    valid[150:159, 98:102] = 0
+    acc = M.IoUAccumulator()
+    acc.update(make_probs(zx, vehicle=pred), make_target(zx, vehicle=gt, valid=valid), "day")
+    r = acc.result()
+    assert r["sums"]["all"]["vehicle_objects"] == [[3, 1, 1, 1], [1, 1, 0, 0]]
+    assert r["vehicle_object_recall"] == pytest.approx(100 / 3)
+    assert r["vehicle_object_recall_rings"] == {"0-20m": 100.0, "20-35m": 0.0, "35-50m": 0.0}
+    acc.update(make_probs(zx), make_target(zx), "day")  # a frame without vehicles changes nothing
+    assert acc.result()["vehicle_object_recall_rings"]["0-20m"] == 100.0
+    # older counts without objects: None, also after merging with new ones
+    old = {g: {k: v for k, v in d.items() if k != "vehicle_objects"} for g, d in r["sums"].items()}
+    back = M.IoUAccumulator.from_result({"sums": old, "settings": r["settings"]})
+    assert back.result()["vehicle_object_recall"] is None and acc.merge(back).result()["vehicle_object_recall"] is None

@@ -204,8 +204,9 @@ def test_fit_from_older_records_fits_the_false_positive_rate(tmp_path: Path, sma
 def test_fit_from_records_recovers_a_known_model_and_the_loop_loads_it(
     tmp_path: Path, small_frames: list[BEVTarget], capsys: pytest.CaptureFixture[str]
 ) -> None:
-    phantoms = {"per_frame_rings": [0.5, 1.0, 2.0], "on_drivable_rings": [1.0, 0.8, 0.5], "blob_cells": 60.0}
-    truth = {"miss": [0.05, 0.35, 0.75], "reach_m": {c: 22.0 for c in MAP_CLASSES}, "phantoms": phantoms, "grow_cells": 1.4}
+    phantoms = {"per_frame_rings": [0.5, 1.0, 2.0], "on_drivable_rings": [1.0, 0.8, 0.5], "blob_cells": 24.0}
+    truth = {"miss": [0.05, 0.35, 0.75], "reach_m": {c: 22.0 for c in MAP_CLASSES}, "phantoms": phantoms, "grow_cells": 1.4,
+             "cover": [0.9, 0.7, 0.5]}  # fmt: skip
     truth["reach_m"]["drivable_area"] = 40.0
     _write_records(tmp_path, truth, small_frames, "toy", "clean", draws=4)
     assert main(["fit", "--from", str(tmp_path), *_FIT_ARGS]) == 0
@@ -220,9 +221,13 @@ def test_fit_from_records_recovers_a_known_model_and_the_loop_loads_it(
     assert "phantoms_0-20m" in prof["fitted_cells"] and "fp_rate" not in prof["params"]
     assert np.allclose(got["per_frame_rings"], phantoms["per_frame_rings"], atol=0.4)  # targets: 128 noisy frames
     assert np.allclose(got["on_drivable_rings"], phantoms["on_drivable_rings"], atol=0.25)
-    assert abs(got["blob_cells"] - 60.0) < 12.0
+    assert abs(got["blob_cells"] - 24.0) < 6.0
     # the false-positive cells that are not phantoms fit the growth of the kept blobs
     assert abs(prof["params"]["grow_cells"] - 1.4) < 0.4
+    # the records count the cars found, so the misses are the cars not found and the cover the
+    # share of a found car's cells the 'network' marks
+    assert np.allclose(miss, truth["miss"], atol=0.2), miss  # 8 frames: 2-11 distinct cars per ring
+    assert np.allclose(prof["params"]["cover"], truth["cover"], atol=0.1), prof["params"]["cover"]
     rows = {r["cell"]: r for r in prof["report"]}
     fp_row = rows["vehicle FP cells / frame"]
     assert fp_row["fit_goal"] == fp_row["target"] and abs(fp_row["fit"] - fp_row["target"]) < 0.1 * fp_row["target"]
@@ -231,6 +236,8 @@ def test_fit_from_records_recovers_a_known_model_and_the_loop_loads_it(
     for r in ("0-20m", "20-35m", "35-50m"):
         rec = rows[f"vehicle recall {r}"]
         assert rec["fit_goal"] == rec["target"] and abs(rec["fit"] - rec["target"]) < 3.0, rec
+        found = rows[f"vehicle object recall {r}"]
+        assert found["fit_goal"] == found["target"] and abs(found["fit"] - found["target"]) < 4.0, found
         iou = rows[f"vehicle {r}"]
         assert iou["fit_goal"] is None and abs(iou["fit"] - iou["target"]) < 4.0, iou
     assert rows["vehicle precision"]["fit_goal"] is None
@@ -245,6 +252,26 @@ def test_fit_from_records_recovers_a_known_model_and_the_loop_loads_it(
     assert isinstance(prov, SurrogateProvider) and not prov.needs_sensors
     with pytest.raises(ConfigError, match="measured:toy:clean"):
         make_provider("surrogate", profile="measured:toy:night@3", profiles=str(file))
+
+
+def test_records_without_object_counts_fit_misses_to_cell_recall(tmp_path: Path, small_frames: list[BEVTarget]) -> None:
+    """Older records (phantoms but no true-object counts) keep the earlier fit: no cover, and the
+    misses take the whole recall, so partly marked cars read as cars not found: the same draws
+    with the object counts fit lower misses in every ring."""
+    phantoms = {"per_frame_rings": [0.5, 1.0, 2.0], "on_drivable_rings": [1.0, 0.8, 0.5], "blob_cells": 24.0}
+    truth = {"miss": [0.05, 0.35, 0.75], "reach_m": {c: 22.0 for c in MAP_CLASSES}, "phantoms": phantoms, "grow_cells": 1.4,
+             "cover": [0.6, 0.5, 0.4]}  # fmt: skip
+    miss = {}
+    for label, drop in (("old", ("vehicle_objects",)), ("new", ())):
+        run = tmp_path / label
+        run.mkdir()
+        _write_records(run, truth, small_frames, "toy", "clean", draws=2, drop=drop)
+        assert main(["fit", "--from", str(run), *_FIT_ARGS]) == 0
+        prof = all_profiles(run / "surrogate_profiles.json")["measured:toy:clean"]
+        assert ("cover" in prof["params"]) == (label == "new")
+        assert ("vehicle_object_recall_0-20m" in prof["fitted_cells"]) == (label == "new")
+        miss[label] = np.asarray(prof["params"]["miss"])
+    assert np.all(miss["old"] > miss["new"] + 0.05), miss
 
 
 def test_list_shows_every_profile_and_every_fixed_assumption(capsys: pytest.CaptureFixture[str]) -> None:

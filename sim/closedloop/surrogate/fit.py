@@ -54,6 +54,10 @@ PHANTOM_FIT_MISS = 0.2
 GROW_RANGE_CELLS = (0.0, 6.0)
 GROW_START_CELLS = 1.5
 RECALL_GROW_ROUNDS = 2
+#: Cover of found cars (share of their cells, per ring; records with true-object counts):
+#: bracket, and rounds of (misses to object recall, cover to cell recall, growth to FP cells).
+COVER_RANGE = (0.05, 1.0)
+OBJECT_ROUNDS = 3
 PHANTOM_CELLS_RANGE = (4.0, 160.0)
 #: Rounds of (false positives given misses, then misses given false positives): the false-positive
 #: cell count depends on the misses only through the shifted blobs, so a few rounds settle both.
@@ -136,7 +140,8 @@ def iou_table(acc: IoUAccumulator) -> dict[str, float]:
     figures), ``map_<class>`` and, where the counts hold predicted cells, ``vehicle_fp_cells``
     (predicted vehicle cells outside the GT, inside valid, per frame: what precision hides
     behind an IoU), ``vehicle_precision`` and ``vehicle_recall`` / ``vehicle_recall_<ring>``
-    (share of the GT vehicle cells predicted); where they hold phantom objects, ``phantoms`` and
+    (share of the GT vehicle cells predicted); where they hold true-object counts,
+    ``vehicle_object_recall_<ring>`` (share of true vehicles with a predicted cell); where they hold phantom objects, ``phantoms`` and
     ``phantoms_<ring>`` (per frame), ``phantom_on_drivable_<ring>`` (share; 0.5 for a ring
     without any) and ``phantom_cells`` (mean cells per phantom)."""
     res = acc.result()
@@ -151,6 +156,9 @@ def iou_table(acc: IoUAccumulator) -> dict[str, float]:
         for k, key in enumerate(["vehicle_recall", *(f"vehicle_recall_{r}" for r in RING_NAMES)]):
             i, u, p = (int(s[c][k]) for c in ("vehicle_intersections", "vehicle_unions", "vehicle_predicted"))
             out[key] = 100.0 * i / (u - p + i) if u - p + i > 0 else 0.0
+    if "vehicle_objects" in s and s["n_frames"]:
+        for name in RING_NAMES:  # share of true vehicles with a predicted cell (0 for a ring without any)
+            out[f"vehicle_object_recall_{name}"] = float(res["vehicle_object_recall_rings"][name] or 0.0)
     ph = res.get("vehicle_phantoms")
     if ph is not None:
         out["phantoms"] = ph["per_frame"]
@@ -287,9 +295,12 @@ def fit_measured(table: dict[str, float], targets: Sequence[BEVTarget], fs: FitS
     """A measured profile: one reach per map class to the network's class IoUs (a class absent
     from the fit frames gets ``ABSENT_REACH_M``) and the vehicle errors, by what the records hold:
 
-    * phantom counts (and predicted cells): phantom rate per ring and size to the network's
-      phantoms, then ring misses to its per-ring recall and blob growth to its false-positive
-      cells per frame (ring IoU and precision are the checks);
+    * true-object and phantom counts (and predicted cells): phantom rate per ring and size to the
+      network's phantoms, then ring misses to its per-ring object recall (cars found), the cover
+      of found cars per ring to its cell recall, and blob growth to its false-positive cells per
+      frame (ring IoU and precision are the checks);
+    * phantom counts without true-object counts (older records): as above, but ring misses to
+      the cell recall and no cover, so a network with tight blobs reads as one that misses cars;
     * predicted cells only (older records): ``fp_rate`` to the false-positive cells and ring
       misses to the ring IoUs, in turn;
     * neither: ring misses to the ring IoUs (``fp_rate`` stays the fixed assumption).
@@ -317,7 +328,11 @@ def fit_measured(table: dict[str, float], targets: Sequence[BEVTarget], fs: FitS
         phantoms["blob_cells"] = _fit_phantom_size(table, hold, phantoms, targets, fs)
         phantoms["per_frame_rings"] = _fit_phantom_rates(table, hold, phantoms, targets, fs)
         params["phantoms"] = phantoms
-        miss, params["grow_cells"] = _fit_recall_and_growth(table, phantoms, targets, fs)
+        if "vehicle_object_recall_0-20m" in table:
+            fitted += [f"vehicle_object_recall_{r}" for r in RING_NAMES]
+            miss, params["cover"], params["grow_cells"] = _fit_objects_cover_and_growth(table, phantoms, targets, fs)
+        else:
+            miss, params["grow_cells"] = _fit_recall_and_growth(table, phantoms, targets, fs)
         reach = _fit_reach(targets, reach_of, names, [table[n] for n in names], fs)
     elif "vehicle_fp_cells" in table:
         fitted.append("vehicle_fp_cells")
@@ -413,6 +428,43 @@ def _fit_recall_and_growth(
     return miss, grow
 
 
+def _fit_objects_cover_and_growth(
+    goal: dict[str, float], phantoms: dict[str, Any], targets: Sequence[BEVTarget], fs: FitSettings
+) -> tuple[list[float], list[float], float]:
+    """Ring misses to the network's object recall per ring, the cover of found cars per ring to
+    its cell recall, and blob growth to its false-positive cells per frame, phantoms held:
+    ``OBJECT_ROUNDS`` rounds of the three in turn.
+
+    Why: a network may find nearly every car yet mark only part of it (tight or offset blobs).
+    Misses fitted to the cell recall turn that into cars that are not seen, and the closed loop
+    then drives into them. Here the misses are the cars the network does not find, the cover
+    the part of a found car it marks, and the growth its spill; each moves mainly its own
+    figure (the cover never touches false positives, the growth never touches true cells).
+    """
+    base = {"reach_m": {c: 0.0 for c in MAP_CLASSES}, "phantoms": phantoms}
+    miss, cover, grow = [PHANTOM_FIT_MISS] * 3, [1.0] * 3, GROW_START_CELLS
+    for _ in range(OBJECT_ROUNDS):
+
+        def fn_miss(x: list[float], cover: list[float] = cover, grow: float = grow) -> list[float]:
+            ev = evaluate({**base, "miss": x, "cover": cover, "grow_cells": grow}, targets, fs.seed, fs.repeats)
+            return [ev[f"vehicle_object_recall_{r}"] for r in RING_NAMES]
+
+        miss = bisect_many(fn_miss, [MISS_RANGE] * 3, [goal[f"vehicle_object_recall_{r}"] for r in RING_NAMES], [True] * 3, fs.iters)
+
+        def fn_cover(x: list[float], miss: list[float] = miss, grow: float = grow) -> list[float]:
+            ev = evaluate({**base, "miss": miss, "cover": x, "grow_cells": grow}, targets, fs.seed, fs.repeats)
+            return [ev[f"vehicle_recall_{r}"] for r in RING_NAMES]
+
+        cover = bisect_many(fn_cover, [COVER_RANGE] * 3, [goal[f"vehicle_recall_{r}"] for r in RING_NAMES], [False] * 3, fs.iters)
+
+        def fn_grow(x: list[float], miss: list[float] = miss, cover: list[float] = cover) -> list[float]:
+            ev = evaluate({**base, "miss": miss, "cover": cover, "grow_cells": x[0]}, targets, fs.seed, fs.repeats)
+            return [ev["vehicle_fp_cells"]]
+
+        grow = bisect_many(fn_grow, [GROW_RANGE_CELLS], [goal["vehicle_fp_cells"]], [False], fs.iters + 4)[0]
+    return miss, cover, grow
+
+
 def _fit_reach(
     targets: Sequence[BEVTarget],
     reach_of: Callable[[list[float]], dict[str, float]],
@@ -485,6 +537,10 @@ def report_rows(profile: dict[str, Any], fit_t: Sequence[BEVTarget], val_t: Sequ
         if recall_fitted:
             for r in RING_NAMES:
                 add(f"vehicle recall {r}", goal[f"vehicle_recall_{r}"], goal[f"vehicle_recall_{r}"], f"vehicle_recall_{r}", "any", a_day, b_day)
+        if f"vehicle_object_recall_{RING_NAMES[0]}" in fitted_cells:
+            for r in RING_NAMES:
+                key = f"vehicle_object_recall_{r}"
+                add(f"vehicle object recall {r}", goal[key], goal[key], key, "any", a_day, b_day)
         fitted = {c for c in MAP_CLASSES if f"map_{c}" in fitted_cells}
         for c in MAP_CLASSES:
             add(f"map {c}", goal[f"map_{c}"], goal[f"map_{c}"] if c in fitted else None, f"map_{c}", "any", a_day, b_day)

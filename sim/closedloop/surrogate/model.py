@@ -9,6 +9,9 @@ per episode:
 * boundary noise: each kept blob is shifted by a Gaussian offset of ``shift_cells[ring]`` cells;
 * spill (measured profiles with phantom counts): kept blobs grow by ``grow_cells`` cells, the
   fraction as a per-blob chance of one more ring, fitted to the network's false-positive cells;
+* cover (measured profiles whose records count the cars found): each perceived cell on a true
+  vehicle stays with probability ``cover[ring]``, fitted to the network's cell recall once the
+  misses match the cars it finds;
 * false positives: Poisson(``fp_rate``) car-sized blobs on the GT drivable area; measured
   profiles whose records count phantom objects instead draw, per ring, Poisson(``phantoms.
   per_frame_rings[r]``) blobs of ``phantoms.blob_cells`` cells, centred on the GT drivable area
@@ -41,12 +44,13 @@ LINE_CLASSES: tuple[str, ...] = ("road_divider", "lane_divider")
 #: The fitted ones are ``miss`` (per ring), ``miss_scale`` (per condition), ``reach_m`` (per map
 #: class; paper profiles: one scale times ``class_weight``), ``map_scale`` (per condition) and,
 #: for measured profiles, ``fp_rate`` or (records with phantom counts) ``phantoms`` and
-#: ``grow_cells``.
+#: ``grow_cells``, and (records with true-object counts) ``cover``.
 FIXED_ASSUMPTIONS: dict[str, dict[str, Any]] = {
     "shift_cells": {
         "value": [0.35, 0.6, 0.9],
         "reason": "boundary error (cells, per ring): an IoU table cannot tell shape error from "
-        "misses, both lower the IoU; the shift is set and the ring miss rates absorb the rest",
+        "misses, both lower the IoU; the shift is set and the ring miss rates absorb the rest "
+        "(measured profiles whose records count the cars found fit a cover per ring instead)",
     },
     "fp_rate": {
         "value": 0.25,
@@ -169,6 +173,18 @@ def _grow(veh: NDArray[np.uint8], blob_id: NDArray[np.float32], cells: float, u:
     return veh
 
 
+def _cover(veh: NDArray[np.uint8], gt: NDArray[np.uint8], cover: NDArray[np.float64], rng: np.random.Generator) -> None:
+    """Drop, in place, the perceived cells on true vehicles with probability ``1 - cover`` of
+    their cell's ring: a network finds a car but marks only part of it (tight or offset blobs).
+
+    One uniform per grid cell from a generator seeded by one draw of ``rng`` (a fixed number of
+    draws whatever the cover), so the dropped cells only shrink as the cover rises: the common
+    random numbers the fit's bisection needs. Cells off the true vehicles (spill, phantoms) are
+    never dropped, so the cover moves the recall and leaves the false positives alone."""
+    u = np.random.default_rng(int(rng.integers(0, 2**62))).random(veh.shape)
+    veh[(veh > 0) & (gt > 0) & (u >= cover)] = 0
+
+
 def _poisson_inverse(u: float, lam: float) -> int:
     """The Poisson(``lam``) count at quantile ``u`` (inverse CDF): monotone in ``lam`` for a
     fixed ``u``, which a sampler that consumes a variable number of uniforms is not."""
@@ -251,6 +267,8 @@ class SurrogatePEM:
                 blob_id = np.zeros((Z, X), np.float32)  # 1 + GT blob index of each kept cell
                 blob_id[r2[ok], c2[ok]] = (lab[k][ok] + 1).astype(np.float32)
                 veh = _grow(veh, blob_id, float(p["grow_cells"]), rng.random(n - 1))
+            if "cover" in p:
+                _cover(veh, target.vehicle, np.asarray(p["cover"], np.float64)[self._ring], rng)
         if "phantoms" in p:
             self._phantoms(target, veh)
             return veh
