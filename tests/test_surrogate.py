@@ -274,6 +274,21 @@ def test_records_without_object_counts_fit_misses_to_cell_recall(tmp_path: Path,
     assert np.all(miss["old"] > miss["new"] + 0.05), miss
 
 
+def test_fit_jobs_run_profiles_in_parallel_with_the_same_result(tmp_path: Path, small_frames: list[BEVTarget]) -> None:
+    truth = {"miss": [0.1, 0.4, 0.7], "reach_m": {c: 22.0 for c in MAP_CLASSES}}
+    _write_records(tmp_path, truth, small_frames, "toy", "clean", drop=("vehicle_phantoms", "vehicle_predicted", "vehicle_objects"))
+    _write_records(tmp_path, {**truth, "miss": [0.3, 0.6, 0.9]}, small_frames, "toy", "night@3",
+                   drop=("vehicle_phantoms", "vehicle_predicted", "vehicle_objects"))  # fmt: skip
+    args = ["fit", "--from", str(tmp_path), *_FIT_ARGS, "--iters", "4"]
+    assert main([*args, "--out", str(tmp_path / "one.json")]) == 0
+    assert main([*args, "--jobs", "2", "--out", str(tmp_path / "two.json")]) == 0
+    one, two = all_profiles(tmp_path / "one.json"), all_profiles(tmp_path / "two.json")
+    names = ("measured:toy:clean", "measured:toy:night@3")
+    assert all(one[n]["params"] == two[n]["params"] and one[n]["report"] == two[n]["report"] for n in names)
+    assert one[names[0]]["params"]["miss"][2] < one[names[1]]["params"]["miss"][2]
+    assert "--jobs" not in one[names[0]]["fit"]["command"]  # the result does not depend on it
+
+
 def test_list_shows_every_profile_and_every_fixed_assumption(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["list"]) == 0
     out = capsys.readouterr().out

@@ -24,7 +24,8 @@ import json
 import os
 import shlex
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -96,6 +97,7 @@ def _parser() -> _Parser:
     f.add_argument("--validate-episodes", type=int, default=3)
     f.add_argument("--repeats", type=int, default=2, help="noise draws per evaluation")
     f.add_argument("--iters", type=int, default=12, help="bisection iterations")
+    f.add_argument("--jobs", type=int, default=1, help="profiles fitted in parallel processes (same result)")
     for name in ("list", "validate"):
         p = sub.add_parser(name)
         p.add_argument("--profiles", default=None, help="a profile file of your own (from fit --from)")
@@ -126,7 +128,7 @@ def _command(args: argparse.Namespace) -> str:
 
 
 def _check_fit_args(args: argparse.Namespace) -> None:
-    for opt in ("episodes", "frames_per_episode", "repeats", "iters"):
+    for opt in ("episodes", "frames_per_episode", "repeats", "iters", "jobs"):
         if getattr(args, opt) < 1:
             raise UsageError(f"--{opt.replace('_', '-')} must be >= 1")
     if args.validate_episodes < 0:
@@ -213,21 +215,50 @@ def _fit(args: argparse.Namespace) -> int:
         "settings": {"repeats": settings.repeats, "iters": settings.iters, "seed": settings.seed},
         "fixed_assumptions": fixed_fingerprint(),
     }
-    for name, targets, src in jobs:
+    for name, _, _ in jobs:
         print(f"fitting {name} on {len(fit_t)} frames ...", file=sys.stderr, flush=True)
-        if src.get("model"):
-            prof = fit_measured(targets, fit_t, settings)
-            prof["targets"] = {k: round(v, 4) for k, v in targets.items()}
-        else:
-            prof = fit_paper(name, fit_t, settings)
-            prof["targets"] = json.loads(json.dumps(targets))
-        prof["fit"] = {**meta, "source": src}
-        prof["report"] = report_rows(prof, fit_t, val_t, settings)
-        existing[name] = prof
-        print(f"## {name}\n\n{rows_markdown(prof['report'])}\n")
-    _write_profiles(out, existing)
+    # Profiles are independent and each fit is deterministic (explicit seeds), so --jobs only
+    # changes the wall time; the file is rewritten as each profile lands, so a killed fit keeps them.
+    if args.jobs > 1 and len(jobs) > 1:
+        with ProcessPoolExecutor(min(args.jobs, len(jobs)), initializer=_init_worker, initargs=(fit_t, val_t, settings)) as pool:
+            futures = {pool.submit(_fit_one, name, targets, src, meta): name for name, targets, src in jobs}
+            results = (f.result() for f in as_completed(futures))
+            _collect(results, existing, out)
+    else:
+        _init_worker(fit_t, val_t, settings)
+        _collect((_fit_one(name, targets, src, meta) for name, targets, src in jobs), existing, out)
     print(f"wrote {len(jobs)} profile(s) to {out}")
     return 0
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(fit_t: Any, val_t: Any, settings: FitSettings) -> None:
+    """The frames and settings every profile fit of one command shares (once per process)."""
+    _WORKER.update(fit_t=fit_t, val_t=val_t, settings=settings)
+
+
+def _fit_one(name: str, targets: dict[str, Any], src: dict[str, Any], meta: dict[str, Any]) -> tuple[str, dict[str, Any]]:
+    """Fit one profile (measured from a records table, or paper) with its report rows."""
+    fit_t, val_t, settings = _WORKER["fit_t"], _WORKER["val_t"], _WORKER["settings"]
+    if src.get("model"):
+        prof = fit_measured(targets, fit_t, settings)
+        prof["targets"] = {k: round(v, 4) for k, v in targets.items()}
+    else:
+        prof = fit_paper(name, fit_t, settings)
+        prof["targets"] = json.loads(json.dumps(targets))
+    prof["fit"] = {**meta, "source": src}
+    prof["report"] = report_rows(prof, fit_t, val_t, settings)
+    return name, prof
+
+
+def _collect(results: Iterable[tuple[str, dict[str, Any]]], existing: dict[str, Any], out: Path) -> None:
+    """Merge each fitted profile into ``existing`` and rewrite ``out`` as it lands."""
+    for name, prof in results:
+        existing[name] = prof
+        print(f"## {name}\n\n{rows_markdown(prof['report'])}\n", flush=True)
+        _write_profiles(out, existing)
 
 
 def _weights(run_dir: Path, model: str) -> dict[str, Any] | None:
