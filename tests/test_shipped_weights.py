@@ -18,8 +18,9 @@ from corruptions import get_corruption
 from sim.frame_source import EVAL_SEED_OFFSET, SimStreamSpec, sim_frames
 
 # preset -> (vehicle IoU by day, drivable-area IoU by day). Measured with the shipped weights (tiny
-# v7, tiny-camera-only v5) on the six held-out frames below (2 per scenario): tiny 37.2 / 84.7,
-# tiny-camera-only 11.2 / 69.4; night@3 leaves them 26.6 and 0.0 vehicle IoU (tiny v6: 41.5 /
+# v8, tiny-camera-only v5) on the six held-out frames below (2 per scenario): tiny 33.9 / 82.3,
+# tiny-camera-only 11.2 / 69.4; night@3 leaves them 29.3 and 0.0 vehicle IoU (tiny v7: 37.2 /
+# 84.7, night 26.6; tiny v6: 41.5 /
 # 81.3, night 27.2; tiny v4: 30.1 / 77.2, night 24.0; camera-only v4: 6.0 / 71.9; v1: tiny 25.2 /
 # 71.8, camera-only 12.2 / 75.2).
 FLOORS = {
@@ -105,9 +106,9 @@ def test_drivable_ring_breakdown_counts_every_target_cell_and_falls_with_distanc
     rings = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(rings)
     model, _ = load_model("tiny")
-    # the DRT city, where the far rings are lost (model card: v7 73 / 60 / 34 on 6 frames, 65 / 59 /
-    # 41 on these 2); on the Ingolstadt centre v7 finds the far road nearly as well as the near one
-    # (2 frames: 79 / 83 / 73)
+    # the DRT city, where the far rings are lost (model card: v8 79 / 65 / 33 on 6 frames, v7 73 /
+    # 60 / 34); on the Ingolstadt centre v8 finds the far road nearly as well as the near one
+    # (6 frames: 78 / 78 / 67)
     pairs = rings.net_frames(rings.NETS[0], 2, EVAL_SEED_OFFSET + 7, model.config.image_hw)
     counts = rings.ring_counts(model, pairs)  # (3 rings, tp/fp/fn)
     true_cells = sum(int(t.map[MAP_CLASSES.index("drivable_area")].sum()) for _, t in pairs)
