@@ -201,10 +201,10 @@ def degrade_params(params: dict[str, Any], vehicle_error: float = 1.0, map_error
     perfect to poor while keeping the error *kind* the fit found. ``vehicle_error`` multiplies
     every vehicle error process (blob miss rates via ``miss_scale``, boundary shift
     ``shift_cells``, false-positive rate ``fp_rate``, and in measured profiles the phantom rates,
-    the blob growth and the uncovered share of found cars): 0 is perfect vehicles, 1 the fitted profile. ``map_error`` divides the
-    map reach (``map_scale``) and multiplies the divider offset probability: 1 is the fitted
-    profile; at 3 the perceived drivable area ends about 15 m ahead, inside the planner's 20 m
-    drivable check.
+    the blob growth and the uncovered share of found cars): 0 is perfect vehicles, 1 the fitted
+    profile. ``map_error`` divides the map reach (``map_scale``) and multiplies the divider
+    offset probability: 1 is the fitted profile; at 3 the perceived drivable area ends about
+    15 m ahead, inside the planner's 20 m drivable check.
     """
     if vehicle_error < 0 or map_error <= 0:
         raise UsageError(f"degradation needs vehicle_error >= 0 and map_error > 0, got {vehicle_error}, {map_error}")
