@@ -61,6 +61,11 @@ def ring_counts(model: torch.nn.Module, names: tuple[str, ...], frames: int, see
     return out
 
 
+def _cell(tp: int, fp: int, fn: int) -> str:
+    """IoU / precision / recall in % of one count row."""
+    return f"{100 * tp / max(tp + fp + fn, 1):.1f} / {100 * tp / max(tp + fp, 1):.0f} / {100 * tp / max(tp + fn, 1):.0f}"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", default="bevcar/weights/tiny.pt", help="one or more, comma-separated")
@@ -81,8 +86,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         model, _ = load_checkpoint(ckpt)
         for label, names in sets.items():
             c = ring_counts(model, names, args.frames, args.seed)
-            cells = [f"{100 * tp / max(tp + fp + fn, 1):.1f} / {100 * tp / max(tp + fp, 1):.0f} / {100 * tp / max(tp + fn, 1):.0f}" for tp, fp, fn in c]
-            print(f"| {ckpt} | {label} | " + " | ".join(cells) + " |", flush=True)
+            print(f"| {ckpt} | {label} | " + " | ".join(_cell(*row) for row in c) + " |", flush=True)
     return 0
 
 
