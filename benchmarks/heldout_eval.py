@@ -147,7 +147,7 @@ def target_checks(rows: list[dict[str, Any]], weights: str) -> list[str]:
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--weights", default="shipped=bevcar/weights", help="LABEL=FOLDER[,LABEL=FOLDER...] of weights to compare")
-    p.add_argument("--frames-per-net", type=int, default=24, help="frames per SUMO network and for the procedural set")
+    p.add_argument("--frames-per-net", type=int, default=24, help="frames per SUMO network, and per generated set (procedural, suburb)")
     p.add_argument("--seed", type=int, default=7, help="robustness --seed (episode seeds EVAL_SEED_OFFSET + seed + e)")
     p.add_argument("--sets", default="sumo,procedural,suburb")
     p.add_argument("--models", default=",".join(MODELS), help="evaluate only these presets (parallel invocations share --out)")
