@@ -8,8 +8,9 @@ description: >
   For a network of your own, fit its profiles from your robustness run and pass that file with
   --profiles RUN/surrogate_profiles.json.
   The four hazard scenarios of sweep.yaml plus the SUMO-shipped a10_motorway, 40 seeds each
-  (200 episodes per cell). Severity 1 is left out: the shipped tiny network scores the same
-  there as clean (vehicle IoU 19.0-19.1 against 18.9). Camera-only cells at the end set the
+  (200 episodes per cell). Night and fog run at severities 1, 3 and 5: the shipped tiny v8
+  already loses 7-9 vehicle IoU points at severity 1 (64 frames: clean 32.1, night@1 23.1,
+  fog@1 25.3). Radar dropout runs at 3 and 5 only: at 1 it scores as clean (32.4). Camera-only cells at the end set the
   paper's claim against the measured profiles of the shipped camera-only network. A profile missing from the file is refused before any episode runs (exit 2).
 scenarios:
   - highway
@@ -23,8 +24,10 @@ iou_every: 5
 cells:
   - {name: oracle, perception: oracle}
   - {name: tiny-clean, perception: surrogate, profile: "measured:tiny:clean"}
+  - {name: tiny-night@1, perception: surrogate, profile: "measured:tiny:night@1", corruption: night, severity: 1}
   - {name: tiny-night@3, perception: surrogate, profile: "measured:tiny:night@3", corruption: night, severity: 3}
   - {name: tiny-night@5, perception: surrogate, profile: "measured:tiny:night@5", corruption: night, severity: 5}
+  - {name: tiny-fog@1, perception: surrogate, profile: "measured:tiny:fog@1", corruption: fog, severity: 1}
   - {name: tiny-fog@3, perception: surrogate, profile: "measured:tiny:fog@3", corruption: fog, severity: 3}
   - {name: tiny-fog@5, perception: surrogate, profile: "measured:tiny:fog@5", corruption: fog, severity: 5}
   - {name: tiny-radar_dropout@3, perception: surrogate, profile: "measured:tiny:radar_dropout@3", corruption: radar_dropout, severity: 3}
