@@ -25,7 +25,8 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from bevcar.perception import NetworkProvider  # noqa: E402  (after the path set-up above)
+from bevcar.models import registry  # noqa: E402  (after the path set-up above)
+from sim.closedloop.perception import ModelProvider  # noqa: E402
 from bevcar.suite import EpisodeSpec, run_suite  # noqa: E402
 from sim.closedloop.env import SumoDriveEnv  # noqa: E402
 from sim.closedloop.planner import Planner  # noqa: E402
@@ -34,7 +35,7 @@ from sim.closedloop.recorder import EpisodeRecorder  # noqa: E402
 
 def env_steps_per_s(scenario: str, perception: str, steps: int, full_loop: bool, seed: int = 0, every: int = 1) -> float:
     """Steps per second of one episode segment (reset excluded)."""
-    provider = NetworkProvider("tiny") if perception == "network" else perception
+    provider = ModelProvider(registry.load("tiny")) if perception == "network" else perception
     env = SumoDriveEnv(scenario, perception=provider, action="curvature", perception_every=every)
     try:
         env.reset(seed=seed)

@@ -44,6 +44,9 @@ HISTORY_KEYFRAMES = 2
 #: Evaluation seeds run from 0 to MAX_SEED - 1: episode seeds ``EVAL_SEED_OFFSET + seed + e`` then
 #: stay above every training seed (all below EVAL_SEED_OFFSET) and far inside SUMO's 32-bit range.
 MAX_SEED = 1_000_000
+#: Camera size simulator frames are rendered at when no evaluated model asks for one (the tiny
+#: presets' input size).
+DEFAULT_RENDER_HW: tuple[int, int] = (112, 224)
 
 
 @dataclass(frozen=True)

@@ -40,20 +40,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-import torch
 from tqdm import tqdm
 
 from bevcar.contract import CONDITIONS, MAP_CLASSES, SensorFrame, records
-from bevcar.contract.errors import CheckpointError, FileFormatError, UsageError, run_cli
+from bevcar.contract.errors import FileFormatError, UsageError, run_cli
 from bevcar.data.nuscenes import check_dataroot
-from bevcar.data.pipeline import collate
 from bevcar.device import resolve_device
-from bevcar.frames import DATA_SOURCES, DEFAULT_SCENARIOS, MAX_SEED, EvalFrames, eval_stream, nuscenes_split
-from bevcar.network.config import PRESETS
-from bevcar.network.model import BEVCar, ImageFeatures
-from bevcar.predictor import batch_to_tensors
-from bevcar.provenance import caption_text, load_with_provenance
+from bevcar.frames import DATA_SOURCES, DEFAULT_RENDER_HW, DEFAULT_SCENARIOS, MAX_SEED, EvalFrames, eval_stream, nuscenes_split
+from bevcar.models import registry
+from bevcar.models.registry import CheckedModel
 from corruptions import CorruptionError, CorruptionStream, get_corruption, list_corruptions
 from corruptions.registry import PRESETS as CORRUPTION_PRESETS
 from corruptions.registry import ROBOBEV_LEVELS
@@ -101,7 +96,7 @@ class EvalArgs:
     dataroot: str | None
     version: str
     split: str
-    models: list[str]
+    models: list[str]  #: specs as given (presets, plug-in names, MODULE:FACTORY, PATH.py:FACTORY[@PYTHON])
     checkpoint: str | None
     frames: int
     seed: int
@@ -114,8 +109,10 @@ class EvalArgs:
     conditions: list[str] = field(default_factory=lambda: ["day"])
     preset: str | None = None
     jobs: int = 1
+    model_args: dict[str, Any] = field(default_factory=dict)
     runs: list[RunKey] = field(default_factory=list)
-    loaded: dict[str, BEVCar] = field(default_factory=dict)
+    #: model name (records, tables) -> the loaded model, in --model order (set by prepare)
+    loaded: dict[str, CheckedModel] = field(default_factory=dict)
     provenance: dict[str, dict[str, Any]] = field(default_factory=dict)
     baseline_results: dict[str, Any] | None = None
 
@@ -126,12 +123,15 @@ class EvalArgs:
             "corruptions": self.corruptions, "severities": self.severities, "preset": self.preset,
             "runs": [r.key for r in self.runs], "data": self.data,
             "dataroot": self.dataroot, "version": self.version, "split": self.split,
-            "models": self.models, "checkpoint": self.checkpoint, "frames": self.frames,
-            "seed": self.seed, "scenarios": self.scenarios, "conditions": self.conditions,
-            "weights": {
-                m: {k: p.get(k) for k in ("weights", "sha256", "trained")} for m, p in self.provenance.items()
-            },
+            "models": self.models, "model_args": self.model_args, "checkpoint": self.checkpoint,
+            "frames": self.frames, "seed": self.seed, "scenarios": self.scenarios, "conditions": self.conditions,
+            "weights": {m: registry.identity(p) for m, p in self.provenance.items()},
         }  # fmt: skip
+
+    @property
+    def names(self) -> list[str]:
+        """The models' names (record and table keys), in --model order; known after prepare."""
+        return list(self.loaded)
 
     @property
     def source(self) -> EvalFrames:
@@ -145,7 +145,7 @@ class EvalArgs:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog=PROG,
-        description="Evaluate BEVCar clean and under corruptions; writes per-frame records and tables.",
+        description="Evaluate a BEV model (a BEVCar preset or any plug-in) clean and under corruptions; writes per-frame records and tables.",
     )
     p.add_argument("--corruption", help=f"NAME[,NAME...] or 'all' (python -m corruptions list); default {DEFAULT_CORRUPTION}")
     p.add_argument("--severity", help="1-5, a list like 1,3,5, a range like 2-4, or 'all' (default)")
@@ -154,8 +154,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dataroot", help="nuScenes root folder (with --data nuscenes)")
     p.add_argument("--version", default="v1.0-trainval", help="nuScenes version, e.g. v1.0-mini")
     p.add_argument("--split", default="drn", help="nuScenes split: train, val, mini_val, drn (day/rain/night val), all")
-    p.add_argument("--model", default="tiny", help="config name(s), comma separated (bevcar.network.config.PRESETS)")
-    p.add_argument("--checkpoint", help="weights file (released BEVCar .pth or this project's .pt)")
+    p.add_argument("--model", default="tiny", help="model(s), comma separated: a preset or installed plug-in (python -m bevcar.models list), MODULE:FACTORY or PATH.py:FACTORY, optionally @PYTHON to run it in another interpreter")
+    p.add_argument("--model-arg", action="append", metavar="KEY=VALUE", help="factory argument of a plug-in model (repeatable; one --model only)")
+    p.add_argument("--model-args", metavar="FILE.yaml", help="factory arguments of a plug-in model from a YAML mapping (--model-arg entries override it)")
+    p.add_argument("--checkpoint", help="weights file of a BEVCar preset (released BEVCar .pth or this project's .pt)")
     p.add_argument("--frames", default="8", help="frames to evaluate, spread over scenarios/episodes or the split; nuScenes: 'all'")
     p.add_argument("--seed", type=int, default=0, help=f"seed of the corruptions and of the simulated scenes (0..{MAX_SEED - 1})")
     p.add_argument("--out", default="runs/robustness", help="output folder")
@@ -297,8 +299,10 @@ def parse_args(argv: Sequence[str] | None) -> EvalArgs:
     names, sev, runs = _corruption_runs(ns)
     models = _names(ns.model, "--model", "model")
     for m in models:
-        if m not in PRESETS:
-            raise UsageError(f"--model {m!r} is unknown; choose from {sorted(PRESETS)}")
+        registry.check_spec(m)
+    model_args = registry.parse_model_args(ns.model_arg, ns.model_args)
+    if model_args and len(models) != 1:
+        raise UsageError("--model-arg / --model-args need exactly one --model (run each plug-in with its own arguments)")
     if ns.checkpoint and len(models) != 1:
         raise UsageError("--checkpoint needs exactly one --model")
     if ns.checkpoint and Path(ns.checkpoint).is_dir():
@@ -331,7 +335,7 @@ def parse_args(argv: Sequence[str] | None) -> EvalArgs:
         corruptions=names, severities=sev, data=ns.data, dataroot=ns.dataroot, version=ns.version,
         split=ns.split, models=models, checkpoint=ns.checkpoint, frames=frames, seed=ns.seed,
         out=Path(ns.out), resume=ns.resume, device=ns.device, shard=shard, scenarios=scenarios,
-        baseline=baseline, conditions=conditions, preset=ns.preset, jobs=ns.jobs,
+        baseline=baseline, conditions=conditions, preset=ns.preset, jobs=ns.jobs, model_args=model_args,
     )  # fmt: skip
     args.runs = [RunKey(CLEAN, 0)] + runs
     return args
@@ -424,18 +428,19 @@ def prepare(args: EvalArgs, log: Callable[[str], None] = print) -> None:
     args.device = _device(args)
     args.baseline_results = load_baseline(args)
     check_run_folder(args, compare=False)
-    for name in args.models:
-        try:
-            model, prov = load_with_provenance(name, args.checkpoint, args.device, seed=args.seed)
-        except CheckpointError as err:
-            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-            raise CheckpointError(first if first.startswith("--checkpoint") else f"--checkpoint: {first}") from None
-        args.loaded[name] = model
-        args.provenance[name] = prov
+    for spec in args.models:
+        model = registry.load(spec, args.model_args, device=args.device, checkpoint=args.checkpoint, seed=args.seed)
+        if model.name in args.loaded:
+            raise UsageError(
+                f"--model {spec!r} is named {model.name!r}, as {args.loaded[model.name].spec!r} is; "
+                "records and tables key on the name: give the models distinct names"
+            )
+        args.loaded[model.name] = model
+        args.provenance[model.name] = model.provenance
     check_run_folder(args)
     check_out_writable(args.out)
-    for prov in args.provenance.values():
-        log(prov["line"])
+    for model in args.loaded.values():
+        log(model.weights_line)
 
 
 # ----------------------------------------------------------------------------- records
@@ -515,7 +520,7 @@ def run_shard_processes(args: EvalArgs, argv: Sequence[str], log: Callable[[str]
                 procs.append((k, subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env), log_path))
         # Poll, so a shard that fails early stops its siblings at once; the bar counts record
         # lines (one per model and run of a frame) as the shards append them.
-        per_frame = len(args.models) * len(args.runs)
+        per_frame = len(args.loaded) * len(args.runs)
         seen: dict[Path, tuple[int, int]] = {}  # records file -> (bytes read, newlines)
         bar = tqdm(total=args.frames, desc=f"frames ({n} shards)", unit="frame", file=sys.stderr, dynamic_ncols=True)
         failed: tuple[int, int, Path] | None = None
@@ -550,27 +555,32 @@ def run_shard_processes(args: EvalArgs, argv: Sequence[str], log: Callable[[str]
 
 
 def _provenance(args: EvalArgs) -> dict[str, Any]:
-    return {m: {k: v for k, v in p.items() if k != "line"} for m, p in args.provenance.items()}
+    return {m: dict(p) for m, p in args.provenance.items()}
+
+
+def render_hw(models: Sequence[CheckedModel]) -> tuple[int, int]:
+    """The camera size frames are rendered at: the largest any model needs (each model's frames are
+    resized to its own size), or the simulator's default when none names one."""
+    sizes = [tuple(m.needs.image_hw) for m in models if m.needs.image_hw is not None]
+    return max(sizes) if sizes else DEFAULT_RENDER_HW  # type: ignore[return-value]
 
 
 def _evaluate_locked(args: EvalArgs, log: Callable[[str], None]) -> None:
-    device = args.device
     models = args.loaded
-    image_hw = max(m.config.image_hw for m in models.values())  # collate resizes for the others
+    image_hw = render_hw(list(models.values()))
 
     rec_path = records_path(args)
     cut = records.repair(rec_path)  # a kill mid-write: that frame is not done and is redone
     if cut:
         log(f"{rec_path.name}: cut a torn last line ({cut} bytes) left by a kill; its frame is computed again")
     done = {(r["model"], r["run"], r["frame_index"]) for r in read_records(args.out)}
-    if len(done) >= args.frames * len(args.models) * len(args.runs):
+    if len(done) >= args.frames * len(models) * len(args.runs):
         return  # e.g. the merge after --jobs or shards: nothing to compute, no frame to render
     corr = {r.key: get_corruption(r.corruption) for r in args.runs if r.corruption != CLEAN}
     run_sev = {r.key: r.severity for r in args.runs if r.corruption != CLEAN}
     # One corruption stream per run: each sees every clean frame in order (the history temporal
     # corruptions read), whether or not this shard evaluates it. Frames are shared, not copied.
     streams = {key: CorruptionStream(c, run_sev[key], seed=args.seed) for key, c in corr.items()}
-    stats = {"forwards": 0, "image_encodes": 0, "reused_outputs": 0}
     bar = tqdm(total=args.frames, desc="frames", unit="frame", file=sys.stderr, dynamic_ncols=True)
     history = any(c.needs_history for c in corr.values())
     index = -1
@@ -582,45 +592,25 @@ def _evaluate_locked(args: EvalArgs, log: Callable[[str], None]) -> None:
         index += 1
         where = _where(frame)
         mine = args.shard is None or index % args.shard[1] == args.shard[0]
-        todo = [(m, r) for m in args.models for r in args.runs if mine and (m, r.key, index) not in done]
         recs: list[dict[str, Any]] = []
         corrupted: dict[str, SensorFrame] = {}
-        for mname in args.models:
-            model = models[mname]
-            runs = [r for (m, r) in todo if m == mname]
-            if not runs:
-                continue
-            feats_cache: dict[str, ImageFeatures] = {}  # the frame's clean image features, once
-            # A camera-only model's output under a radar-only corruption is its clean output for
-            # this frame, exactly: computed once, reused (65 of 206 forwards of `all x all`).
-            clean_probs = None
-            for run in runs:
+        for name, model in models.items():
+            for run in args.runs:
+                if not mine or (name, run.key, index) in done:
+                    continue
                 if run.corruption == CLEAN:
                     f = frame
                 else:
                     if run.key not in corrupted:  # once per frame, shared by all models
                         corrupted[run.key] = streams[run.key](frame)
                     f = corrupted[run.key]
-                # Radar-only corruptions leave images and calibration untouched (checked, not assumed).
-                radar_only = (
-                    run.corruption != CLEAN
-                    and corr[run.key].group == "radar"
-                    and f.images is frame.images
-                    and np.array_equal(f.ego_T_cam, frame.ego_T_cam)
-                )
-                clean_images = radar_only or run.corruption == CLEAN
-                same_as_clean = clean_images and not model.config.use_radar
-                if same_as_clean and clean_probs is not None:
-                    probs = clean_probs
-                    stats["reused_outputs"] += 1
-                else:
-                    probs = _forward_probs(model, f, clean_images, device, stats, feats_cache)
-                    if same_as_clean:
-                        clean_probs = probs
-                acc = IoUAccumulator(model.output_grid)
+                # One inference path for every model; a BEVCar preset reuses the clean image
+                # encoding itself when a radar-only corruption leaves the images untouched.
+                probs = model.predict([f])[0]
+                acc = IoUAccumulator()
                 acc.update(probs, target, frame.condition, scene=where["scene"])
                 recs.append({
-                    "model": mname, "run": run.key, "frame_index": index, "frame_id": frame.frame_id,
+                    "model": name, "run": run.key, "frame_index": index, "frame_id": frame.frame_id,
                     "condition": frame.condition, **where, "sums": acc.sums(),
                 })  # fmt: skip
         records.append(rec_path, recs)  # one fsynced write per frame: a kill loses at most this frame
@@ -629,38 +619,10 @@ def _evaluate_locked(args: EvalArgs, log: Callable[[str], None]) -> None:
                 stream.push(frame)  # not evaluated here: still part of the history
         bar.update(1)
     bar.close()
+    stats = {k: sum((m.stats or {}).get(k, 0) for m in models.values()) for k in ("forwards", "image_encodes", "reused_outputs")}
     if stats["forwards"] or not args.shard:  # counts of this process (a merge that computes nothing keeps the shards')
         name = f"speed-{args.shard[0]}-of-{args.shard[1]}.json" if args.shard else "speed.json"
         (args.out / name).write_text(json.dumps(stats))
-
-
-def _forward_probs(
-    model: BEVCar,
-    frame: SensorFrame,
-    clean_images: bool,
-    device: str,
-    stats: dict[str, int],
-    feats_cache: dict[str, ImageFeatures],
-) -> np.ndarray:
-    """Probabilities (8, Z, X) of ``model`` on ``frame``.
-
-    ``clean_images``: the frame holds the clean images and calibration (clean, or a radar-only
-    corruption), so the image branch computed once per frame (``feats_cache``) is reused.
-    """
-    batch = collate([frame], model.config.image_hw, model.grid, radar=model.config.use_radar)
-    rgb, pix, cam0, radar = batch_to_tensors(batch, device)
-    with torch.no_grad():
-        if clean_images:
-            if "clean" not in feats_cache:
-                feats_cache["clean"] = model.encode_images(rgb)
-                stats["image_encodes"] += 1
-            model.check_inputs(rgb, pix, cam0, radar)
-            logits = model.forward_from_features(feats_cache["clean"], pix, cam0, radar)
-        else:
-            logits = model(rgb, pix, cam0, radar)
-            stats["image_encodes"] += 1
-    stats["forwards"] += 1
-    return torch.sigmoid(logits)[0].cpu().numpy()
 
 
 def _where(frame: SensorFrame) -> dict[str, Any]:
@@ -710,7 +672,7 @@ def summarise(args: EvalArgs) -> dict[str, Any]:
         groups[(r["model"], r["run"])][r["frame_index"]] = r
     results: dict[str, dict[str, Any]] = {}
     complete = True
-    for m in args.models:
+    for m in args.names:
         results[m] = {}
         for run in args.runs:
             recs_mr = groups.get((m, run.key), {})
@@ -729,7 +691,7 @@ def summarise(args: EvalArgs) -> dict[str, Any]:
         "job": JOB, "args": args.identity(), "weights": _provenance(args),
         "evaluated": evaluated_block(recs, args.data), "complete": complete, "results": results,
     }  # fmt: skip
-    summary["robustness"] = {m: robustness_block(results[m], args) for m in args.models}
+    summary["robustness"] = {m: robustness_block(results[m], args) for m in args.names}
     if args.preset:
         summary["preset"] = {
             "name": args.preset, "benchmark": PRESET_TITLES.get(args.preset, args.preset),
@@ -807,16 +769,19 @@ def summary_table(summary: dict[str, Any]) -> Table:
             for cls, v in zip(MAP_CLASSES, r["map_iou"].values() if isinstance(r["map_iou"], dict) else r["map_iou"]):
                 row[cls] = v
             row["map mIoU"] = r["map_miou"]
+            row["map classes"] = r.get("map_n_defined", len(MAP_CLASSES))
             row["map mIoU (official)"] = r["map_miou_official"]
             rows.append(row)
     cols = list(rows[0].keys()) if rows else ["model", "run"]
-    weights = "; ".join(caption_text(p) for p in summary.get("weights", {}).values())
+    models = "; ".join(registry.provenance_line(p) for p in summary.get("weights", {}).values())
     return Table(
-        columns=[Column(c, decimals=(0 if c == "frames" else 1)) for c in cols],
+        columns=[Column(c, decimals=(0 if c in ("frames", "map classes") else 1)) for c in cols],
         rows=rows,
-        caption="BEV IoU (%) clean and under corruptions. map mIoU: mean over all 7 classes; "
-        "(official): mean over classes with non-zero IoU, as the official eval.py. "
-        f"{evaluated_text(summary.get('evaluated', {}), summary.get('args', {}))} Weights: {weights}.",
+        caption="BEV IoU (%) clean and under corruptions. map mIoU: mean over the defined classes "
+        "(their number in 'map classes'); (official): mean over classes with non-zero IoU, as the "
+        "official eval.py. n/a: undefined, never 0: a channel the model does not predict, a class "
+        "or ring with no true and no predicted cell in the evaluated frames, or a condition "
+        f"with no frames. {evaluated_text(summary.get('evaluated', {}), summary.get('args', {}))} Models: {models}.",
         label="tab:robustness",
     )
 

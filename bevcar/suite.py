@@ -64,6 +64,7 @@ stderr, exit code 2, before any episode runs.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import sys
@@ -88,7 +89,10 @@ from reports.format import Column, Table, to_csv, to_latex, to_markdown
 from reports.tables import cell_correlation_table, dose_response_table, write_table
 from scenarios import SCENARIO_DIR, SUITE_DIR, ScenarioError, load_suite, suite_seeds
 from sim.closedloop.env import HIGHWAY_PREFIX, SumoDriveEnv
-from sim.closedloop.perception import PerceptionProvider, make_provider
+from bevcar.frames import DEFAULT_RENDER_HW, EvalFrames, eval_frames
+from bevcar.models import registry
+from bevcar.models.registry import CheckedModel, parse_model_args
+from sim.closedloop.perception import ModelProvider, PerceptionProvider, make_provider
 from sim.closedloop.planner import Planner, PlannerConfig
 from sim.closedloop.recorder import EpisodeRecorder
 from sim.closedloop.surrogate import SurrogatePEM
@@ -151,6 +155,8 @@ class EpisodeSpec:
     vehicle_error: float = 1.0
     map_error: float = 1.0
     iou_every: int = 1
+    #: factory arguments of a plug-in model (``--model-arg`` / a cell's ``model_args``), sorted pairs
+    model_args: tuple[tuple[str, Any], ...] = ()
 
     @property
     def label(self) -> str:
@@ -230,10 +236,8 @@ def degrade_params(params: dict[str, Any], vehicle_error: float = 1.0, map_error
 def make_perception(spec: EpisodeSpec) -> PerceptionProvider:
     """The episode's perception provider (a degraded surrogate carries the dose in its model name)."""
     if spec.perception == "network":
-        # torch is loaded only for network episodes (oracle / surrogate suites stay torch-free)
-        from bevcar.perception import NetworkProvider
-
-        return NetworkProvider(spec.config, spec.checkpoint, condition=spec.condition)
+        model = network_model(spec.config, spec.checkpoint, tuple(tuple(kv) for kv in spec.model_args))
+        return ModelProvider(model, condition=spec.condition, label=model_label(model))
     if spec.perception == "surrogate":
         prov = make_provider("surrogate", condition=spec.condition, profile=spec.profile, profiles=spec.profiles_file)
         if spec.vehicle_error != 1.0 or spec.map_error != 1.0:
@@ -241,6 +245,33 @@ def make_perception(spec: EpisodeSpec) -> PerceptionProvider:
             prov.model += degrade_tag(spec.vehicle_error, spec.map_error)
         return prov
     return make_provider(spec.perception)
+
+
+@functools.lru_cache(maxsize=4)
+def network_model(spec: str, checkpoint: str | None, model_args: tuple[tuple[str, Any], ...]) -> CheckedModel:
+    """The model of network episodes, loaded once per process (each episode resets it)."""
+    return registry.load(spec, dict(model_args), checkpoint=checkpoint)
+
+
+def model_label(model: CheckedModel) -> str:
+    """The model's name in episode records: ``preset:weights-file`` for a preset (as records have
+    always said), the model's own name for a plug-in."""
+    prov = model.provenance
+    if prov.get("kind") == "preset":
+        return f"{model.name}:{prov.get('weights') or 'untrained-seed0'}"
+    return model.name
+
+
+def check_network_model(spec: EpisodeSpec) -> None:
+    """Load a network cell's model and run it on one simulated frame before any episode: a model
+    that cannot be loaded, lacks the planner's channels or breaks the output contract is refused
+    as one line (exit 2), not found out episode by episode."""
+    model = network_model(spec.config, spec.checkpoint, tuple(tuple(kv) for kv in spec.model_args))
+    model.check_planner_channels()
+    hw = tuple(model.needs.image_hw) if model.needs.image_hw else DEFAULT_RENDER_HW
+    frame, _ = next(iter(eval_frames(EvalFrames(data="sim", frames=1, seed=0, scenarios=("urban_grid",)), hw)))  # type: ignore[arg-type]
+    model.predict([frame])
+    model.reset(0)
 
 
 def make_corruption(spec: EpisodeSpec, provider: PerceptionProvider) -> CorruptionStream | None:
@@ -632,7 +663,7 @@ def _log_episode(log: Any, spec: EpisodeSpec, last: dict[str, Any]) -> None:
 #: Keys a sweep cell may set (scenarios/suites/sweep*.yaml, key ``cells``).
 CELL_KEYS: tuple[str, ...] = (
     "name", "perception", "profile", "condition", "corruption", "severity", "vehicle_error", "map_error",
-    "model", "checkpoint", "perception_every", "profiles",
+    "model", "model_args", "checkpoint", "perception_every", "profiles",
 )
 #: Conditions the surrogate models for a corruption name (its --corruption picks the condition).
 SURROGATE_CONDITIONS: dict[str, str] = {"night": "night", "low_light": "night", "rain": "rain", "night_rain": "night", "night+rain": "night"}
@@ -670,6 +701,9 @@ def _cell_specs(cell: Any, where: str, names: list[str], seeds: list[int], args:
     if perception != "surrogate" and (v_err != 1.0 or m_err != 1.0):
         raise UsageError(f"{where}: vehicle_error / map_error degrade a surrogate; set perception: surrogate")
     duration = args.duration_s if args.duration_s is not None else extras.get("duration_s")
+    model_args = cell.get("model_args", args.model_args)
+    if not isinstance(model_args, dict) or not all(isinstance(k, str) for k in model_args):
+        raise UsageError(f"{where}: model_args must be a mapping of factory argument names to values")
     iou_every = args.iou_every if args.iou_every is not None else int(extras.get("iou_every", 1))
     return [
         EpisodeSpec(
@@ -678,7 +712,7 @@ def _cell_specs(cell: Any, where: str, names: list[str], seeds: list[int], args:
             None if duration is None else float(duration), perception_every=int(cell.get("perception_every", args.perception_every)),
             corruption_seed=args.corruption_seed, cell=str(cell["name"]), vehicle_error=v_err, map_error=m_err,
             profiles_file=cell.get("profiles", args.profiles),
-            iou_every=iou_every,
+            iou_every=iou_every, model_args=tuple(sorted(model_args.items())),
         )
         for n in names
         for seed in seeds
@@ -711,6 +745,12 @@ def _check_specs(specs: list[EpisodeSpec]) -> None:
                 get_corruption(s.corruption)
             except (KeyError, ValueError) as exc:
                 raise UsageError(f"unknown corruption {s.corruption!r}: {exc}") from None
+    networks = {(s.config, s.checkpoint, s.model_args): s for s in specs if s.perception == "network"}
+    for s in networks.values():
+        try:
+            check_network_model(s)
+        except BoundaryError as exc:
+            raise UsageError(f"cell {s.label!r}: {exc}") from None
 
 
 def build_specs(args: argparse.Namespace) -> list[EpisodeSpec]:
@@ -799,7 +839,9 @@ def _parser() -> _Parser:
     ap.add_argument("--address", default=None, help="ray: attach to a running cluster (e.g. ray://HEAD:10001 or auto)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--isolate", action="store_true", help="ray: a fresh worker process per episode (max_calls=1)")
-    ap.add_argument("--model", default="tiny", help="BEVCar preset for --perception network")
+    ap.add_argument("--model", default="tiny", help="model for --perception network: a preset or installed plug-in (python -m bevcar.models list), MODULE:FACTORY or PATH.py:FACTORY[@PYTHON]")
+    ap.add_argument("--model-arg", action="append", metavar="KEY=VALUE", help="factory argument of a plug-in model (repeatable)")
+    ap.add_argument("--model-args", metavar="FILE.yaml", help="factory arguments of a plug-in model from a YAML mapping")
     ap.add_argument("--checkpoint", default=None)
     ap.add_argument("--profile", default="bevcar", help="surrogate profile: bevcar (= paper:bevcar), paper:camera-only, measured:MODEL:RUN (python -m sim.closedloop.surrogate list)")
     ap.add_argument("--profiles", default=None, help="surrogate profile file of your own fit (measured:* profiles)")
@@ -831,6 +873,7 @@ def _check(args: argparse.Namespace) -> None:
         raise UsageError("--workers must be >= 1")
     if args.checkpoint and not Path(args.checkpoint).is_file():
         raise UsageError(f"checkpoint not found: {args.checkpoint}")
+    args.model_args = parse_model_args(args.model_arg, args.model_args)
 
 
 def main(argv: list[str] | None = None) -> int:

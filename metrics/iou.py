@@ -87,8 +87,17 @@ def _as_probs(
         )
     if zx is not None and arr.shape[1:] != zx:
         raise ValueError(f"probs grid {arr.shape[1:]} does not match the metric grid {zx}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError("probs contains NaN or inf")
+    finite = np.isfinite(arr)
+    if not np.all(finite):
+        # A channel that is NaN everywhere is "not predicted" (bevcar.contract.model); NaN or inf
+        # anywhere else is a broken prediction.
+        unpredicted = np.isnan(arr).all(axis=(1, 2))
+        if not np.all(finite[~unpredicted]):
+            raise ValueError("probs contains NaN or inf (a channel the model does not predict must be NaN everywhere)")
+        if unpredicted.all():
+            raise ValueError("probs predicts no channel (every channel is NaN)")
+        arr = arr.copy()
+        arr[unpredicted] = 0.0  # counted as "nothing predicted"; the summary shows these as n/a
     if logits:
         return _sigmoid(arr)
     if arr.min(initial=0.0) < 0.0 or arr.max(initial=0.0) > 1.0:
@@ -289,6 +298,8 @@ class _Sums:
     map_tp: NDArray[np.int64] = field(default_factory=lambda: np.zeros(_N_MAP, np.int64))
     map_fp: NDArray[np.int64] = field(default_factory=lambda: np.zeros(_N_MAP, np.int64))
     map_fn: NDArray[np.int64] = field(default_factory=lambda: np.zeros(_N_MAP, np.int64))
+    #: per OUTPUT_CHANNELS entry: whether the model predicts it (False: its figures are n/a)
+    predicted: tuple[bool, ...] = (True,) * len(OUTPUT_CHANNELS)
     oracle_tp: NDArray[np.int64] | None = None  # (7, len(ORACLE_THRESHOLDS))
     oracle_fp: NDArray[np.int64] | None = None
     oracle_fn: NDArray[np.int64] | None = None
@@ -309,6 +320,10 @@ class _Sums:
 
     def add(self, other: _Sums) -> None:
         """Add another group's counts in place (oracle counts only if both carry them)."""
+        if other.n_frames and self.n_frames and other.predicted != self.predicted:
+            raise ValueError("cannot add counts of predictions with different predicted channels")
+        if other.n_frames and not self.n_frames:
+            self.predicted = other.predicted
         self.n_frames += other.n_frames
         self.veh_i += other.veh_i
         self.veh_u += other.veh_u
@@ -344,6 +359,8 @@ class _Sums:
             "map_fp": self.map_fp.tolist(),
             "map_fn": self.map_fn.tolist(),
         }
+        if not all(self.predicted):
+            out["not_predicted"] = [c for c, p in zip(OUTPUT_CHANNELS, self.predicted, strict=True) if not p]
         if self.has_oracle:
             out["oracle_tp"] = self.oracle_tp.tolist()  # type: ignore[union-attr]
             out["oracle_fp"] = self.oracle_fp.tolist()  # type: ignore[union-attr]
@@ -376,6 +393,10 @@ class _Sums:
             map_fp=arr("map_fp", (_N_MAP,)),
             map_fn=arr("map_fn", (_N_MAP,)),
         )
+        missing = d.get("not_predicted", [])
+        if not isinstance(missing, list) or any(c not in OUTPUT_CHANNELS for c in missing):
+            raise ValueError(f"{where}.not_predicted: expected a list of names from {list(OUTPUT_CHANNELS)}")
+        s.predicted = tuple(c not in missing for c in OUTPUT_CHANNELS)
         if "oracle_tp" in d:
             shape = (_N_MAP, len(ORACLE_THRESHOLDS))
             s.oracle_tp = arr("oracle_tp", shape)
@@ -384,26 +405,37 @@ class _Sums:
         return s
 
 
-def vehicle_iou_from_sums(intersections: float, unions: float) -> float:
-    """Official dataset-level vehicle IoU in percent: 100 * sum(I) / (sum(U) + 1e-4)."""
+def vehicle_iou_from_sums(intersections: float, unions: float) -> float | None:
+    """Official dataset-level vehicle IoU in percent: 100 * sum(I) / (sum(U) + 1e-4); None when
+    the union is empty (no true and no predicted cell: undefined, not 0)."""
+    if unions <= 0:
+        return None
     return 100.0 * float(intersections) / (float(unions) + VEHICLE_EPS)
 
 
-def map_iou_from_sums(tp: float, fp: float, fn: float, n_frames: int) -> float:
-    """Official dataset-level map IoU in percent: 100 * TP / (TP + FP + FN + n_frames * 1e-4)."""
+def map_iou_from_sums(tp: float, fp: float, fn: float, n_frames: int) -> float | None:
+    """Official dataset-level map IoU in percent: 100 * TP / (TP + FP + FN + n_frames * 1e-4);
+    None when TP + FP + FN is 0 (the class is absent from truth and prediction: undefined)."""
+    if tp + fp + fn <= 0:
+        return None
     return 100.0 * float(tp) / (float(tp + fp + fn) + n_frames * MAP_EPS_PER_SAMPLE)
 
 
-def mean_map_iou(per_class_iou: Iterable[float], *, official: bool = False) -> float:
-    """Mean map IoU. Ours divides by every class; ``official=True`` skips classes at exactly 0.
+def mean_map_iou(per_class_iou: Iterable[float | None], *, official: bool = False) -> float | None:
+    """Mean map IoU over the *defined* classes (None = undefined: not predicted, or no true and
+    no predicted cell); ours divides by every defined class, ``official=True`` skips classes at
+    exactly 0. None when no class is defined.
 
     The official code divides by the count of non-zero class IoUs, which rewards a model for
     never predicting a rare class; our headline number therefore uses the fixed denominator.
     A model with every class at 0 gets 0 under both rules (the official code would give NaN).
     """
-    vals = [float(v) for v in per_class_iou]
-    if not vals:
+    given = list(per_class_iou)
+    if not given:
         raise ValueError("mean_map_iou needs at least one class IoU")
+    vals = [float(v) for v in given if v is not None]
+    if not vals:
+        return None
     if official:
         nonzero = [v for v in vals if v != 0.0]
         return sum(nonzero) / len(nonzero) if nonzero else 0.0
@@ -442,22 +474,25 @@ def _summary(s: _Sums) -> dict[str, Any]:
             "map_miou": None,
             "map_miou_official": None,
             "map_n_nonzero": 0,
+            "map_n_defined": 0,
+            "not_predicted": [c for c, p in zip(OUTPUT_CHANNELS, s.predicted, strict=True) if not p],
         }
         if s.has_oracle:
             out["oracle"] = None
         return out
-    veh = [vehicle_iou_from_sums(i, u) for i, u in zip(s.veh_i, s.veh_u, strict=True)]
+    veh_predicted = s.predicted[VEHICLE_CHANNEL]
+    veh = [vehicle_iou_from_sums(i, u) if veh_predicted else None for i, u in zip(s.veh_i, s.veh_u, strict=True)]
     prec: list[float | None] = (
-        [None] * len(veh) if s.veh_p is None
+        [None] * len(veh) if s.veh_p is None or not veh_predicted
         else [100.0 * float(i) / float(p) if p > 0 else None for i, p in zip(s.veh_i, s.veh_p, strict=True)]
     )
     found: list[float | None] = (
-        [None] * len(veh) if s.objects is None
+        [None] * len(veh) if s.objects is None or not veh_predicted
         else [100.0 * float(f) / float(o) if o > 0 else None for o, f in zip(s.objects[0], s.objects[1], strict=True)]
     )
     per_class = [
-        map_iou_from_sums(tp, fp, fn, s.n_frames)
-        for tp, fp, fn in zip(s.map_tp, s.map_fp, s.map_fn, strict=True)
+        map_iou_from_sums(tp, fp, fn, s.n_frames) if predicted else None
+        for tp, fp, fn, predicted in zip(s.map_tp, s.map_fp, s.map_fn, s.predicted[:_N_MAP], strict=True)
     ]
     out = {
         "n_frames": s.n_frames,
@@ -465,13 +500,15 @@ def _summary(s: _Sums) -> dict[str, Any]:
         "vehicle_iou_rings": dict(zip(RING_NAMES, veh[1:], strict=True)),
         "vehicle_precision": prec[0],
         "vehicle_precision_rings": dict(zip(RING_NAMES, prec[1:], strict=True)),
-        "vehicle_phantoms": _phantom_summary(s),
+        "vehicle_phantoms": _phantom_summary(s) if veh_predicted else None,
         "vehicle_object_recall": found[0],
         "vehicle_object_recall_rings": dict(zip(RING_NAMES, found[1:], strict=True)),
         "map_iou": dict(zip(MAP_CLASSES, per_class, strict=True)),
         "map_miou": mean_map_iou(per_class),
         "map_miou_official": mean_map_iou(per_class, official=True),
-        "map_n_nonzero": sum(1 for v in per_class if v != 0.0),
+        "map_n_nonzero": sum(1 for v in per_class if v is not None and v != 0.0),
+        "map_n_defined": sum(1 for v in per_class if v is not None),
+        "not_predicted": [c for c, p in zip(OUTPUT_CHANNELS, s.predicted, strict=True) if not p],
     }
     if s.has_oracle:
         out["oracle"] = _oracle_summary(s)
@@ -542,6 +579,7 @@ class IoUAccumulator:
         gt_veh, gt_map, valid = _target_masks(target, self.zx)
         s = _Sums.new(self.oracle)
         s.n_frames = 1
+        s.predicted = tuple(bool(v) for v in ~np.isnan(np.asarray(probs, dtype=np.float32)).all(axis=(1, 2)))
         pred_veh = _threshold(p[VEHICLE_CHANNEL], VEHICLE_THRESHOLD, strict=True)
         s.veh_i, s.veh_u, s.veh_p = _vehicle_counts(pred_veh, gt_veh, valid, [None, *self._rings])
         s.phantoms = _phantom_counts(pred_veh, gt_veh, valid, gt_map[_DRIVABLE_INDEX], self._rings)
@@ -610,9 +648,11 @@ class IoUAccumulator:
         Top-level keys describe "all" frames: ``vehicle_iou``, ``vehicle_iou_rings``,
         ``vehicle_precision`` / ``vehicle_precision_rings`` (100 * I / predicted cells; None with
         no predicted cell or for counts stored before predicted cells were), ``map_iou``
-        (per class), ``map_miou`` (ours: mean over all 7), ``map_miou_official`` (mean over
-        non-zero classes), ``map_n_nonzero`` and, with ``oracle=True``, ``oracle``. The same
-        block is repeated per condition under ``conditions``. Groups without frames give None.
+        (per class), ``map_miou`` (ours: mean over the ``map_n_defined`` defined classes),
+        ``map_miou_official`` (mean over non-zero classes), ``map_n_nonzero``, ``not_predicted``
+        and, with ``oracle=True``, ``oracle``. The same block is repeated per condition under
+        ``conditions``. Undefined figures are None, never 0: a group without frames, a channel
+        the model does not predict, a class or ring whose union is empty.
         """
         out = _summary(self._groups["all"])
         out["conditions"] = {c: _summary(self._groups[c]) for c in CONDITIONS}
@@ -627,8 +667,8 @@ class IoUAccumulator:
             "map_rule": (
                 f"p >= {MAP_THRESHOLD}, no mask; 100*sum(TP)/sum(TP+FP+FN+{MAP_EPS_PER_SAMPLE})"
             ),
-            "map_miou": "mean over all 7 classes",
-            "map_miou_official": "mean over classes with non-zero IoU",
+            "map_miou": "mean over the defined classes (map_n_defined of 7; undefined: not predicted, or no true and no predicted cell)",
+            "map_miou_official": "mean over defined classes with non-zero IoU",
             "rings": "Chebyshev squares around the grid centre (contract.ring_masks)",
             "classes": list(MAP_CLASSES),
             "oracle": self.oracle,
@@ -710,14 +750,26 @@ class IoUAccumulator:
             np.float64
         )
         nf = weights @ np.asarray([s.n_frames for s in scenes], dtype=np.float64)
-        veh = 100.0 * vi / (vu + VEHICLE_EPS)
-        cls = 100.0 * tp / (den + nf[:, None] * MAP_EPS_PER_SAMPLE)
-        miou = cls.mean(axis=1)
-        nz = np.count_nonzero(cls, axis=1)
-        miou_off = np.where(nz > 0, cls.sum(axis=1) / np.maximum(nz, 1), 0.0)
+        # Undefined (empty union, channel not predicted) is NaN here, as None in result().
+        pred = self._groups["all"].predicted
+        with np.errstate(invalid="ignore", divide="ignore"):
+            veh = np.where(vu > 0, 100.0 * vi / (vu + VEHICLE_EPS), np.nan)
+            cls = np.where(den > 0, 100.0 * tp / (den + nf[:, None] * MAP_EPS_PER_SAMPLE), np.nan)
+        if not pred[VEHICLE_CHANNEL]:
+            veh[:] = np.nan
+        cls[:, [not p for p in pred[:_N_MAP]]] = np.nan
+        defined = np.isfinite(cls)
+        n_def = defined.sum(axis=1)
+        cls0 = np.where(defined, cls, 0.0)
+        miou = np.where(n_def > 0, cls0.sum(axis=1) / np.maximum(n_def, 1), np.nan)
+        nz = np.count_nonzero(cls0, axis=1)
+        miou_off = np.where(nz > 0, cls0.sum(axis=1) / np.maximum(nz, 1), np.where(n_def > 0, 0.0, np.nan))
         q = [(1.0 - confidence) / 2.0 * 100.0, (1.0 + confidence) / 2.0 * 100.0]
 
-        def ci(x: NDArray[np.float64]) -> tuple[float, float]:
+        def ci(x: NDArray[np.float64]) -> tuple[float, float] | None:
+            x = x[np.isfinite(x)]
+            if x.size == 0:
+                return None
             lo, hi = np.percentile(x, q)
             return float(lo), float(hi)
 
@@ -760,6 +812,7 @@ def frame_iou(
     ``p > vehicle_threshold`` (official: 0.5, strict).
     """
     p = _as_probs(probs, logits, None)
+    predicted = ~np.isnan(np.asarray(probs, dtype=np.float32)).all(axis=(1, 2))  # NaN channel: not predicted
     zx = (int(p.shape[1]), int(p.shape[2]))
     if grid is not None and zx != (grid.Z, grid.X):
         raise ValueError(f"probs grid {zx} does not match grid ({grid.Z}, {grid.X})")
@@ -781,6 +834,8 @@ def frame_iou(
     out: dict[str, float] = {"vehicle_iou": _frame_ratio(int(vi[0]), int(vu[0]))}
     for k, r in enumerate(RING_NAMES, start=1):
         out[f"vehicle_iou_{r}"] = _frame_ratio(int(vi[k]), int(vu[k]))
+    if not predicted[VEHICLE_CHANNEL]:
+        out = {k: math.nan for k in out}
     out["vehicle_i"], out["vehicle_u"] = float(vi[0]), float(vu[0])
     if corridor is not None:
         out["corridor_iou"] = _frame_ratio(int(vi[-1]), int(vu[-1]))
@@ -788,7 +843,10 @@ def frame_iou(
         out["corridor_fp_cells"] = float(np.count_nonzero(pred_veh & ~gt_veh & valid & corr))
         out["corridor_fn_cells"] = float(np.count_nonzero(~pred_veh & gt_veh & valid & corr))
     tp, fp, fn = _map_counts(_threshold(p[:_N_MAP], MAP_THRESHOLD, strict=False), gt_map)
-    per_class = [_frame_ratio(int(a), int(a + b + c)) for a, b, c in zip(tp, fp, fn, strict=True)]
+    per_class = [
+        _frame_ratio(int(a), int(a + b + c)) if pred else math.nan
+        for a, b, c, pred in zip(tp, fp, fn, predicted[:_N_MAP], strict=True)
+    ]
     for c, v in zip(MAP_CLASSES, per_class, strict=True):
         out[f"map_iou_{c}"] = v
     defined = [v for v in per_class if not math.isnan(v)]

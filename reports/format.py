@@ -5,7 +5,8 @@ deterministic cell formatting, so a number reads identically in the console, the
 paper:
 
 * floats with a fixed number of decimals (per column or per table); ``-0.0`` prints as ``0.0``;
-* ``None`` and NaN print as the table's ``missing`` marker (empty in CSV);
+* ``None`` and NaN print as the table's ``missing`` marker, ``n/a`` unless the table says
+  otherwise, in every format (an undefined figure is never shown as 0 nor left blank);
 * a ``(mean, std)`` pair prints as ``mean ± std`` (``$\\pm$`` in LaTeX), for seed statistics;
   a missing std prints the mean alone;
 * numeric columns are right-aligned, text columns left-aligned, unless a column says otherwise;
@@ -115,7 +116,7 @@ class Table:
     caption: str | None = None
     label: str | None = None
     decimals: int = 2
-    missing: str = "-"
+    missing: str = "n/a"
 
     def __post_init__(self) -> None:
         self.columns = [_as_column(c) for c in self.columns]
@@ -143,7 +144,7 @@ class Table:
         caption: str | None = None,
         label: str | None = None,
         decimals: int = 2,
-        missing: str = "-",
+        missing: str = "n/a",
     ) -> Table:
         """Build a table from row dicts; without ``columns``, keys in order of first appearance."""
         row_list = list(rows)
@@ -342,12 +343,12 @@ def to_markdown(table: TableLike) -> str:
 
 
 def to_csv(table: TableLike) -> str:
-    """RFC 4180 CSV (``\\n`` line ends): header row of column titles, missing cells empty.
+    """RFC 4180 CSV (``\\n`` line ends): header row of column titles, missing cells as ``missing``.
 
     Numbers keep the table's fixed decimals, so a CSV diff shows only real changes.
     """
     t = as_table(table)
-    headers, cells, _ = _grid(t, " ± ", "")
+    headers, cells, _ = _grid(t, " ± ", t.missing)
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(headers)

@@ -324,7 +324,7 @@ CASES: list[Case] = [
     C("suite-corruption-seed-negative", "suite", [*SUITE, "--corruption-seed", "-1"], "--corruption-seed"),
     # --- the gym environment (sim.closedloop.env) ------------------------------------------------
     C("env-perception-unknown", "env", [{"perception": "lidar"}, CONSTRUCT], "unknown perception 'lidar'"),
-    C("env-perception-network-by-name", "env", [{"perception": "network"}, CONSTRUCT], "NetworkProvider"),
+    C("env-perception-network-by-name", "env", [{"perception": "network"}, CONSTRUCT], "ModelProvider"),
     C("env-observation-unknown", "env", [{"observation": "pixels"}, CONSTRUCT], "observation"),
     C("env-action-mode-unknown", "env", [{"action": "throttle"}, CONSTRUCT], "'steer' or 'curvature'"),
     C("env-perception-every-0", "env", [{"perception_every": 0}, CONSTRUCT], "perception_every"),

@@ -205,7 +205,7 @@ def test_reward_terms_are_named_and_sum_to_the_reward() -> None:
 
 
 def test_network_perception_is_built_by_the_job() -> None:
-    with pytest.raises(ValueError, match="bevcar.perception.NetworkProvider"):
+    with pytest.raises(ValueError, match="ModelProvider"):
         SumoDriveEnv("highway-env:highway", perception="network")
 
 

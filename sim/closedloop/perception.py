@@ -6,8 +6,9 @@ Three providers behind one interface (:class:`PerceptionProvider`), all in the c
 * ``oracle``: the GT BEV (the rasterised target as 0/1 probabilities);
 * ``surrogate``: a perception error model on the GT BEV, fitted to the paper's IoU figures
   (:mod:`sim.closedloop.surrogate`); no sensors rendered;
-* ``network``: a BEVCar model on rendered sensor frames. It needs torch, so it lives in
-  :mod:`bevcar.perception` (``sim`` imports no torch); the job builds it and passes the instance.
+* ``network``: any BEV model of the model protocol (:mod:`bevcar.contract.model`: a BEVCar
+  preset or a plug-in) on rendered sensor frames, as :class:`ModelProvider`. Loading a model may
+  need torch, so the job loads it (``bevcar.models.registry.load``) and passes the instance.
 
 Providers never corrupt: a corruption is a transform of the frame stream
 (:class:`corruptions.stream.CorruptionStream`) that the environment applies to every rendered frame
@@ -19,14 +20,15 @@ ghost BEVs this way).
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 from bevcar.contract import CONDITIONS, BEVTarget, SensorFrame
 from bevcar.contract.errors import UsageError
+from bevcar.contract.model import ModelError, ModelNeeds
 from sim.closedloop.surrogate import SurrogatePEM, load_params
 from sim.world.state import WorldState
 
@@ -89,6 +91,46 @@ class FunctionProvider(PerceptionProvider):
         return np.array(self.fn(world, target, frame), dtype=np.float32, copy=True)
 
 
+class ProtocolModel(Protocol):
+    """What :class:`ModelProvider` needs: a loaded model whose ``predict`` returns all eight
+    channels, NaN where not predicted (``bevcar.models.registry.CheckedModel``)."""
+
+    name: str
+    channels: tuple[str, ...]
+    needs: ModelNeeds
+
+    def predict(self, frames: Sequence[SensorFrame]) -> NDArray[np.float32]: ...
+
+    def reset(self, seed: int) -> None: ...
+
+
+class ModelProvider(PerceptionProvider):
+    """A BEV model (a preset or any plug-in) on the rendered, already corrupted (if any) frames.
+
+    ``label`` names the model in episode records (default: the model's name). Channels the
+    model does not predict stay NaN: the planner never fires on them and the per-frame IoU
+    skips them.
+    """
+
+    name = "network"
+
+    def __init__(self, model: ProtocolModel, condition: str = "day", label: str | None = None) -> None:
+        super().__init__(condition)
+        self.net = model
+        self.model = label or model.name
+        self.needs_sensors = bool(model.needs.cameras or model.needs.radar)
+        hw = model.needs.image_hw
+        self.image_hw = (int(hw[0]), int(hw[1])) if hw is not None else None
+
+    def reset(self, seed: int) -> None:
+        self.net.reset(seed)
+
+    def perceive(self, world: WorldState, target: BEVTarget, frame: SensorFrame | None) -> NDArray[np.float32]:
+        if frame is None:
+            raise ModelError(f"model {self.model!r} needs rendered sensor frames; the environment gave none")
+        return np.ascontiguousarray(self.net.predict([frame])[0], dtype=np.float32)
+
+
 class SurrogateProvider(PerceptionProvider):
     """The fitted perception error model (see :mod:`sim.closedloop.surrogate`)."""
 
@@ -115,8 +157,9 @@ class SurrogateProvider(PerceptionProvider):
 def make_provider(spec: Any = "oracle", **kwargs: Any) -> PerceptionProvider:
     """A provider by name (``oracle``, ``surrogate``), an instance, or a callable.
 
-    ``"network"`` is refused by name: build ``bevcar.perception.NetworkProvider(...)`` in the job
-    and pass the instance (it needs torch, which ``sim`` does not import).
+    ``"network"`` is refused by name: load the model in the job and pass
+    ``ModelProvider(bevcar.models.registry.load(spec))`` (loading may need torch, which ``sim``
+    does not import).
     """
     if isinstance(spec, PerceptionProvider):
         return spec
@@ -129,7 +172,7 @@ def make_provider(spec: Any = "oracle", **kwargs: Any) -> PerceptionProvider:
         return SurrogateProvider(**{k: v for k, v in kwargs.items() if k in allowed})
     if spec == "network":
         raise UsageError(
-            "perception='network' needs torch: build bevcar.perception.NetworkProvider(config, "
-            "checkpoint) and pass the instance as perception="
+            "perception='network' needs a loaded model: pass "
+            "perception=ModelProvider(bevcar.models.registry.load(spec)) (sim.closedloop.perception)"
         )
     raise UsageError(f"unknown perception {spec!r}; use one of {PERCEPTION_MODES}")

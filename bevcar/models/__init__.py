@@ -1,0 +1,1 @@
+"""BEV models behind one protocol: presets, plug-ins, worker mode."""
