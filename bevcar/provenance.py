@@ -3,8 +3,8 @@
 Why: a table is only a result if it says which model produced it, and a report that re-runs a
 model (the qualitative panels) must re-run *that* model. The robustness job writes
 :func:`provenance` of every evaluated model into ``run.json`` and ``summary.json`` and each table
-caption; :func:`same_weights` is how a reader checks that the weights it would load now are the
-ones the run used.
+caption; ``bevcar.models.registry.same_model`` is how a reader checks that the model it would load
+now is the one the run used.
 """
 
 from __future__ import annotations
@@ -99,26 +99,3 @@ def caption_text(prov: Mapping[str, Any]) -> str:
     note = training.get("note", training.get("source", "")) if isinstance(training, Mapping) else ""
     sha = str(prov.get("sha256") or "")[:12]
     return f"{prov.get('preset')} = {prov.get('weights')} (sha256 {sha}{', ' + note if note else ''})"
-
-
-def same_weights(recorded: Mapping[str, Any] | None, preset: str, checkpoint: str | Path | None, seed: int) -> str | None:
-    """None if loading ``preset`` now gives the weights ``recorded`` by a run, else why not."""
-    if not recorded:
-        return f"the run does not record which weights {preset} used"
-    try:
-        path = resolve_weights(preset, checkpoint)
-    except CheckpointError as err:
-        return str(err)
-    if path is None:
-        if recorded.get("sha256") is not None:
-            return f"the run used {recorded.get('weights')} for {preset}, which is not installed here"
-        if recorded.get("training") != f"UNTRAINED random weights (seed {seed})":
-            return f"the run's {preset} weights were random with another seed"
-        return None
-    sha = sha256_file(path)
-    if sha != recorded.get("sha256"):
-        return (
-            f"{path.name} here has sha256 {sha[:12]}, the run used {recorded.get('weights')} "
-            f"sha256 {str(recorded.get('sha256'))[:12]}"
-        )
-    return None

@@ -17,9 +17,16 @@ from sim.frame_source import EVAL_SEED_OFFSET, SimStreamSpec, checked_scenario, 
 from sim.sensors.demo import demo_sequence as sim_demo_sequence
 
 from .export import export_corrupted
-from .gallery import GALLERY_HW, HISTORY_FRAMES, default_frame_and_history, write_gallery
+from .base import CorruptionError
+from .gallery import (
+    GALLERY_HW,
+    HISTORY_FRAMES,
+    default_frame_and_history,
+    resolve_names,
+    write_gallery,
+)
 from .io import load_frame
-from .registry import ALIASES, all_corruptions, get_corruption
+from .registry import ALIASES, all_corruptions
 
 PROG = "python -m corruptions"
 
@@ -69,8 +76,11 @@ def cmd_gallery(args: argparse.Namespace) -> int:
         raise UsageError(f"--seed must be >= 0, got {args.seed}")
     out = check_out_folder(args.out)
     names = [n.strip() for n in args.only.split(",") if n.strip()] or None
-    for n in names or ():
-        get_corruption(n)  # a CorruptionError listing the valid names
+    if names is not None:  # aliases resolved here, so "night" picks low_light's rows
+        try:
+            names = [c.name for c in resolve_names(names)]
+        except CorruptionError as err:  # names the unknown one and lists the valid names
+            raise UsageError(f"--only: {err}") from None
     history: tuple = ()  # type: ignore[type-arg]
     if args.frame:
         frame, label = load_frame(args.frame), f"frame {args.frame}"
@@ -135,7 +145,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     p_gal.add_argument("--camera", default="CAM_FRONT", choices=CAMERA_NAMES)
     p_gal.add_argument("--seed", type=int, default=0)
-    p_gal.add_argument("--only", default="", help="comma-separated corruption names")
+    p_gal.add_argument(
+        "--only",
+        default="",
+        help="comma-separated corruption names (python -m corruptions list); aliases such as "
+        "night, per-sensor variants and a+b composites work as elsewhere",
+    )
     p_gal.set_defaults(func=cmd_gallery)
     p_exp = sub.add_parser("export", help="write a corrupted copy of a nuScenes-format dataset")
     p_exp.add_argument("--dataroot", required=True, help="the dataset's folder (holds VERSION/, samples/, sweeps/)")

@@ -8,7 +8,7 @@ the synthetic drive of :mod:`corruptions.demo_frame`. ``--frame PATH`` loads a s
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import cv2
@@ -42,6 +42,25 @@ def default_frame_and_history(
     """(frame, history most recent first, label) of the synthetic drive of corruptions.demo_frame."""
     seq = demo_sequence(HISTORY_FRAMES + 1, height, width)
     return seq[-1], tuple(reversed(seq[:-1])), "corruptions.demo_frame"
+
+
+def resolve_names(names: Sequence[str]) -> list[Corruption]:
+    """The corruptions that ``names`` (e.g. ``--only night,fog``) ask for, through the registry.
+
+    Aliases resolve to their target (``night`` -> ``low_light``), per-sensor variants
+    (``camera_crash:CAM_FRONT``) and composites (``night+rain``) to their own record, and a name
+    given twice (``night,low_light``) counts once. Registered corruptions come in catalog order,
+    the others after them in the order given. An unknown name raises the registry's
+    :class:`~corruptions.base.CorruptionError` (a boundary error), which names it and lists the
+    valid names.
+    """
+    wanted: dict[str, Corruption] = {}
+    for n in names:
+        c = get_corruption(n)
+        wanted.setdefault(c.name, c)
+    catalog = [c for c in all_corruptions() if c.name in wanted]
+    known = {c.name for c in catalog}
+    return catalog + [c for name, c in wanted.items() if name not in known]
 
 
 def _label(img: NDArray[np.uint8], text: str, org: tuple[int, int], scale: float = 0.45) -> None:
@@ -152,18 +171,18 @@ def write_gallery(
     camera_extrinsic row overlays the radar points projected with the corrupted calibration),
     radar_bev.png, and six_cameras_s3.png (all six views at severity 3 for the weather /
     exposure corruptions, to check that the frame-level conditions match across cameras).
+    ``names`` limits the rows to those corruptions (resolved by :func:`resolve_names`: aliases,
+    per-sensor variants, composites); a grid none of them belongs to is not written.
     """
     out_dir = Path(out_dir)
-    if names is not None:  # checked before the folder is created
-        for n in names:
-            get_corruption(n)  # raises CorruptionError listing the valid names
+    # resolved (aliases, variants, composites) and checked before the folder is created
+    cs = all_corruptions() if names is None else resolve_names(names)
     out_dir.mkdir(parents=True, exist_ok=True)
     if frame is None:
         frame, history, label = default_frame_and_history()
     history = tuple(history)
     cam = CAMERA_NAMES.index(camera)
     header = ["clean", "s1", "s2", "s3", "s4", "s5"]
-    cs = [c for c in all_corruptions() if names is None or c.name in names]
     written: list[Path] = []
 
     sub = f"{camera}, frame {frame.frame_id} ({label}), seed {seed}"

@@ -266,6 +266,11 @@ def load_robustness(path: Path) -> RobustnessRun:
 def weights_caption(prov: Mapping[str, Any]) -> str:
     """One caption phrase for a model's weights: ``tiny = tiny.pt (sha256 1a2b3c4d5e6f, note)``
     or ``tiny = UNTRAINED random weights (seed 0)`` (the job's own captions read the same)."""
+    if prov.get("kind") not in (None, "preset"):  # a plug-in: its spec, version and weights (if it says)
+        own = prov.get("model") if isinstance(prov.get("model"), Mapping) else {}
+        sha = str(own.get("sha256") or prov.get("source_sha256") or "")[:12]
+        version = f" {prov['version']}" if prov.get("version") else ""
+        return f"{prov.get('name')} = {prov.get('kind')} {prov.get('spec')}{version}" + (f" (sha256 {sha})" if sha else "")
     if not prov.get("trained"):
         return f"{prov.get('preset')} = {prov.get('training') or 'UNTRAINED random weights'}"
     training = prov.get("training") or {}

@@ -1,4 +1,4 @@
-"""Qualitative BEV panels: regenerate one frame of a robustness run and run both models on it.
+"""Qualitative BEV panels: regenerate one frame of a robustness run and re-run its models on it.
 
 Why regenerate: robustness runs store IoU counts, not predictions. Their inputs are deterministic
 (:func:`bevcar.frames.eval_frames` of the run's ``run.json``, the stream the job evaluated), so the
@@ -16,15 +16,12 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
-import torch
 
 from bevcar.contract import MAP_CLASSES, REF_CAMERA_INDEX, VEHICLE_CHANNEL
 from bevcar.contract.errors import BoundaryError
-from bevcar.frames import EvalFrames, eval_frames
-from bevcar.network.checkpoint import load_model
+from bevcar.frames import DEFAULT_RENDER_HW, EvalFrames, eval_frames
+from bevcar.models import registry
 from bevcar.network.config import PRESETS
-from bevcar.predictor import predict
-from bevcar.provenance import same_weights
 from corruptions import get_corruption
 from metrics.iou import MAP_THRESHOLD, VEHICLE_THRESHOLD
 from reports.bev import bev_rgb, error_map
@@ -32,12 +29,32 @@ from reports.loaders import RobustnessRun
 
 
 def _pick_models(run: RobustnessRun) -> tuple[str, str] | str:
-    """(model with radar, camera-only baseline) or the reason why the run has no such pair."""
+    """(model, baseline): a camera+radar preset against a camera-only one when the run holds
+    such a pair, else the run's first two models (any plug-ins), else why not."""
     fused = [m for m in run.models if m in PRESETS and PRESETS[m].use_radar]
     cam = [m for m in run.models if m in PRESETS and not PRESETS[m].use_radar]
-    if not fused or not cam:
-        return "the run has no camera+radar / camera-only model pair to compare"
-    return min(fused), min(cam)
+    if fused and cam:
+        return min(fused), min(cam)
+    if len(run.models) >= 2:
+        return run.models[0], run.models[1]
+    return "the run has one model; the panels compare two (run the job with --model A,B)"
+
+
+def _reload(run: RobustnessRun, name: str, seed: int) -> registry.CheckedModel | str:
+    """The model the run recorded under ``name``, loaded again, or why it cannot be: never another
+    model than the run's own (spec, version, arguments, weights and source sha256 compared)."""
+    prov = run.weights.get(name)
+    if not prov:
+        return f"the run does not record which model {name!r} was"
+    spec = str(prov.get("spec") or name)  # runs written before plug-ins name presets only
+    if "kind" not in prov:
+        prov = {**prov, "spec": spec, "kind": "preset", "name": name}
+    model = registry.load(spec, prov.get("factory_args") or {}, seed=seed)
+    why = registry.same_model(prov, model)
+    if why is not None:
+        model.close()
+        return why
+    return model
 
 
 def qualitative_panels(
@@ -64,15 +81,16 @@ def qualitative_panels(
     model_name, base_name = pair
     source = EvalFrames.from_run_args(args, frames=frame_index + 1)
     seed = int(args.get("seed", 0))
-    for name in (model_name, base_name):  # never re-run other weights than the run's own
-        why = same_weights(run.weights.get(name), name, None, seed)
-        if why is not None:
-            return None, f"qualitative panels skipped: {why}"
     corruptions = list(args.get("corruptions", []))
-    torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
     try:
-        models = {n: load_model(n, None, "cpu", seed=seed)[0] for n in (model_name, base_name)}
-        hw = max(m.config.image_hw for m in models.values())
+        models: dict[str, registry.CheckedModel] = {}
+        for name in (model_name, base_name):
+            loaded = _reload(run, name, seed)
+            if isinstance(loaded, str):
+                return None, f"qualitative panels skipped: {loaded}"
+            models[name] = loaded
+        sizes = [tuple(m.needs.image_hw) for m in models.values() if m.needs.image_hw]
+        hw = max(sizes) if sizes else DEFAULT_RENDER_HW
         frame = target = None
         for i, (f, t) in enumerate(eval_frames(source, hw)):
             if i == frame_index:
@@ -100,7 +118,7 @@ def qualitative_panels(
         len(conditions), len(cols), figsize=(3.0 * len(cols), 3.1 * len(conditions)), squeeze=False
     )
     for r, (cname, f) in enumerate(conditions):
-        probs = {n: predict(m, [f])[0] for n, m in models.items()}
+        probs = {n: np.nan_to_num(m.predict([f])[0], nan=0.0) for n, m in models.items()}  # not predicted: drawn empty
         veh = {n: p[VEHICLE_CHANNEL] > VEHICLE_THRESHOLD for n, p in probs.items()}
         drv = {n: p[MAP_CLASSES.index("drivable_area")] >= MAP_THRESHOLD for n, p in probs.items()}
         panels = [
@@ -129,6 +147,8 @@ def qualitative_panels(
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=90, metadata={"Software": None})
     plt.close(fig)
+    for m in models.values():
+        m.close()
     return (
         path,
         (

@@ -9,6 +9,7 @@ a changed source rebuilds automatically. The demand file of an episode is writte
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import itertools
 import os
@@ -24,7 +25,7 @@ import numpy as np
 import sumo
 import sumolib
 
-from bevcar.contract.errors import ScenarioError
+from bevcar.contract.errors import ScenarioError, UsageError
 
 
 @dataclass(frozen=True)
@@ -48,15 +49,141 @@ class NetworkSpec:
     additional: tuple[Path, ...] = ()
 
 
+#: The longest file name (one path component, in bytes) the cache writes; most file systems
+#: allow 255.
+MAX_NAME_BYTES = 255
+#: Linux's limit on a whole path (PATH_MAX, the terminating NUL included).
+MAX_PATH_BYTES = 4096
+
+
 def cache_dir() -> Path:
-    """Root of the build cache (created on demand)."""
+    """Root of the build cache (created on demand).
+
+    A path that cannot be the cache (a file, a dangling or looping symbolic link, a folder that is
+    not writable, a name too long for the file system) raises UsageError naming the problem and
+    the variable to change, before anything is built.
+    """
     root = os.environ.get("BEVCAR_CACHE_DIR")
     if root:
-        path = Path(root)
+        path, origin = Path(root).expanduser(), "BEVCAR_CACHE_DIR"
     else:
         xdg = os.environ.get("XDG_CACHE_HOME")
         path = (Path(xdg) if xdg else Path.home() / ".cache") / "bevcar-testbed"
-    path.mkdir(parents=True, exist_ok=True)
+        origin = "XDG_CACHE_HOME" if xdg else "the default"
+    return _ensure_folder(path, f"the build cache folder {str(path)!r} ({origin})")
+
+
+_FIX = "set BEVCAR_CACHE_DIR to a writable folder (new or existing)"
+
+
+def _folder_problem(path: Path) -> str | None:
+    """Why ``path`` cannot be (or become) a writable folder (``"is a file"``, ...), or None."""
+    if len(os.fsencode(str(path))) >= MAX_PATH_BYTES:
+        return f"is {len(os.fsencode(str(path)))} bytes long, longer than the {MAX_PATH_BYTES - 1} a path may be"
+    for part in path.parts:
+        size = len(os.fsencode(part))
+        if size > MAX_NAME_BYTES:
+            return f"has a name of {size} bytes, longer than the {MAX_NAME_BYTES} a file system allows"
+    # the nearest part of the path that exists (as a folder, a file or a link) decides
+    for p in (path, *path.parents):
+        if not os.path.lexists(p):
+            continue
+        lead = "is" if p == path else f"lies under {str(p)!r}, which is"
+        if os.path.islink(p):
+            try:
+                os.stat(p)
+            except OSError as exc:
+                if exc.errno == errno.ELOOP:
+                    return f"{lead} a symbolic link loop (following it leads back to itself)"
+                return f"{lead} a dangling symbolic link (to {os.readlink(p)!r}, which does not exist)"
+        if not p.is_dir():
+            return f"{lead} a file, not a folder"
+        if not os.access(p, os.W_OK | os.X_OK):
+            return f"{lead} not writable"
+        return None
+    return None
+
+
+def _ensure_folder(path: Path, what: str) -> Path:
+    """Create ``path`` as a folder; any reason it cannot be one is a one-line UsageError."""
+    problem = _folder_problem(path)
+    if problem is None:
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:  # a race, a read-only file system, a quota, ...
+            problem = _folder_problem(path) or f"cannot be created ({exc.strerror or exc})"
+    if problem is not None:
+        raise UsageError(f"{what} {problem}; {_FIX}")
+    return path
+
+
+#: The longest scenario name (UTF-8 bytes): cache file names add the seed and a hash to it.
+MAX_SCENARIO_NAME_BYTES = 128
+
+
+def _unsafe_parts(text: str) -> str | None:
+    """What makes ``text`` unfit as one file name inside the cache, or None."""
+    bad = [c for c in ("/", "\\", "..", "\0") if c in text]
+    if bad:
+        return "holds " + ", ".join(repr(c) for c in bad)
+    if not text.strip():
+        return "is empty"
+    return None
+
+
+def check_cache_name(name: str, what: str = "scenario name") -> str:
+    """``name`` if it can go into file names inside the cache; ScenarioError otherwise.
+
+    A scenario's ``name`` (chosen by its file) ends up in cache file names, so a name with a path
+    separator or ``..`` could write outside the cache folder.
+    """
+    text = str(name)
+    problem = _unsafe_parts(text)
+    if problem is not None:
+        raise ScenarioError(
+            f"{what} {text!r} {problem}; it is used in file names inside the build cache, so "
+            "write a plain name without '/', '\\' or '..'"
+        )
+    size = len(text.encode())
+    if size > MAX_SCENARIO_NAME_BYTES:
+        raise ScenarioError(
+            f"{what} {text[:40] + '...'!r} is {size} bytes long; it is used in file names inside "
+            f"the build cache, so keep it to {MAX_SCENARIO_NAME_BYTES} bytes"
+        )
+    return text
+
+
+def cache_path(*parts: str) -> Path:
+    """The cache file ``cache_dir()/parts[0]/.../parts[-1]``, its folder created and checked.
+
+    Every part must be one plain file name, and the resolved path must lie inside the resolved
+    cache folder (a symbolic link inside the cache that points out of it is refused), so no name
+    can make the cache write elsewhere.
+    """
+    root = cache_dir()
+    for part in parts:
+        problem = _unsafe_parts(part)
+        if problem is not None:
+            raise ScenarioError(
+                f"cache file name {part!r} {problem}; the names that go into it (the scenario name) "
+                "must be plain names without '/', '\\' or '..'"
+            )
+        size = len(os.fsencode(part))
+        if size > MAX_NAME_BYTES:
+            raise ScenarioError(
+                f"cache file name {part[:40] + '...'!r} is {size} bytes, longer than the "
+                f"{MAX_NAME_BYTES} a file system allows; use a shorter scenario name"
+            )
+    path = root.joinpath(*parts)
+    _ensure_folder(path.parent, f"the build cache folder {str(path.parent)!r}")
+    real_root = Path(os.path.realpath(root))
+    real = Path(os.path.realpath(path))
+    if real_root not in real.parents:
+        raise UsageError(
+            f"cache file {str(path)!r} resolves to {str(real)!r}, outside the build cache folder "
+            f"{str(real_root)!r} (a symbolic link inside the cache points out of it); remove the "
+            "link or " + _FIX
+        )
     return path
 
 
@@ -109,11 +236,10 @@ def build_network(spec: NetworkSpec) -> Path:
             "a highway-env scenario has no SUMO network; run it through the closed loop "
             "(sim.closedloop.env.SumoDriveEnv('highway-env:<name>'))"
         )
-    out_dir = cache_dir() / "nets" / network_key(spec)
-    net = out_dir / "net.net.xml"
+    net = cache_path("nets", network_key(spec), "net.net.xml")
+    out_dir = net.parent
     if net.is_file():
         return net
-    out_dir.mkdir(parents=True, exist_ok=True)
     opts = [a for name, value in spec.options for a in (f"--{name}", value)]
     if spec.kind == "plain":
         cmd = [str(sumo_binary("netconvert"))]

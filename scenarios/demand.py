@@ -14,8 +14,9 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from scenarios.build import cache_dir, is_drivable, read_net
-from scenarios.spec import Scenario
+from bevcar.contract.errors import ScenarioError
+from scenarios.build import cache_path, is_drivable, read_net
+from scenarios.spec import MAX_VEHICLES, Scenario, check_demand_size, check_seed
 from scenarios.vehicles import EGO_ID, EGO_VTYPE, VTYPES, VType
 
 
@@ -73,9 +74,19 @@ def write_demand(scn: Scenario, net_file: Path, seed: int, ego_route: tuple[str,
     ``period_s``, edge pairs weighted by length with fringe edges preferred); SUMO routes them at
     insertion and drops unreachable pairs (``--ignore-route-errors``).
     """
-    net = read_net(net_file)
-    rng = np.random.default_rng([seed, 0x5EED])
+    where = f"scenario {scn.name!r}"
+    seed = check_seed(seed, where, "episode seed")
     d = scn.demand
+    check_demand_size(d, scn.duration_s, where)  # a Scenario made in code is held to the file's limits
+    net = read_net(net_file)
+    n_density = initial_by_density(net, d.initial_per_lane_km)
+    if d.initial_vehicles + n_density > MAX_VEHICLES:
+        raise ScenarioError(
+            f"{where}: demand.initial_per_lane_km {d.initial_per_lane_km:g} puts {n_density} vehicles on "
+            f"{net_file.name} ({car_lane_km(net):.0f} km of car lanes), more than the {MAX_VEHICLES} one "
+            "episode may hold; lower it"
+        )
+    rng = np.random.default_rng([seed, 0x5EED])
     lines = ['<?xml version="1.0" encoding="UTF-8"?>\n<routes>\n']
     lines.append(
         _vtype_xml("egoType", EGO_VTYPE, 0.0).replace(
@@ -125,17 +136,22 @@ def write_demand(scn: Scenario, net_file: Path, seed: int, ego_route: tuple[str,
     for _ in range(d.initial_vehicles):
         add_trip(k, 0.0, True)
         k += 1
-    for _ in range(initial_by_density(net, d.initial_per_lane_km)):
+    for _ in range(n_density):
         add_trip(k, 0.0, True, by_length=True)
         k += 1
     if d.period_s is not None:
+        # Bounded: the gaps are drawn until the end of the episode, never past _LOOP_GUARD trips
+        # (an endless duration used to loop here forever).
+        end_s, n_random = scn.duration_s + 1.0, 0
         t = float(rng.exponential(d.period_s))
-        while t < scn.duration_s + 1.0:
+        while t < end_s:
+            _check_count(n_random, "random trips", where)
             add_trip(k, t, False)
             k += 1
+            n_random += 1
             t += float(rng.exponential(d.period_s))
     if d.pedestrian_period_s is not None:
-        trips += _pedestrian_walks(net, scn.duration_s, d.pedestrian_period_s, rng)
+        trips += _pedestrian_walks(net, scn.duration_s, d.pedestrian_period_s, rng, where)
     # SUMO wants the file sorted by departure; the stable sort keeps generation order for ties.
     lines += [text for _, text in sorted(trips, key=lambda x: x[0])]
     for i, f in enumerate(d.flows):
@@ -148,17 +164,28 @@ def write_demand(scn: Scenario, net_file: Path, seed: int, ego_route: tuple[str,
     lines.append("</routes>\n")
     text = "".join(lines)
     key = hashlib.sha256(text.encode()).hexdigest()[:16]
-    out = cache_dir() / "demand" / f"{scn.name}-{seed}-{key}.rou.xml"
+    out = cache_path("demand", f"{scn.name}-{seed}-{key}.rou.xml")
     if not out.is_file():
-        out.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile("w", dir=out.parent, delete=False, suffix=".tmp") as fh:
             fh.write(text)
         Path(fh.name).replace(out)
     return out
 
 
+#: The loops that draw random trips and walks stop here at the latest (check_demand_size keeps
+#: the expected count at MAX_VEHICLES, so only a Scenario that slipped past it gets this far).
+_LOOP_GUARD = 2 * MAX_VEHICLES
+
+
+def _check_count(n: int, what: str, where: str) -> None:
+    if n >= _LOOP_GUARD:
+        raise ScenarioError(
+            f"{where}: more than {_LOOP_GUARD} {what} in one episode; raise the period or shorten duration_s"
+        )
+
+
 def _pedestrian_walks(
-    net: Any, duration_s: float, period_s: float, rng: np.random.Generator
+    net: Any, duration_s: float, period_s: float, rng: np.random.Generator, where: str = "scenario"
 ) -> list[tuple[float, str]]:
     """Random person trips between sidewalk edges (SUMO routes the walk)."""
     walk = sorted(
@@ -173,6 +200,7 @@ def _pedestrian_walks(
         return []
     out, t, k = [], float(rng.exponential(period_s)), 0
     while t < duration_s:
+        _check_count(k, "pedestrian walks", where)
         a, b = rng.choice(len(walk), size=2, replace=False)
         out.append(
             (

@@ -16,6 +16,7 @@ different, reproducible hazard per seed. The simulator only ever receives resolv
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar
 
@@ -82,6 +83,13 @@ class EventSpec:
     def yaml_keys(cls) -> tuple[str, ...]:
         """The keys this kind accepts in a scenario file besides ``kind`` (``at_s`` first)."""
         return tuple(_yaml_key(f) for f in _schema_fields(cls))
+
+    def latest(self, name: str) -> Any:
+        """The largest value parameter ``name`` can take in an episode (the top of its range)."""
+        for varied, spec in self.vary:
+            if varied == name:
+                return max(spec)
+        return getattr(self, name)
 
     def resolve(self, rng: np.random.Generator) -> EventSpec:
         """This event with every varied parameter drawn from ``rng`` (the episode's values)."""
@@ -227,6 +235,12 @@ def check_param(f: dataclasses.Field[Any], value: Any, section: str) -> Any:
             raise ScenarioError(f"key '{name}' must be a number, got {value!r}")
         if kind is int and not isinstance(value, int):
             raise ScenarioError(f"key '{name}' must be an integer, got {value!r}")
+        try:
+            finite = math.isfinite(value)
+        except OverflowError:  # an integer too large for a float
+            finite = False
+        if not finite:
+            raise ScenarioError(f"key '{name}' must be a finite number, got {value!r}")
         if lo is not None and value < lo:
             raise ScenarioError(f"key '{name}' must be >= {lo}, got {value!r}")
         return kind(value)

@@ -31,8 +31,8 @@ from shapely.geometry import LineString, Polygon
 from shapely.ops import unary_union
 
 from bevcar.contract.errors import ScenarioError
-from scenarios.build import NetworkSpec, build_network, cache_dir, is_drivable, read_net
-from scenarios.spec import DemandSpec, EgoSpec, Scenario, register_scenario_prefix
+from scenarios.build import NetworkSpec, build_network, cache_path, is_drivable, read_net
+from scenarios.spec import MAX_SEED, DemandSpec, EgoSpec, Scenario, check_seed, register_scenario_prefix
 
 #: Generator kinds (netgenerate modes).
 KINDS: tuple[str, ...] = ("grid", "spider", "rand", "town", "suburb")
@@ -58,10 +58,13 @@ def procedural_name(kind: str, seed: int) -> str:
 def parse_name(name: str) -> tuple[str, int]:
     """(kind, seed) of ``procedural:KIND:SEED``; raises ScenarioError naming the allowed form."""
     parts = name.split(":")
-    if len(parts) != 3 or parts[0] != PREFIX or parts[1] not in KINDS or not parts[2].isdigit():
+    if (
+        len(parts) != 3 or parts[0] != PREFIX or parts[1] not in KINDS
+        or not (parts[2].isascii() and parts[2].isdigit()) or int(parts[2]) > MAX_SEED
+    ):
         raise ScenarioError(
             f"bad procedural scenario name {name!r}; write procedural:KIND:SEED with KIND one of "
-            f"{list(KINDS)} and SEED a non-negative integer, e.g. procedural:grid:17"
+            f"{list(KINDS)} and SEED an integer in [0, {MAX_SEED}], e.g. procedural:grid:17"
         )
     return parts[1], int(parts[2])
 
@@ -198,9 +201,8 @@ def _write_types(rows: list[str]) -> Path:
     """The edge-type file holding ``rows``, named by its content so the option (and with it the
     network's cache key) changes whenever a type does."""
     text = "\n".join(["<types>", *rows, "</types>"]) + "\n"
-    path = cache_dir() / "types" / f"{hashlib.sha256(text.encode()).hexdigest()[:16]}.typ.xml"
+    path = cache_path("types", f"{hashlib.sha256(text.encode()).hexdigest()[:16]}.typ.xml")
     if not path.is_file():
-        path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(f".tmp{os.getpid()}")
         tmp.write_text(text)
         tmp.replace(path)  # atomic: concurrent builders never read a half file
@@ -272,11 +274,12 @@ def procedural_scenario(kind: str, seed: int) -> Scenario:
     """The scenario of network ``seed`` of ``kind``: built (cached) network, car parks, demand."""
     if kind not in KINDS:
         raise ScenarioError(f"unknown procedural kind {kind!r}; use one of {list(KINDS)}")
+    seed = check_seed(seed, f"procedural {kind} network")  # before netgenerate sees it
     rng = np.random.default_rng([int(seed), KINDS.index(kind), 0xB0AD])
     spec = NetworkSpec("netgenerate", options=_netgenerate_options(kind, rng, seed))
     net_file = build_network(spec)
     key = hashlib.sha256(f"{net_file}|{seed}|{kind}|v{_VERSION}".encode()).hexdigest()[:12]
-    add = cache_dir() / "nets" / net_file.parent.name / f"carparks-{key}.add.xml"
+    add = cache_path("nets", net_file.parent.name, f"carparks-{key}.add.xml")
     park_rng = np.random.default_rng([int(seed), KINDS.index(kind), 0xCA4])
     if not add.is_file():
         _write_carparks(add, _carpark_polygons(net_file, park_rng, int(park_rng.integers(2, 6))))

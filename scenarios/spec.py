@@ -6,6 +6,8 @@ the message instead of being ignored. See ``scenarios/urban_grid.yaml`` for a co
 
 from __future__ import annotations
 
+import math
+import numbers
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -15,7 +17,7 @@ import sumo
 import yaml
 
 from bevcar.contract.errors import ScenarioError
-from scenarios.build import NetworkSpec, build_network, check_route, read_net
+from scenarios.build import NetworkSpec, build_network, check_cache_name, check_route, read_net
 from scenarios.events import EVENT_PARAMS, EventSpec, parse_event
 from scenarios.vehicles import VEHICLE_TYPES
 
@@ -96,6 +98,24 @@ _SUITE_KEYS = ("name", "description", "scenarios", "seeds", "cells", "duration_s
 HIGHWAY_ENV_PREFIX = "highway-env:"
 #: The highway-env scenarios the backend knows (sim.world.highway.ENV_IDS; a test keeps them equal).
 HIGHWAY_ENV_SCENARIOS: tuple[str, ...] = ("highway", "highway-fast", "intersection", "merge", "roundabout")
+
+# --- limits (checked when a scenario is parsed or built, before any work starts) -------------------
+#: The longest episode (s): a day of simulated time.
+MAX_DURATION_S: float = 86_400.0
+#: The longest SUMO step (s); SUMO's own minimum is 0.001 s. The closed loop runs at 0.1 s.
+MIN_STEP_LENGTH_S: float = 1e-3
+MAX_STEP_LENGTH_S: float = 1.0
+#: Seeds are handed to SUMO (``--seed``, a 32-bit signed integer) and to numpy.
+MAX_SEED: int = 2**31 - 1
+#: The most vehicles (or pedestrians) one episode's demand file may hold: t = 0 trips, random trips
+#: over the duration (duration / period), each counted on its own.
+MAX_VEHICLES: int = 100_000
+#: Jam density is about 140 vehicles per km of lane (7 m per car and its gap); more cannot fit.
+MAX_PER_LANE_KM: float = 200.0
+#: A flow inserts at most one vehicle per 0.1 s step.
+MAX_VEHS_PER_HOUR: float = 36_000.0
+#: SUMO's departLane words (besides a lane index).
+DEPART_LANES: tuple[str, ...] = ("best", "random", "free", "allowed", "first", "best_prob")
 
 
 # --- the typed scenario -----------------------------------------------------------------------------
@@ -178,6 +198,14 @@ class Scenario:
     description: str = ""
     source: Path | None = None
 
+    def __post_init__(self) -> None:
+        # Scenarios made in code (``with_``, generated ones) are held to the file's limits too.
+        src = f"scenario {self.name!r}"
+        check_cache_name(self.name)
+        check_duration(self.duration_s, src)
+        check_step_length(self.step_length_s, self.duration_s, src)
+        check_seed(self.seed, src)
+
     def with_(self, **changes: Any) -> Scenario:
         """A copy with fields replaced (e.g. ``scn.with_(seed=3, duration_s=10)``)."""
         return replace(self, **changes)
@@ -210,15 +238,99 @@ def _check_keys(data: Any, allowed: tuple[str, ...], src: str, section: str) -> 
 
 
 def _num(
-    value: Any, src: str, key: str, *, lo: float | None = None, allow_none: bool = False
+    value: Any,
+    src: str,
+    key: str,
+    *,
+    lo: float | None = None,
+    hi: float | None = None,
+    allow_none: bool = False,
 ) -> float | None:
+    """``value`` as a finite float within [lo, hi]; ScenarioError naming the key."""
     if value is None and allow_none:
         return None
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ScenarioError(f"{_where(src, key)} must be a number, got {value!r}")
-    if lo is not None and value < lo:
+    try:
+        number = float(value)
+    except OverflowError:
+        number = math.inf
+    if not math.isfinite(number):
+        raise ScenarioError(f"{_where(src, key)} must be a finite number, got {value!r}")
+    if lo is not None and number < lo:
         raise ScenarioError(f"{_where(src, key)} must be >= {lo}, got {value!r}")
+    if hi is not None and number > hi:
+        raise ScenarioError(f"{_where(src, key)} must be <= {hi:g}, got {value!r}")
+    return number
+
+
+def _duration_problem(value: Any) -> str | None:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        return f"must be a number of seconds, got {value!r}"
+    if not math.isfinite(value):
+        return f"must be a finite number of seconds, got {value!r}"
+    if value <= 0:
+        return f"must be > 0 s, got {value!r}"
+    if value > MAX_DURATION_S:
+        return f"must be <= {MAX_DURATION_S:g} s (a day), got {value!r}"
+    return None
+
+
+def check_duration(value: Any, src: str, key: str = "duration_s") -> float:
+    """An episode duration (s): finite, > 0 and at most MAX_DURATION_S; ScenarioError otherwise."""
+    problem = _duration_problem(value)
+    if problem is not None:
+        raise ScenarioError(f"{_where(src, key)} {problem}")
     return float(value)
+
+
+def check_step_length(value: Any, duration_s: float, src: str) -> float:
+    """SUMO's step (s): finite, in [MIN_STEP_LENGTH_S, MAX_STEP_LENGTH_S], at most the duration."""
+    number = _num(value, src, "step_length_s", lo=MIN_STEP_LENGTH_S, hi=MAX_STEP_LENGTH_S)
+    if number > duration_s:
+        raise ScenarioError(
+            f"{_where(src, 'step_length_s')} {value!r} is longer than duration_s {duration_s!r}; "
+            "an episode needs at least one step"
+        )
+    return number
+
+
+def check_seed(value: Any, src: str, key: str = "seed") -> int:
+    """A seed SUMO and numpy accept: an integer in [0, MAX_SEED]; ScenarioError otherwise."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise ScenarioError(f"{_where(src, key)} must be an integer, got {value!r}")
+    if not 0 <= value <= MAX_SEED:
+        raise ScenarioError(
+            f"{_where(src, key)} must be in [0, {MAX_SEED}] (SUMO takes a 32-bit seed), got {value!r}"
+        )
+    return int(value)
+
+
+def check_demand_size(demand: DemandSpec, duration_s: float, src: str) -> None:
+    """Refuse demand that would write more than MAX_VEHICLES trips (or walks) in one episode."""
+    counts = [("demand.initial_vehicles", float(demand.initial_vehicles), "lower it")]
+    if demand.period_s is not None:
+        counts.append(("demand.period_s", (duration_s + 1.0) / demand.period_s, "raise period_s or shorten duration_s"))
+    if demand.pedestrian_period_s is not None:
+        counts.append(
+            ("demand.pedestrian_period_s", duration_s / demand.pedestrian_period_s,
+             "raise pedestrian_period_s or shorten duration_s")
+        )
+    for key, n, fix in counts:
+        if n > MAX_VEHICLES:
+            raise ScenarioError(
+                f"{_where(src, key)} asks for about {n:.0f} vehicles in one episode (duration_s "
+                f"{duration_s:g}); at most {MAX_VEHICLES} are allowed: {fix}"
+            )
+
+
+def _depart_lane(value: Any, src: str, key: str) -> str:
+    text = str(value)
+    if text not in DEPART_LANES and not (text.isascii() and text.isdigit()):
+        raise ScenarioError(
+            f"{_where(src, key)} must be a lane index (0, 1, ...) or one of {list(DEPART_LANES)}, got {value!r}"
+        )
+    return text
 
 
 def _resolve_path(value: Any, base: Path, src: str, key: str) -> Path:
@@ -328,11 +440,11 @@ def _parse_demand(data: Any, src: str) -> DemandSpec:
             FlowSpec(
                 str(f["from"]),
                 str(f["to"]),
-                _num(f["vehs_per_hour"], src, f"demand.flows[{i}].vehs_per_hour", lo=0.0),
+                _num(f["vehs_per_hour"], src, f"demand.flows[{i}].vehs_per_hour", lo=0.0, hi=MAX_VEHS_PER_HOUR),
                 vtype,
                 _num(f.get("begin_s", 0.0), src, f"demand.flows[{i}].begin_s", lo=0.0),
                 _num(f.get("end_s"), src, f"demand.flows[{i}].end_s", lo=0.0, allow_none=True),
-                str(f.get("depart_lane", "best")),
+                _depart_lane(f.get("depart_lane", "best"), src, f"demand.flows[{i}].depart_lane"),
                 str(f.get("depart_speed", "max")),
             )
         )
@@ -341,6 +453,11 @@ def _parse_demand(data: Any, src: str) -> DemandSpec:
         raise ScenarioError(
             f"{_where(src, 'demand.initial_vehicles')} must be an integer >= 0, got {initial!r}"
         )
+    if initial > MAX_VEHICLES:
+        raise ScenarioError(
+            f"{_where(src, 'demand.initial_vehicles')} is {initial}; one episode holds at most "
+            f"{MAX_VEHICLES} vehicles (use initial_per_lane_km for a density)"
+        )
     sigma = _num(data.get("sigma", 0.5), src, "demand.sigma", lo=0.0)
     if sigma > 1.0:
         raise ScenarioError(f"{_where(src, 'demand.sigma')} must be in [0, 1], got {sigma}")
@@ -348,7 +465,9 @@ def _parse_demand(data: Any, src: str) -> DemandSpec:
     return DemandSpec(
         period_s=period,
         initial_vehicles=initial,
-        initial_per_lane_km=_num(data.get("initial_per_lane_km", 0.0), src, "demand.initial_per_lane_km", lo=0.0),
+        initial_per_lane_km=_num(
+            data.get("initial_per_lane_km", 0.0), src, "demand.initial_per_lane_km", lo=0.0, hi=MAX_PER_LANE_KM
+        ),
         fringe_factor=_num(data.get("fringe_factor", 5.0), src, "demand.fringe_factor", lo=1.0),
         vehicle_mix=tuple(mix),
         flows=tuple(flows),
@@ -393,19 +512,27 @@ def _parse_ego(data: Any, src: str) -> EgoSpec:
         depart_speed_mps=_num(
             data.get("depart_speed_mps", 0.0), src, "ego.depart_speed_mps", lo=0.0
         ),
-        depart_lane=str(data.get("depart_lane", "best")),
+        depart_lane=_depart_lane(data.get("depart_lane", "best"), src, "ego.depart_lane"),
         route_length_m=_num(
             data.get("route_length_m"), src, "ego.route_length_m", lo=10.0, allow_none=True
         ),
     )
 
 
-def _parse_events(data: Any, src: str) -> tuple[EventSpec, ...]:
+def _parse_events(data: Any, src: str, duration_s: float) -> tuple[EventSpec, ...]:
     if data is None:
         return ()
     if not isinstance(data, list):
         raise ScenarioError(f"{_where(src, 'events')} must be a list of mappings")
     out = [parse_event(ev, src, f"events[{i}]") for i, ev in enumerate(data)]
+    for i, ev in enumerate(out):
+        last = ev.latest("at_s")
+        if last >= duration_s:
+            raise ScenarioError(
+                f"{_where(src, f'events[{i}].at_s')} {last:g} is not before the end of the scenario "
+                f"(duration_s {duration_s:g}), so the event would never fire; move it earlier or "
+                "raise duration_s"
+            )
     return tuple(sorted(out, key=lambda e: e.at_s))
 
 
@@ -417,26 +544,83 @@ def parse_scenario(data: Any, source: Path | None = None, base: Path | None = No
     if "network" not in data:
         raise ScenarioError(f"{src}: missing key 'network' (one of 'file', 'plain', 'netgenerate')")
     name = data.get("name") or (source.name.removesuffix(".yaml") if source else "scenario")
-    seed = data.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int):
-        raise ScenarioError(f"{_where(src, 'seed')} must be an integer, got {seed!r}")
+    try:
+        check_cache_name(str(name))
+    except ScenarioError as exc:
+        raise ScenarioError(f"{_where(src, 'name')}: {exc}") from None
+    # the plain numbers first: a bad duration or seed is named as such, never blamed on the network
+    seed = check_seed(data.get("seed", 0), src)
+    duration_s = check_duration(data.get("duration_s", 60.0), src)
+    step_length_s = check_step_length(data.get("step_length_s", 0.1), duration_s, src)
+    demand = _parse_demand(data.get("demand"), src)
+    check_demand_size(demand, duration_s, src)
+    ego = _parse_ego(data.get("ego", {"random_route_m": 500.0}), src)
+    events = _parse_events(data.get("events"), src, duration_s)
     return Scenario(
         name=str(name),
         network=_parse_network(data["network"], base, src),
-        demand=_parse_demand(data.get("demand"), src),
-        ego=_parse_ego(data.get("ego", {"random_route_m": 500.0}), src),
-        duration_s=_num(data.get("duration_s", 60.0), src, "duration_s", lo=0.0),
-        step_length_s=_num(data.get("step_length_s", 0.1), src, "step_length_s", lo=1e-3),
+        demand=demand,
+        ego=ego,
+        duration_s=duration_s,
+        step_length_s=step_length_s,
         seed=seed,
-        events=_parse_events(data.get("events"), src),
+        events=events,
         description=str(data.get("description", "")),
         source=source,
     )
 
 
+class _DuplicateKeyError(Exception):
+    def __init__(self, key: Any, first: Any, again: Any) -> None:
+        super().__init__(key)
+        self.key, self.first, self.again = key, first, again
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, but a key given twice in one mapping is an error.
+
+    Plain PyYAML keeps the last of two equal keys without a word, so ``duration_s: 10`` followed
+    by ``duration_s: 20`` would silently run 20 s. Keys merged in with ``<<`` may be overridden,
+    as YAML intends.
+    """
+
+    def construct_mapping(self, node: yaml.Node, deep: bool = False) -> dict[Any, Any]:
+        if isinstance(node, yaml.MappingNode):
+            seen: dict[Any, Any] = {}
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":
+                    continue
+                key = self.construct_object(key_node, deep=True)
+                try:
+                    first = seen.get(key)
+                except TypeError:  # an unhashable key: the base class names it
+                    continue
+                if first is not None:
+                    raise _DuplicateKeyError(key, first, key_node.start_mark)
+                seen[key] = key_node.start_mark
+        return super().construct_mapping(node, deep=deep)
+
+
 def _read_yaml(path: Path) -> Any:
+    """The YAML document in ``path``: UTF-8 text, valid YAML, no key twice in a mapping."""
     try:
-        return yaml.safe_load(path.read_text())
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read the file ({exc.strerror or exc})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        raise ScenarioError(
+            f"{path}: not UTF-8 text (byte 0x{raw[exc.start]:02x} on line {line}); save the file as UTF-8"
+        ) from None
+    try:
+        return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
+    except _DuplicateKeyError as exc:
+        raise ScenarioError(
+            f"{path}: key {exc.key!r} appears twice in one mapping (lines {exc.first.line + 1} and "
+            f"{exc.again.line + 1}); keep one of them"
+        ) from None
     except yaml.YAMLError as exc:
         raise ScenarioError(f"{path}: not valid YAML: {exc}") from exc
 
@@ -490,20 +674,53 @@ def load_scenario(name_or_path: str | Path, *, validate: bool = True) -> Scenari
 
 
 def validate_scenario(scn: Scenario) -> None:
-    """Build the network and check that ego route and flows refer to connected, existing edges."""
+    """Build the network and check that ego route, flows and events refer to what exists on it:
+    connected edges, lane indices the edges have, positions within the edges' length."""
     net = read_net(scn.net_file())
     src = str(scn.source or scn.name)
     if scn.ego.route:
         check_route(net, scn.ego.route, f"{src}: ego.route")
+        first = net.getEdge(scn.ego.route[0])
+        _check_lane(first, scn.ego.depart_lane, src, "ego.depart_lane")
+        _check_pos(first, None, scn.ego.depart_pos_m, src, "ego.depart_pos_m")
     for i, flow in enumerate(scn.demand.flows):
         for key, edge in (("from", flow.from_edge), ("to", flow.to_edge)):
             if not net.hasEdge(edge):
                 raise ScenarioError(f"{src}: demand.flows[{i}].{key} names unknown edge {edge!r}")
+        _check_lane(net.getEdge(flow.from_edge), flow.depart_lane, src, f"demand.flows[{i}].depart_lane")
     for i, ev in enumerate(scn.events):
         for key in ("edge", "to_edge"):
             edge = getattr(ev, key, None)
             if edge is not None and not net.hasEdge(edge):
                 raise ScenarioError(f"{src}: events[{i}].{key} names unknown edge {edge!r}")
+        edge_id = getattr(ev, "edge", None)
+        if edge_id is not None and hasattr(ev, "lane") and hasattr(ev, "pos_m"):
+            edge = net.getEdge(edge_id)
+            lane = int(ev.latest("lane"))
+            _check_lane(edge, str(lane), src, f"events[{i}].lane ({ev.kind} at {ev.at_s:g} s)")
+            _check_pos(edge, lane, ev.latest("pos_m"), src, f"events[{i}].pos_m ({ev.kind} at {ev.at_s:g} s)")
+
+
+def _check_lane(edge: Any, lane: str, src: str, key: str) -> None:
+    """A lane index (as a string; SUMO's words pass) must exist on ``edge``."""
+    if not (str(lane).isascii() and str(lane).isdigit()):
+        return
+    n = len(edge.getLanes())
+    if int(lane) >= n:
+        raise ScenarioError(
+            f"{src}: {key} is lane {lane}, but edge {edge.getID()!r} has {n} lane(s) (indices 0..{n - 1}, "
+            "0 = rightmost, sidewalks included)"
+        )
+
+
+def _check_pos(edge: Any, lane: int | None, pos_m: float, src: str, key: str) -> None:
+    """A position along ``edge`` (m from its start) must lie on it."""
+    length = float(edge.getLanes()[lane].getLength() if lane is not None else edge.getLength())
+    if pos_m > length:
+        raise ScenarioError(
+            f"{src}: {key} {pos_m:g} m is past the end of edge {edge.getID()!r}, which is {length:.1f} m "
+            f"long; use a position in [0, {length:.1f}]"
+        )
 
 
 #: Vehicles per km of car lane at t = 0 on a bare ``--net`` network (moderate urban traffic, one
@@ -586,6 +803,8 @@ def suite_seeds(name_or_path: str | Path = "default") -> list[int]:
         isinstance(x, int) and not isinstance(x, bool) for x in seeds
     ):
         raise ScenarioError(f"{path}: key 'seeds' must be a list of integers, got {seeds!r}")
+    for i, seed in enumerate(seeds):
+        check_seed(seed, str(path), f"seeds[{i}]")
     return list(seeds)
 
 

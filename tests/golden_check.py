@@ -33,6 +33,8 @@ from bevcar.contract import (  # noqa: E402
     quaternion_wxyz_to_matrix,
 )
 from bevcar.data.pipeline import camera_inputs, pad_radar, radar_to_mem, resize_images, voxelize_radar  # noqa: E402
+from bevcar.models.bevcar_adapter import BEVCarModel  # noqa: E402
+from bevcar.models.registry import CheckedModel  # noqa: E402
 from bevcar.network.checkpoint import load_checkpoint  # noqa: E402
 
 REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference"
@@ -255,7 +257,13 @@ def run(npz_path: Path) -> dict[str, dict]:
     for hk in hooks:
         hk.remove()
     reports["out_logits"] = _cmp(logits.numpy(), z["out_logits"], meta["arrays"]["out_logits"]["stats"]["std"])
-    reports.update(check_geometry(model, z))
+    reports.update(check_geometry(model, z))  # before the protocol run below adds its own geometry
+    # ---- the same frame through the model protocol, the one inference path of every job: our
+    # pipeline from the raw frame (intrinsics at the network size), sigmoid probabilities
+    checked = CheckedModel(BEVCarModel(model, {}), cfg_name, {}, {"kind": "preset", "name": cfg_name})
+    probs = checked.predict([frame.replace(pix_T_cam=network_intrinsics(frame.pix_T_cam).astype(np.float64))])
+    golden_probs = 1.0 / (1.0 + np.exp(-z["out_logits"].astype(np.float64)))
+    reports["protocol_probs"] = _cmp(probs, golden_probs, meta["arrays"]["out_logits"]["stats"]["std"])
     nv = int(z["fwd_rad_num_voxels"][0]) if "fwd_rad_num_voxels" in z else 0
     expected = {k for k in z if k.startswith("int_")}
     for name in sorted(expected):

@@ -38,7 +38,7 @@ def test_matches_official_golden(config: str) -> None:
     reports = run(npz)
     failed = {k: v for k, v in reports.items() if not v["ok"]}
     compared = set(reports)
-    for name in ("out_logits", "weights_sha256_all", "raw_images_rule", "pipe_rgb_camXs", "pipe_velo_T_cams",
+    for name in ("out_logits", "protocol_probs", "weights_sha256_all", "raw_images_rule", "pipe_rgb_camXs", "pipe_velo_T_cams",
                  "geom_reference_points_cam_sub", "geom_bev_mask_any"):  # fmt: skip
         assert name in compared, name
     if config != "camera-only":

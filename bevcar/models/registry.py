@@ -297,6 +297,8 @@ IDENTITY_KEYS = ("spec", "kind", "name", "version", "factory_args", "channels", 
 def identity(prov: Mapping[str, Any]) -> dict[str, Any]:
     """The part of a provenance record that says which model this is (compared on resume/report)."""
     out = {k: prov.get(k) for k in IDENTITY_KEYS if k in prov}
+    if prov.get("kind") == "preset" and prov.get("trained") is False:  # random weights: their seed
+        out["training"] = prov.get("training")
     own = prov.get("model")
     if isinstance(own, Mapping) and own.get("sha256"):
         out["model_sha256"] = own.get("sha256")

@@ -33,7 +33,7 @@ Constructor options: ``perception`` ("oracle" | "surrogate" | a provider such as
 ``bevcar.perception.NetworkProvider`` | a callable, with ``perception_kwargs``), ``corruption``
 (a :class:`corruptions.stream.CorruptionStream` the job assembled: every rendered frame passes
 through it before perception, and ``reset`` resets it), ``duration_s`` (cap the scenario
-duration), ``perception_every`` (perceive every k-th step and hold, e.g. 5 = the 2 Hz keyframe
+duration; None or seconds in (0, 86400]), ``perception_every`` (perceive every k-th step and hold, e.g. 5 = the 2 Hz keyframe
 rate; with a temporal corruption the frames in between are still rendered and pushed into the
 stream so its history is that of a 10 Hz camera), ``iou_every`` (score the IoU of every k-th
 frame only; the GT visibility, which only the IoU's valid mask reads, is rasterised on those
@@ -46,6 +46,12 @@ and rewards after a step). The privileged route input of the planner is
 :meth:`SumoDriveEnv.route_view`; :meth:`SumoDriveEnv.step_record` packs one step for the
 metrics recorder.
 
+Arguments are checked where they are given, with a one-line UsageError naming the valid values:
+the constructor's, ``reset``'s ``seed`` (an integer >= 0; SUMO takes at most 2**31 - 1) and
+``options`` (only the key ``scenario``), and ``step``'s action. ``step()`` after the episode
+terminated or was truncated raises :class:`EpisodeEndedError` (a gymnasium ``ResetNeeded``):
+call ``reset()`` to start the next one.
+
 libsumo runs one simulation per process, and :mod:`sim.world.sumo` owns that rule: resetting a
 SUMO env while another env (or SumoWorld) of the process is live raises
 ``SumoAlreadyRunningError`` naming the fix; an env's own reset (again) restarts its world, and
@@ -55,6 +61,7 @@ SUMO env while another env (or SumoWorld) of the process is live raises
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -67,6 +74,7 @@ from bevcar.contract import DEFAULT_GRID, OUTPUT_CHANNELS, RADAR_FIELDS, RADAR_M
 from bevcar.contract.errors import UsageError
 from corruptions.stream import CorruptionStream
 from scenarios import load_scenario
+from scenarios.spec import MAX_DURATION_S, MAX_SEED
 from sim.closedloop import rules
 from sim.closedloop.perception import make_provider
 from sim.closedloop.planner import PlanOutput, default_ego_T_ref
@@ -100,6 +108,12 @@ STOP_LOOKAHEAD_M = 60.0
 PEDESTRIAN_LOOKAHEAD_M = 30.0
 PEDESTRIAN_MARGIN_M = 1.5
 YIELD_LOOKAHEAD_M = 50.0
+#: The keys ``reset(options=...)`` takes.
+RESET_OPTIONS: tuple[str, ...] = ("scenario",)
+
+
+class EpisodeEndedError(UsageError, gym.error.ResetNeeded):
+    """``step()`` after the episode terminated or was truncated: call ``reset()`` first."""
 
 
 
@@ -116,6 +130,19 @@ class StepEvents:
     route_completed: bool
     offroad: bool
     blocked: bool
+
+
+def _checked_duration(duration_s: Any) -> float | None:
+    """The ``duration_s`` cap: None, or a finite number of seconds in (0, MAX_DURATION_S]."""
+    if duration_s is None:
+        return None
+    ok = isinstance(duration_s, (int, float, np.integer, np.floating)) and not isinstance(duration_s, bool)
+    if not ok or not (0.0 < float(duration_s) <= MAX_DURATION_S):  # NaN fails the comparison too
+        raise UsageError(
+            f"duration_s must be None (the scenario's own duration) or a number of seconds in "
+            f"(0, {MAX_DURATION_S:g}], got {duration_s!r}"
+        )
+    return float(duration_s)
 
 
 def _bev_rgb(probs: NDArray[np.floating]) -> NDArray[np.uint8]:
@@ -171,7 +198,7 @@ class SumoDriveEnv(gym.Env):
         self.image_hw: tuple[int, int] = (
             IMAGE_SIZES[image_size] if image_size is not None else (self.provider.image_hw or IMAGE_SIZES["tiny"])
         )
-        self.duration_s = duration_s
+        self.duration_s = _checked_duration(duration_s)
         if int(perception_every) < 1:
             raise UsageError(f"perception_every must be >= 1, got {perception_every!r}")
         self.perception_every = int(perception_every)
@@ -216,6 +243,7 @@ class SumoDriveEnv(gym.Env):
         self.frame: SensorFrame | None = None
         self.perceived_frame: SensorFrame | None = None
         self.episode_seed = 0
+        self._ended, self._end_reason = False, ""
 
     # --- helpers ---------------------------------------------------------------------------
 
@@ -388,9 +416,13 @@ class SumoDriveEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
         """Start an episode; ``options={"scenario": name}`` switches the scenario."""
-        super().reset(seed=seed)
-        options = options or {}
+        options = self._checked_options(options)
         name = str(options.get("scenario", self.scenario_name))
+        if seed is not None:
+            self._check_seed(seed, name)
+        super().reset(seed=seed)
+        # until this reset has finished, step() is refused (a failed reset leaves no episode)
+        self._ended, self._end_reason = True, "the last reset() did not finish"
         world_seed = int(seed) if seed is not None else int(self.np_random.integers(2**31 - 1))
         if self.world is None or self._world_key != name:
             if self.world is not None:
@@ -423,7 +455,31 @@ class SumoDriveEnv(gym.Env):
         self.probs = None
         self.frame = self.perceived_frame = None
         self._observe(state)
+        self._ended, self._end_reason = False, ""
         return self._obs(), self._info()
+
+    def _checked_options(self, options: Any) -> dict[str, Any]:
+        """``reset``'s options: a mapping of RESET_OPTIONS keys (refused before anything changes)."""
+        if options is None:
+            return {}
+        if not isinstance(options, dict):
+            raise UsageError(f"reset(options=...) must be a dict with keys {list(RESET_OPTIONS)}, got {type(options).__name__}")
+        unknown = sorted(str(k) for k in options if k not in RESET_OPTIONS)
+        if unknown:
+            raise UsageError(f"reset(options=...) got unknown key(s) {unknown}; the valid keys are {list(RESET_OPTIONS)}")
+        if "scenario" in options and not isinstance(options["scenario"], (str, os.PathLike)):
+            raise UsageError(
+                f"reset(options={{'scenario': ...}}) must be a scenario name or path (str), got {options['scenario']!r}"
+            )
+        return options
+
+    @staticmethod
+    def _check_seed(seed: Any, name: str) -> None:
+        """A reset seed: a non-negative integer (gymnasium's rule), at most MAX_SEED for SUMO."""
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise UsageError(f"reset(seed=...) must be None or an integer >= 0, got {seed!r}")
+        if not name.startswith(HIGHWAY_PREFIX) and seed > MAX_SEED:
+            raise UsageError(f"reset(seed=...) must be <= {MAX_SEED} for a SUMO scenario (SUMO takes a 32-bit seed), got {seed!r}")
 
     def _build_route(self, state: WorldState) -> RoutePath:
         """The episode's reference path; each backend knows its own route (and where it ends)."""
@@ -441,6 +497,8 @@ class SumoDriveEnv(gym.Env):
         rewards = self._rewards(events, reason)
         self._observe(state)
         info = self._info(end_reason=reason, rewards=rewards)
+        if terminated or truncated:
+            self._ended, self._end_reason = True, f"the episode ended ({reason})"
         return self._obs(), float(sum(rewards.values())), terminated, truncated, info
 
     def _checked_action(self, action: Any) -> NDArray[np.float32]:
@@ -460,6 +518,8 @@ class SumoDriveEnv(gym.Env):
     def _check_steppable(self) -> None:
         if self.world is None or self.state is None:
             raise RuntimeError("SumoDriveEnv.step() before reset()")
+        if self._ended:
+            raise EpisodeEndedError(f"SumoDriveEnv.step() without a running episode: {self._end_reason}; call reset() to start one")
 
     def _simulate(self, action: NDArray[np.floating]) -> WorldState:
         """Advance the world by one step under the action and locate the ego on its route."""

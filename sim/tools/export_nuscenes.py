@@ -13,7 +13,9 @@ Layout written under ``--out`` (``--version`` default ``v1.0-sim``)::
     samples/CAM_*/<log>__CAM_*__<t>.jpg        keyframe images (the rendered size)
     samples/RADAR_*/<log>__RADAR_*__<t>.pcd    keyframe radar sweeps (sensor frame, binary PCD)
     sweeps/RADAR_*/<log>__RADAR_*__<t>.pcd     the 4 earlier sweeps of every keyframe
-    samples/LIDAR_TOP/...pcd.bin               empty (no lidar is simulated; it carries the pose)
+    samples/LIDAR_TOP/<log>__LIDAR_TOP__<t>.pcd.bin
+                                               keyframe lidar sweeps (sensor frame, float32
+                                               x, y, z, intensity, ring: nuScenes .pcd.bin)
     maps/expansion/<location>.json             the simulated map, expansion format v1.3
     maps/<token>.png                           a 1 x 1 placeholder semantic prior (devkit needs a file)
 
@@ -33,11 +35,22 @@ Choices (documented, because nuScenes tools rely on them):
   axis). Points go back to each radar's sensor frame with ``ego_T_radar``. With the default
   keyframe interval (0.5 s, nuScenes' 2 Hz) the chains are monotonic in time; much shorter
   intervals interleave timestamps of neighbouring keyframes (the loader still works).
+* **Lidar.** One LIDAR_TOP sweep per keyframe (no lidar sweeps between keyframes), cast by
+  :mod:`sim.sensors.lidar` (32 beams like the HDL-32E, -30.67 ... +10.67 deg, 1/3 deg azimuth
+  steps, 80 m range) against the scene the cameras draw: the ground plane and the vehicle and
+  pedestrian boxes (no buildings or kerbs: the renderer has none). It is instantaneous at the
+  keyframe, shares the keyframe's ego pose, and its noise comes from
+  ``default_rng([seed, k, LIDAR_SEED])``. The calibrated_sensor is the nuScenes n015 vehicle's
+  LIDAR_TOP (``sim.sensors.lidar.rig_lidar``), the vehicle of the rig's camera set. About 24,000
+  points per sweep on an open road (nuScenes: ~34,000, with buildings and vegetation).
 * **Annotations.** Every vehicle within ``annotation_range_m`` of the ego: global box centre
   (ground height + h/2), size w, l, h, yaw quaternion, category from the simulator, visibility
   token from ``sim.sensors.gt.vehicle_visibility`` (levels 1..4), attribute moving/stopped (cycles: with
-  rider). ``num_lidar_pts`` is 0 (no lidar); ``num_radar_pts`` counts keyframe-sweep returns in
-  the footprint.
+  rider). ``num_lidar_pts`` counts the points of the keyframe lidar sweep inside the 3-D box and
+  ``num_radar_pts`` the returns of the five radars' keyframe sweeps inside it (no filtering), both
+  from the float32 values written, so the devkit's ``points_in_box`` on the files gives the same
+  counts. Vehicles beyond the lidar's range (or hidden from it) have ``num_lidar_pts`` 0, and
+  devkit-based loaders that keep only boxes with points drop them, as on real data.
 * **Cameras.** Intrinsics are written at the rendered image size, which is also the stored
   ``width``/``height``; there are no camera sweeps (keyframes only).
 """
@@ -74,12 +87,13 @@ from bevcar.contract import (
     SensorFrame,
     invert_rigid,
     make_rigid,
-    quaternion_wxyz_to_matrix,
+    transform_points,
 )
 from bevcar.contract.errors import UsageError, check_out_folder, run_cli
 from scenarios import load_scenario
 from sim.frame_source import checked_scenario
 from sim.sensors.gt import vehicle_visibility
+from sim.sensors.lidar import LidarConfig, LidarSimulator
 from sim.sensors.rig import IMAGE_SIZES, SensorRig, SensorRigConfig
 from sim.world.state import StaticMap, VehicleBox, WorldState
 from sim.world.sumo import SumoWorld
@@ -107,14 +121,9 @@ PCD_FIELDS: tuple[tuple[str, int, str], ...] = (
 _PCD_STRUCT = "<" + "".join(
     {("F", 4): "f", ("I", 1): "b", ("I", 2): "h"}[(t, s)] for _, s, t in PCD_FIELDS
 )
-#: Nominal LIDAR_TOP calibration of the nuScenes n015 vehicle (only its ego pose is used).
-_LIDAR_TRANSLATION_M = (0.943713, 0.0, 1.84023)
-_LIDAR_ROTATION_WXYZ = (
-    0.7077955119163518,
-    -0.006492242056004365,
-    0.010646214713995808,
-    -0.7063073142877817,
-)
+#: Seed family of the lidar sweeps: frame k of seed s draws from
+#: ``default_rng([s, k, LIDAR_SEED])``.
+LIDAR_SEED: int = 0x11DA
 #: The 23 nuScenes categories (the simulator's are added when they are not among them).
 NUSCENES_CATEGORIES: tuple[str, ...] = (
     "animal", "human.pedestrian.adult", "human.pedestrian.child",
@@ -151,6 +160,8 @@ class ExportSummary:
     n_annotations: int
     n_radar_files: int
     invalid_polygons: int
+    n_lidar_points: int = 0
+    n_annotations_with_lidar: int = 0
 
 
 def token(*parts: object) -> str:
@@ -534,17 +545,20 @@ def _write_cameras(
 def _write_radars(
     tables: _Tables, out: Path, i: int, world: WorldState, frame: SensorFrame, sample_tok: str,
     key_pose_tok: str, key_ts_us: int, sweep_period_s: float,
-) -> int:  # fmt: skip
-    """Every radar's 5 sweeps as .pcd files in its sensor frame; returns the number of files.
+) -> tuple[int, NDArray[np.float64]]:  # fmt: skip
+    """Every radar's 5 sweeps as .pcd files in its sensor frame.
 
     Sweep k of radar r was taken ``lag_s`` before the keyframe by an ego shifted back along its
     x axis by ``speed * lag_s`` (the simulator's model); that pose gets its own ego_pose record.
+    Returns (number of files, (M, 3) global positions of the keyframe sweeps' returns of all five
+    radars, read back from the float32 values written, as the devkit places them).
     """
     lags_s = sweep_lags_s(frame, sweep_period_s)
     speed_mps = float(world.ego.speed_mps)
     world_T_ego = np.asarray(frame.world_T_ego, dtype=np.float64)
     pts_all = frame.radar.points.astype(np.float64)
     n_files = 0
+    key_world: list[NDArray[np.float64]] = []
     for r, name in enumerate(RADAR_NAMES):
         ego_T_radar = np.asarray(frame.ego_T_radar[r], dtype=np.float64)
         cal = tables.calibrated(name, ego_T_radar, None)
@@ -564,14 +578,34 @@ def _write_radars(
             write_radar_pcd(out / fn, pts)
             n_files += 1
             tables.sample_data(name, (i, k), sample_tok, pose_tok, ts_us, fn, cal)
-    return n_files
+            if k == 0:
+                world_T_radar = world_T_ego @ keyego_T_ego @ ego_T_radar
+                key_world.append(transform_points(world_T_radar, pts[:, :3].astype(np.float32)))
+    return n_files, np.concatenate(key_world) if key_world else np.zeros((0, 3))
+
+
+def _write_lidar(
+    tables: _Tables, out: Path, lidar: LidarSimulator, world: WorldState, frame: SensorFrame,
+    sample_tok: str, pose_tok: str, key_ts_us: int, rng: np.random.Generator,
+    key: tuple[int, int], cal_tok: str,
+) -> NDArray[np.float64]:  # fmt: skip
+    """The keyframe LIDAR_TOP sweep as a nuScenes .pcd.bin (float32 x, y, z, intensity, ring in
+    the sensor frame); returns the (N, 3) global positions of the points as written."""
+    pts = lidar.simulate(world, rng)
+    fn = tables.filename("samples", "LIDAR_TOP", key_ts_us, "pcd.bin")
+    (out / fn).parent.mkdir(parents=True, exist_ok=True)
+    pts.astype("<f4").tofile(out / fn)
+    tables.sample_data("LIDAR_TOP", key, sample_tok, pose_tok, key_ts_us, fn, cal_tok)
+    world_T_lidar = np.asarray(frame.world_T_ego, np.float64) @ lidar.ego_T_lidar
+    return transform_points(world_T_lidar, pts[:, :3])
 
 
 def _add_annotations(
     tables: _Tables, i: int, world: WorldState, frame: SensorFrame, sample_tok: str,
-    annotation_range_m: float,
+    annotation_range_m: float, lidar_world: NDArray[np.float64], radar_world: NDArray[np.float64],
 ) -> None:  # fmt: skip
-    """One sample_annotation per vehicle near the ego, with the simulator's visibility level."""
+    """One sample_annotation per vehicle near the ego, with the simulator's visibility level and
+    the keyframe lidar and radar points (global positions) inside its box."""
     world_T_ego = np.asarray(frame.world_T_ego, dtype=np.float64)
     ego_xy = world_T_ego[:2, 3]
     boxes = [
@@ -583,8 +617,6 @@ def _add_annotations(
     if not boxes:
         return
     levels = vehicle_visibility(world, boxes)
-    key_xyz = frame.radar.points[frame.radar.sweep == 0, :3].astype(np.float64)
-    key_xyz_world = key_xyz @ world_T_ego[:3, :3].T + world_T_ego[:3, 3]
     for box, level in zip(boxes, levels, strict=True):
         inst_tok = token(tables.ns, "instance", box.vid)
         if inst_tok not in tables.instances:
@@ -611,8 +643,8 @@ def _add_annotations(
             "rotation": yaw_quaternion_wxyz(box.heading_rad),
             "prev": "",
             "next": "",
-            "num_lidar_pts": 0,
-            "num_radar_pts": _points_in_box(key_xyz_world, box),
+            "num_lidar_pts": _points_in_box(lidar_world, box),
+            "num_radar_pts": _points_in_box(radar_world, box),
         }
         tables.annotations[inst_tok].append(ann)  # per instance, for the prev/next chain
         tables.rows["sample_annotation"].append(ann)  # in the simulator's drawing order
@@ -631,11 +663,13 @@ def export_scene(
     jpeg_quality: int = 95,
     annotation_range_m: float = 100.0,
     overwrite: bool = False,
+    lidar: LidarConfig = LidarConfig(),
 ) -> ExportSummary:
     """Write the keyframes ``steps`` (world state and the frame rendered from it) as one scene.
 
     ``sweep_period_s`` must be the radar model's sweep period (``RadarConfig.sweep_period_s``);
-    it places sweeps that have no returns. The map comes from the first step's world.
+    it places sweeps that have no returns. The map comes from the first step's world. The LIDAR_TOP
+    keyframe sweeps are cast here from each step's world (``lidar``; ``seed`` seeds their noise).
     """
     if not steps:
         raise ExportError("export_scene needs at least one (WorldState, SensorFrame) step")
@@ -658,14 +692,9 @@ def export_scene(
     ns = tables.ns
     log_tok, scene_tok, map_tok = token(ns, "log"), token(ns, "scene"), token(ns, "map")
     sample_toks = [token(ns, "sample", i) for i in range(len(steps))]
-    lidar_cal = tables.calibrated(
-        "LIDAR_TOP",
-        make_rigid(
-            quaternion_wxyz_to_matrix(list(_LIDAR_ROTATION_WXYZ)), np.array(_LIDAR_TRANSLATION_M)
-        ),
-        None,
-    )
-    n_radar_files = 0
+    lidar_sim = LidarSimulator(config=lidar)
+    lidar_cal = tables.calibrated("LIDAR_TOP", lidar_sim.ego_T_lidar, None)
+    n_radar_files = n_lidar_points = 0
     for i, (world, frame) in enumerate(steps):
         key_ts_us = TIMESTAMP_BASE_US + int(frame.timestamp_us)
         s_tok = sample_toks[i]
@@ -680,14 +709,18 @@ def export_scene(
         )
         key_pose = tables.ego_pose(f"key{i}", key_ts_us, np.asarray(frame.world_T_ego, np.float64))
         _write_cameras(tables, out, i, frame, s_tok, key_pose, key_ts_us, jpeg_quality)
-        fn = tables.filename("samples", "LIDAR_TOP", key_ts_us, "pcd.bin")  # carries the pose only
-        (out / fn).parent.mkdir(parents=True, exist_ok=True)
-        (out / fn).write_bytes(b"")
-        tables.sample_data("LIDAR_TOP", (i, 0), s_tok, key_pose, key_ts_us, fn, lidar_cal)
-        n_radar_files += _write_radars(
+        lidar_world = _write_lidar(
+            tables, out, lidar_sim, world, frame, s_tok, key_pose, key_ts_us,
+            np.random.default_rng([seed, i, LIDAR_SEED]), (i, 0), lidar_cal,
+        )  # fmt: skip
+        n_lidar_points += len(lidar_world)
+        n_files, radar_world = _write_radars(
             tables, out, i, world, frame, s_tok, key_pose, key_ts_us, sweep_period_s
         )
-        _add_annotations(tables, i, world, frame, s_tok, annotation_range_m)
+        n_radar_files += n_files
+        _add_annotations(
+            tables, i, world, frame, s_tok, annotation_range_m, lidar_world, radar_world
+        )
     tables.finish()
 
     tables.rows["log"] = [
@@ -733,17 +766,23 @@ def export_scene(
         n_annotations=len(tables.rows["sample_annotation"]),
         n_radar_files=n_radar_files,
         invalid_polygons=invalid,
+        n_lidar_points=n_lidar_points,
+        n_annotations_with_lidar=sum(
+            a["num_lidar_pts"] > 0 for a in tables.rows["sample_annotation"]
+        ),
     )
 
 
 def _points_in_box(pts_world: NDArray[np.float64], box: VehicleBox) -> int:
-    """Number of points whose ground position lies in the box footprint."""
+    """Number of points inside the 3-D box (bounds included, as the devkit's ``points_in_box``)."""
     if len(pts_world) == 0:
         return 0
     c, s = np.cos(box.heading_rad), np.sin(box.heading_rad)
     d = pts_world[:, :2] - np.asarray(box.centre_xy_m)
     along, across = d[:, 0] * c + d[:, 1] * s, -d[:, 0] * s + d[:, 1] * c
-    return int(np.sum((np.abs(along) <= box.length_m / 2) & (np.abs(across) <= box.width_m / 2)))
+    z = pts_world[:, 2] - box.z_m
+    inside = (np.abs(along) <= box.length_m / 2) & (np.abs(across) <= box.width_m / 2)
+    return int(np.sum(inside & (z >= 0.0) & (z <= box.height_m)))
 
 
 def _date_of(ts_us: int) -> str:
@@ -848,9 +887,10 @@ def _run(argv: Sequence[str] | None) -> int:
         overwrite=args.overwrite,
     )
     print(
-        f"wrote {len(summary.sample_tokens)} samples, {summary.n_annotations} annotations, "
-        f"{summary.n_radar_files} radar files of scene {summary.scene_name} to {summary.out_dir} "
-        f"(version {summary.version}, map as {summary.location})"
+        f"wrote {len(summary.sample_tokens)} samples, {summary.n_annotations} annotations "
+        f"({summary.n_annotations_with_lidar} with lidar points), {summary.n_radar_files} radar "
+        f"files, {summary.n_lidar_points} lidar points of scene {summary.scene_name} to "
+        f"{summary.out_dir} (version {summary.version}, map as {summary.location})"
     )
     if summary.invalid_polygons:
         print(

@@ -262,12 +262,14 @@ def _collect(results: Iterable[tuple[str, dict[str, Any]]], existing: dict[str, 
 
 
 def _weights(run_dir: Path, model: str) -> dict[str, Any] | None:
-    """The weights the run evaluated for ``model`` (file name and sha256, from its run.json)."""
+    """Which model the run evaluated under the name ``model`` (from its run.json): a preset's weights
+    file and sha256, a plug-in's spec, version, arguments and source sha256."""
     try:
         prov = json.loads((run_dir / "run.json").read_text())["provenance"][model]
     except (OSError, ValueError, KeyError, TypeError):
         return None
-    return {"weights": prov.get("weights"), "sha256": prov.get("sha256"), "trained": prov.get("trained")}
+    keys = ("weights", "sha256", "trained", "spec", "kind", "version", "factory_args", "source_sha256")
+    return {k: prov.get(k) for k in keys if k in prov}  # a preset's weights, or a plug-in's identity
 
 
 def _run_args(run_dir: Path) -> dict[str, Any] | None:
