@@ -44,6 +44,7 @@ from tqdm import tqdm
 
 from bevcar.contract import CONDITIONS, MAP_CLASSES, SensorFrame, records
 from bevcar.contract.errors import FileFormatError, UsageError, run_cli
+from bevcar.contract.model import ModelError
 from bevcar.data.nuscenes import check_dataroot
 from bevcar.device import resolve_device
 from bevcar.frames import DATA_SOURCES, DEFAULT_RENDER_HW, DEFAULT_SCENARIOS, MAX_SEED, EvalFrames, eval_stream, nuscenes_split
@@ -492,7 +493,13 @@ def evaluate(args: EvalArgs, log: Callable[[str], None] = print) -> dict[str, An
     with run_locks(args):
         check_run_folder(args)  # again, now that no other process can write here
         _write_json_atomic(args.out / "run.json", {**args.identity(), "provenance": _provenance(args)})
-        _evaluate_locked(args, log)
+        try:
+            _evaluate_locked(args, log)
+        except ModelError as err:  # a model that fails mid-run (a worker that died, hung, a bad output)
+            kept = len({(r["model"], r["run"], r["frame_index"]) for r in read_records(args.out)})
+            if not kept:
+                raise
+            raise ModelError(f"{err}; the {kept} finished records are kept: rerun with --resume to go on") from err
     return summarise(args)
 
 
@@ -581,44 +588,44 @@ def _evaluate_locked(args: EvalArgs, log: Callable[[str], None]) -> None:
     # One corruption stream per run: each sees every clean frame in order (the history temporal
     # corruptions read), whether or not this shard evaluates it. Frames are shared, not copied.
     streams = {key: CorruptionStream(c, run_sev[key], seed=args.seed) for key, c in corr.items()}
-    bar = tqdm(total=args.frames, desc="frames", unit="frame", file=sys.stderr, dynamic_ncols=True)
-    history = any(c.needs_history for c in corr.values())
-    index = -1
-    for frame, target, evaluated in eval_stream(args.source, image_hw, history=history):
-        if not evaluated:  # an earlier keyframe of the scene: history of the temporal corruptions
-            for stream in streams.values():
-                stream.push(frame)
-            continue
-        index += 1
-        where = _where(frame)
-        mine = args.shard is None or index % args.shard[1] == args.shard[0]
-        recs: list[dict[str, Any]] = []
-        corrupted: dict[str, SensorFrame] = {}
-        for name, model in models.items():
-            for run in args.runs:
-                if not mine or (name, run.key, index) in done:
-                    continue
-                if run.corruption == CLEAN:
-                    f = frame
-                else:
-                    if run.key not in corrupted:  # once per frame, shared by all models
-                        corrupted[run.key] = streams[run.key](frame)
-                    f = corrupted[run.key]
-                # One inference path for every model; a BEVCar preset reuses the clean image
-                # encoding itself when a radar-only corruption leaves the images untouched.
-                probs = model.predict([f])[0]
-                acc = IoUAccumulator()
-                acc.update(probs, target, frame.condition, scene=where["scene"])
-                recs.append({
-                    "model": name, "run": run.key, "frame_index": index, "frame_id": frame.frame_id,
-                    "condition": frame.condition, **where, "sums": acc.sums(),
-                })  # fmt: skip
-        records.append(rec_path, recs)  # one fsynced write per frame: a kill loses at most this frame
-        for key, stream in streams.items():
-            if key not in corrupted:
-                stream.push(frame)  # not evaluated here: still part of the history
-        bar.update(1)
-    bar.close()
+    # closed on an error too, so the one-line error message starts a line of its own
+    with tqdm(total=args.frames, desc="frames", unit="frame", file=sys.stderr, dynamic_ncols=True) as bar:
+        history = any(c.needs_history for c in corr.values())
+        index = -1
+        for frame, target, evaluated in eval_stream(args.source, image_hw, history=history):
+            if not evaluated:  # an earlier keyframe of the scene: history of the temporal corruptions
+                for stream in streams.values():
+                    stream.push(frame)
+                continue
+            index += 1
+            where = _where(frame)
+            mine = args.shard is None or index % args.shard[1] == args.shard[0]
+            recs: list[dict[str, Any]] = []
+            corrupted: dict[str, SensorFrame] = {}
+            for name, model in models.items():
+                for run in args.runs:
+                    if not mine or (name, run.key, index) in done:
+                        continue
+                    if run.corruption == CLEAN:
+                        f = frame
+                    else:
+                        if run.key not in corrupted:  # once per frame, shared by all models
+                            corrupted[run.key] = streams[run.key](frame)
+                        f = corrupted[run.key]
+                    # One inference path for every model; a BEVCar preset reuses the clean image
+                    # encoding itself when a radar-only corruption leaves the images untouched.
+                    probs = model.predict([f])[0]
+                    acc = IoUAccumulator()
+                    acc.update(probs, target, frame.condition, scene=where["scene"])
+                    recs.append({
+                        "model": name, "run": run.key, "frame_index": index, "frame_id": frame.frame_id,
+                        "condition": frame.condition, **where, "sums": acc.sums(),
+                    })  # fmt: skip
+            records.append(rec_path, recs)  # one fsynced write per frame: a kill loses at most this frame
+            for key, stream in streams.items():
+                if key not in corrupted:
+                    stream.push(frame)  # not evaluated here: still part of the history
+            bar.update(1)
     stats = {k: sum((m.stats or {}).get(k, 0) for m in models.values()) for k in ("forwards", "image_encodes", "reused_outputs")}
     if stats["forwards"] or not args.shard:  # counts of this process (a merge that computes nothing keeps the shards')
         name = f"speed-{args.shard[0]}-of-{args.shard[1]}.json" if args.shard else "speed.json"

@@ -50,6 +50,11 @@ from bevcar.network.config import PRESETS
 #: Entry-point group through which pip-installed packages offer models.
 ENTRY_POINT_GROUP = "bevcar.models"
 
+#: ``--model-arg worker.KEY=VALUE`` sets an option of the worker (``SPEC@PYTHON``), not a factory
+#: argument: ``timeout_s`` (longest wait for a reply, default 120) and ``log`` (its log file).
+WORKER_ARG_PREFIX = "worker."
+WORKER_OPTIONS = ("timeout_s", "log")
+
 
 def entry_points() -> dict[str, str]:
     """Installed plug-ins: entry-point name -> ``module:factory``."""
@@ -96,8 +101,13 @@ def parse_model_args(pairs: Sequence[str] | None, yaml_file: str | None) -> dict
         out.update(loaded)
     for pair in pairs or ():
         key, eq, value = pair.partition("=")
-        if not eq or not key.strip().isidentifier():
+        worker_key = key.strip().startswith(WORKER_ARG_PREFIX)
+        if not eq or not (key.strip().isidentifier() or worker_key):
             raise UsageError(f"--model-arg {pair!r}: write KEY=VALUE with KEY a Python identifier")
+        if worker_key and key.strip()[len(WORKER_ARG_PREFIX) :] not in WORKER_OPTIONS:
+            raise UsageError(
+                f"--model-arg {pair!r}: the worker options are {[WORKER_ARG_PREFIX + k for k in WORKER_OPTIONS]}"
+            )
         out[key.strip()] = value
     return out
 
@@ -209,7 +219,13 @@ def _plugin(spec: str, args: Mapping[str, Any], *, kind: str) -> CheckedModel:
         raise
     except Exception as err:  # the plug-in's own failure while building: one line naming it
         raise ModelError(f"--model {spec!r}: the factory raised {type(err).__name__}: {' '.join(str(err).split())[:300]}") from err
-    check_model(model, f"--model {spec!r}")
+    try:
+        check_model(model, f"--model {spec!r}")
+    except BaseException:
+        close = getattr(model, "close", None)
+        if callable(close):
+            close()
+        raise
     target = spec.rpartition(":")[0]
     own = getattr(model, "provenance", None)
     prov: dict[str, Any] = {
@@ -256,9 +272,19 @@ def load(
     if checkpoint:
         raise UsageError(f"--checkpoint applies to BEVCar presets; pass {spec!r}'s weights as a factory argument (--model-arg)")
     target, at, python = spec.rpartition("@")
+    options = {k[len(WORKER_ARG_PREFIX) :]: args.pop(k) for k in list(args) if k.startswith(WORKER_ARG_PREFIX)}
+    if options and not (at and is_factory_spec(target)):
+        raise UsageError(f"--model-arg {WORKER_ARG_PREFIX}*: {spec!r} is not a worker model (SPEC@PYTHON)")
     if at and is_factory_spec(target):
-        worker = WorkerModel(python, target, {k: str(v) for k, v in args.items()})
-        check_model(worker, f"--model {spec!r}")
+        worker = WorkerModel(
+            python, target, {k: str(v) for k, v in args.items()},
+            timeout_s=_worker_timeout(options.get("timeout_s", 120.0)), log_path=options.get("log") or None,
+        )  # fmt: skip
+        try:
+            check_model(worker, f"--model {spec!r}")
+        except BaseException:
+            worker.close()
+            raise
         prov = {
             "spec": spec, "kind": "worker", "name": worker.name, "protocol": PROTOCOL_VERSION,
             "factory_args": _jsonable(args), "channels": list(worker.channels), "needs": worker.needs.to_json(),
@@ -274,6 +300,16 @@ def load(
         checked.spec = spec
         return checked
     return _plugin(spec, args, kind="plugin")
+
+
+def _worker_timeout(value: Any) -> float:
+    try:
+        timeout_s = float(value)
+    except (TypeError, ValueError):
+        timeout_s = float("nan")
+    if not (timeout_s > 0 and timeout_s < float("inf")):
+        raise UsageError(f"--model-arg {WORKER_ARG_PREFIX}timeout_s={value!r}: give a positive number of seconds")
+    return timeout_s
 
 
 def provenance_line(prov: Mapping[str, Any]) -> str:
