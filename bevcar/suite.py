@@ -274,6 +274,22 @@ def check_network_model(spec: EpisodeSpec) -> None:
     model.reset(0)
 
 
+def write_models(specs: list[EpisodeSpec], out_dir: Path) -> None:
+    """``models.json``: the provenance (spec, module, version, factory arguments, sha256s) of every
+    network cell's model, keyed by its label in the episode records; the loaded weights printed."""
+    models: dict[str, Any] = {}
+    for s in specs:
+        if s.perception == "network":
+            model = network_model(s.config, s.checkpoint, tuple(tuple(kv) for kv in s.model_args))
+            if model_label(model) not in models:
+                print(model.weights_line)
+            models[model_label(model)] = model.provenance
+    if models:
+        tmp = out_dir / "models.json.tmp"
+        tmp.write_text(json.dumps(models, indent=1, sort_keys=True, default=str) + "\n")
+        tmp.replace(out_dir / "models.json")
+
+
 def make_corruption(spec: EpisodeSpec, provider: PerceptionProvider) -> CorruptionStream | None:
     """The episode's corruption stream (sensor-based perception only; None when clean)."""
     if spec.corruption == "none" or not provider.needs_sensors:
@@ -623,6 +639,7 @@ def run_suite(
     """
     out_dir.mkdir(parents=True, exist_ok=True)
     with records.RunLock(out_dir):
+        write_models(specs, out_dir)
         path = out_dir / "episodes.jsonl"
         if path.exists() and not resume:
             path.unlink()

@@ -9,6 +9,7 @@ line and exit 2 before or when it first shows, never a traceback.
 
 from __future__ import annotations
 
+import hashlib
 import importlib
 import json
 import sys
@@ -188,6 +189,8 @@ def test_suite_network_cell_drives_with_a_file_plugin(plugin_dir: Path, tmp_path
     net = [r for r in recs if r["perception"] == "network"]
     assert len(net) == 2 and all(r["status"] == "ok" for r in net)
     assert "toy-bev" in (out / "summary.md").read_text()
+    prov = json.loads((out / "models.json").read_text())["toy-bev"]
+    assert prov["kind"] == "plugin" and prov["source_sha256"] == hashlib.sha256((plugin_dir / "toy_bev.py").read_bytes()).hexdigest()
 
 
 @pytest.mark.parametrize(
