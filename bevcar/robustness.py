@@ -43,7 +43,7 @@ from typing import Any
 from tqdm import tqdm
 
 from bevcar.contract import CONDITIONS, MAP_CLASSES, SensorFrame, records
-from bevcar.contract.errors import FileFormatError, UsageError, run_cli
+from bevcar.contract.errors import FileFormatError, UsageError, check_out_folder, run_cli
 from bevcar.contract.model import ModelError
 from bevcar.data.nuscenes import check_dataroot
 from bevcar.device import resolve_device
@@ -335,7 +335,7 @@ def parse_args(argv: Sequence[str] | None) -> EvalArgs:
     args = EvalArgs(
         corruptions=names, severities=sev, data=ns.data, dataroot=ns.dataroot, version=ns.version,
         split=ns.split, models=models, checkpoint=ns.checkpoint, frames=frames, seed=ns.seed,
-        out=Path(ns.out), resume=ns.resume, device=ns.device, shard=shard, scenarios=scenarios,
+        out=check_out_folder(ns.out), resume=ns.resume, device=ns.device, shard=shard, scenarios=scenarios,
         baseline=baseline, conditions=conditions, preset=ns.preset, jobs=ns.jobs, model_args=model_args,
     )  # fmt: skip
     args.runs = [RunKey(CLEAN, 0)] + runs
@@ -381,6 +381,7 @@ def check_run_folder(args: EvalArgs, *, compare: bool = True) -> None:
     out = args.out
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {str(out)!r} is a file; pass a folder")
+    records.check_owner(out, JOB)
     run_file = out / "run.json"
     rec_files = sorted(out.glob("records*.jsonl")) if out.is_dir() else []
     recs = [r for f in records.read_all(rec_files) for r in f.records]

@@ -80,7 +80,7 @@ import ray
 import yaml
 
 from bevcar.contract import records
-from bevcar.contract.errors import BoundaryError, UsageError, run_cli
+from bevcar.contract.errors import BoundaryError, UsageError, check_out_folder, run_cli
 from corruptions import get_corruption
 from corruptions.stream import CorruptionStream
 from metrics.driving import IOU_AGGREGATION, IOU_DATASET_AGGREGATION, aggregate, cell_correlations
@@ -99,6 +99,8 @@ from sim.closedloop.surrogate import SurrogatePEM
 from sim.closedloop.surrogate.profiles import resolve_profile
 
 PROG = "python -m bevcar.suite"
+#: The job that owns a suite's --out (records.RUN_FILE).
+JOB = "bevcar.suite"
 
 SUMMARY_COLUMNS: tuple[tuple[str, str], ...] = (
     ("cell", "cell"),
@@ -317,6 +319,7 @@ def run_episode(
         "condition": spec.condition,
         "cell": spec.label,
         "horizon_s": spec.duration_s,
+        "spec": spec_identity(spec),
         "backend": "highway-env" if spec.scenario.startswith(HIGHWAY_PREFIX) else "sumo",
         "status": "ok",
         "reason": "",
@@ -382,6 +385,38 @@ def run_episode(
 def _sumo_fault(env: Any) -> str:
     """'teleport: ego' when SUMO teleported the ego this step, else '' (see SumoWorld.fault_text)."""
     return env.world.fault_text() if env.is_sumo else ""
+
+
+def spec_identity(spec: EpisodeSpec) -> dict[str, Any]:
+    """Everything an episode was run with, as stored in its record (compared on --resume)."""
+    return _jsonable(asdict(spec))  # type: ignore[no-any-return]
+
+
+def check_resumable(existing: list[dict[str, Any]], specs: list[EpisodeSpec], out_dir: Path) -> None:
+    """Refuse to resume into records that this command would not have written: an episode outside
+    its episode set, or one run with other settings (another --duration-s, severity, model, ...)."""
+    expected = {_spec_key(s): s for s in specs}
+    for s in specs:
+        if s.perception != "oracle":
+            expected.setdefault(_spec_key(oracle_spec(s)), oracle_spec(s))
+    for r in existing:
+        key = episode_key(r)
+        spec = expected.get(key)
+        if spec is None:
+            raise UsageError(
+                f"--resume: {str(out_dir)!r} holds episode {key[0]} {key[1]} seed {key[2]}, which this command does "
+                "not run; resume with the run's suite, --cells and --seeds, or choose another --out"
+            )
+        mine = spec_identity(spec)
+        recorded = r.get("spec") or {  # records of older versions: what they hold
+            k: r[f] for k, f in (("duration_s", "horizon_s"), ("severity", "severity"), ("corruption", "corruption")) if f in r
+        }
+        diff = sorted(k for k in recorded if recorded.get(k) != mine.get(k))
+        if diff:
+            raise UsageError(
+                f"--resume: episode {key[0]} {key[1]} seed {key[2]} in {str(out_dir)!r} was run with other {diff} "
+                f"({', '.join(f'{k}={recorded.get(k)!r}' for k in diff)}); resume with the run's options, or choose another --out"
+            )
 
 
 def oracle_spec(spec: EpisodeSpec) -> EpisodeSpec:
@@ -507,7 +542,7 @@ def _ray_result(ref: Any, spec: EpisodeSpec) -> list[dict[str, Any]]:
         rec = {
             "scenario": spec.scenario, "seed": spec.seed, "perception": spec.perception, "model": spec.model,
             "corruption": spec.corruption, "severity": spec.severity, "condition": spec.condition,
-            "cell": spec.label, "horizon_s": spec.duration_s, "status": "failed", "reason": f"worker crashed: {type(exc).__name__}: {str(exc)[:200]}",
+            "cell": spec.label, "horizon_s": spec.duration_s, "spec": spec_identity(spec), "status": "failed", "reason": f"worker crashed: {type(exc).__name__}: {str(exc)[:200]}",
         }
         return [rec]
 
@@ -639,12 +674,20 @@ def run_suite(
     """
     out_dir.mkdir(parents=True, exist_ok=True)
     with records.RunLock(out_dir):
-        write_models(specs, out_dir)
+        records.check_owner(out_dir, JOB)
         path = out_dir / "episodes.jsonl"
         if path.exists() and not resume:
-            path.unlink()
+            if records.read(path).records:
+                raise UsageError(
+                    f"--out {str(out_dir)!r} already holds a suite run ({path.name}); pass --resume to continue it, "
+                    "or choose another --out"
+                )
+            path.unlink()  # an empty file: a run killed before its first episode
         records.repair(path)  # a torn last line from a kill: its episode is redone
         existing = records.read(path).records
+        check_resumable(existing, specs, out_dir)
+        records.write_json_atomic(out_dir / records.RUN_FILE, {"job": JOB, "format": 1})
+        write_models(specs, out_dir)
         done = {episode_key(r) for r in existing}
         refs = {**(references_m or {}), **_oracle_refs(existing)}
         pending = [s for s in specs if _spec_key(s) not in done]
@@ -718,7 +761,7 @@ def _cell_specs(cell: Any, where: str, names: list[str], seeds: list[int], args:
     if perception != "surrogate" and (v_err != 1.0 or m_err != 1.0):
         raise UsageError(f"{where}: vehicle_error / map_error degrade a surrogate; set perception: surrogate")
     duration = args.duration_s if args.duration_s is not None else extras.get("duration_s")
-    model_args = cell.get("model_args", args.model_args)
+    model_args = cell.get("model_args", args.model_args if isinstance(args.model_args, dict) else parse_model_args(args.model_arg, args.model_args))
     if not isinstance(model_args, dict) or not all(isinstance(k, str) for k in model_args):
         raise UsageError(f"{where}: model_args must be a mapping of factory argument names to values")
     iou_every = args.iou_every if args.iou_every is not None else int(extras.get("iou_every", 1))
@@ -872,6 +915,7 @@ def _parser() -> _Parser:
 
 def _check(args: argparse.Namespace) -> None:
     """Option values that argparse cannot check (raises UsageError naming the option)."""
+    check_out_folder(args.out)
     if args.perception not in ("oracle", "surrogate", "network"):
         raise UsageError(f"unknown perception {args.perception!r}; use oracle, surrogate or network")
     if args.executor not in ("inproc", "ray"):

@@ -109,7 +109,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         severity = int(args.severity)
     except ValueError:
         raise UsageError(f"--severity {args.severity!r}: give one level, 1-5") from None
-    rec = export_corrupted(Path(args.dataroot), args.version, Path(args.out), args.corruption, severity, args.seed)
+    rec = export_corrupted(Path(args.dataroot), args.version, check_out_folder(args.out), args.corruption, severity, args.seed)
     print(
         f"wrote {args.out}: {rec['corruption']}@{rec['severity']} on {rec['samples']} samples "
         f"({rec['images']} images, {rec['radar_files']} radar files changed)"

@@ -49,7 +49,7 @@ def _run(argv: Sequence[str] | None) -> int:
     if ns.cmd == "build":
         index = build_report(
             [Path(r) for r in ns.runs],
-            Path(ns.out),
+            check_out_folder(ns.out),
             qualitative=not ns.no_qualitative,
             episode=not ns.no_episode,
             mce_baseline=ns.mce_baseline,

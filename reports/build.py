@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from bevcar.contract import records
 from bevcar.contract.errors import UsageError
 from reports import ReportError
 from reports.episode import render_demo_episode, write_gif, write_strip
@@ -202,6 +203,9 @@ def _known_scenario(name: str) -> bool:
         return False
     return True
 
+#: The job that owns a report folder (records.RUN_FILE); records.JOB_OUTPUTS knows its index.html.
+REPORT_JOB = "reports"
+
 
 def build_report(
     run_dirs: Sequence[Path],
@@ -222,10 +226,12 @@ def build_report(
         found = [add_model_mce(r, mce_baseline) for r in inputs.robustness]
         if not any(found):
             raise UsageError(f"--mce-baseline {mce_baseline!r}: no robustness run holds that model")
+    records.check_owner(out, REPORT_JOB)  # never into a run folder (nor another job's)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise ReportError(f"--out {out}: cannot create it ({err.strerror})") from None
+    records.write_json_atomic(out / records.RUN_FILE, {"job": REPORT_JOB, "runs": [str(p) for p in run_dirs]})
     all_notes = list(notes)
     for warning in inputs.warnings:  # torn record lines: counted out, and said so
         print(f"reports: warning: {warning}", file=sys.stderr)

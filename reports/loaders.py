@@ -50,6 +50,8 @@ def detect_kind(path: Path) -> Kind:
     has_records = any(path.glob("records*.jsonl"))
     if (path / "summary.json").is_file() or ((path / "run.json").is_file() and has_records):
         return "robustness"
+    if records.folder_owner(path) == "reports":
+        raise ReportError(f"{path}: a report folder, not a run; pass the run folders the report is built from")
     if (path / "run.json").is_file():
         raise ReportError(
             f"{path}: robustness run without results: records*.jsonl and summary.json are missing"

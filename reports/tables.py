@@ -162,7 +162,7 @@ def conditions_table(runs: Sequence[RobustnessRun]) -> Table:
     return Table(
         cols,
         rows,
-        caption="IoU (%) by scene condition; '-' where the run held no frame of that condition.",
+        caption="IoU (%) by scene condition; n/a where the run held no frame of that condition (undefined, not 0).",
         label="tab:conditions",
     )
 

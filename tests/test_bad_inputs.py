@@ -279,7 +279,7 @@ CASES: list[Case] = [
     C("robustness-resume-foreign-records", "robustness", ["--resume", *ROB[:-1], "{in}/foreign_run"], "not python -m bevcar.robustness records"),
     C("robustness-out-holds-run", "robustness", [*ROB[:-1], "{in}/robustness_run"], "pass --resume"),
     C("robustness-resume-differs", "robustness", ["--resume", "--scenarios", "highway", "--frames", "2", "--out", "{in}/robustness_run"], "differs from the run"),
-    C("robustness-resume-other-job", "robustness", ["--resume", *ROB[:-1], "{in}/other_job_run"], "did not write"),
+    C("robustness-resume-other-job", "robustness", ["--resume", *ROB[:-1], "{in}/other_job_run"], "holds a bevcar.suite run"),
     Case("robustness-device-cuda-without-gpu", "robustness", ["--device", "cuda", *ROB], "no CUDA GPU is visible", marks=(NO_GPU,)),
     Case("train-device-cuda-without-gpu", "train", ["--device", "cuda", "--out", "{out}"], "no CUDA GPU is visible", marks=(NO_GPU,)),
     # --- python -m corruptions export ------------------------------------------------------------
@@ -343,6 +343,29 @@ CASES: list[Case] = [
     C("env-action-string", "env", [{}, "accelerate"], SPACE),
     C("env-action-none", "env", [{}, None], SPACE),
     C("env-action-dict", "env", [{}, {"accel": 1.0}], SPACE),
+    # --- one run folder, one job and one configuration; no empty --out ---------------------------
+    C("suite-rerun-without-resume", "suite", ["smoke", "--out", "{in}/suite_run"], "already holds a suite run"),
+    C("suite-into-robustness-run", "suite", ["smoke", "--out", "{in}/robustness_run"], "holds a bevcar.robustness run"),
+    C("suite-into-report", "suite", ["smoke", "--out", "{in}/report_dir"], "holds a reports run"),
+    C("suite-resume-other-duration", "suite", ["smoke", "--resume", "--duration-s", "4", "--out", "{in}/suite_8s"], "other ['duration_s']"),
+    C("suite-resume-other-severity", "suite", ["smoke", "--perception", "surrogate", "--corruption", "night", "--severity", "5", "--duration-s", "8", "--resume", "--out", "{in}/suite_night3"], "night@3 stopped_vehicle seed 1, which this command does not run"),
+    C("suite-resume-episode-outside", "suite", ["smoke", "--resume", "--duration-s", "8", "--out", "{in}/suite_outside"], "which this command does not run"),
+    C("robustness-into-suite-run", "robustness", [*ROB[:-1], "{in}/suite_run"], "holds a bevcar.suite run"),
+    C("robustness-into-report", "robustness", [*ROB[:-1], "{in}/report_dir"], "holds a reports run"),
+    C("robustness-run-json-unreadable", "robustness", [*ROB[:-1], "{in}/run_json_broken"], "holds a unreadable run.json run"),
+    C("reports-build-into-robustness-run", "reports", ["build", "{in}/suite_run", "--out", "{in}/robustness_run"], "holds a bevcar.robustness run"),
+    C("reports-build-into-suite-run", "reports", ["build", "{in}/suite_run", "--out", "{in}/suite_run"], "holds a bevcar.suite run"),
+    C("reports-build-from-report", "reports", ["build", "{in}/report_dir", "--out", "{out}"], "a report folder, not a run"),
+    C("robustness-out-empty", "robustness", [*ROB[:-1], ""], "is empty"),
+    C("suite-out-empty", "suite", ["smoke", "--out", ""], "is empty"),
+    C("train-out-empty", "train", ["--out", ""], "is empty"),
+    C("reports-build-out-empty", "reports", ["build", "{in}/suite_run", "--out", ""], "is empty"),
+    C("reports-demo-out-empty", "reports", ["demo", "--out", " "], "is empty"),
+    C("gallery-out-empty", "corruptions", ["gallery", "--out", ""], "is empty"),
+    C("export-c-out-empty", "corruptions", ["export", "--dataroot", "{in}/nusc_tables", "--version", "v1.0-sim", "--out", "", "--corruption", "snow", "--severity", "1"], "is empty"),
+    C("render-out-empty", "render", ["--scenario", "highway", "--out", ""], "empty path"),
+    C("dataset-out-empty", "dataset", ["--scenario", "highway", "--out", ""], "empty path"),
+    C("export-nuscenes-out-empty", "export_nuscenes", ["--scenario", "highway", "--frames", "1", "--out", ""], "empty path"),
 ]
 
 
@@ -393,6 +416,24 @@ def inputs(tmp_path_factory: pytest.TempPathFactory) -> Path:
     (d / "robustness_run" / "run.json").write_text(json.dumps({"job": "bevcar.robustness", "format": 2, "frames": 1}))
     rec = {"model": "tiny", "run": "clean", "frame_index": 0, "sums": {}}
     (d / "robustness_run" / "records.jsonl").write_text(json.dumps(rec) + "\n")
+    # suite runs to resume with other options, and a report folder
+    from bevcar.suite import _parser, build_specs, spec_identity  # noqa: PLC0415
+
+    def suite_dir(name: str, argv: list[str], scenario: str | None = None) -> None:
+        spec = build_specs(_parser().parse_args(["smoke", *argv, "--out", "x"]))[-1]
+        rec = {"scenario": scenario or spec.scenario, "seed": spec.seed, "perception": spec.perception, "cell": spec.label,
+               "status": "ok", "spec": spec_identity(spec)}  # fmt: skip
+        (d / name).mkdir()
+        (d / name / "episodes.jsonl").write_text(json.dumps(rec) + "\n")
+
+    suite_dir("suite_8s", ["--duration-s", "8"])
+    suite_dir("suite_night3", ["--perception", "surrogate", "--corruption", "night", "--severity", "3", "--duration-s", "8"])
+    suite_dir("suite_outside", ["--duration-s", "8"], scenario="cut_in")
+    (d / "report_dir").mkdir()
+    (d / "report_dir" / "run.json").write_text(json.dumps({"job": "reports"}))
+    (d / "report_dir" / "index.html").write_text("<html></html>")
+    (d / "run_json_broken").mkdir()
+    (d / "run_json_broken" / "run.json").write_text("{not json")
     # a nuScenes-shaped version folder (tables only) for the export's output checks
     (d / "nusc_tables" / "v1.0-sim").mkdir(parents=True)
     for table in ("scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor"):

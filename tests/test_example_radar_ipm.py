@@ -3,7 +3,11 @@ gives a known answer on a hand-made frame, and the robustness job scores only wh
 
 from __future__ import annotations
 
+import ast
 import json
+import re
+import sys
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +28,8 @@ from bevcar.models import registry
 from bevcar.robustness import main
 
 ROOT = Path(__file__).resolve().parents[1]
-SPEC = f"{ROOT / 'examples' / 'radar_ipm' / 'radar_ipm.py'}:build"
+EXAMPLE = ROOT / "examples" / "radar_ipm"
+SPEC = f"{EXAMPLE / 'radar_ipm.py'}:build"
 PREDICTED = ("drivable_area", "walkway", "vehicle")
 _F = RADAR_FIELD_INDEX
 
@@ -110,3 +115,39 @@ def test_bad_model_arg_is_one_line_and_exit_2(tmp_path: Path, capsys: pytest.Cap
     err = capsys.readouterr().err.strip()
     assert err.startswith("python -m bevcar.robustness: error:") and "\n" not in err
     assert "centre_shift_m" in err and "'abc'" in err
+
+
+#: Distribution that provides each third-party top-level module the example imports.
+_DISTRIBUTIONS = {"numpy": "numpy", "scipy": "scipy", "cv2": "opencv-python-headless"}
+
+
+def test_pyproject_declares_the_entry_point(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``pip install -e examples/radar_ipm`` installs the module and the plug-in ``radar-ipm``; the
+    declared entry point resolves to the factory, and the dependencies cover the module's imports."""
+    meta = tomllib.loads((EXAMPLE / "pyproject.toml").read_text(encoding="utf-8"))
+    assert meta["tool"]["setuptools"]["py-modules"] == ["radar_ipm"]
+    eps = meta["project"]["entry-points"][registry.ENTRY_POINT_GROUP]
+    assert eps == {"radar-ipm": "radar_ipm:build"}
+    # what an installed entry point resolves: the module importable by name (as pip installs it)
+    monkeypatch.syspath_prepend(str(EXAMPLE))
+    monkeypatch.delitem(sys.modules, "radar_ipm", raising=False)
+    try:
+        model = registry.load(eps["radar-ipm"])
+        assert (model.name, model.channels) == ("radar-ipm", PREDICTED)  # listed under its own name
+        assert model.provenance["version"] == sys.modules["radar_ipm"].__version__
+    finally:
+        sys.modules.pop("radar_ipm", None)
+    assert meta["project"]["dynamic"] == ["version"]
+    assert meta["tool"]["setuptools"]["dynamic"]["version"] == {"attr": "radar_ipm.__version__"}
+    # every third-party import is a declared dependency; the testbed is not one (no index has it)
+    tree = ast.parse((EXAMPLE / "radar_ipm.py").read_text(encoding="utf-8"))
+    tops = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    tops |= {
+        n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module and not n.level
+    }
+    testbed = {"bevcar", "metrics"}  # metrics: only the file's own CLI, _main
+    third_party = sorted(t for t in tops if t not in sys.stdlib_module_names and t not in testbed)
+    assert set(third_party) <= set(_DISTRIBUTIONS), third_party
+    declared = {re.split(r"[<>=!~ ;\[]", d, maxsplit=1)[0] for d in meta["project"]["dependencies"]}
+    assert {_DISTRIBUTIONS[t] for t in third_party} <= declared
+    assert not any(d.startswith("bevcar") for d in declared)

@@ -234,7 +234,7 @@ def test_qualitative_panels_skip_with_a_note_without_a_model_pair(tmp_path):
     run = load_robustness(ROB)
     run.results = {"tiny": run.results["tiny"]}
     path, note = qualitative_panels(run, tmp_path / "q.png")
-    assert path is None and "skipped" in note and "pair" in note
+    assert path is None and "skipped" in note and "compare two" in note
 
 
 def test_html_table_keeps_cell_text(inputs):

@@ -12,6 +12,7 @@ kinds, so callers can catch either the precise type or the kind.
 
 from __future__ import annotations
 
+import argparse
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -58,6 +59,8 @@ def check_out_folder(path: Path | str, option: str = "--out") -> Path:
 
     Nothing is created here: the caller creates the folder once every other argument passed.
     """
+    if not str(path).strip():
+        raise UsageError(f"{option} is empty; pass a folder path (it would write into the current folder)")
     p = Path(path)
     if p.exists() and not p.is_dir():
         raise UsageError(f"{option} {str(p)!r} is a file; pass a folder path (new or existing)")
@@ -67,6 +70,13 @@ def check_out_folder(path: Path | str, option: str = "--out") -> Path:
                 raise UsageError(f"{option} {str(p)!r} lies under {str(parent)!r}, which is a file")
             break
     return p
+
+
+def out_path(text: str) -> Path:
+    """argparse ``type`` of an ``--out`` folder: an empty path (the current folder) is refused."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("empty path; pass a folder (an empty --out would write into the current folder)")
+    return Path(text)
 
 
 def run_cli(prog: str, body: Callable[[], int]) -> int:

@@ -14,6 +14,9 @@ one writer, one reader, one rule for what a kill leaves behind:
   :func:`read` raises :class:`~bevcar.contract.errors.FileFormatError` naming the file and line.
 * :class:`RunLock` holds an exclusive ``flock`` on ``OUT/.lock`` for the lifetime of a run, so two
   processes never compute into the same folder (shards of one run use one lock file each).
+* **One folder, one job**: ``OUT/run.json`` names the job that owns the folder (its ``job`` key).
+  :func:`check_owner` refuses a folder that another job's run (or a job's tell-tale outputs)
+  already holds, so a suite and a robustness run can never overwrite each other's ``summary.*``.
 """
 
 from __future__ import annotations
@@ -147,6 +150,46 @@ class RunLock:
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
         self.release()
+
+
+#: The file that names a run folder's job (and, per job, its configuration).
+RUN_FILE = "run.json"
+#: Outputs that tell which job wrote a folder that has no run.json (runs of older versions).
+JOB_OUTPUTS = {"episodes.jsonl": "bevcar.suite", "records.jsonl": "bevcar.robustness", "index.html": "reports"}
+
+
+def folder_owner(folder: Path | str) -> str | None:
+    """The job that owns ``folder`` (from its run.json, else from its outputs), or None."""
+    folder = Path(folder)
+    marker = folder / RUN_FILE
+    if marker.is_file():
+        try:
+            data = json.loads(marker.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            return f"unreadable {RUN_FILE}"
+        return str(data.get("job")) if isinstance(data, dict) and data.get("job") else f"foreign {RUN_FILE}"
+    for name, job in JOB_OUTPUTS.items():
+        if (folder / name).exists():
+            return job
+    return None
+
+
+def check_owner(folder: Path | str, job: str, option: str = "--out") -> None:
+    """Refuse to write ``job``'s outputs into a folder that holds another job's run (read only)."""
+    owner = folder_owner(folder)
+    if owner is not None and owner != job:
+        raise UsageError(
+            f"{option} {str(folder)!r} holds a {owner} run; a run folder belongs to one job: "
+            "give this run its own --out"
+        )
+
+
+def write_json_atomic(path: Path | str, obj: Any) -> None:
+    """Write JSON to a temporary name and rename it: a kill never leaves a half-written file."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(obj, indent=1, sort_keys=True, default=_jsonable) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
 
 
 def _jsonable(v: Any) -> Any:

@@ -52,7 +52,7 @@ from bevcar.contract import (
     frame_from_fields,
     json_default,
 )
-from bevcar.contract.errors import FileFormatError, UsageError, check_out_folder, run_cli
+from bevcar.contract.errors import FileFormatError, UsageError, check_out_folder, out_path, run_cli
 from scenarios import Scenario
 from sim.frame_source import checked_scenario
 from sim.sensors.camera import RigJitter
@@ -299,7 +299,7 @@ def _run(argv: Sequence[str] | None) -> int:
     ap.add_argument(
         "--seed", type=int, default=0, help="base seed: SUMO reset, rig jitter, radar noise"
     )
-    ap.add_argument("--out", type=Path, required=True, help="output folder (index.json + frames/)")
+    ap.add_argument("--out", type=out_path, required=True, help="output folder (index.json + frames/)")
     ap.add_argument("--stride", type=int, default=5, help="simulation steps between written frames")
     ap.add_argument(
         "--warmup", type=int, default=10, help="simulation steps before the first frame"

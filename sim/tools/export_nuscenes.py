@@ -89,7 +89,7 @@ from bevcar.contract import (
     make_rigid,
     transform_points,
 )
-from bevcar.contract.errors import UsageError, check_out_folder, run_cli
+from bevcar.contract.errors import UsageError, check_out_folder, out_path, run_cli
 from scenarios import load_scenario
 from sim.frame_source import checked_scenario
 from sim.sensors.gt import vehicle_visibility
@@ -841,7 +841,7 @@ def _run(argv: Sequence[str] | None) -> int:
     )
     ap.add_argument("--scenario", required=True, help="scenario name or YAML path")
     ap.add_argument("--frames", type=int, required=True, help="keyframes to write")
-    ap.add_argument("--out", type=Path, required=True, help="dataroot to write")
+    ap.add_argument("--out", type=out_path, required=True, help="dataroot to write")
     ap.add_argument("--seed", type=int, default=0, help="SUMO seed and radar noise seed")
     ap.add_argument("--version", default=DEFAULT_VERSION, help="version folder name")
     ap.add_argument("--location", default=DEFAULT_LOCATION, choices=NUSCENES_LOCATIONS,

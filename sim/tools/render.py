@@ -34,7 +34,7 @@ from bevcar.contract import (
     invert_rigid,
     transform_points,
 )
-from bevcar.contract.errors import UsageError, check_out_folder, run_cli
+from bevcar.contract.errors import UsageError, check_out_folder, out_path, run_cli
 from scenarios import Scenario
 from sim.frame_source import checked_scenario, net_scenario
 from sim.sensors.camera import RigJitter
@@ -250,7 +250,7 @@ def _run(argv: Sequence[str] | None) -> int:
     )
     ap.add_argument("--steps", type=int, default=10, help="number of simulation steps to render")
     ap.add_argument("--every", type=int, default=1, help="write a PNG every K-th step")
-    ap.add_argument("--out", required=True, type=Path, help="output folder for step_XXXX.png")
+    ap.add_argument("--out", required=True, type=out_path, help="output folder for step_XXXX.png")
     ap.add_argument(
         "--seed", type=int, default=0, help="episode seed (SUMO reset, radar noise, jitter)"
     )
