@@ -22,7 +22,8 @@ same (scenario, seed) is run too (it is the EP reference and the always-shown or
 SUMO seed is the episode seed in every mode (common random numbers).
 
 This job assembles the episode: the perception provider (the network,
-:class:`bevcar.perception.NetworkProvider`, is built here because it needs torch) and, for a sensor
+any model spec, loaded here by :func:`bevcar.models.registry.load` because a preset needs torch,
+and wrapped in :class:`sim.closedloop.perception.ModelProvider`) and, for a sensor
 corruption, one :class:`corruptions.stream.CorruptionStream` per episode seeded with
 ``--corruption-seed`` (the run's corruption seed, as ``--seed`` of the open-loop sweep; the
 corruptions key their draws on frame and scene ids, which hold the episode seed). The environment

@@ -30,7 +30,7 @@ a red signal or a stop sign, a queue behind a real vehicle, real traffic at a gi
 the scenario duration, blocked. The rules and their thresholds are :mod:`sim.closedloop.rules`.
 
 Constructor options: ``perception`` ("oracle" | "surrogate" | a provider such as
-``bevcar.perception.NetworkProvider`` | a callable, with ``perception_kwargs``), ``corruption``
+``ModelProvider(bevcar.models.registry.load(spec))`` | a callable, with ``perception_kwargs``), ``corruption``
 (a :class:`corruptions.stream.CorruptionStream` the job assembled: every rendered frame passes
 through it before perception, and ``reset`` resets it), ``duration_s`` (cap the scenario
 duration; None or seconds in (0, 86400]), ``perception_every`` (perceive every k-th step and hold, e.g. 5 = the 2 Hz keyframe
