@@ -21,6 +21,11 @@ source dataset is never modified.
 Corruptions that change calibration, pose or time (``camera_extrinsic``, ``radar_time_shift``,
 ...) cannot be stored per sample in nuScenes tables, which share calibrations between samples:
 they are refused with one line. ``O/corruption.json`` records what was applied.
+
+Why a staging folder: the copy is written into ``.O.partial`` beside ``O`` and renamed to ``O``
+when complete, so a killed export never leaves a folder that a devkit would load as a finished
+(but partly clean) dataset. The rerun removes the partial copy a killed export left and starts
+again.
 """
 
 from __future__ import annotations
@@ -346,7 +351,20 @@ def check_export_args(dataroot: Path, version: str, out: Path, corruption: str, 
         raise UsageError(f"--out {str(out)!r} overlaps --dataroot; write the copy next to the dataset, not inside it")
     if out.is_dir() and any(out.iterdir()):
         raise UsageError(f"--out {str(out)!r} is not empty; pass a new or empty folder")
+    staging = staging_folder(out)
+    if staging.exists() and not (staging / PARTIAL_MARKER).is_file():
+        raise UsageError(f"{str(staging)!r} (the export's staging folder) exists and is not a partial export; move it away")
     return c
+
+
+#: Written first into the staging folder: what makes a leftover folder safe to remove.
+PARTIAL_MARKER = ".partial-export.json"
+
+
+def staging_folder(out: Path) -> Path:
+    """Where the copy is written before it is renamed to ``out`` (same folder: same file system)."""
+    out = Path(os.path.abspath(out))
+    return out.parent / f".{out.name}.partial"
 
 
 def export_corrupted(
@@ -364,6 +382,12 @@ def export_corrupted(
     scene0, tokens0 = next((s, t) for s, t in scenes if t)
     first, _ = read_sample(tables, tokens0[0], scene0)
     _check_unstorable(first, c(first, severity, seed=seed), c.name)
+    final_root, dst_root = dst_root, staging_folder(dst_root)
+    if dst_root.exists():  # left by a killed export (check_export_args saw its marker)
+        log(f"removing the partial copy a killed export left in {dst_root}")
+        shutil.rmtree(dst_root)
+    dst_root.mkdir(parents=True)
+    (dst_root / PARTIAL_MARKER).write_text(json.dumps({"out": str(final_root), "pid": os.getpid()}) + "\n")
     n_files = link_tree(root, dst_root)
 
     def dst_of(path: Path) -> Path:
@@ -387,4 +411,8 @@ def export_corrupted(
         "source_dataroot": str(root.resolve()), "version": version, "files": n_files, **counts,
     }  # fmt: skip
     (dst_root / "corruption.json").write_text(json.dumps(record, indent=1) + "\n")
+    (dst_root / PARTIAL_MARKER).unlink()
+    if final_root.is_dir():
+        final_root.rmdir()  # empty (checked up front): the complete copy takes its place
+    os.replace(dst_root, final_root)
     return record

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import hashlib
 import os
 import subprocess
@@ -460,3 +461,38 @@ def test_export_refuses_bad_arguments_before_writing(sim_dataset: Path, tmp_path
         err = capsys.readouterr().err
         assert fragment in err and err.count("\n") == 1
         assert not out.exists()
+
+
+def test_a_killed_export_leaves_nothing_that_looks_finished_and_the_rerun_completes(
+    sim_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The copy is staged beside --out and renamed when complete: killed after its first sample,
+    --out does not exist (no devkit can load half a copy); the rerun removes the partial copy and
+    writes what an uninterrupted export writes."""
+    import corruptions.export as export
+
+    argv = ["export", "--dataroot", str(sim_dataset), "--version", "v1.0-sim", "--corruption", "low_light", "--severity", "2"]
+    ref = tmp_path / "ref"
+    assert main([*argv, "--out", str(ref)]) == 0
+    out = tmp_path / "copy"
+    real, calls = export.write_sample, []
+
+    def killed_after_one(*args: object, **kwargs: object) -> dict[str, int]:
+        if calls:
+            raise KeyboardInterrupt  # the kill arrives while the second sample is written
+        calls.append(1)
+        return real(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(export, "write_sample", killed_after_one)
+    with pytest.raises(KeyboardInterrupt):
+        main([*argv, "--out", str(out)])
+    monkeypatch.setattr(export, "write_sample", real)
+    staging = export.staging_folder(out)
+    assert not out.exists() and (staging / export.PARTIAL_MARKER).is_file()
+    capsys.readouterr()
+    assert main([*argv, "--out", str(out)]) == 0
+    assert "removing the partial copy" in capsys.readouterr().out
+    assert not staging.exists()
+    got, want = _files(out), _files(ref)
+    meta_got, meta_want = (json.loads(d.pop("corruption.json")) for d in (got, want))
+    assert got == want and meta_got == meta_want
