@@ -409,6 +409,16 @@ def check_run_folder(args: EvalArgs, *, compare: bool = True) -> None:
     if old_identity != mine:
         diff = sorted(k for k in old_identity.keys() | mine.keys() if old_identity.get(k) != mine.get(k))
         raise UsageError(f"this command differs from the run in {str(out)!r} in {diff}")
+    runs = {r.key for r in args.runs}
+    outside = next(
+        (r for r in recs if not (0 <= int(r["frame_index"]) < args.frames and r["run"] in runs and r["model"] in args.loaded)),
+        None,
+    )  # e.g. appended by hand or by another version: refused, never counted
+    if outside is not None:
+        raise UsageError(
+            f"--out {str(out)!r} holds a record outside this run (model {outside['model']!r}, run {outside['run']!r}, "
+            f"frame {outside['frame_index']} of {args.frames}); remove it or choose another --out"
+        )
 
 
 def check_out_writable(out: Path) -> None:

@@ -119,6 +119,22 @@ def test_resume_redoes_a_torn_last_record(reference_run: Path, tmp_path: Path) -
     assert summary["complete"] and summary["results"] == _results(reference_run)
 
 
+@pytest.mark.parametrize(
+    ("field", "value"), [("frame_index", 7), ("frame_index", -1), ("run", "fog@3"), ("model", "tiny-camera-only")]
+)
+def test_resume_refuses_a_record_outside_the_run(reference_run: Path, tmp_path: Path, field: str, value: object) -> None:
+    """A record for a frame, run or model the run does not hold is refused, never counted."""
+    for name in ("run.json", "records.jsonl"):
+        shutil.copy(reference_run / name, tmp_path / name)
+    records = tmp_path / "records.jsonl"
+    extra = {**json.loads(records.read_text().splitlines()[0]), field: value}
+    before = records.read_text() + json.dumps(extra) + "\n"
+    records.write_text(before)
+    res = subprocess.run(_cli(tmp_path, "--resume"), capture_output=True, text=True, check=False)
+    assert res.returncode == 2 and "outside this run" in res.stderr and res.stderr.count("\n") == 1, res.stderr
+    assert records.read_text() == before and not (tmp_path / "summary.json").exists()
+
+
 def test_two_shards_merge_to_the_same_summary(reference_run: Path, tmp_path: Path) -> None:
     procs = [subprocess.Popen(_cli(tmp_path, "--shard", f"{k}/2"), stdout=subprocess.DEVNULL) for k in (0, 1)]
     assert [p.wait() for p in procs] == [0, 0]
