@@ -742,6 +742,19 @@ def _suite_extras(suite: str) -> dict[str, Any]:
     return {k: data[k] for k in ("cells", "duration_s", "iou_every") if k in data} if isinstance(data, dict) else {}
 
 
+def _int_in(value: Any, what: str, lo: int, hi: int) -> int:
+    """``value`` as an int in [lo, hi], else a UsageError naming ``what`` (YAML gives any type)."""
+    if isinstance(value, bool) or not isinstance(value, int | str):
+        raise UsageError(f"{what} must be an integer in {lo}..{hi}, got {value!r}")
+    try:
+        n = int(value)
+    except ValueError:
+        raise UsageError(f"{what} must be an integer in {lo}..{hi}, got {value!r}") from None
+    if not lo <= n <= hi:
+        raise UsageError(f"{what} must be in {lo}..{hi}, got {n}")
+    return n
+
+
 def _cell_specs(cell: Any, where: str, names: list[str], seeds: list[int], args: argparse.Namespace, extras: dict[str, Any]) -> list[EpisodeSpec]:
     """The episodes of one sweep cell (raises UsageError naming the cell and the bad key)."""
     if not isinstance(cell, dict):
@@ -753,7 +766,15 @@ def _cell_specs(cell: Any, where: str, names: list[str], seeds: list[int], args:
         raise UsageError(f"{where}: every cell needs a 'name' (its row label and resume key)")
     perception = str(cell.get("perception", "oracle"))
     corruption = str(cell.get("corruption", "none"))
-    severity = int(cell.get("severity", 0 if corruption == "none" else 3))
+    if perception == "oracle" and (corruption != "none" or "severity" in cell):
+        raise UsageError(
+            f"{where}: an oracle cell reads the ground truth, so corruption / severity would do nothing; "
+            "remove them or set perception: surrogate or network"
+        )
+    if corruption == "none" and "severity" in cell:
+        raise UsageError(f"{where}: severity without a corruption would do nothing; add corruption: NAME or remove it")
+    severity = _int_in(cell.get("severity", 0 if corruption == "none" else 3), f"{where}: severity", 1 if corruption != "none" else 0, 5)
+    perception_every = _int_in(cell.get("perception_every", args.perception_every), f"{where}: perception_every", 1, 1000)
     condition = str(cell.get("condition", SURROGATE_CONDITIONS.get(corruption, "day") if perception == "surrogate" else "day"))
     try:
         v_err, m_err = float(cell.get("vehicle_error", 1.0)), float(cell.get("map_error", 1.0))
@@ -762,15 +783,23 @@ def _cell_specs(cell: Any, where: str, names: list[str], seeds: list[int], args:
     if perception != "surrogate" and (v_err != 1.0 or m_err != 1.0):
         raise UsageError(f"{where}: vehicle_error / map_error degrade a surrogate; set perception: surrogate")
     duration = args.duration_s if args.duration_s is not None else extras.get("duration_s")
+    if duration is not None:
+        try:
+            duration = float(duration)
+        except (TypeError, ValueError):
+            duration = math.nan
+        if not 0.0 < duration <= 86400.0:  # NaN fails too
+            what = "--duration-s" if args.duration_s is not None else f"suite {args.suite!r}: duration_s"
+            raise UsageError(f"{what} must be seconds in (0, 86400], got {args.duration_s if args.duration_s is not None else extras['duration_s']!r}")
     model_args = cell.get("model_args", args.model_args if isinstance(args.model_args, dict) else parse_model_args(args.model_arg, args.model_args))
     if not isinstance(model_args, dict) or not all(isinstance(k, str) for k in model_args):
         raise UsageError(f"{where}: model_args must be a mapping of factory argument names to values")
-    iou_every = args.iou_every if args.iou_every is not None else int(extras.get("iou_every", 1))
+    iou_every = args.iou_every if args.iou_every is not None else _int_in(extras.get("iou_every", 1), f"suite {args.suite!r}: iou_every", 1, 100000)
     return [
         EpisodeSpec(
             n, int(seed), perception, corruption, severity if corruption != "none" else 0, condition,
             str(cell.get("profile", "bevcar")), str(cell.get("model", args.model)), cell.get("checkpoint", args.checkpoint),
-            None if duration is None else float(duration), perception_every=int(cell.get("perception_every", args.perception_every)),
+            None if duration is None else float(duration), perception_every=perception_every,
             corruption_seed=args.corruption_seed, cell=str(cell["name"]), vehicle_error=v_err, map_error=m_err,
             profiles_file=cell.get("profiles", args.profiles),
             iou_every=iou_every, model_args=tuple(sorted(model_args.items())),
@@ -859,10 +888,15 @@ def build_specs(args: argparse.Namespace) -> list[EpisodeSpec]:
         corruption = args.corruption or "none"
         severity = int(args.severity) if corruption != "none" else 0
         condition = SURROGATE_CONDITIONS.get(corruption, "day") if args.perception == "surrogate" else "day"
-        if args.perception == "oracle":
-            corruption, severity = "none", 0
-        cell = {"name": "", "perception": args.perception, "corruption": corruption, "severity": severity, "condition": condition,
+        if args.perception == "oracle" and corruption != "none":
+            raise UsageError(
+                f"--corruption {corruption} does nothing with --perception oracle (it reads the ground truth); "
+                "use --perception surrogate or network (the oracle reference cell is added)"
+            )
+        cell = {"name": "", "perception": args.perception, "corruption": corruption, "condition": condition,
                 "profile": args.profile, "vehicle_error": args.degrade[0], "map_error": args.degrade[1]}
+        if corruption != "none":
+            cell["severity"] = severity
         specs = _cell_specs(cell, "command line", names, seeds, args, extras)
         specs = [replace(s, cell="") for s in specs]
         if args.perception != "oracle":

@@ -356,6 +356,17 @@ CASES: list[Case] = [
     C("reports-build-into-robustness-run", "reports", ["build", "{in}/suite_run", "--out", "{in}/robustness_run"], "holds a bevcar.robustness run"),
     C("reports-build-into-suite-run", "reports", ["build", "{in}/suite_run", "--out", "{in}/suite_run"], "holds a bevcar.suite run"),
     C("reports-build-from-report", "reports", ["build", "{in}/report_dir", "--out", "{out}"], "a report folder, not a run"),
+    C("suite-cell-severity-7", "suite", ["{in}/cell_sev7.yaml", "--out", "{out}"], "severity must be in 1..5, got 7"),
+    C("suite-cell-severity-text", "suite", ["{in}/cell_sev_text.yaml", "--out", "{out}"], "severity must be an integer in 1..5, got 'high'"),
+    C("suite-cell-oracle-corruption", "suite", ["{in}/cell_oracle_corrupt.yaml", "--out", "{out}"], "an oracle cell reads the ground truth"),
+    C("suite-cell-severity-alone", "suite", ["{in}/cell_sev_alone.yaml", "--out", "{out}"], "severity without a corruption"),
+    C("suite-cell-unknown-model", "suite", ["{in}/cell_model_nope.yaml", "--out", "{out}"], "--model 'nope' is unknown"),
+    C("suite-cell-missing-checkpoint", "suite", ["{in}/cell_ckpt_missing.yaml", "--out", "{out}"], "does not exist"),
+    C("suite-cell-perception-every-0", "suite", ["{in}/cell_every0.yaml", "--out", "{out}"], "perception_every must be in 1..1000"),
+    C("suite-iou-every-0", "suite", ["{in}/iou_every0.yaml", "--out", "{out}"], "iou_every must be in 1..100000, got 0"),
+    C("suite-duration-nan", "suite", ["{in}/duration_nan.yaml", "--out", "{out}"], "duration_s must be seconds in (0, 86400], got nan"),
+    C("suite-duration-negative", "suite", ["smoke", "--duration-s", "-3", "--out", "{out}"], "--duration-s must be seconds"),
+    C("suite-oracle-with-corruption", "suite", ["smoke", "--corruption", "night", "--out", "{out}"], "does nothing with --perception oracle"),
     C("robustness-out-empty", "robustness", [*ROB[:-1], ""], "is empty"),
     C("suite-out-empty", "suite", ["smoke", "--out", ""], "is empty"),
     C("train-out-empty", "train", ["--out", ""], "is empty"),
@@ -416,6 +427,20 @@ def inputs(tmp_path_factory: pytest.TempPathFactory) -> Path:
     (d / "robustness_run" / "run.json").write_text(json.dumps({"job": "bevcar.robustness", "format": 2, "frames": 1}))
     rec = {"model": "tiny", "run": "clean", "frame_index": 0, "sums": {}}
     (d / "robustness_run" / "records.jsonl").write_text(json.dumps(rec) + "\n")
+    # sweep suites with one bad cell
+    head = "name: t\nscenarios: [highway]\nseeds: [0]\nduration_s: 2\n"
+    for name, cell in {
+        "cell_sev7": "{name: a, perception: surrogate, corruption: night, severity: 7}",
+        "cell_sev_text": "{name: a, perception: surrogate, corruption: night, severity: high}",
+        "cell_oracle_corrupt": "{name: a, perception: oracle, corruption: nope}",
+        "cell_sev_alone": "{name: a, perception: surrogate, severity: 3}",
+        "cell_model_nope": "{name: a, perception: network, model: nope}",
+        "cell_ckpt_missing": "{name: a, perception: network, model: tiny, checkpoint: missing.pt}",
+        "cell_every0": "{name: a, perception: surrogate, perception_every: 0}",
+    }.items():
+        (d / f"{name}.yaml").write_text(f"{head}cells:\n  - {cell}\n")
+    (d / "iou_every0.yaml").write_text("name: t\nscenarios: [highway]\nseeds: [0]\niou_every: 0\n")
+    (d / "duration_nan.yaml").write_text("name: t\nscenarios: [highway]\nseeds: [0]\nduration_s: .nan\ncells:\n  - {name: o}\n")
     # suite runs to resume with other options, and a report folder
     from bevcar.suite import _parser, build_specs, spec_identity  # noqa: PLC0415
 
