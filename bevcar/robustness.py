@@ -43,7 +43,7 @@ from typing import Any
 from tqdm import tqdm
 
 from bevcar.contract import CONDITIONS, MAP_CLASSES, SensorFrame, records
-from bevcar.contract.errors import FileFormatError, UsageError, check_out_folder, run_cli
+from bevcar.contract.errors import FileFormatError, UsageError, check_jobs, check_out_folder, run_cli
 from bevcar.contract.model import ModelError
 from bevcar.data.nuscenes import check_dataroot
 from bevcar.device import resolve_device
@@ -324,8 +324,7 @@ def parse_args(argv: Sequence[str] | None) -> EvalArgs:
     scenarios = _scenarios(ns)
     frames = _frames(ns)
     shard = _shard(ns)
-    if ns.jobs < 1:
-        raise UsageError(f"--jobs {ns.jobs}: use 1 or more worker processes")
+    check_jobs(ns.jobs)
     if ns.jobs > 1 and shard is not None:
         raise UsageError("--jobs shards the run itself; drop --shard (or RANK/WORLD_SIZE), or use --jobs 1")
     baseline = Path(ns.baseline) if ns.baseline else None

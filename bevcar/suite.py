@@ -81,7 +81,7 @@ import ray
 import yaml
 
 from bevcar.contract import records
-from bevcar.contract.errors import BoundaryError, UsageError, check_out_folder, run_cli
+from bevcar.contract.errors import BoundaryError, UsageError, check_jobs, check_out_folder, run_cli
 from corruptions import get_corruption
 from corruptions.stream import CorruptionStream
 from metrics.driving import IOU_AGGREGATION, IOU_DATASET_AGGREGATION, aggregate, cell_correlations
@@ -951,6 +951,8 @@ def _parser() -> _Parser:
 def _check(args: argparse.Namespace) -> None:
     """Option values that argparse cannot check (raises UsageError naming the option)."""
     check_out_folder(args.out)
+    if args.executor == "ray" and args.address is None:  # on this machine: one SUMO process per worker
+        check_jobs(args.workers, "--workers")
     if args.perception not in ("oracle", "surrogate", "network"):
         raise UsageError(f"unknown perception {args.perception!r}; use oracle, surrogate or network")
     if args.executor not in ("inproc", "ray"):

@@ -126,6 +126,7 @@ def check_args(args: argparse.Namespace) -> None:
         if value < low:
             raise UsageError(f"{opt} must be >= {low}, got {value}")
     resolve_device(args.device)
+    check_launch(os.environ)
     out = check_out_folder(args.out)
     if args.export:
         return  # --export reads --out's checkpoint (export_shipped names a missing one)
@@ -379,6 +380,30 @@ def check_same_focal(latest: Path, saved: dict[str, list[float]] | None, now: di
                 f"--map-focal-{key} now gives {','.join(f'{v:g}' for v in now[key])}; "
                 f"pass --map-focal-{key} {values} to continue the run as it was"
             )
+
+
+#: What torchrun (and torch.distributed.launch) sets besides WORLD_SIZE and RANK.
+LAUNCH_VARS = ("MASTER_ADDR", "MASTER_PORT")
+
+
+def check_launch(env: Any) -> None:
+    """Refuse distributed-launch variables that no distributed launch set (a stale shell export
+    would otherwise hang in init_process_group or fail with a TypeError)."""
+    dist = {k: env[k] for k in ("WORLD_SIZE", "RANK", "LOCAL_RANK") if k in env}
+    if not dist:
+        return
+    try:
+        world, rank = int(dist.get("WORLD_SIZE", "1")), int(dist.get("RANK", "0"))
+    except ValueError:
+        raise UsageError(f"distributed-launch variables {dist} must be integers; unset them, or start with torchrun") from None
+    if world < 1 or not 0 <= rank < world:
+        raise UsageError(f"RANK={rank} WORLD_SIZE={world}: RANK must be in 0..WORLD_SIZE-1; unset them, or start with torchrun")
+    missing = [k for k in LAUNCH_VARS if not env.get(k)]
+    if world > 1 and missing:
+        raise UsageError(
+            f"WORLD_SIZE={world} is set but {missing} are not: this is not a distributed launch; start with "
+            "torchrun --nproc-per-node N -m bevcar.train ..., or unset WORLD_SIZE and RANK"
+        )
 
 
 def train(args: argparse.Namespace) -> dict[str, Any]:

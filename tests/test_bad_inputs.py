@@ -367,6 +367,8 @@ CASES: list[Case] = [
     C("suite-duration-nan", "suite", ["{in}/duration_nan.yaml", "--out", "{out}"], "duration_s must be seconds in (0, 86400], got nan"),
     C("suite-duration-negative", "suite", ["smoke", "--duration-s", "-3", "--out", "{out}"], "--duration-s must be seconds"),
     C("suite-oracle-with-corruption", "suite", ["smoke", "--corruption", "night", "--out", "{out}"], "does nothing with --perception oracle"),
+    C("robustness-jobs-too-many", "robustness", ["--jobs", "4096", *ROB], "more than the"),
+    C("suite-workers-too-many", "suite", ["smoke", "--executor", "ray", "--workers", "4096", "--out", "{out}"], "more than the"),
     C("robustness-out-empty", "robustness", [*ROB[:-1], ""], "is empty"),
     C("suite-out-empty", "suite", ["smoke", "--out", ""], "is empty"),
     C("train-out-empty", "train", ["--out", ""], "is empty"),
@@ -509,6 +511,25 @@ def test_bad_input(case: Case, inputs: Path, tmp_path: Path, capsys: pytest.Capt
     assert case.fragment in error_lines[0], error_lines[0]
     assert captured.out == "", f"stdout on a bad input: {captured.out!r}"
     assert not out.exists(), f"{out} was created although the input was refused"
+
+
+@pytest.mark.parametrize(
+    ("env", "fragment"),
+    [
+        ({"WORLD_SIZE": "2", "RANK": "0"}, "this is not a distributed launch"),
+        ({"WORLD_SIZE": "two"}, "must be integers"),
+        ({"WORLD_SIZE": "2", "RANK": "5", "MASTER_ADDR": "localhost", "MASTER_PORT": "29500"}, "RANK must be in 0..WORLD_SIZE-1"),
+    ],
+)
+def test_distributed_variables_without_a_launch(
+    env: dict[str, str], fragment: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    assert train_main(["--steps", "1", "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and fragment in err, err
+    assert not (tmp_path / "out").exists()
 
 
 def test_nan_action_leaves_the_ego_as_it_was() -> None:

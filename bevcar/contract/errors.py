@@ -13,6 +13,7 @@ kinds, so callers can catch either the precise type or the kind.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -70,6 +71,24 @@ def check_out_folder(path: Path | str, option: str = "--out") -> Path:
                 raise UsageError(f"{option} {str(p)!r} lies under {str(parent)!r}, which is a file")
             break
     return p
+
+
+def usable_cores() -> int:
+    """Cores this process may run on (its CPU affinity, else the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def check_jobs(jobs: int, option: str = "--jobs") -> int:
+    """Refuse a process count below 1 or above the usable cores (more only thrash and swap)."""
+    cores = usable_cores()
+    if jobs < 1:
+        raise UsageError(f"{option} {jobs}: use 1 or more worker processes")
+    if jobs > cores:
+        raise UsageError(f"{option} {jobs} is more than the {cores} cores this machine gives the run; use at most {option} {cores}")
+    return jobs
 
 
 def out_path(text: str) -> Path:

@@ -29,7 +29,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
-from bevcar.contract.errors import BoundaryError, ConfigError, UsageError, run_cli
+from bevcar.contract.errors import BoundaryError, ConfigError, UsageError, check_jobs, run_cli
 from sim.closedloop.surrogate.fit import (
     FIT_SCENARIOS,
     FIT_SEED,
@@ -131,6 +131,7 @@ def _check_fit_args(args: argparse.Namespace) -> None:
     for opt in ("episodes", "frames_per_episode", "repeats", "iters", "jobs"):
         if getattr(args, opt) < 1:
             raise UsageError(f"--{opt.replace('_', '-')} must be >= 1")
+    check_jobs(args.jobs)
     if args.validate_episodes < 0:
         raise UsageError("--validate-episodes must be >= 0")
     if not _csv(args.scenarios):
