@@ -84,7 +84,8 @@ def iou_table(runs: Sequence[RobustnessRun]) -> Table:
         cols,
         rows,
         caption="BEV IoU (%) clean and per corruption x severity. "
-        "map mIoU: mean over all 7 classes; "
+        "map mIoU: mean over the defined classes (n/a, never 0: a class the model does not predict, "
+        "or with no true and no predicted cell in the evaluated frames); "
         "mIoU (official): mean over classes with non-zero IoU.",
         label="tab:iou",
     )
