@@ -439,6 +439,9 @@ def prepare(args: EvalArgs, log: Callable[[str], None] = print) -> None:
     args.device = _device(args)
     args.baseline_results = load_baseline(args)
     check_run_folder(args, compare=False)
+    if args.out.is_dir():  # a run in progress there is refused now, not after the models loaded
+        with run_locks(args):
+            pass
     for spec in args.models:
         model = registry.load(spec, args.model_args, device=args.device, checkpoint=args.checkpoint, seed=args.seed)
         if model.name in args.loaded:

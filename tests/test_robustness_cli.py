@@ -212,8 +212,13 @@ def test_camera_only_model_reuses_its_clean_output_under_radar_corruptions(tmp_p
         assert sums[("night@3", i)] != sums[("clean", i)]
 
 
-def test_second_process_on_the_same_out_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_second_process_on_the_same_out_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
     out = tmp_path / "locked"
+
+    def no_load(*args: object, **kwargs: object) -> None:
+        raise AssertionError("the model was loaded before the lock was checked")
+
+    monkeypatch.setattr("bevcar.models.registry.load", no_load)
     with records.RunLock(out):  # another process computing into --out
         assert main([*ARGS, "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
