@@ -369,6 +369,12 @@ CASES: list[Case] = [
     C("suite-oracle-with-corruption", "suite", ["smoke", "--corruption", "night", "--out", "{out}"], "does nothing with --perception oracle"),
     C("robustness-jobs-too-many", "robustness", ["--jobs", "4096", *ROB], "more than the"),
     C("suite-workers-too-many", "suite", ["smoke", "--executor", "ray", "--workers", "4096", "--out", "{out}"], "more than the"),
+    C("robustness-out-dangling-link", "robustness", [*ROB[:-1], "{in}/dangling"], "is a dangling symbolic link"),
+    C("robustness-out-link-loop", "robustness", [*ROB[:-1], "{in}/loop_a/run"], "is a symbolic link loop"),
+    C("robustness-out-name-too-long", "robustness", [*ROB[:-1], "{in}/" + "n" * 300], "file systems allow 255"),
+    C("suite-out-dangling-link", "suite", ["smoke", "--out", "{in}/dangling"], "is a dangling symbolic link"),
+    C("train-out-link-loop", "train", ["--out", "{in}/loop_a"], "is a symbolic link loop"),
+    C("reports-out-name-too-long", "reports", ["build", "{in}/suite_run", "--out", "{in}/" + "n" * 300], "file systems allow 255"),
     C("robustness-out-empty", "robustness", [*ROB[:-1], ""], "is empty"),
     C("suite-out-empty", "suite", ["smoke", "--out", ""], "is empty"),
     C("train-out-empty", "train", ["--out", ""], "is empty"),
@@ -429,6 +435,10 @@ def inputs(tmp_path_factory: pytest.TempPathFactory) -> Path:
     (d / "robustness_run" / "run.json").write_text(json.dumps({"job": "bevcar.robustness", "format": 2, "frames": 1}))
     rec = {"model": "tiny", "run": "clean", "frame_index": 0, "sums": {}}
     (d / "robustness_run" / "records.jsonl").write_text(json.dumps(rec) + "\n")
+    # links: dangling, and a loop
+    (d / "dangling").symlink_to(d / "nowhere")
+    (d / "loop_a").symlink_to(d / "loop_b")
+    (d / "loop_b").symlink_to(d / "loop_a")
     # sweep suites with one bad cell
     head = "name: t\nscenarios: [highway]\nseeds: [0]\nduration_s: 2\n"
     for name, cell in {

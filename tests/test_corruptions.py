@@ -484,8 +484,8 @@ def test_a_killed_export_leaves_nothing_that_looks_finished_and_the_rerun_comple
         return real(*args, **kwargs)  # type: ignore[arg-type]
 
     monkeypatch.setattr(export, "write_sample", killed_after_one)
-    with pytest.raises(KeyboardInterrupt):
-        main([*argv, "--out", str(out)])
+    assert main([*argv, "--out", str(out)]) == 130  # one line, no traceback
+    assert "interrupted (SIGINT)" in capsys.readouterr().err
     monkeypatch.setattr(export, "write_sample", real)
     staging = export.staging_folder(out)
     assert not out.exists() and (staging / export.PARTIAL_MARKER).is_file()

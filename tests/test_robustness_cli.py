@@ -79,8 +79,9 @@ def test_same_seed_same_numbers(reference_run: Path, tmp_path: Path) -> None:
     assert _results(tmp_path) == _results(reference_run)
 
 
-def test_resume_after_kill_gives_same_summary(reference_run: Path, tmp_path: Path) -> None:
-    proc = subprocess.Popen(_cli(tmp_path), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
+def test_resume_after_kill_gives_same_summary(reference_run: Path, tmp_path: Path, sig: int) -> None:
+    proc = subprocess.Popen(_cli(tmp_path), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     records = tmp_path / "records.jsonl"
     deadline = time.time() + 240
     while time.time() < deadline and proc.poll() is None:
@@ -88,8 +89,11 @@ def test_resume_after_kill_gives_same_summary(reference_run: Path, tmp_path: Pat
             break
         time.sleep(0.2)
     assert proc.poll() is None, "run finished before it could be killed; use more frames"
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    os.kill(proc.pid, sig)
+    _, err = proc.communicate()
+    if sig == signal.SIGINT:  # Ctrl-C: one line, no traceback, exit 130
+        assert proc.returncode == 130 and "Traceback" not in err, err
+        assert [ln for ln in err.splitlines() if "interrupted (SIGINT)" in ln], err
     n_before = records.read_text().count("\n")
     assert 3 <= n_before < 6
     _run(tmp_path, "--resume")

@@ -13,6 +13,7 @@ kinds, so callers can catch either the precise type or the kind.
 from __future__ import annotations
 
 import argparse
+import errno
 import os
 import sys
 from collections.abc import Callable
@@ -55,6 +56,12 @@ def one_line(message: str) -> str:
     return "; ".join(p for p in parts if p and set(p) != {"^"})
 
 
+#: Longest file name (one path component) common file systems allow.
+NAME_MAX_BYTES = 255
+#: Exit status after SIGINT (128 + 2, as shells report it).
+EXIT_INTERRUPTED = 130
+
+
 def check_out_folder(path: Path | str, option: str = "--out") -> Path:
     """Refuse an output path that cannot become a folder, before anything is written.
 
@@ -63,13 +70,26 @@ def check_out_folder(path: Path | str, option: str = "--out") -> Path:
     if not str(path).strip():
         raise UsageError(f"{option} is empty; pass a folder path (it would write into the current folder)")
     p = Path(path)
-    if p.exists() and not p.is_dir():
-        raise UsageError(f"{option} {str(p)!r} is a file; pass a folder path (new or existing)")
-    for parent in p.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise UsageError(f"{option} {str(p)!r} lies under {str(parent)!r}, which is a file")
-            break
+    long = next((part for part in p.parts if len(part.encode()) > NAME_MAX_BYTES), None)
+    if long is not None:
+        raise UsageError(f"{option}: the name {long[:40]!r}... is {len(long.encode())} bytes; file systems allow {NAME_MAX_BYTES}")
+    for here in (p, *p.parents):
+        try:
+            os.stat(here)  # follows links: ELOOP, or ENOENT for a dangling one
+        except FileNotFoundError:
+            if here.is_symlink():
+                raise UsageError(f"{option} {str(p)!r}: {str(here)!r} is a dangling symbolic link (to {os.readlink(here)!r})") from None
+            continue
+        except OSError as err:
+            if err.errno == errno.ELOOP:
+                raise UsageError(f"{option} {str(p)!r}: {str(here)!r} is a symbolic link loop") from None
+            raise UsageError(f"{option} {str(p)!r}: {str(here)!r} cannot be read ({err.strerror})") from None
+        if not here.is_dir():
+            where = "is a file" if here == p else f"lies under {str(here)!r}, which is a file"
+            raise UsageError(f"{option} {str(p)!r} {where}; pass a folder path (new or existing)")
+        if not os.access(here, os.W_OK | os.X_OK):
+            raise UsageError(f"{option} {str(p)!r}: {str(here)!r} is not writable; pass a folder you can write to")
+        break  # the first existing folder decides
     return p
 
 
@@ -99,9 +119,13 @@ def out_path(text: str) -> Path:
 
 
 def run_cli(prog: str, body: Callable[[], int]) -> int:
-    """Run a CLI body; a :class:`BoundaryError` becomes ``prog: error: message`` and exit 2."""
+    """Run a CLI body; a :class:`BoundaryError` becomes ``prog: error: message`` and exit 2, an
+    interrupt (Ctrl-C, SIGINT) one line and exit 130 (finished records are already on disk)."""
     try:
         return body()
     except BoundaryError as err:
         print(f"{prog}: error: {one_line(str(err))}", file=sys.stderr)
         return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"\n{prog}: interrupted (SIGINT); finished work is kept: rerun the command (with --resume where it has one)", file=sys.stderr)
+        return EXIT_INTERRUPTED
