@@ -382,6 +382,28 @@ def check_same_focal(latest: Path, saved: dict[str, list[float]] | None, now: di
             )
 
 
+#: Options a resumed run must keep: the optimizer, its schedule and the data stream continue from
+#: the checkpoint, so a new value would be ignored (the learning rate) or change the run midway.
+RESUME_SAME = (
+    "data", "dataroot", "version", "split", "scenarios", "procedural_networks", "conditions", "steps",
+    "batch_size", "grad_acc", "lr", "weight_decay", "vehicle_pos_weight", "seed",
+)
+
+
+def check_same_run_args(latest: Path, saved: dict[str, Any] | None, now: dict[str, Any]) -> None:
+    """Refuse to resume with another value of an option in :data:`RESUME_SAME` (checkpoints
+    without recorded arguments cannot be checked and resume as before)."""
+    if not saved:
+        return
+    diff = [k for k in RESUME_SAME if k in saved and k in now and saved[k] != now[k]]
+    if diff:
+        flags = " ".join(f"--{k.replace('_', '-')} {saved[k]}" for k in diff)
+        raise UsageError(
+            f"--resume: {latest} was trained with {flags}; a resumed run keeps its optimizer, schedule and "
+            f"data, so {[('--' + k.replace('_', '-')) for k in diff]} would not apply: pass the run's values, or start a new --out"
+        )
+
+
 #: What torchrun (and torch.distributed.launch) sets besides WORLD_SIZE and RANK.
 LAUNCH_VARS = ("MASTER_ADDR", "MASTER_PORT")
 
@@ -450,6 +472,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         opt.load_state_dict(ck["optimizer_state_dict"])
         sched.load_state_dict(ck["scheduler_state_dict"])
         check_same_focal(latest, ck["meta"].get("map_focal"), focal)
+        check_same_run_args(latest, ck["meta"].get("train_args"), vars(args))
         step = int(ck["step"])
         consumed = int(ck["meta"]["samples_consumed"])
         samples_before = int(ck["meta"].get("samples_total", consumed)) - consumed

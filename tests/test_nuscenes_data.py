@@ -374,6 +374,9 @@ def test_robustness_cli_on_nuscenes_matches_the_simulator(
     # within 0.8, road divider 4.64 vs 4.65).
     for cls, v in direct["map_iou"].items():
         tol = 3.0 if cls.endswith("divider") else 2.0
+        if v is None:  # no true and no predicted cell in the simulator's frames: undefined in both
+            assert clean["map_iou"][cls] is None, (cls, clean["map_iou"][cls])
+            continue
         assert abs(clean["map_iou"][cls] - v) < tol, (cls, clean["map_iou"][cls], v)
 
 

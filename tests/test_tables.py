@@ -1,4 +1,5 @@
-"""Golden-string tests of reports.format (Markdown, CSV, LaTeX booktabs, console text)."""
+"""Golden-string tests of reports.format (Markdown, CSV, LaTeX booktabs, console text); a missing
+value prints as n/a in every format (undefined, never 0 and never an empty cell)."""
 
 from __future__ import annotations
 
@@ -44,7 +45,7 @@ def test_markdown_golden():
         "| model        | Vehicle IoU |     Map mIoU |   n |\n"
         "| :----------- | ----------: | -----------: | --: |\n"
         "| BEVCar       |    **58.4** | 54.30 ± 0.25 |   3 |\n"
-        "| cam_only & x |         0.0 |            - |   2 |\n"
+        "| cam_only & x |         0.0 |          n/a |   2 |\n"
         "| ResNet       |        57.3 |        53.00 |   3 |\n"
     )
     assert to_markdown(sample_table()) == expected
@@ -54,7 +55,7 @@ def test_csv_golden():
     expected = (
         "model,Vehicle IoU,Map mIoU,n\n"
         "BEVCar,58.4,54.30 ± 0.25,3\n"
-        "cam_only & x,0.0,,2\n"
+        "cam_only & x,0.0,n/a,2\n"
         "ResNet,57.3,53.00,3\n"
     )
     assert to_csv(sample_table()) == expected
@@ -71,7 +72,7 @@ def test_latex_golden():
         "model & Vehicle IoU & Map mIoU & n \\\\\n"
         "\\midrule\n"
         "BEVCar & \\textbf{58.4} & 54.30 $\\pm$ 0.25 & 3 \\\\\n"
-        "cam\\_only \\& x & 0.0 & - & 2 \\\\\n"
+        "cam\\_only \\& x & 0.0 & n/a & 2 \\\\\n"
         "ResNet & 57.3 & 53.00 & 3 \\\\\n"
         "\\bottomrule\n"
         "\\end{tabular}\n"
@@ -86,7 +87,7 @@ def test_text_golden():
         "model         Vehicle IoU      Map mIoU  n\n"
         "------------  -----------  ------------  -\n"
         "BEVCar               58.4  54.30 ± 0.25  3\n"
-        "cam_only & x          0.0             -  2\n"
+        "cam_only & x          0.0           n/a  2\n"
         "ResNet               57.3         53.00  3\n"
     )
     assert to_text(sample_table()) == expected
@@ -97,7 +98,7 @@ def test_plain_rows_and_bare_tabular():
     assert to_markdown(rows) == (
         "| corruption |    mCE |    RR |\n"
         "| :--------- | -----: | ----: |\n"
-        "| fog        | 101.25 |     - |\n"
+        "| fog        | 101.25 |   n/a |\n"
         "| snow       |  99.50 | 80.00 |\n"
     )
     assert to_latex(rows) == (
@@ -105,7 +106,7 @@ def test_plain_rows_and_bare_tabular():
         "\\toprule\n"
         "corruption & mCE & RR \\\\\n"
         "\\midrule\n"
-        "fog & 101.25 & - \\\\\n"
+        "fog & 101.25 & n/a \\\\\n"
         "snow & 99.50 & 80.00 \\\\\n"
         "\\bottomrule\n"
         "\\end{tabular}\n"
@@ -131,7 +132,7 @@ def test_number_formatting_is_deterministic():
     assert format_number(np.float32(0.5), 3) == "0.500"
     assert format_number(np.int64(7), 3) == "7"
     t = Table.from_rows([{"x": np.float64(1.23456), "b": True, "s": None}], decimals=3)
-    assert to_csv(t) == "x,b,s\n1.235,True,\n"
+    assert to_csv(t) == "x,b,s\n1.235,True,n/a\n"
 
 
 def test_best_marks_ties_as_printed():

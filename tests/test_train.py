@@ -30,6 +30,10 @@ def test_resume_continues_at_the_same_step_with_the_same_optimizer_state(tmp_pat
     # Other focal values than the run was trained with (a recipe that changed under `sim`): refused.
     assert main([*common, "--steps", "2", "--out", str(part), "--resume", "--map-focal-gamma", "sim"]) == 2
     assert "--map-focal-gamma 3,3,3,3,3,3,3" in capsys.readouterr().err
+    # A new learning rate (or step count) would be ignored by the restored schedule: refused, named.
+    assert main([*common, "--steps", "2", "--out", str(part), "--resume", "--lr", "0.01"]) == 2
+    err = capsys.readouterr().err
+    assert "was trained with --lr" in err and "['--lr']" in err and err.count("\n") == 1
     # Resume the stopped run: it must continue at step 1 and land on the
     # same weights and optimizer state as the uninterrupted run.
     assert main([*common, "--steps", "2", "--out", str(part), "--resume"]) == 0

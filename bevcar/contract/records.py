@@ -167,11 +167,12 @@ def folder_owner(folder: Path | str) -> str | None:
             data = json.loads(marker.read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, json.JSONDecodeError):
             return f"unreadable {RUN_FILE}"
-        return str(data.get("job")) if isinstance(data, dict) and data.get("job") else f"foreign {RUN_FILE}"
-    for name, job in JOB_OUTPUTS.items():
-        if (folder / name).exists():
+        if isinstance(data, dict) and data.get("job"):
+            return str(data["job"])
+    for name, job in JOB_OUTPUTS.items():  # no run.json, or one of a version that named no job
+        if (folder / name).exists() or (name == "records.jsonl" and any(folder.glob("records-*-of-*.jsonl"))):
             return job
-    return None
+    return f"foreign {RUN_FILE}" if marker.is_file() else None
 
 
 def check_owner(folder: Path | str, job: str, option: str = "--out") -> None:

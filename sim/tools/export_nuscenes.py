@@ -64,6 +64,7 @@ import json
 import math
 import re
 import shutil
+import os
 import struct
 import sys
 from collections.abc import Sequence
@@ -380,8 +381,9 @@ def check_out(out_dir: Path, version: str, overwrite: bool) -> None:
 def _prepare_out(out_dir: Path, version: str, overwrite: bool) -> None:
     """Create ``out_dir``; refuse to write over an existing export unless ``overwrite``."""
     check_out(out_dir, version, overwrite)
-    if (out_dir / version).exists():  # check_out passed: overwrite is set and the folder is ours
-        for sub in (version, "samples", "sweeps", "maps"):
+    killed = (out_dir / _MARKER).exists() and not (out_dir / version).exists()  # a killed export's files
+    if (out_dir / version).exists() or killed:  # check_out passed: overwrite is set, or the files are ours
+        for sub in (version, f".{version}.partial", "samples", "sweeps", "maps"):
             if (out_dir / sub).exists():
                 shutil.rmtree(out_dir / sub)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -754,9 +756,17 @@ def export_scene(
     ]
     expansion, invalid = map_expansion(steps[0][0].static_map, f"{scenario_name}-{seed}")
     (out / "maps" / "expansion" / f"{location}.json").write_text(json.dumps(expansion))
-    (out / version).mkdir(parents=True, exist_ok=True)
+    # The tables go to a staging folder renamed into place at the end: a killed export leaves no
+    # version folder, so no devkit loads it as complete (and the rerun starts again, see _prepare_out).
+    staging = out / f".{version}.partial"
+    if staging.exists():
+        shutil.rmtree(staging)
+    staging.mkdir(parents=True)
     for name, rows in tables.rows.items():
-        (out / version / f"{name}.json").write_text(json.dumps(rows, indent=0))
+        (staging / f"{name}.json").write_text(json.dumps(rows, indent=0))
+    if (out / version).exists():
+        shutil.rmtree(out / version)
+    os.replace(staging, out / version)
     return ExportSummary(
         out_dir=out,
         version=version,
