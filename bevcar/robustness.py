@@ -153,8 +153,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=sorted(CORRUPTION_PRESETS), help="a benchmark's corruption set at its levels, under its names")
     p.add_argument("--data", default="sim", choices=list(DATA_SOURCES))
     p.add_argument("--dataroot", help="nuScenes root folder (with --data nuscenes)")
-    p.add_argument("--version", default="v1.0-trainval", help="nuScenes version, e.g. v1.0-mini")
-    p.add_argument("--split", default="drn", help="nuScenes split: train, val, mini_val, drn (day/rain/night val), all")
+    p.add_argument("--version", help="nuScenes version, e.g. v1.0-mini (default v1.0-trainval; with --data nuscenes)")
+    p.add_argument("--split", help="nuScenes split: train, val, mini_val, drn (day/rain/night val, the default), all")
     p.add_argument("--model", default="tiny", help="model(s), comma separated: a preset or installed plug-in (python -m bevcar.models list), MODULE:FACTORY or PATH.py:FACTORY, optionally @PYTHON to run it in another interpreter")
     p.add_argument("--model-arg", action="append", metavar="KEY=VALUE", help="factory argument of a plug-in model (repeatable; one --model only)")
     p.add_argument("--model-args", metavar="FILE.yaml", help="factory arguments of a plug-in model from a YAML mapping (--model-arg entries override it)")
@@ -297,6 +297,10 @@ def parse_args(argv: Sequence[str] | None) -> EvalArgs:
     Nothing is written here (see :func:`prepare` for the checks that load files).
     """
     ns = build_parser().parse_args(argv)
+    given = [f"--{k}" for k in ("dataroot", "version", "split") if getattr(ns, k) is not None]
+    if ns.data == "sim" and given:
+        raise UsageError(f"{' '.join(given)}: only used with --data nuscenes; the simulator makes its own frames (drop it, or add --data nuscenes)")
+    ns.version, ns.split = ns.version or "v1.0-trainval", ns.split or "drn"
     names, sev, runs = _corruption_runs(ns)
     models = _names(ns.model, "--model", "model")
     for m in models:

@@ -850,6 +850,7 @@ def build_specs(args: argparse.Namespace) -> list[EpisodeSpec]:
     some by name. A plain suite runs the command line's perception; its oracle reference episodes
     are listed first.
     """
+    _defaults(args)
     # the command line's profile is checked even where no cell uses it: a typo must not run a suite
     resolve_profile(args.profile, args.profiles)
     try:
@@ -932,13 +933,13 @@ def _parser() -> _Parser:
     ap.add_argument("--report-only", action="store_true", help="rewrite the summary, tables and figure of --out from its episodes.jsonl; runs nothing (safe while the run goes on)")
     ap.add_argument("--executor", default="inproc")
     ap.add_argument("--address", default=None, help="ray: attach to a running cluster (e.g. ray://HEAD:10001 or auto)")
-    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--workers", type=int, default=None, help="ray: parallel episodes (default 2)")
     ap.add_argument("--isolate", action="store_true", help="ray: a fresh worker process per episode (max_calls=1)")
-    ap.add_argument("--model", default="tiny", help="model for --perception network: a preset or installed plug-in (python -m bevcar.models list), MODULE:FACTORY or PATH.py:FACTORY[@PYTHON]")
+    ap.add_argument("--model", default=None, help="model for --perception network: a preset or installed plug-in (python -m bevcar.models list), MODULE:FACTORY or PATH.py:FACTORY[@PYTHON]")
     ap.add_argument("--model-arg", action="append", metavar="KEY=VALUE", help="factory argument of a plug-in model (repeatable)")
     ap.add_argument("--model-args", metavar="FILE.yaml", help="factory arguments of a plug-in model from a YAML mapping")
     ap.add_argument("--checkpoint", default=None)
-    ap.add_argument("--profile", default="bevcar", help="surrogate profile: bevcar (= paper:bevcar), paper:camera-only, measured:MODEL:RUN (python -m sim.closedloop.surrogate list)")
+    ap.add_argument("--profile", default=None, help="surrogate profile: bevcar (= paper:bevcar), paper:camera-only, measured:MODEL:RUN (python -m sim.closedloop.surrogate list)")
     ap.add_argument("--profiles", default=None, help="surrogate profile file of your own fit (measured:* profiles)")
     ap.add_argument("--degrade", type=_degrade_arg, default=(1.0, 1.0), help="surrogate dose: vehicle=E,map=E (1 = the fitted profile)")
     ap.add_argument("--cells", default=None, help="sweep suites: run only these cells (comma-separated names)")
@@ -948,9 +949,38 @@ def _parser() -> _Parser:
     return ap
 
 
+def _check_combinations(args: argparse.Namespace) -> None:
+    """Refuse an option that would do nothing with the others given (never ignore it silently);
+    then fill in the defaults of the options that were left out."""
+    ray_only = [o for o, v in (("--workers", args.workers), ("--address", args.address), ("--isolate", args.isolate or None)) if v is not None]
+    if args.executor != "ray" and ray_only:
+        raise UsageError(f"{' '.join(ray_only)}: only used with --executor ray; add it, or drop {' '.join(ray_only)}")
+    try:
+        sweep = "cells" in _suite_extras(args.suite)
+    except UsageError:
+        sweep = True  # an unreadable suite: build_specs names the problem
+    if not sweep:  # a sweep's cells may use any of these
+        network_only = [o for o, v in (("--model", args.model), ("--model-arg", args.model_arg), ("--model-args", args.model_args),
+                                       ("--checkpoint", args.checkpoint)) if v]  # fmt: skip
+        if network_only and args.perception != "network":
+            raise UsageError(f"{' '.join(network_only)}: only used with --perception network, not {args.perception}; drop it")
+        surrogate_only = [o for o, v in (("--profile", args.profile), ("--profiles", args.profiles)) if v]
+        if surrogate_only and args.perception != "surrogate":
+            raise UsageError(f"{' '.join(surrogate_only)}: only used with --perception surrogate, not {args.perception}; drop it")
+    _defaults(args)
+
+
+def _defaults(args: argparse.Namespace) -> None:
+    """The defaults of options left out (None on the command line, so a given one is seen)."""
+    args.workers = 2 if args.workers is None else args.workers
+    args.model = args.model or "tiny"
+    args.profile = args.profile or "bevcar"
+
+
 def _check(args: argparse.Namespace) -> None:
     """Option values that argparse cannot check (raises UsageError naming the option)."""
     check_out_folder(args.out)
+    _check_combinations(args)
     if args.executor == "ray" and args.address is None:  # on this machine: one SUMO process per worker
         check_jobs(args.workers, "--workers")
     if args.perception not in ("oracle", "surrogate", "network"):
