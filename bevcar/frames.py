@@ -26,11 +26,12 @@ from __future__ import annotations
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from bevcar.contract import CONDITIONS, BEVTarget, SensorFrame
 from bevcar.contract.errors import ConfigError
-from bevcar.data.nuscenes import NuScenesFrames
+if TYPE_CHECKING:
+    from bevcar.data.nuscenes import NuScenesFrames
 from sim.frame_source import EVAL_SEED_OFFSET, SimStreamSpec, sim_frames
 
 #: Simulated scenarios of an evaluation run unless it names others.
@@ -107,6 +108,10 @@ class EvalFrames:
 @lru_cache(maxsize=4)
 def nuscenes_split(dataroot: str, version: str, split: str) -> NuScenesFrames:
     """The split's loader, opened once per process (loading v1.0-trainval's tables takes a while)."""
+    # imported here: the devkit (and scikit-learn under it) costs ~1 s, which simulated runs and
+    # every --help would pay for nothing
+    from bevcar.data.nuscenes import NuScenesFrames  # noqa: PLC0415
+
     return NuScenesFrames(dataroot, version, split)
 
 

@@ -45,8 +45,6 @@ from tqdm import tqdm
 from bevcar.contract import CONDITIONS, MAP_CLASSES, SensorFrame, records
 from bevcar.contract.errors import FileFormatError, UsageError, check_jobs, check_out_folder, run_cli
 from bevcar.contract.model import ModelError
-from bevcar.data.nuscenes import check_dataroot
-from bevcar.device import resolve_device
 from bevcar.frames import DATA_SOURCES, DEFAULT_RENDER_HW, DEFAULT_SCENARIOS, MAX_SEED, EvalFrames, eval_stream, nuscenes_split
 from bevcar.models import registry
 from bevcar.models.registry import CheckedModel
@@ -173,6 +171,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _resolve_device(name: str) -> str:
+    """bevcar.device.resolve_device, imported on use: torch costs ~1.5 s that --help need not pay."""
+    from bevcar.device import resolve_device  # noqa: PLC0415
+
+    return resolve_device(name)
+
+
 def _names(text: str, option: str, what: str) -> list[str]:
     """Comma-separated names; empty items dropped, an empty list or a repeated name refused."""
     names = [n.strip() for n in text.split(",") if n.strip()]
@@ -260,6 +265,8 @@ def _frames(ns: argparse.Namespace) -> int:
     if ns.data == "nuscenes":
         if not ns.dataroot:
             raise UsageError("--data nuscenes needs --dataroot (the folder holding the version folder, e.g. v1.0-mini)")
+        from bevcar.data.nuscenes import check_dataroot  # noqa: PLC0415 - the devkit only for nuScenes runs
+
         check_dataroot(ns.dataroot, ns.version)  # a FileFormatError naming the folder and the fix
         n_split = len(nuscenes_split(str(ns.dataroot), ns.version, ns.split))
         if text == "all":
@@ -334,7 +341,7 @@ def parse_args(argv: Sequence[str] | None) -> EvalArgs:
     baseline = Path(ns.baseline) if ns.baseline else None
     if baseline is not None and not baseline.is_file():
         raise UsageError(f"--baseline {ns.baseline!r} does not exist (pass a run's summary.json)")
-    resolve_device(ns.device)
+    _resolve_device(ns.device)
     args = EvalArgs(
         corruptions=names, severities=sev, data=ns.data, dataroot=ns.dataroot, version=ns.version,
         split=ns.split, models=models, checkpoint=ns.checkpoint, frames=frames, seed=ns.seed,
@@ -485,7 +492,7 @@ def _write_json_atomic(path: Path, obj: Any) -> None:
 
 
 def _device(args: EvalArgs) -> str:
-    device = resolve_device(args.device)
+    device = _resolve_device(args.device)
     if device.startswith("cuda") and args.shard and "LOCAL_RANK" in os.environ:
         device = f"cuda:{os.environ['LOCAL_RANK']}"
     return device

@@ -77,7 +77,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-import ray
 import yaml
 
 from bevcar.contract import records
@@ -85,7 +84,6 @@ from bevcar.contract.errors import BoundaryError, UsageError, check_jobs, check_
 from corruptions import get_corruption
 from corruptions.stream import CorruptionStream
 from metrics.driving import IOU_AGGREGATION, IOU_DATASET_AGGREGATION, aggregate, cell_correlations
-from reports.figures import driving_vs_iou_cells
 from reports.format import Column, Table, to_csv, to_latex, to_markdown
 from reports.tables import cell_correlation_table, dose_response_table, write_table
 from scenarios import SCENARIO_DIR, SUITE_DIR, ScenarioError, load_suite, suite_seeds
@@ -475,6 +473,8 @@ def _ray_map(
     time, so libsumo's one-simulation-per-process rule holds and the process start-up is paid once
     per worker. ``isolate``: one task per episode in a fresh worker process (``max_calls=1``).
     """
+    import ray  # noqa: PLC0415 - Ray (~0.3 s) only when it runs episodes, not for --help
+
     if isolate:
         task = ray.remote(num_cpus=1, max_calls=1)(_ray_pair)
         refs = {task.remote(asdict(s), _ref(refs_m, s)): s for s in specs}
@@ -537,6 +537,8 @@ def _ref_key(scenario: str, seed: int, horizon_s: float | None) -> tuple[Any, ..
 
 def _ray_result(ref: Any, spec: EpisodeSpec) -> list[dict[str, Any]]:
     """The records of a finished Ray call, or one failed record when its worker process died."""
+    import ray  # noqa: PLC0415 - Ray (~0.3 s) only when it runs episodes, not for --help
+
     try:
         return ray.get(ref)
     except ray.exceptions.RayError as exc:
@@ -622,6 +624,7 @@ def write_summary(rows: list[dict[str, Any]], out_dir: Path) -> str:
     (out_dir / "summary.tex").write_text(to_latex(table) + "\n")
     (out_dir / "summary.json").write_text(json.dumps(rows, indent=1, sort_keys=True) + "\n")
     if sum(r["perception"] != "oracle" for r in rows) >= 2:  # several cells: dose-response and correlations
+        from reports.figures import driving_vs_iou_cells  # noqa: PLC0415 - matplotlib only when drawing
         write_table(dose_response_table(rows), out_dir, "dose_response")
         corrs = _jsonable(cell_correlations(rows))
         (out_dir / "cell_correlations.json").write_text(json.dumps(corrs, indent=1, sort_keys=True) + "\n")
@@ -694,6 +697,8 @@ def run_suite(
         pending = [s for s in specs if _spec_key(s) not in done]
         log(f"{len(specs) - len(pending)} episodes done, {len(pending)} to run ({executor})")
         if executor == "ray":
+            import ray  # noqa: PLC0415 - Ray (~0.3 s) only when it runs episodes, not for --help
+
             ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False, logging_level="warning", ignore_reinit_error=True)
             try:
                 for spec, recs in _ray_map(pending, workers, isolate, refs):

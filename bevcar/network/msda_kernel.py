@@ -19,6 +19,8 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import sys
+import time
 import warnings
 from pathlib import Path
 from types import ModuleType
@@ -37,7 +39,6 @@ _ISA_FLAGS = {
     "AVX2": ["-mavx2", "-mfma"],
 }
 
-_log = logging.getLogger(__name__)
 _ext: dict[str, ModuleType | None] = {}  # "ext" -> built module, or None once the build failed
 _build_error: list[str] = []
 _announced: set[str] = set()
@@ -83,20 +84,33 @@ def _build() -> ModuleType | None:
         return _ext["ext"]
     try:
         # Function-local: cpp_extension pulls in setuptools and the compiler toolchain, which only
-        # the first deformable attention of a process needs.
-        from torch.utils import cpp_extension
+        # the first deformable attention of a process needs. Its import logs "No CUDA runtime is
+        # found" on every CPU-only machine although this CPU kernel needs none: kept quiet there.
+        cpp_log = logging.getLogger("torch.utils.cpp_extension")
+        level = cpp_log.level
+        if not torch.cuda.is_available():
+            cpp_log.setLevel(logging.ERROR)
+        try:
+            from torch.utils import cpp_extension
+        finally:
+            cpp_log.setLevel(level)
 
         isa = torch.backends.cpu.get_cpu_capability()
         isa_flags = _ISA_FLAGS.get(isa, [])
         cflags = ["-O3", "-fopenmp", *isa_flags]
-        _log.info("compiling the multi-scale deformable attention CPU kernel (first use only)")
-        ext = cpp_extension.load(
-            name=build_name(isa if isa_flags else "generic", cflags),
-            sources=[str(SOURCE)],
-            extra_cflags=cflags,
-            extra_ldflags=["-fopenmp"],
-            verbose=False,
-        )
+        name = build_name(isa if isa_flags else "generic", cflags)
+        build_dir = Path(cpp_extension._get_build_directory(name, verbose=False))  # noqa: SLF001
+        t0 = time.perf_counter()
+        fresh = not (build_dir / f"{name}.so").is_file()
+        if fresh:  # the one-time build says what it does and how long it takes
+            print(
+                f"bevcar: compiling the CPU kernel of multi-scale deformable attention into {build_dir} "
+                "(once per machine: about 40 s on 2 idle cores, a few minutes under load) ...",
+                file=sys.stderr, flush=True,
+            )  # fmt: skip
+        ext = cpp_extension.load(name=name, sources=[str(SOURCE)], extra_cflags=cflags, extra_ldflags=["-fopenmp"], verbose=False)
+        if fresh:
+            print(f"bevcar: kernel built in {time.perf_counter() - t0:.0f} s; later runs load it", file=sys.stderr, flush=True)
     except Exception as exc:  # noqa: BLE001 - any toolchain failure means "use the reference"
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
         _build_error.append(f"{type(exc).__name__}: {first[:200]}")
