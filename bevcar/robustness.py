@@ -35,7 +35,7 @@ import subprocess
 import sys
 import time
 from collections import Counter, defaultdict
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -51,6 +51,7 @@ from bevcar.models.registry import CheckedModel
 from corruptions import CorruptionError, CorruptionStream, get_corruption, list_corruptions
 from corruptions.registry import PRESETS as CORRUPTION_PRESETS
 from corruptions.registry import ROBOBEV_LEVELS
+from metrics.intervals import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, INTERVAL_NOTE, ci_text, drop_text, open_loop_intervals
 from metrics.iou import IoUAccumulator
 from metrics.robustness import mce, mean_relative_drop, mrr, relative_drop
 from reports.format import Column, Table, to_csv, to_latex, to_markdown, to_text
@@ -723,12 +724,32 @@ def summarise(args: EvalArgs) -> dict[str, Any]:
         "evaluated": evaluated_block(recs, args.data), "complete": complete, "results": results,
     }  # fmt: skip
     summary["robustness"] = {m: robustness_block(results[m], args) for m in args.names}
+    add_intervals(summary, groups, args)
     if args.preset:
         summary["preset"] = {
             "name": args.preset, "benchmark": PRESET_TITLES.get(args.preset, args.preset),
             "levels": list(ROBOBEV_LEVELS), "runs": {r.label: r.key for r in args.runs if r.label},
         }  # fmt: skip
     return summary
+
+
+def add_intervals(summary: dict[str, Any], groups: Mapping[tuple[str, str], Mapping[int, dict[str, Any]]], args: EvalArgs) -> None:
+    """Scene-bootstrap intervals (metrics.intervals) into each result (``intervals``) and the mRR
+    figures (``mRR_ci``); the printed drops get their paired intervals."""
+    corruption_of = {r.key: (r.corruption, r.severity) for r in args.runs if r.corruption != CLEAN}
+    for m in args.names:
+        frames = {
+            r.key: [(str(rec.get("scene", "scene")), rec["sums"]["all"]) for _, rec in sorted(groups.get((m, r.key), {}).items())]
+            for r in args.runs
+        }  # fmt: skip
+        per_run, mrr_ci = open_loop_intervals(frames, CLEAN, corruption_of)
+        for key, block in per_run.items():
+            if key in summary["results"][m]:
+                summary["results"][m][key]["intervals"] = block
+        for metric, ci in mrr_ci.items():
+            if metric in summary["robustness"].get(m, {}):
+                summary["robustness"][m][metric]["mRR_ci"] = ci
+    summary["intervals"] = INTERVAL_NOTE.format(n=BOOTSTRAP_RESAMPLES, seed=BOOTSTRAP_SEED)
 
 
 def _run_scores(res: dict[str, Any], args: EvalArgs, metric: str) -> dict[str, dict[int, float]]:
@@ -781,6 +802,13 @@ def evaluated_text(ev: dict[str, Any], args: dict[str, Any]) -> str:
     return f"Evaluated {ev.get('frames', 0)} frames: {where}; conditions {conds}."
 
 
+def _drop_cell(key: str, clean: Mapping[str, Any], res: Mapping[str, Any], iv: Mapping[str, Any], metric: str) -> str | None:
+    """``"9.2 [6.1, 12.0]"``: clean minus this run in IoU points, with its paired interval."""
+    if key == CLEAN or clean.get(metric) is None or res.get(metric) is None:
+        return None
+    return drop_text(clean[metric] - res[metric], (iv.get("drop") or {}).get(metric))
+
+
 def summary_table(summary: dict[str, Any]) -> Table:
     """One row per (model, run): vehicle IoU, rings, conditions, each map class, mIoU both ways."""
     preset = summary.get("preset") or {}
@@ -791,7 +819,11 @@ def summary_table(summary: dict[str, Any]) -> Table:
             row: dict[str, Any] = {"model": m, "run": key}
             if labels:
                 row[preset.get("benchmark", "benchmark")] = labels.get(key, "clean" if key == CLEAN else "")
-            row.update({"frames": r["n_frames"], "vehicle": r["vehicle_iou"]})
+            iv = r.get("intervals") or {}
+            row.update({"frames": r["n_frames"], "vehicle": r["vehicle_iou"], "veh 95% CI": ci_text(iv.get("vehicle_iou"))})
+            clean = runs.get(CLEAN, {})
+            # the clean row's drop is n/a; the column sits beside the figure it is the drop of
+            row["veh drop [95% CI]"] = _drop_cell(key, clean, r, iv, "vehicle_iou")
             for ring, v in r["vehicle_iou_rings"].items():
                 row[f"veh {ring}"] = v
             for cond in ("day", "rain", "night"):
@@ -800,10 +832,12 @@ def summary_table(summary: dict[str, Any]) -> Table:
             for cls, v in zip(MAP_CLASSES, r["map_iou"].values() if isinstance(r["map_iou"], dict) else r["map_iou"]):
                 row[cls] = v
             row["map mIoU"] = r["map_miou"]
+            row["mIoU 95% CI"] = ci_text(iv.get("map_miou"))
+            row["mIoU drop [95% CI]"] = _drop_cell(key, clean, r, iv, "map_miou")
             row["map classes"] = r.get("map_n_defined", len(MAP_CLASSES))
             row["map mIoU (official)"] = r["map_miou_official"]
             rows.append(row)
-    cols = list(rows[0].keys()) if rows else ["model", "run"]
+    cols = list(dict.fromkeys(k for row in rows for k in row)) if rows else ["model", "run"]
     models = "; ".join(registry.provenance_line(p) for p in summary.get("weights", {}).values())
     return Table(
         columns=[Column(c, decimals=(0 if c in ("frames", "map classes") else 1)) for c in cols],
@@ -812,7 +846,8 @@ def summary_table(summary: dict[str, Any]) -> Table:
         "(their number in 'map classes'); (official): mean over classes with non-zero IoU, as the "
         "official eval.py. n/a: undefined, never 0: a channel the model does not predict, a class "
         "or ring with no true and no predicted cell in the evaluated frames, or a condition "
-        f"with no frames. {evaluated_text(summary.get('evaluated', {}), summary.get('args', {}))} Models: {models}.",
+        f"with no frames. Intervals: {summary.get('intervals', 'none')}; n/a with fewer than 2 scenes. "
+        f"{evaluated_text(summary.get('evaluated', {}), summary.get('args', {}))} Models: {models}.",
         label="tab:robustness",
     )
 

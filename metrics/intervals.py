@@ -1,0 +1,185 @@
+"""95 % intervals of open-loop IoU figures: a bootstrap over scenes, paired across runs.
+
+Why scenes, not frames: frames of one scene (a simulated episode, a nuScenes scene) share the
+road, the traffic and the light, so they are not independent; resampling frames would make the
+intervals too narrow. Each replicate draws the evaluated scenes with replacement and recomputes
+the *dataset-level* IoU (summed intersections over summed unions, the official rule) from the
+drawn scenes' counts, so an interval is about exactly the figure the table prints.
+
+Why paired: a corrupted run is the clean run's frames under a corruption. Drawing the same
+scenes for both (one set of indices per model, shared by all its runs) gives the interval of the
+*drop* on the same frames, far narrower than two independent intervals would suggest.
+
+numpy only; seeded (``seed``), so the same records give the same intervals.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from bevcar.contract import MAP_CLASSES, OUTPUT_CHANNELS, VEHICLE_CHANNEL
+from metrics.iou import MAP_EPS_PER_SAMPLE, VEHICLE_EPS
+from metrics.robustness import mrr
+
+_N_MAP = len(MAP_CLASSES)
+
+BOOTSTRAP_RESAMPLES = 1000
+BOOTSTRAP_SEED = 0
+#: What the intervals are, for captions and summary.json.
+INTERVAL_NOTE = (
+    "95 % percentile bootstrap over scenes ({n} resamples, seed {seed}): each replicate redraws the "
+    "evaluated scenes with replacement and recomputes the dataset-level IoU; drops are paired (the "
+    "same scenes for the clean and the corrupted run)"
+)
+
+
+@dataclass(frozen=True)
+class SceneCounts:
+    """Per-scene summed counts of one (model, run): arrays over S scenes (same order in every run).
+
+    Attributes:
+        veh_i, veh_u: (S,) vehicle intersections and unions (all rings).
+        map_tp, map_fp, map_fn: (S, 7) map counts per class (MAP_CLASSES order).
+        n_frames: (S,) frames per scene (the map rule's per-sample epsilon).
+        predicted: per OUTPUT_CHANNELS entry, whether the model predicts it.
+    """
+
+    veh_i: NDArray[np.float64]
+    veh_u: NDArray[np.float64]
+    map_tp: NDArray[np.float64]
+    map_fp: NDArray[np.float64]
+    map_fn: NDArray[np.float64]
+    n_frames: NDArray[np.float64]
+    predicted: tuple[bool, ...]
+
+
+def scene_counts(frames: Sequence[tuple[str, Mapping[str, Any]]], scenes: Sequence[str]) -> SceneCounts:
+    """Sum per-frame ``sums["all"]`` blocks (``(scene, block)`` pairs) into the given scene order."""
+    missing = {c for _, block in frames for c in block.get("not_predicted", [])}
+    predicted = [c not in missing for c in OUTPUT_CHANNELS]
+    pos = {s: k for k, s in enumerate(scenes)}
+    n = len(scenes)
+    veh_i, veh_u, n_frames = np.zeros(n), np.zeros(n), np.zeros(n)
+    tp, fp, fn = (np.zeros((n, _N_MAP)) for _ in range(3))
+    for scene, block in frames:
+        k = pos[scene]
+        veh_i[k] += float(block["vehicle_intersections"][0])
+        veh_u[k] += float(block["vehicle_unions"][0])
+        tp[k] += np.asarray(block["map_tp"], np.float64)
+        fp[k] += np.asarray(block["map_fp"], np.float64)
+        fn[k] += np.asarray(block["map_fn"], np.float64)
+        n_frames[k] += float(block.get("n_frames", 1))
+    return SceneCounts(veh_i, veh_u, tp, fp, fn, n_frames, tuple(bool(p) for p in predicted))
+
+
+def resample_indices(n_scenes: int, n_boot: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED) -> NDArray[np.int64]:
+    """(n_boot, n_scenes) scene indices drawn with replacement (share them to pair runs)."""
+    rng = np.random.default_rng(seed)
+    return rng.integers(n_scenes, size=(n_boot, n_scenes))
+
+
+def replicates(c: SceneCounts, idx: NDArray[np.int64]) -> dict[str, NDArray[np.float64]]:
+    """Per replicate (rows of ``idx``): ``vehicle_iou``, ``map_iou`` (B, 7) and ``map_miou``; NaN
+    where a figure is undefined in a replicate (empty union, channel not predicted)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        i, u = c.veh_i[idx].sum(axis=1), c.veh_u[idx].sum(axis=1)
+        veh = np.where(u > 0, 100.0 * i / (u + VEHICLE_EPS), np.nan)
+        if not c.predicted[VEHICLE_CHANNEL]:
+            veh[:] = np.nan
+        tp, fp, fn = (a[idx].sum(axis=1) for a in (c.map_tp, c.map_fp, c.map_fn))  # (B, 7)
+        frames = c.n_frames[idx].sum(axis=1)[:, None]
+        union = tp + fp + fn
+        cls = np.where(union > 0, 100.0 * tp / (union + frames * MAP_EPS_PER_SAMPLE), np.nan)
+        cls[:, [not p for p in c.predicted[:_N_MAP]]] = np.nan
+        defined = np.isfinite(cls).sum(axis=1)
+        miou = np.where(defined > 0, np.nansum(cls, axis=1) / np.maximum(defined, 1), np.nan)
+    return {"vehicle_iou": veh, "map_iou": cls, "map_miou": miou}
+
+
+def percentile_ci(values: NDArray[np.float64]) -> list[float] | None:
+    """[2.5, 97.5] percentiles of the finite replicates; None if under half of them are finite
+    (the figure is undefined in too many resamples to bound)."""
+    v = values[np.isfinite(values)]
+    if len(v) < max(2, len(values) // 2):
+        return None
+    return [float(np.percentile(v, 2.5)), float(np.percentile(v, 97.5))]
+
+
+def open_loop_intervals(
+    frames_by_run: Mapping[str, Sequence[tuple[str, Mapping[str, Any]]]],
+    clean_key: str,
+    corruption_of: Mapping[str, tuple[str, int]],
+    n_boot: int = BOOTSTRAP_RESAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+) -> tuple[dict[str, dict[str, Any]], dict[str, list[float] | None]]:
+    """Intervals of one model's runs: per run ``vehicle_iou`` / ``map_miou`` / ``map_iou[class]``
+    CIs and, for corrupted runs, the paired ``drop`` (clean minus corrupted) CIs; and the mRR CI
+    per metric. ``frames_by_run``: run key -> (scene, ``sums["all"]``) per frame;
+    ``corruption_of``: corrupted run key -> (corruption, severity). Empty when the clean run has
+    fewer than 2 scenes (no spread to resample) or a run covers other scenes than the clean one."""
+    clean = frames_by_run.get(clean_key, ())
+    scenes = sorted({s for s, _ in clean})
+    if len(scenes) < 2:
+        return {}, {}
+    idx = resample_indices(len(scenes), n_boot, seed)
+    reps = {
+        key: replicates(scene_counts(frames, scenes), idx)  # counted twice (cheap): once here, once below
+        for key, frames in frames_by_run.items()
+        if frames and {s for s, _ in frames} == set(scenes)
+    }
+    if clean_key not in reps:
+        return {}, {}
+    counts = {key: scene_counts(frames, scenes) for key, frames in frames_by_run.items() if key in reps}
+    out: dict[str, dict[str, Any]] = {}
+    for key, rp in reps.items():
+        c = counts[key]
+        # a figure whose union comes from one scene only has no spread to resample: n/a, not [x, x]
+        veh_scenes = int((c.veh_u > 0).sum())
+        cls_scenes = ((c.map_tp + c.map_fp + c.map_fn) > 0).sum(axis=0)
+        block: dict[str, Any] = {
+            "vehicle_iou": percentile_ci(rp["vehicle_iou"]) if veh_scenes >= 2 else None,
+            "map_miou": percentile_ci(rp["map_miou"]),
+            "map_iou": {
+                cls: percentile_ci(rp["map_iou"][:, j]) if cls_scenes[j] >= 2 else None for j, cls in enumerate(MAP_CLASSES)
+            },
+            "n_scenes": len(scenes),
+            "n_scenes_with_vehicles": veh_scenes,
+        }
+        if key != clean_key:
+            block["drop"] = {m: percentile_ci(reps[clean_key][m] - rp[m]) for m in ("vehicle_iou", "map_miou")}
+        out[key] = block
+    mrr_ci: dict[str, list[float] | None] = {}
+    for metric in ("vehicle_iou", "map_miou"):
+        keys = [k for k in corruption_of if k in reps]
+        if not keys:
+            continue
+        values = np.full(n_boot, np.nan)
+        for b in range(n_boot):
+            clean_b = float(reps[clean_key][metric][b])
+            scores: dict[str, dict[int, float]] = {}
+            for k in keys:
+                v = float(reps[k][metric][b])
+                if np.isfinite(v):
+                    c, sev = corruption_of[k]
+                    scores.setdefault(c, {})[sev] = v
+            if scores and np.isfinite(clean_b) and clean_b > 0:
+                values[b] = mrr(scores, clean_b)
+        mrr_ci[metric] = percentile_ci(values)
+    return out, mrr_ci
+
+
+def drop_text(point: float | None, ci: list[float] | None) -> str | None:
+    """``"9.2 [6.1, 12.0]"``: a drop in IoU points with its paired interval (None if undefined)."""
+    if point is None:
+        return None
+    return f"{point:.1f}" + ("" if ci is None else f" {ci_text(ci)}")
+
+
+def ci_text(ci: list[float] | None) -> str | None:
+    """``"[lo, hi]"`` with one decimal, or None (shown as n/a)."""
+    return None if ci is None else f"[{ci[0]:.1f}, {ci[1]:.1f}]"

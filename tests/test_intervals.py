@@ -1,0 +1,62 @@
+"""Open-loop intervals (metrics.intervals): the scene bootstrap recomputes the dataset-level IoU
+from the drawn scenes' counts, pairs the runs of a model, and says n/a where it cannot bound."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from metrics.intervals import (
+    open_loop_intervals,
+    percentile_ci,
+    replicates,
+    resample_indices,
+    scene_counts,
+)
+from metrics.iou import MAP_EPS_PER_SAMPLE, VEHICLE_EPS
+
+
+def _block(i: int, u: int, tp: int = 0, fp: int = 0, fn: int = 0) -> dict:
+    return {"n_frames": 1, "vehicle_intersections": [i, 0, 0, 0], "vehicle_unions": [u, 0, 0, 0],
+            "map_tp": [tp] + [0] * 6, "map_fp": [fp] + [0] * 6, "map_fn": [fn] + [0] * 6}  # fmt: skip
+
+
+def test_a_replicate_is_the_dataset_iou_of_the_drawn_scenes() -> None:
+    frames = [("a", _block(10, 20, 5, 5, 0)), ("a", _block(0, 10)), ("b", _block(30, 40, 1, 0, 3))]
+    c = scene_counts(frames, ["a", "b"])
+    idx = np.array([[0, 0], [1, 1], [0, 1]])
+    rp = replicates(c, idx)
+    # scene a twice: 2*10 / (2*30); scene b twice: 60 / 80; both: 40 / 70 (official epsilons)
+    want = [100 * 20 / (60 + VEHICLE_EPS), 100 * 60 / (80 + VEHICLE_EPS), 100 * 40 / (70 + VEHICLE_EPS)]
+    assert rp["vehicle_iou"] == pytest.approx(want)
+    # drivable area over a, a (4 frames): TP 10 / (10 + 10 + 0 + 4 eps); the other classes undefined
+    assert rp["map_iou"][0, 0] == pytest.approx(100 * 10 / (20 + 4 * MAP_EPS_PER_SAMPLE))
+    assert np.isnan(rp["map_iou"][:, 1:]).all()
+    assert rp["map_miou"] == pytest.approx(rp["map_iou"][:, 0])  # mean over the one defined class
+
+
+def test_paired_drop_of_identical_runs_is_zero_and_intervals_are_seeded() -> None:
+    rng = np.random.default_rng(3)
+    frames = [(f"s{k % 5}", _block(int(rng.integers(0, 20)), 30, 10, int(rng.integers(0, 9)), 2)) for k in range(20)]
+    worse = [(s, {**b, "vehicle_intersections": [b["vehicle_intersections"][0] // 2, 0, 0, 0]}) for s, b in frames]
+    runs = {"clean": frames, "same@1": frames, "worse@1": worse}
+    per_run, mrr_ci = open_loop_intervals(runs, "clean", {"same@1": ("same", 1), "worse@1": ("worse", 1)})
+    assert per_run["same@1"]["drop"]["vehicle_iou"] == [0.0, 0.0]
+    lo, hi = per_run["worse@1"]["drop"]["vehicle_iou"]
+    assert 0 < lo <= hi  # halving the intersections always costs points, in every replicate
+    clean_lo, clean_hi = per_run["clean"]["vehicle_iou"]
+    assert clean_hi - clean_lo > hi - lo  # pairing: the drop is tighter than the figure itself
+    assert open_loop_intervals(runs, "clean", {"worse@1": ("worse", 1)})[0]["worse@1"] == per_run["worse@1"]
+    assert mrr_ci["vehicle_iou"][0] < 100.0 * 0.75  # worse keeps about half: the mean RR sits below
+
+
+def test_no_interval_from_one_scene_or_mostly_undefined_replicates() -> None:
+    one = {"clean": [("a", _block(1, 2)), ("a", _block(3, 4))]}
+    assert open_loop_intervals(one, "clean", {}) == ({}, {})
+    # vehicles in one scene only: every replicate with it gives the same ratio: n/a, not [x, x]
+    frames = [("a", _block(5, 10, 1, 1, 1)), ("b", _block(0, 0, 2, 0, 1)), ("c", _block(0, 0, 3, 1, 0))]
+    per_run, _ = open_loop_intervals({"clean": frames}, "clean", {})
+    assert per_run["clean"]["vehicle_iou"] is None and per_run["clean"]["n_scenes_with_vehicles"] == 1
+    assert per_run["clean"]["map_iou"]["drivable_area"] is not None
+    assert percentile_ci(np.array([1.0, np.nan, np.nan, np.nan])) is None
+    assert resample_indices(4, 5, seed=1).tolist() == resample_indices(4, 5, seed=1).tolist()
