@@ -177,9 +177,15 @@ def drop_text(point: float | None, ci: list[float] | None) -> str | None:
     """``"9.2 [6.1, 12.0]"``: a drop in IoU points with its paired interval (None if undefined)."""
     if point is None:
         return None
-    return f"{point:.1f}" + ("" if ci is None else f" {ci_text(ci)}")
+    return f"{_one_decimal(point)}" + ("" if ci is None else f" {ci_text(ci)}")
+
+
+def _one_decimal(v: float) -> str:
+    """One decimal without a sign on zero (-0.04 prints 0.0, as the tables print it)."""
+    r = round(float(v), 1)
+    return f"{0.0 if r == 0 else r:.1f}"
 
 
 def ci_text(ci: list[float] | None) -> str | None:
     """``"[lo, hi]"`` with one decimal, or None (shown as n/a)."""
-    return None if ci is None else f"[{ci[0]:.1f}, {ci[1]:.1f}]"
+    return None if ci is None else f"[{_one_decimal(ci[0])}, {_one_decimal(ci[1])}]"

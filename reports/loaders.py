@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from bevcar.contract import CONDITIONS, records
+from metrics.intervals import open_loop_intervals
 from metrics.iou import IoUAccumulator
 from metrics.robustness import mce, mean_relative_drop, mrr, relative_drop
 from reports import ReportError
@@ -165,6 +166,15 @@ def _results_from_records(
         res.pop("sums", None)
         res["n_frames"] = acc.n_frames
         results.setdefault(model, {})[run] = res
+    for model, runs in results.items():  # the job's scene-bootstrap intervals, from the same counts
+        frames = {
+            run: [(str(r.get("scene", "scene")), r["sums"]["all"]) for _, r in sorted(groups[(model, run)].items())]
+            for run in runs
+        }  # fmt: skip
+        corruption_of = {run: split_run_key(run) for run in runs if run != CLEAN}
+        per_run, _ = open_loop_intervals(frames, CLEAN, corruption_of)
+        for run, block in per_run.items():
+            runs[run]["intervals"] = block
     return results
 
 

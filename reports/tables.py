@@ -6,13 +6,14 @@ severity) so the same inputs always give the same text, which the golden tests r
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from bevcar.contract import CONDITIONS, MAP_CLASSES
+from metrics.intervals import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, INTERVAL_NOTE, ci_text, drop_text
 from metrics.iou import RING_NAMES
 from reports.format import Column, Table, to_csv, to_latex, to_markdown
 from reports.loaders import CLEAN, Episode, RobustnessRun, Suite, run_key_order, split_run_key
@@ -53,6 +54,14 @@ def _runs_of(run: RobustnessRun, model: str) -> list[tuple[str, dict[str, Any]]]
     return [(k, res[k]) for k in sorted(res, key=run_key_order)]
 
 
+def _drop(run: RobustnessRun, model: str, key: str, r: Mapping[str, Any], metric: str) -> str | None:
+    """Clean minus this run in IoU points with its paired interval (None for clean or undefined)."""
+    clean = run.results.get(model, {}).get(CLEAN, {})
+    if key == CLEAN or clean.get(metric) is None or r.get(metric) is None:
+        return None
+    return drop_text(clean[metric] - r[metric], ((r.get("intervals") or {}).get("drop") or {}).get(metric))
+
+
 def iou_table(runs: Sequence[RobustnessRun]) -> Table:
     """IoU per model x corruption x severity: vehicle, each map class, map mIoU (ours, official)."""
     rows = []
@@ -65,6 +74,8 @@ def iou_table(runs: Sequence[RobustnessRun]) -> Table:
                 "severity": None if name == CLEAN else sev,
                 "frames": r.get("n_frames"),
                 "vehicle": r.get("vehicle_iou"),
+                "vehicle_ci": ci_text((r.get("intervals") or {}).get("vehicle_iou")),
+                "vehicle_drop": _drop(run, model, key, r, "vehicle_iou"),
             }
             per_class = r.get("map_iou") or {}
             if not isinstance(per_class, dict):
@@ -72,12 +83,17 @@ def iou_table(runs: Sequence[RobustnessRun]) -> Table:
             for cls in MAP_CLASSES:
                 row[cls] = per_class.get(cls)
             row["map_miou"] = r.get("map_miou")
+            row["map_miou_ci"] = ci_text((r.get("intervals") or {}).get("map_miou"))
+            row["map_miou_drop"] = _drop(run, model, key, r, "map_miou")
             row["map_miou_official"] = r.get("map_miou_official")
             rows.append(row)
     cols = [Column("model"), Column("corruption"), Column("severity", "sev"), Column("frames")]
-    cols += [Column("vehicle", decimals=1)] + [Column(c, decimals=1) for c in MAP_CLASSES]
+    cols += [Column("vehicle", decimals=1), Column("vehicle_ci", "veh 95% CI"), Column("vehicle_drop", "veh drop [95% CI]")]
+    cols += [Column(c, decimals=1) for c in MAP_CLASSES]
     cols += [
         Column("map_miou", "map mIoU", decimals=1),
+        Column("map_miou_ci", "mIoU 95% CI"),
+        Column("map_miou_drop", "mIoU drop [95% CI]"),
         Column("map_miou_official", "mIoU (official)", decimals=1),
     ]
     return Table(
@@ -86,7 +102,9 @@ def iou_table(runs: Sequence[RobustnessRun]) -> Table:
         caption="BEV IoU (%) clean and per corruption x severity. "
         "map mIoU: mean over the defined classes (n/a, never 0: a class the model does not predict, "
         "or with no true and no predicted cell in the evaluated frames); "
-        "mIoU (official): mean over classes with non-zero IoU.",
+        "mIoU (official): mean over classes with non-zero IoU. "
+        f"Intervals: {INTERVAL_NOTE.format(n=BOOTSTRAP_RESAMPLES, seed=BOOTSTRAP_SEED)}; drops are clean minus "
+        "corrupted in IoU points; n/a where fewer than 2 scenes carry the figure.",
         label="tab:iou",
     )
 
