@@ -22,8 +22,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract import MAP_CLASSES, OUTPUT_CHANNELS, VEHICLE_CHANNEL
-from metrics.iou import MAP_EPS_PER_SAMPLE, VEHICLE_EPS
+from bevcar.contract import MAP_CLASSES, OUTPUT_CHANNELS
+from metrics.iou import replicate_ious
 from metrics.robustness import mrr
 
 _N_MAP = len(MAP_CLASSES)
@@ -84,21 +84,15 @@ def resample_indices(n_scenes: int, n_boot: int = BOOTSTRAP_RESAMPLES, seed: int
 
 
 def replicates(c: SceneCounts, idx: NDArray[np.int64]) -> dict[str, NDArray[np.float64]]:
-    """Per replicate (rows of ``idx``): ``vehicle_iou``, ``map_iou`` (B, 7) and ``map_miou``; NaN
-    where a figure is undefined in a replicate (empty union, channel not predicted)."""
-    with np.errstate(invalid="ignore", divide="ignore"):
-        i, u = c.veh_i[idx].sum(axis=1), c.veh_u[idx].sum(axis=1)
-        veh = np.where(u > 0, 100.0 * i / (u + VEHICLE_EPS), np.nan)
-        if not c.predicted[VEHICLE_CHANNEL]:
-            veh[:] = np.nan
-        tp, fp, fn = (a[idx].sum(axis=1) for a in (c.map_tp, c.map_fp, c.map_fn))  # (B, 7)
-        frames = c.n_frames[idx].sum(axis=1)[:, None]
-        union = tp + fp + fn
-        cls = np.where(union > 0, 100.0 * tp / (union + frames * MAP_EPS_PER_SAMPLE), np.nan)
-        cls[:, [not p for p in c.predicted[:_N_MAP]]] = np.nan
-        defined = np.isfinite(cls).sum(axis=1)
-        miou = np.where(defined > 0, np.nansum(cls, axis=1) / np.maximum(defined, 1), np.nan)
-    return {"vehicle_iou": veh, "map_iou": cls, "map_miou": miou}
+    """Per replicate (rows of ``idx``): ``vehicle_iou`` (B,), ``map_iou`` (B, 7) and ``map_miou``
+    (metrics.iou.replicate_ious, the rule IoUAccumulator.scene_bootstrap uses); NaN where a
+    figure is undefined in a replicate (empty union, channel not predicted)."""
+    n = len(c.n_frames)
+    weights = np.stack([np.bincount(row, minlength=n) for row in idx]).astype(np.float64)
+    rep = replicate_ious(
+        weights, c.veh_i[:, None], c.veh_u[:, None], c.map_tp, c.map_tp + c.map_fp + c.map_fn, c.n_frames, c.predicted
+    )
+    return {"vehicle_iou": rep["vehicle_iou"][:, 0], "map_iou": rep["map_iou"], "map_miou": rep["map_miou"]}
 
 
 def percentile_ci(values: NDArray[np.float64]) -> list[float] | None:

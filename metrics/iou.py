@@ -421,6 +421,45 @@ def map_iou_from_sums(tp: float, fp: float, fn: float, n_frames: int) -> float |
     return 100.0 * float(tp) / (float(tp + fp + fn) + n_frames * MAP_EPS_PER_SAMPLE)
 
 
+def replicate_ious(
+    weights: NDArray[np.floating],
+    veh_i: NDArray[np.number],
+    veh_u: NDArray[np.number],
+    map_tp: NDArray[np.number],
+    map_union: NDArray[np.number],
+    n_frames: NDArray[np.number],
+    predicted: Sequence[bool],
+) -> dict[str, NDArray[np.float64]]:
+    """Dataset-level IoUs of B weighted sums of S scenes' counts (the bootstrap's replicates).
+
+    ``weights`` (B, S): how often each scene is drawn; ``veh_i`` / ``veh_u`` (S, R) per ring
+    column (column 0 = all cells); ``map_tp`` / ``map_union`` (TP + FP + FN) (S, 7); ``n_frames``
+    (S,); ``predicted`` per OUTPUT_CHANNELS entry. Returns ``vehicle_iou`` (B, R), ``map_iou``
+    (B, 7), ``map_miou`` and ``map_miou_official`` (B,), with the official epsilons; NaN where a
+    figure is undefined (empty union, channel not predicted), as None in :meth:`IoUAccumulator.result`.
+    """
+    w = np.asarray(weights, np.float64)
+    vi, vu = w @ np.asarray(veh_i, np.float64), w @ np.asarray(veh_u, np.float64)
+    tp, den = w @ np.asarray(map_tp, np.float64), w @ np.asarray(map_union, np.float64)
+    nf = w @ np.asarray(n_frames, np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        veh = np.where(vu > 0, 100.0 * vi / (vu + VEHICLE_EPS), np.nan)
+        cls = np.where(den > 0, 100.0 * tp / (den + nf[:, None] * MAP_EPS_PER_SAMPLE), np.nan)
+    if not predicted[VEHICLE_CHANNEL]:
+        veh[:] = np.nan
+    cls[:, [not p for p in predicted[:_N_MAP]]] = np.nan
+    defined = np.isfinite(cls)
+    n_def = defined.sum(axis=1)
+    cls0 = np.where(defined, cls, 0.0)
+    nz = np.count_nonzero(cls0, axis=1)
+    return {
+        "vehicle_iou": veh,
+        "map_iou": cls,
+        "map_miou": np.where(n_def > 0, cls0.sum(axis=1) / np.maximum(n_def, 1), np.nan),
+        "map_miou_official": np.where(nz > 0, cls0.sum(axis=1) / np.maximum(nz, 1), np.where(n_def > 0, 0.0, np.nan)),
+    }
+
+
 def mean_map_iou(per_class_iou: Iterable[float | None], *, official: bool = False) -> float | None:
     """Mean map IoU over the *defined* classes (None = undefined: not predicted, or no true and
     no predicted cell); ours divides by every defined class, ``official=True`` skips classes at
@@ -743,27 +782,12 @@ class IoUAccumulator:
         rng = np.random.default_rng(seed)
         draws = rng.integers(0, n, size=(n_resamples, n))
         weights = np.stack([np.bincount(row, minlength=n) for row in draws]).astype(np.float64)
-        vi = weights @ np.stack([s.veh_i for s in scenes]).astype(np.float64)
-        vu = weights @ np.stack([s.veh_u for s in scenes]).astype(np.float64)
-        tp = weights @ np.stack([s.map_tp for s in scenes]).astype(np.float64)
-        den = weights @ np.stack([s.map_tp + s.map_fp + s.map_fn for s in scenes]).astype(
-            np.float64
-        )
-        nf = weights @ np.asarray([s.n_frames for s in scenes], dtype=np.float64)
-        # Undefined (empty union, channel not predicted) is NaN here, as None in result().
-        pred = self._groups["all"].predicted
-        with np.errstate(invalid="ignore", divide="ignore"):
-            veh = np.where(vu > 0, 100.0 * vi / (vu + VEHICLE_EPS), np.nan)
-            cls = np.where(den > 0, 100.0 * tp / (den + nf[:, None] * MAP_EPS_PER_SAMPLE), np.nan)
-        if not pred[VEHICLE_CHANNEL]:
-            veh[:] = np.nan
-        cls[:, [not p for p in pred[:_N_MAP]]] = np.nan
-        defined = np.isfinite(cls)
-        n_def = defined.sum(axis=1)
-        cls0 = np.where(defined, cls, 0.0)
-        miou = np.where(n_def > 0, cls0.sum(axis=1) / np.maximum(n_def, 1), np.nan)
-        nz = np.count_nonzero(cls0, axis=1)
-        miou_off = np.where(nz > 0, cls0.sum(axis=1) / np.maximum(nz, 1), np.where(n_def > 0, 0.0, np.nan))
+        rep = replicate_ious(
+            weights, np.stack([s.veh_i for s in scenes]), np.stack([s.veh_u for s in scenes]),
+            np.stack([s.map_tp for s in scenes]), np.stack([s.map_tp + s.map_fp + s.map_fn for s in scenes]),
+            np.asarray([s.n_frames for s in scenes]), self._groups["all"].predicted,
+        )  # fmt: skip
+        veh, cls, miou, miou_off = rep["vehicle_iou"], rep["map_iou"], rep["map_miou"], rep["map_miou_official"]
         q = [(1.0 - confidence) / 2.0 * 100.0, (1.0 + confidence) / 2.0 * 100.0]
 
         def ci(x: NDArray[np.float64]) -> tuple[float, float] | None:
