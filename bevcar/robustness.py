@@ -51,7 +51,16 @@ from bevcar.models.registry import CheckedModel
 from corruptions import CorruptionError, CorruptionStream, get_corruption, list_corruptions
 from corruptions.registry import PRESETS as CORRUPTION_PRESETS
 from corruptions.registry import ROBOBEV_LEVELS
-from metrics.intervals import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, INTERVAL_NOTE, ci_text, drop_text, open_loop_intervals
+from metrics.intervals import (
+    BOOTSTRAP_RESAMPLES,
+    BOOTSTRAP_SEED,
+    INTERVAL_NOTE,
+    ci_text,
+    drop_text,
+    flag_text,
+    open_loop_intervals,
+    severity_flags,
+)
 from metrics.iou import IoUAccumulator
 from metrics.robustness import mce, mean_relative_drop, mrr, relative_drop
 from reports.format import Column, Table, to_csv, to_latex, to_markdown, to_text
@@ -743,6 +752,11 @@ def add_intervals(summary: dict[str, Any], groups: Mapping[tuple[str, str], Mapp
             for r in args.runs
         }  # fmt: skip
         per_run, mrr_ci = open_loop_intervals(frames, CLEAN, corruption_of)
+        triples = {
+            key: [(str(rec.get("scene", "scene")), str(rec.get("frame_id", i)), rec["sums"]["all"]) for i, rec in sorted(g.items())]
+            for key, g in ((r.key, groups.get((m, r.key), {})) for r in args.runs)
+        }  # fmt: skip
+        summary.setdefault("sanity", {})[m] = severity_flags(triples, corruption_of)
         for key, block in per_run.items():
             if key in summary["results"][m]:
                 summary["results"][m][key]["intervals"] = block
@@ -852,10 +866,17 @@ def summary_table(summary: dict[str, Any]) -> Table:
     )
 
 
+def sanity_lines(summary: Mapping[str, Any]) -> list[str]:
+    """Wrong-way figures (metrics.intervals.severity_flags), one line each."""
+    return [flag_text(m, f) for m, flags in (summary.get("sanity") or {}).items() for f in flags]
+
+
 def write_outputs(summary: dict[str, Any], out: Path) -> Table:
     table = summary_table(summary)
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
-    (out / "summary.md").write_text(to_markdown(table))
+    flags = sanity_lines(summary)
+    sanity = "".join(f"\n- {line}" for line in flags)
+    (out / "summary.md").write_text(to_markdown(table) + (f"\nSanity flags (a figure that rises with severity beyond its interval):{sanity}\n" if flags else ""))
     (out / "summary.csv").write_text(to_csv(table))
     (out / "summary.tex").write_text(to_latex(table))
     return table
@@ -880,6 +901,8 @@ def _run(argv: Sequence[str] | None) -> int:
             if "mCE" in b:
                 line += f", mCE {b['mCE']:.1f}"
             print(line)
+    for line in sanity_lines(summary):
+        print(f"sanity: {line}")
     print(f"wrote {args.out}/summary.{{json,md,csv,tex}} and per-frame records in {time.perf_counter() - t0:.0f} s")
     if not summary["complete"]:
         if args.shard is not None:  # a shard holds its share only; the merge completes the summary

@@ -183,3 +183,79 @@ def _one_decimal(v: float) -> str:
 def ci_text(ci: list[float] | None) -> str | None:
     """``"[lo, hi]"`` with one decimal, or None (shown as n/a)."""
     return None if ci is None else f"[{_one_decimal(ci[0])}, {_one_decimal(ci[1])}]"
+
+
+#: Figures checked for a wrong-way move with severity (plus every map class).
+FLAG_METRICS = ("vehicle_iou", "map_miou")
+
+
+def _frame_iou(block: Mapping[str, Any], metric: str) -> float:
+    """One frame's IoU of ``metric`` (``vehicle_iou``, ``map_miou`` or a class name); NaN if undefined."""
+    if metric == "vehicle_iou":
+        u = float(block["vehicle_unions"][0])
+        return 100.0 * float(block["vehicle_intersections"][0]) / u if u > 0 else float("nan")
+    tp, fp, fn = (np.asarray(block[k], np.float64) for k in ("map_tp", "map_fp", "map_fn"))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cls = np.where(tp + fp + fn > 0, 100.0 * tp / (tp + fp + fn), np.nan)
+    if metric == "map_miou":
+        return float(np.nanmean(cls)) if np.isfinite(cls).any() else float("nan")
+    return float(cls[MAP_CLASSES.index(metric)])
+
+
+def severity_flags(
+    frames_by_run: Mapping[str, Sequence[tuple[str, str, Mapping[str, Any]]]],
+    corruption_of: Mapping[str, tuple[str, int]],
+    n_boot: int = BOOTSTRAP_RESAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+    top_frames: int = 3,
+) -> list[dict[str, Any]]:
+    """Figures that *rise* from one severity of a corruption to the next beyond their paired
+    interval (the 95 % CI of the rise excludes 0), with the frames that rise most.
+
+    Why: a corruption that gets harder should not make a figure better; when one does, it is
+    either a real effect worth a sentence or an artefact of a few frames (a class that the
+    corruption makes the model stop predicting everywhere, so its false positives vanish).
+    ``frames_by_run``: run key -> (scene, frame_id, ``sums["all"]``) per frame.
+    """
+    by_corruption: dict[str, list[tuple[int, str]]] = {}
+    for key, (name, sev) in corruption_of.items():
+        if frames_by_run.get(key):
+            by_corruption.setdefault(name, []).append((sev, key))
+    flags: list[dict[str, Any]] = []
+    for name, runs in sorted(by_corruption.items()):
+        runs.sort()
+        scenes = sorted({s for s, _, _ in frames_by_run[runs[0][1]]})
+        if len(scenes) < 2:
+            continue
+        idx = resample_indices(len(scenes), n_boot, seed)
+        reps = {k: replicates(scene_counts([(s, b) for s, _, b in frames_by_run[k]], scenes), idx) for _, k in runs}
+        for (s_lo, k_lo), (s_hi, k_hi) in zip(runs, runs[1:]):
+            for metric in (*FLAG_METRICS, *MAP_CLASSES):
+                if metric in FLAG_METRICS:
+                    lo_rep, hi_rep = reps[k_lo][metric], reps[k_hi][metric]
+                else:
+                    j = MAP_CLASSES.index(metric)
+                    lo_rep, hi_rep = reps[k_lo]["map_iou"][:, j], reps[k_hi]["map_iou"][:, j]
+                ci = percentile_ci(hi_rep - lo_rep)
+                if ci is None or ci[0] <= 0.0:
+                    continue
+                before = {fid: _frame_iou(b, metric) for _, fid, b in frames_by_run[k_lo]}
+                rises = sorted(
+                    ((_frame_iou(b, metric) - before.get(fid, np.nan), fid) for _, fid, b in frames_by_run[k_hi]),
+                    key=lambda t: -t[0] if np.isfinite(t[0]) else np.inf,
+                )
+                flags.append({
+                    "corruption": name, "metric": metric, "from": f"{name}@{s_lo}", "to": f"{name}@{s_hi}",
+                    "rise_ci": ci,
+                    "frames": [{"frame_id": fid, "rise": float(d)} for d, fid in rises[:top_frames] if np.isfinite(d) and d > 0],
+                })  # fmt: skip
+    return flags
+
+
+def flag_text(model: str, f: Mapping[str, Any]) -> str:
+    """One line naming a wrong-way figure, its paired interval and the frames behind it."""
+    frames = ", ".join(f"{x['frame_id']} (+{x['rise']:.1f})" for x in f["frames"]) or "no single frame"
+    return (
+        f"{model} {f['metric']} rises from {f['from']} to {f['to']} by {ci_text(f['rise_ci'])} points "
+        f"(95 % paired interval); most from frames {frames}"
+    )

@@ -59,6 +59,7 @@ def _robustness_sections(inputs: Inputs, out: Path, qualitative: bool) -> list[S
         + f". Weights: {run_weights_text(r).split(': ', 1)[1]}"
         for r in runs
     ]
+    notes += [f"SANITY FLAG ({r.path.name}): {line}" for r in runs for line in r.sanity]
     iou = Section("Open-loop IoU per corruption and severity", notes=notes)
     for name, table in (("iou", iou_table(runs)),):
         _with_weights(table, weights)

@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from bevcar.contract import CONDITIONS, records
-from metrics.intervals import open_loop_intervals
+from metrics.intervals import flag_text, open_loop_intervals, severity_flags
 from metrics.iou import IoUAccumulator
 from metrics.robustness import mce, mean_relative_drop, mrr, relative_drop
 from reports import ReportError
@@ -99,6 +99,8 @@ class RobustnessRun:
     #: model -> provenance of its weights (file, sha256, preset, training or UNTRAINED), as the
     #: job recorded it in run.json / summary.json; empty for runs written before it did.
     weights: dict[str, dict[str, Any]] = field(default_factory=dict)
+    #: wrong-way figures (metrics.intervals.flag_text lines), rebuilt from the records
+    sanity: list[str] = field(default_factory=list)
 
     @property
     def models(self) -> list[str]:
@@ -178,6 +180,19 @@ def _results_from_records(
     return results
 
 
+def _sanity_from_records(recs: list[dict[str, Any]], results: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """The job's sanity flags (a figure that rises with severity beyond its paired interval)."""
+    lines = []
+    for model, runs in results.items():
+        triples: dict[str, list[tuple[str, str, Any]]] = {run: [] for run in runs}
+        for r in sorted(recs, key=lambda r: int(r["frame_index"])):
+            if str(r["model"]) == model and str(r["run"]) in triples:
+                triples[str(r["run"])].append((str(r.get("scene", "scene")), str(r.get("frame_id", r["frame_index"])), r["sums"]["all"]))
+        corruption_of = {run: split_run_key(run) for run in runs if run != CLEAN}
+        lines += [flag_text(model, f) for f in severity_flags(triples, corruption_of)]
+    return lines
+
+
 def _robustness_block(res: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     """Relative drop, mean drop and mRR of vehicle IoU and map mIoU (mCE needs a baseline)."""
     if CLEAN not in res:
@@ -241,8 +256,10 @@ def load_robustness(path: Path) -> RobustnessRun:
         else (summary or {}).get("args", {})
     )
     recs, warnings = _records(path)
+    sanity: list[str] = []
     if recs:
         results = _results_from_records(recs, path)
+        sanity = _sanity_from_records(recs, results)
         source = "records"
         frames = int(run_args.get("frames", 0) or 0)
         complete = all(r["n_frames"] >= frames for m in results.values() for r in m.values())
@@ -271,7 +288,7 @@ def load_robustness(path: Path) -> RobustnessRun:
     if not isinstance(weights, dict):
         raise ReportError(f"{path}: the run's weights provenance is not a JSON object")
     return RobustnessRun(
-        path, dict(run_args), results, robustness, complete, source, warnings, dict(weights)
+        path, dict(run_args), results, robustness, complete, source, warnings, dict(weights), sanity
     )
 
 

@@ -60,3 +60,27 @@ def test_no_interval_from_one_scene_or_mostly_undefined_replicates() -> None:
     assert per_run["clean"]["map_iou"]["drivable_area"] is not None
     assert percentile_ci(np.array([1.0, np.nan, np.nan, np.nan])) is None
     assert resample_indices(4, 5, seed=1).tolist() == resample_indices(4, 5, seed=1).tolist()
+
+
+def _lane(tp: int, fp: int, fn: int) -> dict:
+    b = _block(5, 10)
+    b["map_tp"], b["map_fp"], b["map_fn"] = [0] * 6 + [tp], [0] * 6 + [fp], [0] * 6 + [fn]
+    return b
+
+
+def test_a_figure_that_rises_with_severity_is_flagged_with_its_frames() -> None:
+    from metrics.intervals import flag_text, severity_flags
+
+    scenes = [f"s{k}" for k in range(4)]
+    # lane divider: 10 % IoU at severity 1 in every scene, 40 % at 3 (frame f2 rises most); the
+    # vehicle figure is the same at both severities: never flagged
+    low = [(s, f"f{k}", _lane(10, 45, 45)) for k, s in enumerate(scenes)]
+    high = [(s, f"f{k}", _lane(60 if k == 2 else 40, 30, 30)) for k, s in enumerate(scenes)]
+    flags = severity_flags({"night@1": low, "night@3": high}, {"night@1": ("night", 1), "night@3": ("night", 3)})
+    assert [(f["metric"], f["from"], f["to"]) for f in flags] == [("map_miou", "night@1", "night@3"), ("lane_divider", "night@1", "night@3")]
+    lane = flags[1]
+    assert 0 < lane["rise_ci"][0] <= lane["rise_ci"][1]
+    assert lane["frames"][0]["frame_id"] == "f2" and lane["frames"][0]["rise"] == pytest.approx(100 * 60 / 120 - 10)
+    assert "lane_divider rises from night@1 to night@3" in flag_text("m", lane)
+    # falling with severity, as it should: nothing to flag
+    assert severity_flags({"night@1": high, "night@3": low}, {"night@1": ("night", 1), "night@3": ("night", 3)}) == []
