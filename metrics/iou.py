@@ -695,6 +695,9 @@ class IoUAccumulator:
         """
         out = _summary(self._groups["all"])
         out["conditions"] = {c: _summary(self._groups[c]) for c in CONDITIONS}
+        for block in out["conditions"].values():  # a condition without frames: the model's channels still hold
+            if block["n_frames"] == 0:
+                block["not_predicted"] = list(out["not_predicted"])
         out["settings"] = {
             "format": RESULT_FORMAT,
             "grid_zx": list(self.zx),
