@@ -69,7 +69,10 @@ def _robustness_sections(inputs: Inputs, out: Path, qualitative: bool) -> list[S
     if fig is not None:
         iou.figures.append(
             Figure(
-                fig, "IoU vs severity per corruption (solid: camera+radar, dashed: camera-only)."
+                fig,
+                "Dataset-level IoU (%) against corruption severity (0 = clean), one panel per corruption; "
+                "bars: 95 % scene-bootstrap intervals (absent where fewer than 2 scenes carry the figure). "
+                "Dashed lines with square markers are models whose name says camera-only, solid lines the others.",
             )
         )
     rob = Section("Robustness: mRR and mCE")

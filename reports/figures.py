@@ -6,7 +6,7 @@ written without a timestamp so identical inputs give identical files.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +40,11 @@ def _style(label: str) -> dict[str, Any]:
     return {"linestyle": "--" if cam_only else "-", "marker": "s" if cam_only else "o"}
 
 
+def _interval(res: Mapping[str, Any], metric: str) -> list[float] | None:
+    """The run's scene-bootstrap 95 % interval of ``metric`` (metrics.intervals), if it has one."""
+    return (res.get("intervals") or {}).get(metric)
+
+
 def iou_vs_severity(runs: Sequence[RobustnessRun], path: Path) -> Path | None:
     """One column per corruption, rows vehicle IoU and map mIoU; severity 0 is the clean score.
 
@@ -57,16 +62,20 @@ def iou_vs_severity(runs: Sequence[RobustnessRun], path: Path) -> Path | None:
             ax = axes[i][j]
             for label, run, model in labelled:
                 res = run.results[model]
-                pts = []
+                pts = []  # (severity, value, interval or None)
                 if CLEAN in res and res[CLEAN].get(metric) is not None:
-                    pts.append((0, res[CLEAN][metric]))
+                    pts.append((0, res[CLEAN][metric], _interval(res[CLEAN], metric)))
                 for key in sorted(res, key=run_key_order):
                     name, sev = split_run_key(key)
                     if name == corr and res[key].get(metric) is not None:
-                        pts.append((sev, res[key][metric]))
+                        pts.append((sev, res[key][metric], _interval(res[key], metric)))
                 if pts:
-                    xs, ys = zip(*pts, strict=True)
-                    ax.plot(xs, ys, label=label, **_style(label))
+                    xs = np.array([p[0] for p in pts], float)
+                    ys = np.array([p[1] for p in pts], float)
+                    lo = np.array([y - (p[2][0] if p[2] else y) for p, y in zip(pts, ys, strict=True)])
+                    hi = np.array([(p[2][1] if p[2] else y) - y for p, y in zip(pts, ys, strict=True)])
+                    ax.errorbar(xs, ys, yerr=[np.maximum(lo, 0), np.maximum(hi, 0)], capsize=3, label=label, **_style(label))
+            ax.set_ylim(bottom=0)  # IoU axes start at zero: a drop is read against the whole scale
             ax.set_xticks(range(6))
             ax.grid(alpha=0.3)
             if i == 0:
