@@ -50,7 +50,7 @@ from bevcar.network.model import BEVCar
 from bevcar.predictor import batch_to_tensors
 from bevcar.provenance import load_with_provenance
 from bevcar.train import main as train_main
-from bevcar.train import seed_everything
+from bevcar.training import seed_everything
 from metrics.iou import IoUAccumulator
 from sim.tools.export_nuscenes import (
     TIMESTAMP_BASE_US,

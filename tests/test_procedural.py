@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from bevcar.contract.errors import ScenarioError, UsageError
-from bevcar.train import block_scenarios, check_trainable, parse_conditions
+from bevcar.training import block_scenarios, check_trainable, parse_conditions
 from scenarios import load_scenario
 from scenarios.procedural import HELD_OUT_SEED_OFFSET, parse_name, procedural_names, procedural_scenario
 from sim.frame_source import TRAIN_CONDITIONS, episode_condition

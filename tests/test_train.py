@@ -72,7 +72,7 @@ def test_existing_run_needs_resume_and_export_ships_float16_weights(tmp_path: Pa
 def test_resume_skips_whole_blocks_to_the_same_samples() -> None:
     from argparse import Namespace
 
-    from bevcar.train import block_scenarios, training_samples
+    from bevcar.training import block_scenarios, training_samples
 
     args = Namespace(data="sim", scenarios="highway,procedural", seed=125, conditions="day:1", procedural_networks=60)
     def first_of(skip: int):  # noqa: ANN202
@@ -96,7 +96,7 @@ def test_resume_skips_whole_blocks_to_the_same_samples() -> None:
 
 def test_logit_offsets_move_a_well_ranked_thin_class_onto_the_threshold() -> None:
     from bevcar.contract import BEVTarget
-    from bevcar.train import fit_logit_offsets
+    from bevcar.training import fit_logit_offsets
 
     rng = np.random.default_rng(0)
     z = x = 20
