@@ -145,7 +145,12 @@ def open_loop_intervals(
             "n_scenes_with_vehicles": veh_scenes,
         }
         if key != clean_key:
-            block["drop"] = {m: percentile_ci(reps[clean_key][m] - rp[m]) for m in ("vehicle_iou", "map_miou")}
+            # the vehicle drop is bounded only where the clean figure is (>= 2 scenes with vehicles)
+            clean_veh_scenes = int((counts[clean_key].veh_u > 0).sum())
+            block["drop"] = {
+                m: percentile_ci(reps[clean_key][m] - rp[m]) if m != "vehicle_iou" or clean_veh_scenes >= 2 else None
+                for m in ("vehicle_iou", "map_miou")
+            }
         out[key] = block
     mrr_ci: dict[str, list[float] | None] = {}
     for metric in ("vehicle_iou", "map_miou"):

@@ -17,7 +17,7 @@ from bevcar.contract import records
 from bevcar.contract.errors import UsageError
 from reports import ReportError
 from reports.episode import render_demo_episode, write_gif, write_strip
-from reports.figures import driving_vs_iou, iou_vs_severity
+from reports.figures import MIN_FIT_POINTS, driving_vs_iou, iou_vs_severity, report_palette
 from reports.html import Figure, Section, to_index_html, to_index_markdown
 from reports.format import Table
 from reports.loaders import Inputs, add_model_mce, load_inputs, run_weights_text
@@ -25,6 +25,7 @@ from reports.tables import (
     closed_loop_table,
     conditions_table,
     correlation_table,
+    episode_outcomes,
     iou_table,
     rings_table,
     robustness_table,
@@ -65,14 +66,15 @@ def _robustness_sections(inputs: Inputs, out: Path, qualitative: bool) -> list[S
         _with_weights(table, weights)
         write_table(table, tdir, name)
         iou.tables.append((name, table))
-    fig = iou_vs_severity(runs, fdir / "iou_vs_severity.png")
+    fig = iou_vs_severity(runs, fdir / "iou_vs_severity.png", report_palette(runs, inputs.suites))
     if fig is not None:
         iou.figures.append(
             Figure(
                 fig,
                 "Dataset-level IoU (%) against corruption severity (0 = clean), one panel per corruption; "
                 "bars: 95 % scene-bootstrap intervals (absent where fewer than 2 scenes carry the figure). "
-                "Dashed lines with square markers are models whose name says camera-only, solid lines the others.",
+                "Dashed lines with square markers are models whose name says camera-only, solid lines the others; "
+                "a model has one colour in every figure of this report. PDF and SVG beside the PNG.",
             )
         )
     rob = Section("Robustness: mRR and mCE")
@@ -157,9 +159,19 @@ def _suite_sections(inputs: Inputs, out: Path) -> list[Section]:
     ct = correlation_table(suites)
     write_table(ct, tdir, "correlation")
     corr.tables.append(("correlation", ct))
-    fig = driving_vs_iou(suites, fdir / "driving_vs_iou.png")
+    fig = driving_vs_iou(suites, fdir / "driving_vs_iou.png", report_palette(inputs.robustness, suites))
     if fig is not None:
-        corr.figures.append(Figure(fig, "Driving score vs per-episode IoU, least-squares fit."))
+        n_eps = len(episode_outcomes(suites))
+        corr.figures.append(
+            Figure(
+                fig,
+                f"Driving score (0-100) against each per-episode IoU (%), one point per episode that ran "
+                f"({n_eps}; oracle episodes left out: their IoU is 100 by construction), coloured by row group "
+                f"as in the other figures; Spearman rho and n in each title. The black line is the least-squares "
+                f"fit, drawn over the IoU range of the data only and only from {MIN_FIT_POINTS} episodes on. "
+                "PDF and SVG beside the PNG.",
+            )
+        )
     else:
         corr.notes.append("no episode has both a driving score and an IoU: no scatter plot")
     return [cl, corr]

@@ -395,3 +395,58 @@ def test_dose_response_and_cell_correlation_tables_name_their_aggregation(tmp_pa
     png = driving_vs_iou_cells(rows, tmp_path / "f.png")
     assert png is not None and Image.open(png).size[0] > 400
     assert driving_vs_iou_cells(rows[:2], tmp_path / "none.png") is None  # one measured cell: nothing to fit
+
+
+def _captured(monkeypatch):
+    """Keep the figures the drawing functions save (the test reads their artists)."""
+    import reports.figures as figures
+
+    figs: list = []
+    real_save = figures._save
+
+    def keep(fig, path):
+        figs.append(fig)
+        fig.canvas.draw()  # lay out before _save closes it
+        return real_save(fig, path)
+
+    monkeypatch.setattr(figures, "_save", keep)
+    return figs
+
+
+def test_figures_come_as_png_pdf_svg_and_the_same_inputs_give_the_same_bytes(inputs, tmp_path):
+    for name in ("a", "b"):
+        iou_vs_severity(inputs.robustness, tmp_path / name / "sev.png")
+    for ext in ("png", "pdf", "svg"):
+        a, b = (tmp_path / n / f"sev.{ext}" for n in ("a", "b"))
+        assert a.stat().st_size > 1000 and a.read_bytes() == b.read_bytes(), ext
+    assert (tmp_path / "a" / "sev.pdf").read_bytes().startswith(b"%PDF")
+
+
+def test_a_model_keeps_its_colour_and_the_driving_axes_hold_the_data(inputs, tmp_path, monkeypatch):
+    from matplotlib.colors import to_hex
+
+    from reports.figures import DS_RANGE, MIN_FIT_POINTS, palette
+
+    figs = _captured(monkeypatch)
+    colours = palette(["zeta", "alpha", "mid"])
+    assert colours == palette(["mid", "zeta", "alpha", "mid"])  # order of appearance does not matter
+    assert len(set(colours.values())) == 3
+    # an open-loop model and its closed-loop row group share their colour
+    both = palette(["tiny", "network (tiny)", "oracle (gt)"])
+    assert both["tiny"] == both["network (tiny)"] != both["oracle (gt)"]
+    driving_vs_iou(inputs.suites, tmp_path / "drv.png")
+    fig = figs[-1]
+    ax = fig.axes[0]
+    assert ax.get_legend() is None and fig.legends, "the legend sits below the panels, off the data"
+    assert ax.get_ylim()[0] == DS_RANGE[0] and ax.get_ylim()[1] >= DS_RANGE[1]
+    xs = np.concatenate([c.get_offsets()[:, 0] for c in ax.collections])
+    for line in ax.get_lines():  # the least-squares line, only when there are enough episodes
+        assert len(xs) >= MIN_FIT_POINTS
+        lx, ly = line.get_data()
+        assert min(lx) >= xs.min() - 1e-9 and max(lx) <= xs.max() + 1e-9
+        assert min(ly) >= DS_RANGE[0] and max(ly) <= DS_RANGE[1]
+    # each row group is drawn in its palette colour
+    groups = [t.get_text() for t in fig.legends[0].get_texts() if not t.get_text().startswith("least")]
+    pal = palette(groups)
+    for coll in ax.collections:
+        assert to_hex(coll.get_facecolor()[0]) == to_hex(pal[coll.get_label()])
