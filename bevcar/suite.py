@@ -52,7 +52,10 @@ Output directory:
 
 * ``summary.{md,csv,tex,json}``: one row per (perception, model, corruption, severity) with means
   over ok episodes (:func:`metrics.driving.aggregate`), DS 95 % bootstrap CI and per-km event
-  rates; the IoU columns are means over episodes of per-episode means of per-frame IoU.
+  rates; the IoU columns are means over episodes of per-episode means of per-frame IoU. The
+  ``paired_*`` columns compare each cell with its reference cell, the run's oracle, over their
+  common (scenario, seed) pairs, and say how many episodes would resolve a DS difference or a
+  collision-rate ratio (:mod:`metrics.power`).
 
 ``--resume`` skips episodes already in ``episodes.jsonl`` (a torn last line is cut and its episode
 redone), so a killed suite continues and ends with the same summary. The run folder is locked
@@ -84,8 +87,9 @@ from bevcar.contract.errors import BoundaryError, UsageError, check_jobs, check_
 from corruptions import get_corruption
 from corruptions.stream import CorruptionStream
 from metrics.driving import IOU_AGGREGATION, IOU_DATASET_AGGREGATION, aggregate, cell_correlations
+from metrics.power import PAIRED_NOTE, TARGET_DS, TARGET_RATIO, against_reference, paired_text
 from reports.format import Column, Table, to_csv, to_latex, to_markdown
-from reports.tables import cell_correlation_table, dose_response_table, write_table
+from reports.tables import PAIRED_COLUMNS, cell_correlation_table, dose_response_table, paired_column, write_table
 from scenarios import SCENARIO_DIR, SUITE_DIR, ScenarioError, load_suite, suite_seeds
 from sim.closedloop.env import HIGHWAY_PREFIX, SumoDriveEnv
 from bevcar.frames import DEFAULT_RENDER_HW, EvalFrames, eval_frames
@@ -119,6 +123,7 @@ SUMMARY_COLUMNS: tuple[tuple[str, str], ...] = (
     ("iou_corridor", "IoU corridor"),
     ("iou_drivable", "IoU drivable"),
     ("iou_map", "IoU map"),
+    *PAIRED_COLUMNS,  # against the reference cell (the run's oracle), metrics.power
 )
 #: (key, decimals, scale) of the "value [low, high]" text columns of the summary.
 CI_TEXT: tuple[tuple[str, int, float], ...] = (
@@ -569,7 +574,12 @@ def latest_records(recs: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 def summarize(records: list[dict[str, Any]], by_scenario: bool = False) -> list[dict[str, Any]]:
     """One row per cell (per (cell, scenario) with ``by_scenario``), oracle first, then cells in the
-    order they first appear, scenarios sorted; deterministic."""
+    order they first appear, scenarios sorted; deterministic.
+
+    Every row also carries its ``paired_*`` comparison (:func:`metrics.power.against_reference`)
+    with its **reference cell**: the run's oracle cell (the first oracle row; of the same scenario
+    with ``by_scenario``), which drives every (scenario, seed) a cell drives (common random numbers).
+    """
     groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
     for r in latest_records(records):
         key = (r["perception"], str(r.get("model", "")), r["corruption"], r["severity"], episode_key(r)[0])
@@ -577,12 +587,19 @@ def summarize(records: list[dict[str, Any]], by_scenario: bool = False) -> list[
         groups.setdefault(key, []).append(r)
     first = {k[:5]: i for i, k in reversed(list(enumerate(groups)))}
     rows = []
-    for key in sorted(groups, key=lambda k: (k[0] != "oracle", first[k[:5]], k[5:])):
+    order = sorted(groups, key=lambda k: (k[0] != "oracle", first[k[:5]], k[5:]))
+    refs: dict[tuple[Any, ...], tuple[Any, ...]] = {}
+    for k in order:
+        if k[0] == "oracle":
+            refs.setdefault(k[5:], k)
+    for key in order:
         eps = sorted(groups[key], key=lambda r: (r["scenario"], r["seed"]))
         row = {"cell": key[4], "perception": key[0], "model": key[1], "corruption": key[2], "severity": key[3]}
         if by_scenario:
             row["scenario"] = key[5]
         row.update(aggregate(eps))
+        ref = refs.get(key[5:])
+        row.update(against_reference(eps, groups[ref] if ref else None, ref[4] if ref else None, is_reference=ref == key))
         rows.append(_jsonable(row))
     return rows
 
@@ -604,18 +621,20 @@ def ci_text(value: Any, ci: Any, decimals: int, scale: float = 1.0) -> str:
 
 def write_summary(rows: list[dict[str, Any]], out_dir: Path) -> str:
     """Write summary.{md,csv,tex,json}; returns the Markdown table."""
-    cols = [Column(k, h) for k, h in SUMMARY_COLUMNS]
+    cols = [paired_column(k, h) if k.startswith("paired_") else Column(k, h) for k, h in SUMMARY_COLUMNS]
     caption = (
         "Closed-loop suite summary: DS, RC and SR (%) are per-episode means over ok episodes with 95 % "
         "percentile bootstrap CIs (1000 resamples, seed 0); collisions, at-fault collisions, phantom "
         "braking and missed obstacles are dataset-level rates (summed events over summed km) with exact "
-        f"Poisson 95 % CIs. IoU columns: {IOU_AGGREGATION}; 'IoU veh (dataset)': {IOU_DATASET_AGGREGATION}."
+        f"Poisson 95 % CIs. IoU columns: {IOU_AGGREGATION}; 'IoU veh (dataset)': {IOU_DATASET_AGGREGATION}. "
+        "Reference cell ('vs'): the run's oracle cell. " + PAIRED_NOTE.format(ds=TARGET_DS, ratio=TARGET_RATIO)
     )
     shown = []
     for r in rows:
         d = dict(r)
         for key, dec, scale in CI_TEXT:
             d[f"{key}_txt"] = ci_text(r.get(key), r.get(f"{key}_ci"), dec, scale)
+        d.update(paired_text(r))
         shown.append(d)
     table = Table(cols, shown, caption=caption, label="tab:closed-loop", decimals=2)
     md = to_markdown(table)

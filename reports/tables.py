@@ -17,6 +17,7 @@ from metrics.intervals import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, INTERVAL_NOTE
 from metrics.iou import RING_NAMES
 from reports.format import Column, Table, to_csv, to_latex, to_markdown
 from reports.loaders import CLEAN, Episode, RobustnessRun, Suite, run_key_order, split_run_key
+from metrics.power import PAIRED_NOTE, TARGET_DS, TARGET_RATIO, compare, paired_text
 from metrics.stats import poisson_rate_ci, rank_correlation
 
 #: Perception metrics of closed-loop episodes, correlated against the driving outcomes.
@@ -188,6 +189,23 @@ def conditions_table(runs: Sequence[RobustnessRun]) -> Table:
 
 # ----------------------------------------------------------------------------- closed loop
 
+#: Paired columns against the reference cell (``paired_*`` fields of metrics.power), with their titles.
+PAIRED_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("paired_reference_txt", "vs"),
+    ("paired_n", "pairs"),
+    ("paired_ds_diff_txt", "DS diff [95% CI]"),
+    ("paired_ds_n_needed", "pairs for DS diff"),
+    ("paired_ds_n_needed_target", f"pairs for {TARGET_DS:g} DS"),
+    ("paired_collision_ratio_txt", "coll. ratio [95% CI]"),
+    ("paired_collision_n_needed", "episodes for coll. ratio"),
+    ("paired_collision_n_needed_target", f"episodes for ratio {TARGET_RATIO:g}"),
+)
+
+
+def paired_column(key: str, title: str) -> Column:
+    """A paired column; the counts right-aligned even when every row is n/a."""
+    return Column(key, title, align=None if key.endswith("_txt") else "r")
+
 
 def _mean_std(values: list[float]) -> tuple[float, float] | None:
     if not values:
@@ -209,11 +227,26 @@ def closed_loop_groups(suites: Sequence[Suite]) -> dict[tuple[str, str], list[Ep
     return {k: groups[k] for k in sorted(groups, key=lambda g: (g[0], run_key_order(g[1])))}
 
 
+def _pair_record(e: Episode) -> dict[str, Any]:
+    """An episode in the record keys :func:`metrics.power.compare` reads."""
+    v = e.values
+    return {"scenario": e.scenario, "seed": e.seed, "status": "ok" if e.ok else "failed",
+            "driving_score": v.get("driving_score"), "collision": v.get("collisions"), "distance_km": v.get("km")}
+
+
+def _reference_group(groups: Mapping[tuple[str, str], list[Episode]], cond: str) -> tuple[str, str] | None:
+    """The reference row of a closed-loop row: the oracle row of its condition, else the clean oracle row."""
+    oracle = [k for k, eps in groups.items() if eps and eps[0].perception == "oracle"]
+    return next((k for k in oracle if k[1] == cond), next((k for k in oracle if k[1] == CLEAN), None))
+
+
 def closed_loop_table(suites: Sequence[Suite]) -> Table:
-    """Driving metrics per perception mode x corruption; failed episodes counted, not averaged."""
+    """Driving metrics per perception mode x corruption; failed episodes counted, not averaged;
+    paired columns against the row's oracle reference (:func:`_reference_group`)."""
     rows = []
     full = _full_route(e for s in suites for e in s.episodes if e.ok)
-    for (group, cond), eps in closed_loop_groups(suites).items():
+    groups = closed_loop_groups(suites)
+    for (group, cond), eps in groups.items():
         ok = [e for e in eps if e.ok]
         km = sum(_present(ok, "km"))
         coll = sum(_present(ok, "collisions"))
@@ -240,6 +273,13 @@ def closed_loop_table(suites: Sequence[Suite]) -> Table:
                 "mean_min_ttc": float(np.mean(ttc)) if ttc else None,
             }
         )
+        ref = _reference_group(groups, cond)
+        if ref is None or ref == (group, cond):
+            paired: dict[str, Any] = {"paired_role": "reference" if ref else "no reference"}
+        else:
+            paired = {"paired_role": "compared", "paired_reference": " ".join(ref),
+                      **compare([_pair_record(e) for e in eps], [_pair_record(e) for e in groups[ref]])}
+        rows[-1].update({**paired, **paired_text(paired)})
     cols = [
         Column("perception"),
         Column("condition"),
@@ -257,6 +297,7 @@ def closed_loop_table(suites: Sequence[Suite]) -> Table:
         Column("missed_per_km", "missed obstacles / km", decimals=2),
         Column("min_ttc", "min TTC (s)", decimals=2),
         Column("mean_min_ttc", "mean min TTC (s)", decimals=2),
+        *[paired_column(k, t) for k, t in PAIRED_COLUMNS],
     ]
     return Table(
         cols,
@@ -265,7 +306,8 @@ def closed_loop_table(suites: Sequence[Suite]) -> Table:
         "(mean and std over successful episodes). "
         "Success: the suite's flag, else no collision and >= 95% of the route. "
         "Collisions per 1000 km with exact Poisson (Garwood) 95% intervals; "
-        "min TTC: lowest over episodes.",
+        "min TTC: lowest over episodes. Reference row ('vs'): the oracle row of the same condition, "
+        "else the clean oracle row. " + PAIRED_NOTE.format(ds=TARGET_DS, ratio=TARGET_RATIO),
         label="tab:closed_loop",
     )
 
@@ -425,6 +467,8 @@ def dose_response_table(rows: Sequence[Any]) -> Table:
                 "missed": _ci_cell(r, "missed_per_km", 2),
                 **{k: r.get(k) for k, _ in CELL_OPEN_LOOP},
                 "iou_vehicle_dataset": r.get("iou_vehicle_dataset"),
+                **{k: r.get(k) for k, _ in PAIRED_COLUMNS if not k.endswith("_txt")},
+                **paired_text(r),
             }
         )
     per_scenario = any(r.get("scenario") is not None for r in rows)
@@ -435,6 +479,7 @@ def dose_response_table(rows: Sequence[Any]) -> Table:
         Column("phantom", "phantom/km [95% CI]"), Column("missed", "missed/km [95% CI]"),
         *[Column(k, t.replace("vehicle IoU", "veh").replace(" IoU", ""), decimals=1) for k, t in CELL_OPEN_LOOP],
         Column("iou_vehicle_dataset", "veh (dataset)", decimals=1),
+        *[paired_column(k, t) for k, t in PAIRED_COLUMNS],
     ]
     return Table(
         cols,
@@ -443,7 +488,8 @@ def dose_response_table(rows: Sequence[Any]) -> Table:
         + " over ok episodes. DS, RC and success: per-episode means with 95 % "
         "percentile bootstrap CIs (1000 resamples, seed 0). Collisions, at-fault collisions, phantom braking and "
         "missed obstacles: dataset-level rates (summed events over summed km) with exact Poisson (Garwood) 95 % "
-        "CIs. " + _CELL_IOU_CAPTION,
+        "CIs. " + _CELL_IOU_CAPTION + " Reference cell ('vs'): the run's oracle cell"
+        + (" of the same scenario. " if per_scenario else ". ") + PAIRED_NOTE.format(ds=TARGET_DS, ratio=TARGET_RATIO),
         label="tab:by_scenario" if per_scenario else "tab:dose_response",
     )
 
