@@ -98,6 +98,7 @@ from bevcar.models.registry import CheckedModel, parse_model_args
 from sim.closedloop.perception import ModelProvider, PerceptionProvider, make_provider
 from sim.closedloop.planner import Planner, PlannerConfig
 from sim.closedloop.recorder import EpisodeRecorder
+from sim.closedloop.snapshots import SnapshotTaker, save_snapshots
 from sim.closedloop.surrogate import SurrogatePEM
 from sim.closedloop.surrogate.profiles import resolve_profile
 
@@ -163,6 +164,9 @@ class EpisodeSpec:
     iou_every: int = 1
     #: factory arguments of a plug-in model (``--model-arg`` / a cell's ``model_args``), sorted pairs
     model_args: tuple[tuple[str, Any], ...] = ()
+    #: take snapshots for the report's episode strip (sim.closedloop.snapshots); set by the suite
+    #: on the first episode of each cell, not part of what the episode is (spec_identity)
+    snapshots: bool = False
 
     @property
     def label(self) -> str:
@@ -348,6 +352,7 @@ def run_episode(
         planner, shadow = Planner(cfg, env.ego_T_ref), Planner(cfg, env.ego_T_ref)
         oracle_mode = env.provider.name == "oracle"
         recorder = EpisodeRecorder(env.route_len_m, env.dt_s, perfect_perception=oracle_mode, ego_T_ref=env.ego_T_ref)
+        taker = SnapshotTaker(env.dt_s) if spec.snapshots else None
         end_reason = ""
         limit = max_steps if max_steps is not None else 10**7
         while steps < limit:
@@ -356,6 +361,8 @@ def run_episode(
             plan = planner.plan(env.probs, rv, v, env.dt_s)
             plan_orc = plan if oracle_mode else shadow.plan(env.target.stack(), rv, v, env.dt_s)
             recorder.record(env.step_record(plan, plan_orc, rv))
+            if taker is not None:
+                taker.step(env.state.time_s - env.t0_s, v, plan, plan_orc, env.probs, env.target, env.perceived_frame)
             obs, _, term, trunc, info = env.step(env.action_from(plan.accel_mps2, plan.curvature_1pm))
             steps += 1
             fault = _sumo_fault(env)
@@ -383,7 +390,50 @@ def run_episode(
     wall = time.perf_counter() - t_start
     rec["wall_s"] = wall
     rec["steps_per_s"] = steps / wall if wall > 0 else math.nan
-    return _jsonable(rec)
+    out = _jsonable(rec)
+    if spec.snapshots and rec["status"] == "ok" and taker is not None:
+        out[SNAPSHOTS_KEY] = taker.arrays()  # arrays: run_suite writes them apart from the record
+    return out
+
+
+#: Key of an episode result that carries its snapshot arrays (never written to episodes.jsonl).
+SNAPSHOTS_KEY = "_snapshots"
+#: Folder of a suite run with the snapshot files of its recorded episodes.
+SNAPSHOT_DIR = "episode_frames"
+
+
+def snapshot_path(out_dir: Path, rec: dict[str, Any]) -> Path:
+    """Where a recorded episode's snapshots go: one file per (cell, scenario, seed)."""
+    cell = "".join(c if c.isalnum() or c in "-_.@" else "_" for c in str(rec.get("cell", "cell")))[:120]
+    scenario = Path(str(rec.get("scenario", "scenario"))).stem[:80]
+    return out_dir / SNAPSHOT_DIR / f"{cell}__{scenario}__seed{int(rec.get('seed', 0))}.npz"
+
+
+def _store(path: Path, out_dir: Path, recs: list[dict[str, Any]]) -> None:
+    """Append an episode's records; its snapshot arrays, if any, go to their own file first."""
+    for r in recs:
+        arrays = r.pop(SNAPSHOTS_KEY, None)
+        if arrays is not None:
+            save_snapshots(snapshot_path(out_dir, r), arrays, {k: r.get(k) for k in SNAPSHOT_FIELDS})
+    records.append(path, recs)
+
+
+#: Record fields stored beside the snapshots (what the report's strip says about the episode).
+SNAPSHOT_FIELDS: tuple[str, ...] = (
+    "scenario", "seed", "perception", "model", "corruption", "severity", "condition", "cell", "status",
+    "driving_score", "collision", "collision_kind", "phantom_events", "missed_events", "end_reason", "route_completion",
+)
+
+
+def with_snapshots(specs: list[EpisodeSpec]) -> list[EpisodeSpec]:
+    """The specs with the first episode of each cell asked to take snapshots."""
+    seen: set[str] = set()
+    out = []
+    for s in specs:
+        first = s.label not in seen
+        seen.add(s.label)
+        out.append(replace(s, snapshots=True) if first else s)
+    return out
 
 
 def _sumo_fault(env: Any) -> str:
@@ -392,8 +442,11 @@ def _sumo_fault(env: Any) -> str:
 
 
 def spec_identity(spec: EpisodeSpec) -> dict[str, Any]:
-    """Everything an episode was run with, as stored in its record (compared on --resume)."""
-    return _jsonable(asdict(spec))  # type: ignore[no-any-return]
+    """Everything an episode was run with, as stored in its record (compared on --resume); taking
+    snapshots changes nothing about the episode, so it is left out."""
+    ident = _jsonable(asdict(spec))
+    ident.pop("snapshots", None)
+    return ident  # type: ignore[no-any-return]
 
 
 def check_resumable(existing: list[dict[str, Any]], specs: list[EpisodeSpec], out_dir: Path) -> None:
@@ -713,7 +766,7 @@ def run_suite(
         write_models(specs, out_dir)
         done = {episode_key(r) for r in existing}
         refs = {**(references_m or {}), **_oracle_refs(existing)}
-        pending = [s for s in specs if _spec_key(s) not in done]
+        pending = [s for s in with_snapshots(specs) if _spec_key(s) not in done]
         log(f"{len(specs) - len(pending)} episodes done, {len(pending)} to run ({executor})")
         if executor == "ray":
             import ray  # noqa: PLC0415 - Ray (~0.3 s) only when it runs episodes, not for --help
@@ -721,7 +774,7 @@ def run_suite(
             ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False, logging_level="warning", ignore_reinit_error=True)
             try:
                 for spec, recs in _ray_map(pending, workers, isolate, refs):
-                    records.append(path, recs)
+                    _store(path, out_dir, recs)
                     refs.update(_oracle_refs(recs))
                     _log_episode(log, spec, recs[-1])
             finally:
@@ -729,7 +782,7 @@ def run_suite(
         else:
             for spec in pending:
                 recs = run_pair(spec, _ref(refs, spec))
-                records.append(path, recs)
+                _store(path, out_dir, recs)
                 refs.update(_oracle_refs(recs))
                 _log_episode(log, spec, recs[-1])
         recs = records.read(path).records

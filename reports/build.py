@@ -16,7 +16,7 @@ from typing import Any
 from bevcar.contract import records
 from bevcar.contract.errors import UsageError
 from reports import ReportError
-from reports.episode import render_demo_episode, write_gif, write_strip
+from reports.episode import pick_episode, recorded_episodes, write_gif, write_strip
 from reports.figures import MIN_FIT_POINTS, driving_vs_iou, iou_vs_severity, report_palette
 from reports.html import Figure, Section, to_index_html, to_index_markdown
 from reports.format import Table
@@ -31,7 +31,6 @@ from reports.tables import (
     robustness_table,
     write_table,
 )
-from scenarios import ScenarioError, load_scenario
 
 TITLE = "BEVCar robustness report"
 
@@ -178,46 +177,38 @@ def _suite_sections(inputs: Inputs, out: Path) -> list[Section]:
 
 
 def _episode_section(inputs: Inputs, out: Path) -> Section:
-    scenario = next(
-        (e.scenario for s in inputs.suites for e in s.episodes if e.scenario), "highway"
-    )
+    """The strip and GIF of the most telling recorded episode of the reported suite runs."""
     sec = Section("Closed-loop episode")
-    try:
-        frames = render_demo_episode(
-            scenario if _known_scenario(scenario) else "highway", seed=0, steps=20
-        )
-    except (RuntimeError, ValueError) as err:  # SUMO failed to start, or a bad scenario
+    rec = pick_episode(recorded_episodes([s.path for s in inputs.suites]))
+    if rec is None:
         sec.notes.append(
-            f"episode pictures skipped: the simulator could not run ({type(err).__name__}: {err})"
+            "no episode pictures: these suite runs hold no episode snapshots (the suite records the first "
+            "episode of each cell since its snapshots were added; rerun the suite to get them)"
         )
         return sec
     sec.notes.append(
-        "The suite stores no episode frames, so this is a short demo episode rendered for the "
-        "report "
-        "(SUMO's own driver, oracle BEV ground truth, 20 steps)."
+        f"Episode {rec.title}, from {rec.path.parent.parent.name}/{rec.path.parent.name}/{rec.path.name}: chosen "
+        "among the recorded episodes (the first of each cell) as the most telling one: a collision first, then "
+        "phantom braking, then missed obstacles, then any non-oracle episode."
     )
-    title = f"demo episode: {scenario}, seed 0"
     sec.figures.append(
         Figure(
-            write_strip(frames, out / "figures" / "episode_strip.png", title=title),
-            "Front camera over oracle BEV at evenly spaced steps.",
+            write_strip(rec, out / "figures" / "episode_strip.png"),
+            "Evenly spaced snapshots (1 s apart when recorded): the front camera as perception saw it (only when "
+            "perception renders cameras), the perceived BEV (probability > 0.5; vehicles dark blue, drivable area "
+            "grey, forward up) and the true BEV. Under each column: time, speed, the planner's acceleration "
+            "(m/s^2) with the term that set it, and what the same planner commands on the true BEV. "
+            "PDF and SVG beside the PNG.",
         )
     )
     sec.figures.append(
         Figure(
-            write_gif(frames, out / "figures" / "episode.gif"),
-            "The same episode, animated (camera | BEV).",
+            write_gif(rec, out / "figures" / "episode.gif"),
+            "The same episode, every snapshot, animated (camera | perceived | true).",
         )
     )
     return sec
 
-
-def _known_scenario(name: str) -> bool:
-    try:
-        load_scenario(name)
-    except ScenarioError:
-        return False
-    return True
 
 #: The job that owns a report folder (records.RUN_FILE); records.JOB_OUTPUTS knows its index.html.
 REPORT_JOB = "reports"

@@ -1,15 +1,18 @@
-"""A closed-loop episode as pictures: a camera + BEV strip (PNG) and an animated GIF (Pillow).
+"""A closed-loop episode of the reported suite run as pictures: a strip (PNG + PDF + SVG) and a GIF.
 
-Why a demo episode: the suite stores metrics, not frames. When a suite directory holds no frames,
-a short episode is rendered here with the simulator (SUMO world, sensor rig, oracle BEV from
-``sim.sensors.gt.rasterize_target``) so the report still shows what the car sees. Kept tiny (small images,
-about 20 steps) because it runs on CPU inside the report build.
+Why recorded, not re-simulated: the suite takes snapshots of the first episode of each cell
+(:mod:`sim.closedloop.snapshots`), so the report shows an episode of the very run it reports,
+with what perception saw beside what was true and the planner term that set the acceleration.
+Which one: the most telling recorded episode (:func:`pick_episode`): a collision first, then
+phantom braking, then missed obstacles, then any non-oracle episode, the oracle last.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -19,110 +22,126 @@ import numpy as np
 from numpy.typing import NDArray
 from PIL import Image
 
-from bevcar.contract import MAP_CLASSES, REF_CAMERA_INDEX
 from reports.bev import bev_rgb
-from scenarios import load_scenario
-from sim.sensors.gt import rasterize_target
-from sim.sensors.rig import SensorRig, SensorRigConfig
-from sim.world.sumo import SumoWorld
+from reports.figures import save_figure
+from sim.closedloop.snapshots import Snapshot, load_snapshots
+
+#: Folder of a suite run that holds its snapshot files (bevcar.suite.SNAPSHOT_DIR; the report
+#: does not import the suite job).
+SNAPSHOT_DIR = "episode_frames"
+#: Columns of the strip (evenly spaced snapshots).
+STRIP_COLUMNS = 6
 
 
 @dataclass(frozen=True)
-class EpisodeFrame:
-    """One step: the front camera image (H, W, 3) uint8 and the BEV picture (Z, X, 3) uint8."""
+class RecordedEpisode:
+    """A suite episode with its snapshots (``episode``: the record fields stored beside them)."""
 
-    time_s: float
-    camera: NDArray[np.uint8]
-    bev: NDArray[np.uint8]
+    path: Path
+    episode: dict[str, Any]
+    snapshots: list[Snapshot]
+
+    @property
+    def title(self) -> str:
+        e = self.episode
+        outcome = "collision" if e.get("collision") else str(e.get("end_reason") or "?")
+        ds = e.get("driving_score")
+        return (
+            f"{e.get('cell')}: {e.get('scenario')} seed {e.get('seed')} "
+            f"({outcome}, DS {'n/a' if ds is None else f'{ds:.1f}'}, phantom braking events {e.get('phantom_events', 'n/a')})"
+        )
 
 
-def render_demo_episode(
-    scenario: str = "highway", seed: int = 0, steps: int = 20, image_hw: tuple[int, int] = (64, 128)
-) -> list[EpisodeFrame]:
-    """Drive ``steps`` steps of ``scenario`` with SUMO's own ego control; oracle BEV per step."""
-    h, w = image_hw
-    rig = SensorRig(SensorRigConfig(width=w, height=h, render_radar=False), episode_seed=seed)
-    frames: list[EpisodeFrame] = []
-    world = SumoWorld(load_scenario(scenario))
-    try:
-        state = world.reset(seed=seed)
-        for step in range(steps):
-            f = rig.render(
-                state, f"demo:{scenario}:seed{seed}:step{step}", np.random.default_rng([seed, step])
-            )
-            target = rasterize_target(state, f.ego_T_cam[REF_CAMERA_INDEX], with_visibility=False)
-            bev = bev_rgb(target.vehicle, target.map[MAP_CLASSES.index("drivable_area")])
-            zc, xc = bev.shape[0] // 2, bev.shape[1] // 2
-            bev[zc - 3 : zc + 3, xc - 2 : xc + 2] = (0.85, 0.1, 0.1)  # the reference camera (ego)
-            frames.append(
-                EpisodeFrame(
-                    float(state.time_s),
-                    np.asarray(f.images[REF_CAMERA_INDEX], np.uint8),
-                    _u8(bev[::-1]),
-                )
-            )
-            if world.done:
-                break
-            state = world.step()
-    finally:
-        world.close()
-    return frames
+def recorded_episodes(suite_dirs: Sequence[Path]) -> list[RecordedEpisode]:
+    """Every episode with snapshots in the given suite folders (sorted by file name)."""
+    out = []
+    for d in suite_dirs:
+        for path in sorted((Path(d) / SNAPSHOT_DIR).glob("*.npz")):
+            episode, snaps = load_snapshots(path)
+            if snaps:
+                out.append(RecordedEpisode(path, episode, snaps))
+    return out
+
+
+def _interest(e: Mapping[str, Any]) -> tuple[int, ...]:
+    """Sort key, most telling first."""
+    return (
+        -int(bool(e.get("collision"))),
+        -int(e.get("phantom_events") or 0),
+        -int(e.get("missed_events") or 0),
+        int(e.get("perception") == "oracle"),
+    )
+
+
+def pick_episode(episodes: Sequence[RecordedEpisode]) -> RecordedEpisode | None:
+    """The episode the report shows (see the module docstring); None when none was recorded."""
+    ranked = sorted(episodes, key=lambda r: (_interest(r.episode), r.path.name))
+    return ranked[0] if ranked else None
 
 
 def _u8(img: NDArray[np.floating]) -> NDArray[np.uint8]:
     return np.clip(np.round(img * 255), 0, 255).astype(np.uint8)
 
 
-def _composite(f: EpisodeFrame, height: int = 200) -> NDArray[np.uint8]:
-    """Camera and BEV side by side at one height (nearest-neighbour scaling keeps it crisp)."""
-    cam = Image.fromarray(f.camera)
-    cam = cam.resize((max(1, round(cam.width * height / cam.height)), height), Image.NEAREST)
-    bev = Image.fromarray(f.bev).resize((height, height), Image.NEAREST)
-    out = Image.new("RGB", (cam.width + bev.width + 4, height), (255, 255, 255))
-    out.paste(cam, (0, 0))
-    out.paste(bev, (cam.width + 4, 0))
+def perceived_rgb(s: Snapshot) -> NDArray[np.uint8]:
+    """The perceived BEV (probabilities above 0.5), forward up."""
+    return _u8(bev_rgb(s.perceived[0] > 0.5, s.perceived[1] > 0.5)[::-1])
+
+
+def truth_rgb(s: Snapshot) -> NDArray[np.uint8]:
+    """The ground-truth BEV, forward up."""
+    return _u8(bev_rgb(s.truth[0], s.truth[1])[::-1])
+
+
+def step_text(s: Snapshot) -> str:
+    """Time, speed, the planner's command and its reason, and the shadow planner's on the truth."""
+    return (
+        f"t {s.time_s:.1f} s, {s.speed_mps:.1f} m/s\n"
+        f"a {s.accel_mps2:+.1f} ({s.reason})\n"
+        f"on truth {s.oracle_accel_mps2:+.1f} ({s.oracle_reason})"
+    )
+
+
+def write_strip(rec: RecordedEpisode, path: Path, n: int = STRIP_COLUMNS) -> Path:
+    """Rows: front camera (when perception rendered one), perceived BEV, true BEV; n evenly spaced
+    snapshots as columns, each captioned with :func:`step_text`."""
+    snaps = rec.snapshots
+    idx = sorted({round(i) for i in np.linspace(0, len(snaps) - 1, min(n, len(snaps)))})
+    rows = (["front camera (as perceived)"] if snaps[0].camera is not None else []) + ["perceived BEV", "true BEV"]
+    fig, axes = plt.subplots(len(rows), len(idx), figsize=(2.5 * len(idx), 2.3 * len(rows) + 0.9), squeeze=False)
+    for c, i in enumerate(idx):
+        s = snaps[i]
+        pics = ([s.camera] if s.camera is not None else []) + [perceived_rgb(s), truth_rgb(s)]
+        for r, pic in enumerate(pics):
+            ax = axes[r][c]
+            ax.imshow(pic, interpolation="nearest")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if c == 0:
+                ax.set_ylabel(rows[r], fontsize=8)
+        axes[-1][c].set_xlabel(step_text(s), fontsize=7)
+    fig.suptitle(rec.title, fontsize=9)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def _composite(s: Snapshot, height: int = 200) -> NDArray[np.uint8]:
+    """Camera (if any), perceived and true BEV side by side at one height (nearest-neighbour)."""
+    pics = ([Image.fromarray(s.camera)] if s.camera is not None else []) + [
+        Image.fromarray(perceived_rgb(s)), Image.fromarray(truth_rgb(s))
+    ]
+    pics = [p.resize((max(1, round(p.width * height / p.height)), height), Image.NEAREST) for p in pics]
+    out = Image.new("RGB", (sum(p.width for p in pics) + 4 * (len(pics) - 1), height), (255, 255, 255))
+    x = 0
+    for p in pics:
+        out.paste(p, (x, 0))
+        x += p.width + 4
     return np.asarray(out)
 
 
-def write_strip(frames: list[EpisodeFrame], path: Path, n: int = 5, title: str = "") -> Path:
-    """A 2 x n strip (front camera over oracle BEV) at evenly spaced steps."""
-    if not frames:
-        raise ValueError("no episode frames to draw")
-    idx = sorted({round(i) for i in np.linspace(0, len(frames) - 1, min(n, len(frames)))})
-    fig, axes = plt.subplots(2, len(idx), figsize=(2.6 * len(idx), 4.2), squeeze=False)
-    for c, i in enumerate(idx):
-        axes[0][c].imshow(frames[i].camera)
-        axes[0][c].set_title(f"t = {frames[i].time_s:.1f} s", fontsize=9)
-        axes[1][c].imshow(frames[i].bev, interpolation="nearest")
-        for ax in (axes[0][c], axes[1][c]):
-            ax.set_xticks([])
-            ax.set_yticks([])
-    axes[0][0].set_ylabel("front camera")
-    axes[1][0].set_ylabel("BEV (forward up)")
-    if title:
-        fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+def write_gif(rec: RecordedEpisode, path: Path, fps: float = 2.0) -> Path:
+    """Every snapshot of the episode, animated (camera | perceived | true), looping."""
+    images = [Image.fromarray(_composite(s)).convert("P", palette=Image.ADAPTIVE, colors=128) for s in rec.snapshots]
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100, metadata={"Software": None})
-    plt.close(fig)
-    return path
-
-
-def write_gif(frames: list[EpisodeFrame], path: Path, fps: float = 5.0) -> Path:
-    """Animated GIF of camera + BEV per step, looping."""
-    if not frames:
-        raise ValueError("no episode frames to animate")
-    images = [
-        Image.fromarray(_composite(f)).convert("P", palette=Image.ADAPTIVE, colors=128)
-        for f in frames
-    ]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    images[0].save(
-        path,
-        save_all=True,
-        append_images=images[1:],
-        duration=round(1000 / fps),
-        loop=0,
-        optimize=False,
-    )
+    images[0].save(path, save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0, optimize=False)
     return path

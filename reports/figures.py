@@ -43,7 +43,7 @@ METRICS: tuple[tuple[str, str], ...] = (
 )
 
 
-def _save(fig: Any, path: Path) -> Path:
+def save_figure(fig: Any, path: Path) -> Path:
     """Write ``path`` (PNG) and its PDF / SVG twins; the PNG's path is returned."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100, metadata=PNG_META)
@@ -134,7 +134,7 @@ def iou_vs_severity(runs: Sequence[RobustnessRun], path: Path, colours: Mapping[
         fig.legend(handles, labels, loc="lower center", ncol=min(4, len(labels)), frameon=False)
     fig.suptitle("IoU vs corruption severity")
     fig.tight_layout(rect=(0, 0.08, 1, 1))
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def driving_vs_iou(suites: Sequence[Suite], path: Path, colours: Mapping[str, str] | None = None) -> Path | None:
@@ -186,7 +186,7 @@ def driving_vs_iou(suites: Sequence[Suite], path: Path, colours: Mapping[str, st
     fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=min(3, len(handles)), fontsize=7, frameon=False)
     rows_of_legend = -(-len(handles) // 3)
     fig.tight_layout(rect=(0, min(0.35, 0.06 * rows_of_legend + 0.02), 1, 1))
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def driving_vs_iou_cells(
@@ -239,4 +239,4 @@ def driving_vs_iou_cells(
             ax.set_ylim(bottom=0)  # rates are counts per distance: the axis starts at zero
         ax.grid(alpha=0.3)
     fig.tight_layout(rect=(0, 0.06, 1, 1))
-    return _save(fig, path)
+    return save_figure(fig, path)

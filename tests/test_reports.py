@@ -24,7 +24,6 @@ from reports import ReportError
 from reports.__main__ import main
 from reports.bev import BLUE, GREEN, RED, error_map
 from reports.build import build_report
-from reports.episode import render_demo_episode, write_gif, write_strip
 from reports.figures import driving_vs_iou, iou_vs_severity
 from reports.format import to_csv, to_latex, to_markdown
 from reports.html import table_html
@@ -300,12 +299,11 @@ def test_html_renders_in_headless_chromium(report, tmp_path):
     assert px.shape == (900, 1200) and (px < 128).mean() > 0.01  # some dark text on the page
 
 
-def test_demo_episode_strip_and_gif(tmp_path):
-    frames = render_demo_episode("highway", seed=0, steps=3, image_hw=(32, 64))
-    assert len(frames) == 3 and frames[0].camera.shape == (32, 64, 3)
-    _non_blank(write_strip(frames, tmp_path / "strip.png"))
-    gif = Image.open(write_gif(frames, tmp_path / "ep.gif"))
-    assert gif.n_frames == 3
+def test_a_suite_without_snapshots_gets_a_note_not_a_demo_episode(inputs, tmp_path):
+    from reports.build import _episode_section
+
+    sec = _episode_section(inputs, tmp_path)
+    assert not sec.figures and "no episode snapshots" in sec.notes[0]
 
 
 def test_reports_import_neither_torch_nor_a_job():
@@ -402,14 +400,14 @@ def _captured(monkeypatch):
     import reports.figures as figures
 
     figs: list = []
-    real_save = figures._save
+    real_save = figures.save_figure
 
     def keep(fig, path):
         figs.append(fig)
         fig.canvas.draw()  # lay out before _save closes it
         return real_save(fig, path)
 
-    monkeypatch.setattr(figures, "_save", keep)
+    monkeypatch.setattr(figures, "save_figure", keep)
     return figs
 
 

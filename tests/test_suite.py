@@ -342,3 +342,46 @@ def test_oracle_finishes_the_episodes_that_used_to_fail(scenario: str, seed: int
     rec = run_episode(EpisodeSpec(scenario=scenario, seed=seed, perception="oracle"))
     assert rec["status"] == "ok" and rec["end_reason"] == "success", rec["end_reason"]
     assert rec["collision"] == 0
+
+
+def test_the_first_episode_of_each_cell_keeps_snapshots_the_report_draws(tmp_path: Path) -> None:
+    """Network perception renders cameras, so its snapshots hold the camera as perceived; the
+    report draws its strip from them, and a resumed run does not record twice."""
+    from reports.build import build_report
+    from reports.episode import pick_episode, recorded_episodes
+    from sim.closedloop.snapshots import SNAPSHOT_EVERY_S
+
+    suite = _suite_file(tmp_path, ["stopped_vehicle"], [0, 1])
+    out = tmp_path / "out"
+    argv = [str(suite), "--perception", "network", "--corruption", "night", "--severity", "5",
+            "--duration-s", "3", "--perception-every", "5", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    files = sorted(p.name for p in (out / "episode_frames").glob("*.npz"))
+    assert len(files) == 2 and any(f.startswith("oracle__stopped_vehicle__seed0") for f in files), files
+    recs = read_episodes(out / "episodes.jsonl")
+    assert all("_snapshots" not in r for r in recs) and len(recs) == 4
+    eps = recorded_episodes([out])
+    net = next(e for e in eps if e.episode["perception"] == "network")
+    dt = 0.1
+    steps = next(r for r in recs if r["perception"] == "network" and r["seed"] == 0)["steps"]
+    assert len(net.snapshots) == -(-steps // round(SNAPSHOT_EVERY_S / dt))
+    s0 = net.snapshots[0]
+    assert s0.camera is not None and s0.camera.dtype == np.uint8 and s0.camera.shape[2] == 3
+    assert s0.perceived.shape == s0.truth.shape == (2, 200, 200) and s0.truth.dtype == bool
+    assert 0.0 <= s0.perceived.min() and s0.perceived.max() <= 1.0 and s0.truth.any()
+    assert s0.reason and s0.oracle_reason  # the planner terms that set the accelerations
+    oracle = next(e for e in eps if e.episode["perception"] == "oracle")
+    assert oracle.snapshots[0].camera is None  # the oracle renders no camera
+    assert pick_episode(eps).episode["perception"] == "network"  # a non-oracle episode before the oracle
+    before = {p: p.stat().st_mtime_ns for p in (out / "episode_frames").glob("*.npz")}
+    assert main([*argv, "--resume"]) == 0
+    assert {p: p.stat().st_mtime_ns for p in (out / "episode_frames").glob("*.npz")} == before
+    report = tmp_path / "report"
+    build_report([out], report, qualitative=False)
+    md = (report / "index.md").read_text()
+    assert "Closed-loop episode" in md and "stopped_vehicle seed 0" in md
+    for ext in ("png", "pdf", "svg"):
+        assert (report / "figures" / f"episode_strip.{ext}").stat().st_size > 1000
+    from PIL import Image
+
+    assert Image.open(report / "figures" / "episode.gif").n_frames == len(net.snapshots)
