@@ -303,7 +303,7 @@ def closed_loop_table(suites: Sequence[Suite]) -> Table:
         cols,
         rows,
         caption="Closed loop per perception mode and corruption "
-        "(mean and std over successful episodes). "
+        "(mean and std over the episodes that ran, i.e. did not fail, whatever their driving outcome). "
         "Success: the suite's flag, else no collision and >= 95% of the route. "
         "Collisions per 1000 km with exact Poisson (Garwood) 95% intervals; "
         "min TTC: lowest over episodes. Reference row ('vs'): the oracle row of the same condition, "
@@ -328,7 +328,7 @@ def _success(e: Episode, full: float) -> float | None:
 
 
 def episode_outcomes(suites: Sequence[Suite]) -> list[dict[str, Any]]:
-    """Per successful non-oracle episode: perception metrics and driving outcomes.
+    """Per non-oracle episode that ran (did not fail): perception metrics and driving outcomes.
 
     Oracle episodes are left out: their IoU is 100 by construction and says nothing about how
     perception quality relates to driving.
@@ -401,8 +401,8 @@ def correlation_table(suites: Sequence[Suite]) -> Table:
         cols,
         rows,
         caption="Rank correlation of per-episode perception IoU with driving outcomes "
-        "over all successful non-oracle "
-        "episodes; 95% percentile bootstrap intervals (1000 resamples, seed 0). '-': undefined "
+        "over all non-oracle episodes that ran (did not fail), whatever their outcome"
+        "; 95% percentile bootstrap intervals (1000 resamples, seed 0). '-': undefined "
         "(fewer than 3 episodes or a constant variable).",
         label="tab:correlation",
     )
