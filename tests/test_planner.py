@@ -87,6 +87,24 @@ def test_ghost_vehicle_produces_phantom_braking() -> None:
     assert rec["status"] == "ok", rec["reason"]
     assert rec["phantom_events"] >= 1
     assert rec["phantom_dv_mps"] > 0.5
+    # traced to its planner term: the ghost is a lead vehicle the ground truth does not have
+    first = rec["phantom_trace"][0]
+    assert first["term"] in ("lead", "emergency") and first["oracle_term"] != first["term"]
+    assert 0.0 <= first["t_s"] <= 6.5 and first["duration_s"] > 0.0  # while the ghost was there
+    assert first["fp_corridor_m2"] > 0.5 and first["accel_mps2"] < first["oracle_accel_mps2"]
+    assert sum(rec["phantom_terms"].values()) == rec["phantom_events"]
+    assert sum(rec["plan_reasons"].values()) == rec["steps"]
+
+
+def test_plan_is_the_minimum_of_its_named_terms() -> None:
+    """Each term alone, then together: the plan's acceleration and reason are the lowest term's."""
+    from sim.closedloop.planner import TERMS, Term, _minimum
+
+    assert _minimum((Term("lead", -1.0), Term("curve", -1.0), None, Term("yield", -0.5, 4.0))) == (-1.0, "lead", float("inf"))
+    # a required stop's target is reported even when another term brakes harder
+    assert _minimum((Term("lead", -3.0), Term("curve", 0.0), Term("stop", -1.0, 7.0, target_counts_always=True))) == (-3.0, "lead", 7.0)
+    assert _minimum((Term("free", 1.0), Term("curve", 0.5), Term("pedestrian", -2.0, 3.0))) == (-2.0, "pedestrian", 3.0)
+    assert TERMS == ("lead", "curve", "stop", "pedestrian", "yield", "drivable_end")
 
 
 def test_same_seed_same_episode() -> None:

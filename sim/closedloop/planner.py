@@ -57,6 +57,24 @@ CURVE_BRAKE_ONSET_MPS2 = 1.0
 YIELD_MOTION_FRAMES = 10
 #: Closer than this (m) to a stopping target the ego stands still instead of creeping on.
 STOP_HOLD_M = 0.3
+#: A required stop (stop line, give-way entry) is kept while it needs at most this deceleration.
+FEASIBLE_STOP_DECEL_MPS2 = 5.0
+#: Below this speed a required stop is always kept (the ego creeps up to its line).
+CREEP_SPEED_MPS = 3.0
+#: A stopping target up to this far behind the front bumper still counts (the ego stands on it).
+STOP_BEHIND_TOLERANCE_M = 0.5
+#: Below this speed the ego is waiting (the give-way zone is then judged by motion).
+WAITING_SPEED_MPS = 0.5
+#: Below this speed the ego stands; on an empty road it does not brake further.
+STANDSTILL_MPS = 0.05
+#: The corridor reaches HORIZON_TIME_S of travel plus HORIZON_BASE_M (capped by horizon_max_m).
+HORIZON_TIME_S = 4.0
+HORIZON_BASE_M = 10.0
+#: The planner's terms in priority order (a tie goes to the earlier); ``emergency`` overrides all.
+TERMS: tuple[str, ...] = ("lead", "curve", "stop", "pedestrian", "yield", "drivable_end")
+#: Every reason a plan can give: the terms, ``free`` (lead term on an empty corridor), the
+#: emergency brake and ``no path``.
+REASONS: tuple[str, ...] = ("free", *TERMS, "emergency", "no path")
 
 
 @dataclass(frozen=True)
@@ -121,6 +139,62 @@ class PlanOutput:
         m = np.zeros((grid.Z, grid.X), dtype=bool)
         m[self.corridor_rows, self.corridor_cols] = True
         return m
+
+
+@dataclass(frozen=True)
+class Term:
+    """One candidate acceleration of the planner and why.
+
+    ``stop_target_m``: the stopping target it brakes for (m ahead of the front bumper), reported
+    in :attr:`PlanOutput.stop_target_m` when the term is the running minimum at its turn (or
+    always, ``target_counts_always``: a feasible required stop)."""
+
+    reason: str
+    accel_mps2: float
+    stop_target_m: float = math.inf
+    target_counts_always: bool = False
+
+
+@dataclass(frozen=True)
+class _Step:
+    """What every term of one plan reads: BEV (8, Z, X), route, path samples and their arc length
+    and normals (ego frame), speed, capped desired speed, time step."""
+
+    probs: NDArray[np.floating]
+    route: RouteView
+    path: NDArray[np.float64]
+    s: NDArray[np.float64]
+    normal: NDArray[np.float64]
+    v: float
+    v0: float
+    dt_s: float
+
+
+@dataclass(frozen=True)
+class _Corridor:
+    """The corridor's BEV cells (row, col, slice index each) and the gap to the perceived lead."""
+
+    lead_gap_m: float
+    rows: NDArray[np.int64]
+    cols: NDArray[np.int64]
+    slices: NDArray[np.int64]
+
+
+def _minimum(terms: tuple[Term | None, ...]) -> tuple[float, str, float]:
+    """(acceleration, reason, stop target) of the terms in priority order: the running minimum
+    (strictly lower replaces, so ties keep the earlier term)."""
+    best: Term | None = None
+    stop_target = math.inf
+    for t in terms:
+        if t is None:
+            continue
+        if best is None or t.accel_mps2 < best.accel_mps2:
+            best = t
+            stop_target = min(stop_target, t.stop_target_m)
+        elif t.target_counts_always:
+            stop_target = min(stop_target, t.stop_target_m)
+    assert best is not None  # the lead and curve terms are always there
+    return best.accel_mps2, best.reason, stop_target
 
 
 def default_ego_T_ref() -> NDArray[np.float64]:
@@ -196,18 +270,61 @@ class Planner:
         return np.clip(r, 0, self.grid.Z - 1), np.clip(c, 0, self.grid.X - 1), ok
 
     def plan(self, probs: NDArray[np.floating], route: RouteView, speed_mps: float, dt_s: float = 0.1) -> PlanOutput:
-        """Accel and curvature for BEV probabilities ``probs`` (8, Z, X) and the route."""
+        """Accel and curvature for BEV probabilities ``probs`` (8, Z, X) and the route.
+
+        The acceleration is the minimum of the named terms (:data:`TERMS`, in that order; a tie
+        goes to the earlier term), clamped, then overridden by the emergency brake; ``reason``
+        names the term that set it.
+        """
         cfg = self.cfg
         v = max(float(speed_mps), 0.0)
-        if v >= 0.5 or route.yield_at_m is None:
+        if v >= WAITING_SPEED_MPS or route.yield_at_m is None:
             self._zone_hist.clear()  # motion in the give-way zone is judged only while waiting
         path = np.asarray(route.path_ego_xy_m, dtype=np.float64)
         if len(path) < 2:
             return PlanOutput(cfg.accel_min_mps2 / 3, 0.0, math.inf, 0.0, math.inf, False, 0.0, "no path")
         s, normal, a_curve, curv = self._route_terms(route, path, v)
+        # assured clear distance: never faster than what stops within the perception range
+        v0 = min(float(route.speed_limit_mps), math.sqrt(2.0 * cfg.sight_decel_mps2 * cfg.sight_distance_m))
+        ctx = _Step(probs, route, path, s, normal, v, v0, dt_s)
 
-        horizon = min(cfg.horizon_max_m, 4.0 * v + 10.0) + self.front_offset_m
-        start = self.front_offset_m + 0.5
+        corridor = self._corridor(ctx)
+        lead_gap = self._persistent(corridor.lead_gap_m)
+        v_lead = self._track(lead_gap, v, dt_s)
+        ttc = math.inf
+        if math.isfinite(lead_gap) and v > v_lead + 1e-3:
+            ttc = max(lead_gap, 0.0) / (v - v_lead)
+
+        terms = (
+            self.lead_term(ctx, lead_gap, v_lead),
+            Term("curve", a_curve),
+            self.stop_term(ctx),
+            self.pedestrian_term(ctx),
+            self.yield_term(ctx, corridor),
+            self.drivable_end_term(ctx),
+        )
+        accel, reason, stop_target = _minimum(terms)
+
+        emergency = ttc < cfg.emergency_ttc_s
+        accel = float(np.clip(accel, cfg.accel_min_mps2, cfg.accel_max_mps2))
+        if emergency:
+            accel, reason = cfg.accel_min_mps2, "emergency"
+        if v < STANDSTILL_MPS and accel < 0:
+            accel = 0.0 if reason == "free" else accel
+        return PlanOutput(
+            accel, curv, lead_gap, v_lead, ttc, emergency, stop_target, reason,
+            corridor.rows, corridor.cols, corridor.slices, self.front_offset_m,
+        )  # fmt: skip
+
+    # --- the corridor and the lead ---------------------------------------------------------------
+
+    def _corridor(self, ctx: _Step) -> _Corridor:
+        """The ego corridor's BEV cells ahead (up to the speed-dependent horizon) and the gap to its
+        first slice occupied by perceived vehicle cells; in junction interiors the near field is
+        widened (crossing and corner-cutting vehicles)."""
+        cfg, s, path, normal, probs = self.cfg, ctx.s, ctx.path, ctx.normal, ctx.probs
+        horizon = min(cfg.horizon_max_m, HORIZON_TIME_S * ctx.v + HORIZON_BASE_M) + self.front_offset_m
+        start = self.front_offset_m + SLICE_M
         sel = np.nonzero((s >= start) & (s <= horizon))[0]
         lead_gap = math.inf
         rows = cols = sl = np.zeros(0, np.int64)
@@ -221,13 +338,11 @@ class Planner:
                 lead_gap = float(s[sel[occ_slices[0]]] - self.front_offset_m)
             rows, cols = r[ok], c[ok]
             sl = np.broadcast_to(sel[:, None], ok.shape)[ok]
-
-        # junction interiors: widened near-field corridor (crossing / merging vehicles)
-        if route.junction_zones_m and len(sel):
+        if ctx.route.junction_zones_m and len(sel):
             sj = s[sel]
             near = (sj - self.front_offset_m) <= cfg.near_range_m
             inz = np.zeros(len(sel), bool)
-            for a, b in route.junction_zones_m:
+            for a, b in ctx.route.junction_zones_m:
                 inz |= (sj >= a) & (sj <= b + self.front_offset_m)
             k = np.nonzero(near & inz)[0]
             if len(k):
@@ -238,91 +353,91 @@ class Planner:
                 hit = ((probs[VEHICLE_CH][r, c] >= cfg.tau) & ok).sum(axis=1) >= cfg.min_hits
                 if hit.any():
                     lead_gap = min(lead_gap, float(sj[k[np.argmax(hit)]] - self.front_offset_m))
+        return _Corridor(lead_gap, rows, cols, sl)
 
-        # persistence filter (temporal-smoothing variant)
-        if math.isfinite(lead_gap):
-            self._seen += 1
-        else:
-            self._seen = 0
-        if self._seen < cfg.persist_frames:
-            lead_gap = math.inf
+    def _persistent(self, lead_gap: float) -> float:
+        """The lead gap once seen for ``persist_frames`` frames in a row, else inf."""
+        self._seen = self._seen + 1 if math.isfinite(lead_gap) else 0
+        return lead_gap if self._seen >= self.cfg.persist_frames else math.inf
 
-        v_lead = self._track(lead_gap, v, dt_s)
-        ttc = math.inf
-        if math.isfinite(lead_gap) and v > v_lead + 1e-3:
-            ttc = max(lead_gap, 0.0) / (v - v_lead)
+    # --- the named terms -----------------------------------------------------------------------
 
-        # assured clear distance: never faster than what stops within the perception range
-        v0 = min(float(route.speed_limit_mps), math.sqrt(2.0 * cfg.sight_decel_mps2 * cfg.sight_distance_m))
-        a_lead = idm_accel(v, v0, lead_gap, v_lead, cfg)
-        accel, reason = a_lead, ("lead" if math.isfinite(lead_gap) else "free")
-        if a_curve < accel:
-            accel, reason = a_curve, "curve"
+    def lead_term(self, ctx: _Step, lead_gap_m: float, lead_speed_mps: float) -> Term:
+        """IDM behind the lead in the corridor (``free``: IDM on an empty road)."""
+        a = idm_accel(ctx.v, ctx.v0, lead_gap_m, lead_speed_mps, self.cfg)
+        return Term("lead" if math.isfinite(lead_gap_m) else "free", a)
 
-        stop_target = math.inf
-        # stopping targets from perceived stop lines / crossings at a required stop
-        if route.stop_at_m is not None:
-            lo, hi = route.stop_at_m - cfg.stop_search_before_m, route.stop_at_m + cfg.stop_search_after_m
-            idx = np.nonzero((s >= max(lo, self.front_offset_m)) & (s <= hi))[0]
-            found = math.inf
-            if len(idx):
-                pts = path[idx, None, :] + normal[idx, None, :] * self._lat[None, :, None]
-                r, c, ok = self._cells(pts)
-                mark = ((probs[STOP_LINE_CH][r, c] >= cfg.tau) | (probs[CROSSING_CH][r, c] >= cfg.tau)) & ok
-                k = np.nonzero(mark.sum(axis=1) >= cfg.min_hits)[0]
-                if len(k):
-                    found = float(s[idx[k[0]]])
-            if not math.isfinite(found) and cfg.stop_fallback:
-                found = float(route.stop_at_m)
-            if math.isfinite(found):
-                stop_target = found - cfg.stop_margin_m - self.front_offset_m
-                # only stop if physically possible without exceeding the emergency decel
-                if stop_target > -0.5 and (stop_target > v * v / (2 * 5.0) or v < 3.0):
-                    a_stop = self._stop_accel(v, v0, stop_target, dt_s)
-                    if a_stop < accel:
-                        accel, reason = a_stop, "stop"
-                else:
-                    stop_target = math.inf
-        # pedestrians on a crossing in the path (privileged: BEVCar does not segment them)
-        if route.pedestrian_at_m is not None:
-            target = route.pedestrian_at_m - cfg.pedestrian_gap_m - self.front_offset_m
-            if target > -0.5:
-                a_p = self._stop_accel(v, v0, max(target, 0.0), dt_s)
-                if a_p < accel:
-                    accel, reason, stop_target = a_p, "pedestrian", min(stop_target, target)
-        # give way at minor links: wait at the entry while the conflict zone holds perceived vehicles
-        if route.yield_at_m is not None and route.conflict_ego_xy_m is not None:
-            entry = route.yield_at_m - cfg.stop_margin_m - self.front_offset_m
-            if entry > -0.5 and self._zone_busy(probs, route.conflict_ego_xy_m, rows, cols, v):
-                if entry > v * v / (2 * 5.0) or v < 3.0:
-                    a_y = self._stop_accel(v, v0, entry, dt_s)
-                    if a_y < accel:
-                        accel, reason, stop_target = a_y, "yield", min(stop_target, entry)
-        # end of perceived drivable area
+    def _can_stop_at(self, target_m: float, v: float) -> bool:
+        """Whether a stop at ``target_m`` is still possible within FEASIBLE_STOP_DECEL_MPS2 (at
+        creeping speed it always is)."""
+        return target_m > v * v / (2.0 * FEASIBLE_STOP_DECEL_MPS2) or v < CREEP_SPEED_MPS
+
+    def stop_term(self, ctx: _Step) -> Term | None:
+        """Stop at a perceived stop line or crossing where the route requires a stop (the
+        signal's line itself when none is perceived and ``stop_fallback``); None when no stop is
+        required or it can no longer be made without exceeding the emergency deceleration."""
+        cfg, s, route = self.cfg, ctx.s, ctx.route
+        if route.stop_at_m is None:
+            return None
+        lo, hi = route.stop_at_m - cfg.stop_search_before_m, route.stop_at_m + cfg.stop_search_after_m
+        idx = np.nonzero((s >= max(lo, self.front_offset_m)) & (s <= hi))[0]
+        found = math.inf
+        if len(idx):
+            pts = ctx.path[idx, None, :] + ctx.normal[idx, None, :] * self._lat[None, :, None]
+            r, c, ok = self._cells(pts)
+            mark = ((ctx.probs[STOP_LINE_CH][r, c] >= cfg.tau) | (ctx.probs[CROSSING_CH][r, c] >= cfg.tau)) & ok
+            k = np.nonzero(mark.sum(axis=1) >= cfg.min_hits)[0]
+            if len(k):
+                found = float(s[idx[k[0]]])
+        if not math.isfinite(found) and cfg.stop_fallback:
+            found = float(route.stop_at_m)
+        if not math.isfinite(found):
+            return None
+        target = found - cfg.stop_margin_m - self.front_offset_m
+        if not (target > -STOP_BEHIND_TOLERANCE_M and self._can_stop_at(target, ctx.v)):
+            return None
+        return Term("stop", self._stop_accel(ctx.v, ctx.v0, target, ctx.dt_s), target, target_counts_always=True)
+
+    def pedestrian_term(self, ctx: _Step) -> Term | None:
+        """Stop ``pedestrian_gap_m`` short of a pedestrian on a crossing in the path (privileged:
+        BEVCar does not segment pedestrians)."""
+        if ctx.route.pedestrian_at_m is None:
+            return None
+        target = ctx.route.pedestrian_at_m - self.cfg.pedestrian_gap_m - self.front_offset_m
+        if target <= -STOP_BEHIND_TOLERANCE_M:
+            return None
+        return Term("pedestrian", self._stop_accel(ctx.v, ctx.v0, max(target, 0.0), ctx.dt_s), target)
+
+    def yield_term(self, ctx: _Step, corridor: _Corridor) -> Term | None:
+        """Wait at the entry of a minor link while perceived vehicles occupy the conflict zone."""
+        route = ctx.route
+        if route.yield_at_m is None or route.conflict_ego_xy_m is None:
+            return None
+        entry = route.yield_at_m - self.cfg.stop_margin_m - self.front_offset_m
+        if entry <= -STOP_BEHIND_TOLERANCE_M:
+            return None
+        if not self._zone_busy(ctx.probs, route.conflict_ego_xy_m, corridor.rows, corridor.cols, ctx.v):
+            return None
+        if not self._can_stop_at(entry, ctx.v):
+            return None
+        return Term("yield", self._stop_accel(ctx.v, ctx.v0, entry, ctx.dt_s), entry)
+
+    def drivable_end_term(self, ctx: _Step) -> Term | None:
+        """Stop before the first gap longer than ``drivable_gap_m`` in the perceived drivable area
+        along the path (within ``drivable_check_m``)."""
+        cfg, s = self.cfg, ctx.s
         centre_idx = np.nonzero((s >= self.front_offset_m) & (s <= self.front_offset_m + cfg.drivable_check_m))[0]
-        if len(centre_idx):
-            r, c, ok = self._cells(path[centre_idx])
-            low = (probs[DRIVABLE_CH][r, c] < cfg.tau) & ok
-            run = 0
-            for j, flag in enumerate(low):
-                run = run + 1 if flag else 0
-                if run * SLICE_M > cfg.drivable_gap_m:
-                    end = float(s[centre_idx[j - run + 1]]) - self.front_offset_m
-                    a_end = idm_accel(v, v0, max(end, 0.05) + cfg.s0_m, 0.0, cfg)
-                    if a_end < accel:
-                        accel, reason, stop_target = a_end, "drivable_end", min(stop_target, end)
-                    break
-
-        emergency = ttc < cfg.emergency_ttc_s
-        accel = float(np.clip(accel, cfg.accel_min_mps2, cfg.accel_max_mps2))
-        if emergency:
-            accel, reason = cfg.accel_min_mps2, "emergency"
-        if v < 0.05 and accel < 0:
-            accel = 0.0 if reason == "free" else accel
-        return PlanOutput(
-            accel, curv, lead_gap, v_lead, ttc, emergency, stop_target, reason,
-            rows, cols, sl, self.front_offset_m,
-        )
+        if not len(centre_idx):
+            return None
+        r, c, ok = self._cells(ctx.path[centre_idx])
+        low = (ctx.probs[DRIVABLE_CH][r, c] < cfg.tau) & ok
+        run = 0
+        for j, flag in enumerate(low):
+            run = run + 1 if flag else 0
+            if run * SLICE_M > cfg.drivable_gap_m:
+                end = float(s[centre_idx[j - run + 1]]) - self.front_offset_m
+                return Term("drivable_end", idm_accel(ctx.v, ctx.v0, max(end, 0.05) + cfg.s0_m, 0.0, cfg), end)
+        return None
 
     def _route_terms(
         self, route: RouteView, path: NDArray[np.float64], v: float

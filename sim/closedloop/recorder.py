@@ -39,6 +39,7 @@ Aggregation over episodes (means, CIs, per-km rates) is :mod:`metrics.driving`.
 from __future__ import annotations
 
 import math
+from collections import Counter
 from dataclasses import dataclass
 from typing import Any
 
@@ -54,6 +55,8 @@ from sim.world.state import EGO_REAR_AXLE_TO_CENTRE_M, WorldState
 
 P_VEHICLE, P_RED_LIGHT = 0.60, 0.70
 TTC_HORIZON_S, TTC_STEP_S, TTC_MIN_S = 3.0, 0.1, 0.95
+#: Phantom braking events kept in an episode record with their trace (the count is complete).
+PHANTOM_TRACE_MAX = 10
 #: nuPlan comfort bounds.
 COMFORT = {"lon_min": -4.05, "lon_max": 2.40, "lat": 4.89, "yaw_rate": 0.95, "yaw_acc": 1.93, "lon_jerk": 4.13, "jerk": 8.37}
 _RING_NAMES = ("0-20m", "20-35m", "35-50m")
@@ -145,6 +148,10 @@ class EpisodeRecorder:
         # summed intersection / union cells of the scored frames: dataset-level IoU over episodes
         self.iou_counts: dict[str, int] = {"vehicle_i": 0, "vehicle_u": 0, "corridor_i": 0, "corridor_u": 0}
         self.collisions: list[tuple[float, Any]] = []
+        # the term that set each step's acceleration, of the planner on the perceived BEV and of
+        # the shadow planner on the GT (sim.closedloop.planner.REASONS): phantom braking is traced
+        # to the term that braked
+        self.reasons: dict[str, list[str]] = {"sys": [], "orc": []}
 
     def _perception_evidence(
         self, target: BEVTarget, probs: NDArray[np.floating], plan_orc: PlanOutput, v: float, score_iou: bool = True
@@ -207,6 +214,8 @@ class EpisodeRecorder:
         r["lat"].append(float(lat_m))
         r["a_sys"].append(plan_sys.accel_mps2)
         r["a_orc"].append(plan_orc.accel_mps2)
+        self.reasons["sys"].append(plan_sys.reason)
+        self.reasons["orc"].append(plan_orc.reason)
         r["k_sys"].append(plan_sys.curvature_1pm)
         r["k_orc"].append(plan_orc.curvature_1pm)
         r["emerg_sys"].append(float(plan_sys.emergency))
@@ -327,18 +336,37 @@ class EpisodeRecorder:
         out["mean_abs_accel_divergence"] = float(np.mean(np.abs(r["a_sys"] - r["a_orc"]))) if n else 0.0
         return out
 
+    def _trace(self, r: dict[str, NDArray], s0: int, s1: int, lo: int) -> dict[str, Any]:
+        """A phantom braking event traced to its cause: the planner term that set the acceleration
+        over most of the event (the earliest on a tie), what the shadow planner on the GT did at
+        its start, and the false-positive vehicle area in the corridor behind it."""
+        terms = Counter(self.reasons["sys"][s0:s1])
+        top = max(terms.values())
+        term = next(t for t in self.reasons["sys"][s0:s1] if terms[t] == top)
+        return {
+            "t_s": round(float(r["t"][s0] - r["t"][0]), 2),
+            "duration_s": round((s1 - s0) * self.dt, 2),
+            "term": term,
+            "oracle_term": self.reasons["orc"][s0],
+            "accel_mps2": round(float(r["a_sys"][s0:s1].min()), 2),
+            "oracle_accel_mps2": round(float(r["a_orc"][s0]), 2),
+            "fp_corridor_m2": round(float(r["a_fp"][lo:s1].max(initial=0.0)), 2),
+        }
+
     def _events(self, r: dict[str, NDArray], t_col: float, col: Any) -> dict[str, Any]:
         dt = self.dt
         t, a_sys, a_orc = r["t"], r["a_sys"], r["a_orc"]
         min_len = max(1, int(round(0.3 / dt)))
         n_ph = n_un = hard = rear = 0
         dur = dv = peak = 0.0
+        traced: list[dict[str, Any]] = []
         for s0, s1 in _runs((a_sys - a_orc < -1.0) & (a_sys < -1.0)):
             if s1 - s0 < min_len:
                 continue
             lo = max(0, s0 - int(round(0.5 / dt)))
             if r["a_fp"][lo:s1].max(initial=0.0) > 0.5:
                 n_ph += 1
+                traced.append(self._trace(r, s0, s1, lo))
                 dur += (s1 - s0) * dt
                 deficit = np.minimum(0.0, a_sys[s0:s1] - a_orc[s0:s1])
                 dv += float(-deficit.sum() * dt)
@@ -366,6 +394,9 @@ class EpisodeRecorder:
         rel = r["relevant"].sum()
         return {
             "phantom_events": n_ph,
+            "phantom_terms": dict(Counter(e["term"] for e in traced)),
+            "phantom_trace": traced[:PHANTOM_TRACE_MAX],
+            "plan_reasons": dict(Counter(self.reasons["sys"])),
             "phantom_duration_s": dur,
             "phantom_dv_mps": dv,
             "phantom_peak_deficit_mps2": peak,
