@@ -20,6 +20,9 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
@@ -29,33 +32,35 @@ from bevcar.models import registry  # noqa: E402  (after the path set-up above)
 from sim.closedloop.perception import ModelProvider  # noqa: E402
 from bevcar.suite import EpisodeSpec, run_suite  # noqa: E402
 from sim.closedloop.env import SumoDriveEnv  # noqa: E402
-from sim.closedloop.planner import Planner  # noqa: E402
-from sim.closedloop.recorder import EpisodeRecorder  # noqa: E402
+from sim.closedloop.rollout import play  # noqa: E402
+
+
+class _ResetTimer(gym.Wrapper):
+    """Adds up the time spent in ``reset`` (SUMO start, first observation), which the figures leave out."""
+
+    def __init__(self, env: Any) -> None:
+        super().__init__(env)
+        self.reset_s = 0.0
+
+    def reset(self, **kwargs: Any) -> Any:
+        t0 = time.perf_counter()
+        out = self.env.reset(**kwargs)
+        self.reset_s += time.perf_counter() - t0
+        return out
 
 
 def env_steps_per_s(scenario: str, perception: str, steps: int, full_loop: bool, seed: int = 0, every: int = 1) -> float:
-    """Steps per second of one episode segment (reset excluded)."""
+    """Steps per second of ``steps`` steps played by the rollout (episodes played in turn from
+    ``seed``; reset time excluded); ``full_loop=False``: planner only (no shadow, no recorder)."""
     provider = ModelProvider(registry.load("tiny")) if perception == "network" else perception
-    env = SumoDriveEnv(scenario, perception=provider, action="curvature", perception_every=every)
+    env = _ResetTimer(SumoDriveEnv(scenario, perception=provider, action="curvature", perception_every=every))
     try:
-        env.reset(seed=seed)
-        planner, shadow = Planner(ego_T_ref=env.ego_T_ref), Planner(ego_T_ref=env.ego_T_ref)
-        oracle = env.provider.name == "oracle"
-        rec = EpisodeRecorder(env.route_len_m, env.dt_s, oracle, env.ego_T_ref) if full_loop else None
-        n = 0
+        n, episode = 0, 0
         t0 = time.perf_counter()
         while n < steps:
-            rv = env.route_view()
-            v = env.state.ego.speed_mps
-            plan = planner.plan(env.probs, rv, v)
-            if rec is not None:
-                orc = plan if oracle else shadow.plan(env.target.stack(), rv, v)
-                rec.record(env.step_record(plan, orc, rv))
-            _, _, term, trunc, _ = env.step(env.action_from(plan.accel_mps2, plan.curvature_1pm))
-            n += 1
-            if term or trunc:
-                env.reset(seed=seed + n)
-        return n / (time.perf_counter() - t0)
+            n += play(env, seed + episode, max_steps=steps - n, score=full_loop).steps
+            episode += 1
+        return n / (time.perf_counter() - t0 - env.reset_s)
     finally:
         env.close()
 

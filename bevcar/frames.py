@@ -9,7 +9,7 @@ How frames are spread, so that a small ``--frames`` still covers what the run na
 
 * **sim**: episodes visit the scenarios in turn (episode e runs scenario ``e % S`` with episode
   seed ``EVAL_SEED_OFFSET + seed + e``) and each episode gives only
-  :data:`EVAL_FRAMES_PER_EPISODE` evaluated keyframes, so 8 frames of 3 scenarios come from 4
+  :data:`EVAL_FRAMES_PER_EPISODE` evaluated keyframe, so 8 frames of 3 scenarios come from 8
   episodes of 3 scenarios, not from one episode. With several conditions, each scenario is rendered
   in each condition in turn. The stream of N frames is the first N frames of any longer one.
 * **nuScenes**: N frames evenly spaced over the split (every sample when N is the split size), so
@@ -34,11 +34,21 @@ if TYPE_CHECKING:
     from bevcar.data.nuscenes import NuScenesFrames
 from sim.frame_source import EVAL_SEED_OFFSET, SimStreamSpec, sim_frames
 
-#: Simulated scenarios of an evaluation run unless it names others.
-DEFAULT_SCENARIOS: tuple[str, ...] = ("urban_grid", "highway", "unprotected_turn")
+#: Simulated scenarios of an evaluation run unless it names others: city (crossings, walkways,
+#: turns) and motorway (dense traffic, merges, cut-ins), so both map classes and vehicles at all
+#: ranges are in the default frames.
+DEFAULT_SCENARIOS: tuple[str, ...] = ("urban_grid", "highway", "unprotected_turn", "stop_and_go", "onramp_merge", "cut_in")
+#: Rendered conditions of a simulated run unless it names others (each scenario in each in turn).
+DEFAULT_CONDITIONS: tuple[str, ...] = ("day", "rain", "night")
+#: Frames of a run unless it names a count. Why 60: at one frame per episode that is 60 scenes,
+#: enough for the clean vehicle IoU of the shipped ``tiny`` model to carry a scene-bootstrap
+#: interval of about +-5 points (benchmarks/main_job.py), and it still fits the 2-minute budget.
+DEFAULT_FRAMES = 60
 DATA_SOURCES: tuple[str, ...] = ("sim", "nuscenes")
 #: Keyframes one evaluation episode contributes before the stream moves to the next scenario.
-EVAL_FRAMES_PER_EPISODE = 2
+#: One: keyframes of one episode share road, traffic and light, so a second one adds little
+#: information to the scene-bootstrap intervals while a new episode (0.3 s of simulation) does.
+EVAL_FRAMES_PER_EPISODE = 1
 #: Earlier keyframes kept before the evaluated ones as history (1.0 s at 2 Hz, the longest lag of
 #: the corruption catalog); in sim every episode starts with them.
 HISTORY_KEYFRAMES = 2
@@ -64,10 +74,10 @@ class EvalFrames:
     """
 
     data: str = "sim"
-    frames: int = 8
+    frames: int = DEFAULT_FRAMES
     seed: int = 0
     scenarios: tuple[str, ...] = DEFAULT_SCENARIOS
-    conditions: tuple[str, ...] = ("day",)
+    conditions: tuple[str, ...] = DEFAULT_CONDITIONS
     dataroot: str | None = None
     version: str = "v1.0-trainval"
     split: str = "drn"
@@ -77,7 +87,7 @@ class EvalFrames:
         """The frames of a run from its ``run.json`` (or ``summary.json["args"]``) identity."""
         return cls(
             data=str(args.get("data", "sim")),
-            frames=int(args.get("frames", 8) if frames is None else frames),
+            frames=int(args.get("frames", DEFAULT_FRAMES) if frames is None else frames),
             seed=int(args.get("seed", 0)),
             scenarios=tuple(args.get("scenarios", DEFAULT_SCENARIOS)),
             conditions=tuple(args.get("conditions", ("day",))),

@@ -45,7 +45,7 @@ from tqdm import tqdm
 from bevcar.contract import CONDITIONS, MAP_CLASSES, SensorFrame, records
 from bevcar.contract.errors import FileFormatError, UsageError, check_jobs, check_out_folder, run_cli
 from bevcar.contract.model import ModelError
-from bevcar.frames import DATA_SOURCES, DEFAULT_RENDER_HW, DEFAULT_SCENARIOS, MAX_SEED, EvalFrames, eval_stream, nuscenes_split
+from bevcar.frames import DATA_SOURCES, DEFAULT_CONDITIONS, DEFAULT_FRAMES, DEFAULT_RENDER_HW, DEFAULT_SCENARIOS, MAX_SEED, EvalFrames, eval_stream, nuscenes_split
 from bevcar.models import registry
 from bevcar.models.registry import CheckedModel
 from corruptions import CorruptionError, CorruptionStream, get_corruption, list_corruptions
@@ -167,7 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model-arg", action="append", metavar="KEY=VALUE", help="factory argument of a plug-in model (repeatable; one --model only)")
     p.add_argument("--model-args", metavar="FILE.yaml", help="factory arguments of a plug-in model from a YAML mapping (--model-arg entries override it)")
     p.add_argument("--checkpoint", help="weights file of a BEVCar preset (released BEVCar .pth or this project's .pt)")
-    p.add_argument("--frames", default="8", help="frames to evaluate, spread over scenarios/episodes or the split; nuScenes: 'all'")
+    p.add_argument("--frames", default=str(DEFAULT_FRAMES), help=f"frames to evaluate, one per simulated episode, spread over the scenarios and conditions, or over the nuScenes split ('all': every sample); default {DEFAULT_FRAMES}")
     p.add_argument("--seed", type=int, default=0, help=f"seed of the corruptions and of the simulated scenes (0..{MAX_SEED - 1})")
     p.add_argument("--out", default="runs/robustness", help="output folder")
     p.add_argument("--resume", action="store_true", help="continue a killed run in --out")
@@ -176,7 +176,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, default=1, help="worker processes on this machine, each a shard with its share of the CPU threads; merged at the end (default 1)")
     p.add_argument("--scenarios", help=f"sim scenario names or YAML paths (default {','.join(DEFAULT_SCENARIOS)})")
     p.add_argument("--net", metavar="NET.net.xml", help="evaluate on this SUMO network: random traffic (20 vehicles per car-lane km) and a random ego route")
-    p.add_argument("--conditions", default="day", help="sim: rendered conditions, each scenario in each in turn (day,rain,night)")
+    p.add_argument("--conditions", help=f"sim: rendered conditions, each scenario in each in turn (default {','.join(DEFAULT_CONDITIONS)})")
     p.add_argument("--baseline", help="summary.json of a baseline run with the same corruptions, for mCE")
     return p
 
@@ -336,12 +336,12 @@ def parse_args(argv: Sequence[str] | None) -> EvalArgs:
             f"--seed {ns.seed}: use 0..{MAX_SEED - 1} (episode seeds are {EVAL_SEED_OFFSET} + seed + episode; "
             "other values reach the training seeds or SUMO's 32-bit seed limit)"
         )
-    conditions = _names(ns.conditions, "--conditions", "condition")
+    if ns.conditions is not None and ns.data != "sim":
+        raise UsageError("--conditions applies to --data sim; nuScenes scenes come with their own")
+    conditions = _names(ns.conditions or ",".join(DEFAULT_CONDITIONS), "--conditions", "condition") if ns.data == "sim" else ["day"]
     bad = [c for c in conditions if c not in CONDITIONS]
     if bad:
         raise UsageError(f"--conditions {bad}: the renderer draws {list(CONDITIONS)}")
-    if ns.data != "sim" and conditions != ["day"]:
-        raise UsageError("--conditions applies to --data sim; nuScenes scenes come with their own")
     scenarios = _scenarios(ns)
     frames = _frames(ns)
     shard = _shard(ns)

@@ -96,9 +96,9 @@ from bevcar.frames import DEFAULT_RENDER_HW, EvalFrames, eval_frames
 from bevcar.models import registry
 from bevcar.models.registry import CheckedModel, parse_model_args
 from sim.closedloop.perception import ModelProvider, PerceptionProvider, make_provider
-from sim.closedloop.planner import Planner, PlannerConfig
-from sim.closedloop.recorder import EpisodeRecorder
-from sim.closedloop.snapshots import SnapshotTaker, save_snapshots
+from sim.closedloop.planner import PlannerConfig
+from sim.closedloop.rollout import play
+from sim.closedloop.snapshots import save_snapshots
 from sim.closedloop.surrogate import SurrogatePEM
 from sim.closedloop.surrogate.profiles import resolve_profile
 
@@ -311,7 +311,7 @@ def run_episode(
     spec: EpisodeSpec,
     *,
     provider: Any = None,
-    planner_config: Any = None,
+    planner_config: PlannerConfig | None = None,
     oracle_progress_m: float | None = None,
     max_steps: int | None = None,
 ) -> dict[str, Any]:
@@ -334,6 +334,7 @@ def run_episode(
     }
     t_start = time.perf_counter()
     env = None
+    result = None
     steps = 0
     try:
         perception = provider if provider is not None else make_perception(spec)
@@ -347,37 +348,13 @@ def run_episode(
             iou_every=spec.iou_every,
         )
         rec["model"] = env.provider.model
-        obs, info = env.reset(seed=int(spec.seed))
-        cfg = planner_config or PlannerConfig()
-        planner, shadow = Planner(cfg, env.ego_T_ref), Planner(cfg, env.ego_T_ref)
-        oracle_mode = env.provider.name == "oracle"
-        recorder = EpisodeRecorder(env.route_len_m, env.dt_s, perfect_perception=oracle_mode, ego_T_ref=env.ego_T_ref)
-        taker = SnapshotTaker(env.dt_s) if spec.snapshots else None
-        end_reason = ""
-        limit = max_steps if max_steps is not None else 10**7
-        while steps < limit:
-            rv = env.route_view()
-            v = env.state.ego.speed_mps
-            plan = planner.plan(env.probs, rv, v, env.dt_s)
-            plan_orc = plan if oracle_mode else shadow.plan(env.target.stack(), rv, v, env.dt_s)
-            recorder.record(env.step_record(plan, plan_orc, rv))
-            if taker is not None:
-                taker.step(env.state.time_s - env.t0_s, v, plan, plan_orc, env.probs, env.target, env.perceived_frame)
-            obs, _, term, trunc, info = env.step(env.action_from(plan.accel_mps2, plan.curvature_1pm))
-            steps += 1
-            fault = _sumo_fault(env)
-            if fault:
-                rec["status"], rec["reason"] = "failed", fault
-                break
-            if term or trunc:
-                end_reason = info["end_reason"]
-                if env.state.collisions:
-                    recorder.collisions.append((float(env.state.time_s), env.state.collisions[0]))
-                break
+        result = play(env, int(spec.seed), planner_config=planner_config, oracle_progress_m=oracle_progress_m,
+                      max_steps=max_steps, snapshots=spec.snapshots)  # fmt: skip
+        steps = result.steps
+        if result.fault:
+            rec["status"], rec["reason"] = "failed", result.fault
         else:
-            end_reason = "max_steps"
-        if rec["status"] == "ok":
-            rec.update(recorder.finish(end_reason, info["red_light_violations"], oracle_progress_m if not oracle_mode else None))
+            rec.update(result.metrics)
     except Exception as exc:  # noqa: BLE001 - a SUMO fault (or any episode error) must not stop the suite
         rec["status"], rec["reason"] = "failed", f"{type(exc).__name__}: {exc}"[:300]
     finally:
@@ -391,8 +368,8 @@ def run_episode(
     rec["wall_s"] = wall
     rec["steps_per_s"] = steps / wall if wall > 0 else math.nan
     out = _jsonable(rec)
-    if spec.snapshots and rec["status"] == "ok" and taker is not None:
-        out[SNAPSHOTS_KEY] = taker.arrays()  # arrays: run_suite writes them apart from the record
+    if result is not None and result.snapshots is not None and rec["status"] == "ok":
+        out[SNAPSHOTS_KEY] = result.snapshots  # arrays: run_suite writes them apart from the record
     return out
 
 
@@ -434,11 +411,6 @@ def with_snapshots(specs: list[EpisodeSpec]) -> list[EpisodeSpec]:
         seen.add(s.label)
         out.append(replace(s, snapshots=True) if first else s)
     return out
-
-
-def _sumo_fault(env: Any) -> str:
-    """'teleport: ego' when SUMO teleported the ego this step, else '' (see SumoWorld.fault_text)."""
-    return env.world.fault_text() if env.is_sumo else ""
 
 
 def spec_identity(spec: EpisodeSpec) -> dict[str, Any]:
@@ -1112,4 +1084,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    # Run the importable module's main, not this __main__ copy's: Ray pickles the episode worker
+    # by its module name, and a worker process can import bevcar.suite but not this __main__.
+    from bevcar.suite import main as _importable_main
+
+    raise SystemExit(_importable_main())

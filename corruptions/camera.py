@@ -15,6 +15,7 @@ docs/corruptions.md; the code is our own.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from functools import lru_cache
 
 import cv2
@@ -25,6 +26,7 @@ from scipy import special, stats
 from bevcar.contract import CAMERA_NAMES, SensorFrame
 
 from .base import (
+    NATIVE_HW,
     Context,
     expand3,
     level,
@@ -83,6 +85,36 @@ def _frame_rng(ctx: Context, name: str, frame: SensorFrame) -> np.random.Generat
     return make_rng(ctx.seed, name, frame.frame_id, "frame")
 
 
+# --- native resolution, as RoboBEV runs its corruptions ------------------------------------------
+
+#: How a native 1600 x 900 image is taken to a smaller network input when we emulate "corrupt at
+#: native resolution, then resize" (the ``*_robobev`` / ``*_imagenet_c`` variants): a box average
+#: over the native pixels each output pixel covers (cv2.INTER_AREA). Camera BEV pipelines resize
+#: with averaging filters, which is what averages native-resolution noise down; a NEAREST resize
+#: (BEVCar's own loader) keeps per-pixel noise as it is, so the catalog's versions apply there.
+NATIVE_DOWNSAMPLE = cv2.INTER_AREA
+
+
+def from_native(x: NDArray[np.float32], hw: tuple[int, int]) -> NDArray[np.float32]:
+    """A native-resolution layer resized to ``hw`` the way the network input is (see above)."""
+    h, w = hw
+    if x.shape[:2] == (h, w):
+        return x
+    shrink = h * w < x.shape[0] * x.shape[1]
+    return cv2.resize(x, (w, h), interpolation=NATIVE_DOWNSAMPLE if shrink else cv2.INTER_LINEAR)
+
+
+def to_native(image: Images) -> Images:
+    """Stand-in for the native 1600 x 900 image behind a network-size one (bicubic up-sampling).
+
+    Images at or above native size are returned as they are.
+    """
+    h, w = image.shape[:2]
+    if h * w >= NATIVE_HW[0] * NATIVE_HW[1]:
+        return image
+    return cv2.resize(image, (NATIVE_HW[1], NATIVE_HW[0]), interpolation=cv2.INTER_CUBIC)
+
+
 # --- P1 low light -------------------------------------------------------------------------------
 
 LOW_LIGHT_PEAK = (0.60, 0.50, 0.40, 0.30, 0.20)  # c, RoboBEV LowLight, indexed s-1
@@ -98,7 +130,7 @@ def _normal_table() -> NDArray[np.float32]:
 
 
 @lru_cache(maxsize=16)
-def _low_light_table(severity: int, lo: int, hi: int) -> NDArray[np.uint8]:
+def _low_light_table(severity: int, lo: int, hi: int, truncate: bool = False) -> NDArray[np.uint8]:
     """(256 * 4096,) uint8 quantile table of the low-light output for each input level.
 
     For input level L the output is round(255 clip(K / lambda + sigma N)) with
@@ -106,13 +138,15 @@ def _low_light_table(severity: int, lo: int, hi: int) -> NDArray[np.uint8]:
     output values (Poisson pmf x Gaussian bin probabilities) is inverted at 4096 uniform quantiles,
     so one 12-bit uniform per pixel and one look-up give the shot + read noise sample (exact up to
     the 1/4096 quantisation of the uniform). Cached per (level, frame range): ~0.1-0.3 s to build.
+    ``truncate`` gives floor instead of round (RoboBEV casts with ``np.uint8``).
     """
     c = level(LOW_LIGHT_PEAK, severity)
     lam = level(LOW_LIGHT_LAMBDA, severity)
     sigma = level(LOW_LIGHT_READ_SIGMA, severity)
     a, b = lo / 255.0, max(hi, lo + 1) / 255.0
     y = np.clip((np.arange(256) / 255.0 - a) / (b - a), 0.0, 1.0) ** 2 * c
-    upper = (np.arange(255) + 0.5) / 255.0  # upper bin edges of outputs 0..254
+    # upper bin edges of outputs 0..254
+    upper = (np.arange(255) + (1.0 if truncate else 0.5)) / 255.0
     u = (np.arange(1 << _U_BITS) + 0.5) / (1 << _U_BITS)
     table = np.empty((256, 1 << _U_BITS), np.uint8)
     for i in range(256):
@@ -164,6 +198,56 @@ def low_light(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
     name = "low_light"
     rngs = [_cam_rng(ctx, name, frame, i) for i in range(frame.images.shape[0])]
     imgs = low_light_images(frame.images, severity, rngs)
+    return frame.replace(images=imgs, meta=record(frame, name, severity, ctx.seed))
+
+
+@lru_cache(maxsize=16)
+def _low_light_tone(severity: int, lo: int, hi: int) -> NDArray[np.float32]:
+    """(256,) float32 noise-free tone curve ((L - lo) / (hi - lo))^2 c per input level L."""
+    c = level(LOW_LIGHT_PEAK, severity)
+    a, b = lo / 255.0, max(hi, lo + 1) / 255.0
+    return (np.clip((np.arange(256) / 255.0 - a) / (b - a), 0.0, 1.0) ** 2 * c).astype(np.float32)
+
+
+def low_light_robobev_images(
+    images: Images, severity: int, rngs: list[np.random.Generator]
+) -> Images:
+    """RoboBEV's LowLight as RoboBEV runs it: on the native 1600 x 900 image, then resized.
+
+    Same tone curve and Poisson-Gaussian tables as :func:`low_light_images`, with RoboBEV's
+    choices: the range (a, b) of each image on its own, and truncation to uint8 at native size.
+    The noise is drawn at native resolution (on a bicubic up-sampled stand-in of the image) and
+    box-averaged to the image size (:data:`NATIVE_DOWNSAMPLE`), as the network-input resize
+    averages it; the tone curve itself is applied at the image's own size, so edges stay as sharp
+    as in the input. At 448 x 896 the averaging divides the noise variance by ~5: with the noise
+    applied at network size (``low_light``) the image is 0.06-0.10 SSIM worse than RoboBEV's.
+    """
+    out = np.empty_like(images)
+    hw = images.shape[1:3]
+    for i in range(images.shape[0]):
+        lo, hi = int(images[i].min()), int(images[i].max())
+        tone = _low_light_tone(severity, lo, hi)
+        native = to_native(images[i])
+        table = _low_light_table(severity, lo, hi, truncate=True)
+        n = native.size
+        idx = np.frombuffer(rngs[i].bytes(2 * n), np.uint16) >> np.uint16(16 - _U_BITS)
+        idx = idx.astype(np.int32)
+        idx |= native.reshape(-1).astype(np.int32) << _U_BITS
+        noisy = table[idx].reshape(native.shape)
+        # the noise (and truncation) of every native pixel, averaged down to the image size
+        noise = cv2.LUT(noisy, np.arange(256, dtype=np.float32) / np.float32(255.0))
+        noise -= cv2.LUT(native, tone)
+        y = from_native(noise, hw)
+        y += cv2.LUT(images[i], tone)
+        out[i] = to_uint8(y)
+    return out
+
+
+def low_light_robobev(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
+    """Night / low light as RoboBEV / nuScenes-C produces it (P1, benchmark variant)."""
+    name = "low_light_robobev"
+    rngs = [_cam_rng(ctx, name, frame, i) for i in range(frame.images.shape[0])]
+    imgs = low_light_robobev_images(frame.images, severity, rngs)
     return frame.replace(images=imgs, meta=record(frame, name, severity, ctx.seed))
 
 
@@ -296,9 +380,12 @@ def plasma_fractal(
 ) -> NDArray[np.float32]:
     """(mapsize, mapsize) diamond-square fractal in [0, 1]; mapsize a power of two.
 
-    Our vectorised implementation of the classic algorithm used by ImageNet-C's fog: each pass
-    averages the square corners (plus noise of amplitude ``wibble``), then the diamond
-    neighbours, halving the step and dividing the wibble by ``wibble_decay``.
+    Our vectorised implementation of the algorithm of ImageNet-C's fog: each pass sets the square
+    centres to the mean of their 4 corners, then the diamond points to the mean of their 4
+    neighbours, each plus noise ``wibble * U(-wibble, wibble)``, halving the step and dividing
+    ``wibble`` (100 at the start) by ``wibble_decay``. The noise amplitude is wibble squared, as in
+    ImageNet-C, so an octave is ``wibble_decay ** 2`` weaker than the one before it; with amplitude
+    ``wibble`` the fog would be 2.6-7x rougher than ImageNet-C's.
     """
     m = np.zeros((mapsize, mapsize), np.float64)
     step = mapsize
@@ -313,16 +400,17 @@ def plasma_fractal(
             + np.roll(corners, -1, 1)
             + np.roll(np.roll(corners, -1, 0), -1, 1)
         ) / 4
-        m[half:mapsize:step, half:mapsize:step] = mean + rng.uniform(-wibble, wibble, mean.shape)
+        noise = wibble * rng.uniform(-wibble, wibble, mean.shape)
+        m[half:mapsize:step, half:mapsize:step] = mean + noise
         # diamonds: edge midpoints get the mean of their 4 neighbours
         c = m[0:mapsize:step, 0:mapsize:step]
         s = m[half:mapsize:step, half:mapsize:step]
         # points (row = k*step, col = k*step + half): neighbours left/right corners, up/down centres
         d1 = (c + np.roll(c, -1, 1) + s + np.roll(s, 1, 0)) / 4
-        m[0:mapsize:step, half:mapsize:step] = d1 + rng.uniform(-wibble, wibble, d1.shape)
+        m[0:mapsize:step, half:mapsize:step] = d1 + wibble * rng.uniform(-wibble, wibble, d1.shape)
         # points (row = k*step + half, col = k*step): neighbours up/down corners, left/right centres
         d2 = (c + np.roll(c, -1, 0) + s + np.roll(s, 1, 1)) / 4
-        m[half:mapsize:step, 0:mapsize:step] = d2 + rng.uniform(-wibble, wibble, d2.shape)
+        m[half:mapsize:step, 0:mapsize:step] = d2 + wibble * rng.uniform(-wibble, wibble, d2.shape)
         step = half
         wibble /= wibble_decay
     m -= m.min()
@@ -330,19 +418,26 @@ def plasma_fractal(
     return m.astype(np.float32)
 
 
+#: Side of ImageNet-C's fractal for a native image: the next power of two >= 1600 px.
+FOG_NATIVE_MAP_PX = 1 << math.ceil(math.log2(max(NATIVE_HW)))
+FOG_MAX_MAP_PX = 512  # our fractal is drawn at most this size and resampled
+
+
 def fog_plasma_images(images: Images, severity: int, rngs: list[np.random.Generator]) -> Images:
     """ImageNet-C fog (P3a): x += c0 * plasma; out = x * max(x0) / (max(x0) + c0).
 
-    ImageNet-C draws the fractal at the next power of two >= the image side; we draw it at half that
-    (at most 512) and upsample x2, which keeps the structure relative to the image and drops only
-    finest, most decayed octave.
+    As RoboBEV runs it: ImageNet-C draws a 2048 x 2048 fractal for the native 1600 x 900 image and
+    uses its top-left 900 x 1600 part, and the network input is a resize of that. We draw the
+    fractal at a quarter of that (at most 512 px, half the image's power-of-two side at least),
+    take the same part of it (rows 900 / 2048, columns 1600 / 2048) and resample it to the image
+    size. The octaves this drops are finer than a network pixel and weaker by ``c1 ** 2`` each.
     """
     c0, c1 = level(FOG_PLASMA, severity)
     h, w = images.shape[1:3]
     side = 1 << math.ceil(math.log2(max(h, w)))
-    mapsize = min(max(side // 2, 32), 512)
-    sub = mapsize / side
-    ch, cw = max(round(h * sub), 1), max(round(w * sub), 1)
+    mapsize = min(max(side // 2, 32), FOG_MAX_MAP_PX)
+    ch = max(round(mapsize * NATIVE_HW[0] / FOG_NATIVE_MAP_PX), 1)
+    cw = max(round(mapsize * NATIVE_HW[1] / FOG_NATIVE_MAP_PX), 1)
     out = np.empty_like(images)
     for i in range(images.shape[0]):
         x = to_float(images[i])
@@ -439,6 +534,110 @@ def snow(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
     name = "snow"
     rngs = [_cam_rng(ctx, name, frame, i) for i in range(frame.images.shape[0])]
     imgs = snow_images(frame.images, severity, _frame_rng(ctx, name, frame), rngs)
+    return frame.replace(images=imgs, meta=record(frame, name, severity, ctx.seed))
+
+
+def imagenet_c_motion_kernel(
+    radius_px: int, sigma_px: float, angle_deg: float, scale_yx: tuple[float, float] = (1.0, 1.0)
+) -> tuple[NDArray[np.float32], tuple[int, int]]:
+    """ImageNet-C's motion-blur kernel (2 r + 1 Gaussian taps along a line) for cv2.filter2D.
+
+    Tap t (weight exp(-t^2 / 2 sigma^2), normalised) reads the pixel at
+    (y + ceil(t sin a - 1/2), x + ceil(t cos a - 1/2)) of the image ImageNet-C blurs, which is
+    what its sum of shifted copies amounts to (borders: replicate). ``scale_yx`` maps those
+    offsets into another pixel grid (e.g. native px -> network px, (H / 900, W / 1600)); a tap
+    that falls between pixels is split bilinearly, so the kernel is the native one as the resized
+    image sees it. Returns (kernel, anchor).
+    """
+    t = np.arange(2 * radius_px + 1, dtype=np.float64)
+    wts = np.exp(-(t**2) / (2.0 * sigma_px**2))
+    wts /= wts.sum()
+    a = math.radians(angle_deg)
+    py = np.ceil(t * math.sin(a) - 0.5) * scale_yx[0]
+    px = np.ceil(t * math.cos(a) - 0.5) * scale_yx[1]
+    iy, ix = np.floor(py).astype(int), np.floor(px).astype(int)
+    uy, ux = py - iy, px - ix
+    y0, x0 = int(iy.min()), int(ix.min())
+    k = np.zeros((int(iy.max()) - y0 + 2, int(ix.max()) - x0 + 2), np.float64)
+    for dy, dx, wy in ((0, 0, 1 - uy), (1, 0, uy)):
+        np.add.at(k, (iy - y0 + dy, ix - x0), wts * wy * (1 - ux))
+        np.add.at(k, (iy - y0 + dy, ix - x0 + 1), wts * wy * ux)
+    return k.astype(np.float32), (-x0, -y0)
+
+
+def snow_layer_native(severity: int, angle_deg: float, rng: np.random.Generator) -> Images:
+    """ImageNet-C's flake layer for a native 1600 x 900 image, as uint8 (it rounds the layer).
+
+    N(c0, c1) over the centre 1 / c2 of the image, zoomed back by c2 (bilinear, corners aligned
+    like scipy's ``zoom(order=1)``; drawing just the crop is the same as drawing the whole field
+    and cropping), zero below c3, clipped, motion-blurred (radius c4, sigma c5 native px).
+    """
+    mu, sd, zoom, thr, radius, sig, _ = level(SNOW, severity)
+    h, w = NATIVE_HW
+    ch, cw = math.ceil(h / zoom), math.ceil(w / zoom)
+    field = rng.normal(mu, sd, (ch, cw)).astype(np.float32)
+    zh, zw = round(ch * zoom), round(cw * zoom)  # scipy's zoomed size, then cut to h x w
+    m = np.array([[(cw - 1) / (zw - 1), 0.0, 0.0], [0.0, (ch - 1) / (zh - 1), 0.0]])
+    layer = cv2.warpAffine(
+        field, m, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_REPLICATE,
+    )  # fmt: skip
+    layer[layer < thr] = 0.0
+    np.clip(layer, 0.0, 1.0, out=layer)
+    kernel, anchor = imagenet_c_motion_kernel(radius, sig, angle_deg)
+    layer = cv2.filter2D(layer, -1, kernel, anchor=anchor, borderType=cv2.BORDER_REPLICATE)
+    return to_uint8(layer)
+
+
+def _snow_whiten(x: NDArray[np.float32], blend: float) -> NDArray[np.float32]:
+    """ImageNet-C's snowy base c6 x + (1 - c6) max(x, 1.5 gray + 0.5), in place of ``x``.
+
+    The gray uses RoboBEV's weights: it passes mmdet's BGR images to ImageNet-C's RGB-to-gray.
+    """
+    gray = expand3(cv2.cvtColor(x, cv2.COLOR_BGR2GRAY) * np.float32(1.5) + np.float32(0.5))
+    np.maximum(x, gray, out=gray)
+    gray *= np.float32(1 - blend)
+    x *= np.float32(blend)
+    x += gray
+    return x
+
+
+def snow_imagenet_c_images(
+    images: Images, severity: int, rngs: list[np.random.Generator]
+) -> Images:
+    """ImageNet-C snow as RoboBEV runs it: made at 1600 x 900, then resized (P4 variant).
+
+    The flake layer is made at native size (:func:`snow_layer_native`, fall angle
+    U(-135, -45) deg per camera as in ImageNet-C) and added, with its 180-degree rotation, to the
+    whitened base of a native-size stand-in of the image (bicubic), clipped there as ImageNet-C
+    clips; what the snow changed is box-averaged to the image size (:data:`NATIVE_DOWNSAMPLE`) and
+    added to the whitened image itself, so edges keep the input's sharpness. Unlike ``snow``,
+    whose flakes are drawn at the image's own size, this keeps the averaging of the resize, which
+    makes the fine flakes of levels 1-2 fainter (``snow`` is 0.03-0.12 SSIM worse at RoboBEV's
+    levels 1-3).
+    """
+    blend = level(SNOW, severity)[6]
+    hw = images.shape[1:3]
+    lut = np.arange(256, dtype=np.float32) / np.float32(255.0)
+    out = np.empty_like(images)
+    for i in range(images.shape[0]):
+        angle = float(rngs[i].uniform(-135.0, -45.0))
+        layer = cv2.LUT(snow_layer_native(severity, angle, rngs[i]), lut)
+        base = _snow_whiten(to_float(to_native(images[i])), blend)
+        snowy = base + expand3(layer + layer[::-1, ::-1])
+        np.clip(snowy, 0.0, 1.0, out=snowy)
+        snowy -= base
+        x = _snow_whiten(to_float(images[i]), blend)
+        x += from_native(snowy, hw)
+        out[i] = to_uint8(x)
+    return out
+
+
+def snow_imagenet_c(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
+    """Falling snow as RoboBEV / nuScenes-C produces it (P4, benchmark variant)."""
+    name = "snow_imagenet_c"
+    rngs = [_cam_rng(ctx, name, frame, i) for i in range(frame.images.shape[0])]
+    imgs = snow_imagenet_c_images(frame.images, severity, rngs)
     return frame.replace(images=imgs, meta=record(frame, name, severity, ctx.seed))
 
 
@@ -547,6 +746,40 @@ def motion_blur(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
     return frame.replace(images=imgs, meta=record(frame, name, severity, ctx.seed, angle_deg=angle))
 
 
+def motion_blur_imagenet_c_images(
+    images: Images, severity: int, angles_deg: Sequence[float]
+) -> Images:
+    """ImageNet-C motion blur as RoboBEV runs it: at 1600 x 900, then resized (P6a variant).
+
+    Blur and resize are linear, so blurring the native image and resizing it is the same as
+    blurring the resized image with the native kernel mapped into its pixel grid
+    (:func:`imagenet_c_motion_kernel` with scale (H / 900, W / 1600): the resize is not uniform)
+    plus the resize's own averaging, which the clean image shares. ``motion_blur`` scales the
+    kernel by one isotropic factor and rounds it to whole pixels, 0.01-0.03 SSIM milder per angle.
+    """
+    r, s = level(MOTION_BLUR, severity)
+    h, w = images.shape[1:3]
+    scale = (h / NATIVE_HW[0], w / NATIVE_HW[1])
+    out = np.empty_like(images)
+    for i in range(images.shape[0]):
+        kernel, anchor = imagenet_c_motion_kernel(r, s, angles_deg[i], scale)
+        out[i] = cv2.filter2D(
+            images[i], -1, kernel, anchor=anchor, borderType=cv2.BORDER_REPLICATE
+        )
+    return out
+
+
+def motion_blur_imagenet_c(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
+    """Motion blur as RoboBEV / nuScenes-C produces it (P6a, benchmark variant): an
+    independent angle U(-45, 45) deg per camera, as ImageNet-C draws one per image."""
+    name = "motion_blur_imagenet_c"
+    n = frame.images.shape[0]
+    angles = [float(_cam_rng(ctx, name, frame, i).uniform(-45.0, 45.0)) for i in range(n)]
+    imgs = motion_blur_imagenet_c_images(frame.images, severity, angles)
+    meta = record(frame, name, severity, ctx.seed, angle_deg=[round(a, 6) for a in angles])
+    return frame.replace(images=imgs, meta=meta)
+
+
 EGO_BLUR_ZOOM = (0.02, 0.04, 0.06, 0.08, 0.10)  # Dong et al. ImageMotionBlurFrontBack / LeftRight
 _RADIAL_CAMERAS = ("CAM_FRONT", "CAM_BACK")
 
@@ -624,6 +857,34 @@ def color_quant(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
     """Low bit depth / banding (P7), deterministic."""
     imgs = color_quant_images(frame.images, severity)
     return frame.replace(images=imgs, meta=record(frame, "color_quant", severity, ctx.seed))
+
+
+def color_quant_robobev_images(images: Images, severity: int) -> Images:
+    """RoboBEV's ColorQuant as RoboBEV runs it: posterized at 1600 x 900, then resized (P7 variant).
+
+    The image is up-sampled to a native-size stand-in (bicubic), posterized there and
+    box-averaged back (:data:`NATIVE_DOWNSAMPLE`): the average of native pixels on both sides of
+    a band edge gives the in-between values RoboBEV's network input has, which posterizing the
+    network-size image (``color_quant``) does not (0.01-0.06 SSIM more damage at 2-4 bits).
+    Detail finer than a network pixel, which the stand-in lacks, also dithers RoboBEV's bands;
+    that part cannot be recovered from a network-size image.
+    """
+    mask = np.uint8((0xFF << (8 - level(COLOR_QUANT_BITS, severity))) & 0xFF)
+    hw = images.shape[1:3]
+    out = np.empty_like(images)
+    for i in range(images.shape[0]):
+        native = to_native(images[i]) & mask
+        if native.shape[:2] == hw:
+            out[i] = native
+        else:
+            out[i] = cv2.resize(native, (hw[1], hw[0]), interpolation=NATIVE_DOWNSAMPLE)
+    return out
+
+
+def color_quant_robobev(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
+    """Low bit depth as RoboBEV / nuScenes-C produces it (P7, benchmark variant)."""
+    imgs = color_quant_robobev_images(frame.images, severity)
+    return frame.replace(images=imgs, meta=record(frame, "color_quant_robobev", severity, ctx.seed))
 
 
 JPEG_QUALITY = (25, 18, 15, 10, 7)  # ImageNet-C jpeg_compression

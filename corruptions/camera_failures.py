@@ -54,7 +54,7 @@ def camera_crash(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame
     """k = severity distinct cameras black for the whole scene (F1).
 
     Fixes RoboBEV's CameraCrash, which draws indices with replacement (fewer distinct cameras than
-    requested) and one set for the whole dataset.
+    requested) and one set for the whole dataset; :func:`camera_crash_robobev` reproduces it.
     """
     name = "camera_crash"
     cams = _scene_permutation(ctx, name, frame, len(CAMERA_NAMES))[:severity]
@@ -62,6 +62,38 @@ def camera_crash(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame
     return frame.replace(
         images=_black(frame.images, cams),
         meta=record(frame, name, severity, ctx.seed, cameras=dropped),
+    )
+
+
+#: RoboBEV's CameraCrash draws ``severity`` camera indices (at most 5) with replacement.
+CRASH_ROBOBEV_MAX_DRAWS = 5
+#: Seed key of RoboBEV's crash draw: it picks the cameras once (per corruption object, i.e. per
+#: run), not per scene or frame.
+CRASH_ROBOBEV_KEY = "run"
+
+
+def camera_crash_robobev_draws(seed: int) -> list[int]:
+    """The camera indices RoboBEV's CameraCrash would draw for a run: 5 draws with replacement.
+
+    Level k uses the first k draws, so levels are nested; the distinct cameras among k draws are
+    6 (1 - (5/6)^k) on average (1.83 / 3.11 / 3.59 for RoboBEV's 2 / 4 / 5), not k.
+    """
+    rng = make_rng(seed, "camera_crash_robobev", CRASH_ROBOBEV_KEY, "frame")
+    return [int(i) for i in rng.integers(0, len(CAMERA_NAMES), CRASH_ROBOBEV_MAX_DRAWS)]
+
+
+def camera_crash_robobev(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
+    """RoboBEV's CameraCrash as it runs (F1, benchmark variant): k = severity draws with
+    replacement, one set for the whole run (every scene and frame), the drawn cameras black."""
+    name = "camera_crash_robobev"
+    draws = camera_crash_robobev_draws(ctx.seed)[:severity]
+    cams = sorted(set(draws))
+    return frame.replace(
+        images=_black(frame.images, cams),
+        meta=record(
+            frame, name, severity, ctx.seed,
+            cameras=[CAMERA_NAMES[i] for i in cams], draws=[CAMERA_NAMES[i] for i in draws],
+        ),  # fmt: skip
     )
 
 

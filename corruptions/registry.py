@@ -2,6 +2,8 @@
 
 Names:
 * plain names (``rain``, ``radar_dropout``, ...), see :func:`list_corruptions`;
+* benchmark reproductions (``snow_imagenet_c``, ``camera_crash_robobev``, ...), see
+  :func:`benchmark_variants`, used by the presets;
 * per-sensor variants ``camera_crash:<CAMERA>`` and ``radar_outage:<RADAR>`` (binary);
 * composites ``"a+b+..."`` (or ``"night+rain"`` with the aliases in ALIASES), applied in stage
   order (scene -> optics -> exposure/noise -> compression -> transport; docs/corruptions.md,
@@ -87,7 +89,8 @@ _BASE: tuple[Corruption, ...] = (
         group="camera",
         fn=cam.fog_plasma,
         stage=STAGE_SCENE,
-        description="ImageNet-C plasma-fractal haze (RoboBEV-comparable, not depth dependent)",
+        description="ImageNet-C plasma-fractal haze at native geometry (RoboBEV's Fog, not "
+        "depth dependent)",
         simulates="fog / haze (ImageNet-C style)",
         params={"c0_c1": cam.FOG_PLASMA},
         anchor=_IMAGENET_C + " fog",
@@ -411,6 +414,75 @@ _BASE: tuple[Corruption, ...] = (
     ),
 )
 
+#: Benchmark reproductions (docs/corruptions.md, "RoboBEV / nuScenes-C preset and corrupted dataset
+#: copies"): a corruption of another benchmark exactly as that benchmark runs it, for
+#: ``--preset``. Found by :func:`get_corruption` and composable like any entry, but not part of
+#: the catalog (:func:`list_corruptions`, ``--corruption all``): each duplicates a catalog entry,
+#: and they keep choices the catalog's rules exclude (RoboBEV's CameraCrash drops duplicate
+#: draws, so its levels can repeat a set; ImageNet-C's snow changes about as much at mid as at
+#: hard; angles per camera instead of per frame). See :func:`benchmark_variants`.
+_BENCHMARK_VARIANTS: tuple[Corruption, ...] = (
+    _c(
+        name="camera_crash_robobev",
+        group="camera_failure",
+        fn=cf.camera_crash_robobev,
+        stage=STAGE_TRANSPORT,
+        description="k = severity camera draws with replacement (duplicates drop fewer), "
+        "one set for the whole run",
+        simulates="dead camera(s) (RoboBEV / nuScenes-C CameraCrash, for comparison)",
+        params={"draws": (1, 2, 3, 4, 5)},
+        anchor=_ROBOBEV + " CameraCrash, as it runs",
+    ),
+    _c(
+        name="color_quant_robobev",
+        group="camera",
+        fn=cam.color_quant_robobev,
+        stage=STAGE_COMPRESSION,
+        description="color_quant as RoboBEV runs it: posterize a 1600x900 stand-in, "
+        "box-average to the image size",
+        simulates="low bit depth / banding (RoboBEV / nuScenes-C ColorQuant, for comparison)",
+        params={"bits": cam.COLOR_QUANT_BITS},
+        anchor=_ROBOBEV + " ColorQuant at 1600 x 900, then resized",
+    ),
+    _c(
+        name="motion_blur_imagenet_c",
+        group="camera",
+        fn=cam.motion_blur_imagenet_c,
+        stage=STAGE_OPTICS,
+        description="motion_blur as RoboBEV runs it: ImageNet-C's 1600x900 kernel mapped into "
+        "the image grid, one angle per camera",
+        simulates="camera shake motion blur (RoboBEV / nuScenes-C MotionBlur, for comparison)",
+        params={"radius_sigma_px": cam.MOTION_BLUR},
+        anchor=_IMAGENET_C + " motion_blur, via " + _ROBOBEV + " MotionBlur at 1600 x 900",
+    ),
+    _c(
+        name="low_light_robobev",
+        group="camera",
+        fn=cam.low_light_robobev,
+        stage=STAGE_EXPOSURE,
+        description="low_light as RoboBEV runs it: per-image range, noise at 1600x900 "
+        "box-averaged to the image size, truncation",
+        simulates="night / low light (RoboBEV / nuScenes-C LowLight, for comparison)",
+        params={
+            "peak_c": cam.LOW_LIGHT_PEAK,
+            "lambda": cam.LOW_LIGHT_LAMBDA,
+            "read_sigma": cam.LOW_LIGHT_READ_SIGMA,
+        },
+        anchor=_ROBOBEV + " LowLight at 1600 x 900, then resized (indexed s-1)",
+    ),
+    _c(
+        name="snow_imagenet_c",
+        group="camera",
+        fn=cam.snow_imagenet_c,
+        stage=STAGE_SCENE,
+        description="ImageNet-C snow as RoboBEV runs it: flake layer made at 1600x900, "
+        "box-averaged to the image size, per-camera fall angle",
+        simulates="falling snow (RoboBEV / nuScenes-C Snow, for comparison)",
+        params={"c0..c6": cam.SNOW},
+        anchor=_IMAGENET_C + " snow, via " + _ROBOBEV + " Snow at 1600 x 900",
+    ),
+)
+
 #: Short names accepted inside "a+b" specs.
 ALIASES: dict[str, str] = {
     "night": "low_light",
@@ -436,6 +508,9 @@ COMBINED: dict[str, tuple[tuple[str, ...], str]] = {
 _REGISTRY: dict[str, Corruption] = {c.name: c for c in _BASE}
 for _name, (_parts, _desc) in COMBINED.items():
     _REGISTRY[_name] = compose([_REGISTRY[p] for p in _parts], name=_name, description=_desc)
+_VARIANTS: dict[str, Corruption] = {c.name: c for c in _BENCHMARK_VARIANTS}
+if set(_VARIANTS) & set(_REGISTRY):
+    raise RuntimeError(f"benchmark variants shadow catalog names {set(_VARIANTS) & set(_REGISTRY)}")
 
 _PARAMETRISED = {
     "camera_crash": (CAMERA_NAMES, cf.make_camera_crash_single),
@@ -453,9 +528,15 @@ def all_corruptions() -> list[Corruption]:
     return list(_REGISTRY.values())
 
 
+def benchmark_variants() -> list[Corruption]:
+    """The benchmark reproductions (not in the catalog; see ``_BENCHMARK_VARIANTS``)."""
+    return list(_VARIANTS.values())
+
+
 def _unknown(name: str) -> CorruptionError:
     return CorruptionError(
         f"unknown corruption {name!r}; valid names: {', '.join(_REGISTRY)}; "
+        f"benchmark variants: {', '.join(_VARIANTS)}; "
         f"per-sensor variants: camera_crash:<{'|'.join(CAMERA_NAMES)}>, "
         f"radar_outage:<{'|'.join(RADAR_NAMES)}>; "
         f"composites 'a+b' (aliases {ALIASES})"
@@ -481,6 +562,8 @@ def get_corruption(name: str, order: str = "stage") -> Corruption:
     name = ALIASES.get(name, name)
     if name in _REGISTRY:
         return _REGISTRY[name]
+    if name in _VARIANTS:
+        return _VARIANTS[name]
     base, _, arg = name.partition(":")
     if base in _PARAMETRISED and arg:
         channels, factory = _PARAMETRISED[base]
@@ -512,20 +595,25 @@ def compose_names(names: Sequence[str], order: str = "given") -> Corruption:
 ROBOBEV_LEVELS: tuple[str, ...] = ("easy", "mid", "hard")
 #: The RoboBEV / nuScenes-C camera corruption set (Xie et al., arXiv 2304.06719,
 #: ``corruptions/project/config/nuscenes_c.py``) in the order of its tables: benchmark name ->
-#: (registry name, our severities for easy / mid / hard). The levels map RoboBEV's arguments onto
-#: our 1..5 tables (docs/corruptions.md, "Severity scale and mapping to anchors"): LowLight and
-#: ColorQuant index their parameter lists differently from ImageNet-C, hence 3/4/5 for both; Snow
-#: is run at 1/2/3; Fog is ImageNet-C's plasma fog (fog_plasma), not our depth fog. CameraCrash
-#: asks for 2/4/5 cameras (RoboBEV draws them with replacement, so it drops fewer on average).
+#: (registry name, our severities for easy / mid / hard). Every entry reproduces RoboBEV's
+#: corruption as RoboBEV runs it (applied to the 1600 x 900 image, then resized to the network
+#: input) within 0.02 SSIM per level on rendered frames and photos (tests/test_robobev_preset.py,
+#: benchmarks/robobev_fidelity.py). docs/corruptions.md, section "RoboBEV / nuScenes-C preset and
+#: corrupted dataset copies", gives the level mapping and why five entries are benchmark variants
+#: (``benchmark_variants()``): LowLight and ColorQuant index their parameter lists differently
+#: from ImageNet-C, hence 3/4/5 for both; Snow is run at 1/2/3; Fog is ImageNet-C's plasma fog,
+#: not our depth fog; CameraCrash asks for 2/4/5 cameras but draws them with replacement
+#: (1.83 / 3.11 / 3.59 distinct on average), once per run; ColorQuant, MotionBlur, LowLight and
+#: Snow act at 1600 x 900 and are averaged down by the resize.
 ROBOBEV_PRESET: dict[str, tuple[str, tuple[int, int, int]]] = {
-    "Camera Crash": ("camera_crash", (2, 4, 5)),
+    "Camera Crash": ("camera_crash_robobev", (2, 4, 5)),
     "Frame Lost": ("frame_lost", (2, 4, 5)),
-    "Color Quant": ("color_quant", (3, 4, 5)),
-    "Motion Blur": ("motion_blur", (2, 4, 5)),
+    "Color Quant": ("color_quant_robobev", (3, 4, 5)),
+    "Motion Blur": ("motion_blur_imagenet_c", (2, 4, 5)),
     "Brightness": ("brightness", (2, 4, 5)),
-    "Low Light": ("low_light", (3, 4, 5)),
+    "Low Light": ("low_light_robobev", (3, 4, 5)),
     "Fog": ("fog_plasma", (2, 4, 5)),
-    "Snow": ("snow", (1, 2, 3)),
+    "Snow": ("snow_imagenet_c", (1, 2, 3)),
 }
 #: Named corruption sets a sweep can run at once (``python -m bevcar.robustness --preset NAME``).
 PRESETS: dict[str, dict[str, tuple[str, tuple[int, int, int]]]] = {"robobev": ROBOBEV_PRESET}

@@ -14,6 +14,7 @@ it is for.
 from __future__ import annotations
 
 import argparse
+import functools
 import re
 import subprocess
 import sys
@@ -24,7 +25,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 #: The files whose output blocks are made here.
-FILES = (README, ROOT / "docs" / "evaluate-your-model.md")
+FILES = (README, ROOT / "docs" / "evaluate-your-model.md", ROOT / "docs" / "quickstart.md")
 MARKER = re.compile(r"^<!-- output: ([a-z0-9-]+) -->$")
 FENCE = re.compile(r"^```(\w*)$")
 #: The suite table's columns the README shows (the full table is in summary.md).
@@ -67,13 +68,58 @@ def shell(code: str, shown: str) -> str:
     return "\n".join(out) + "\n"
 
 
+#: The main-job table's columns the quickstart shows (the full table is in summary.md).
+MAIN_JOB_COLUMNS = (
+    "model", "run", "frames", "vehicle", "veh 95% CI", "veh drop [95% CI]", "veh day", "veh rain",
+    "veh night", "drivable_area", "map mIoU", "map classes",
+)  # fmt: skip
+
+
+@functools.lru_cache(maxsize=None)
+def _job_stdout(command: str) -> tuple[str, str]:
+    """What a job command prints when its ``--out`` (default runs/robustness) is a temporary
+    folder, with that folder's path put back as the shown one; run once per command."""
+    words = command.replace(".venv/bin/python", sys.executable).split()
+    if "--out" not in words:
+        words += ["--out", "runs/robustness"]
+    shown_out = words[words.index("--out") + 1]
+    with tempfile.TemporaryDirectory() as tmp:
+        words[words.index("--out") + 1] = str(Path(tmp) / "out")
+        return _run(words).replace(str(Path(tmp) / "out"), shown_out), shown_out
+
+
+def main_job(command: str, shown: str) -> str:
+    """The quickstart's main-job command: the weights line, the table cut to
+    :data:`MAIN_JOB_COLUMNS` (the caption left out), the robustness lines and the 'wrote' line
+    without its wall time (which varies from machine to machine)."""
+    stdout, _ = _job_stdout(command)
+    lines = stdout.splitlines()
+    rule = next(i for i, line in enumerate(lines) if re.fullmatch(r"-+( +-+)*", line))
+    spans = [m.span() for m in re.finditer(r"-+", lines[rule])]
+
+    def cells(line: str) -> list[str]:
+        return [line[a : (spans[k + 1][0] if k + 1 < len(spans) else len(line))].strip() for k, (a, _) in enumerate(spans)]
+
+    cols = cells(lines[rule - 1])
+    keep = [cols.index(c) for c in MAIN_JOB_COLUMNS]
+    end = next(i for i in range(rule + 1, len(lines)) if not lines[i].strip())
+    rows = [cells(line) for line in lines[rule + 1 : end]]
+    widths = [max(len(MAIN_JOB_COLUMNS[j]), *(len(r[k]) for r in rows)) for j, k in enumerate(keep)]
+    numeric = [c not in ("model", "run", "veh 95% CI", "veh drop [95% CI]") for c in MAIN_JOB_COLUMNS]
+
+    def fmt(row: list[str]) -> str:
+        return "  ".join(c.rjust(w) if n else c.ljust(w) for c, w, n in zip(row, widths, numeric, strict=True)).rstrip()
+
+    table = [fmt(list(MAIN_JOB_COLUMNS)), "  ".join("-" * w for w in widths), *(fmt([r[k] for k in keep]) for r in rows)]
+    head = [line for line in lines[: rule - 1] if line.strip() and not line.startswith(("Table:", "BEV IoU (%)"))]  # the caption
+    tail = [re.sub(r" in \d+ s$", "", line) for line in lines[end:]]
+    return "\n".join([*head, "...", *table, *tail]) + "\n"
+
+
 def suite_smoke(command: str, shown: str) -> str:
     """The README's suite command into a temporary folder: its episode lines, then the summary
     table cut to :data:`SUITE_COLUMNS`."""
-    words = command.replace(".venv/bin/python", sys.executable).split()
-    with tempfile.TemporaryDirectory() as tmp:
-        words[words.index("--out") + 1] = str(Path(tmp) / "out")
-        stdout = _run(words)
+    stdout, _ = _job_stdout(command)
     episodes = [line for line in stdout.splitlines() if re.search(r" seed \d+: ", line)]
     head = stdout.splitlines()[0]
     table = [line for line in stdout.splitlines() if line.startswith("| ")]
@@ -91,9 +137,17 @@ def suite_smoke(command: str, shown: str) -> str:
     return "\n".join([head, *episodes, "", fmt(list(SUITE_COLUMNS)), rule, *body]) + "\n"
 
 
+def suite_episodes(command: str, shown: str) -> str:
+    """The suite command's first lines: the plan and one line per episode."""
+    stdout, _ = _job_stdout(command)
+    head = stdout.splitlines()[0]
+    return "\n".join([head, *(line for line in stdout.splitlines() if re.search(r" seed \d+: ", line))]) + "\n"
+
+
 #: marker name -> producer of the output of the code block above the marker.
 PRODUCERS: dict[str, Callable[[str, str], str]] = {
-    "closed-loop-episode": closed_loop_episode, "suite-smoke": suite_smoke, "shell": shell,
+    "closed-loop-episode": closed_loop_episode, "suite-smoke": suite_smoke, "suite-episodes": suite_episodes,
+    "main-job": main_job, "shell": shell,
 }  # fmt: skip
 
 

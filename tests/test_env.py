@@ -210,28 +210,39 @@ def test_network_perception_is_built_by_the_job() -> None:
 
 
 def test_iou_every_scores_every_kth_frame_and_skips_visibility_in_between() -> None:
-    from sim.closedloop.planner import Planner
-    from sim.closedloop.recorder import EpisodeRecorder
+    """Played by the rollout through a wrapper that watches what the loop reads (obs and info)."""
+    import gymnasium as gym
 
-    env = SumoDriveEnv("stopped_vehicle", perception="surrogate", action="curvature", duration_s=2.0, iou_every=4)
+    from sim.closedloop.rollout import play
+
+    class Watch(gym.Wrapper):
+        def __init__(self, env):  # noqa: ANN001, ANN204
+            super().__init__(env)
+            self.scored: list[bool] = []
+
+        def _saw(self, info):  # noqa: ANN001, ANN202
+            self.scored.append(info["scores_iou"])
+            if not info["scores_iou"]:  # no visibility raster: every cell valid, every vehicle level 4
+                assert info["gt_bev"].valid.all()
+
+        def reset(self, **kw):  # noqa: ANN003, ANN201
+            obs, info = self.env.reset(**kw)
+            self._saw(info)
+            return obs, info
+
+        def step(self, action):  # noqa: ANN001, ANN201
+            out = self.env.step(action)
+            self._saw(out[-1])
+            return out
+
+    env = Watch(SumoDriveEnv("stopped_vehicle", perception="surrogate", action="curvature", duration_s=2.0, iou_every=4))
     try:
-        env.reset(seed=1)
-        planner = Planner(ego_T_ref=env.ego_T_ref)
-        rec = EpisodeRecorder(env.route_len_m, env.dt_s, perfect_perception=False, ego_T_ref=env.ego_T_ref)
-        scored, n = [], 0
-        while n < 10:
-            rv = env.route_view()
-            plan = planner.plan(env.probs, rv, env.state.ego.speed_mps, env.dt_s)
-            step = env.step_record(plan, plan, rv)
-            scored.append(step.score_iou)
-            if not step.score_iou:  # no visibility raster: every cell valid, every vehicle level 4
-                assert env.target.valid.all()
-            rec.record(step)
-            env.step(env.action_from(plan.accel_mps2, plan.curvature_1pm))
-            n += 1
-        out = rec.finish("duration")
+        res = play(env, 1, max_steps=10)
     finally:
         env.close()
+    out = res.metrics
+    scored = env.scored[:10]  # the frames the loop scored: the reset's and those of the first 9 steps
+    assert res.steps == 10 and out["end_reason"] == "max_steps"
     assert scored == [k % 4 == 0 for k in range(10)]
     assert out["iou_frames"] == 3 and out["iou_vehicle_u"] >= out["iou_vehicle_i"] >= 0
     with pytest.raises(Exception, match="iou_every"):

@@ -16,10 +16,10 @@ from pathlib import Path
 import pytest
 
 from bevcar.contract import records
-from bevcar.frames import DEFAULT_SCENARIOS
+from bevcar.frames import DEFAULT_CONDITIONS, DEFAULT_FRAMES, DEFAULT_SCENARIOS
 from bevcar.network.checkpoint import shipped_weights
 from bevcar.provenance import sha256_file
-from bevcar.robustness import main
+from bevcar.robustness import main, parse_args
 from reports.build import build_report
 from reports.loaders import RobustnessRun, load_robustness
 from reports.qualitative import qualitative_panels
@@ -179,6 +179,17 @@ def test_bad_input_is_one_line_and_exit_2(extra: list[str], message: str, capsys
     assert err.startswith("python -m bevcar.robustness: error:") and message in err and "\n" not in err
 
 
+def test_the_default_run_spans_scenarios_and_conditions() -> None:
+    """Without options the main job evaluates DEFAULT_FRAMES simulator frames over every default
+    scenario in day, rain and night, in numbers that give each condition frames of its own."""
+    src = parse_args(["--corruption", "night"]).source
+    assert (src.data, src.frames, src.scenarios, src.conditions) == ("sim", DEFAULT_FRAMES, DEFAULT_SCENARIOS, DEFAULT_CONDITIONS)
+    assert set(DEFAULT_CONDITIONS) == {"day", "rain", "night"}
+    episodes = range(DEFAULT_FRAMES)  # one frame per episode; episode e renders cycle[(e // S) % C]
+    seen = {DEFAULT_CONDITIONS[(e // len(DEFAULT_SCENARIOS)) % len(DEFAULT_CONDITIONS)] for e in episodes}
+    assert seen == set(DEFAULT_CONDITIONS)
+
+
 def test_default_scenarios_are_spread_and_recorded(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """The default job takes frames from every scenario and several episodes, and the summary,
     run.json and the table caption say exactly what was evaluated and with which weights."""
@@ -187,17 +198,19 @@ def test_default_scenarios_are_spread_and_recorded(tmp_path: Path, capsys: pytes
     capsys.readouterr()
     summary = json.loads((out / "summary.json").read_text())
     ev = summary["evaluated"]
+    # one frame per episode, episodes through the scenarios in turn; the first pass is by day
+    # (each scenario meets each condition in turn)
     assert ev["frames"] == 5 and ev["conditions"] == {"day": 5}
     per = {name: (g["frames"], g["episode_seeds"]) for name, g in ev["scenarios"].items()}
     offset = EVAL_SEED_OFFSET
-    assert per == {"urban_grid": (2, [offset]), "highway": (2, [offset + 1]), "unprotected_turn": (1, [offset + 2])}
+    assert per == {name: (1, [offset + e]) for e, name in enumerate(DEFAULT_SCENARIOS[:5])}
     assert summary["args"]["scenarios"] == list(DEFAULT_SCENARIOS)
     sha = sha256_file(shipped_weights("tiny"))
     for prov in (summary["weights"]["tiny"], json.loads((out / "run.json").read_text())["provenance"]["tiny"]):
         assert prov["sha256"] == sha and prov["weights"] == "tiny.pt" and prov["trained"] and prov["preset"] == "tiny"
         assert prov["training"]["note"]  # training provenance from the checkpoint
     caption = (out / "summary.md").read_text()
-    assert f"sha256 {sha[:12]}" in caption and "urban_grid 2 (episode seeds 100000)" in caption
+    assert f"sha256 {sha[:12]}" in caption and "urban_grid 1 (episode seeds 100000)" in caption
 
 
 def test_camera_only_model_reuses_its_clean_output_under_radar_corruptions(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

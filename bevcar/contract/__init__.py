@@ -38,6 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bevcar.contract.errors import FileFormatError
+from bevcar.contract.values import ArrayFieldsEq
 
 # --- names and orders ---------------------------------------------------------------------------
 
@@ -281,8 +282,8 @@ class ContractError(FileFormatError):
     """A frame or target violates the data contract; the message names the field and the fix."""
 
 
-@dataclass
-class RadarPoints:
+@dataclass(eq=False)
+class RadarPoints(ArrayFieldsEq):
     """Accumulated radar returns of all five radars and their sweeps (nuScenes layout).
 
     Attributes:
@@ -318,8 +319,8 @@ class RadarPoints:
         return self.points[:, RADAR_FIELD_INDEX[name]]
 
 
-@dataclass
-class SensorFrame:
+@dataclass(eq=False)
+class SensorFrame(ArrayFieldsEq):
     """One synchronised multi-sensor sample.
 
     Attributes:
@@ -409,8 +410,8 @@ class SensorFrame:
         return self
 
 
-@dataclass
-class BEVTarget:
+@dataclass(eq=False)
+class BEVTarget(ArrayFieldsEq):
     """Ground truth in the BEV grid (rows = Z forward index, cols = X right index).
 
     Attributes:

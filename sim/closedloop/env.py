@@ -120,6 +120,17 @@ class EpisodeEndedError(UsageError, gym.error.ResetNeeded):
 # --- the environment -----------------------------------------------------------------------------
 
 
+def action_from(accel_mps2: float, curvature_1pm: float, action_mode: str) -> NDArray[np.float32]:
+    """The normalised action for physical commands in an env of ``action_mode`` (``info["action_mode"]``):
+    the inverse of the env's action mapping, usable without the env object (through wrappers)."""
+    a0 = np.clip(accel_mps2 / ACCEL_SCALE_MPS2, -1, 1)
+    if action_mode == "curvature":
+        a1 = curvature_1pm / CURVATURE_SCALE_1PM
+    else:
+        a1 = math.atan(curvature_1pm * WHEELBASE_M) / STEER_SCALE_RAD
+    return np.array([a0, np.clip(a1, -1, 1)], dtype=np.float32)
+
+
 @dataclass(frozen=True)
 class StepEvents:
     """The rules' verdicts on one step (see :mod:`sim.closedloop.rules`)."""
@@ -249,12 +260,7 @@ class SumoDriveEnv(gym.Env):
 
     def action_from(self, accel_mps2: float, curvature_1pm: float) -> NDArray[np.float32]:
         """The normalised action for physical commands (inverse of the action mapping)."""
-        a0 = np.clip(accel_mps2 / ACCEL_SCALE_MPS2, -1, 1)
-        if self.action_mode == "curvature":
-            a1 = curvature_1pm / CURVATURE_SCALE_1PM
-        else:
-            a1 = math.atan(curvature_1pm * WHEELBASE_M) / STEER_SCALE_RAD
-        return np.array([a0, np.clip(a1, -1, 1)], dtype=np.float32)
+        return action_from(accel_mps2, curvature_1pm, self.action_mode)
 
     def _commands(self, action: NDArray[np.floating]) -> tuple[float, float]:
         a = np.clip(np.asarray(action, dtype=np.float64).reshape(2), -1.0, 1.0)
@@ -397,6 +403,14 @@ class SumoDriveEnv(gym.Env):
         }
 
     def _info(self, **extra: Any) -> dict[str, Any]:
+        """What the agent and the scorer may read besides the observation (gymnasium's rule: a
+        loop sees only ``obs`` and ``info``, so it runs unchanged through wrappers and vector
+        envs; sim.closedloop.rollout is that loop). Planner inputs: ``route_view`` (privileged
+        navigation), ``speed_mps``, ``dt_s``, ``action_mode``. Scorer inputs (privileged):
+        ``gt_bev`` (the BEVTarget the shadow planner and the metrics read), ``world`` (the
+        WorldState: other road users, collisions), ``route_s_m``, ``lane_width_m``,
+        ``scores_iou``, ``perceived_frame`` (the sensors perception saw, None without sensors)
+        and ``fault`` (a simulator fault of this step, '' when none)."""
         st = self.state
         info = {
             "scenario": self.scenario_name,
@@ -408,6 +422,18 @@ class SumoDriveEnv(gym.Env):
             "lateral_offset_m": float(self.lat_m),
             "red_light_violations": int(self.red_violations),
             "collided": bool(self.collided),
+            "dt_s": float(self.dt_s),
+            "action_mode": self.action_mode,
+            "perception": self.provider.name,
+            "ego_T_ref": self.ego_T_ref.copy(),
+            "route_view": self.route_view(),
+            "route_s_m": float(self.s_ego_m),
+            "lane_width_m": float(self.route.lane_width_m),
+            "scores_iou": self.scores_iou,
+            "gt_bev": self.target,
+            "world": st,
+            "perceived_frame": self.perceived_frame,
+            "fault": self.world.fault_text() if self.is_sumo else "",
         }
         info.update(extra)
         return info

@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bevcar.contract.errors import ScenarioError
+from bevcar.contract.values import ArrayFieldsEq
 
 #: Slice length along the path (m): the sampling of RoutePath and RouteView.
 SLICE_M = 0.5
@@ -24,8 +25,8 @@ SLICE_M = 0.5
 _AHEAD_M = 80.0
 
 
-@dataclass(frozen=True)
-class RouteView:
+@dataclass(frozen=True, eq=False)
+class RouteView(ArrayFieldsEq):
     """Privileged route input, in the ego frame (x forward, y left, metres, rear-axle origin).
 
     Attributes:

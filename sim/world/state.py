@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from bevcar.contract.values import ArrayFieldsEq
 from scenarios.vehicles import (
     EGO_HEIGHT_M,
     EGO_ID,
@@ -76,8 +77,8 @@ class VehicleBox:
         return np.stack([ctr + fwd + left, ctr + fwd - left, ctr - fwd - left, ctr - fwd + left])
 
 
-@dataclass(frozen=True)
-class StaticMap:
+@dataclass(frozen=True, eq=False)
+class StaticMap(ArrayFieldsEq):
     """Network geometry mapped to BEVCar's seven map classes, in world metres.
 
     Polygons are (K, 2) float64 arrays (closed implicitly); lines are (K, 2) polylines.
@@ -171,8 +172,8 @@ class EgoState:
         )
 
 
-@dataclass(frozen=True)
-class WorldState:
+@dataclass(frozen=True, eq=False)
+class WorldState(ArrayFieldsEq):
     """Everything sensors and GT need at one simulation step.
 
     Attributes:
