@@ -23,7 +23,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bevcar.contract import RadarPoints
+from bevcontract import RadarPoints
 from corruptions import all_corruptions
 from corruptions.demo_frame import demo_sequence
 

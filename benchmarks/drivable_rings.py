@@ -3,7 +3,7 @@
 Why: the dataset-level drivable IoU of a 100 m grid is dominated by the far rings, which hold
 most of the cells; a ring breakdown tells a near-field failure (a model that cannot read the
 road) from a far-field one (roads beside the ego's road, a few pixel rows in the side cameras).
-Rings are the official vehicle rings (``bevcar.contract.ring_masks``), frames are evaluation
+Rings are the official vehicle rings (``bevcontract.ring_masks``), frames are evaluation
 stream frames (seeds from ``EVAL_SEED_OFFSET``) of the SUMO-shipped held-out networks, with the
 ``--net`` traffic density.
 
@@ -21,7 +21,7 @@ import numpy as np
 import sumo
 import torch
 
-from bevcar.contract import MAP_CLASSES, BEVTarget, SensorFrame, ring_masks
+from bevcontract import MAP_CLASSES, BEVTarget, SensorFrame, ring_masks
 from bevcar.network.checkpoint import load_checkpoint
 from bevcar.predictor import predict
 from metrics.iou import MAP_THRESHOLD, RING_NAMES

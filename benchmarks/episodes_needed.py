@@ -23,7 +23,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bevcar.contract import records  # noqa: E402
+from bevcontract import records  # noqa: E402
 from bevcar.suite import latest_records, main as suite_main  # noqa: E402
 from metrics.power import compare, paired_text  # noqa: E402
 

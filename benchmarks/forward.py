@@ -35,7 +35,7 @@ def bench_frame():  # noqa: ANN201
     """A native 1600x900 frame with random images and 800 radar points (shared by the benchmarks)."""
     import numpy as np
 
-    from bevcar.contract import RADAR_FIELDS, RadarPoints, SensorFrame, rig_cameras, rig_radars
+    from bevcontract import RADAR_FIELDS, RadarPoints, SensorFrame, rig_cameras, rig_radars
 
     rng = np.random.default_rng(0)
     K, E = rig_cameras(1600, 900)
@@ -56,7 +56,7 @@ def worker(name: str, repeats: int, device: str, threads: int, train: bool, batc
     import numpy as np
     import torch
 
-    from bevcar.contract import BEVTarget
+    from bevcontract import BEVTarget
     from bevcar.data.pipeline import collate, collate_targets
     from bevcar.network.config import get_config
     from bevcar.network.losses import bevcar_loss

@@ -46,7 +46,7 @@ sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).re
     str(Path(__file__).resolve().parent)
 ]
 
-from bevcar.contract import BEVTarget  # noqa: E402
+from bevcontract import BEVTarget  # noqa: E402
 from bevcar.data.pipeline import collate, collate_targets  # noqa: E402
 from bevcar.network.config import PRESETS, get_config  # noqa: E402
 from bevcar.network.losses import bevcar_loss  # noqa: E402

@@ -35,7 +35,7 @@ from typing import Any
 
 import sumo
 
-from bevcar.contract import MAP_CLASSES, records
+from bevcontract import MAP_CLASSES, records
 from metrics.iou import RING_NAMES, IoUAccumulator
 from scenarios import HELD_OUT_SUMO_NETS as SUMO_NETS
 from scenarios.procedural import HELD_OUT_SEED_OFFSET, procedural_names

@@ -46,8 +46,8 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from bevcar.contract import records  # noqa: E402  (after the path set-up)
-from bevcar.contract.errors import UsageError, check_out_folder, run_cli  # noqa: E402
+from bevcontract import records  # noqa: E402  (after the path set-up)
+from bevcontract.errors import UsageError, check_out_folder, run_cli  # noqa: E402
 from metrics.driving import aggregate, bootstrap_ci  # noqa: E402
 from metrics.stats import poisson_rate_ci  # noqa: E402
 from scenarios import SUITE_DIR  # noqa: E402

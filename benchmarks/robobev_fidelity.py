@@ -49,7 +49,7 @@ from scipy import ndimage
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bevcar.contract import CAMERA_NAMES, SensorFrame  # noqa: E402
+from bevcontract import CAMERA_NAMES, SensorFrame  # noqa: E402
 from corruptions import get_corruption  # noqa: E402
 from corruptions.base import NATIVE_HW  # noqa: E402
 from corruptions.camera import NATIVE_DOWNSAMPLE  # noqa: E402

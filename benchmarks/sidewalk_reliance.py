@@ -20,7 +20,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from bevcar.contract import MAP_CLASSES, ring_masks
+from bevcontract import MAP_CLASSES, ring_masks
 from bevcar.network.checkpoint import load_checkpoint
 from bevcar.predictor import predict
 from metrics.iou import MAP_THRESHOLD, RING_NAMES

@@ -34,7 +34,7 @@ def main() -> None:
 
     import libsumo
 
-    from bevcar.contract import REF_CAMERA_INDEX, rig_cameras
+    from bevcontract import REF_CAMERA_INDEX, rig_cameras
     from scenarios import DemandSpec, load_scenario
     from sim.world.sumo import SumoWorld
 

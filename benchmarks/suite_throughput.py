@@ -35,7 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from bevcar.contract import records  # noqa: E402  (after the path set-up)
+from bevcontract import records  # noqa: E402  (after the path set-up)
 from bevcar.suite import EpisodeSpec, _parser, _ref_key, build_specs, run_episode, run_suite  # noqa: E402
 
 #: Stages of one closed-loop step: (label, profiled function file suffix, function name).

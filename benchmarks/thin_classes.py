@@ -28,7 +28,7 @@ import numpy as np
 import sumo
 import torch
 
-from bevcar.contract import MAP_CLASSES, REF_CAMERA_INDEX
+from bevcontract import MAP_CLASSES, REF_CAMERA_INDEX
 from bevcar.network.checkpoint import load_checkpoint, load_model
 from bevcar.predictor import predict
 from scenarios import load_scenario

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-from bevcar.contract.errors import UsageError
+from bevcontract.errors import UsageError
 
 
 def resolve_device(text: str, option: str = "--device") -> str:

@@ -28,8 +28,8 @@ from dataclasses import dataclass
 from functools import lru_cache
 from typing import TYPE_CHECKING, Any
 
-from bevcar.contract import CONDITIONS, BEVTarget, SensorFrame
-from bevcar.contract.errors import ConfigError
+from bevcontract import CONDITIONS, BEVTarget, SensorFrame
+from bevcontract.errors import ConfigError
 if TYPE_CHECKING:
     from bevcar.data.nuscenes import NuScenesFrames
 from sim.frame_source import EVAL_SEED_OFFSET, SimStreamSpec, sim_frames

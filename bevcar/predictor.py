@@ -6,7 +6,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from bevcar.contract import SensorFrame
+from bevcontract import SensorFrame
 from bevcar.network.model import BEVCar
 from bevcar.data.pipeline import NetworkBatch, collate
 

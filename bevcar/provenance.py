@@ -17,7 +17,7 @@ from typing import Any
 
 import torch
 
-from bevcar.contract.errors import CheckpointError
+from bevcontract.errors import CheckpointError
 from bevcar.network.checkpoint import load_checkpoint, load_model, shipped_weights
 from bevcar.network.model import BEVCar
 

@@ -10,7 +10,7 @@ Every argument is checked before anything is written to ``--out``; a bad one is 
 line and exit status 2. Every (model, run, frame) result is appended to ``--out/records*.jsonl``
 as soon as the frame is done, as raw IoU counts; the summary is always rebuilt from those counts,
 so a killed run restarted with ``--resume`` skips finished frames and ends with the same numbers.
-Records follow :mod:`bevcar.contract.records`: a last line without its newline was cut by a kill,
+Records follow :mod:`bevcontract.records`: a last line without its newline was cut by a kill,
 so its frame is not counted as done; ``--resume`` cuts it and computes that frame again. A run
 folder is locked while a process computes into it. ``run.json``, ``summary.json`` and every table
 caption name the weights (file, sha256, training provenance or UNTRAINED) and what was evaluated.
@@ -42,9 +42,9 @@ from typing import Any
 
 from tqdm import tqdm
 
-from bevcar.contract import CONDITIONS, MAP_CLASSES, SensorFrame, records
-from bevcar.contract.errors import FileFormatError, UsageError, check_jobs, check_out_folder, run_cli
-from bevcar.contract.model import ModelError
+from bevcontract import CONDITIONS, MAP_CLASSES, SensorFrame, records
+from bevcontract.errors import FileFormatError, UsageError, check_jobs, check_out_folder, run_cli
+from bevcontract.model import ModelError
 from bevcar.frames import DATA_SOURCES, DEFAULT_CONDITIONS, DEFAULT_FRAMES, DEFAULT_RENDER_HW, DEFAULT_SCENARIOS, MAX_SEED, EvalFrames, eval_stream, nuscenes_split
 from bevcar.models import registry
 from bevcar.models.registry import CheckedModel

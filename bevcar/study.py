@@ -33,7 +33,7 @@ from typing import Any
 
 import yaml
 
-from bevcar.contract.errors import FileFormatError, UsageError, check_jobs, check_out_folder, run_cli
+from bevcontract.errors import FileFormatError, UsageError, check_jobs, check_out_folder, run_cli
 from bevcar.models import registry
 from bevcar.models.spec import is_factory_spec
 from bevcar.network.config import PRESETS

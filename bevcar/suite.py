@@ -48,7 +48,7 @@ Output directory:
   - ``corruption_seed`` (int);
   - ``wall_s`` and ``steps_per_s`` (timing; not part of the summary).
 
-  Written and read with :mod:`bevcar.contract.records` (whole fsynced lines; the torn-line rule).
+  Written and read with :mod:`bevcontract.records` (whole fsynced lines; the torn-line rule).
 
 * ``summary.{md,csv,tex,json}``: one row per (perception, model, corruption, severity) with means
   over ok episodes (:func:`metrics.driving.aggregate`), DS 95 % bootstrap CI and per-km event
@@ -59,7 +59,7 @@ Output directory:
 
 ``--resume`` skips episodes already in ``episodes.jsonl`` (a torn last line is cut and its episode
 redone), so a killed suite continues and ends with the same summary. The run folder is locked
-(:class:`bevcar.contract.records.RunLock`). A SUMO fault in one episode marks it failed with its
+(:class:`bevcontract.records.RunLock`). A SUMO fault in one episode marks it failed with its
 reason and the suite goes on; at the end the job names the failed episodes on stderr and exits 1.
 Bad arguments (no seeds, an unknown scenario, profile, cell key or corruption): one line on
 stderr, exit code 2, before any episode runs.
@@ -82,8 +82,8 @@ import cv2
 import numpy as np
 import yaml
 
-from bevcar.contract import records
-from bevcar.contract.errors import BoundaryError, UsageError, check_jobs, check_out_folder, run_cli
+from bevcontract import records
+from bevcontract.errors import BoundaryError, UsageError, check_jobs, check_out_folder, run_cli
 from corruptions import get_corruption
 from corruptions.stream import CorruptionStream
 from metrics.driving import IOU_AGGREGATION, IOU_DATASET_AGGREGATION, aggregate, cell_correlations

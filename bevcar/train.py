@@ -25,8 +25,8 @@ import json
 from collections.abc import Sequence
 from pathlib import Path
 
-from bevcar.contract import OUTPUT_CHANNELS
-from bevcar.contract.errors import UsageError, run_cli
+from bevcontract import OUTPUT_CHANNELS
+from bevcontract.errors import UsageError, run_cli
 from bevcar.network.config import PRESETS
 from bevcar.network.loss_weights import FOCAL_ALPHA, FOCAL_GAMMA, POS_WEIGHT, SIM_MAP_ALPHA, SIM_MAP_GAMMA
 

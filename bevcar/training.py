@@ -25,8 +25,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from bevcar.contract import MAP_CLASSES, OUTPUT_CHANNELS, VEHICLE_CHANNEL, BEVTarget, SensorFrame, records
-from bevcar.contract.errors import CheckpointError, UsageError, check_out_folder
+from bevcontract import MAP_CLASSES, OUTPUT_CHANNELS, VEHICLE_CHANNEL, BEVTarget, SensorFrame, records
+from bevcontract.errors import CheckpointError, UsageError, check_out_folder
 from bevcar.data.nuscenes import NuScenesFrames, check_dataroot
 from bevcar.data.pipeline import collate, collate_targets
 from bevcar.device import resolve_device
@@ -468,7 +468,7 @@ def trim_log(log_path: Path, step: int) -> None:
     """Keep the log lines up to the checkpoint's ``step``: the steps after it are trained again.
 
     A torn last line (a kill mid-write) is dropped with them, by the torn-line rule of
-    :mod:`bevcar.contract.records`.
+    :mod:`bevcontract.records`.
     """
     kept = [r for r in records.read(log_path).records if r["step"] <= step]
     tmp = log_path.with_name(log_path.name + ".tmp")

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from bevcar.contract import SensorFrame
+from bevcontract import SensorFrame
 
 from .base import Context, Corruption, CorruptionError, make_rng, stable_hash
 from .compose import compose

@@ -11,8 +11,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from bevcar.contract import CAMERA_NAMES, RADAR_NAMES, SensorFrame
-from bevcar.contract.errors import UsageError, check_out_folder, run_cli
+from bevcontract import CAMERA_NAMES, RADAR_NAMES, SensorFrame
+from bevcontract.errors import UsageError, check_out_folder, run_cli
 from sim.frame_source import EVAL_SEED_OFFSET, SimStreamSpec, checked_scenario, sim_frames
 from sim.sensors.demo import demo_sequence as sim_demo_sequence
 

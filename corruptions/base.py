@@ -31,8 +31,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract import SensorFrame
-from bevcar.contract.errors import ConfigError
+from bevcontract import SensorFrame
+from bevcontract.errors import ConfigError
 
 #: Severity levels of every graded corruption.
 SEVERITIES: tuple[int, ...] = (1, 2, 3, 4, 5)

@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import special, stats
 
-from bevcar.contract import CAMERA_NAMES, SensorFrame
+from bevcontract import CAMERA_NAMES, SensorFrame
 
 from .base import (
     NATIVE_HW,

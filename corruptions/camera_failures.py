@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract import CAMERA_NAMES, RADAR_NAMES, SensorFrame
+from bevcontract import CAMERA_NAMES, RADAR_NAMES, SensorFrame
 
 from .base import (
     Context,

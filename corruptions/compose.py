@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
 
-from bevcar.contract import SensorFrame
+from bevcontract import SensorFrame
 
 from .base import Context, Corruption, CorruptionError
 

@@ -4,7 +4,7 @@ Used in tests and benchmarks, and by the gallery with ``--source demo`` (this pa
 input, for when the simulator's demo drive is not wanted). The scene is a
 straight four-lane road along world x with lane markings, sidewalks, grass, building facades at
 |y| = 20 m, a sky gradient and a few box cars. The cameras use the nuScenes rig intrinsics and
-extrinsics from ``bevcar.contract.rig_cameras`` scaled to the requested size, so geometry-aware
+extrinsics from ``bevcontract.rig_cameras`` scaled to the requested size, so geometry-aware
 corruptions (fog on pseudo-depth, ego-motion blur about the principal point) behave as on real
 frames. The ego drives at ``speed_mps`` along x; frame ``index`` is ``index * dt_s`` seconds into
 the drive, so consecutive indices form a sequence for the temporal corruptions. Radar: five
@@ -19,7 +19,7 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract import (
+from bevcontract import (
     RADAR_FIELD_INDEX,
     RADAR_FIELDS,
     RADAR_NAMES,

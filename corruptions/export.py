@@ -7,7 +7,7 @@ the sample accumulates (the keyframe sweep and the 4 previous ones of each radar
 them) replaced by their corrupted versions. Any model that reads nuScenes can then be scored on
 the corruption with its own tooling, beside the numbers of ``python -m bevcar.robustness``.
 
-How a sample is corrupted: it is read into a :class:`~bevcar.contract.SensorFrame` (images at
+How a sample is corrupted: it is read into a :class:`~bevcontract.SensorFrame` (images at
 their stored size, radar returns moved to the ego frame at the RADAR_FRONT keyframe, as
 ``bevcar.data.nuscenes`` does), passed through a
 :class:`~corruptions.stream.CorruptionStream` scene by scene in time order (so temporal
@@ -42,7 +42,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract import (
+from bevcontract import (
     CAMERA_NAMES,
     RADAR_FIELDS,
     RADAR_NAMES,
@@ -52,7 +52,7 @@ from bevcar.contract import (
     invert_rigid,
     make_rigid,
 )
-from bevcar.contract.errors import FileFormatError, UsageError, check_out_folder
+from bevcontract.errors import FileFormatError, UsageError, check_out_folder
 
 from .base import Corruption, check_seed, check_severity
 from .registry import get_corruption

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract import CAMERA_NAMES, RADAR_NAMES, SensorFrame, invert_rigid
+from bevcontract import CAMERA_NAMES, RADAR_NAMES, SensorFrame, invert_rigid
 
 from .base import Corruption
 from .demo_frame import demo_sequence

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bevcar.contract import SensorFrame, frame_fields, frame_from_fields
-from bevcar.contract.errors import FileFormatError
+from bevcontract import SensorFrame, frame_fields, frame_from_fields
+from bevcontract.errors import FileFormatError
 
 FORMAT_VERSION = 1
 

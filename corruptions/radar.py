@@ -21,7 +21,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract import (
+from bevcontract import (
     RADAR_FIELD_INDEX,
     RADAR_MAX_POINTS,
     RADAR_NAMES,

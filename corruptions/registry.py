@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from bevcar.contract import CAMERA_NAMES, RADAR_NAMES
+from bevcontract import CAMERA_NAMES, RADAR_NAMES
 
 from . import camera as cam
 from . import camera_failures as cf

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 from collections import deque
 
-from bevcar.contract import SensorFrame
+from bevcontract import SensorFrame
 
 from .base import Corruption, CorruptionError, check_seed, check_severity, scene_key
 

@@ -1,6 +1,6 @@
 """The 30-line example: a complete BEV model for the testbed (numpy only, no network).
 
-It keeps the model protocol of ``bevcar.contract.model`` with nothing of the testbed but
+It keeps the model protocol of ``bevcontract.model`` with nothing of the testbed but
 ``ModelNeeds``: ``vehicle`` is the moving radar returns (ground speed from ``vx_comp, vy_comp``)
 splatted into the grid, ``drivable_area`` a 7 m wide strip along the reference camera's axis plus
 every cell under a vehicle. A toy, to show the contract; docs/evaluate-your-model.md explains it.
@@ -11,10 +11,10 @@ every cell under a vehicle. A toy, to show the contract; docs/evaluate-your-mode
 
 import numpy as np
 
-from bevcar.contract.model import ModelNeeds
+from bevcontract.model import ModelNeeds
 
 CELLS, CELL_M, HALF_M = 200, 0.5, 50.0  # the contract grid: 200 x 200 cells of 0.5 m over +-50 m
-VX_COMP, VY_COMP = 8, 9  # columns of radar.points (bevcar.contract.RADAR_FIELDS order)
+VX_COMP, VY_COMP = 8, 9  # columns of radar.points (bevcontract.RADAR_FIELDS order)
 
 
 class RadarSplat:

@@ -3,6 +3,6 @@ suite (:mod:`metrics.robustness`), closed-loop driving aggregates (:mod:`metrics
 episode-count power calculations (:mod:`metrics.power`) and the statistics behind their confidence
 intervals (:mod:`metrics.stats`).
 
-numpy / scipy only, and of the project only :mod:`bevcar.contract`: the jobs, the closed loop and
+numpy / scipy only, and of the project only :mod:`bevcontract`: the jobs, the closed loop and
 the reports all import the same definitions.
 """

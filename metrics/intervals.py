@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract import MAP_CLASSES, OUTPUT_CHANNELS
+from bevcontract import MAP_CLASSES, OUTPUT_CHANNELS
 from metrics.iou import replicate_ious
 from metrics.robustness import mrr
 

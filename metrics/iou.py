@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract import (
+from bevcontract import (
     CONDITIONS,
     DEFAULT_GRID,
     DISTANCE_RINGS_M,
@@ -89,7 +89,7 @@ def _as_probs(
         raise ValueError(f"probs grid {arr.shape[1:]} does not match the metric grid {zx}")
     finite = np.isfinite(arr)
     if not np.all(finite):
-        # A channel that is NaN everywhere is "not predicted" (bevcar.contract.model); NaN or inf
+        # A channel that is NaN everywhere is "not predicted" (bevcontract.model); NaN or inf
         # anywhere else is a broken prediction.
         unpredicted = np.isnan(arr).all(axis=(1, 2))
         if not np.all(finite[~unpredicted]):

@@ -12,7 +12,7 @@ the BEV panels, needs them, and :mod:`reports.build` imports it only when the pa
 
 from __future__ import annotations
 
-from bevcar.contract.errors import FileFormatError
+from bevcontract.errors import FileFormatError
 
 
 class ReportError(FileFormatError):

@@ -10,7 +10,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from bevcar.contract.errors import UsageError, check_out_folder, run_cli
+from bevcontract.errors import UsageError, check_out_folder, run_cli
 from reports.build import build_report
 from reports.demo import run_demo
 

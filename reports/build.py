@@ -13,8 +13,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from bevcar.contract import records
-from bevcar.contract.errors import UsageError
+from bevcontract import records
+from bevcontract.errors import UsageError
 from reports import ReportError
 from reports.episode import pick_episode, recorded_episodes, write_gif, write_strip
 from reports.figures import MIN_FIT_POINTS, driving_vs_iou, iou_vs_severity, report_palette

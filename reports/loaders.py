@@ -7,7 +7,7 @@ The kind of a directory is told from its files, so ``reports build`` takes any m
   summary was never written); otherwise ``summary.json``'s results are used as they are.
 * suite: ``episodes.jsonl`` (one JSON object per episode).
 
-Record files are read with :mod:`bevcar.contract.records`, the same reader the jobs use: a last
+Record files are read with :mod:`bevcontract.records`, the same reader the jobs use: a last
 line without its newline was cut by a kill and is not counted; it is reported in
 :attr:`Inputs.warnings` (``reports build`` prints one line per torn file), never dropped silently.
 
@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from bevcar.contract import CONDITIONS, records
+from bevcontract import CONDITIONS, records
 from metrics.intervals import flag_text, open_loop_intervals, severity_flags
 from metrics.iou import IoUAccumulator
 from metrics.robustness import mce, mean_relative_drop, mrr, relative_drop

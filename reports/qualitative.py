@@ -17,8 +17,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from bevcar.contract import MAP_CLASSES, REF_CAMERA_INDEX, VEHICLE_CHANNEL
-from bevcar.contract.errors import BoundaryError
+from bevcontract import MAP_CLASSES, REF_CAMERA_INDEX, VEHICLE_CHANNEL
+from bevcontract.errors import BoundaryError
 from bevcar.frames import DEFAULT_RENDER_HW, EvalFrames, eval_frames
 from bevcar.models import registry
 from bevcar.network.config import PRESETS

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from bevcar.contract import CONDITIONS, MAP_CLASSES
+from bevcontract import CONDITIONS, MAP_CLASSES
 from metrics.intervals import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, INTERVAL_NOTE, ci_text, drop_text
 from metrics.iou import RING_NAMES
 from reports.format import Column, Table, to_csv, to_latex, to_markdown

@@ -25,7 +25,7 @@ import numpy as np
 import sumo
 import sumolib
 
-from bevcar.contract.errors import ScenarioError, UsageError
+from bevcontract.errors import ScenarioError, UsageError
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from bevcar.contract.errors import ScenarioError
+from bevcontract.errors import ScenarioError
 from scenarios.build import cache_path, is_drivable, read_net
 from scenarios.spec import MAX_VEHICLES, Scenario, check_demand_size, check_seed
 from scenarios.vehicles import EGO_ID, EGO_VTYPE, VTYPES, VType

@@ -22,7 +22,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from bevcar.contract.errors import ScenarioError
+from bevcontract.errors import ScenarioError
 from scenarios.vehicles import VEHICLE_TYPES
 
 

@@ -30,7 +30,7 @@ import numpy as np
 from shapely.geometry import LineString, Polygon
 from shapely.ops import unary_union
 
-from bevcar.contract.errors import ScenarioError
+from bevcontract.errors import ScenarioError
 from scenarios.build import NetworkSpec, build_network, cache_path, is_drivable, read_net
 from scenarios.spec import MAX_SEED, DemandSpec, EgoSpec, Scenario, check_seed, register_scenario_prefix
 

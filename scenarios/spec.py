@@ -16,7 +16,7 @@ from typing import Any
 import sumo
 import yaml
 
-from bevcar.contract.errors import ScenarioError
+from bevcontract.errors import ScenarioError
 from scenarios.build import NetworkSpec, build_network, check_cache_name, check_route, read_net
 from scenarios.events import EVENT_PARAMS, EventSpec, parse_event
 from scenarios.vehicles import VEHICLE_TYPES

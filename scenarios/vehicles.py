@@ -4,7 +4,7 @@ Why here: the SUMO demand file (``scenarios.demand``), the scenario schema (``ve
 ``type``) and the world state, sensors, GT and planner (``sim``) must agree on these values, and
 ``scenarios`` is the lowest layer that all of them import (``sim.world.state`` re-exports the
 ego's names for the ``sim`` side). The ego's body is nuScenes' data-collection car, a Renault Zoe
-(see ``bevcar/contract/nuscenes_rig.json``, ``vehicle``).
+(see ``bevcontract/nuscenes_rig.json``, ``vehicle``).
 """
 
 from __future__ import annotations

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bevcar.contract import REF_CAMERA_INDEX, BEVTarget, SensorFrame
-from bevcar.contract.errors import UsageError
+from bevcontract import REF_CAMERA_INDEX, BEVTarget, SensorFrame
+from bevcontract.errors import UsageError
 from scenarios import Scenario, load_scenario
 from scenarios.spec import validate_scenario
 from sim.sensors.camera import Lighting, RigJitter

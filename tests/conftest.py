@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from bevcar.contract import RADAR_FIELDS, RADAR_NAMES, RadarPoints, SensorFrame, rig_cameras, rig_radars
+from bevcontract import RADAR_FIELDS, RADAR_NAMES, RadarPoints, SensorFrame, rig_cameras, rig_radars
 
 torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
 

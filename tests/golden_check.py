@@ -23,7 +23,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from golden_rule import rule_images, rule_radar, rule_state_dict  # noqa: E402
 
-from bevcar.contract import (  # noqa: E402
+from bevcontract import (  # noqa: E402
     MODEL_CAMERA_ORDER,
     RADAR_FIELD_INDEX,
     RADAR_NAMES,

@@ -29,7 +29,7 @@ import numpy as np
 import pytest
 import torch
 
-from bevcar.contract.errors import run_cli
+from bevcontract.errors import run_cli
 from bevcar.robustness import main as robustness_main
 from bevcar.suite import main as suite_main
 from bevcar.train import main as train_main

@@ -29,7 +29,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import scenarios
-from bevcar.contract.errors import ScenarioError, UsageError
+from bevcontract.errors import ScenarioError, UsageError
 from scenarios import load_scenario, suite_seeds
 from scenarios.build import cache_dir
 from scenarios.demand import write_demand

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from bevcar.contract import CAMERA_NAMES, SensorFrame
+from bevcontract import CAMERA_NAMES, SensorFrame
 from corruptions import get_corruption
 from corruptions.camera_failures import FROZEN_LAG_S
 from corruptions.stream import CorruptionStream

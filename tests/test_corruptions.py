@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 from test_corruptions_helpers import copy_frame, frames_equal, random_frame
 
 import corruptions
-from bevcar.contract import CAMERA_NAMES, RADAR_MAX_POINTS, RADAR_NAMES
+from bevcontract import CAMERA_NAMES, RADAR_MAX_POINTS, RADAR_NAMES
 from corruptions import CorruptionError, CorruptionStream, apply, get_corruption, list_corruptions
 from corruptions.__main__ import main
 from corruptions.base import make_rng, stable_hash

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from test_corruptions_helpers import random_frame, ssim_distance
 
-from bevcar.contract import CAMERA_NAMES
+from bevcontract import CAMERA_NAMES
 from corruptions import all_corruptions, apply
 from corruptions.base import pixel_scale
 from corruptions.camera import (

@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from bevcar.contract import (
+from bevcontract import (
     RADAR_FIELDS,
     RADAR_NAMES,
     RadarPoints,

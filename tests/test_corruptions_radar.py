@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from test_corruptions_helpers import random_frame
 
-from bevcar.contract import (
+from bevcontract import (
     CAMERA_NAMES,
     RADAR_FIELD_INDEX,
     RADAR_MAX_POINTS,

@@ -12,7 +12,7 @@ from gymnasium.utils.env_checker import check_env
 from gymnasium.utils.passive_env_checker import env_render_passive_checker
 
 import sim.closedloop.env
-from bevcar.contract import OUTPUT_CHANNELS
+from bevcontract import OUTPUT_CHANNELS
 from sim.closedloop.env import ENV_ID, SumoDriveEnv
 from sim.closedloop.perception import PerceptionProvider
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bevcar.contract import (
+from bevcontract import (
     DEFAULT_GRID,
     OUTPUT_CHANNELS,
     RADAR_FIELD_INDEX,

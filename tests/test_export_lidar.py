@@ -17,7 +17,7 @@ from nuscenes.utils.data_classes import LidarPointCloud, RadarPointCloud
 from nuscenes.utils.geometry_utils import BoxVisibility, points_in_box, transform_matrix
 from pyquaternion import Quaternion
 
-from bevcar.contract import RADAR_NAMES, transform_points
+from bevcontract import RADAR_NAMES, transform_points
 from sim.sensors.lidar import (
     HDL32E_ELEVATIONS_DEG,
     LIDAR_TOP_ROTATION_WXYZ,

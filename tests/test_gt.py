@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from shapely.geometry import Polygon
 
-from bevcar.contract import MAP_CLASSES, REF_CAMERA_INDEX, rig_cameras
+from bevcontract import MAP_CLASSES, REF_CAMERA_INDEX, rig_cameras
 from scenarios import load_scenario
 from sim.sensors.gt import rasterize_map, rasterize_target, vehicle_visibility
 from sim.world.netmap import _polygons, build_static_map, static_map

@@ -10,7 +10,7 @@ import pytest
 
 from metrics import iou as M
 from metrics import robustness as R
-from bevcar.contract import DEFAULT_GRID, MAP_CLASSES, BEVGrid, BEVTarget, ring_masks
+from bevcontract import DEFAULT_GRID, MAP_CLASSES, BEVGrid, BEVTarget, ring_masks
 
 TINY = BEVGrid(Z=2, X=2)  # 2 x 2 cells of 50 m; rings degenerate but valid
 SMALL = BEVGrid(Z=10, X=10)  # 10 m cells: 0-20 m = [3:7], 20-35 m = [1:9] minus that

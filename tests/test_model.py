@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from bevcar.network.config import PRESETS, BEVCarConfig, get_config
-from bevcar.contract import DEFAULT_GRID, BEVTarget, RadarPoints, make_rigid, quaternion_wxyz_to_matrix
+from bevcontract import DEFAULT_GRID, BEVTarget, RadarPoints, make_rigid, quaternion_wxyz_to_matrix
 from bevcar.network.deform_attn import MSDeformAttn, bev_reference_points, ms_deform_attn_core
 from bevcar.predictor import batch_to_tensors, predict
 from bevcar.network.losses import bevcar_loss

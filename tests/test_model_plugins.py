@@ -29,8 +29,8 @@ from reports.__main__ import main as reports_main
 TOY_MODEL = '''
 import os
 import numpy as np
-from bevcar.contract import DEFAULT_GRID
-from bevcar.contract.model import ModelNeeds
+from bevcontract import DEFAULT_GRID
+from bevcontract.model import ModelNeeds
 
 __version__ = "0.3.1"
 

@@ -23,7 +23,7 @@ import torch
 from shapely.geometry import LineString, MultiLineString
 
 from bevcar import robustness
-from bevcar.contract import (
+from bevcontract import (
     RADAR_FIELD_INDEX,
     RADAR_NAMES,
     RADAR_SWEEPS,

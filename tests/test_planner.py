@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from bevcar.contract import DEFAULT_GRID
+from bevcontract import DEFAULT_GRID
 from sim.closedloop.perception import FunctionProvider
 from sim.closedloop.planner import Planner, PlannerConfig, RouteView, SLICE_M, default_ego_T_ref, idm_accel
 from bevcar.suite import EpisodeSpec, run_episode

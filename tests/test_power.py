@@ -207,7 +207,7 @@ def test_report_closed_loop_table_pairs_with_the_oracle_row() -> None:
 
 
 def test_small_suite_run_carries_the_paired_fields(tmp_path: Path) -> None:
-    from bevcar.contract import records
+    from bevcontract import records
     from bevcar.suite import main
 
     suite = tmp_path / "mini.yaml"

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bevcar.contract.errors import ScenarioError, UsageError
+from bevcontract.errors import ScenarioError, UsageError
 from bevcar.training import block_scenarios, check_trainable, parse_conditions
 from scenarios import load_scenario
 from scenarios.procedural import HELD_OUT_SEED_OFFSET, parse_name, procedural_names, procedural_scenario

@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 import pytest
 
-from bevcar.contract import CAMERA_NAMES, SensorFrame
+from bevcontract import CAMERA_NAMES, SensorFrame
 from corruptions import get_corruption
 from corruptions.base import NATIVE_HW, make_rng
 from corruptions.camera import FOG_NATIVE_MAP_PX

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from bevcar.contract import records
+from bevcontract import records
 from bevcar.frames import DEFAULT_CONDITIONS, DEFAULT_FRAMES, DEFAULT_SCENARIOS
 from bevcar.network.checkpoint import shipped_weights
 from bevcar.provenance import sha256_file

@@ -15,7 +15,7 @@ import sumo
 import yaml
 
 import scenarios
-from bevcar.contract.errors import BoundaryError
+from bevcontract.errors import BoundaryError
 from scenarios import (
     CutIn,
     LeadBrake,

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 import pytest
 
-from bevcar.contract import (
+from bevcontract import (
     CAMERA_NAMES,
     MAP_CLASSES,
     RADAR_FIELD_INDEX,

@@ -98,7 +98,7 @@ def test_drivable_ring_breakdown_counts_every_target_cell_and_falls_with_distanc
     import importlib.util
     from pathlib import Path
 
-    from bevcar.contract import MAP_CLASSES
+    from bevcontract import MAP_CLASSES
 
     path = Path(__file__).resolve().parents[1] / "benchmarks" / "drivable_rings.py"
     spec = importlib.util.spec_from_file_location("drivable_rings", path)

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bevcar.contract import records
+from bevcontract import records
 from bevcar.suite import PROG, EpisodeSpec, _check_specs, _parser, build_specs, main, run_episode, run_suite, summarize, write_by_scenario
 from scenarios import SUITE_DIR
 
@@ -239,7 +239,7 @@ def test_cell_correlations_rank_cells_and_leave_the_oracle_out() -> None:
 
 
 def _synthetic_target() -> "BEVTarget":
-    from bevcar.contract import BEVTarget
+    from bevcontract import BEVTarget
 
     veh = np.zeros((200, 200), np.uint8)
     for r, c in ((110, 100), (130, 96), (150, 104), (170, 100), (60, 100), (40, 110), (125, 60), (85, 140)):

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import sumo
 
-from bevcar.contract.errors import ScenarioError, UsageError
+from bevcontract.errors import ScenarioError, UsageError
 from scenarios import (
     EVENT_TYPES,
     DemandSpec,

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bevcar.contract import MAP_CLASSES, BEVTarget, records
-from bevcar.contract.errors import ConfigError
+from bevcontract import MAP_CLASSES, BEVTarget, records
+from bevcontract.errors import ConfigError
 from metrics.iou import IoUAccumulator
 from sim.closedloop.perception import SurrogateProvider, make_provider
 from sim.closedloop.surrogate import FIXED_ASSUMPTIONS, SurrogatePEM, all_profiles, known_profiles, load_params

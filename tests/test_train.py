@@ -95,7 +95,7 @@ def test_resume_skips_whole_blocks_to_the_same_samples() -> None:
 
 
 def test_logit_offsets_move_a_well_ranked_thin_class_onto_the_threshold() -> None:
-    from bevcar.contract import BEVTarget
+    from bevcontract import BEVTarget
     from bevcar.training import fit_logit_offsets
 
     rng = np.random.default_rng(0)

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bevcar.contract.model import PROTOCOL_VERSION, ModelError
+from bevcontract.model import PROTOCOL_VERSION, ModelError
 from bevcar.models import worker_server as wire
 from bevcar.models.spec import resolve_factory
 from bevcar.models.worker import WorkerModel

@@ -58,7 +58,7 @@ from nuscenes.utils.splits import create_splits_scenes
 from PIL import Image
 from pyquaternion import Quaternion
 
-from bevcar.contract import (
+from bevcontract import (
     CAMERA_NAMES,
     CONDITIONS,
     DEFAULT_GRID,
@@ -75,7 +75,7 @@ from bevcar.contract import (
     invert_rigid,
     make_rigid,
 )
-from bevcar.contract.errors import FileFormatError
+from bevcontract.errors import FileFormatError
 
 #: The 13 tables every nuScenes version folder holds.
 NUSCENES_TABLES: tuple[str, ...] = (

@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 from PIL import Image
 
-from bevcar.contract import (
+from bevcontract import (
     DEFAULT_GRID,
     MODEL_CAMERA_ORDER,
     RADAR_FIELD_INDEX,

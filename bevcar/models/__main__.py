@@ -15,8 +15,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from bevcar.contract import OUTPUT_CHANNELS
-from bevcar.contract.errors import BoundaryError, run_cli
+from bevcontract import OUTPUT_CHANNELS
+from bevcontract.errors import BoundaryError, run_cli
 from bevcar.frames import DEFAULT_RENDER_HW, EvalFrames, eval_frames
 from bevcar.models import registry
 from bevcar.network.config import PRESETS

@@ -20,8 +20,8 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from bevcar.contract import OUTPUT_CHANNELS, SensorFrame
-from bevcar.contract.model import ModelNeeds
+from bevcontract import OUTPUT_CHANNELS, SensorFrame
+from bevcontract.model import ModelNeeds
 from bevcar.data.pipeline import collate
 from bevcar.models.cache import ArrayKeyedCache
 from bevcar.network.model import BEVCar, ImageFeatures
@@ -30,7 +30,7 @@ from bevcar.provenance import load_with_provenance
 
 
 class BEVCarModel:
-    """A loaded BEVCar preset as a :class:`bevcar.contract.model.BEVModel`.
+    """A loaded BEVCar preset as a :class:`bevcontract.model.BEVModel`.
 
     ``stats`` counts forwards, image encodings and outputs reused whole (camera-only models under
     radar-only corruptions), for the run's ``speed.json``.

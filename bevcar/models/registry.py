@@ -11,7 +11,7 @@ A spec is one of
 
 The factory is called with the ``--model-arg key=value`` pairs (strings) or the mapping of a
 ``--model-args FILE.yaml`` as keyword arguments and returns an object that keeps the model
-protocol (:mod:`bevcar.contract.model`). :func:`load` wraps it in a :class:`CheckedModel`, which
+protocol (:mod:`bevcontract.model`). :func:`load` wraps it in a :class:`CheckedModel`, which
 checks every output against the contract and expands it to the eight contract channels (NaN
 where a channel is not predicted), and records the model's provenance (spec, module, version,
 factory arguments, the source file's and the weights' sha256).
@@ -30,9 +30,9 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
-from bevcar.contract import OUTPUT_CHANNELS, SensorFrame
-from bevcar.contract.errors import CheckpointError, UsageError
-from bevcar.contract.model import (
+from bevcontract import OUTPUT_CHANNELS, SensorFrame
+from bevcontract.errors import CheckpointError, UsageError
+from bevcontract.model import (
     PLANNER_CHANNELS,
     PROTOCOL_VERSION,
     BEVModel,

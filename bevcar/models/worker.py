@@ -4,7 +4,7 @@ A model pinned to an older stack (torch 2.1, mmcv 1.x, ...) lives in its own env
 testbed starts that environment's python on :mod:`bevcar.models.worker_server` (by file path: the
 other environment needs only the standard library and numpy) and talks to it over the
 subprocess's stdin/stdout pipes. :class:`WorkerModel` keeps the protocol of
-:mod:`bevcar.contract.model` (``name``, ``channels``, ``needs``, ``predict``, ``reset``,
+:mod:`bevcontract.model` (``name``, ``channels``, ``needs``, ``predict``, ``reset``,
 ``provenance``), so the jobs cannot tell it from a model in process. ``--model SPEC@PYTHON``
 (:mod:`bevcar.models.registry`) builds one.
 
@@ -50,12 +50,12 @@ The conversation::
 traceback to the log file the client named in ``init`` and keeps serving. The client sends the
 worker's stderr (where the model's prints go too) to the same log file.
 
-Every error the caller sees is one line, a :class:`bevcar.contract.model.ModelError` (a boundary
+Every error the caller sees is one line, a :class:`bevcontract.model.ModelError` (a boundary
 error: CLIs print it and exit 2) that names the interpreter and, where a traceback exists, the log
 file: interpreter missing or not executable, no numpy there, spec not importable there (the
 SpecError text), factory or predict raising, worker dying (exit status, last stderr line) or
 hanging (no reply within ``timeout_s``: it is killed). The outputs themselves are checked by the
-caller (:func:`bevcar.contract.model.check_output`), the same as for a model in process.
+caller (:func:`bevcontract.model.check_output`), the same as for a model in process.
 """
 
 from __future__ import annotations
@@ -77,7 +77,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract import (
+from bevcontract import (
     CAMERA_NAMES,
     OUTPUT_CHANNELS,
     RADAR_FIELDS,
@@ -85,8 +85,8 @@ from bevcar.contract import (
     SensorFrame,
     json_default,
 )
-from bevcar.contract.errors import one_line
-from bevcar.contract.model import PROTOCOL_VERSION, ModelError, ModelNeeds
+from bevcontract.errors import one_line
+from bevcontract.model import PROTOCOL_VERSION, ModelError, ModelNeeds
 from bevcar.models import worker_server as wire
 
 #: The script the other interpreter runs (by path: the testbed is not installed there).

@@ -46,7 +46,7 @@ else:
 #: Version of the message format (fixed prefix, JSON header, payload layout). Bumped whenever a
 #: reader of the old format would misread the new one.
 FORMAT_VERSION = 1
-#: The model protocol the worker serves (bevcar.contract.model.PROTOCOL_VERSION; checked by the
+#: The model protocol the worker serves (bevcontract.model.PROTOCOL_VERSION; checked by the
 #: client, and by a test against the contract's constant).
 PROTOCOL_VERSION = 1
 #: First bytes of every message.
@@ -208,7 +208,7 @@ def frame_arrays(index: int, frame: Any) -> List[Tuple[str, Any]]:
 
 @dataclass
 class Radar:
-    """RadarPoints' fields (used when bevcar.contract is not importable here)."""
+    """RadarPoints' fields (used when bevcontract is not importable here)."""
 
     points: Any
     sensor: Any
@@ -225,7 +225,7 @@ class Radar:
 
 @dataclass
 class Frame:
-    """SensorFrame's attributes (used when bevcar.contract is not importable here)."""
+    """SensorFrame's attributes (used when bevcontract is not importable here)."""
 
     images: Any
     pix_T_cam: Any
@@ -252,10 +252,10 @@ class Frame:
 def _frame_classes() -> Tuple[Any, Any, str]:
     """(frame class, radar class, its name): the contract's when importable here, else ours."""
     try:
-        from bevcar.contract import RadarPoints, SensorFrame
+        from bevcontract import RadarPoints, SensorFrame
     except Exception:  # noqa: BLE001 - not installed here (the usual case) or broken: use ours
         return Frame, Radar, "worker_server.Frame"
-    return SensorFrame, RadarPoints, "bevcar.contract.SensorFrame"
+    return SensorFrame, RadarPoints, "bevcontract.SensorFrame"
 
 
 def build_frames(header: Dict[str, Any], arrays: Dict[str, Any], contract: Dict[str, Any]) -> List[Any]:

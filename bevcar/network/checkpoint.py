@@ -18,7 +18,7 @@ from typing import Any
 
 import torch
 
-from bevcar.contract.errors import CheckpointError
+from bevcontract.errors import CheckpointError
 
 from bevcar.network.config import PRESETS, BEVCarConfig, get_config
 from bevcar.network.model import BEVCar

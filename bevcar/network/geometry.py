@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from bevcar.contract import BEVGrid
+from bevcontract import BEVGrid
 
 
 def mem_T_ref(grid: BEVGrid, device: torch.device) -> torch.Tensor:

@@ -14,7 +14,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from bevcar.contract import VEHICLE_CHANNEL
+from bevcontract import VEHICLE_CHANNEL
 
 from bevcar.network.loss_weights import FOCAL_ALPHA, FOCAL_GAMMA, POS_WEIGHT, SIM_MAP_ALPHA, SIM_MAP_GAMMA
 

@@ -34,7 +34,7 @@ from bevcar.network.bev_modules import (
     ffn,
 )
 from bevcar.network.config import BEVCarConfig
-from bevcar.contract import BEVGrid, OUTPUT_CHANNELS
+from bevcontract import BEVGrid, OUTPUT_CHANNELS
 from bevcar.network.geometry import (
     lifting_references,
     lifting_samples,

@@ -1,7 +1,7 @@
 """radar-ipm: a rule-based radar + inverse-perspective-mapping BEV baseline (no network, no torch).
 
 A worked example of a model that is not BEVCar behind the testbed's model protocol
-(``bevcar.contract.model``): it needs numpy, OpenCV and the contract module only.
+(``bevcontract.model``): it needs numpy, OpenCV and the contract module only.
 
 * ``vehicle`` from radar. Every return is weighted by how vehicle-like it is: moving (ground speed
   from ``vx_comp, vy_comp`` or a moving ``dyn_prop``), stopped (``dyn_prop`` 7), or static with a
@@ -44,8 +44,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from bevcar.contract import DEFAULT_GRID, RADAR_FIELD_INDEX, SensorFrame, invert_rigid
-from bevcar.contract.model import ModelNeeds
+from bevcontract import DEFAULT_GRID, RADAR_FIELD_INDEX, SensorFrame, invert_rigid
+from bevcontract.model import ModelNeeds
 
 __version__ = "0.1.0"
 
@@ -277,7 +277,7 @@ def _sigmoid(x: NDArray[np.float32]) -> NDArray[np.float32]:
 
 
 class RadarIPM:
-    """The radar + IPM baseline as a :class:`bevcar.contract.model.BEVModel`."""
+    """The radar + IPM baseline as a :class:`bevcontract.model.BEVModel`."""
 
     name = "radar-ipm"
     needs = ModelNeeds(cameras=True, radar=True, image_hw=None)
@@ -438,7 +438,7 @@ def _main(argv: Sequence[str] | None = None) -> None:
     import argparse
     import time
 
-    from bevcar.contract.model import expand_channels
+    from bevcontract.model import expand_channels
     from bevcar.frames import EvalFrames, eval_frames
     from metrics.iou import IoUAccumulator
 

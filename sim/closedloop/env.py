@@ -70,8 +70,8 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from bevcar.contract import DEFAULT_GRID, OUTPUT_CHANNELS, RADAR_FIELDS, RADAR_MAX_POINTS, BEVTarget, SensorFrame
-from bevcar.contract.errors import UsageError
+from bevcontract import DEFAULT_GRID, OUTPUT_CHANNELS, RADAR_FIELDS, RADAR_MAX_POINTS, BEVTarget, SensorFrame
+from bevcontract.errors import UsageError
 from corruptions.stream import CorruptionStream
 from scenarios import load_scenario
 from scenarios.spec import MAX_DURATION_S, MAX_SEED

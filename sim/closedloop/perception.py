@@ -6,7 +6,7 @@ Three providers behind one interface (:class:`PerceptionProvider`), all in the c
 * ``oracle``: the GT BEV (the rasterised target as 0/1 probabilities);
 * ``surrogate``: a perception error model on the GT BEV, fitted to the paper's IoU figures
   (:mod:`sim.closedloop.surrogate`); no sensors rendered;
-* ``network``: any BEV model of the model protocol (:mod:`bevcar.contract.model`: a BEVCar
+* ``network``: any BEV model of the model protocol (:mod:`bevcontract.model`: a BEVCar
   preset or a plug-in) on rendered sensor frames, as :class:`ModelProvider`. Loading a model may
   need torch, so the job loads it (``bevcar.models.registry.load``) and passes the instance.
 
@@ -26,9 +26,9 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract import CONDITIONS, BEVTarget, SensorFrame
-from bevcar.contract.errors import UsageError
-from bevcar.contract.model import ModelError, ModelNeeds
+from bevcontract import CONDITIONS, BEVTarget, SensorFrame
+from bevcontract.errors import UsageError
+from bevcontract.model import ModelError, ModelNeeds
 from sim.closedloop.surrogate import SurrogatePEM, load_params
 from sim.world.state import WorldState
 

@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract import DEFAULT_GRID, BEVGrid, invert_rigid, rig_cameras, REF_CAMERA_INDEX
+from bevcontract import DEFAULT_GRID, BEVGrid, invert_rigid, rig_cameras, REF_CAMERA_INDEX
 from sim.world.route import SLICE_M, RouteView  # the planner's route input (also re-exported)
 from sim.world.state import EGO_LENGTH_M, EGO_REAR_AXLE_TO_CENTRE_M, EGO_WIDTH_M
 

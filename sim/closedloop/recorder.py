@@ -48,7 +48,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.signal import savgol_filter
 
-from bevcar.contract import DEFAULT_GRID, VEHICLE_CHANNEL, BEVTarget, ring_masks
+from bevcontract import DEFAULT_GRID, VEHICLE_CHANNEL, BEVTarget, ring_masks
 from metrics.iou import VEHICLE_THRESHOLD, frame_iou
 from sim.closedloop.planner import PlanOutput, SLICE_M, default_ego_T_ref, ego_xy_to_rowcol_affine
 from sim.world.state import EGO_REAR_AXLE_TO_CENTRE_M, WorldState

@@ -19,8 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from bevcar.contract import OUTPUT_CHANNELS
-from bevcar.contract.errors import UsageError
+from bevcontract import OUTPUT_CHANNELS
+from bevcontract.errors import UsageError
 from sim.closedloop.env import action_from
 from sim.closedloop.planner import Planner, PlannerConfig
 from sim.closedloop.recorder import EpisodeRecorder, StepRecord

@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract import MAP_CLASSES, OUTPUT_CHANNELS, REF_CAMERA_INDEX
+from bevcontract import MAP_CLASSES, OUTPUT_CHANNELS, REF_CAMERA_INDEX
 
 #: Time between two snapshots of a recorded episode.
 SNAPSHOT_EVERY_S = 1.0

@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract import (
+from bevcontract import (
     CAMERA_NAMES,
     MAP_CLASSES,
     invert_rigid,
@@ -73,7 +73,7 @@ _ASPHALT = (70, 71, 74)
 _WHITE = (222, 222, 216)
 _YELLOW = (214, 178, 60)
 _SHADOW = (34, 35, 38)
-#: Scene conditions the renderer draws differently (bevcar.contract.CONDITIONS).
+#: Scene conditions the renderer draws differently (bevcontract.CONDITIONS).
 RENDER_CONDITIONS: tuple[str, ...] = ("day", "rain", "night")
 
 

@@ -11,7 +11,7 @@ from dataclasses import replace
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract import SensorFrame, make_rigid
+from bevcontract import SensorFrame, make_rigid
 from sim.sensors.rig import SensorRig, SensorRigConfig
 from sim.world.state import EgoState, StaticMap, VehicleBox, WorldState
 

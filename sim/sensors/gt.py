@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract import (
+from bevcontract import (
     DEFAULT_GRID,
     MAP_CLASSES,
     BEVGrid,

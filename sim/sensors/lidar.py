@@ -28,7 +28,7 @@ Model (all randomness from the Generator passed in):
 Output: (N, 5) float32 ``x, y, z, intensity, ring`` in the LIDAR_TOP sensor frame, the layout of
 the nuScenes ``.pcd.bin`` files (devkit ``LidarPointCloud.from_file``). The mount
 (:func:`rig_lidar`) is the nuScenes n015 vehicle's LIDAR_TOP calibration, the vehicle of the
-camera set in ``bevcar/contract/nuscenes_rig.json`` (which holds no lidar record): x right,
+camera set in ``bevcontract/nuscenes_rig.json`` (which holds no lidar record): x right,
 y forward, z up, 1.84 m above the ground.
 """
 
@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract import invert_rigid, make_rigid, quaternion_wxyz_to_matrix
+from bevcontract import invert_rigid, make_rigid, quaternion_wxyz_to_matrix
 from sim.sensors.camera import _boxes_of
 from sim.world.state import WorldState
 

@@ -32,7 +32,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract import RADAR_FIELD_INDEX, RADAR_FIELDS, RADAR_NAMES, RADAR_SWEEPS, RadarPoints
+from bevcontract import RADAR_FIELD_INDEX, RADAR_FIELDS, RADAR_NAMES, RADAR_SWEEPS, RadarPoints
 from sim.world.state import StaticMap, WorldState
 
 _F = RADAR_FIELD_INDEX

@@ -1,4 +1,4 @@
-"""Frame assembly: a WorldState in, a contract :class:`~bevcar.contract.SensorFrame` out.
+"""Frame assembly: a WorldState in, a contract :class:`~bevcontract.SensorFrame` out.
 
 Why: the simulator backends only know world state; everything downstream (corruptions, the
 network, reports) speaks SensorFrame. ``SensorRig`` owns the per-episode calibration (optionally
@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from bevcar.contract import CONDITIONS, Condition, RadarPoints, SensorFrame, rig_radars
+from bevcontract import CONDITIONS, Condition, RadarPoints, SensorFrame, rig_radars
 from sim.sensors.camera import (
     CameraModel,
     Appearance,

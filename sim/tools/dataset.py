@@ -19,7 +19,7 @@ Keys of a frame archive:
 * ``pix_T_cam`` (6, 3, 3), ``ego_T_cam`` (6, 4, 4), ``ego_T_radar`` (5, 4, 4), ``world_T_ego`` (4, 4)
   float64;
 * ``radar_points`` (N, 19) float32 in RADAR_FIELDS order, ``radar_sensor`` (N,) int8,
-  ``radar_sweep`` (N,) int8 (see bevcar.contract.RadarPoints for frames and units);
+  ``radar_sweep`` (N,) int8 (see bevcontract.RadarPoints for frames and units);
 * ``timestamp_us`` int64, ``frame_id``, ``condition``, ``meta_json`` (0-d unicode strings);
 * ``target_vehicle`` (200, 200), ``target_map`` (7, 200, 200), ``target_valid`` (200, 200) uint8 and,
   when the producer knows it, ``target_visibility`` (200, 200) uint8.
@@ -43,7 +43,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract import (
+from bevcontract import (
     CAMERA_NAMES,
     RADAR_FIELDS,
     BEVTarget,
@@ -52,7 +52,7 @@ from bevcar.contract import (
     frame_from_fields,
     json_default,
 )
-from bevcar.contract.errors import FileFormatError, UsageError, check_out_folder, out_path, run_cli
+from bevcontract.errors import FileFormatError, UsageError, check_out_folder, out_path, run_cli
 from scenarios import Scenario
 from sim.frame_source import checked_scenario
 from sim.sensors.camera import RigJitter

@@ -79,7 +79,7 @@ from PIL import Image
 from pyquaternion import Quaternion
 from shapely.geometry import Polygon
 
-from bevcar.contract import (
+from bevcontract import (
     CAMERA_NAMES,
     CONDITIONS,
     MAP_CLASSES,
@@ -90,7 +90,7 @@ from bevcar.contract import (
     make_rigid,
     transform_points,
 )
-from bevcar.contract.errors import UsageError, check_out_folder, out_path, run_cli
+from bevcontract.errors import UsageError, check_out_folder, out_path, run_cli
 from scenarios import load_scenario
 from sim.frame_source import checked_scenario
 from sim.sensors.gt import vehicle_visibility

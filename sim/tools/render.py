@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract import (
+from bevcontract import (
     CAMERA_NAMES,
     DEFAULT_GRID,
     MAP_CLASSES,
@@ -34,7 +34,7 @@ from bevcar.contract import (
     invert_rigid,
     transform_points,
 )
-from bevcar.contract.errors import UsageError, check_out_folder, out_path, run_cli
+from bevcontract.errors import UsageError, check_out_folder, out_path, run_cli
 from scenarios import Scenario
 from sim.frame_source import checked_scenario, net_scenario
 from sim.sensors.camera import RigJitter

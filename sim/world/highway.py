@@ -34,7 +34,7 @@ from gymnasium.envs.registration import load_env_creator
 from highway_env.road.lane import LineType
 from numpy.typing import NDArray
 
-from bevcar.contract.errors import ScenarioError
+from bevcontract.errors import ScenarioError
 from sim.world.route import RouteJunction, RoutePath
 from sim.world.state import (
     EGO_ID,

@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 from shapely.geometry import LineString, Polygon
 from shapely.ops import split, substring, unary_union
 
-from bevcar.contract.errors import ScenarioError
+from bevcontract.errors import ScenarioError
 from scenarios.build import cache_dir, read_net
 from sim.world.state import StaticMap
 

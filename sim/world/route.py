@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract.errors import ScenarioError
-from bevcar.contract.values import ArrayFieldsEq
+from bevcontract.errors import ScenarioError
+from bevcontract.values import ArrayFieldsEq
 
 #: Slice length along the path (m): the sampling of RoutePath and RouteView.
 SLICE_M = 0.5

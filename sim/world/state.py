@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract.values import ArrayFieldsEq
+from bevcontract.values import ArrayFieldsEq
 from scenarios.vehicles import (
     EGO_HEIGHT_M,
     EGO_ID,

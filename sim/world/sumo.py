@@ -53,7 +53,7 @@ import numpy as np
 import traci.constants as tc
 from numpy.typing import NDArray
 
-from bevcar.contract.errors import ScenarioError, UsageError
+from bevcontract.errors import ScenarioError, UsageError
 from scenarios.build import check_route, random_route, read_net, sumo_binary
 from scenarios.demand import write_demand
 from scenarios.events import (

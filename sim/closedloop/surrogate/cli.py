@@ -29,7 +29,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
-from bevcar.contract.errors import BoundaryError, ConfigError, UsageError, check_jobs, run_cli
+from bevcontract.errors import BoundaryError, ConfigError, UsageError, check_jobs, run_cli
 from sim.closedloop.surrogate.fit import (
     FIT_SCENARIOS,
     FIT_SEED,

@@ -19,8 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from bevcar.contract import DEFAULT_GRID, MAP_CLASSES, BEVTarget, records
-from bevcar.contract.errors import FileFormatError, UsageError
+from bevcontract import DEFAULT_GRID, MAP_CLASSES, BEVTarget, records
+from bevcontract.errors import FileFormatError, UsageError
 from metrics.iou import IoUAccumulator
 from scenarios import load_scenario
 from sim.closedloop.planner import default_ego_T_ref

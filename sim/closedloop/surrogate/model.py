@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract import DEFAULT_GRID, MAP_CLASSES, BEVTarget, ring_masks
+from bevcontract import DEFAULT_GRID, MAP_CLASSES, BEVTarget, ring_masks
 
 RING_NAMES: tuple[str, ...] = ("0-20m", "20-35m", "35-50m")
 #: Map classes that are areas (eroded); the others are lines (shifted).

@@ -19,8 +19,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from bevcar.contract import CONDITIONS
-from bevcar.contract.errors import ConfigError, FileFormatError
+from bevcontract import CONDITIONS
+from bevcontract.errors import ConfigError, FileFormatError
 from sim.closedloop.surrogate.model import fixed, fixed_params
 
 #: Format tag of a profile file (shipped and user files share it).

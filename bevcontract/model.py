@@ -33,8 +33,8 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract import DEFAULT_GRID, OUTPUT_CHANNELS, BEVGrid, SensorFrame
-from bevcar.contract.errors import ConfigError
+from bevcontract import DEFAULT_GRID, OUTPUT_CHANNELS, BEVGrid, SensorFrame
+from bevcontract.errors import ConfigError
 
 #: Version of the model protocol (the worker message format carries it too).
 PROTOCOL_VERSION = 1
@@ -114,7 +114,7 @@ def check_model(model: Any, where: str) -> BEVModel:
         raise ModelError(f"{where}: channels {dupes} are declared twice")
     needs = model.needs
     if not isinstance(needs, ModelNeeds):
-        raise ModelError(f"{where}: needs must be a bevcar.contract.model.ModelNeeds, got {type(needs).__name__}")
+        raise ModelError(f"{where}: needs must be a bevcontract.model.ModelNeeds, got {type(needs).__name__}")
     if needs.image_hw is not None and (
         len(needs.image_hw) != 2 or any(not isinstance(v, int) or v <= 0 for v in needs.image_hw)
     ):

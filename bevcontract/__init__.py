@@ -37,8 +37,8 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from bevcar.contract.errors import FileFormatError
-from bevcar.contract.values import ArrayFieldsEq
+from bevcontract.errors import FileFormatError
+from bevcontract.values import ArrayFieldsEq
 
 # --- names and orders ---------------------------------------------------------------------------
 
@@ -242,8 +242,8 @@ def make_rigid(rotation: NDArray[np.floating], translation_m: NDArray[np.floatin
 
 @lru_cache(maxsize=1)
 def load_rig() -> dict[str, Any]:
-    """The nuScenes n015 sensor rig (cameras at 1600x900, radars), shipped in bevcar/contract."""
-    text = resources.files("bevcar.contract").joinpath("nuscenes_rig.json").read_text()
+    """The nuScenes n015 sensor rig (cameras at 1600x900, radars), shipped in bevcontract."""
+    text = resources.files("bevcontract").joinpath("nuscenes_rig.json").read_text()
     return json.loads(text)
 
 

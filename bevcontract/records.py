@@ -11,7 +11,7 @@ one writer, one reader, one rule for what a kill leaves behind:
   JSON, and its unit of work is redone. :func:`read` reports torn lines (it never silently drops
   them), and :func:`repair` cuts the torn tail before a resumed run appends.
 * A complete line that is not valid JSON is not a kill artefact but a damaged file:
-  :func:`read` raises :class:`~bevcar.contract.errors.FileFormatError` naming the file and line.
+  :func:`read` raises :class:`~bevcontract.errors.FileFormatError` naming the file and line.
 * :class:`RunLock` holds an exclusive ``flock`` on ``OUT/.lock`` for the lifetime of a run, so two
   processes never compute into the same folder (shards of one run use one lock file each).
 * **One folder, one job**: ``OUT/run.json`` names the job that owns the folder (its ``job`` key).
@@ -30,7 +30,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from bevcar.contract.errors import FileFormatError, UsageError
+from bevcontract.errors import FileFormatError, UsageError
 
 
 @dataclass
