@@ -24,7 +24,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bevcontract import records  # noqa: E402
-from bevcar.suite import latest_records, main as suite_main  # noqa: E402
+from bevcar.episodes.summary import latest_records  # noqa: E402
+from bevcar.suite import main as suite_main  # noqa: E402
 from metrics.power import compare, paired_text  # noqa: E402
 
 CELLS = ("oracle", "night-camera-radar", "night-camera-only")
@@ -38,7 +39,7 @@ def main() -> int:
     out = Path(args.out)
     load0 = os.getloadavg()
     t0 = time.perf_counter()
-    argv = ["sweep", "--cells", ",".join(CELLS), "--seeds", ",".join(str(s) for s in range(args.seeds)), "--out", str(out)]
+    argv = ["sweep", "--cells", ",".join(CELLS), "--seeds", str(args.seeds), "--out", str(out)]
     if (out / "episodes.jsonl").is_file():
         argv.append("--resume")
     rc = suite_main(argv)
