@@ -53,7 +53,7 @@ def main() -> int:
     print(f"\npilot: {args.seeds} seeds x 4 scenarios per cell; {wall:.0f} s; load average {load0[0]:.2f} -> {os.getloadavg()[0]:.2f}")
     print("camera-only vs camera + radar at night (paper surrogate profiles), paired on (scenario, seed):")
     print(f"  pairs                                  {res['paired_n']}")
-    print(f"  DS difference (camera-only - radar)    {text['paired_ds_diff_txt']}  (paired SD {res['paired_ds_sd']})")
+    print(f"  DS difference (camera-only - radar)    {text['paired_ds_diff_txt']}  (paired SD {res['paired_ds_sd']:.1f})")
     print(f"  collision-rate ratio                   {text['paired_collision_ratio_txt']}  (collisions {res['paired_collision_events']})")
     print(f"  pairs needed for the observed DS diff  {res['paired_ds_n_needed']}")
     print(f"  pairs needed for 5 DS points           {res['paired_ds_n_needed_target']}")

@@ -53,6 +53,7 @@ from bevcontract import (
     make_rigid,
 )
 from bevcontract.errors import FileFormatError, UsageError, check_out_folder
+from bevcontract.pcd import PcdFile, read_pcd, with_points, write_pcd
 
 from .base import Corruption, check_seed, check_severity
 from .registry import get_corruption
@@ -63,67 +64,6 @@ READ_TABLES = ("scene", "sample", "sample_data", "calibrated_sensor", "ego_pose"
 JPEG_QUALITY = 95
 #: What ``corruption.json`` says about its writer.
 WRITER = "python -m corruptions export"
-_PCD_TYPES = {
-    ("F", 4): "<f4", ("F", 8): "<f8", ("I", 1): "i1", ("I", 2): "<i2", ("I", 4): "<i4",
-    ("U", 1): "u1", ("U", 2): "<u2", ("U", 4): "<u4",
-}  # fmt: skip
-
-
-# --- PCD files ----------------------------------------------------------------------------------
-
-
-@dataclass
-class PcdFile:
-    """A binary PCD as nuScenes stores radar sweeps: header lines, structured points, trailing bytes."""
-
-    header: list[str]
-    points: NDArray[Any]  #: structured array, one field per PCD field
-    tail: bytes = b""
-
-
-def read_pcd(path: Path) -> PcdFile:
-    """Read a binary PCD (the nuScenes radar format) without filtering any return."""
-    data = path.read_bytes()
-    marker = data.find(b"DATA binary\n")
-    if marker < 0:
-        raise FileFormatError(f"{path}: not a binary PCD file (no 'DATA binary' line)")
-    header = data[:marker].decode("ascii", errors="replace").splitlines() + ["DATA binary"]
-    keys = {line.split(" ", 1)[0]: line.split()[1:] for line in header if line and not line.startswith("#")}
-    try:
-        dtype = np.dtype(
-            [
-                (name, _PCD_TYPES[(typ, int(size))])
-                for name, size, typ in zip(keys["FIELDS"], keys["SIZE"], keys["TYPE"], strict=True)
-            ]
-        )
-        n = int(keys["POINTS"][0])
-    except (KeyError, ValueError, IndexError):
-        raise FileFormatError(f"{path}: PCD header lacks FIELDS/SIZE/TYPE/POINTS or uses other types") from None
-    start = marker + len(b"DATA binary\n")
-    end = start + n * dtype.itemsize
-    if len(data) < end:
-        raise FileFormatError(f"{path}: PCD holds fewer bytes than its {n} points need")
-    return PcdFile(header, np.frombuffer(data, dtype, count=n, offset=start).copy(), data[end:])
-
-
-def write_pcd(path: Path, like: PcdFile, values: NDArray[np.float64]) -> None:
-    """Write (N, F) returns in ``like``'s field order and types; an empty sweep is one all-NaN
-    point, the nuScenes way (the devkit reads it as empty)."""
-    names = like.points.dtype.names or ()
-    if len(values) == 0:
-        values = np.full((1, len(names)), np.nan)
-    out = np.zeros(len(values), like.points.dtype)
-    for i, name in enumerate(names):
-        col = values[:, i]
-        if out.dtype[name].kind == "f":
-            out[name] = col
-        else:
-            out[name] = np.rint(np.nan_to_num(col, nan=0.0))
-    header = []
-    for line in like.header[:-1]:
-        key = line.split(" ", 1)[0]
-        header.append(f"{key} {len(out)}" if key in ("WIDTH", "POINTS") else ("HEIGHT 1" if key == "HEIGHT" else line))
-    _write_new(path, ("\n".join(header) + "\nDATA binary\n").encode("ascii") + out.tobytes() + like.tail)
 
 
 def _write_new(path: Path, data: bytes) -> None:
@@ -326,7 +266,7 @@ def write_sample(clean: SensorFrame, out: SensorFrame, files: SampleFiles, dst_o
         sensor_T_key = invert_rigid(key_T_sensor)
         vals = pts[:, : len(RADAR_FIELDS) - 1].copy()
         vals[:, :3] = pts[:, :3] @ sensor_T_key[:3, :3].T + sensor_T_key[:3, 3]
-        write_pcd(dst, files.pcds[(r, k)], vals)
+        write_pcd(dst, with_points(files.pcds[(r, k)], vals))
         written.add(dst)
         n["radar_files"] += 1
     return n

@@ -65,7 +65,6 @@ import math
 import re
 import shutil
 import os
-import struct
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -91,6 +90,7 @@ from bevcontract import (
     transform_points,
 )
 from bevcontract.errors import UsageError, check_out_folder, out_path, run_cli
+from bevcontract.pcd import NUSCENES_RADAR_FIELDS, nuscenes_radar_pcd, with_points, write_pcd
 from scenarios import load_scenario
 from sim.frame_source import checked_scenario
 from sim.sensors.gt import vehicle_visibility
@@ -112,16 +112,6 @@ DEFAULT_LOCATION: str = "boston-seaport"
 DEFAULT_VERSION: str = "v1.0-sim"
 #: Added to simulation time (µs) for every timestamp: 2020-09-13 12:26:40 UTC.
 TIMESTAMP_BASE_US: int = 1_600_000_000_000_000
-#: Radar fields of the .pcd files: name, size in bytes, type (devkit ``RadarPointCloud`` layout).
-PCD_FIELDS: tuple[tuple[str, int, str], ...] = (
-    ("x", 4, "F"), ("y", 4, "F"), ("z", 4, "F"), ("dyn_prop", 1, "I"), ("id", 2, "I"),
-    ("rcs", 4, "F"), ("vx", 4, "F"), ("vy", 4, "F"), ("vx_comp", 4, "F"), ("vy_comp", 4, "F"),
-    ("is_quality_valid", 1, "I"), ("ambig_state", 1, "I"), ("x_rms", 1, "I"), ("y_rms", 1, "I"),
-    ("invalid_state", 1, "I"), ("pdh0", 1, "I"), ("vx_rms", 1, "I"), ("vy_rms", 1, "I"),
-)  # fmt: skip
-_PCD_STRUCT = "<" + "".join(
-    {("F", 4): "f", ("I", 1): "b", ("I", 2): "h"}[(t, s)] for _, s, t in PCD_FIELDS
-)
 #: Seed family of the lidar sweeps: frame k of seed s draws from
 #: ``default_rng([s, k, LIDAR_SEED])``.
 LIDAR_SEED: int = 0x11DA
@@ -185,38 +175,9 @@ def yaw_quaternion_wxyz(yaw_rad: float) -> list[float]:
 
 
 def write_radar_pcd(path: Path, points_sensor: NDArray[np.floating]) -> None:
-    """Write (N, 18) returns (sensor frame, RADAR_FIELDS[:18] order) as a devkit-readable PCD.
-
-    An empty sweep is stored the nuScenes way, one all-NaN point (the devkit reads it as empty).
-    The devkit's reader asserts that the data continue after the last field, so a newline ends it.
-    """
-    pts = np.asarray(points_sensor, dtype=np.float64).reshape(-1, len(PCD_FIELDS))
-    empty = len(pts) == 0
-    if empty:
-        pts = np.full((1, len(PCD_FIELDS)), np.nan)
-    header = "\n".join(
-        [
-            "# .PCD v0.7 - Point Cloud Data file format",
-            "VERSION 0.7",
-            "FIELDS " + " ".join(f[0] for f in PCD_FIELDS),
-            "SIZE " + " ".join(str(f[1]) for f in PCD_FIELDS),
-            "TYPE " + " ".join(f[2] for f in PCD_FIELDS),
-            "COUNT " + " ".join("1" for _ in PCD_FIELDS),
-            f"WIDTH {len(pts)}",
-            "HEIGHT 1",
-            "VIEWPOINT 0 0 0 1 0 0 0",
-            f"POINTS {len(pts)}",
-            "DATA binary",
-        ]
-    )
-    rows = []
-    for p in pts:
-        vals: list[float | int] = []
-        for (_, _, typ), v in zip(PCD_FIELDS, p, strict=True):
-            vals.append(float(v) if typ == "F" else (0 if np.isnan(v) else round(v)))
-        rows.append(struct.pack(_PCD_STRUCT, *vals))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(header.encode() + b"\n" + b"".join(rows) + b"\n")
+    """Write (N, 18) returns (sensor frame, RADAR_FIELDS[:18] order) as a devkit-readable PCD
+    (an empty sweep the nuScenes way: one all-NaN point)."""
+    write_pcd(path, with_points(nuscenes_radar_pcd(), points_sensor))
 
 
 def sweep_lags_s(
@@ -573,7 +534,7 @@ def _write_radars(
             else:
                 pose_tok = tables.ego_pose(f"radar{i}-{r}-{k}", ts_us, world_T_ego @ keyego_T_ego)
             sel = (frame.radar.sensor == r) & (frame.radar.sweep == k)
-            pts = pts_all[sel, : len(PCD_FIELDS)].copy()
+            pts = pts_all[sel, : len(NUSCENES_RADAR_FIELDS)].copy()
             radar_T_keyego = invert_rigid(keyego_T_ego @ ego_T_radar)
             pts[:, :3] = pts[:, :3] @ radar_T_keyego[:3, :3].T + radar_T_keyego[:3, 3]
             fn = tables.filename("samples" if k == 0 else "sweeps", name, ts_us, "pcd")
