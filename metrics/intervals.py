@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 
 from bevcontract import MAP_CLASSES, OUTPUT_CHANNELS
 from metrics.iou import replicate_ious
-from metrics.robustness import mrr
+from metrics.robustness import mce, mrr
 
 _N_MAP = len(MAP_CLASSES)
 
@@ -160,16 +160,54 @@ def open_loop_intervals(
         values = np.full(n_boot, np.nan)
         for b in range(n_boot):
             clean_b = float(reps[clean_key][metric][b])
-            scores: dict[str, dict[int, float]] = {}
-            for k in keys:
-                v = float(reps[k][metric][b])
-                if np.isfinite(v):
-                    c, sev = corruption_of[k]
-                    scores.setdefault(c, {})[sev] = v
+            scores = _scores_at(reps, keys, corruption_of, metric, b)
             if scores and np.isfinite(clean_b) and clean_b > 0:
                 values[b] = mrr(scores, clean_b)
         mrr_ci[metric] = percentile_ci(values)
     return out, mrr_ci
+
+
+def _scores_at(reps: Mapping[str, Mapping[str, NDArray[np.float64]]], keys: Sequence[str], corruption_of: Mapping[str, tuple[str, int]], metric: str, b: int) -> dict[str, dict[int, float]]:
+    """Replicate ``b``'s scores {corruption: {severity: value}} of the runs ``keys`` (NaN left out)."""
+    scores: dict[str, dict[int, float]] = {}
+    for k in keys:
+        v = float(reps[k][metric][b])
+        if np.isfinite(v):
+            c, sev = corruption_of[k]
+            scores.setdefault(c, {})[sev] = v
+    return scores
+
+
+def mce_interval(
+    frames_by_run: Mapping[str, Sequence[tuple[str, Mapping[str, Any]]]],
+    baseline_frames_by_run: Mapping[str, Sequence[tuple[str, Mapping[str, Any]]]],
+    corruption_of: Mapping[str, tuple[str, int]],
+    n_boot: int = BOOTSTRAP_RESAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+) -> dict[str, list[float] | None]:
+    """95 % CI of the mCE against a baseline, per metric (``vehicle_iou``, ``map_miou``).
+
+    Paired like the drops: each replicate draws one set of scenes for the model and the baseline
+    (the same frames, so the baseline's runs must cover exactly the model's scenes) and
+    recomputes both models' IoUs and the mCE from them. ``{}`` when the runs share fewer than
+    2 scenes or the baseline misses a corrupted run (the mCE is then not this one)."""
+    keys = sorted(corruption_of)
+    scene_sets = [{s for s, _ in frames_by_run.get(k, ())} for k in keys] + [{s for s, _ in baseline_frames_by_run.get(k, ())} for k in keys]
+    if not keys or any(ss != scene_sets[0] for ss in scene_sets) or len(scene_sets[0]) < 2:
+        return {}
+    scenes = sorted(scene_sets[0])
+    idx = resample_indices(len(scenes), n_boot, seed)
+    mine = {k: replicates(scene_counts(frames_by_run[k], scenes), idx) for k in keys}
+    base = {k: replicates(scene_counts(baseline_frames_by_run[k], scenes), idx) for k in keys}
+    out: dict[str, list[float] | None] = {}
+    for metric in ("vehicle_iou", "map_miou"):
+        values = np.full(n_boot, np.nan)
+        for b in range(n_boot):
+            m, bl = _scores_at(mine, keys, corruption_of, metric, b), _scores_at(base, keys, corruption_of, metric, b)
+            if m and m.keys() == bl.keys() and all(m[c].keys() == bl[c].keys() for c in m) and all(v < 100.0 for c in bl for v in bl[c].values()):
+                values[b] = mce(m, bl)
+        out[metric] = percentile_ci(values)
+    return out
 
 
 def drop_text(point: float | None, ci: list[float] | None) -> str | None:

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from metrics.intervals import (
+    mce_interval,
     open_loop_intervals,
     percentile_ci,
     replicates,
@@ -14,6 +15,7 @@ from metrics.intervals import (
     scene_counts,
 )
 from metrics.iou import MAP_EPS_PER_SAMPLE, VEHICLE_EPS
+from metrics.robustness import mce
 
 
 def _block(i: int, u: int, tp: int = 0, fp: int = 0, fn: int = 0) -> dict:
@@ -84,3 +86,22 @@ def test_a_figure_that_rises_with_severity_is_flagged_with_its_frames() -> None:
     assert "lane_divider rises from night@1 to night@3" in flag_text("m", lane)
     # falling with severity, as it should: nothing to flag
     assert severity_flags({"night@1": high, "night@3": low}, {"night@1": ("night", 1), "night@3": ("night", 3)}) == []
+
+
+def test_mce_interval_is_paired_with_the_baseline_and_brackets_the_point() -> None:
+    """The model against itself has mCE 100 in every replicate; against a baseline with twice
+    the error the interval sits around the point mCE, and other scenes give no interval."""
+    rng = np.random.default_rng(5)
+    frames = [(f"s{k % 6}", _block(int(rng.integers(5, 25)), 40, 10, int(rng.integers(0, 9)), 2)) for k in range(24)]
+    worse = [(s, {**b, "vehicle_intersections": [b["vehicle_intersections"][0] // 3, 0, 0, 0]}) for s, b in frames]
+    mine = {"night@1": frames}
+    of = {"night@1": ("night", 1)}
+    same = mce_interval(mine, mine, of)
+    assert same["vehicle_iou"] == pytest.approx([100.0, 100.0])
+    ci = mce_interval(mine, {"night@1": worse}, of)["vehicle_iou"]
+    scenes = sorted({s for s, _ in frames})
+    point = mce({"night": {1: float(replicates(scene_counts(frames, scenes), np.arange(6)[None])["vehicle_iou"][0])}},
+                {"night": {1: float(replicates(scene_counts(worse, scenes), np.arange(6)[None])["vehicle_iou"][0])}})
+    assert ci[0] < point < ci[1] < 100.0  # a better model than the baseline: mCE below 100
+    other = [(s + "x", b) for s, b in frames]
+    assert mce_interval(mine, {"night@1": other}, of) == {}  # not the same frames: no paired interval
