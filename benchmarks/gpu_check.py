@@ -1,7 +1,7 @@
 """One-command check of the network on a CUDA machine (or, with ``--quick``, a smoke run on the CPU).
 
 Why: the released DINOv2 model is meant to run on a GPU (paper: 382 ms per frame on an A100; the
-target here is <= 100 ms on an H100 in fp32/TF32), and a GPU session is short. This script needs
+target here is <= 100 ms on an H100 in fp32/TF32), and GPU time is scarce. This script needs
 only torch, timm, numpy, Pillow (and SciPy / OpenCV for the corruption grid); it imports no
 simulator, map or dataset package. Sections, each printed as it finishes:
 

@@ -17,12 +17,9 @@ from metrics.iou import IoUAccumulator
 from corruptions import get_corruption
 from sim.frame_source import EVAL_SEED_OFFSET, SimStreamSpec, sim_frames
 
-# preset -> (vehicle IoU by day, drivable-area IoU by day). Measured with the shipped weights (tiny
-# v8, tiny-camera-only v5) on the six held-out frames below (2 per scenario): tiny 33.9 / 82.3,
-# tiny-camera-only 11.2 / 69.4; night@3 leaves them 29.3 and 0.0 vehicle IoU (tiny v7: 37.2 /
-# 84.7, night 26.6; tiny v6: 41.5 /
-# 81.3, night 27.2; tiny v4: 30.1 / 77.2, night 24.0; camera-only v4: 6.0 / 71.9; v1: tiny 25.2 /
-# 71.8, camera-only 12.2 / 75.2).
+# preset -> (vehicle IoU by day, drivable-area IoU by day) floors. The shipped weights score
+# tiny 33.9 / 82.3 and tiny-camera-only 11.2 / 69.4 on the six held-out frames below (2 per
+# scenario); night@3 leaves them 29.3 and 0.0 vehicle IoU (the model card has the full tables).
 FLOORS = {
     "tiny": (15.0, 60.0),
     "tiny-camera-only": (3.0, 55.0),
@@ -82,10 +79,10 @@ def test_radar_keeps_vehicles_at_night(scores: dict) -> None:
     """The paper's finding on the shipped pair: night takes a far larger share of camera-only's
     vehicle IoU than of camera + radar's, and camera + radar keeps most of its own.
 
-    Relative, not in points (as mRR in docs/corruptions.md): the v4 camera-only model has 6 points
-    by day on these frames and loses all 6, the camera + radar model loses 6.1 of 30.1, so a
-    points rule would measure camera-only's weakness by day, not its night robustness. The issue's
-    points rule is reported on the held-out networks (benchmarks/heldout_eval.py, model card)."""
+    Relative, not in points (as mRR in docs/corruptions.md): a camera-only model with few points
+    by day can lose them all while camera + radar loses as many of far more, so a points rule
+    would measure camera-only's weakness by day, not its night robustness. The points rule is
+    reported on the held-out networks (benchmarks/heldout_eval.py, model card)."""
     kept = {n: scores[n, "night"]["vehicle_iou"] / scores[n, "clean"]["vehicle_iou"] for n in SHIPPED_WEIGHTS}
     lost = {n: 1.0 - k for n, k in kept.items()}
     assert kept["tiny"] >= 0.6, kept
@@ -106,9 +103,8 @@ def test_drivable_ring_breakdown_counts_every_target_cell_and_falls_with_distanc
     rings = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(rings)
     model, _ = load_model("tiny")
-    # the DRT city, where the far rings are lost (model card: v8 79 / 65 / 33 on 6 frames, v7 73 /
-    # 60 / 34); on the Ingolstadt centre v8 finds the far road nearly as well as the near one
-    # (6 frames: 78 / 78 / 67)
+    # the DRT city, where the far rings are lost (model card: 79 / 65 / 33 on 6 frames); on the
+    # Ingolstadt centre the model finds the far road nearly as well as the near one (78 / 78 / 67)
     pairs = rings.net_frames(rings.NETS[0], 2, EVAL_SEED_OFFSET + 7, model.config.image_hw)
     counts = rings.ring_counts(model, pairs)  # (3 rings, tp/fp/fn)
     true_cells = sum(int(t.map[MAP_CLASSES.index("drivable_area")].sum()) for _, t in pairs)
