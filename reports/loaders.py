@@ -144,7 +144,7 @@ def _records(path: Path) -> tuple[list[dict[str, Any]], list[str]]:
 def _results_from_records(
     recs: list[dict[str, Any]], where: Path
 ) -> dict[str, dict[str, dict[str, Any]]]:
-    """Merge per-frame counts into per-(model, run) results like ``bevcar.robustness.summarise``."""
+    """Merge per-frame counts into per-(model, run) results like ``bevcar.openloop.summary.summarise``."""
     groups: dict[tuple[str, str], dict[int, dict[str, Any]]] = {}
     for r in recs:
         try:
