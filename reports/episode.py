@@ -26,8 +26,8 @@ from reports.bev import bev_rgb
 from reports.figures import save_figure
 from sim.closedloop.snapshots import Snapshot, load_snapshots
 
-#: Folder of a suite run that holds its snapshot files (bevcar.suite.SNAPSHOT_DIR; the report
-#: does not import the suite job).
+#: Folder of a suite run that holds its snapshot files (bevcar.episodes.runner.SNAPSHOT_DIR; the
+#: report does not import the suite's library).
 SNAPSHOT_DIR = "episode_frames"
 #: Columns of the strip (evenly spaced snapshots).
 STRIP_COLUMNS = 6

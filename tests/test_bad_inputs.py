@@ -462,7 +462,9 @@ def inputs(tmp_path_factory: pytest.TempPathFactory) -> Path:
     (d / "iou_every0.yaml").write_text("name: t\nscenarios: [highway]\nseeds: [0]\niou_every: 0\n")
     (d / "duration_nan.yaml").write_text("name: t\nscenarios: [highway]\nseeds: [0]\nduration_s: .nan\ncells:\n  - {name: o}\n")
     # suite runs to resume with other options, and a report folder
-    from bevcar.suite import _parser, build_specs, spec_identity  # noqa: PLC0415
+    from bevcar.episodes.cells import build_specs  # noqa: PLC0415
+    from bevcar.episodes.spec import spec_identity  # noqa: PLC0415
+    from bevcar.suite import _parser  # noqa: PLC0415
 
     def suite_dir(name: str, argv: list[str], scenario: str | None = None) -> None:
         spec = build_specs(_parser().parse_args(["smoke", *argv, "--out", "x"]))[-1]

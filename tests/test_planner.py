@@ -9,7 +9,8 @@ import numpy as np
 from bevcontract import DEFAULT_GRID
 from sim.closedloop.perception import FunctionProvider
 from sim.closedloop.planner import Planner, PlannerConfig, RouteView, SLICE_M, default_ego_T_ref, idm_accel
-from bevcar.suite import EpisodeSpec, run_episode
+from bevcar.episodes.episode import run_episode
+from bevcar.episodes.spec import EpisodeSpec
 
 
 def _straight_route(length_m: float = 60.0) -> RouteView:

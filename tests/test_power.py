@@ -176,7 +176,7 @@ def test_fewer_than_two_pairs_give_none_not_a_number() -> None:
 
 
 def test_summarize_pairs_every_cell_with_the_oracle_cell() -> None:
-    from bevcar.suite import summarize, write_summary  # noqa: F401 - the job's summary functions
+    from bevcar.episodes.summary import summarize, write_summary  # noqa: F401 - the suite's summary functions
 
     def recs(cell: str, perception: str, ds: list[float]) -> list[dict]:
         return [{**_rec(sc, s, v), "cell": cell, "perception": perception, "model": cell, "corruption": "none", "severity": 0}

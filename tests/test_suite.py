@@ -14,7 +14,12 @@ import numpy as np
 import pytest
 
 from bevcontract import records
-from bevcar.suite import PROG, EpisodeSpec, _check_specs, _parser, build_specs, main, run_episode, run_suite, summarize, write_by_scenario
+from bevcar.episodes.cells import build_specs, check_specs
+from bevcar.episodes.episode import run_episode
+from bevcar.episodes.runner import run_suite
+from bevcar.episodes.spec import EpisodeSpec
+from bevcar.episodes.summary import summarize, write_by_scenario
+from bevcar.suite import PROG, _parser, main
 from scenarios import SUITE_DIR
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -251,7 +256,7 @@ def _synthetic_target() -> "BEVTarget":
 
 
 def test_degrade_grades_vehicle_iou_and_map_iou_separately() -> None:
-    from bevcar.suite import degrade_params
+    from bevcar.episodes.perception import degrade_params
     from metrics.iou import IoUAccumulator
     from sim.closedloop.surrogate import SurrogatePEM, load_params
 
@@ -277,7 +282,7 @@ def test_degrade_grades_vehicle_iou_and_map_iou_separately() -> None:
 
 def test_degrade_scales_the_false_positives_of_measured_profiles() -> None:
     """A measured profile's phantoms and blob growth are vehicle errors too: the dose scales them."""
-    from bevcar.suite import degrade_params
+    from bevcar.episodes.perception import degrade_params
     from metrics.iou import IoUAccumulator
     from sim.closedloop.surrogate import SurrogatePEM, load_params
 
@@ -324,7 +329,7 @@ def test_every_shipped_suite_builds_with_the_shipped_profiles(suite: str, tmp_pa
     """A shipped suite must run as is: its scenarios, cells and profiles resolve before any episode."""
     specs = build_specs(_parser().parse_args([suite, "--out", str(tmp_path)]))
     assert specs and len({s.label for s in specs}) >= 1
-    _check_specs(specs)
+    check_specs(specs)
 
 
 @pytest.mark.parametrize(
