@@ -156,15 +156,46 @@ class Term:
 
 
 @dataclass(frozen=True)
+class _Cells:
+    """BEV cells sampled along the path: ``idx`` (K,) path sample indices, ``r`` / ``c`` (K, L)
+    row / col (clipped into the grid) of L lateral samples each, ``ok`` (K, L) inside the grid."""
+
+    idx: NDArray[np.int64]
+    r: NDArray[np.int64]
+    c: NDArray[np.int64]
+    ok: NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class _Geometry:
+    """Everything of one plan that depends on the route and the speed only, not on perception:
+    path arc length and normals (ego frame), curve acceleration, pure-pursuit curvature and the
+    BEV cells each term samples (corridor, widened junction near field, stop-line search,
+    drivable centre line). The corridor's cell list (rows, cols, slice index of its in-grid cells)
+    goes into every PlanOutput."""
+
+    s: NDArray[np.float64]
+    normal: NDArray[np.float64]
+    a_curve: float
+    curvature_1pm: float
+    corridor: _Cells
+    corridor_rows: NDArray[np.int64]
+    corridor_cols: NDArray[np.int64]
+    corridor_slices: NDArray[np.int64]
+    near: _Cells | None
+    stop: _Cells | None
+    drivable: _Cells
+
+
+@dataclass(frozen=True)
 class _Step:
-    """What every term of one plan reads: BEV (8, Z, X), route, path samples and their arc length
-    and normals (ego frame), speed, capped desired speed, time step."""
+    """What every term of one plan reads: BEV (8, Z, X), route, path samples (ego frame), their
+    geometry, speed, capped desired speed, time step."""
 
     probs: NDArray[np.floating]
     route: RouteView
     path: NDArray[np.float64]
-    s: NDArray[np.float64]
-    normal: NDArray[np.float64]
+    geom: _Geometry
     v: float
     v0: float
     dt_s: float
@@ -229,8 +260,8 @@ def idm_accel(
     return cfg.a_max_mps2 * (free - (s_star / max(gap_m, 0.1)) ** 2)
 
 
-#: Planner._route_terms: the last (key, value); holding the key's path keeps its identity unique.
-_ROUTE_TERMS_CACHE: dict[str, Any] = {}
+#: Planner._geometry: the last (key, value); holding the key's route keeps its identity unique.
+_GEOMETRY_CACHE: dict[str, Any] = {}
 
 
 class Planner:
@@ -283,10 +314,10 @@ class Planner:
         path = np.asarray(route.path_ego_xy_m, dtype=np.float64)
         if len(path) < 2:
             return PlanOutput(cfg.accel_min_mps2 / 3, 0.0, math.inf, 0.0, math.inf, False, 0.0, "no path")
-        s, normal, a_curve, curv = self._route_terms(route, path, v)
+        geom = self._geometry(route, path, v)
         # assured clear distance: never faster than what stops within the perception range
         v0 = min(float(route.speed_limit_mps), math.sqrt(2.0 * cfg.sight_decel_mps2 * cfg.sight_distance_m))
-        ctx = _Step(probs, route, path, s, normal, v, v0, dt_s)
+        ctx = _Step(probs, route, path, geom, v, v0, dt_s)
 
         corridor = self._corridor(ctx)
         lead_gap = self._persistent(corridor.lead_gap_m)
@@ -297,7 +328,7 @@ class Planner:
 
         terms = (
             self.lead_term(ctx, lead_gap, v_lead),
-            Term("curve", a_curve),
+            Term("curve", geom.a_curve),
             self.stop_term(ctx),
             self.pedestrian_term(ctx),
             self.yield_term(ctx, corridor),
@@ -312,7 +343,7 @@ class Planner:
         if v < STANDSTILL_MPS and accel < 0:
             accel = 0.0 if reason == "free" else accel
         return PlanOutput(
-            accel, curv, lead_gap, v_lead, ttc, emergency, stop_target, reason,
+            accel, geom.curvature_1pm, lead_gap, v_lead, ttc, emergency, stop_target, reason,
             corridor.rows, corridor.cols, corridor.slices, self.front_offset_m,
         )  # fmt: skip
 
@@ -322,38 +353,20 @@ class Planner:
         """The ego corridor's BEV cells ahead (up to the speed-dependent horizon) and the gap to its
         first slice occupied by perceived vehicle cells; in junction interiors the near field is
         widened (crossing and corner-cutting vehicles)."""
-        cfg, s, path, normal, probs = self.cfg, ctx.s, ctx.path, ctx.normal, ctx.probs
-        horizon = min(cfg.horizon_max_m, HORIZON_TIME_S * ctx.v + HORIZON_BASE_M) + self.front_offset_m
-        start = self.front_offset_m + SLICE_M
-        sel = np.nonzero((s >= start) & (s <= horizon))[0]
+        cfg, geom, veh = self.cfg, ctx.geom, ctx.probs[VEHICLE_CH]
+        s, cells = geom.s, geom.corridor
         lead_gap = math.inf
-        rows = cols = sl = np.zeros(0, np.int64)
-        if len(sel):
-            pts = path[sel, None, :] + normal[sel, None, :] * self._lat[None, :, None]
-            r, c, ok = self._cells(pts)
-            occ = (probs[VEHICLE_CH][r, c] >= cfg.tau) & ok
-            hits = occ.sum(axis=1)
-            occ_slices = np.nonzero(hits >= cfg.min_hits)[0]
+        if len(cells.idx):
+            occ = (veh[cells.r, cells.c] >= cfg.tau) & cells.ok
+            occ_slices = np.nonzero(occ.sum(axis=1) >= cfg.min_hits)[0]
             if len(occ_slices):
-                lead_gap = float(s[sel[occ_slices[0]]] - self.front_offset_m)
-            rows, cols = r[ok], c[ok]
-            sl = np.broadcast_to(sel[:, None], ok.shape)[ok]
-        if ctx.route.junction_zones_m and len(sel):
-            sj = s[sel]
-            near = (sj - self.front_offset_m) <= cfg.near_range_m
-            inz = np.zeros(len(sel), bool)
-            for a, b in ctx.route.junction_zones_m:
-                inz |= (sj >= a) & (sj <= b + self.front_offset_m)
-            k = np.nonzero(near & inz)[0]
-            if len(k):
-                half = self._lat[-1]
-                wide = np.concatenate([np.linspace(-half - cfg.near_widen_m, -half, 4), np.linspace(half, half + cfg.near_widen_m, 4)])
-                pts = path[sel[k], None, :] + normal[sel[k], None, :] * wide[None, :, None]
-                r, c, ok = self._cells(pts)
-                hit = ((probs[VEHICLE_CH][r, c] >= cfg.tau) & ok).sum(axis=1) >= cfg.min_hits
-                if hit.any():
-                    lead_gap = min(lead_gap, float(sj[k[np.argmax(hit)]] - self.front_offset_m))
-        return _Corridor(lead_gap, rows, cols, sl)
+                lead_gap = float(s[cells.idx[occ_slices[0]]] - self.front_offset_m)
+        near = geom.near
+        if near is not None:
+            hit = ((veh[near.r, near.c] >= cfg.tau) & near.ok).sum(axis=1) >= cfg.min_hits
+            if hit.any():
+                lead_gap = min(lead_gap, float(s[near.idx[np.argmax(hit)]] - self.front_offset_m))
+        return _Corridor(lead_gap, geom.corridor_rows, geom.corridor_cols, geom.corridor_slices)
 
     def _persistent(self, lead_gap: float) -> float:
         """The lead gap once seen for ``persist_frames`` frames in a row, else inf."""
@@ -376,19 +389,16 @@ class Planner:
         """Stop at a perceived stop line or crossing where the route requires a stop (the
         signal's line itself when none is perceived and ``stop_fallback``); None when no stop is
         required or it can no longer be made without exceeding the emergency deceleration."""
-        cfg, s, route = self.cfg, ctx.s, ctx.route
-        if route.stop_at_m is None:
+        cfg, s, route, cells = self.cfg, ctx.geom.s, ctx.route, ctx.geom.stop
+        if route.stop_at_m is None or cells is None:
             return None
-        lo, hi = route.stop_at_m - cfg.stop_search_before_m, route.stop_at_m + cfg.stop_search_after_m
-        idx = np.nonzero((s >= max(lo, self.front_offset_m)) & (s <= hi))[0]
         found = math.inf
-        if len(idx):
-            pts = ctx.path[idx, None, :] + ctx.normal[idx, None, :] * self._lat[None, :, None]
-            r, c, ok = self._cells(pts)
-            mark = ((ctx.probs[STOP_LINE_CH][r, c] >= cfg.tau) | (ctx.probs[CROSSING_CH][r, c] >= cfg.tau)) & ok
+        if len(cells.idx):
+            r, c = cells.r, cells.c
+            mark = ((ctx.probs[STOP_LINE_CH][r, c] >= cfg.tau) | (ctx.probs[CROSSING_CH][r, c] >= cfg.tau)) & cells.ok
             k = np.nonzero(mark.sum(axis=1) >= cfg.min_hits)[0]
             if len(k):
-                found = float(s[idx[k[0]]])
+                found = float(s[cells.idx[k[0]]])
         if not math.isfinite(found) and cfg.stop_fallback:
             found = float(route.stop_at_m)
         if not math.isfinite(found):
@@ -425,12 +435,11 @@ class Planner:
     def drivable_end_term(self, ctx: _Step) -> Term | None:
         """Stop before the first gap longer than ``drivable_gap_m`` in the perceived drivable area
         along the path (within ``drivable_check_m``)."""
-        cfg, s = self.cfg, ctx.s
-        centre_idx = np.nonzero((s >= self.front_offset_m) & (s <= self.front_offset_m + cfg.drivable_check_m))[0]
+        cfg, s, cells = self.cfg, ctx.geom.s, ctx.geom.drivable
+        centre_idx = cells.idx
         if not len(centre_idx):
             return None
-        r, c, ok = self._cells(ctx.path[centre_idx])
-        low = (ctx.probs[DRIVABLE_CH][r, c] < cfg.tau) & ok
+        low = (ctx.probs[DRIVABLE_CH][cells.r, cells.c] < cfg.tau) & cells.ok
         run = 0
         for j, flag in enumerate(low):
             run = run + 1 if flag else 0
@@ -439,28 +448,60 @@ class Planner:
                 return Term("drivable_end", idm_accel(ctx.v, ctx.v0, max(end, 0.05) + cfg.s0_m, 0.0, cfg), end)
         return None
 
-    def _route_terms(
-        self, route: RouteView, path: NDArray[np.float64], v: float
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64], float, float]:
-        """(s, normals, curve accel, pure-pursuit curvature): the parts of a plan that depend on
-        the route and the speed only, not on perception.
+    def _geometry(self, route: RouteView, path: NDArray[np.float64], v: float) -> _Geometry:
+        """The plan's perception-independent part (:class:`_Geometry`) for this route view and speed.
 
         Why the one-entry cache: the suite plans every step twice on the same route view, once
         on the perceived BEV and once on the GT (the shadow planner that scores phantom braking
-        and misses); these terms are the same for both, and a fifth of the planning time.
+        and misses); the geometry is the same for both, and half of the planning time.
         """
-        key = (route.path_ego_xy_m, float(v), self.cfg, self.front_offset_m)
-        hit = _ROUTE_TERMS_CACHE.get("key")
-        if hit is not None and hit[0] is key[0] and hit[1:] == key[1:]:
-            return _ROUTE_TERMS_CACHE["value"]
+        key = (route, path, float(v), self.cfg, self.front_offset_m, self.grid)
+        hit = _GEOMETRY_CACHE.get("key")
+        if hit is not None and hit[0] is route and hit[1] is path and hit[2:] == key[2:]:
+            return _GEOMETRY_CACHE["value"]
+        value = self._new_geometry(route, path, v)
+        _GEOMETRY_CACHE["key"], _GEOMETRY_CACHE["value"] = key, value
+        return value
+
+    def _new_geometry(self, route: RouteView, path: NDArray[np.float64], v: float) -> _Geometry:
+        cfg, front = self.cfg, self.front_offset_m
         s = np.arange(len(path)) * SLICE_M
         seg = np.diff(path, axis=0)
         tang = np.vstack([seg, seg[-1:]])
         tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-9)
         normal = np.stack([-tang[:, 1], tang[:, 0]], axis=1)
-        value = (s, normal, self._curve_accel(path, s, v), self._pure_pursuit(path, s, v))
-        _ROUTE_TERMS_CACHE["key"], _ROUTE_TERMS_CACHE["value"] = key, value
-        return value
+
+        def swept(idx: NDArray[np.int64], lat: NDArray[np.float64]) -> _Cells:
+            # (K, L, 2) ego xy: path sample k shifted by lat[l] along its normal
+            r, c, ok = self._cells(path[idx, None, :] + normal[idx, None, :] * lat[None, :, None])
+            return _Cells(idx, r, c, ok)
+
+        horizon = min(cfg.horizon_max_m, HORIZON_TIME_S * v + HORIZON_BASE_M) + front
+        sel = np.nonzero((s >= front + SLICE_M) & (s <= horizon))[0]
+        corridor = swept(sel, self._lat)
+        near = None
+        if route.junction_zones_m and len(sel):
+            sj = s[sel]
+            inz = np.zeros(len(sel), bool)
+            for a, b in route.junction_zones_m:
+                inz |= (sj >= a) & (sj <= b + front)
+            k = np.nonzero(((sj - front) <= cfg.near_range_m) & inz)[0]
+            if len(k):
+                half = self._lat[-1]
+                wide = np.concatenate([np.linspace(-half - cfg.near_widen_m, -half, 4), np.linspace(half, half + cfg.near_widen_m, 4)])
+                near = swept(sel[k], wide)
+        stop = None
+        if route.stop_at_m is not None:
+            lo, hi = route.stop_at_m - cfg.stop_search_before_m, route.stop_at_m + cfg.stop_search_after_m
+            stop = swept(np.nonzero((s >= max(lo, front)) & (s <= hi))[0], self._lat)
+        centre_idx = np.nonzero((s >= front) & (s <= front + cfg.drivable_check_m))[0]
+        r, c, ok = self._cells(path[centre_idx])
+        ok_c = corridor.ok
+        return _Geometry(
+            s, normal, self._curve_accel(path, s, v), self._pure_pursuit(path, s, v),
+            corridor, corridor.r[ok_c], corridor.c[ok_c], np.broadcast_to(sel[:, None], ok_c.shape)[ok_c],
+            near, stop, _Cells(centre_idx, r, c, ok),
+        )  # fmt: skip
 
     def _stop_accel(self, v: float, v0: float, target_m: float, dt_s: float) -> float:
         """IDM towards a standing obstacle at the stopping target; at the target: stand still.

@@ -51,6 +51,7 @@ from scipy.signal import savgol_filter
 from bevcontract import DEFAULT_GRID, VEHICLE_CHANNEL, BEVTarget, ring_masks
 from metrics.iou import VEHICLE_THRESHOLD, frame_iou
 from sim.closedloop.planner import PlanOutput, SLICE_M, default_ego_T_ref, ego_xy_to_rowcol_affine
+from sim.sensors.gt import vehicle_blobs
 from sim.world.state import EGO_REAR_AXLE_TO_CENTRE_M, WorldState
 
 P_VEHICLE, P_RED_LIGHT = 0.60, 0.70
@@ -178,13 +179,16 @@ class EpisodeRecorder:
         # missed obstacles: GT blobs in the corridor with coverage < 0.3
         missed, relevant, covered = False, 0, 0
         if gv.any() and len(rows):
-            n, labels = cv2.connectedComponents(gv, connectivity=8)
-            lab = labels[rows, cols]
+            blobs = vehicle_blobs(gv)
+            n = blobs.n
+            lab = blobs.labels[rows, cols]
             inside = lab > 0
             if inside.any():
                 pdil = cv2.dilate(pv, self._k)
-                area = np.bincount(labels.ravel(), minlength=n)
-                cov = np.bincount(labels.ravel(), weights=pdil.ravel().astype(np.float64), minlength=n) / np.maximum(area, 1)
+                # per blob its area and dilated-perception cover, over the vehicle cells only
+                # (entry 0, the background, is never read)
+                area = np.bincount(blobs.lab, minlength=n)
+                cov = np.bincount(blobs.lab, weights=pdil.ravel()[blobs.flat].astype(np.float64), minlength=n) / np.maximum(area, 1)
                 gap = np.full(n, np.inf)
                 np.minimum.at(gap, lab[inside], sl[inside] * SLICE_M - plan_orc.front_offset_m)
                 for comp in np.unique(lab[inside]):

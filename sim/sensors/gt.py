@@ -123,15 +123,18 @@ def rasterize_map(
         pix = np.empty_like(local)
         pix[:, 0] = (local[:, 0] - lo_x) / size[0]
         pix[:, 1] = (local[:, 1] - lo_z) / size[2]
-        pieces = np.split(pix, np.cumsum(layer.lengths[sel])[:-1])
+        # Lines: truncated vertices, as the devkit's mask_for_lines; polygons: rounded. Converted
+        # for all items at once, then cut into per-item views.
+        line = name in _LINE_CLASSES
+        pix_i = pix.astype(np.int32) if line else np.round(pix).astype(np.int32)
+        ends = np.cumsum(layer.lengths[sel]).tolist()
+        pieces = [pix_i[a:b] for a, b in zip([0, *ends[:-1]], ends)]
         canvas = out[ch]
-        if name in _LINE_CLASSES:
-            # Truncated vertices, as the devkit's mask_for_lines.
-            lines = [p.astype(np.int32) for p in pieces]
-            cv2.polylines(canvas, lines, False, 1, thickness=2)
+        if line:
+            cv2.polylines(canvas, pieces, False, 1, thickness=2)
         else:
             for p in pieces:
-                cv2.fillPoly(canvas, [np.round(p).astype(np.int32)], 1)
+                cv2.fillPoly(canvas, [p], 1)
     return out
 
 
@@ -381,3 +384,37 @@ def rasterize_target(
             if level == 1:
                 cv2.fillPoly(valid, [poly], 0)
     return BEVTarget(vehicle=vehicle, map=map_masks, valid=valid, visibility=visibility)
+
+
+@dataclass(frozen=True)
+class VehicleBlobs:
+    """8-connected components of a (Z, X) vehicle raster: ``n`` labels (0 = background),
+    ``labels`` (Z, X) int32 as ``cv2.connectedComponents``, ``flat`` (F,) row-major flat indices
+    of the vehicle cells (as ``np.nonzero``) and ``lab`` (F,) their labels."""
+
+    n: int
+    labels: NDArray[np.int32]
+    flat: NDArray[np.int64]
+    lab: NDArray[np.int32]
+
+
+#: vehicle_blobs: the last raster (a private copy) and its blobs.
+_BLOBS_CACHE: dict[str, tuple[NDArray[np.uint8], VehicleBlobs]] = {}
+
+
+def vehicle_blobs(vehicle: NDArray[np.uint8]) -> VehicleBlobs:
+    """The vehicle blobs of ``vehicle`` (Z, X) uint8.
+
+    Why the one-entry cache: each closed-loop step labels the same GT raster twice, in the
+    surrogate (which blobs it misses) and in the recorder (which blobs the corridor holds). The
+    key is the raster's content (a 40 kB comparison, a fraction of the labelling), so a raster
+    changed in place is never answered from the cache.
+    """
+    hit = _BLOBS_CACHE.get("last")
+    if hit is not None and hit[0].shape == vehicle.shape and np.array_equal(hit[0], vehicle):
+        return hit[1]
+    n, labels = cv2.connectedComponents(vehicle, connectivity=8)
+    flat = np.flatnonzero(vehicle != 0)  # a bool mask: np.nonzero of uint8 is ~10x slower
+    blobs = VehicleBlobs(int(n), labels, flat, labels.ravel()[flat])
+    _BLOBS_CACHE["last"] = (vehicle.copy(), blobs)
+    return blobs

@@ -765,16 +765,23 @@ class SumoWorld:
         fwd = ego.world_T_ego[:2, 0]
         left = np.array([-fwd[1], fwd[0]])
         centres = np.array([v.centre_xy_m for v in vehicles])
-        near = np.nonzero(np.sum((centres - ego_c) ** 2, axis=1) < _COLLISION_RADIUS_M**2)[0]
-        ego_nodes = self._road_junctions(libsumo.lane.getEdgeID(ego.lane_id)) if ego.lane_id else None
+        d2 = np.sum((centres - ego_c) ** 2, axis=1)
+        near = np.nonzero(d2 < _COLLISION_RADIUS_M**2)[0]
+        ego_r = math.hypot(box.length_m, box.width_m) / 2.0  # circumscribed circle of the footprint
+        ego_nodes: frozenset[str] | None = None  # looked up on the first overlap only (a libsumo call)
         out = []
         for i in near:
             v = vehicles[i]
-            if ego_nodes is not None and not self._can_meet(ego_nodes, v.vid):
-                continue  # a grade-separated crossing (bridge / underpass): the 2D boxes overlap
+            # circumscribed circles apart (1 um margin): the footprints cannot touch, no SAT test
+            if math.sqrt(d2[i]) > ego_r + math.hypot(v.length_m, v.width_m) / 2.0 + 1e-6:
+                continue
             other = v.corners_xy()
             if not _obb_overlap(ego_corners, other):
                 continue
+            if ego.lane_id and ego_nodes is None:
+                ego_nodes = self._road_junctions(libsumo.lane.getEdgeID(ego.lane_id))
+            if ego_nodes is not None and not self._can_meet(ego_nodes, v.vid):
+                continue  # a grade-separated crossing (bridge / underpass): the 2D boxes overlap
             overlap = _clip_convex(ego_corners, other)
             contact = overlap.mean(axis=0) if len(overlap) else 0.5 * (ego_c + centres[i])
             u = float((contact - ego_c) @ fwd) / (box.length_m / 2.0)

@@ -34,6 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bevcontract import DEFAULT_GRID, MAP_CLASSES, BEVTarget, ring_masks
+from sim.sensors.gt import vehicle_blobs
 
 RING_NAMES: tuple[str, ...] = ("0-20m", "20-35m", "35-50m")
 #: Map classes that are areas (eroded); the others are lines (shifted).
@@ -248,16 +249,20 @@ class SurrogatePEM:
         p, rng = self.p, self._rng_veh
         Z, X = target.vehicle.shape
         veh = np.zeros((Z, X), np.uint8)
-        n, labels, _, cent = cv2.connectedComponentsWithStats(target.vehicle, connectivity=8)
+        blobs = vehicle_blobs(target.vehicle)
+        n = blobs.n
         if n > 1:
-            c = np.clip(np.round(cent[1:]).astype(int), 0, [X - 1, Z - 1])  # (n-1, 2) x, z
+            rr, cc = np.divmod(blobs.flat, X)  # the vehicle cells, row-major
+            lab = blobs.lab - 1
+            # blob centroids (n-1, 2) x, z: cv2's (integer coordinate sums / area, in float64)
+            area = np.bincount(lab, minlength=n - 1)
+            cent = np.stack([np.bincount(lab, weights=cc, minlength=n - 1), np.bincount(lab, weights=rr, minlength=n - 1)], 1) / area[:, None]
+            c = np.clip(np.round(cent).astype(int), 0, [X - 1, Z - 1])
             ring = self._ring[c[:, 1], c[:, 0]]
             miss = np.clip(np.asarray(p["miss"])[ring] * p["miss_scale"], 0.0, 1.0)
             keep = rng.random(n - 1) >= miss
             sig = np.asarray(p["shift_cells"])[ring]
             off = np.round(rng.normal(size=(n - 1, 2)) * sig[:, None]).astype(np.int64)
-            rr, cc = np.nonzero(target.vehicle)
-            lab = labels[rr, cc] - 1
             k = keep[lab]
             r2 = rr[k] + off[lab[k], 0]
             c2 = cc[k] + off[lab[k], 1]
@@ -274,10 +279,11 @@ class SurrogatePEM:
             return veh
         n_fp = int(rng.poisson(p["fp_rate"]))
         if n_fp:
-            dr, dc = np.nonzero(target.map[0])
-            if len(dr):
-                pick = rng.integers(len(dr), size=n_fp)
-                _stamp(veh, dr[pick], dc[pick], tuple(fixed("fp_blob_cells")))
+            road = np.flatnonzero(target.map[0] != 0)  # row-major, as np.nonzero (of a bool: faster)
+            if len(road):
+                pick = rng.integers(len(road), size=n_fp)
+                dr, dc = np.divmod(road[pick], X)
+                _stamp(veh, dr, dc, tuple(fixed("fp_blob_cells")))
         return veh
 
     def _phantoms(self, target: BEVTarget, veh: NDArray[np.uint8]) -> None:
