@@ -37,11 +37,8 @@ from bevcontract.errors import FileFormatError, UsageError, check_jobs, check_ou
 from bevcar.models import registry
 from bevcar.models.spec import is_factory_spec
 from bevcar.network.config import PRESETS
+from bevcar.study_page import PROFILES_FILE, write_study_page
 from corruptions import CorruptionError, get_corruption
-from reports.format import Column, Table
-from reports.html import Section, to_index_html, to_index_markdown
-from reports.loaders import load_inputs, run_weights_text
-from reports.tables import cell_correlation_table, dose_response_table, iou_table, write_table
 from scenarios import ScenarioError, load_scenario
 from sim.closedloop.surrogate.fit import FIT_SCENARIOS, MIN_FIT_FRAMES, VALIDATION_SCENARIOS
 
@@ -49,7 +46,6 @@ PROG = "python -m bevcar.study"
 JOB = "bevcar.study"
 FORMAT = 1
 STAGES = ("open_loop", "profiles", "closed_loop", "report")
-PROFILES_FILE = "surrogate_profiles.json"
 #: Defaults, sized so that ``--model tiny`` finishes in well under 20 min on 2 CPU cores.
 DEFAULTS = {"corruption": "night,radar_dropout", "severity": "1,3,5", "frames": 16, "seeds": 4,
             "scenarios": "highway,stopped_vehicle", "open_loop_scenarios": ",".join(FIT_SCENARIOS)}  # fmt: skip
@@ -60,8 +56,6 @@ OUTPUTS = {"open_loop": "open_loop/summary.md", "profiles": f"profiles/{PROFILES
            "surrogate_validation": "report/tables/surrogate_validation.md", "report": "report/index.html", "study_page": "report/study.html"}  # fmt: skip
 #: The closed loop scores the IoU of every 5th step, as scenarios/suites/sweep_measured.yaml.
 IOU_EVERY = 5
-#: The cells of the study page's validation table (every cell: tables/surrogate_validation_all).
-VALIDATION_CELLS = {"vehicle 0-50m", "vehicle 0-20m", "vehicle 20-35m", "vehicle 35-50m", "map (official mean)", "vehicle FP cells / frame"}
 #: Cost model of the estimate (s), measured with tiny on the project's shared 2-core dev box: robustness
 #: 8 frames x 7 runs (night,radar_dropout @1,3,5) 110 s, 16 x 7 106 s (load varies) -> a tiny forward
 #: 1.3-3 s, a radar-only run 1/6 of it (image encoding reused), start-up ~10 s; fit 7 profiles on 24 + 8
@@ -303,45 +297,6 @@ def run_stage(stage: str, cmd: list[str], out: Path) -> dict[str, Any]:
         rec["study_page"] = str(write_study_page(out))
     (folder / "stage.json").write_text(json.dumps(rec, indent=1))
     return rec
-
-
-def _validation_table(profiles: dict[str, Any], cells: set[str] | None) -> Table:
-    rows = [{"profile": n, **r} for n, p in sorted(profiles.items()) for r in p.get("report", []) if cells is None or r["cell"] in cells]
-    fit = next(iter(profiles.values()), {}).get("fit", {})
-    fit_at, held_at = (", ".join((fit.get(k) or {}).get("scenarios", [])) or "none" for k in ("fit_frames", "validation_frames"))
-    cols = [Column("profile"), Column("cell"), Column("target"), Column("fit_goal", "fit goal"),
-            Column("fit", "achieved (fit frames)"), Column("held_out", "achieved (held-out)")]  # fmt: skip
-    return Table(cols, rows, decimals=1, label="tab:surrogate-validation", caption=(
-        "Surrogate validation (IoU %; FP cells per frame): per measured profile, the model's open-loop value (target), what "
-        f"the fit aimed for, and what the surrogate achieves on the fit frames ({fit_at}) and on held-out frames of "
-        f"scenarios the fit never saw ({held_at}), at the parameters the closed loop loads."))  # fmt: skip
-
-
-def write_study_page(out: Path) -> Path:
-    """OUT/report/study.{md,html}: open-loop IoU, dose-response, cell correlations and the surrogate
-    validation on one page (``reports build`` has no section for the last three); returns the HTML."""
-    rep, cl = out / "report", out / "closed_loop"
-    runs = load_inputs([out / "open_loop"]).robustness
-    iou = iou_table(runs)
-    iou.caption = f"{iou.caption or ''} Weights: {' | '.join(run_weights_text(r) for r in runs)}."  # as reports build
-    corr, profiles = cl / "cell_correlations.json", json.loads((out / "profiles" / PROFILES_FILE).read_text())["profiles"]
-    write_table(_validation_table(profiles, None), rep / "tables", "surrogate_validation_all")
-    new = [
-        Section("Closed-loop dose-response", tables=[("dose_response", dose_response_table(json.loads((cl / "summary.json").read_text())))]),
-        Section("Open-loop IoU vs driving across cells", notes=[] if corr.is_file() else ["fewer than two non-oracle cells: no correlations"],
-                tables=[("cell_correlations", cell_correlation_table(json.loads(corr.read_text())))] if corr.is_file() else []),
-        Section("Surrogate validation", notes=["Every fitted cell: tables/surrogate_validation_all.md."],
-                tables=[("surrogate_validation", _validation_table(profiles, VALIDATION_CELLS))]),
-    ]  # fmt: skip
-    for sec in new:
-        for name, table in sec.tables:
-            write_table(table, rep / "tables", name)
-    sections = [Section("Open loop", notes=["The full report: index.html (rings, conditions, mRR, figures)."], tables=[("iou", iou)]), *new]
-    config = json.loads((out / "study.json").read_text())["config"]
-    title, notes = f"Study of {config['model']}", [f"{PROG} configuration: {json.dumps(config)}"]
-    (rep / "study.md").write_text(to_index_markdown(title, sections, rep, notes), encoding="utf-8")
-    (rep / "study.html").write_text(to_index_html(title, sections, notes), encoding="utf-8")
-    return rep / "study.html"
 
 
 def _write_study(out: Path, study: dict[str, Any]) -> None:
