@@ -41,7 +41,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 #: The commit before the closed-loop speed-up (planner geometry shared by both planners,
 #: shared vehicle blobs, ...): what ``--baseline-rev`` compares against by default.
-DEFAULT_BASELINE_REV = "2ade756"
+DEFAULT_BASELINE_REV = "3fb0927"
 SCENARIOS = ("highway", "stopped_vehicle", "cut_in", "curve_stopped")
 
 

@@ -337,7 +337,7 @@ class Planner:
         accel, reason, stop_target = _minimum(terms)
 
         emergency = ttc < cfg.emergency_ttc_s
-        accel = float(np.clip(accel, cfg.accel_min_mps2, cfg.accel_max_mps2))
+        accel = float(min(max(accel, cfg.accel_min_mps2), cfg.accel_max_mps2))  # scalar: no np.clip
         if emergency:
             accel, reason = cfg.accel_min_mps2, "emergency"
         if v < STANDSTILL_MPS and accel < 0:
@@ -594,4 +594,4 @@ class Planner:
         if l2 < 1e-6:
             return 0.0
         kappa = 2.0 * y / l2
-        return float(np.clip(kappa, -cfg.curvature_max_1pm, cfg.curvature_max_1pm))
+        return float(min(max(kappa, -cfg.curvature_max_1pm), cfg.curvature_max_1pm))

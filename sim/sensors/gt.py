@@ -372,11 +372,13 @@ def rasterize_target(
         ref_T_world = invert_rigid(world_T_ref)
         corners_ref = corners @ ref_T_world[:3, :3].T + ref_T_world[:3, 3]
         polys = _footprints_rowcol(corners_ref, grid, official_corner_order)
-        levels = (
-            vehicle_visibility(world, boxes, include_radars=include_radars)
-            if with_visibility
-            else np.full(len(boxes), 4)
-        )
+        if not with_visibility:
+            # every box at level 4: the visibility raster is 4 on the vehicle cells, all valid
+            for poly in polys:
+                cv2.fillPoly(vehicle, [poly], 1)
+            visibility = vehicle * np.uint8(4)
+            return BEVTarget(vehicle=vehicle, map=map_masks, valid=valid, visibility=visibility)
+        levels = vehicle_visibility(world, boxes, include_radars=include_radars)
         for poly, level in zip(polys, levels):
             cv2.fillPoly(vehicle, [poly], 1)
             cv2.fillPoly(visibility, [poly], int(level))

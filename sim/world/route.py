@@ -115,7 +115,7 @@ class RoutePath:
         seg = float(np.hypot(*t))
         t = t / max(seg, 1e-9)
         rel = p - a
-        u = float(np.clip(rel @ t, -SLICE_M, SLICE_M * 2))
+        u = float(min(max(rel @ t, -SLICE_M), SLICE_M * 2))  # scalar: no np.clip
         lat = float(t[0] * rel[1] - t[1] * rel[0])
         return float(self.s_m[j1] + u), lat
 
@@ -139,7 +139,7 @@ class RoutePath:
         self, world_T_ego: NDArray[np.floating], s_ego_m: float, stop_at_m: float | None
     ) -> RouteView:
         """The route ahead of the ego in its frame (RouteView for the planner)."""
-        j0 = int(np.clip(np.searchsorted(self.s_m, s_ego_m), 0, len(self.s_m) - 1))
+        j0 = int(min(max(np.searchsorted(self.s_m, s_ego_m), 0), len(self.s_m) - 1))
         j1 = min(len(self.s_m), j0 + int(_AHEAD_M / SLICE_M))
         pts = self.xy_m[j0:j1]
         m = np.asarray(world_T_ego, dtype=np.float64)

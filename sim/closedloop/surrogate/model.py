@@ -238,10 +238,11 @@ class SurrogatePEM:
         p_on, p_off = fixed("p_on_off")
         Z, X = target.vehicle.shape
         out = np.full((8, Z, X), p_off, dtype=np.float32)
-        out[7][self._vehicles(target) > 0] = p_on
+        # putmask: the same float32(p_on) writes as boolean indexing, 3-5x faster
+        np.putmask(out[7], self._vehicles(target) > 0, p_on)
         for ch, m in enumerate(self._map(target)):
             if m is not None:
-                out[ch][m > 0] = p_on
+                np.putmask(out[ch], m > 0, p_on)
         return out
 
     def _vehicles(self, target: BEVTarget) -> NDArray[np.uint8]:
@@ -318,7 +319,7 @@ class SurrogatePEM:
     def _map(self, target: BEVTarget) -> list[NDArray[np.uint8] | None]:
         """Per map class the perceived (Z, X) uint8 raster (None where the GT class is empty)."""
         p, rng = self.p, self._rng_map
-        jitter = float(np.clip(1.0 + fixed("map_jitter_sd") * rng.normal(), 0.7, 1.3))
+        jitter = min(max(1.0 + fixed("map_jitter_sd") * float(rng.normal()), 0.7), 1.3)  # clipped to [0.7, 1.3]
         out: list[NDArray[np.uint8] | None] = []
         for ch, name in enumerate(MAP_CLASSES):
             m = target.map[ch]
