@@ -45,6 +45,7 @@ from bevcar.openloop.tables import sanity_lines, write_outputs
 from corruptions import CorruptionError, get_corruption, list_corruptions
 from corruptions.registry import PRESETS as CORRUPTION_PRESETS
 from corruptions.registry import ROBOBEV_LEVELS
+from metrics.intervals import ci_text
 from reports.format import to_text
 from scenarios import ScenarioError
 from sim.frame_source import EVAL_SEED_OFFSET, NET_SUFFIXES, checked_scenario, net_scenario
@@ -277,9 +278,11 @@ def _run(argv: Sequence[str] | None) -> int:
     for m, block in summary["robustness"].items():
         for metric, b in block.items():
             drops = ", ".join(f"{c} {v:.1f}%" for c, v in b["mean_relative_drop"].items())
-            line = f"{m} {metric}: clean {b['clean']:.1f}, mRR {b['mRR']:.1f}; mean relative drop: {drops}"
+            mrr_ci = ci_text(b.get("mRR_ci"))
+            line = f"{m} {metric}: clean {b['clean']:.1f}, mRR {b['mRR']:.1f}{' ' + mrr_ci if mrr_ci else ''}; mean relative drop: {drops}"
             if "mCE" in b:
-                line += f", mCE {b['mCE']:.1f}"
+                mce_ci = ci_text(b.get("mCE_ci"))
+                line += f", mCE {b['mCE']:.1f}{' ' + mce_ci if mce_ci else ''}"
             print(line)
     for line in sanity_lines(summary):
         print(f"sanity: {line}")

@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from bevcontract import CONDITIONS, records
-from metrics.intervals import flag_text, open_loop_intervals, severity_flags
+from metrics.intervals import flag_text, mce_interval, open_loop_intervals, severity_flags
 from metrics.iou import IoUAccumulator
 from metrics.robustness import mce, mean_relative_drop, mrr, relative_drop
 from reports import ReportError
@@ -101,6 +101,9 @@ class RobustnessRun:
     weights: dict[str, dict[str, Any]] = field(default_factory=dict)
     #: wrong-way figures (metrics.intervals.flag_text lines), rebuilt from the records
     sanity: list[str] = field(default_factory=list)
+    #: model -> run key -> (scene, counts) per frame, from the records (empty from a summary):
+    #: what the paired mCE interval of add_model_mce resamples
+    frames: dict[str, dict[str, list[tuple[str, dict[str, Any]]]]] = field(default_factory=dict)
 
     @property
     def models(self) -> list[str]:
@@ -143,8 +146,9 @@ def _records(path: Path) -> tuple[list[dict[str, Any]], list[str]]:
 
 def _results_from_records(
     recs: list[dict[str, Any]], where: Path
-) -> dict[str, dict[str, dict[str, Any]]]:
-    """Merge per-frame counts into per-(model, run) results like ``bevcar.openloop.summary.summarise``."""
+) -> tuple[dict[str, dict[str, dict[str, Any]]], dict[str, dict[str, Any]], dict[str, dict[str, list[tuple[str, dict[str, Any]]]]]]:
+    """Merge per-frame counts into per-(model, run) results like ``bevcar.openloop.summary.summarise``;
+    also the mRR intervals per model and metric, and the per-frame (scene, counts) per model and run."""
     groups: dict[tuple[str, str], dict[int, dict[str, Any]]] = {}
     for r in recs:
         try:
@@ -168,16 +172,19 @@ def _results_from_records(
         res.pop("sums", None)
         res["n_frames"] = acc.n_frames
         results.setdefault(model, {})[run] = res
+    mrr_cis: dict[str, dict[str, Any]] = {}
+    all_frames: dict[str, dict[str, list[tuple[str, dict[str, Any]]]]] = {}
     for model, runs in results.items():  # the job's scene-bootstrap intervals, from the same counts
         frames = {
             run: [(str(r.get("scene", "scene")), r["sums"]["all"]) for _, r in sorted(groups[(model, run)].items())]
             for run in runs
         }  # fmt: skip
         corruption_of = {run: split_run_key(run) for run in runs if run != CLEAN}
-        per_run, _ = open_loop_intervals(frames, CLEAN, corruption_of)
+        per_run, mrr_cis[model] = open_loop_intervals(frames, CLEAN, corruption_of)
         for run, block in per_run.items():
             runs[run]["intervals"] = block
-    return results
+        all_frames[model] = frames
+    return results, mrr_cis, all_frames
 
 
 def _sanity_from_records(recs: list[dict[str, Any]], results: Mapping[str, Mapping[str, Any]]) -> list[str]:
@@ -238,6 +245,10 @@ def add_model_mce(run: RobustnessRun, baseline: str) -> bool:
             if common:
                 b["mCE"] = mce(ms, bs, corruptions=common)
                 b["mCE_baseline"] = baseline
+                of = {f"{c}@{sev}": (c, sev) for c in common for sev in ms[c]}
+                ci = mce_interval(run.frames.get(model, {}), run.frames.get(baseline, {}), of).get(metric)
+                if ci is not None:
+                    b["mCE_ci"] = ci
     return True
 
 
@@ -257,8 +268,10 @@ def load_robustness(path: Path) -> RobustnessRun:
     )
     recs, warnings = _records(path)
     sanity: list[str] = []
+    mrr_cis: dict[str, dict[str, Any]] = {}
+    frames_of: dict[str, dict[str, list[tuple[str, dict[str, Any]]]]] = {}
     if recs:
-        results = _results_from_records(recs, path)
+        results, mrr_cis, frames_of = _results_from_records(recs, path)
         sanity = _sanity_from_records(recs, results)
         source = "records"
         frames = int(run_args.get("frames", 0) or 0)
@@ -277,18 +290,26 @@ def load_robustness(path: Path) -> RobustnessRun:
         source = "summary"
         complete = bool(summary.get("complete", True))
     robustness = {m: _robustness_block(results[m]) for m in results}
-    # mCE needs the baseline the CLI was given; keep it from the summary when present.
+    for m, cis in mrr_cis.items():
+        for metric, ci in cis.items():
+            if metric in robustness.get(m, {}):
+                robustness[m][metric]["mRR_ci"] = ci
+    # mCE needs the baseline the CLI was given; keep it (and its interval) from the summary, as
+    # the mRR interval of a run read from its summary alone.
     for m, block in (summary or {}).get("robustness", {}).items():
         for metric, b in block.items():
-            if "mCE" in b and metric in robustness.get(m, {}):
-                robustness[m][metric]["mCE"] = b["mCE"]
+            mine = robustness.get(m, {}).get(metric)
+            if mine is None:
+                continue
+            keys = ("mCE", "mCE_ci") + (() if recs else ("mRR_ci",))
+            mine.update({k: b[k] for k in keys if k in b})
     if not results:
         raise ReportError(f"{path}: the run holds no results")
     weights = run_args.get("provenance") or (summary or {}).get("weights") or {}
     if not isinstance(weights, dict):
         raise ReportError(f"{path}: the run's weights provenance is not a JSON object")
     return RobustnessRun(
-        path, dict(run_args), results, robustness, complete, source, warnings, dict(weights), sanity
+        path, dict(run_args), results, robustness, complete, source, warnings, dict(weights), sanity, frames_of
     )
 
 

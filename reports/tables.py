@@ -125,7 +125,9 @@ def robustness_table(runs: Sequence[RobustnessRun]) -> Table:
                 "metric": title,
                 "clean": b["clean"],
                 "mRR": b["mRR"],
+                "mRR_ci": ci_text(b.get("mRR_ci")),
                 "mCE": b.get("mCE"),
+                "mCE_ci": ci_text(b.get("mCE_ci")),
             }
             for c in corruptions:
                 row[f"drop_{c}"] = b["mean_relative_drop"].get(c)
@@ -135,8 +137,9 @@ def robustness_table(runs: Sequence[RobustnessRun]) -> Table:
         Column("metric"),
         Column("clean", decimals=1),
         Column("mRR", decimals=1),
+        Column("mRR_ci", "mRR 95% CI"),
     ]
-    cols += [Column("mCE", decimals=1)] + [
+    cols += [Column("mCE", decimals=1), Column("mCE_ci", "mCE 95% CI")] + [
         Column(f"drop_{c}", f"drop {c} (%)", decimals=1) for c in corruptions
     ]
     return Table(
@@ -144,7 +147,9 @@ def robustness_table(runs: Sequence[RobustnessRun]) -> Table:
         rows,
         caption="Robustness: clean IoU (%), "
         "mRR (%) = mean over corruptions and severities of corrupted / clean, "
-        "mCE (%) against the run's baseline, and mean relative drop (%) per corruption.",
+        "mCE (%) against the run's baseline, and mean relative drop (%) per corruption. "
+        "Intervals: 95 % scene bootstrap; the mCE's draws the same scenes for both models "
+        "(n/a without a baseline or when the two did not see the same frames).",
         label="tab:robustness",
     )
 

@@ -448,3 +448,21 @@ def test_a_model_keeps_its_colour_and_the_driving_axes_hold_the_data(inputs, tmp
     pal = palette(groups)
     for coll in ax.collections:
         assert to_hex(coll.get_facecolor()[0]) == to_hex(pal[coll.get_label()])
+
+
+def test_mce_against_a_model_of_the_run_has_a_paired_interval(tmp_path):
+    """From records, the mRR and the --mce-baseline mCE get scene-bootstrap intervals: the
+    fixture's two frames as two scenes, the scenes drawn once for both models."""
+    lines = (ROB / "records.jsonl").read_text().splitlines()
+    recs = [json.loads(line) for line in lines]
+    for r in recs:
+        r["scene"] = f"scene-{r['frame_index']}"
+    (tmp_path / "records.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    shutil.copy(ROB / "run.json", tmp_path / "run.json")
+    run = load_robustness(tmp_path)
+    assert add_model_mce(run, "tiny-camera-only")
+    b = run.robustness["tiny"]["map_miou"]
+    assert b["mCE_ci"][0] <= b["mCE"] <= b["mCE_ci"][1]
+    assert b["mRR_ci"][0] <= b["mRR"] <= b["mRR_ci"][1]
+    row = next(r for r in robustness_table([run]).rows if r["model"] == "tiny" and r["metric"] == "map mIoU")
+    assert row["mCE_ci"] == f"[{b['mCE_ci'][0]:.1f}, {b['mCE_ci'][1]:.1f}]"

@@ -275,3 +275,17 @@ def test_any_sumo_network_with_net(tmp_path: Path, capsys: pytest.CaptureFixture
     assert render_main(["--net", str(net), "--steps", "1", "--out", str(tmp_path / "png")]) == 0
     assert (tmp_path / "png" / "step_0000.png").stat().st_size > 0
     capsys.readouterr()
+
+
+def test_mce_against_a_baseline_run_has_a_paired_interval(reference_run: Path, tmp_path: Path) -> None:
+    """--baseline: the mCE against the camera-only run of the same frames, with its interval
+    (scenes drawn once for both models) in summary.json and on the printed line."""
+    base = tmp_path / "camera-only"
+    _run(base, "--model", "tiny-camera-only")
+    out = tmp_path / "with-baseline"
+    proc = subprocess.run(_cli(out, "--baseline", str(base / "summary.json")), check=True, capture_output=True, text=True)
+    block = json.loads((out / "summary.json").read_text())["robustness"]["tiny"]["map_miou"]
+    lo, hi = block["mCE_ci"]
+    assert lo <= block["mCE"] <= hi
+    assert f"mCE {block['mCE']:.1f} [{lo:.1f}, {hi:.1f}]" in proc.stdout
+    assert block["mRR_ci"][0] <= block["mRR"] <= block["mRR_ci"][1]

@@ -7,6 +7,7 @@ with exactly the numbers of one uninterrupted process.
 
 from __future__ import annotations
 
+import json
 from collections import Counter, defaultdict
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -14,7 +15,7 @@ from typing import Any
 from bevcar.openloop.config import CLEAN, JOB, EvalArgs, run_provenance
 from bevcar.openloop.folder import read_records
 from corruptions.registry import ROBOBEV_LEVELS
-from metrics.intervals import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, INTERVAL_NOTE, open_loop_intervals, severity_flags
+from metrics.intervals import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, INTERVAL_NOTE, mce_interval, open_loop_intervals, severity_flags
 from metrics.iou import IoUAccumulator
 from metrics.robustness import mce, mean_relative_drop, mrr, relative_drop
 
@@ -108,7 +109,26 @@ def add_intervals(summary: dict[str, Any], groups: Mapping[tuple[str, str], Mapp
         for metric, ci in mrr_ci.items():
             if metric in summary["robustness"].get(m, {}):
                 summary["robustness"][m][metric]["mRR_ci"] = ci
+        base_frames = _baseline_frames(args)
+        if base_frames:
+            for metric, ci in mce_interval(frames, base_frames, corruption_of).items():
+                if "mCE" in summary["robustness"].get(m, {}).get(metric, {}):
+                    summary["robustness"][m][metric]["mCE_ci"] = ci
     summary["intervals"] = INTERVAL_NOTE.format(n=BOOTSTRAP_RESAMPLES, seed=BOOTSTRAP_SEED)
+
+
+def _baseline_frames(args: EvalArgs) -> dict[str, list[tuple[str, dict[str, Any]]]]:
+    """(scene, counts) per frame of the --baseline run's first model, by run key, from the
+    records beside its summary.json; empty without them (the mCE then has no interval)."""
+    if args.baseline is None:
+        return {}
+    model = next(iter(json.loads(args.baseline.read_text())["results"]))  # as load_baseline takes it
+    recs = read_records(args.baseline.parent)
+    by_run: dict[str, dict[int, dict[str, Any]]] = defaultdict(dict)
+    for r in recs:
+        if str(r["model"]) == model:
+            by_run[str(r["run"])][int(r["frame_index"])] = r
+    return {key: [(str(r.get("scene", "scene")), r["sums"]["all"]) for _, r in sorted(g.items())] for key, g in by_run.items()}
 
 
 def _run_scores(res: dict[str, Any], args: EvalArgs, metric: str) -> dict[str, dict[int, float]]:
