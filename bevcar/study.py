@@ -33,7 +33,7 @@ from typing import Any
 
 import yaml
 
-from bevcontract.errors import FileFormatError, UsageError, check_jobs, check_out_folder, run_cli
+from bevcontract.errors import FileFormatError, UsageError, UsageParser, check_jobs, check_out_folder, run_cli
 from bevcar.models import registry
 from bevcar.models.spec import is_factory_spec
 from bevcar.network.config import PRESETS
@@ -111,15 +111,8 @@ def _check_scenarios(text: str, option: str) -> list[str]:
     return [str(Path(n).resolve()) if n.endswith((".yaml", ".yml")) else n for n in names]
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse whose errors are UsageErrors (one line, exit status 2 through run_cli)."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        raise UsageError(f"{message} (see --help)")
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description="Open loop, fitted profiles, closed loop and report of one model.")
+    p = UsageParser(prog=PROG, description="Open loop, fitted profiles, closed loop and report of one model.")
     add = p.add_argument
     add("--model", required=True, help="a preset or installed plug-in, MODULE:FACTORY or PATH.py:FACTORY[@PYTHON]")
     add("--model-arg", action="append", default=[], metavar="KEY=VALUE", help="factory argument of a plug-in (repeatable)")

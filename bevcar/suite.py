@@ -72,7 +72,7 @@ import sys
 from pathlib import Path
 
 from bevcontract import records
-from bevcontract.errors import UsageError, check_jobs, check_out_folder, run_cli
+from bevcontract.errors import UsageError, UsageParser, check_jobs, check_out_folder, run_cli
 from bevcar.episodes.cells import build_specs, fill_defaults, suite_extras
 from bevcar.episodes.runner import run_suite
 from bevcar.episodes.summary import failed_episodes, summarize, write_by_scenario, write_summary
@@ -85,13 +85,6 @@ from bevcar.episodes.spec import EpisodeSpec  # noqa: F401
 from bevcar.episodes.spec import ref_key as _ref_key  # noqa: F401
 
 PROG = "python -m bevcar.suite"
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse whose errors are UsageErrors (one line, exit code 2 through run_cli)."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        raise UsageError(f"{message} (see --help)")
 
 
 def _degrade_arg(text: str) -> tuple[float, float]:
@@ -108,8 +101,8 @@ def _degrade_arg(text: str) -> tuple[float, float]:
     return out["vehicle"], out["map"]
 
 
-def _parser() -> _Parser:
-    ap = _Parser(prog=PROG, description="Run a closed-loop suite (see module docstring).")
+def _parser() -> UsageParser:
+    ap = UsageParser(prog=PROG, description="Run a closed-loop suite (see module docstring).")
     ap.add_argument("suite", help="suite YAML path or name in scenarios/suites/")
     ap.add_argument("--perception", default="oracle")
     ap.add_argument("--corruption", default=None)

@@ -111,6 +111,14 @@ def check_jobs(jobs: int, option: str = "--jobs") -> int:
     return jobs
 
 
+class UsageParser(argparse.ArgumentParser):
+    """argparse whose errors are UsageErrors (one line, exit code 2 through run_cli), so a job's
+    bad option reads like every other bad input."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise UsageError(f"{message} (see --help)")
+
+
 def out_path(text: str) -> Path:
     """argparse ``type`` of an ``--out`` folder: an empty path (the current folder) is refused."""
     if not text.strip():
