@@ -145,7 +145,7 @@ def test_pyproject_declares_the_entry_point(monkeypatch: pytest.MonkeyPatch) -> 
     tops |= {
         n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module and not n.level
     }
-    testbed = {"bevcar", "metrics"}  # metrics: only the file's own CLI, _main
+    testbed = {"bevcontract", "bevcar", "metrics"}  # metrics: only the file's own CLI, _main
     third_party = sorted(t for t in tops if t not in sys.stdlib_module_names and t not in testbed)
     assert set(third_party) <= set(_DISTRIBUTIONS), third_party
     declared = {re.split(r"[<>=!~ ;\[]", d, maxsplit=1)[0] for d in meta["project"]["dependencies"]}
