@@ -534,12 +534,12 @@ class Planner:
         occ[rows, cols] = False
         if v >= 0.5:
             self._zone_hist.clear()
-            return int(occ.sum()) >= self.cfg.yield_min_cells
+            return np.count_nonzero(occ) >= self.cfg.yield_min_cells
         self._zone_hist.append(occ)
         if len(self._zone_hist) < self._zone_hist.maxlen:
             return True  # just stopped: wait until motion can be judged
         moved = np.logical_xor(self._zone_hist[0], occ)  # (Z, X)
-        return int(moved.sum()) >= self.cfg.yield_min_cells
+        return np.count_nonzero(moved) >= self.cfg.yield_min_cells
 
     def _curve_accel(self, path: NDArray[np.float64], s: NDArray[np.float64], v: float) -> float:
         """Constant deceleration that reaches every curve ahead at its comfortable speed (inf if none needed)."""

@@ -175,7 +175,7 @@ class EpisodeRecorder:
                 self.iou_counts[k] += int(f[k])
         # phantom evidence: FP area in the corridor
         gdil = cv2.dilate(gv, self._k)
-        a_fp = float(((pv > 0) & (gdil == 0) & corr).sum()) * 0.25
+        a_fp = float(np.count_nonzero((pv > 0) & (gdil == 0) & corr)) * 0.25  # count_nonzero: ~8x a bool sum
         # missed obstacles: GT blobs in the corridor with coverage < 0.3
         missed, relevant, covered = False, 0, 0
         if gv.any() and len(rows):
