@@ -3,7 +3,8 @@
 Why a module of its own: the robustness job evaluates these frames and the report's qualitative
 panels regenerate one of them later (runs store IoU counts, not inputs). Both must see exactly
 the same stream, so both build it here from the same :class:`EvalFrames` (the data part of a
-run's ``run.json``), and neither imports the other.
+run's ``run.json``), and neither imports the other. It chooses *which* frames a run evaluates
+(simulated or nuScenes); ``sim.frame_source`` is what renders simulated frames.
 
 How frames are spread, so that a small ``--frames`` still covers what the run names:
 

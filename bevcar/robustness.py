@@ -1,7 +1,7 @@
 """Evaluate BEVCar under corruptions: ``python -m bevcar.robustness --corruption night``.
 
 With no dataset and no download it evaluates the project's shipped model on simulator frames it
-generates, spread over scenarios and episodes (:mod:`bevcar.frames`); ``--net MAP.net.xml``
+generates, spread over scenarios and episodes (:mod:`bevcar.eval_frames`); ``--net MAP.net.xml``
 evaluates on any SUMO network with random traffic and a random ego route, ``--data nuscenes`` on
 a nuScenes-format dataset. ``--preset robobev`` runs the RoboBEV / nuScenes-C corruption set at
 its three levels under its names.
@@ -36,7 +36,7 @@ from pathlib import Path
 
 from bevcontract import CONDITIONS
 from bevcontract.errors import UsageError, check_jobs, check_out_folder, run_cli
-from bevcar.frames import DATA_SOURCES, DEFAULT_CONDITIONS, DEFAULT_FRAMES, DEFAULT_SCENARIOS, MAX_SEED, nuscenes_split
+from bevcar.eval_frames import DATA_SOURCES, DEFAULT_CONDITIONS, DEFAULT_FRAMES, DEFAULT_SCENARIOS, MAX_SEED, nuscenes_split
 from bevcar.models import registry
 from bevcar.openloop.config import CLEAN, PROG, EvalArgs, RunKey
 from bevcar.openloop.evaluate import check_device, evaluate, prepare

@@ -1,7 +1,7 @@
 """Qualitative BEV panels: regenerate one frame of a robustness run and re-run its models on it.
 
 Why regenerate: robustness runs store IoU counts, not predictions. Their inputs are deterministic
-(:func:`bevcar.frames.eval_frames` of the run's ``run.json``, the stream the job evaluated), so the
+(:func:`bevcar.eval_frames.eval_frames` of the run's ``run.json``, the stream the job evaluated), so the
 frame can be rebuilt and the models re-run. This is the one module of the report that needs torch;
 :mod:`reports.build` imports it only when the panels are asked for. Colours: :mod:`reports.bev`.
 """
@@ -19,7 +19,7 @@ import numpy as np
 
 from bevcontract import MAP_CLASSES, REF_CAMERA_INDEX, VEHICLE_CHANNEL
 from bevcontract.errors import BoundaryError
-from bevcar.frames import DEFAULT_RENDER_HW, EvalFrames, eval_frames
+from bevcar.eval_frames import DEFAULT_RENDER_HW, EvalFrames, eval_frames
 from bevcar.models import registry
 from bevcar.network.config import PRESETS
 from corruptions import get_corruption

@@ -23,7 +23,7 @@ from bevcontract import (
     rig_cameras,
     rig_radars,
 )
-from bevcar.frames import EvalFrames, eval_frames
+from bevcar.eval_frames import EvalFrames, eval_frames
 from bevcar.models import registry
 from bevcar.robustness import main
 

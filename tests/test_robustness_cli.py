@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from bevcontract import records
-from bevcar.frames import DEFAULT_CONDITIONS, DEFAULT_FRAMES, DEFAULT_SCENARIOS
+from bevcar.eval_frames import DEFAULT_CONDITIONS, DEFAULT_FRAMES, DEFAULT_SCENARIOS
 from bevcar.network.checkpoint import shipped_weights
 from bevcar.provenance import sha256_file
 from bevcar.robustness import main, parse_args

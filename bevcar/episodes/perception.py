@@ -14,7 +14,7 @@ from typing import Any
 
 from bevcontract.errors import UsageError
 from bevcar.episodes.spec import EpisodeSpec, degrade_tag
-from bevcar.frames import DEFAULT_RENDER_HW, EvalFrames, eval_frames
+from bevcar.eval_frames import DEFAULT_RENDER_HW, EvalFrames, eval_frames
 from bevcar.models import registry
 from bevcar.models.registry import CheckedModel
 from corruptions import get_corruption

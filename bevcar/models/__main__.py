@@ -17,7 +17,7 @@ import numpy as np
 
 from bevcontract import OUTPUT_CHANNELS
 from bevcontract.errors import BoundaryError, run_cli
-from bevcar.frames import DEFAULT_RENDER_HW, EvalFrames, eval_frames
+from bevcar.eval_frames import DEFAULT_RENDER_HW, EvalFrames, eval_frames
 from bevcar.models import registry
 from bevcar.network.config import PRESETS
 from reports.format import Column, Table, to_text

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bevcar.frames import EvalFrames
+from bevcar.eval_frames import EvalFrames
 from bevcar.models import registry
 from bevcar.models.registry import CheckedModel
 

@@ -18,7 +18,7 @@ from tqdm import tqdm
 from bevcontract import SensorFrame, records
 from bevcontract.errors import UsageError
 from bevcontract.model import ModelError
-from bevcar.frames import DEFAULT_RENDER_HW, eval_stream
+from bevcar.eval_frames import DEFAULT_RENDER_HW, eval_stream
 from bevcar.models import registry
 from bevcar.models.registry import CheckedModel
 from bevcar.openloop.config import CLEAN, PROG, EvalArgs, run_provenance

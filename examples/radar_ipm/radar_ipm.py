@@ -439,7 +439,7 @@ def _main(argv: Sequence[str] | None = None) -> None:
     import time
 
     from bevcontract.model import expand_channels
-    from bevcar.frames import EvalFrames, eval_frames
+    from bevcar.eval_frames import EvalFrames, eval_frames
     from metrics.iou import IoUAccumulator
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
