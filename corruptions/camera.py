@@ -15,7 +15,7 @@ docs/corruptions.md; the code is our own.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from functools import lru_cache
 
 import cv2
@@ -79,6 +79,19 @@ def _blur_gauss(x: NDArray[np.float32], sigma_px: float) -> NDArray[np.float32]:
 
 def _cam_rng(ctx: Context, name: str, frame: SensorFrame, cam: int) -> np.random.Generator:
     return make_rng(ctx.seed, name, frame.frame_id, CAMERA_NAMES[cam])
+
+
+def _cam_rngs(ctx: Context, name: str, frame: SensorFrame) -> list[np.random.Generator]:
+    """One generator per camera (``_cam_rng``), in CAMERA_NAMES order."""
+    return [_cam_rng(ctx, name, frame, i) for i in range(frame.images.shape[0])]
+
+
+def _per_camera(
+    frame: SensorFrame, severity: int, ctx: Context, name: str, images_fn: Callable[..., NDArray[np.uint8]]
+) -> SensorFrame:
+    """``frame`` with ``images_fn(images, severity, rngs)`` applied (one generator per camera), logged."""
+    imgs = images_fn(frame.images, severity, _cam_rngs(ctx, name, frame))
+    return frame.replace(images=imgs, meta=record(frame, name, severity, ctx.seed))
 
 
 def _frame_rng(ctx: Context, name: str, frame: SensorFrame) -> np.random.Generator:
@@ -195,10 +208,7 @@ def low_light_images(
 
 def low_light(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
     """Night / low light with sensor noise (P1)."""
-    name = "low_light"
-    rngs = [_cam_rng(ctx, name, frame, i) for i in range(frame.images.shape[0])]
-    imgs = low_light_images(frame.images, severity, rngs)
-    return frame.replace(images=imgs, meta=record(frame, name, severity, ctx.seed))
+    return _per_camera(frame, severity, ctx, "low_light", low_light_images)
 
 
 @lru_cache(maxsize=16)
@@ -245,10 +255,7 @@ def low_light_robobev_images(
 
 def low_light_robobev(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
     """Night / low light as RoboBEV / nuScenes-C produces it (P1, benchmark variant)."""
-    name = "low_light_robobev"
-    rngs = [_cam_rng(ctx, name, frame, i) for i in range(frame.images.shape[0])]
-    imgs = low_light_robobev_images(frame.images, severity, rngs)
-    return frame.replace(images=imgs, meta=record(frame, name, severity, ctx.seed))
+    return _per_camera(frame, severity, ctx, "low_light_robobev", low_light_robobev_images)
 
 
 # --- P2 rain ------------------------------------------------------------------------------------
@@ -337,7 +344,7 @@ def rain(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
     """Rain streaks, veil and wet-lens blur (P2)."""
     name = "rain"
     depths = frame_depths_m(frame.pix_T_cam, frame.ego_T_cam, frame.image_hw)
-    rngs = [_cam_rng(ctx, name, frame, i) for i in range(frame.images.shape[0])]
+    rngs = _cam_rngs(ctx, name, frame)
     imgs = rain_images(frame.images, depths, severity, _frame_rng(ctx, name, frame), rngs)
     return frame.replace(images=imgs, meta=record(frame, name, severity, ctx.seed))
 
@@ -452,10 +459,7 @@ def fog_plasma_images(images: Images, severity: int, rngs: list[np.random.Genera
 
 def fog_plasma(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
     """ImageNet-C / RoboBEV fog (P3a) for comparability."""
-    name = "fog_plasma"
-    rngs = [_cam_rng(ctx, name, frame, i) for i in range(frame.images.shape[0])]
-    imgs = fog_plasma_images(frame.images, severity, rngs)
-    return frame.replace(images=imgs, meta=record(frame, name, severity, ctx.seed))
+    return _per_camera(frame, severity, ctx, "fog_plasma", fog_plasma_images)
 
 
 # --- P4 snow ------------------------------------------------------------------------------------
@@ -532,7 +536,7 @@ def snow_images(
 def snow(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
     """Falling snow (P4)."""
     name = "snow"
-    rngs = [_cam_rng(ctx, name, frame, i) for i in range(frame.images.shape[0])]
+    rngs = _cam_rngs(ctx, name, frame)
     imgs = snow_images(frame.images, severity, _frame_rng(ctx, name, frame), rngs)
     return frame.replace(images=imgs, meta=record(frame, name, severity, ctx.seed))
 
@@ -635,10 +639,7 @@ def snow_imagenet_c_images(
 
 def snow_imagenet_c(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
     """Falling snow as RoboBEV / nuScenes-C produces it (P4, benchmark variant)."""
-    name = "snow_imagenet_c"
-    rngs = [_cam_rng(ctx, name, frame, i) for i in range(frame.images.shape[0])]
-    imgs = snow_imagenet_c_images(frame.images, severity, rngs)
-    return frame.replace(images=imgs, meta=record(frame, name, severity, ctx.seed))
+    return _per_camera(frame, severity, ctx, "snow_imagenet_c", snow_imagenet_c_images)
 
 
 # --- P5 brightness / over-exposure --------------------------------------------------------------
@@ -935,10 +936,7 @@ def gaussian_noise_images(images: Images, severity: int, rngs: list[np.random.Ge
 
 def gaussian_noise(frame: SensorFrame, severity: int, ctx: Context) -> SensorFrame:
     """Sensor noise without the low-light tone curve."""
-    name = "gaussian_noise"
-    rngs = [_cam_rng(ctx, name, frame, i) for i in range(frame.images.shape[0])]
-    imgs = gaussian_noise_images(frame.images, severity, rngs)
-    return frame.replace(images=imgs, meta=record(frame, name, severity, ctx.seed))
+    return _per_camera(frame, severity, ctx, "gaussian_noise", gaussian_noise_images)
 
 
 def disk_kernel(radius_px: float, alias_sigma_px: float) -> NDArray[np.float32]:

@@ -278,14 +278,13 @@ def test_any_sumo_network_with_net(tmp_path: Path, capsys: pytest.CaptureFixture
 
 
 def test_mce_against_a_baseline_run_has_a_paired_interval(reference_run: Path, tmp_path: Path) -> None:
-    """--baseline: the mCE against the camera-only run of the same frames, with its interval
-    (scenes drawn once for both models) in summary.json and on the printed line."""
-    base = tmp_path / "camera-only"
-    _run(base, "--model", "tiny-camera-only")
+    """--baseline: the mCE against a run of the same frames, with an interval from the baseline's
+    records. Against the same model the mCE is 100 and, the scenes drawn once for both runs,
+    so is every replicate: [100.0, 100.0] (unpaired draws would spread it)."""
     out = tmp_path / "with-baseline"
-    proc = subprocess.run(_cli(out, "--baseline", str(base / "summary.json")), check=True, capture_output=True, text=True)
-    block = json.loads((out / "summary.json").read_text())["robustness"]["tiny"]["map_miou"]
-    lo, hi = block["mCE_ci"]
-    assert lo <= block["mCE"] <= hi
-    assert f"mCE {block['mCE']:.1f} [{lo:.1f}, {hi:.1f}]" in proc.stdout
-    assert block["mRR_ci"][0] <= block["mRR"] <= block["mRR_ci"][1]
+    proc = subprocess.run(_cli(out, "--baseline", str(reference_run / "summary.json")), check=True, capture_output=True, text=True)
+    for metric in ("vehicle_iou", "map_miou"):
+        block = json.loads((out / "summary.json").read_text())["robustness"]["tiny"][metric]
+        assert block["mCE"] == pytest.approx(100.0) and block["mCE_ci"] == pytest.approx([100.0, 100.0])
+        assert block["mRR_ci"][0] <= block["mRR"] <= block["mRR_ci"][1]
+    assert "mCE 100.0 [100.0, 100.0]" in proc.stdout
