@@ -220,8 +220,11 @@ def check_geometry(model: torch.nn.Module, z: dict[str, np.ndarray]) -> dict[str
     }
 
 
-def run(npz_path: Path) -> dict[str, dict]:
-    """Compare inputs, pipeline steps, geometry, intermediates and logits; returns name -> report."""
+def run(npz_path: Path, *, protocol: bool = True) -> dict[str, dict]:
+    """Compare inputs, pipeline steps, geometry, intermediates and logits; returns name -> report.
+
+    ``protocol``: also run the frame through the model protocol (a second full forward) and
+    compare its probabilities with the golden logits' sigmoid."""
     z, meta, manifest = load_fixture(npz_path)
     cfg_name = meta["configuration"]
     reports: dict[str, dict] = {}
@@ -260,10 +263,11 @@ def run(npz_path: Path) -> dict[str, dict]:
     reports.update(check_geometry(model, z))  # before the protocol run below adds its own geometry
     # ---- the same frame through the model protocol, the one inference path of every job: our
     # pipeline from the raw frame (intrinsics at the network size), sigmoid probabilities
-    checked = CheckedModel(BEVCarModel(model, {}), cfg_name, {}, {"kind": "preset", "name": cfg_name})
-    probs = checked.predict([frame.replace(pix_T_cam=network_intrinsics(frame.pix_T_cam).astype(np.float64))])
-    golden_probs = 1.0 / (1.0 + np.exp(-z["out_logits"].astype(np.float64)))
-    reports["protocol_probs"] = _cmp(probs, golden_probs, meta["arrays"]["out_logits"]["stats"]["std"])
+    if protocol:
+        checked = CheckedModel(BEVCarModel(model, {}), cfg_name, {}, {"kind": "preset", "name": cfg_name})
+        probs = checked.predict([frame.replace(pix_T_cam=network_intrinsics(frame.pix_T_cam).astype(np.float64))])
+        golden_probs = 1.0 / (1.0 + np.exp(-z["out_logits"].astype(np.float64)))
+        reports["protocol_probs"] = _cmp(probs, golden_probs, meta["arrays"]["out_logits"]["stats"]["std"])
     nv = int(z["fwd_rad_num_voxels"][0]) if "fwd_rad_num_voxels" in z else 0
     expected = {k for k in z if k.startswith("int_")}
     for name in sorted(expected):

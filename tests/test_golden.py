@@ -35,10 +35,14 @@ SHIPPED_BUDGET_BYTES = 15_000_000
 def test_matches_official_golden(config: str) -> None:
     npz = GOLDEN_DIR / f"{config}.npz"
     assert npz.is_file(), f"golden fixture {npz} is missing; regenerate with python tests/fixtures/golden/make.py"
-    reports = run(npz)
+    # the model protocol (the jobs' one inference path) is the same adapter code for every preset:
+    # checked on the radar preset and on the slow DINOv2 one; camera-only skips its second forward
+    protocol = config != "camera-only"
+    reports = run(npz, protocol=protocol)
     failed = {k: v for k, v in reports.items() if not v["ok"]}
     compared = set(reports)
-    for name in ("out_logits", "protocol_probs", "weights_sha256_all", "raw_images_rule", "pipe_rgb_camXs", "pipe_velo_T_cams",
+    assert ("protocol_probs" in compared) == protocol
+    for name in ("out_logits", "weights_sha256_all", "raw_images_rule", "pipe_rgb_camXs", "pipe_velo_T_cams",
                  "geom_reference_points_cam_sub", "geom_bev_mask_any"):  # fmt: skip
         assert name in compared, name
     if config != "camera-only":
