@@ -29,7 +29,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
-from bevcontract.errors import BoundaryError, ConfigError, UsageError, check_jobs, run_cli
+from bevcontract.errors import BoundaryError, ConfigError, UsageError, UsageParser, check_jobs, run_cli
 from sim.closedloop.surrogate.fit import (
     FIT_SCENARIOS,
     FIT_SEED,
@@ -62,13 +62,6 @@ PROG = "python -m sim.closedloop.surrogate"
 USER_FILE = "surrogate_profiles.json"
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse whose errors are UsageErrors (one line, exit code 2 through run_cli)."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        raise UsageError(f"{message} (see --help)")
-
-
 def fixed_fingerprint() -> str:
     """Hash of the fixed assumptions' values: a profile fitted under other values is stale."""
     vals = {k: v["value"] for k, v in FIXED_ASSUMPTIONS.items()}
@@ -79,9 +72,9 @@ def _csv(text: str) -> tuple[str, ...]:
     return tuple(s.strip() for s in text.split(",") if s.strip()) if text != "none" else ()
 
 
-def _parser() -> _Parser:
-    ap = _Parser(prog=PROG, description="Fit, list and validate surrogate perception profiles.")
-    sub = ap.add_subparsers(dest="cmd", parser_class=_Parser)
+def _parser() -> UsageParser:
+    ap = UsageParser(prog=PROG, description="Fit, list and validate surrogate perception profiles.")
+    sub = ap.add_subparsers(dest="cmd", parser_class=UsageParser)
     f = sub.add_parser("fit", help="fit paper profiles, or measured ones with --from RUN_DIR")
     f.add_argument("--from", dest="from_dir", default=None, help="a 'python -m bevcar.robustness' --out folder")
     f.add_argument("--name", default=None, help="profile name instead of the model's (one model only)")
