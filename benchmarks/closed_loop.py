@@ -30,7 +30,8 @@ if str(ROOT) not in sys.path:
 
 from bevcar.models import registry  # noqa: E402  (after the path set-up above)
 from sim.closedloop.perception import ModelProvider  # noqa: E402
-from bevcar.suite import EpisodeSpec, run_suite  # noqa: E402
+from bevcar.episodes.runner import run_suite  # noqa: E402
+from bevcar.episodes.spec import EpisodeSpec  # noqa: E402
 from sim.closedloop.env import SumoDriveEnv  # noqa: E402
 from sim.closedloop.rollout import play  # noqa: E402
 

@@ -8,7 +8,7 @@ persistent worker processes, one per tree, play the episode list episode by epis
 
 The baseline is a ``git worktree`` of ``--baseline-rev`` (default: the commit before the
 closed-loop speed-up work) on ``PYTHONPATH`` of its worker; the other worker runs this checkout.
-Each worker plays an episode the way ``bevcar.suite.run_episode`` does (a new env per episode,
+Each worker plays an episode the way ``bevcar.episodes.episode.run_episode`` does (a new env per episode,
 surrogate perception, curvature actions, the sweep's ``iou_every``, scenario durations) through
 :func:`sim.closedloop.rollout.play`, after one untimed warm-up episode (imports, SUMO network
 reading, caches), and returns its wall and CPU seconds and a digest of its metrics: both trees

@@ -12,7 +12,7 @@ Usage::
 
 Prints (1) the per-stage time of a profiled episode (SUMO step, GT raster, surrogate, planner x 2,
 recorder) as ms per step and share; (2) episodes/s in-process (1 worker), with ``--executor ray``
-on 1 worker and on N workers, on the same episode list (each through :func:`bevcar.suite.run_suite`, which
+on 1 worker and on N workers, on the same episode list (each through :func:`bevcar.episodes.runner.run_suite`, which
 writes ``episodes.jsonl`` as it goes), the ratios, the projected time for 2000 episodes, and the
 load average before and after each run. The episode list is the sweep's own scenarios and
 horizon, one cell, consecutive seeds.
@@ -36,7 +36,11 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from bevcontract import records  # noqa: E402  (after the path set-up)
-from bevcar.suite import EpisodeSpec, _parser, _ref_key, build_specs, run_episode, run_suite  # noqa: E402
+from bevcar.episodes.cells import build_specs  # noqa: E402
+from bevcar.episodes.episode import run_episode  # noqa: E402
+from bevcar.episodes.runner import run_suite  # noqa: E402
+from bevcar.episodes.spec import EpisodeSpec, ref_key  # noqa: E402
+from bevcar.suite import _parser  # noqa: E402
 
 #: Stages of one closed-loop step: (label, profiled function file suffix, function name).
 STAGES: tuple[tuple[str, str, str], ...] = (
@@ -91,7 +95,7 @@ def timed_run(specs: list[EpisodeSpec], executor: str, workers: int) -> tuple[fl
         before = load()
         t0 = time.perf_counter()
         # the EP reference does not change the cost: a known one keeps the oracle episodes out
-        refs = {_ref_key(s.scenario, s.seed, s.duration_s): 1.0 for s in specs}
+        refs = {ref_key(s.scenario, s.seed, s.duration_s): 1.0 for s in specs}
         run_suite(specs, Path(tmp), executor=executor, workers=workers, log=lambda *_: None, references_m=refs)
         wall = time.perf_counter() - t0
         busy = sum(float(r.get("wall_s") or 0.0) for r in records.read(Path(tmp) / "episodes.jsonl").records)

@@ -78,12 +78,6 @@ from bevcar.episodes.runner import run_suite
 from bevcar.episodes.summary import failed_episodes, summarize, write_by_scenario, write_summary
 from bevcar.models.registry import parse_model_args
 
-# Re-exported for benchmarks/closed_loop.py and benchmarks/suite_throughput.py, which import them
-# from the job; new code imports them from bevcar.episodes.
-from bevcar.episodes.episode import run_episode  # noqa: F401
-from bevcar.episodes.spec import EpisodeSpec  # noqa: F401
-from bevcar.episodes.spec import ref_key as _ref_key  # noqa: F401
-
 PROG = "python -m bevcar.suite"
 
 
